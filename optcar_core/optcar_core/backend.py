@@ -1,0 +1,41 @@
+"""One code path for numpy arrays and torch tensors.
+
+The dynamics and geometry functions accept either kind of array and return the same kind. They
+call ``xp = namespace(x)`` and then use the functions that numpy 2 and torch share by name
+(``sin``, ``atan2``, ``clip``, ``stack``, ``where``...). ``like`` turns a constant (a float, a
+numpy array or a tensor) into the array type, dtype and device of a reference array, so that
+parameters broadcast against a batch without host round trips.
+"""
+
+from __future__ import annotations
+
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = ["Array", "namespace", "like", "is_torch"]
+
+Array = Any  # np.ndarray | torch.Tensor
+
+
+def is_torch(x: object) -> bool:
+    return isinstance(x, torch.Tensor)
+
+
+def namespace(*arrays: object) -> ModuleType:
+    """``torch`` if any argument is a tensor, else ``numpy``."""
+    return torch if any(isinstance(a, torch.Tensor) for a in arrays) else np
+
+
+def like(value: object, ref: Array) -> Array:
+    """``value`` as an array of ``ref``'s kind, floating dtype and device."""
+    if isinstance(ref, torch.Tensor):
+        if isinstance(value, torch.Tensor):
+            return value.to(dtype=ref.dtype, device=ref.device)
+        return torch.as_tensor(np.asarray(value), dtype=ref.dtype, device=ref.device)
+    if isinstance(value, torch.Tensor):
+        value = value.detach().cpu().numpy()
+    ref_dtype = ref.dtype if np.issubdtype(np.asarray(ref).dtype, np.floating) else np.float64
+    return np.asarray(value, dtype=ref_dtype)

@@ -1,0 +1,23 @@
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = "optcar_ros"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    description="OptCar ROS 2 nodes (thin rclpy wrappers around optcar_core)",
+    license="Apache-2.0",
+    python_requires=">=3.11",
+    packages=find_packages(include=[package_name, f"{package_name}.*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{package_name}"]),
+        (f"share/{package_name}", ["package.xml"]),
+        (f"share/{package_name}/config", glob("config/*.yaml")),
+        (f"share/{package_name}/launch", glob("launch/*_launch.py")),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    entry_points={"console_scripts": []},
+)
