@@ -1,0 +1,262 @@
+r"""The dynamic bicycle model (DBM) with wheel-velocity actuation, exactly as the paper's appendix C.
+
+State ``x = [px, py, yaw, v_long, v_lat, r, v_w]`` (world position, yaw, body-frame velocities, yaw
+rate, wheel-edge speed) and input ``u = [d_w, steer]`` (commanded wheel-edge speed in m/s, steering
+angle in rad). With the clamped inputs ``d~ = clip(d_w, v_w_min, v_w_max)`` and
+``psi~ = clip(steer, -psi_max, psi_max)``::
+
+    alpha_f = psi~ - atan2(v_lat + r l_f, v_long)         front slip angle
+    alpha_r =      - atan2(v_lat - r l_r, |v_long|)       rear slip angle
+    F_drive = C_a (v_w - v_long) / 2                      on each axle
+    F_f = C_tf alpha_f,  F_r = C_tr alpha_r               tire lateral forces
+    F_roll = C_r sign(v_long),  F_drag = C_d v_long |v_long|
+    F_long = F_drive cos psi~ + F_drive - F_f sin psi~ - F_roll - F_drag
+    F_lat  = F_drive sin psi~ + F_f cos psi~ + F_r
+    tau_z  = F_drive l_f sin psi~ + F_f l_f cos psi~ - F_r l_r
+
+    d(px)/dt = v_long cos(yaw) - v_lat sin(yaw)     d(v_long)/dt = F_long / m + v_lat r
+    d(py)/dt = v_long sin(yaw) + v_lat cos(yaw)     d(v_lat)/dt  = F_lat / m - v_long r
+    d(yaw)/dt = r                                   d(r)/dt      = tau_z / I
+                                                    d(v_w)/dt    = (d~ - v_w) / T_w
+
+``step`` integrates this with one RK4 step of length ``dt``, holding ``u`` over the step. Every
+function takes numpy arrays or torch tensors (any device, float32 or float64), batched over leading
+dimensions, and returns the same kind. Parameters are floats, or arrays of shape ``(B,)`` for a batch
+of B different vehicles (the last batch dimension of ``x``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+from ..backend import Array, like, namespace
+from ..config import ConfigError, load_record, save_record
+from ..state import from_planar, to_planar
+
+__all__ = [
+    "STATE_FIELDS",
+    "X_DIM",
+    "U_DIM",
+    "Source",
+    "PARAM_SOURCES",
+    "DBMParams",
+    "load_params",
+    "save_params",
+    "vehicle_presets",
+    "derivatives",
+    "step",
+    "rollout",
+    "to_state13",
+    "from_state13",
+]
+
+STATE_FIELDS: tuple[str, ...] = ("px", "py", "yaw", "v_long", "v_lat", "yaw_rate", "v_w")
+X_DIM = len(STATE_FIELDS)
+U_DIM = 2
+
+_VEHICLE_DIR = Path(__file__).with_name("vehicles")
+
+
+class Source(enum.Enum):
+    """Where a DBM parameter comes from (the paper's Table, column "Src.")."""
+
+    MEASURED = "measured"
+    APPROXIMATED = "approximated"
+    ASSUMED = "assumed"
+    LIMIT = "limit"
+    IDENTIFIED = "identified"
+
+
+PARAM_SOURCES: dict[str, Source] = {
+    "mass": Source.MEASURED,
+    "yaw_inertia": Source.APPROXIMATED,
+    "l_f": Source.ASSUMED,
+    "l_r": Source.ASSUMED,
+    "steer_max": Source.LIMIT,
+    "wheel_speed_min": Source.LIMIT,
+    "wheel_speed_max": Source.LIMIT,
+    "wheel_time_constant": Source.IDENTIFIED,
+    "drive_constant": Source.IDENTIFIED,
+    "cornering_stiffness_front": Source.IDENTIFIED,
+    "cornering_stiffness_rear": Source.IDENTIFIED,
+    "rolling_resistance": Source.IDENTIFIED,
+    "drag_coefficient": Source.IDENTIFIED,
+}
+
+_POSITIVE = ("mass", "yaw_inertia", "l_f", "l_r", "wheel_time_constant")
+_NON_NEGATIVE = ("steer_max", "drive_constant", "cornering_stiffness_front", "cornering_stiffness_rear",
+                 "rolling_resistance", "drag_coefficient")
+
+
+def _host_values(value: Any) -> Any:
+    import numpy as np
+
+    if hasattr(value, "detach"):
+        value = value.detach().cpu().numpy()
+    return np.asarray(value, dtype=float)
+
+
+@dataclass(frozen=True)
+class DBMParams:
+    """Parameters of the DBM (SI units).
+
+    Each field is a float, or an array or tensor of shape ``(B,)`` for a batch of B vehicles.
+    """
+
+    mass: float
+    yaw_inertia: float
+    l_f: float
+    l_r: float
+    steer_max: float
+    wheel_speed_min: float
+    wheel_speed_max: float
+    wheel_time_constant: float
+    drive_constant: float
+    cornering_stiffness_front: float
+    cornering_stiffness_rear: float
+    rolling_resistance: float
+    drag_coefficient: float
+
+    def __post_init__(self) -> None:
+        import numpy as np
+
+        for name in _POSITIVE:
+            values = _host_values(getattr(self, name))
+            if not np.all(np.isfinite(values)) or np.any(values <= 0.0):
+                raise ValueError(f"DBMParams.{name} must be positive and finite, got {getattr(self, name)!r}")
+        for name in _NON_NEGATIVE:
+            values = _host_values(getattr(self, name))
+            if not np.all(np.isfinite(values)) or np.any(values < 0.0):
+                raise ValueError(f"DBMParams.{name} must be non-negative and finite, got {getattr(self, name)!r}")
+        lo, hi = _host_values(self.wheel_speed_min), _host_values(self.wheel_speed_max)
+        if np.any(lo >= hi):
+            raise ValueError("DBMParams.wheel_speed_min must be below wheel_speed_max, "
+                             f"got {self.wheel_speed_min!r} >= {self.wheel_speed_max!r}")
+
+    def as_arrays(self, ref: Array) -> "DBMParams":
+        """These parameters converted once to ``ref``'s array kind, dtype and device.
+
+        ``step`` converts float parameters on every call; on a GPU hot path convert them once here.
+        """
+        return dataclasses.replace(self, **{f.name: like(getattr(self, f.name), ref)
+                                            for f in dataclasses.fields(self)})
+
+    def replace(self, **changes: Any) -> "DBMParams":
+        return dataclasses.replace(self, **changes)
+
+
+def vehicle_presets() -> list[str]:
+    """Names of the vehicle YAML files shipped with the package."""
+    return sorted(p.stem for p in _VEHICLE_DIR.glob("*.yaml"))
+
+
+def load_params(name_or_path: str | Path = "target") -> DBMParams:
+    """DBM parameters from a shipped preset name (``"target"``) or a YAML file path."""
+    path = Path(name_or_path)
+    if path.suffix not in (".yaml", ".yml"):
+        path = _VEHICLE_DIR / f"{name_or_path}.yaml"
+        if not path.is_file():
+            raise ConfigError(f"unknown vehicle preset {str(name_or_path)!r}; presets: "
+                              f"{', '.join(vehicle_presets())} (or pass a path to a .yaml file)")
+    return load_record(DBMParams, path)
+
+
+def save_params(params: DBMParams, path: str | Path, *, header: str = "") -> None:
+    """Write parameters as YAML with the same keys that ``load_params`` reads."""
+    save_record(params, path, header=header)
+
+
+def _coefficients(params: DBMParams, ref: Array) -> DBMParams:
+    return params.as_arrays(ref)
+
+
+class _Inputs(NamedTuple):
+    d_w: Array
+    steer: Array
+    cos_steer: Array
+    sin_steer: Array
+
+
+def _clamped_inputs(u: Array, p: DBMParams) -> _Inputs:
+    xp = namespace(u)
+    d_w = xp.clip(u[..., 0], p.wheel_speed_min, p.wheel_speed_max)
+    steer = xp.clip(u[..., 1], -p.steer_max, p.steer_max)
+    return _Inputs(d_w, steer, xp.cos(steer), xp.sin(steer))
+
+
+def _derivatives(x: Array, inp: _Inputs, p: DBMParams) -> Array:
+    xp = namespace(x)
+    _, _, yaw, v_long, v_lat, r, v_w = (x[..., i] for i in range(X_DIM))
+
+    alpha_f = inp.steer - xp.atan2(v_lat + r * p.l_f, v_long)
+    alpha_r = -xp.atan2(v_lat - r * p.l_r, xp.abs(v_long))
+    f_drive = 0.5 * p.drive_constant * (v_w - v_long)
+    f_front = p.cornering_stiffness_front * alpha_f
+    f_rear = p.cornering_stiffness_rear * alpha_r
+    f_roll = p.rolling_resistance * xp.sign(v_long)
+    f_drag = p.drag_coefficient * v_long * xp.abs(v_long)
+
+    cos_s, sin_s = inp.cos_steer, inp.sin_steer
+    f_long = f_drive * cos_s + f_drive - f_front * sin_s - f_roll - f_drag
+    f_lat = f_drive * sin_s + f_front * cos_s + f_rear
+    tau_z = (f_drive * sin_s + f_front * cos_s) * p.l_f - f_rear * p.l_r
+
+    cos_y, sin_y = xp.cos(yaw), xp.sin(yaw)
+    return xp.stack(
+        [
+            v_long * cos_y - v_lat * sin_y,
+            v_long * sin_y + v_lat * cos_y,
+            r,
+            f_long / p.mass + v_lat * r,
+            f_lat / p.mass - v_long * r,
+            tau_z / p.yaw_inertia,
+            (inp.d_w - v_w) / p.wheel_time_constant,
+        ],
+        -1,
+    )
+
+
+def derivatives(x: Array, u: Array, params: DBMParams) -> Array:
+    """Time derivative of the DBM state ``x (..., 7)`` under input ``u (..., 2)``."""
+    p = _coefficients(params, x)
+    return _derivatives(x, _clamped_inputs(u, p), p)
+
+
+def step(x: Array, u: Array, params: DBMParams, dt: float) -> Array:
+    """One RK4 step of length ``dt`` with ``u`` held over the step."""
+    p = _coefficients(params, x)
+    inp = _clamped_inputs(u, p)
+    k1 = _derivatives(x, inp, p)
+    k2 = _derivatives(x + (0.5 * dt) * k1, inp, p)
+    k3 = _derivatives(x + (0.5 * dt) * k2, inp, p)
+    k4 = _derivatives(x + dt * k3, inp, p)
+    return x + (dt / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+
+
+def rollout(x0: Array, actions: Array, params: DBMParams, dt: float) -> Array:
+    """States after each of the N actions: ``x0 (..., 7)``, ``actions (..., N, 2)`` -> ``(..., N, 7)``."""
+    xp = namespace(x0, actions)
+    p = _coefficients(params, x0)
+    states = []
+    x = x0
+    for k in range(actions.shape[-2]):
+        x = step(x, actions[..., k, :], p, dt)
+        states.append(x)
+    return xp.stack(states, -2)
+
+
+def to_state13(x: Array) -> Array:
+    """13-D state (z = 0, roll = pitch = 0, yaw as a quaternion, body-frame velocities)."""
+    return from_planar(x[..., 0], x[..., 1], x[..., 2], x[..., 3], x[..., 4], x[..., 5])
+
+
+def from_state13(state: Array, v_w: Array | None = None) -> Array:
+    """DBM state from a 13-D state; the wheel speed defaults to ``v_long`` (rolling without slip)."""
+    xp = namespace(state)
+    planar = to_planar(state)
+    wheel = planar.v_long if v_w is None else v_w + xp.zeros_like(planar.v_long)
+    return xp.stack([*planar, wheel], -1)
