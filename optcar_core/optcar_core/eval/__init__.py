@@ -1,0 +1,1 @@
+"""Evaluation: closed-loop runs in the hardware-free world, tables and plots."""

@@ -1,0 +1,38 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from optcar_core import cli
+
+
+def run_optcar(*args, check=True):
+    return subprocess.run([sys.executable, "-m", "optcar_core.cli", *args], capture_output=True, text=True,
+                          check=check, cwd="/")
+
+
+def test_bench_dynamics_json_summary_is_the_last_stdout_line():
+    out = run_optcar("bench", "dynamics", "--batch", "1", "8", "--min-seconds", "0.01", "--repeats", "1",
+                     "--json")
+    summary = json.loads(out.stdout.strip().splitlines()[-1])
+    assert summary["benchmark"] == "dynamics" and summary["dt"] == 0.02
+    rows = summary["results"]
+    models = {r["model"] for r in rows}
+    assert "dbm" in models
+    assert {(r["backend"], r["batch"]) for r in rows if r["model"] == "dbm"} == {
+        ("numpy", 1), ("numpy", 8), ("torch-cpu", 1), ("torch-cpu", 8)}
+    for r in rows:
+        assert r["vehicle_steps_per_s"] > 0 and r["calls"] >= 4
+        assert r["vehicle_steps_per_s"] == pytest.approx(r["batch"] / (r["us_per_call"] * 1e-6))
+    assert summary["hardware"]["cores"] >= 1
+
+
+def test_bad_batch_is_a_clear_error():
+    out = run_optcar("bench", "dynamics", "--batch", "0", check=False)
+    assert out.returncode != 0 and "--batch" in out.stderr
+
+
+def test_parser_lists_the_subcommands():
+    help_text = cli.build_parser().format_help()
+    assert "bench" in help_text and "demo" in help_text
