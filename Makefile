@@ -24,10 +24,10 @@ ROS_SOURCES := $(shell find optcar_ros -type f \( -name '*.py' -o -name '*.yaml'
 
 setup: $(SETUP_STAMP) $(COLCON_STAMP)
 
-$(SETUP_STAMP): requirements.txt optcar_core/setup.py optcar_ros/setup.py
+$(SETUP_STAMP): Makefile requirements.txt optcar_core/setup.py optcar_ros/setup.py
 	@test -x $(VPY) || $(PYTHON) -m venv $(VENV)
 	$(VPY) -m pip install --quiet --disable-pip-version-check -r requirements.txt
-	$(VPY) -m pip install --quiet --disable-pip-version-check --no-deps -e optcar_core -e optcar_ros
+	$(VPY) -m pip install --quiet --disable-pip-version-check --no-deps --config-settings editable_mode=compat -e optcar_core -e optcar_ros
 	@touch $@
 
 $(COLCON_STAMP): $(SETUP_STAMP) $(ROS_SOURCES)
