@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["Array", "namespace", "like", "is_torch"]
+__all__ = ["Array", "namespace", "like", "is_torch", "as_floating", "clip"]
 
 Array = Any  # np.ndarray | torch.Tensor
 
@@ -39,3 +39,20 @@ def like(value: object, ref: Array) -> Array:
         value = value.detach().cpu().numpy()
     ref_dtype = ref.dtype if np.issubdtype(np.asarray(ref).dtype, np.floating) else np.float64
     return np.asarray(value, dtype=ref_dtype)
+
+
+def as_floating(x: object) -> Array:
+    """``x`` as a floating array: tensors and floating arrays pass through, the rest become float64."""
+    if isinstance(x, torch.Tensor):
+        return x if x.is_floating_point() else x.double()
+    x = np.asarray(x)
+    return x if np.issubdtype(x.dtype, np.floating) else x.astype(np.float64)
+
+
+def clip(x: Array, lo: object, hi: object) -> Array:
+    """``clip`` whose bounds may each be a float, an array or ``None`` (torch's own takes two numbers
+    or two tensors, not one of each)."""
+    if isinstance(x, torch.Tensor):
+        x = x if lo is None else torch.clamp(x, min=lo)
+        return x if hi is None else torch.clamp(x, max=hi)
+    return np.clip(x, lo, hi)

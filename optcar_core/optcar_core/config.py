@@ -16,7 +16,8 @@ from typing import Any, Mapping, TypeVar
 
 import yaml
 
-__all__ = ["ConfigError", "record_from_mapping", "load_record", "save_record", "record_to_mapping"]
+__all__ = ["ConfigError", "record_from_mapping", "load_record", "save_record", "record_to_mapping",
+           "preset_names", "load_preset"]
 
 T = TypeVar("T")
 
@@ -135,3 +136,22 @@ def save_record(record: Any, path: str | Path, *, header: str = "") -> None:
     if header:
         text = "".join(f"# {line}\n" for line in header.splitlines()) + text
     Path(path).write_text(text)
+
+
+def preset_names(directory: Path) -> list[str]:
+    """Names of the YAML presets shipped in ``directory``."""
+    return sorted(p.stem for p in directory.glob("*.yaml"))
+
+
+def load_preset(cls: type[T], directory: Path, name_or_path: str | Path, *, kind: str) -> T:
+    """``cls`` from a preset name in ``directory`` or from a path to a ``.yaml`` file.
+
+    An unknown name raises ``ConfigError`` listing the presets of this ``kind`` (vehicle, terrain...).
+    """
+    path = Path(name_or_path)
+    if path.suffix not in (".yaml", ".yml"):
+        path = directory / f"{name_or_path}.yaml"
+        if not path.is_file():
+            raise ConfigError(f"unknown {kind} preset {str(name_or_path)!r}; presets: "
+                              f"{', '.join(preset_names(directory))} (or pass a path to a .yaml file)")
+    return load_record(cls, path)

@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .backend import Array, is_torch, like, namespace
+from .backend import Array, as_floating, is_torch, like, namespace
 from .reference import wrap_angle
 
 if TYPE_CHECKING:
@@ -33,16 +33,10 @@ if TYPE_CHECKING:
 __all__ = ["tte", "vte", "ade", "fde", "ade_yaw", "fde_yaw"]
 
 
-def _floating(x: Array) -> Array:
-    if is_torch(x):
-        return x if x.is_floating_point() else x.double()
-    x = np.asarray(x)
-    return x if np.issubdtype(x.dtype, np.floating) else x.astype(np.float64)
-
 
 def tte(xy: Array, path: Path) -> Array:
     """Mean distance from positions ``xy`` ``(..., T, 2)`` to ``path``: ``(...)``."""
-    xy = _floating(xy)
+    xy = as_floating(xy)
     if xy.ndim < 2 or xy.shape[-1] != 2 or xy.shape[-2] == 0:
         raise ValueError(f"tte xy must have shape (..., T >= 1, 2), got {tuple(xy.shape)}")
     return path.closest(xy).distance.mean(-1)
@@ -53,7 +47,7 @@ def vte(speed: Array, v_ref: Array) -> Array:
 
     ``v_ref`` is a scalar or anything that broadcasts against ``speed`` (e.g. per step, ``(T,)``).
     """
-    speed = _floating(speed)
+    speed = as_floating(speed)
     if speed.ndim < 1 or speed.shape[-1] == 0:
         raise ValueError(f"vte speed must have shape (..., T >= 1), got {tuple(speed.shape)}")
     xp = namespace(speed)
@@ -61,7 +55,7 @@ def vte(speed: Array, v_ref: Array) -> Array:
 
 
 def _prefix(pred: Array, true: Array, horizon: int | None, *, name: str, min_ndim: int) -> tuple[Array, Array]:
-    pred, true = _floating(pred), _floating(true)
+    pred, true = as_floating(pred), as_floating(true)
     if is_torch(pred) or is_torch(true):
         ref = pred if is_torch(pred) else true
         pred, true = like(pred, ref), like(true, ref)

@@ -31,7 +31,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from .backend import Array, is_torch, like, namespace
+from .backend import Array, as_floating, is_torch, like, namespace
 
 __all__ = [
     "ROAD_AMPLITUDE",
@@ -154,7 +154,7 @@ def tangent_errors(xy: Array, yaw: Array, ref_xy: Array, ref_yaw: Array) -> Tang
     ``xy`` and ``ref_xy`` are ``(..., 2)``; all inputs broadcast.
     """
     xp = namespace(xy, yaw, ref_xy, ref_yaw)
-    xy, yaw, ref_xy, ref_yaw = (_as_query(v) for v in (xy, yaw, ref_xy, ref_yaw))
+    xy, yaw, ref_xy, ref_yaw = (as_floating(v) for v in (xy, yaw, ref_xy, ref_yaw))
     if xp is not np:
         ref = next(v for v in (xy, yaw, ref_xy, ref_yaw) if is_torch(v))
         xy, yaw, ref_xy, ref_yaw = (like(v, ref) for v in (xy, yaw, ref_xy, ref_yaw))
@@ -177,12 +177,6 @@ class _Arrays(NamedTuple):
     heading: Array  # vertex headings, (n,)
     dheading: Array  # wrapped heading change over each segment, (n_seg,)
 
-
-def _as_query(x: Any) -> Array:
-    if is_torch(x):
-        return x if x.is_floating_point() else x.double()
-    x = np.asarray(x)
-    return x if np.issubdtype(x.dtype, np.floating) else x.astype(np.float64)
 
 
 def _searchsorted_right(seq: Array, values: Array) -> Array:
@@ -408,7 +402,7 @@ class Path:
         Headings are interpolated between vertex headings through the shorter angle. A closed
         path wraps ``s``; an open one clamps it to ``[0, L]``.
         """
-        s = _as_query(s)
+        s = as_floating(s)
         xp = namespace(s)
         arr = self._arrays(s)
         s = self._wrap_s(s)
@@ -445,7 +439,7 @@ class Path:
         only the segments within about ``window`` of arc length around ``hint_s`` are searched:
         cheaper, and it keeps a tracker on its own branch where the figure-8 crosses itself.
         """
-        xy = _as_query(xy)
+        xy = as_floating(xy)
         if xy.shape[-1:] != (2,):
             raise ValueError(f"closest xy must have shape (..., 2), got {tuple(xy.shape)}")
         xp = namespace(xy)

@@ -33,8 +33,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from ..backend import Array, like, namespace
-from ..config import ConfigError, load_record, save_record
+from ..backend import Array, clip, like, namespace
+from ..config import load_preset, preset_names, save_record
 from ..state import from_planar, to_planar
 
 __all__ = [
@@ -138,12 +138,16 @@ class DBMParams:
                              f"got {self.wheel_speed_min!r} >= {self.wheel_speed_max!r}")
 
     def as_arrays(self, ref: Array) -> "DBMParams":
-        """These parameters converted once to ``ref``'s array kind, dtype and device.
+        """Per-vehicle (array) fields converted once to ``ref``'s array kind, dtype and device.
 
-        ``step`` converts float parameters on every call; on a GPU hot path convert them once here.
+        Float fields stay Python floats, the cheapest form in either backend. ``step`` converts
+        array fields of another kind on every call; convert them once here for a GPU hot path.
         """
-        return dataclasses.replace(self, **{f.name: like(getattr(self, f.name), ref)
-                                            for f in dataclasses.fields(self)})
+        return dataclasses.replace(self, **{name: like(value, ref) for name, value in self._items()
+                                            if not isinstance(value, (int, float))})
+
+    def _items(self) -> list[tuple[str, Any]]:
+        return [(f.name, getattr(self, f.name)) for f in dataclasses.fields(self)]
 
     def replace(self, **changes: Any) -> "DBMParams":
         return dataclasses.replace(self, **changes)
@@ -151,18 +155,12 @@ class DBMParams:
 
 def vehicle_presets() -> list[str]:
     """Names of the vehicle YAML files shipped with the package."""
-    return sorted(p.stem for p in _VEHICLE_DIR.glob("*.yaml"))
+    return preset_names(_VEHICLE_DIR)
 
 
 def load_params(name_or_path: str | Path = "target") -> DBMParams:
     """DBM parameters from a shipped preset name (``"target"``) or a YAML file path."""
-    path = Path(name_or_path)
-    if path.suffix not in (".yaml", ".yml"):
-        path = _VEHICLE_DIR / f"{name_or_path}.yaml"
-        if not path.is_file():
-            raise ConfigError(f"unknown vehicle preset {str(name_or_path)!r}; presets: "
-                              f"{', '.join(vehicle_presets())} (or pass a path to a .yaml file)")
-    return load_record(DBMParams, path)
+    return load_preset(DBMParams, _VEHICLE_DIR, name_or_path, kind="vehicle")
 
 
 def save_params(params: DBMParams, path: str | Path, *, header: str = "") -> None:
@@ -170,8 +168,29 @@ def save_params(params: DBMParams, path: str | Path, *, header: str = "") -> Non
     save_record(params, path, header=header)
 
 
-def _coefficients(params: DBMParams, ref: Array) -> DBMParams:
-    return params.as_arrays(ref)
+class _Coeffs(NamedTuple):
+    """DBMParams as used by the hot path: floats as floats, arrays of the state's kind; no validation."""
+
+    mass: Any
+    yaw_inertia: Any
+    l_f: Any
+    l_r: Any
+    steer_max: Any
+    wheel_speed_min: Any
+    wheel_speed_max: Any
+    wheel_time_constant: Any
+    drive_constant: Any
+    cornering_stiffness_front: Any
+    cornering_stiffness_rear: Any
+    rolling_resistance: Any
+    drag_coefficient: Any
+
+
+def _coefficients(params: DBMParams | _Coeffs, ref: Array) -> _Coeffs:
+    if isinstance(params, _Coeffs):
+        return params
+    return _Coeffs(*(value if isinstance(value, (int, float)) else like(value, ref)
+                     for _, value in params._items()))
 
 
 class _Inputs(NamedTuple):
@@ -181,14 +200,14 @@ class _Inputs(NamedTuple):
     sin_steer: Array
 
 
-def _clamped_inputs(u: Array, p: DBMParams) -> _Inputs:
+def _clamped_inputs(u: Array, p: _Coeffs) -> _Inputs:
     xp = namespace(u)
-    d_w = xp.clip(u[..., 0], p.wheel_speed_min, p.wheel_speed_max)
-    steer = xp.clip(u[..., 1], -p.steer_max, p.steer_max)
+    d_w = clip(u[..., 0], p.wheel_speed_min, p.wheel_speed_max)
+    steer = clip(u[..., 1], -p.steer_max, p.steer_max)
     return _Inputs(d_w, steer, xp.cos(steer), xp.sin(steer))
 
 
-def _derivatives(x: Array, inp: _Inputs, p: DBMParams) -> Array:
+def _derivatives(x: Array, inp: _Inputs, p: _Coeffs) -> Array:
     xp = namespace(x)
     _, _, yaw, v_long, v_lat, r, v_w = (x[..., i] for i in range(X_DIM))
 

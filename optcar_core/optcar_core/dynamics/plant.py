@@ -38,7 +38,7 @@ from typing import Any, NamedTuple, Sequence
 import numpy as np
 import torch
 
-from ..backend import Array, like, namespace
+from ..backend import Array, clip, like, namespace
 from ..config import load_record, save_record
 from ..geometry import quat_from_rotvec, quat_mul
 from ..state import from_planar, to_planar
@@ -314,14 +314,6 @@ def _surface(y: Array, c: _Coeffs) -> _Surface:
 # --- the continuous-time model ------------------------------------------------------------------------
 
 
-def _clip(xp: Any, x: Array, lo: Any, hi: Any) -> Array:
-    """``clip`` whose bounds may mix floats and arrays (torch's takes two numbers or two tensors)."""
-    if xp is torch:
-        x = x if lo is None else torch.clamp(x, min=lo)
-        return x if hi is None else torch.clamp(x, max=hi)
-    return np.clip(x, lo, hi)
-
-
 def _mf_over_s(xp: Any, s: Array, c_factor: Any, e_factor: Any) -> Array:
     """``sin(C atan(s - E (s - atan s))) / s`` for ``s > 0`` (``-> C`` as ``s -> 0``)."""
     if isinstance(e_factor, float) and e_factor == 0.0:
@@ -381,8 +373,8 @@ def _terms(y: Array, esc: Array, steer: Array, s: _Surface, c: _Coeffs) -> _Term
     ay_f = fx_f * sn + fy_f * cs
 
     # Normal loads: pitch-moment balance with the tire forces, solved exactly (they are linear in F_z).
-    den = _clip(xp, c.length + c.h * (ax_f - fx_r), 0.25 * c.length, None)
-    fz_f = _clip(xp, (c.zf_num - c.h * fx_r * c.n_total) / den, 0.0, c.n_total)
+    den = clip(c.length + c.h * (ax_f - fx_r), 0.25 * c.length, None)
+    fz_f = clip((c.zf_num - c.h * fx_r * c.n_total) / den, 0.0, c.n_total)
     fz_r = c.n_total - fz_f
 
     f_long = fz_f * ax_f + fz_r * fx_r
@@ -390,7 +382,7 @@ def _terms(y: Array, esc: Array, steer: Array, s: _Surface, c: _Coeffs) -> _Term
     tau_z = c.l_f * fz_f * ay_f - c.l_r * fz_r * fy_r
 
     # Motor: the ESC speed loop, limited in force and power.
-    f_lim = c.p_max / _clip(xp, xp.abs(vw), c.v_power, None)
+    f_lim = c.p_max / clip(xp.abs(vw), c.v_power, None)
     drive = c.c_a * (esc - vw)
     drive = xp.minimum(xp.maximum(drive, -f_lim), f_lim)
 
@@ -439,7 +431,7 @@ def _decay(xp: Any, dt: float, tc: Any, ref: Array) -> Any:
     """``exp(-dt / T)`` (0 for ``T = 0``)."""
     if isinstance(tc, float):
         return math.exp(-dt / tc) if tc > 0.0 else 0.0
-    return xp.where(tc > 0.0, xp.exp(-dt / _clip(xp, tc, _TINY, None)), xp.zeros_like(tc))
+    return xp.where(tc > 0.0, xp.exp(-dt / clip(tc, _TINY, None)), xp.zeros_like(tc))
 
 
 def _check_state(x: Array, vehicle: PlantParams) -> None:

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from ..backend import Array, like, namespace
-from ..config import ConfigError, load_record, record_to_mapping, save_record
+from ..config import load_preset, preset_names, record_to_mapping, save_record
 
 __all__ = [
     "Slope",
@@ -149,7 +149,7 @@ class Terrain:
 
 def terrain_presets() -> list[str]:
     """Names of the terrain YAML files shipped with the package."""
-    return sorted(p.stem for p in _TERRAIN_DIR.glob("*.yaml"))
+    return preset_names(_TERRAIN_DIR)
 
 
 def load_terrain(name_or_path: str | Path = "road") -> Terrain:
@@ -158,13 +158,7 @@ def load_terrain(name_or_path: str | Path = "road") -> Terrain:
     Unknown names raise ``ValueError`` listing the presets; bad fields raise ``ValueError`` naming the
     file and the field.
     """
-    path = Path(name_or_path)
-    if path.suffix not in (".yaml", ".yml"):
-        path = _TERRAIN_DIR / f"{name_or_path}.yaml"
-        if not path.is_file():
-            raise ConfigError(f"unknown terrain preset {str(name_or_path)!r}; presets: "
-                              f"{', '.join(terrain_presets())} (or pass a path to a .yaml file)")
-    return load_record(Terrain, path)
+    return load_preset(Terrain, _TERRAIN_DIR, name_or_path, kind="terrain")
 
 
 def save_terrain(terrain: Terrain, path: str | Path, *, header: str = "") -> None:

@@ -171,3 +171,13 @@ def test_state13_export():
 def test_at_rest_with_zero_command_stays_at_rest():
     x = simulate(np.zeros(7), np.zeros(2), TARGET, 5.0)
     assert_allclose(x, 0.0, atol=0)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cuda_matches_cpu_with_per_vehicle_parameters():
+    x, u = random_batch(np.random.default_rng(4), 64)
+    batched = TARGET.replace(mass=np.linspace(8.0, 16.0, 64))
+    xc = torch.from_numpy(x).cuda()
+    out = dbm.step(xc, torch.from_numpy(u).cuda(), batched.as_arrays(xc), 0.02)
+    assert out.device.type == "cuda"
+    assert_allclose(out.cpu().numpy(), dbm.step(x, u, batched, 0.02), rtol=1e-12, atol=1e-12)
