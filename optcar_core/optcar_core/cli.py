@@ -1,47 +1,50 @@
 """The ``optcar`` command: one subcommand per pipeline stage.
 
-    optcar bench dynamics [--json]      throughput of the batched DBM / plant step
-    optcar demo [--json]                drive the figure-8 in the hardware-free world and plot it
+    optcar generate --out DIR ...       simulate the pretraining corpus of randomised vehicles
+    optcar pretrain --data DIR ...      train an FKD/IKD model (torchrun for several processes)
+    optcar bench dynamics               throughput of the batched DBM / plant step
+    optcar demo                         drive the figure-8 in the hardware-free world and plot it
 
 Every long-running subcommand shows a progress bar on stderr and ends with a summary; with
-``--json`` the summary is one JSON object on stdout.
+``--json`` the summary is one JSON object on stdout. Each subcommand lives in its own module with
+``add_arguments(parser)`` and ``run(args) -> int``.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 
 from . import __version__
 
-__all__ = ["main", "build_parser"]
+__all__ = ["COMMANDS", "main", "build_parser"]
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "generate": ("optcar_core.data.generate", "simulate the pretraining corpus of randomised vehicles"),
+    "pretrain": ("optcar_core.train", "train a model on a corpus (also fine-tuning with --init)"),
+    "bench": ("optcar_core.bench", "benchmarks (results go in docs/benchmarks.md)"),
+    "demo": ("optcar_core.eval.world_demo", "figure-8 in the hardware-free world, with a plot"),
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import bench
-    from .eval import world_demo
-
     parser = argparse.ArgumentParser(prog="optcar", description="OptCar control stack tools")
     parser.add_argument("--version", action="version", version=f"optcar {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
-    bench.add_arguments(sub.add_parser("bench", help="benchmarks (results go in docs/benchmarks.md)"))
-    world_demo.add_arguments(sub.add_parser("demo", help="figure-8 in the hardware-free world, with a plot"))
-    parser.set_defaults()
+    for name, (module, help_text) in COMMANDS.items():
+        importlib.import_module(module).add_arguments(sub.add_parser(name, help=help_text))
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    from . import bench
-    from .eval import world_demo
-
     args = build_parser().parse_args(argv)
-    handlers = {"bench": bench.run, "demo": world_demo.run}
     try:
-        return handlers[args.command](args)
+        return importlib.import_module(COMMANDS[args.command][0]).run(args)
     except KeyboardInterrupt:
         print("optcar: interrupted", file=sys.stderr)
         return 130
-    except ValueError as exc:  # configuration errors name the file and field; no traceback needed
+    except (ValueError, FileExistsError) as exc:  # bad input: the message names the file and field
         print(f"optcar {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

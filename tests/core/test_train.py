@@ -1,0 +1,121 @@
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from numpy.testing import assert_allclose
+
+from optcar_core.data.store import CorpusWriter
+from optcar_core.dynamics import dbm
+from optcar_core.models.checkpoint import load_checkpoint
+from optcar_core.models.fkd import FKDConfig
+from optcar_core.train import TrainConfig, lr_factor, train
+
+SMALL = FKDConfig(history=20, horizon=10, d_model=32, ff=64)
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory):
+    """48 DBM trajectories of 80 steps under random-walk commands: 80 - (20 + 10 + 1) + 1 = 50 windows each."""
+    rng = np.random.default_rng(0)
+    n, steps = 48, 80
+    x = np.zeros((n, 7))
+    x[:, 2] = rng.uniform(-3, 3, n)
+    x[:, 3] = x[:, 6] = rng.uniform(0.5, 4.0, n)
+    actions = np.zeros((n, steps, 2))
+    actions[..., 0] = np.clip(3.0 + np.cumsum(rng.normal(0, 0.1, (n, steps)), 1), -2, 8)
+    actions[..., 1] = np.clip(np.cumsum(rng.normal(0, 0.03, (n, steps)), 1), -0.41, 0.41)
+    params, states = dbm.load_params(), []
+    for k in range(steps):
+        states.append(dbm.to_state13(x))
+        x = dbm.step(x, actions[:, k], params, 0.02)
+    path = tmp_path_factory.mktemp("corpus") / "dbm"
+    with CorpusWriter(path, metadata={"dt": 0.02}) as w:
+        w.add(np.stack(states, 1).astype(np.float32), actions.astype(np.float32), labels={"model": ["dbm"] * n})
+    return path
+
+
+def config(**changes):
+    base = dict(model=SMALL, epochs=3, batch_size=128, val_fraction=0.15, norm_windows=512, prefetch=0)
+    return TrainConfig(**(base | changes))
+
+
+def test_lr_schedule_by_hand():
+    # warm-up 10 steps: step 0 -> 1/10, step 9 -> 1; then cosine over the remaining 90 steps:
+    # step 55 is half way: floor + (1 - floor) * 0.5 * (1 + cos(pi / 2)) = 0.1 + 0.9 * 0.5 = 0.55
+    assert_allclose([lr_factor(0, 100, 10, 0.1), lr_factor(9, 100, 10, 0.1)], [0.1, 1.0])
+    assert_allclose(lr_factor(10, 100, 10, 0.1), 1.0)
+    assert_allclose(lr_factor(55, 100, 10, 0.1), 0.55)
+    assert_allclose(lr_factor(100, 100, 10, 0.1), 0.1)
+
+
+def test_training_reduces_loss_and_writes_checkpoint_log_and_plot(corpus, tmp_path):
+    out = tmp_path / "m.pt"
+    summary = train(config(epochs=4), data=corpus, out=out, device="cpu", quiet=True)
+    assert summary["last"]["train_loss"] < 0.7 * summary["first"]["train_loss"]
+    assert summary["last"]["val_loss"] < summary["first"]["val_loss"]
+    model, meta = load_checkpoint(out, expect_arch="optcar")
+    assert meta["epochs"] == 4 and len(meta["losses"]) == 4
+    assert meta["data_manifest_hash"] == summary["data_manifest_hash"]
+    assert model.config == SMALL
+    # normalisation statistics were computed from the data, not left at identity
+    std = model.normalisation().increment.std
+    assert not torch.allclose(std, torch.ones_like(std))
+    log = [json.loads(line) for line in (tmp_path / "m.pt.log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in log] == [1, 2, 3, 4]
+    assert {"ade_pos_10", "fde_pos_10", "ade_yaw_10", "fde_yaw_10"} <= set(log[-1])
+    assert (tmp_path / "m.pt.loss.png").stat().st_size > 5000
+
+
+def test_resume_continues_where_the_run_stopped(corpus, tmp_path):
+    full = tmp_path / "full.pt"
+    train(config(epochs=3), data=corpus, out=full, device="cpu", quiet=True)
+    part = tmp_path / "part.pt"
+    train(config(epochs=3), data=corpus, out=part, device="cpu", quiet=True, stop_after_epochs=2)
+    assert load_checkpoint(part)[1]["epochs"] == 2
+    summary = train(config(epochs=3), data=corpus, out=part, device="cpu", quiet=True, resume=True)
+    assert summary["resumed_from_epoch"] == 2
+    a, meta = load_checkpoint(full)
+    b, meta_b = load_checkpoint(part)
+    assert meta_b["epochs"] == 3
+    for (name, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
+        assert_allclose(y.numpy(), x.numpy(), rtol=1e-4, atol=1e-5, err_msg=name)
+
+
+def test_resume_without_a_run_is_a_clear_error(corpus, tmp_path):
+    with pytest.raises(ValueError, match="nothing to resume"):
+        train(config(), data=corpus, out=tmp_path / "none.pt", device="cpu", quiet=True, resume=True)
+
+
+def test_ikd_trains(corpus, tmp_path):
+    summary = train(config(model=FKDConfig(arch="ikd", history=20, horizon=10, d_model=32, ff=64), epochs=3),
+                    data=corpus, out=tmp_path / "ikd.pt", device="cpu", quiet=True)
+    assert summary["last"]["train_loss"] < summary["first"]["train_loss"]
+    assert "mae_v_10" in summary["last"]
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_process_gloo_ddp_run(corpus, tmp_path):
+    out = tmp_path / "ddp.pt"
+    env = os.environ | {"OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
+           "--master-port", str(free_port()), "-m", "optcar_core.cli", "pretrain", "--data", str(corpus),
+           "--out", str(out), "--device", "cpu", "--epochs", "2", "--batch-size", "64", "--history", "20",
+           "--horizon", "10", "--d-model", "32", "--val-fraction", "0.15", "--json"]
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads(done.stdout.strip().splitlines()[-1])
+    assert summary["world_size"] == 2
+    _, meta = load_checkpoint(out)
+    assert meta["world_size"] == 2 and meta["epochs"] == 2
+    assert math.isfinite(meta["losses"][-1]["train_loss"])
