@@ -23,7 +23,7 @@ from .dynamics import dbm, plant
 from .dynamics.terrain import load_terrain
 from .summary import emit, format_table, progress
 
-__all__ = ["DynamicsResult", "hardware", "time_step", "bench_dynamics", "add_arguments", "run"]
+__all__ = ["DynamicsResult", "hardware", "time_step", "bench_dynamics", "bench_train", "add_arguments", "run"]
 
 DT = 0.02
 
@@ -138,8 +138,91 @@ def bench_dynamics(*, models, backends, batches, dtype="float32", device="cpu", 
     return results
 
 
+def _synthetic_windows(batch: int, history: int, horizon: int, device: torch.device):
+    """Random windows with valid unit quaternions and their true targets (no data loading)."""
+    from .data.windows import Window, window_targets
+
+    g = torch.Generator(device="cpu").manual_seed(0)
+    states = torch.randn(batch, history + horizon + 1, 13, generator=g)
+    states[..., 3:7] = torch.nn.functional.normalize(states[..., 3:7], dim=-1)
+    actions = torch.randn(batch, history + horizon, 2, generator=g)
+    states, actions = states.to(device), actions.to(device)
+    current, future = states[:, history], states[:, history + 1:]
+    dp, dq = window_targets(current, future)
+    idx = torch.zeros(batch, dtype=torch.int64, device=device)
+    return Window(states[:, :history], actions[:, :history], current, actions[:, history:], future, dp, dq, idx, idx)
+
+
+def bench_train(*, arch: str, batch: int, steps: int, device: str, data: str | None, compile_model: bool,
+                bf16: bool = True) -> dict[str, object]:
+    """Training windows/s at ``batch``: the bare model step on synthetic tensors, and the whole
+    trainer step (windows cut from the corpus at ``data``, GPU-resident when it fits) in the same run."""
+    from .data.store import open_corpus
+    from .data.windows import ResidentCorpus, ResidentWindowSampler, WindowIndex, WindowSampler
+    from .models.fkd import FKDConfig, build_model, parameter_count
+    from .train import TrainConfig, _loss
+
+    dev = torch.device(device)
+    cfg = TrainConfig(model=FKDConfig(arch=arch), batch_size=batch)
+    model = build_model(cfg.model).to(dev).train()
+    net = torch.compile(model) if compile_model else model
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=1e-2, fused=dev.type == "cuda")
+    autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=bf16 and dev.type == "cuda")
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
+
+    def train_step(w) -> None:
+        with autocast:
+            loss = _loss(net, arch, w, cfg)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        optimizer.step()
+
+    def timed(batches) -> float:
+        warm = 3 if not compile_model else 5
+        start = None
+        for k, w in enumerate(batches):
+            if k == warm:
+                sync()
+                start = time.perf_counter()
+            train_step(w)
+            if k == warm + steps - 1:
+                break
+        sync()
+        return steps * batch / (time.perf_counter() - start)
+
+    synthetic = _synthetic_windows(batch, cfg.model.history, cfg.model.horizon, dev)
+    result: dict[str, object] = {"benchmark": "train", "arch": arch, "batch": batch, "steps": steps,
+                                 "device": str(dev), "compile": compile_model, "bf16": bf16 and dev.type == "cuda",
+                                 "parameters": parameter_count(model), "hardware": hardware()}
+    result["bare_windows_per_s"] = timed(iter(lambda: synthetic, None))
+    if data is not None:
+        corpus = open_corpus(data)
+        index = WindowIndex(corpus, history=cfg.model.history, horizon=cfg.model.horizon)
+        resident = ResidentCorpus.fits(corpus, dev) if dev.type == "cuda" else False
+        if resident:
+            sampler = ResidentWindowSampler(ResidentCorpus(corpus, dev), index, batch_size=batch, drop_last=True)
+        else:
+            sampler = WindowSampler(corpus, index, batch_size=batch, drop_last=True, device=dev, prefetch=2)
+        needed = steps + 5
+        if len(sampler) < needed:
+            raise ValueError(f"{data}: {len(sampler)} batches of {batch} windows, the benchmark needs {needed}")
+        result["data_path"] = "resident" if resident else "memory-mapped"
+        result["trainer_windows_per_s"] = timed(iter(sampler))
+        result["trainer_over_bare"] = result["trainer_windows_per_s"] / result["bare_windows_per_s"]
+    return result
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="bench", required=True)
+    t = sub.add_parser("train", help="training windows/s: bare model vs the whole trainer step")
+    t.add_argument("--arch", default="optcar", choices=["optcar", "anycar", "nocontext", "ikd"])
+    t.add_argument("--batch", type=int, default=4096)
+    t.add_argument("--steps", type=int, default=30, help="timed optimizer steps (after warm-up)")
+    t.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    t.add_argument("--data", default=None, help="corpus for the whole-trainer figure (optcar generate)")
+    t.add_argument("--compile", action="store_true", help="torch.compile the model")
+    t.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p = sub.add_parser("dynamics", help="vehicle-steps/s of the batched DBM and terrain-plant step")
     p.add_argument("--model", nargs="+", default=sorted(CASES), choices=sorted(CASES))
     p.add_argument("--backend", nargs="+", default=["numpy", "torch"], choices=["numpy", "torch"])
@@ -152,6 +235,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.bench == "train":
+        if args.batch < 1 or args.steps < 1:
+            raise ValueError("optcar bench train: --batch and --steps must be positive")
+        result = bench_train(arch=args.arch, batch=args.batch, steps=args.steps, device=args.device,
+                             data=args.data, compile_model=args.compile)
+        text = "\n".join(f"{k}: {v:,.0f}" if isinstance(v, float) and v > 100 else f"{k}: {v}"
+                         for k, v in result.items() if k != "hardware")
+        emit(result, as_json=args.json, text=text)
+        return 0
     if any(n < 1 for n in args.batch):
         raise SystemExit("optcar bench dynamics: --batch sizes must be positive")
     results = bench_dynamics(models=args.model, backends=args.backend, batches=args.batch, dtype=args.dtype,

@@ -37,7 +37,7 @@ import torch.distributed as dist
 
 from .config import ConfigError, load_record, record_to_mapping
 from .data.store import open_corpus
-from .data.windows import Window, WindowIndex, WindowSampler, make_windows
+from .data.windows import ResidentCorpus, ResidentWindowSampler, Window, WindowIndex, WindowSampler, make_windows
 from .geometry import integrate, yaw_from_quat
 from .models.checkpoint import load_checkpoint, save_checkpoint
 from .models.fkd import ARCHS, FKDConfig, KinodynamicModel, build_model, compute_normalisation, parameter_count
@@ -71,6 +71,7 @@ class TrainConfig:
     bf16: bool = True              # autocast to bfloat16 on CUDA (ignored on CPU)
     compile: bool = False
     prefetch: int = 2
+    resident: bool | None = None   # copy the corpus into device memory; None: when it fits on a GPU
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "stride", "norm_windows", "max_val_windows"):
@@ -302,19 +303,26 @@ def train(cfg: TrainConfig, *, data: str | Path, out: str | Path, device: str = 
     if cfg.compile:
         net = torch.compile(net)
 
-    train_sampler = WindowSampler(corpus, train_index, batch_size=cfg.batch_size, seed=cfg.seed, drop_last=True,
-                                  device=dev, prefetch=cfg.prefetch, rank=ctx.rank, world_size=ctx.world)
-    if len(train_sampler) == 0:
-        train_sampler = WindowSampler(corpus, train_index, batch_size=cfg.batch_size, seed=cfg.seed,
-                                      drop_last=False, device=dev, prefetch=cfg.prefetch, rank=ctx.rank,
-                                      world_size=ctx.world)
+    resident = cfg.resident if cfg.resident is not None else (dev.type == "cuda" and ResidentCorpus.fits(corpus, dev))
+    if resident:
+        copy = ResidentCorpus(corpus, dev)
+
+        def sampler(index: WindowIndex, **kw: Any) -> WindowSampler:
+            return ResidentWindowSampler(copy, index, rank=ctx.rank, world_size=ctx.world, **kw)
+    else:
+        def sampler(index: WindowIndex, **kw: Any) -> WindowSampler:
+            return WindowSampler(corpus, index, device=dev, prefetch=cfg.prefetch, rank=ctx.rank,
+                                 world_size=ctx.world, **kw)
+
+    train_sampler = sampler(train_index, batch_size=cfg.batch_size, seed=cfg.seed, drop_last=True)
+    if len(train_sampler) == 0:  # fewer windows than one batch: train on what there is
+        train_sampler = sampler(train_index, batch_size=cfg.batch_size, seed=cfg.seed, drop_last=False)
     val_sampler = None
     if len(val_index) > cfg.max_val_windows:  # validate on whole trajectories, about max_val_windows windows
         keep = max(1, cfg.max_val_windows // val_index.windows_per_trajectory)
         val_index = val_index.subset(val_index.trajectories[:keep])
     if len(val_index) >= ctx.world:
-        val_sampler = WindowSampler(corpus, val_index, batch_size=cfg.batch_size, shuffle=False, device=dev,
-                                    rank=ctx.rank, world_size=ctx.world)
+        val_sampler = sampler(val_index, batch_size=cfg.batch_size, shuffle=False)
     steps_per_epoch = len(train_sampler)
     if cfg.windows_per_epoch:
         steps_per_epoch = min(steps_per_epoch, max(1, cfg.windows_per_epoch // (cfg.batch_size * ctx.world)))
@@ -389,7 +397,8 @@ def train(cfg: TrainConfig, *, data: str | Path, out: str | Path, device: str = 
     summary = {"command": "pretrain", "arch": cfg.model.arch, "out": str(out), "parameters": parameter_count(model),
                "epochs": cfg.epochs, "resumed_from_epoch": start_epoch if resume else None,
                "train_windows": len(train_index), "val_windows": len(val_index), "world_size": ctx.world,
-               "device": str(dev), "seconds": time.perf_counter() - started,
+               "device": str(dev), "data_path": "resident" if resident else "memory-mapped",
+               "seconds": time.perf_counter() - started,
                "windows_per_s": windows_seen / max(time.perf_counter() - started, 1e-9),
                "first": log[0] if log else None, "last": log[-1] if log else None,
                "log": str(log_path), "plot": str(_side(out, ".loss.png")), "data_manifest_hash": corpus.manifest_hash}

@@ -36,3 +36,14 @@ def test_bad_batch_is_a_clear_error():
 def test_parser_lists_the_subcommands():
     help_text = cli.build_parser().format_help()
     assert "bench" in help_text and "demo" in help_text
+
+
+def test_bench_train_reports_bare_and_trainer_throughput(tmp_path):
+    corpus = tmp_path / "c"
+    run_optcar("generate", "--out", str(corpus), "--vehicles", "4", "--seconds", "8", "--seed", "0", "--json")
+    out = run_optcar("bench", "train", "--batch", "8", "--steps", "2", "--device", "cpu", "--data", str(corpus),
+                     "--json")
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["bare_windows_per_s"] > 0 and result["trainer_windows_per_s"] > 0
+    assert result["trainer_over_bare"] == pytest.approx(result["trainer_windows_per_s"] / result["bare_windows_per_s"])
+    assert result["data_path"] == "memory-mapped" and result["parameters"] > 100_000

@@ -119,3 +119,11 @@ def test_two_process_gloo_ddp_run(corpus, tmp_path):
     _, meta = load_checkpoint(out)
     assert meta["world_size"] == 2 and meta["epochs"] == 2
     assert math.isfinite(meta["losses"][-1]["train_loss"])
+
+
+def test_resident_data_path_trains_exactly_like_the_memory_mapped_one(corpus, tmp_path):
+    a = train(config(epochs=2, resident=False), data=corpus, out=tmp_path / "a.pt", device="cpu", quiet=True)
+    b = train(config(epochs=2, resident=True), data=corpus, out=tmp_path / "b.pt", device="cpu", quiet=True)
+    assert (a["data_path"], b["data_path"]) == ("memory-mapped", "resident")
+    assert_allclose(b["last"]["train_loss"], a["last"]["train_loss"], rtol=1e-5)
+    assert_allclose(b["last"]["ade_pos_10"], a["last"]["ade_pos_10"], rtol=1e-5)

@@ -40,6 +40,8 @@ __all__ = [
     "Window",
     "WindowIndex",
     "WindowSampler",
+    "ResidentCorpus",
+    "ResidentWindowSampler",
     "make_windows",
     "window_targets",
 ]
@@ -300,3 +302,69 @@ class WindowSampler:
         finally:
             stop.set()
             thread.join()
+
+
+class ResidentCorpus:
+    """Every trajectory of a corpus copied once into ``device`` memory, for a data path at GPU speed.
+
+    ``gather`` is then one advanced-indexing kernel on the device instead of memory-map reads and a
+    host-to-device copy per batch. Use it when the corpus fits: ``nbytes`` tells the cost
+    (``n * T * 15 * 4`` bytes); ``fits(corpus, device)`` checks it against free device memory.
+    """
+
+    def __init__(self, corpus: Corpus, device: str | torch.device):
+        self.corpus, self.device = corpus, torch.device(device)
+        self.steps = corpus.steps
+        n, steps = corpus.n_trajectories, corpus.steps
+        self.states = torch.empty((n, steps, 13), dtype=torch.float32, device=self.device)
+        self.actions = torch.empty((n, steps, 2), dtype=torch.float32, device=self.device)
+        for shard in corpus.shards:  # one shard at a time through host memory
+            rows = slice(shard.offset, shard.offset + shard.n)
+            self.states[rows] = torch.from_numpy(np.array(shard.states))
+            self.actions[rows] = torch.from_numpy(np.array(shard.actions))
+
+    @staticmethod
+    def nbytes(corpus: Corpus) -> int:
+        return corpus.n_trajectories * (corpus.steps or 0) * 15 * 4
+
+    @classmethod
+    def fits(cls, corpus: Corpus, device: str | torch.device, *, fraction: float = 0.5) -> bool:
+        """Whether the corpus takes at most ``fraction`` of the device's free memory (CPU: of RAM)."""
+        device = torch.device(device)
+        if device.type == "cuda":
+            free, _ = torch.cuda.mem_get_info(device)
+        else:
+            import os
+
+            free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        return cls.nbytes(corpus) <= fraction * free
+
+    def gather(self, traj: torch.Tensor, start: torch.Tensor, length: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(states[B, length, 13], actions[B, length, 2])`` of ``traj[B]`` from ``start[B]`` (device tensors)."""
+        steps = start[:, None] + torch.arange(length, device=start.device)
+        rows = traj[:, None]
+        return self.states[rows, steps], self.actions[rows, steps]
+
+
+class ResidentWindowSampler(WindowSampler):
+    """``WindowSampler`` over a ``ResidentCorpus``: the same windows in the same order, built on the device."""
+
+    def __init__(self, resident: ResidentCorpus, index: WindowIndex, **kwargs: object):
+        kwargs.pop("prefetch", None)
+        kwargs.pop("pin_memory", None)
+        kwargs.setdefault("device", resident.device)
+        super().__init__(resident.corpus, index, prefetch=0, pin_memory=False, **kwargs)
+        if self.device != resident.device:
+            raise ValueError(f"ResidentWindowSampler: device {self.device} differs from the corpus copy's {resident.device}")
+        self.resident = resident
+        self._trajectories = torch.as_tensor(index.trajectories, device=self.device)
+
+    def __iter__(self) -> Iterator[Window]:
+        idx = self.index
+        mine = self.epoch_indices().to(self.device)
+        for b in range(len(self)):
+            flat = mine[b * self.batch_size:(b + 1) * self.batch_size]
+            row, k = flat // idx.windows_per_trajectory, flat % idx.windows_per_trajectory
+            traj, start = self._trajectories[row], k * idx.stride
+            states, actions = self.resident.gather(traj, start, idx.span)
+            yield _assemble((states, actions[:, :-1], traj, start), idx.history, self.device, False)

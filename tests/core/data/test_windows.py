@@ -253,3 +253,25 @@ def test_default_paper_window_shapes(tmp_path):
     assert_array_equal(w.current_state[0].numpy(), states[j, i + 250])
     moved = w.to("cpu")
     assert isinstance(moved, Window) and torch.equal(moved.target_dq, w.target_dq)
+
+
+def test_resident_sampler_gives_the_same_batches_as_the_memory_mapped_one(tmp_path):
+    from optcar_core.data.store import CorpusWriter, open_corpus
+    from optcar_core.data.windows import ResidentCorpus, ResidentWindowSampler, WindowIndex, WindowSampler
+
+    rng = np.random.default_rng(7)
+    states = rng.normal(size=(10, 40, 13)).astype(np.float32)
+    states[..., 3:7] /= np.linalg.norm(states[..., 3:7], axis=-1, keepdims=True)
+    actions = rng.normal(size=(10, 40, 2)).astype(np.float32)
+    with CorpusWriter(tmp_path / "c", shard_trajectories=3) as w:  # several shards
+        w.add(states, actions)
+    corpus = open_corpus(tmp_path / "c")
+    index = WindowIndex(corpus, history=8, horizon=4, stride=3).split(0.2, seed=1)[0]
+    assert ResidentCorpus.nbytes(corpus) == 10 * 40 * 15 * 4
+    resident = ResidentCorpus(corpus, "cpu")
+    a = list(WindowSampler(corpus, index, batch_size=7, seed=3))
+    b = list(ResidentWindowSampler(resident, index, batch_size=7, seed=3))
+    assert len(a) == len(b) > 1
+    for wa, wb in zip(a, b):
+        for name, x, y in zip(wa._fields, wa, wb):
+            assert torch.equal(x, y), name
