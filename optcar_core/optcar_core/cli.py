@@ -4,6 +4,7 @@
     optcar pretrain --data DIR ...      train an FKD/IKD model (torchrun for several processes)
     optcar bench dynamics               throughput of the batched DBM / plant step
     optcar demo                         drive the figure-8 in the hardware-free world and plot it
+    optcar eval open-loop --model CKPT  prediction errors of checkpoints on corpus windows, side by side
 
 Every long-running subcommand shows a progress bar on stderr and ends with a summary; with
 ``--json`` the summary is one JSON object on stdout. Each subcommand lives in its own module with
@@ -25,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "pretrain": ("optcar_core.train", "train a model on a corpus (also fine-tuning with --init)"),
     "bench": ("optcar_core.bench", "benchmarks (results go in docs/benchmarks.md)"),
     "demo": ("optcar_core.eval.world_demo", "figure-8 in the hardware-free world, with a plot"),
+    "eval": ("optcar_core.eval.cli", "evaluate trained models (open-loop prediction errors)"),
 }
 
 

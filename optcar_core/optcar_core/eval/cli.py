@@ -1,0 +1,28 @@
+"""``optcar eval``: evaluation of trained models, one sub-subcommand per kind of evaluation.
+
+    optcar eval open-loop --model A.pt B.pt --data DIR     prediction errors on corpus windows
+
+Each kind lives in its own module with ``add_arguments(parser)`` and ``run(args) -> int``, listed in
+``SUBCOMMANDS`` (a closed-loop evaluation joins it the same way).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+__all__ = ["SUBCOMMANDS", "add_arguments", "run"]
+
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "open-loop": ("optcar_core.eval.open_loop", "prediction errors of checkpoints on the same corpus windows"),
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="eval", required=True)
+    for name, (module, help_text) in SUBCOMMANDS.items():
+        importlib.import_module(module).add_arguments(sub.add_parser(name, help=help_text))
+
+
+def run(args: argparse.Namespace) -> int:
+    return importlib.import_module(SUBCOMMANDS[args.eval][0]).run(args)
