@@ -154,7 +154,7 @@ def _synthetic_windows(batch: int, history: int, horizon: int, device: torch.dev
 
 
 def bench_train(*, arch: str, batch: int, steps: int, device: str, data: str | None, compile_model: bool,
-                bf16: bool = True) -> dict[str, object]:
+                bf16: bool = True, compile_mode: str = "default") -> dict[str, object]:
     """Training windows/s at ``batch``: the bare model step on synthetic tensors, and the whole
     trainer step (windows cut from the corpus at ``data``, GPU-resident when it fits) in the same run."""
     from .data.store import open_corpus
@@ -165,7 +165,7 @@ def bench_train(*, arch: str, batch: int, steps: int, device: str, data: str | N
     dev = torch.device(device)
     cfg = TrainConfig(model=FKDConfig(arch=arch), batch_size=batch)
     model = build_model(cfg.model).to(dev).train()
-    net = torch.compile(model) if compile_model else model
+    net = torch.compile(model, mode=compile_mode) if compile_model else model
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=1e-2, fused=dev.type == "cuda")
     autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=bf16 and dev.type == "cuda")
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
@@ -193,7 +193,7 @@ def bench_train(*, arch: str, batch: int, steps: int, device: str, data: str | N
 
     synthetic = _synthetic_windows(batch, cfg.model.history, cfg.model.horizon, dev)
     result: dict[str, object] = {"benchmark": "train", "arch": arch, "batch": batch, "steps": steps,
-                                 "device": str(dev), "compile": compile_model, "bf16": bf16 and dev.type == "cuda",
+                                 "device": str(dev), "compile": compile_mode if compile_model else False, "bf16": bf16 and dev.type == "cuda",
                                  "parameters": parameter_count(model), "hardware": hardware()}
     result["bare_windows_per_s"] = timed(iter(lambda: synthetic, None))
     if data is not None:
@@ -222,6 +222,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     t.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     t.add_argument("--data", default=None, help="corpus for the whole-trainer figure (optcar generate)")
     t.add_argument("--compile", action="store_true", help="torch.compile the model")
+    t.add_argument("--compile-mode", default="default",
+                   choices=["default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs"])
     t.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p = sub.add_parser("dynamics", help="vehicle-steps/s of the batched DBM and terrain-plant step")
     p.add_argument("--model", nargs="+", default=sorted(CASES), choices=sorted(CASES))
@@ -239,7 +241,7 @@ def run(args: argparse.Namespace) -> int:
         if args.batch < 1 or args.steps < 1:
             raise ValueError("optcar bench train: --batch and --steps must be positive")
         result = bench_train(arch=args.arch, batch=args.batch, steps=args.steps, device=args.device,
-                             data=args.data, compile_model=args.compile)
+                             data=args.data, compile_model=args.compile, compile_mode=args.compile_mode)
         text = "\n".join(f"{k}: {v:,.0f}" if isinstance(v, float) and v > 100 else f"{k}: {v}"
                          for k, v in result.items() if k != "hardware")
         emit(result, as_json=args.json, text=text)
