@@ -37,7 +37,7 @@ from typing import Any, NamedTuple, Sequence
 import numpy as np
 import torch
 
-from ..backend import Array, namespace
+from ..backend import Array, like, namespace
 from ..control.pure_pursuit import PurePursuitConfig, pure_pursuit
 from ..reference import Path
 
@@ -144,17 +144,6 @@ def _integers(generator: Any, shape: tuple[int, ...], lo: int, hi: int) -> Array
     return generator.integers(lo, hi + 1, shape, dtype=np.int64)
 
 
-def _as_backend(value: Any, ref: Array) -> Array:
-    """``value`` (scalar or array) as ``ref``'s kind, dtype and device."""
-    if isinstance(ref, torch.Tensor):
-        if isinstance(value, torch.Tensor):
-            return value.to(dtype=ref.dtype, device=ref.device)
-        return torch.as_tensor(np.asarray(value), dtype=ref.dtype, device=ref.device)
-    if isinstance(value, torch.Tensor):
-        value = value.detach().cpu().numpy()
-    return np.asarray(value, dtype=ref.dtype)
-
-
 def _take(values: Array, index: Array) -> Array:
     """``values[i, index[i, j]]`` for 2-D ``values`` and ``index``."""
     if isinstance(values, torch.Tensor):
@@ -190,7 +179,7 @@ def bezier_profile(knot_steps: Array, knot_speeds: Array, steps: int, *, v_min: 
     v = knot_speeds
     k = knot_steps
     gap = k[:, 1:] - k[:, :-1]                                     # h_j, (n, K-1), integers
-    h = _as_backend(gap, v)
+    h = like(gap, v)
     # Catmull-Rom slopes at the inner knots, zero at the ends; limited so the control points stay in range.
     inner = (v[:, 2:] - v[:, :-2]) / (h[:, 1:] + h[:, :-1])
     zero = xp.zeros_like(v[:, :1])
@@ -205,7 +194,7 @@ def bezier_profile(knot_steps: Array, knot_speeds: Array, steps: int, *, v_min: 
         t = np.broadcast_to(np.arange(steps, dtype=k.dtype), (k.shape[0], steps))
     seg = xp.clip(_searchsorted_rows(k, t), 0, k.shape[1] - 2)
     h_seg = _take(h, seg)
-    u = _as_backend(t - _take(k, seg), v) / h_seg
+    u = like(t - _take(k, seg), v) / h_seg
     p0 = _take(v, seg)
     p3 = _take(v, seg + 1)
     p1 = xp.clip(p0 + _take(m, seg) * h_seg / 3.0, v_min, v_max)
@@ -242,7 +231,7 @@ def random_speed_profile(n: int, steps: int, *, dt: float, generator: Any,
     v_lo = config.v_min if config.reverse_prob > 0.0 else max(config.v_min, 0.0)
     speeds = xp.clip(speeds, v_lo, config.v_max)
     if initial is not None:
-        first = xp.clip(_as_backend(initial, speeds).reshape(n, 1), v_lo, config.v_max)
+        first = xp.clip(like(initial, speeds).reshape(n, 1), v_lo, config.v_max)
         speeds = xp.concatenate([first, speeds[:, 1:]], 1)
     speed = bezier_profile(knot_steps, speeds, steps, v_min=v_lo, v_max=config.v_max)
     return SpeedProfile(speed, knot_steps, speeds)
@@ -274,7 +263,7 @@ def random_walk_steering(n: int, steps: int, *, generator: Any, config: Steering
     sigma = _uniform(generator, (n, 1), config.step_std[0], config.step_std[1], dtype)
     z = _normal(generator, (n, steps), dtype)
     xp = namespace(z)
-    start = xp.zeros_like(z[:, :1]) if initial is None else _as_backend(initial, z).reshape(n, 1)
+    start = xp.zeros_like(z[:, :1]) if initial is None else like(initial, z).reshape(n, 1)
     increments = xp.concatenate([start, sigma * z[:, 1:]], 1)
     walk = _fold(xp.cumsum(increments, 1), a)
     if config.smoothing > 0.0:
