@@ -10,8 +10,6 @@ import pytest
 import torch
 from numpy.testing import assert_allclose
 
-from optcar_core.data.store import CorpusWriter
-from optcar_core.dynamics import dbm
 from optcar_core.models.checkpoint import load_checkpoint
 from optcar_core.models.fkd import FKDConfig
 from optcar_core.train import TrainConfig, lr_factor, train
@@ -20,7 +18,7 @@ SMALL = FKDConfig(history=20, horizon=10, d_model=32, ff=64)
 
 
 @pytest.fixture(scope="module")
-def corpus(tmp_path_factory):
+def corpus(tmp_path_factory, write_dbm_corpus):
     """48 DBM trajectories of 80 steps under random-walk commands: 80 - (20 + 10 + 1) + 1 = 50 windows each."""
     rng = np.random.default_rng(0)
     n, steps = 48, 80
@@ -30,14 +28,7 @@ def corpus(tmp_path_factory):
     actions = np.zeros((n, steps, 2))
     actions[..., 0] = np.clip(3.0 + np.cumsum(rng.normal(0, 0.1, (n, steps)), 1), -2, 8)
     actions[..., 1] = np.clip(np.cumsum(rng.normal(0, 0.03, (n, steps)), 1), -0.41, 0.41)
-    params, states = dbm.load_params(), []
-    for k in range(steps):
-        states.append(dbm.to_state13(x))
-        x = dbm.step(x, actions[:, k], params, 0.02)
-    path = tmp_path_factory.mktemp("corpus") / "dbm"
-    with CorpusWriter(path, metadata={"dt": 0.02}) as w:
-        w.add(np.stack(states, 1).astype(np.float32), actions.astype(np.float32), labels={"model": ["dbm"] * n})
-    return path
+    return write_dbm_corpus(tmp_path_factory.mktemp("corpus") / "dbm", x, actions, {"model": ["dbm"] * n})
 
 
 def config(**changes):

@@ -8,9 +8,8 @@ from numpy.testing import assert_allclose
 
 from optcar_core import cli
 from optcar_core.config import record_to_mapping
-from optcar_core.data.store import CorpusError, CorpusWriter, open_corpus
+from optcar_core.data.store import CorpusError, open_corpus
 from optcar_core.data.windows import WindowIndex, make_windows, window_targets
-from optcar_core.dynamics import dbm
 from optcar_core.eval.open_loop import evaluate_models, evaluate_open_loop, format_report, select_windows
 from optcar_core.geometry import integrate
 from optcar_core.models.checkpoint import CheckpointError, save_checkpoint
@@ -26,7 +25,7 @@ WINDOWS_PER_TRAJ = STEPS - (12 + 10 + 1) + 1
 
 
 @pytest.fixture(scope="module")
-def corpus_path(tmp_path_factory):
+def corpus_path(tmp_path_factory, write_dbm_corpus):
     """24 DBM trajectories at 0.5 .. 7.5 m/s under random-walk commands, labelled by a made-up terrain."""
     rng = np.random.default_rng(1)
     x = np.zeros((N_TRAJ, 7))
@@ -35,15 +34,8 @@ def corpus_path(tmp_path_factory):
     actions = np.zeros((N_TRAJ, STEPS, 2))
     actions[..., 0] = x[:, 3:4] + np.cumsum(rng.normal(0, 0.05, (N_TRAJ, STEPS)), 1)
     actions[..., 1] = np.clip(np.cumsum(rng.normal(0, 0.03, (N_TRAJ, STEPS)), 1), -0.41, 0.41)
-    params, states = dbm.load_params(), []
-    for k in range(STEPS):
-        states.append(dbm.to_state13(x))
-        x = dbm.step(x, actions[:, k], params, 0.02)
-    path = tmp_path_factory.mktemp("corpus") / "dbm"
-    with CorpusWriter(path, metadata={"dt": 0.02}) as w:
-        w.add(np.stack(states, 1).astype(np.float32), actions.astype(np.float32),
-              labels={"model": ["dbm"] * N_TRAJ, "terrain": ["road", "grass"] * (N_TRAJ // 2)})
-    return path
+    return write_dbm_corpus(tmp_path_factory.mktemp("corpus") / "dbm", x, actions,
+                            {"model": ["dbm"] * N_TRAJ, "terrain": ["road", "grass"] * (N_TRAJ // 2)})
 
 
 def _save(path, cfg, corpus, *, manifest_hash, seed):
