@@ -1,0 +1,359 @@
+"""Model predictive path integral control (MPPI), information-theoretic form.
+
+The controller knows no vehicle and no reference: a dynamics object and a cost object are injected
+(the protocols in ``control/dynamics.py`` and ``control/cost.py``)::
+
+    context = dynamics.prepare(history, state)                 once per control step
+    trajectory = dynamics.rollout(state, actions, context)     (K, N, 2) -> (K, N, 13), states 1..N
+    ref_context = cost.prepare(state)                          once per control step
+    state_cost = cost(trajectory, actions, ref_context)        -> (K,)
+
+Names used below and in the code:
+
+- ``K`` samples (action sequences) per iteration, ``N`` the horizon in steps, ``A = 2`` the action
+  size (``[v_cmd, steer]``).
+- ``u (N, A)`` the nominal plan, ``eps_k (N, A)`` the perturbation of sample ``k``, so that sample
+  ``k`` drives ``u + eps_k``. Sample 0 is the nominal itself (``eps_0 = 0``).
+- ``Sigma = diag(sigma^2)`` the per-step noise covariance, ``lambda`` the temperature and ``gamma``
+  the control-cost weight (``config.control_cost``).
+- The total cost of sample ``k`` is the injected state cost plus the control-cost term of the
+  information-theoretic derivation: ``S_k = C(tau_k) + gamma * lambda * sum_t u_t^T Sigma^-1 eps_kt``.
+  With ``gamma = 1`` (the textbook form) the update estimates the mean of the optimal distribution
+  ``q*(v) ~ exp(-C(v) / lambda) N(v; 0, Sigma)``: zero action is the prior, so the term acts like
+  ``lambda / 2 * sum_t v_t^T Sigma^-1 v_t`` and drags the speed command towards 0. For a car that
+  has to hold 2-6 m/s that drag outweighs the tracking cost (with ``TrackingCost``'s unit weights even
+  ``gamma = 0.02`` held the car at 2.1 instead of 3 m/s), so the default is ``gamma = 0``: the
+  weighting alone, as in Williams et al.'s later ``lambda (1 - alpha)`` form with ``alpha -> 1``.
+- The weights are ``w_k = exp(-(S_k - min_j S_j) / lambda) / sum_j exp(-(S_j - min_j S_j) / lambda)``
+  (they sum to 1; subtracting the minimum only keeps ``exp`` in range). Non-finite costs count as
+  the largest finite number: they get no weight unless every sample is non-finite.
+- The update is ``u <- u + sum_k w_k eps_k``.
+
+References: G. Williams, A. Aldrich, E. Theodorou, "Model predictive path integral control using
+covariance variable importance sampling", arXiv:1509.01149 (2015); G. Williams et al.,
+"Information theoretic MPC for model-based reinforcement learning", ICRA 2017.
+
+Smooth noise. The perturbations are drawn i.i.d. ``N(0, sigma^2)`` at spline knots every
+``knot_spacing`` steps and interpolated over the horizon (natural cubic spline or linear), then each
+step's interpolation weights are scaled to unit norm so that every step keeps the marginal standard
+deviation ``sigma``. That choice over coloured (1/f^beta) noise: interpolation is one fixed
+``(N, knots)`` matrix, so sampling is a single matmul of static shape (no FFT, fewer random numbers),
+its smoothness is set in steps that mean something for a servo and a speed loop, and
+``knot_spacing = 1`` falls back to white noise exactly.
+
+Limits. Each perturbed sequence is made feasible before its rollout, step by step:
+``a_t = clip(clip(u_t + eps_t, a_{t-1} - rate_max, a_{t-1} + rate_max), action_min, action_max)``,
+with ``a_{-1}`` the previously applied action (clipped to the box). The effective perturbation
+``eps_k = a_k - u`` is what enters the cost and the update. The nominal plan is projected the same
+way first, so the nominal sample has exactly zero noise, and since the box and rate limits are
+convex the updated plan, a weighted mean of feasible sequences, is feasible too (it is projected
+once more, only to absorb rounding).
+
+Warm start. After each step the plan is shifted left by one step and its last action repeated.
+``config.iterations`` sampling passes refine the plan within one step; the dynamics and cost
+contexts are prepared once per step.
+
+The whole step runs on the controller's device with static shapes, and nothing inside it copies to
+the host. With ``config.compile`` the sampling and update math is wrapped in ``torch.compile``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Callable, NamedTuple
+
+import numpy as np
+import torch
+
+if TYPE_CHECKING:  # the protocols live beside this module; MPPI only calls their methods
+    from .cost import Cost
+    from .dynamics import Dynamics
+
+__all__ = [
+    "MPPIConfig",
+    "MPPISamples",
+    "MPPIResult",
+    "MPPI",
+    "interpolation_basis",
+    "limit_actions",
+]
+
+ACTION_DIM = 2
+INTERPOLATIONS = ("cubic", "linear")
+
+
+@dataclass(frozen=True)
+class MPPIConfig:
+    """MPPI settings; every field is a YAML key (see ``config.load_record``)."""
+
+    samples: int = 600  # K, the nominal sample included
+    horizon: int = 50  # N steps
+    dt: float = 0.02  # s per step; the limits below are per step
+    lambda_: float = 0.1  # temperature, in units of the cost (tuned on the figure-8 at 2 m/s with TrackingCost's unit weights)
+    noise_sigma: tuple[float, float] = (0.8, 0.12)  # per-step std of [v_cmd (m/s), steer (rad)]
+    knot_spacing: int = 5  # steps between noise knots; 1 gives white noise
+    interpolation: str = "cubic"  # between knots: "cubic" (natural spline) or "linear"
+    action_min: tuple[float, float] = (-2.0, -0.41)
+    action_max: tuple[float, float] = (8.0, 0.41)
+    rate_max: tuple[float, float] = (0.5, 0.05)  # largest change of [v_cmd, steer] in one step
+    control_cost: float = 0.0  # gamma, weight of the information-theoretic control-cost term (module docstring)
+    iterations: int = 1  # sampling passes per control step
+    seed: int = 0
+    compile: bool = False  # wrap the sampling and update math in torch.compile
+
+    def __post_init__(self) -> None:
+        def fail(field: str, why: str) -> None:
+            raise ValueError(f"MPPIConfig.{field} {why}, got {getattr(self, field)!r}")
+
+        for name, low in (("samples", 2), ("horizon", 1), ("knot_spacing", 1), ("iterations", 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                fail(name, f"must be an integer >= {low}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            fail("seed", "must be a non-negative integer")
+        for name in ("dt", "lambda_"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0.0):
+                fail(name, "must be a positive finite number")
+        if not (math.isfinite(self.control_cost) and self.control_cost >= 0.0):
+            fail("control_cost", "must be a finite number >= 0")
+        if self.interpolation not in INTERPOLATIONS:
+            fail("interpolation", f"must be one of {', '.join(INTERPOLATIONS)}")
+        for name in ("noise_sigma", "action_min", "action_max", "rate_max"):
+            value = getattr(self, name)
+            if not isinstance(value, (tuple, list)) or len(value) != ACTION_DIM:
+                fail(name, f"must hold {ACTION_DIM} numbers [v_cmd, steer]")
+            if any(isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v) for v in value):
+                fail(name, "must hold numbers")
+        if not all(math.isfinite(s) and s > 0.0 for s in self.noise_sigma):
+            fail("noise_sigma", "must be positive and finite")
+        if not all(math.isfinite(v) for v in (*self.action_min, *self.action_max)):
+            raise ValueError(f"MPPIConfig.action_min and action_max must be finite, got "
+                             f"{self.action_min!r} and {self.action_max!r}")
+        if not all(lo < hi for lo, hi in zip(self.action_min, self.action_max)):
+            raise ValueError(f"MPPIConfig.action_min must be below action_max in every component, got "
+                             f"{self.action_min!r} and {self.action_max!r}")
+        if not all(r > 0.0 for r in self.rate_max):  # inf means no rate limit
+            fail("rate_max", "must be positive (inf for none)")
+
+
+class MPPISamples(NamedTuple):
+    """The last iteration's samples, for visualisation and tests."""
+
+    actions: torch.Tensor  # (K, N, A) feasible action sequences; [0] is the nominal
+    noise: torch.Tensor  # (K, N, A) effective perturbations eps_k = actions_k - u
+    trajectories: torch.Tensor  # (K, N, 13) their rollouts
+    state_costs: torch.Tensor  # (K,) the injected cost C(tau_k)
+    costs: torch.Tensor  # (K,) S_k, the state cost plus the control-cost term
+
+
+class MPPIResult(NamedTuple):
+    action: torch.Tensor  # (A,) the first action of the updated plan: apply this one
+    plan: torch.Tensor  # (N, A) the updated plan (before the warm-start shift)
+    nominal_trajectory: torch.Tensor  # (N, 13) the rollout of the updated plan
+    cost_plan: torch.Tensor  # () the injected cost of the updated plan
+    cost_min: torch.Tensor  # () least state cost among the last iteration's samples
+    cost_mean: torch.Tensor  # () mean state cost of the last iteration's samples
+    weights: torch.Tensor  # (K,) the last iteration's weights w_k
+    effective_samples: torch.Tensor  # () 1 / sum_k w_k^2, between 1 and K
+    samples: MPPISamples | None  # only with step(..., return_samples=True)
+
+
+def interpolation_basis(horizon: int, knot_spacing: int, kind: str = "cubic", *,
+                        normalize: bool = True) -> np.ndarray:
+    """``(N, knots)`` matrix mapping knot values to per-step values, each row scaled to unit norm
+    unless ``normalize`` is false.
+
+    Knots sit at steps ``0, s, 2s, ...`` up to the first one at or past ``N - 1``. ``kind`` is
+    ``"cubic"`` (natural cubic spline) or ``"linear"``; with ``s = 1`` both give the identity.
+    """
+    if horizon < 1 or knot_spacing < 1:
+        raise ValueError(f"interpolation_basis: horizon and knot_spacing must be >= 1, got {horizon}, {knot_spacing}")
+    if kind not in INTERPOLATIONS:
+        raise ValueError(f"interpolation_basis: kind must be one of {', '.join(INTERPOLATIONS)}, got {kind!r}")
+    n_knots = -(-(horizon - 1) // knot_spacing) + 1
+    t = np.arange(horizon, dtype=np.float64) / knot_spacing  # in knot units
+    if n_knots == 1:
+        return np.ones((horizon, 1))
+    i = np.minimum(np.floor(t).astype(int), n_knots - 2)  # segment index
+    f = t - i  # position inside the segment, in [0, 1]
+    basis = np.zeros((horizon, n_knots))
+    rows = np.arange(horizon)
+    basis[rows, i] += 1.0 - f
+    basis[rows, i + 1] += f
+    if kind == "cubic" and n_knots > 2:
+        # Natural spline, unit knot spacing: M_{j-1} + 4 M_j + M_{j+1} = 6 (y_{j-1} - 2 y_j + y_{j+1}),
+        # M_0 = M_last = 0, and S(t) = linear part - f (1 - f) ((2 - f) M_i + (1 + f) M_{i+1}) / 6.
+        m = n_knots - 2
+        tri = 4.0 * np.eye(m) + np.eye(m, k=1) + np.eye(m, k=-1)
+        second = np.zeros((n_knots, n_knots))
+        second[1:-1] = 6.0 * (np.eye(n_knots)[:-2] - 2.0 * np.eye(n_knots)[1:-1] + np.eye(n_knots)[2:])
+        moments = np.zeros((n_knots, n_knots))  # M as a linear map of the knot values
+        moments[1:-1] = np.linalg.solve(tri, second[1:-1])
+        basis -= (f * (1.0 - f))[:, None] * ((2.0 - f)[:, None] * moments[i] + (1.0 + f)[:, None] * moments[i + 1]) / 6.0
+    return basis / np.linalg.norm(basis, axis=1, keepdims=True) if normalize else basis
+
+
+def limit_actions(actions: torch.Tensor, previous: torch.Tensor, action_min: torch.Tensor,
+                  action_max: torch.Tensor, rate_max: torch.Tensor, *, out: torch.Tensor | None = None) -> torch.Tensor:
+    """Feasible sequences from ``actions (K, N, A)``, applied after ``previous (A,)``.
+
+    ``a_t = clip(clip(x_t, a_{t-1} - rate_max, a_{t-1} + rate_max), action_min, action_max)``
+    with ``a_{-1} = clip(previous, action_min, action_max)``. A feasible input comes back unchanged
+    (bit for bit). Writes into ``out`` when given.
+    """
+    out = torch.empty_like(actions) if out is None else out
+    prev = torch.clamp(previous, min=action_min, max=action_max).expand_as(actions[:, 0])
+    for t in range(actions.shape[1]):  # the rate limit chains step to step; N is static
+        prev = torch.clamp(torch.clamp(actions[:, t], min=prev - rate_max, max=prev + rate_max),
+                           min=action_min, max=action_max)
+        out[:, t] = prev
+    return out
+
+
+def _perturb(knots: torch.Tensor, basis: torch.Tensor, sigma: torch.Tensor, plan: torch.Tensor,
+             previous: torch.Tensor, action_min: torch.Tensor, action_max: torch.Tensor,
+             rate_max: torch.Tensor, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The projected nominal ``u (N, A)``, the feasible samples ``(K, N, A)`` and their ``eps``."""
+    nominal = limit_actions(plan[None], previous, action_min, action_max, rate_max)[0]
+    raw = nominal + torch.matmul(basis, knots) * sigma  # (N, k) @ (K, k, A) -> (K, N, A)
+    actions = limit_actions(raw, previous, action_min, action_max, rate_max, out=out)
+    return nominal, actions, actions - nominal
+
+
+def _update(state_costs: torch.Tensor, noise: torch.Tensor, nominal: torch.Tensor, sigma_inv2: torch.Tensor,
+            control_weight: float, lambda_: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Total costs ``S (K,)``, weights ``w (K,)`` and the updated plan ``u + sum_k w_k eps_k``."""
+    control = (noise * (nominal * sigma_inv2)).sum(dim=(1, 2))
+    costs = state_costs + (control_weight * lambda_) * control
+    big = torch.finfo(costs.dtype).max
+    finite = torch.where(torch.isfinite(costs), costs, torch.full_like(costs, big))
+    weights = torch.exp(-(finite - finite.min()) / lambda_)
+    weights = weights / weights.sum()
+    return costs, weights, nominal + torch.einsum("k,kna->na", weights, noise)
+
+
+class MPPI:
+    """An MPPI controller over ``[v_cmd, steer]`` sequences with injected dynamics and cost.
+
+    ``step`` returns the action to apply now; the plan is kept, shifted, as the next step's nominal.
+    """
+
+    def __init__(self, config: MPPIConfig, dynamics: Dynamics, cost: Cost, *,
+                 device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32) -> None:
+        if not isinstance(config, MPPIConfig):
+            raise ValueError(f"MPPI: config must be an MPPIConfig, got {type(config).__name__}")
+        for name, obj, methods in (("dynamics", dynamics, ("prepare", "rollout")), ("cost", cost, ("prepare", "__call__"))):
+            missing = [m for m in methods if not callable(getattr(obj, m, None))]
+            if missing:
+                raise ValueError(f"MPPI: {name} lacks {', '.join(missing)} (see the protocol in control/{name}.py)")
+        if not dtype.is_floating_point:
+            raise ValueError(f"MPPI: dtype must be floating, got {dtype}")
+        self.config, self.dynamics, self.cost = config, dynamics, cost
+        self.device, self.dtype = torch.device(device), dtype
+        c, kw = config, dict(device=self.device, dtype=dtype)
+        self._sigma = torch.tensor(c.noise_sigma, **kw)
+        self._sigma_inv2 = self._sigma.reciprocal().square()
+        self._min = torch.tensor(c.action_min, **kw)
+        self._max = torch.tensor(c.action_max, **kw)
+        self._rate = torch.tensor(c.rate_max, **kw)
+        self._basis = torch.as_tensor(interpolation_basis(c.horizon, c.knot_spacing, c.interpolation), **kw)
+        self._knots = torch.empty((c.samples, self._basis.shape[1], ACTION_DIM), **kw)
+        self._actions = torch.empty((c.samples, c.horizon, ACTION_DIM), **kw)
+        self._plan = torch.zeros((c.horizon, ACTION_DIM), **kw)
+        self._previous = torch.zeros(ACTION_DIM, **kw)
+        self._generator = torch.Generator(device=self.device)
+        self._perturb: Callable[..., Any] = _perturb
+        self._update: Callable[..., Any] = _update
+        if c.compile:
+            self._perturb = torch.compile(_perturb, dynamic=False)
+            self._update = torch.compile(_update, dynamic=False)
+        self.reset()
+
+    @property
+    def plan(self) -> torch.Tensor:
+        """A copy of the current nominal plan ``(N, A)``."""
+        return self._plan.clone()
+
+    @property
+    def previous_action(self) -> torch.Tensor:
+        """A copy of ``a_{-1}``, the action that the rate limit starts from."""
+        return self._previous.clone()
+
+    def reset(self, nominal: Any = None, *, previous_action: Any = None) -> None:
+        """Back to the plan ``nominal (N, A)`` (zeros by default, clipped to the box) and the seed's
+        random stream. ``a_{-1}`` becomes ``previous_action``, by default the plan's first action."""
+        c = self.config
+        if nominal is None:
+            self._plan.zero_()
+        else:
+            nominal = torch.as_tensor(nominal, dtype=self.dtype, device=self.device)
+            if nominal.shape != (c.horizon, ACTION_DIM):
+                raise ValueError(f"MPPI.reset: nominal must have shape ({c.horizon}, {ACTION_DIM}), got {tuple(nominal.shape)}")
+            self._plan.copy_(nominal)
+        self._plan.copy_(torch.clamp(self._plan, min=self._min, max=self._max))
+        self._set_previous(self._plan[0] if previous_action is None else previous_action, "reset")
+        self._generator.manual_seed(c.seed)
+
+    def shift(self) -> None:
+        """Warm start: the plan moves one step earlier and its last action is repeated."""
+        self._plan.copy_(torch.cat([self._plan[1:], self._plan[-1:]]))
+
+    def step(self, state: Any, history: Any = None, reference_context: Any = None, *,
+             previous_action: Any = None, return_samples: bool = False) -> MPPIResult:
+        """Plan from ``state (13,)`` and return the action to apply now.
+
+        ``history`` goes to ``dynamics.prepare(history, state)`` untouched. ``reference_context`` defaults to
+        ``cost.prepare(state)``; pass one to reuse it. ``previous_action`` overrides ``a_{-1}``
+        (by default the action this controller returned last, or the reset one), e.g. with the last
+        action of the history when something else drove the car.
+        """
+        c = self.config
+        state = torch.as_tensor(state, dtype=self.dtype, device=self.device)
+        if state.ndim != 1:
+            raise ValueError(f"MPPI.step: state must be one state vector (13,), got shape {tuple(state.shape)}")
+        if previous_action is not None:
+            self._set_previous(previous_action, "step")
+        context = self.dynamics.prepare(history, state)
+        ref_context = self.cost.prepare(state) if reference_context is None else reference_context
+        for _ in range(c.iterations):
+            torch.randn(self._knots.shape, generator=self._generator, out=self._knots)
+            self._knots[0].zero_()  # the nominal sample
+            nominal, actions, noise = self._perturb(self._knots, self._basis, self._sigma, self._plan, self._previous,
+                                                    self._min, self._max, self._rate, self._actions)
+            trajectories = self.dynamics.rollout(state, actions, context)
+            if tuple(trajectories.shape[:2]) != (c.samples, c.horizon):
+                raise ValueError(f"MPPI.step: dynamics.rollout returned shape {tuple(trajectories.shape)}, "
+                                 f"expected ({c.samples}, {c.horizon}, 13)")
+            state_costs = self.cost(trajectories, actions, ref_context)
+            if tuple(state_costs.shape) != (c.samples,):
+                raise ValueError(f"MPPI.step: cost returned shape {tuple(state_costs.shape)}, expected ({c.samples},)")
+            costs, weights, plan = self._update(state_costs, noise, nominal, self._sigma_inv2, c.control_cost, c.lambda_)
+            self._plan.copy_(limit_actions(plan[None], self._previous, self._min, self._max, self._rate)[0])
+
+        plan = self._plan.clone()
+        nominal_trajectory = self.dynamics.rollout(state, plan[None], context)[0]
+        cost_plan = self.cost(nominal_trajectory[None], plan[None], ref_context)[0]
+        samples = None
+        if return_samples:
+            samples = MPPISamples(actions.clone(), noise, trajectories, state_costs, costs)
+        result = MPPIResult(
+            action=plan[0].clone(),
+            plan=plan,
+            nominal_trajectory=nominal_trajectory,
+            cost_plan=cost_plan,
+            cost_min=state_costs.min(),
+            cost_mean=state_costs.mean(),
+            weights=weights,
+            effective_samples=weights.square().sum().reciprocal(),
+            samples=samples,
+        )
+        self._previous.copy_(plan[0])
+        self.shift()
+        return result
+
+    def _set_previous(self, action: Any, where: str) -> None:
+        action = torch.as_tensor(action, dtype=self.dtype, device=self.device)
+        if action.shape != (ACTION_DIM,):
+            raise ValueError(f"MPPI.{where}: previous_action must have shape ({ACTION_DIM},), got {tuple(action.shape)}")
+        self._previous.copy_(torch.clamp(action, min=self._min, max=self._max))

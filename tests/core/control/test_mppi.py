@@ -1,0 +1,301 @@
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from numpy.testing import assert_allclose
+
+from optcar_core.control.mppi import MPPI, MPPIConfig, interpolation_basis, limit_actions
+
+INF = float("inf")
+
+
+class Integrator:
+    """Dynamics protocol on a toy system: ``(px, py)`` integrate the action, ``x_{t+1} = x_t + dt u_t``;
+    the other 11 components of the state are carried along unchanged."""
+
+    def __init__(self, dt):
+        self.dt = dt
+        self.prepared = 0
+
+    def prepare(self, history, state=None):
+        self.prepared += 1
+        return {"history": history, "state": state}
+
+    def rollout(self, state, actions, context):
+        k, n, _ = actions.shape
+        traj = state.expand(k, n, state.shape[-1]).clone()
+        traj[..., 0:2] = state[0:2] + self.dt * torch.cumsum(actions, 1)
+        return traj
+
+
+class ToTarget:
+    """Cost protocol: ``C = sum_t |p_t - g|^2`` over the horizon."""
+
+    def __init__(self, goal):
+        self.goal = goal
+        self.prepared = 0
+
+    def prepare(self, state):
+        self.prepared += 1
+        return torch.as_tensor(self.goal).to(state)
+
+    def __call__(self, trajectory, actions, goal):
+        return ((trajectory[..., 0:2] - goal) ** 2).sum((1, 2))
+
+
+def free_config(**overrides):
+    """No active limits, white noise: the setting in which the MPPI fixed point is known in closed form."""
+    base = MPPIConfig(samples=1000, horizon=10, dt=0.1, lambda_=1.0, noise_sigma=(1.0, 1.0), knot_spacing=1,
+                      action_min=(-50.0, -50.0), action_max=(50.0, 50.0), rate_max=(INF, INF), control_cost=1.0)
+    return dataclasses.replace(base, **overrides)
+
+
+def controller(config, goal=(1.0, -0.5), dtype=torch.float64):
+    return MPPI(config, Integrator(config.dt), ToTarget(goal), dtype=dtype)
+
+
+ZERO = torch.zeros(13, dtype=torch.float64)
+
+
+def feasible(actions, previous, lo, hi, rate, tol=1e-9):
+    """Box and rate limits of ``actions (K, N, 2)`` after ``previous (2,)``, with numpy."""
+    a = np.asarray(actions)
+    steps = np.diff(np.concatenate([np.broadcast_to(previous, a[:, :1].shape), a], 1), axis=1)
+    return (a >= np.asarray(lo) - tol).all() and (a <= np.asarray(hi) + tol).all() \
+        and (np.abs(steps) <= np.asarray(rate) + tol).all()
+
+
+def test_interpolation_basis_by_hand():
+    # Knots at steps 0, 2, 4 (N = 5, s = 2). Linear: step 1 is halfway, (0.5, 0.5).
+    # Natural cubic through y = (0, 1, 0) at unit knot spacing: 4 M_1 = 6 (0 - 2 + 0), M_1 = -3, and halfway
+    # (f = 1/2) S = 1/2 - f (1 - f) (1 + f) M_1 / 6 = 0.5 + 0.25 * 1.5 * 3 / 6 = 0.6875. For y = (1, 0, 0):
+    # M_1 = 1, S = 0.5 - 0.25 * 1.5 / 6 = 0.40625; for y = (0, 0, 1), S = -0.25 * 1.5 / 6 = -0.09375.
+    linear = interpolation_basis(5, 2, "linear", normalize=False)
+    assert_allclose(linear[1], [0.5, 0.5, 0.0])
+    cubic = interpolation_basis(5, 2, "cubic", normalize=False)
+    assert_allclose(cubic[1], [0.40625, 0.6875, -0.09375])
+    assert_allclose(cubic[[0, 2, 4]], np.eye(3))  # interpolating
+    # Normalised rows keep the per-step std sigma: (0.5, 0.5) / sqrt(0.5).
+    assert_allclose(interpolation_basis(5, 2, "linear")[1], [np.sqrt(0.5), np.sqrt(0.5), 0.0])
+    basis = interpolation_basis(50, 5)
+    assert basis.shape == (50, 11)  # knots at 0, 5, ..., 50
+    assert_allclose(np.linalg.norm(basis, axis=1), 1.0)
+    assert_allclose(interpolation_basis(7, 1), np.eye(7))  # white noise
+    assert_allclose(interpolation_basis(1, 4), np.ones((1, 1)))  # one knot covers a one-step horizon
+
+
+def test_limit_actions_by_hand():
+    # v: from 0 with steps of at most 0.5: 0.5, 1.0, then back towards -1: 0.5, then up towards 9: 1.0.
+    # steer: steps of 0.05 towards 0.3, 0.3, -0.3, 0: 0.05, 0.10, 0.05, then 0 (within 0.05 of 0.05).
+    x = torch.tensor([[[2.0, 0.3], [2.0, 0.3], [-1.0, -0.3], [9.0, 0.0]]], dtype=torch.float64)
+    lo, hi = torch.tensor([-2.0, -0.41], dtype=torch.float64), torch.tensor([8.0, 0.41], dtype=torch.float64)
+    rate = torch.tensor([0.5, 0.05], dtype=torch.float64)
+    out = limit_actions(x, torch.zeros(2, dtype=torch.float64), lo, hi, rate)
+    assert_allclose(out[0].numpy(), [[0.5, 0.05], [1.0, 0.10], [0.5, 0.05], [1.0, 0.0]], atol=1e-12)
+    # A previous action outside the box is clipped first: (10, 1) -> (8, 0.41); then 9 -> 8 (box), 0 -> 0.36.
+    out = limit_actions(x[:, 3:], torch.tensor([10.0, 1.0], dtype=torch.float64), lo, hi, rate)
+    assert_allclose(out[0].numpy(), [[8.0, 0.36]], atol=1e-12)
+    # Feasible input comes back bit for bit.
+    assert torch.equal(limit_actions(out, out[0, 0], lo, hi, rate), out)
+
+
+def test_converges_to_the_analytic_optimum():
+    # With gamma = 1 the MPPI update estimates the mean of q*(v) ~ exp(-C(v) / lambda) N(v; 0, Sigma), which
+    # for this linear-quadratic problem is argmin J, J(v) = C(v) + lambda / 2 * sum_t v_t^T Sigma^-1 v_t.
+    # Per axis, x = x0 + dt L v (L lower-triangular ones), so (dt^2 L^T L + lambda / (2 sigma^2) I) v* =
+    # dt L^T (g - x0); J(0) = N |g|^2 = 10 * 1.25 = 12.5.
+    n, dt, goal = 10, 0.1, np.array([1.0, -0.5])
+    lower = np.tril(np.ones((n, n)))
+    v_star = np.linalg.solve(dt**2 * lower.T @ lower + 0.5 * np.eye(n), dt * lower.T @ np.ones(n))[:, None] * goal
+
+    def objective(v):
+        return (((dt * np.cumsum(v, 0)) - goal) ** 2).sum() + 0.5 * (v**2).sum()
+
+    best = objective(v_star)  # 7.369
+    assert_allclose(objective(np.zeros((n, 2))), 12.5)
+    first = controller(free_config(iterations=1)).step(ZERO)
+    result = controller(free_config(iterations=8)).step(ZERO)
+    # One pass from u = 0 is far from v*: the proposal is off target, few samples carry the weight. Refined
+    # passes sample around the estimate and settle at the Monte Carlo floor (J* + 0.02 over seeds 0-15).
+    assert 12.5 > objective(first.plan.numpy()) > best + 0.15
+    assert best - 1e-9 < objective(result.plan.numpy()) < best + 0.05
+    assert result.effective_samples.item() > 5 * first.effective_samples.item()
+    assert_allclose(result.plan.numpy(), v_star, atol=0.15)
+    direction = result.action.numpy() / np.linalg.norm(result.action.numpy())
+    assert direction @ (goal / np.linalg.norm(goal)) > 0.995
+    # The reported plan cost is the injected cost of the updated plan's own rollout.
+    assert_allclose(result.cost_plan.item(), ((dt * np.cumsum(result.plan.numpy(), 0) - goal) ** 2).sum(), rtol=1e-9)
+    assert_allclose(result.nominal_trajectory[:, 0:2].numpy(), dt * np.cumsum(result.plan.numpy(), 0), atol=1e-12)
+
+
+def test_closed_loop_reaches_the_target_and_prepares_once_per_step():
+    config = MPPIConfig(samples=256, horizon=20, dt=0.1, lambda_=0.1, noise_sigma=(0.5, 0.5), knot_spacing=4,
+                        action_min=(-1.0, -1.0), action_max=(1.0, 1.0), rate_max=(0.3, 0.3), control_cost=0.1)
+    mppi = controller(config, goal=(1.0, -0.5))
+    state, plan_costs = ZERO.clone(), []
+    for _ in range(25):
+        result = mppi.step(state, history="h")
+        plan_costs.append(result.cost_plan.item())
+        state[0:2] += config.dt * result.action
+    assert mppi.dynamics.prepared == 25 and mppi.cost.prepared == 25
+    # The remaining cost of the plan falls as the point closes in (from 20 * 1.25 = 25 at rest).
+    assert plan_costs[0] < 25.0 and plan_costs[-1] < 0.05 * plan_costs[0]
+    assert all(b < a for a, b in zip(plan_costs[:10], plan_costs[1:10]))
+    assert_allclose(state[0:2].numpy(), [1.0, -0.5], atol=0.1)  # it jitters about the target by ~0.05
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**16), previous=st.tuples(st.floats(-4.0, 10.0), st.floats(-0.6, 0.6)),
+       start=st.tuples(st.floats(-4.0, 10.0), st.floats(-0.6, 0.6)), knots=st.sampled_from([1, 3, 5]),
+       sigma=st.floats(0.05, 3.0))
+def test_limits_hold_for_every_sample_and_the_action(seed, previous, start, knots, sigma):
+    config = MPPIConfig(samples=64, horizon=12, noise_sigma=(sigma, sigma / 5), knot_spacing=knots, seed=seed)
+    mppi = controller(config)
+    nominal = torch.tensor(start, dtype=torch.float64).expand(12, 2) + torch.linspace(0, 3, 12)[:, None]
+    mppi.reset(nominal)  # clipped to the box, but it breaks the rate limits: the step must project it
+    result = mppi.step(ZERO, previous_action=torch.tensor(previous, dtype=torch.float64), return_samples=True)
+    lo, hi, rate = config.action_min, config.action_max, config.rate_max
+    a_prev = np.clip(previous, lo, hi)
+    assert feasible(result.samples.actions.numpy(), a_prev, lo, hi, rate)
+    assert feasible(result.plan.numpy()[None], a_prev, lo, hi, rate)
+    assert feasible(result.action.numpy()[None, None], a_prev, lo, hi, rate)
+    # The effective noise is the clamped sequence minus the (projected) nominal, and sample 0 is the nominal.
+    noise = result.samples.noise
+    assert torch.equal(noise[0], torch.zeros_like(noise[0]))
+    assert_allclose((result.samples.actions - result.samples.actions[0]).numpy(), noise.numpy(), atol=1e-12)
+
+
+def test_nominal_sample_weights_and_update():
+    config = free_config(samples=200, lambda_=0.5, control_cost=0.7)
+    mppi = controller(config)
+    nominal = torch.linspace(-1.0, 1.0, 20, dtype=torch.float64).reshape(10, 2)
+    mppi.reset(nominal)
+    result = mppi.step(ZERO, return_samples=True)
+    s = result.samples
+    assert torch.equal(s.actions[0], nominal) and torch.equal(s.noise[0], torch.zeros_like(nominal))
+    # S_k = C_k + gamma lambda sum_t u_t^T Sigma^-1 eps_kt with Sigma = I; w = softmax(-S / lambda).
+    eps = (s.actions - nominal).numpy()
+    total = s.state_costs.numpy() + 0.7 * 0.5 * np.einsum("na,kna->k", nominal.numpy(), eps)
+    assert_allclose(s.costs.numpy(), total, rtol=1e-10)
+    w = np.exp(-(total - total.min()) / 0.5)
+    assert_allclose(result.weights.numpy(), w / w.sum(), rtol=1e-8, atol=1e-300)
+    assert_allclose(result.weights.sum().item(), 1.0, rtol=1e-12)
+    assert 1.0 <= result.effective_samples.item() <= 200.0
+    # u + sum_k w_k eps_k is the weighted mean of the samples.
+    assert_allclose(result.plan.numpy(), np.einsum("k,kna->na", w / w.sum(), s.actions.numpy()), atol=1e-10)
+    assert_allclose(result.cost_min.item(), s.state_costs.min().item())
+    assert_allclose(result.cost_mean.item(), s.state_costs.mean().item())
+
+
+def test_small_temperature_picks_the_best_sample():
+    mppi = controller(free_config(samples=100, lambda_=1e-8))
+    result = mppi.step(ZERO, return_samples=True)
+    best = int(torch.argmin(result.samples.state_costs))
+    assert result.weights[best].item() == pytest.approx(1.0)
+    assert_allclose(result.plan.numpy(), result.samples.actions[best].numpy(), atol=1e-12)
+
+
+def test_non_finite_costs_get_no_weight():
+    class Broken(ToTarget):
+        def __call__(self, trajectory, actions, goal):
+            c = super().__call__(trajectory, actions, goal)
+            c[1::2] = float("nan")
+            return c
+
+    mppi = MPPI(free_config(samples=50), Integrator(0.1), Broken((1.0, 0.0)), dtype=torch.float64)
+    result = mppi.step(ZERO, return_samples=True)
+    assert torch.isfinite(result.plan).all()
+    assert (result.weights[1::2] == 0).all() and result.weights.sum().item() == pytest.approx(1.0)
+
+
+def test_warm_start_shift_and_previous_action():
+    mppi = controller(MPPIConfig(samples=32, horizon=8))
+    result = mppi.step(ZERO)
+    expected = torch.cat([result.plan[1:], result.plan[-1:]])
+    assert torch.equal(mppi.plan, expected)
+    assert torch.equal(mppi.previous_action, result.action)
+    assert torch.equal(result.action, result.plan[0])
+    mppi.shift()
+    assert torch.equal(mppi.plan, torch.cat([expected[1:], expected[-1:], expected[-1:]])[:8])
+
+
+def test_reset_and_determinism_under_a_seed():
+    config = MPPIConfig(samples=64, horizon=10, knot_spacing=3, seed=7)
+    a, b = controller(config, dtype=torch.float32), controller(config, dtype=torch.float32)
+    state = torch.zeros(13)
+    ra = [a.step(state).action for _ in range(3)]
+    rb = [b.step(state).action for _ in range(3)]
+    assert all(torch.equal(x, y) for x, y in zip(ra, rb))
+    other = controller(dataclasses.replace(config, seed=8), dtype=torch.float32).step(state).action
+    assert not torch.equal(other, ra[0])
+    a.reset()  # back to the plan of zeros and the seed's stream
+    assert torch.equal(a.plan, torch.zeros(10, 2)) and torch.equal(a.previous_action, torch.zeros(2))
+    assert torch.equal(a.step(state).action, ra[0])
+    assert a.step(state).action.dtype == torch.float32
+
+
+def test_smooth_noise_keeps_sigma_per_step():
+    sigma = (0.4, 0.05)
+    config = MPPIConfig(samples=4000, horizon=30, noise_sigma=sigma, knot_spacing=5, action_min=(-50.0, -50.0),
+                        action_max=(50.0, 50.0), rate_max=(INF, INF), control_cost=0.0)
+    noise = controller(config).step(ZERO, return_samples=True).samples.noise[1:].numpy()
+    # Unit-norm interpolation rows: every step keeps std sigma (4000 samples: about 1.1% standard error).
+    assert_allclose(noise.std(0), np.broadcast_to(sigma, (30, 2)), rtol=0.06)
+    white = controller(dataclasses.replace(config, knot_spacing=1)).step(ZERO, return_samples=True).samples.noise
+    # Second differences of white noise have std sqrt(6) sigma; the spline's are far smaller.
+    assert np.abs(np.diff(noise, 2, axis=1)).mean() < 0.2 * np.abs(np.diff(white.numpy(), 2, axis=1)).mean()
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("samples", 1, "samples"),
+    ("horizon", 0, "horizon"),
+    ("knot_spacing", 0, "knot_spacing"),
+    ("iterations", 0, "iterations"),
+    ("seed", -1, "seed"),
+    ("dt", 0.0, "dt"),
+    ("lambda_", -1.0, "lambda_"),
+    ("control_cost", -0.1, "control_cost"),
+    ("interpolation", "quadratic", "interpolation"),
+    ("noise_sigma", (1.0,), "noise_sigma"),
+    ("noise_sigma", (1.0, 0.0), "noise_sigma"),
+    ("action_min", (9.0, -0.41), "action_min"),
+    ("action_max", (INF, 0.41), "action_max"),
+    ("rate_max", (0.5, 0.0), "rate_max"),
+    ("samples", 2.5, "samples"),
+])
+def test_config_validation(field, value, match):
+    with pytest.raises(ValueError, match=match):
+        MPPIConfig(**{field: value})
+
+
+def test_protocol_and_shape_errors():
+    with pytest.raises(ValueError, match="dynamics lacks prepare, rollout"):
+        MPPI(MPPIConfig(), object(), ToTarget((0.0, 0.0)))
+    mppi = controller(MPPIConfig(samples=8, horizon=5))
+    with pytest.raises(ValueError, match="nominal must have shape"):
+        mppi.reset(torch.zeros(4, 2))
+    with pytest.raises(ValueError, match="previous_action"):
+        mppi.step(ZERO, previous_action=torch.zeros(3))
+    with pytest.raises(ValueError, match="state must be"):
+        mppi.step(torch.zeros(2, 13))
+
+    class Short(Integrator):
+        def rollout(self, state, actions, context):
+            return super().rollout(state, actions, context)[:, :-1]
+
+    with pytest.raises(ValueError, match="dynamics.rollout returned shape"):
+        MPPI(MPPIConfig(samples=8, horizon=5), Short(0.02), ToTarget((0.0, 0.0))).step(torch.zeros(13))
+
+
+def test_config_round_trips_through_yaml(tmp_path):
+    from optcar_core.config import ConfigError, load_record, save_record
+
+    config = MPPIConfig(samples=64, lambda_=0.5, rate_max=(0.5, INF), interpolation="linear", compile=False)
+    save_record(config, tmp_path / "mppi.yaml")
+    assert load_record(MPPIConfig, tmp_path / "mppi.yaml") == config
+    (tmp_path / "bad.yaml").write_text("noise_sigma: [0.5, -1.0]\n")
+    with pytest.raises(ConfigError, match="bad.yaml.*noise_sigma"):
+        load_record(MPPIConfig, tmp_path / "bad.yaml")
