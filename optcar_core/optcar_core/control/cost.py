@@ -1,0 +1,165 @@
+r"""The MPPI state cost of the paper (section 5, "Deployment", Eq. mppi_cost), against a time-indexed reference.
+
+Names used below:
+
+- ``K`` sampled action sequences, ``N`` (the paper's ``H``) horizon steps, ``dt`` the step length.
+- ``s0``: arc length of the vehicle's closest point on the reference path when the step is planned.
+- The reference for horizon step ``t = 1..N`` is the path point at arc length ``s_t = s0 + v_ref t dt``
+  (``Path.at_arclength``; a closed path wraps, an open one clamps at its end), with heading ``psi_ref,t``.
+- ``e_long,t``, ``e_lat,t``, ``dpsi_t``: the predicted pose at step ``t`` minus the reference pose ``t``,
+  in the reference's tangent frame (``reference.tangent_errors``: along the tangent, to its left, and
+  the wrapped yaw difference).
+- ``v_t = hypot(vx_t, vy_t)``: the planar speed of predicted state ``t`` (body-frame velocities).
+
+The cost of one predicted trajectory ``s_1..s_N`` is::
+
+    C = sum_{t=1..N} gamma^t [ w_p (e_long,t^2 + lateral_factor e_lat,t^2) + w_psi dpsi_t^2 + w_v (v_t - v_ref)^2 ]
+
+with ``gamma = 0.97`` and ``lateral_factor = 15`` as in the paper. The paper gives no values for
+``w_p``, ``w_psi`` and ``w_v``; the defaults are unit weights, meant to be set in the controller YAML.
+
+``TrackingCost.prepare`` runs once per control step: it projects the current position onto the path
+(searching only within ``search_window`` of the previous step's ``s0``, so the tracker stays on its
+branch where the figure-8 crosses itself) and precomputes the ``N`` reference points and headings on
+the cost's device. ``TrackingCost.__call__`` then scores ``K`` rollouts with batched tensor operations
+only: no host synchronisation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, NamedTuple, Protocol, runtime_checkable
+
+import torch
+from torch import Tensor
+
+from ..backend import Array
+from ..reference import Path, tangent_errors
+from ..state import PX, PY, VX, VY, yaw_of
+
+__all__ = ["Cost", "TrackingCostConfig", "RefContext", "CostTerms", "TrackingCost"]
+
+
+@runtime_checkable
+class Cost(Protocol):
+    """What MPPI needs of a state cost: ``prepare`` once per step, then score rollouts."""
+
+    def prepare(self, state: Tensor) -> Any:
+        """Per-step reference context from the current 13-D state ``(13,)``."""
+        ...
+
+    def __call__(self, trajectory: Tensor, actions: Tensor, ref_context: Any) -> Tensor:
+        """Costs ``(K,)`` of ``trajectory (K, N, 13)`` (states 1..N) under ``actions (K, N, 2)``."""
+        ...
+
+
+@dataclass(frozen=True)
+class TrackingCostConfig:
+    """Weights and reference timing of ``TrackingCost`` (YAML-loadable with ``optcar_core.config``)."""
+
+    w_p: float = 1.0  # position error weight
+    w_psi: float = 1.0  # heading error weight [1/rad^2]
+    w_v: float = 1.0  # speed error weight [s^2/m^2]
+    lateral_factor: float = 15.0  # e_lat^2 weighs this many times e_long^2 (paper: 15)
+    gamma: float = 0.97  # per-step discount (paper: 0.97)
+    v_ref: float = 2.0  # reference speed [m/s]: the paper's runs use 2, 4 and 6
+    dt: float = 0.02  # step length [s]
+    horizon: int = 50  # N: reference points precomputed per step
+    search_window: float = 4.0  # [m] of arc length around the previous s0 for the closest-point search
+
+    def __post_init__(self) -> None:
+        for name in ("w_p", "w_psi", "w_v", "lateral_factor", "v_ref"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"TrackingCostConfig.{name} must be a finite number >= 0, got {value!r}")
+        for name in ("dt", "search_window"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
+                raise ValueError(f"TrackingCostConfig.{name} must be a positive number, got {value!r}")
+        if not (isinstance(self.gamma, (int, float)) and 0.0 < self.gamma <= 1.0):
+            raise ValueError(f"TrackingCostConfig.gamma must be in (0, 1], got {self.gamma!r}")
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
+            raise ValueError(f"TrackingCostConfig.horizon must be a positive integer, got {self.horizon!r}")
+
+
+class RefContext(NamedTuple):
+    """One control step's reference, on the cost's device and dtype."""
+
+    s0: Tensor  # () arc length of the closest point to the current position
+    distance: Tensor  # () distance from the current position to the path
+    points: Tensor  # (N, 2) reference positions for steps 1..N
+    headings: Tensor  # (N,) reference headings for steps 1..N
+
+
+class CostTerms(NamedTuple):
+    """Per-step errors ``(..., N)`` of predicted states against the reference."""
+
+    e_long: Tensor
+    e_lat: Tensor
+    e_heading: Tensor
+    e_speed: Tensor  # v_t - v_ref
+
+
+class TrackingCost:
+    """The paper's tracking cost over a time-indexed reference on ``path`` (see the module docstring).
+
+    Stateful across steps: ``prepare`` remembers ``s0`` as the next step's search hint. Call
+    ``reset`` when the vehicle is moved (a new run), optionally with the arc length to search around.
+    """
+
+    def __init__(self, path: Path, config: TrackingCostConfig = TrackingCostConfig(), *,
+                 device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32):
+        if not isinstance(path, Path):
+            raise ValueError(f"TrackingCost path must be an optcar_core.reference.Path, got {type(path).__name__}")
+        self.path = path
+        self.config = config
+        self.device = torch.device(device)
+        self.dtype = dtype
+        steps = torch.arange(1, config.horizon + 1, device=self.device, dtype=dtype)
+        self._offsets = (config.v_ref * config.dt) * steps  # s_t - s0
+        self._weights = config.gamma ** steps  # gamma^t
+        self._hint: Tensor | None = None
+
+    def reset(self, s_hint: float | Tensor | None = None) -> None:
+        """Forget the previous step; the next ``prepare`` searches around ``s_hint`` or the whole path."""
+        self._hint = None if s_hint is None else torch.as_tensor(s_hint, device=self.device, dtype=self.dtype)
+
+    def prepare(self, state: Array) -> RefContext:
+        """The reference for the step planned from ``state (13,)`` (a tensor or array)."""
+        state = torch.as_tensor(state, device=self.device, dtype=self.dtype)
+        if state.shape != (13,):
+            raise ValueError(f"TrackingCost.prepare state must have shape (13,), got {tuple(state.shape)}")
+        if self._hint is None:
+            near = self.path.closest(state[PX:PY + 1])
+        else:
+            near = self.path.closest(state[PX:PY + 1], hint_s=self._hint, window=self.config.search_window)
+        self._hint = near.s
+        ref = self.path.at_arclength(near.s + self._offsets)
+        return RefContext(near.s, near.distance, ref.point, ref.heading)
+
+    def terms(self, trajectory: Tensor, ref_context: RefContext) -> CostTerms:
+        """Errors of ``trajectory (..., N', 13)``, ``N' <= N``, against the first ``N'`` reference steps."""
+        if trajectory.ndim < 2 or trajectory.shape[-1] != 13:
+            raise ValueError(f"trajectory must have shape (..., N, 13), got {tuple(trajectory.shape)}")
+        steps = trajectory.shape[-2]
+        if steps > ref_context.points.shape[0]:
+            raise ValueError(f"trajectory has {steps} steps, more than the {ref_context.points.shape[0]} "
+                             "reference steps of the context (TrackingCostConfig.horizon)")
+        err = tangent_errors(trajectory[..., PX:PY + 1], yaw_of(trajectory),
+                             ref_context.points[:steps], ref_context.headings[:steps])
+        speed = torch.hypot(trajectory[..., VX], trajectory[..., VY])
+        return CostTerms(err.e_long, err.e_lat, err.e_heading, speed - self.config.v_ref)
+
+    def stage_costs(self, trajectory: Tensor, ref_context: RefContext) -> Tensor:
+        """Undiscounted per-step costs ``(..., N')`` (the bracket of Eq. mppi_cost)."""
+        c = self.config
+        e = self.terms(trajectory, ref_context)
+        return (c.w_p * (e.e_long * e.e_long + c.lateral_factor * e.e_lat * e.e_lat)
+                + c.w_psi * e.e_heading * e.e_heading + c.w_v * e.e_speed * e.e_speed)
+
+    def __call__(self, trajectory: Tensor, actions: Tensor, ref_context: RefContext) -> Tensor:
+        """Costs ``(K,)`` of ``trajectory (K, N', 13)`` (states 1..N'); ``actions`` are not used here
+        (MPPI adds its own control cost)."""
+        stage = self.stage_costs(trajectory, ref_context)
+        return (stage * self._weights[: stage.shape[-1]].to(stage.dtype)).sum(-1)

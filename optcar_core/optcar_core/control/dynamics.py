@@ -1,0 +1,262 @@
+r"""Rollout models for MPPI behind one protocol: the paper's DBM baseline, any FKD checkpoint, and IKD commands.
+
+Names used below:
+
+- ``s_t`` the current 13-D state (``optcar_core.state``), ``a_t = [d_w, steer]`` an action, ``dt`` the
+  step length, ``K`` sampled action sequences of ``N`` steps, ``M`` history steps.
+- A ``History`` holds ``s_{t-M..t-1}`` and ``a_{t-M..t-1}``, oldest first: ``actions[k]`` was applied in
+  ``states[k]`` and took the vehicle to ``states[k + 1]``; the last action led to the current state
+  ``s_t``, which is NOT part of the history (it is what MPPI plans from, passed separately). This is
+  exactly the models' ``encode(history_states, history_actions, current_state)`` convention.
+- A rollout of ``actions (K, N, 2)`` from ``s_t`` returns the world-frame states ``s_{t+1..t+N}``
+  ``(K, N, 13)``: action ``k`` is applied from state ``k`` to ``k + 1`` (state 0 being ``s_t``).
+
+The protocol (``Dynamics``), used once per control step::
+
+    context = dynamics.prepare(history, state)     # state optional: see FKDDynamics
+    trajectory = dynamics.rollout(state, actions, context)   # as many times as MPPI iterates
+
+``DBMDynamics`` (the DBM baseline inside MPPI). The DBM has a wheel-speed state ``v_w`` that the 13-D
+state lacks; ``prepare`` estimates it by running the DBM's first-order wheel model, discretised with
+forward Euler, over the history: ``v_w <- v_w + (dt / T_w) (clip(d_w) - v_w)``, starting from the
+first history state's ``v_long``. With ``h = dt / T_w`` and ``a = 1 - h`` that is, after the ``M``
+history actions, ``v_w = a^M v_long,0 + h sum_k a^(M-1-k) clip(d_w,k)``, which is how it is computed
+(one batched expression, no per-step loop). An empty history gives ``v_w = v_long`` of the current
+state (``dbm.from_state13``'s rolling-without-slip default).
+
+``FKDDynamics`` (any ``optcar_core.models.fkd`` forward model). The context ``c`` is computed once per
+step with batch 1 and broadcast over the ``K`` sequences (the history is never copied ``K`` times).
+Positions and orientations come from ``fkd.to_world``. The model predicts poses only, so the body
+velocities of predicted state ``k`` are backward differences of consecutive predicted poses, in the
+body frame of pose ``k`` (pose 0 is ``s_t``)::
+
+    v_k = R(q_k)^T (p_k - p_{k-1}) / dt = R(dq_k)^T dp_k / dt        omega_k = rotvec(dq_k) / dt
+
+with ``dp_k``, ``dq_k`` the model's body-frame increments (``dq_k = q_{k-1}^-1 ⊗ q_k``).
+
+``IKDCommand`` (appendix D's IKD baseline): a planner (DBM-MPPI) proposes the desired states
+``s^des_{t+1..t+N}``; the IKD model inverts them into the commands ``a_{t..t+N-1}``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, NamedTuple, Protocol, runtime_checkable
+
+import torch
+from torch import Tensor
+
+from ..backend import Array, clip
+from ..dynamics import dbm
+from ..dynamics.dbm import DBMParams
+from ..geometry import quat_conj, quat_rotate, quat_to_rotvec
+from ..models.fkd import FKD, IKD, Context, to_world
+from ..state import STATE_DIM, VX
+
+__all__ = ["History", "Dynamics", "DBMContext", "DBMDynamics", "FKDContext", "FKDDynamics", "IKDCommand"]
+
+ACTION_DIM = 2
+
+
+class History(NamedTuple):
+    """The last ``M`` states ``(M, 13)`` and the actions ``(M, 2)`` applied in them, oldest first.
+
+    ``actions[k]`` was applied in ``states[k]``; ``actions[-1]`` led to the current state, which is not
+    included. ``M`` may be 0.
+    """
+
+    states: Tensor
+    actions: Tensor
+
+
+@runtime_checkable
+class Dynamics(Protocol):
+    """What MPPI needs of a rollout model."""
+
+    def prepare(self, history: History | None, state: Tensor | None = None) -> Any:
+        """Per-step context from the history (None: none yet); ``state (13,)`` is the current state, if known."""
+        ...
+
+    def rollout(self, state: Tensor, actions: Tensor, context: Any) -> Tensor:
+        """World-frame states ``(K, N, 13)`` after each of ``actions (K, N, 2)`` from ``state (13,)``."""
+        ...
+
+
+def _as_state(state: Array, device: torch.device, dtype: torch.dtype) -> Tensor:
+    state = torch.as_tensor(state, device=device, dtype=dtype)
+    if state.shape != (STATE_DIM,):
+        raise ValueError(f"state must have shape ({STATE_DIM},), got {tuple(state.shape)}")
+    return state
+
+
+def _as_actions(actions: Array, device: torch.device, dtype: torch.dtype) -> Tensor:
+    actions = torch.as_tensor(actions, device=device, dtype=dtype)
+    if actions.ndim != 3 or actions.shape[-1] != ACTION_DIM:
+        raise ValueError(f"actions must have shape (K, N, {ACTION_DIM}), got {tuple(actions.shape)}")
+    return actions
+
+
+def _as_history(history: History, device: torch.device, dtype: torch.dtype, *,
+                max_steps: int | None = None) -> History:
+    """``history`` as tensors of ``dtype`` on ``device``, checked; only its last ``max_steps`` rows."""
+    if not isinstance(history, tuple) or len(history) != 2:
+        raise ValueError(f"history must be a History(states, actions), got {type(history).__name__}")
+    states = torch.as_tensor(history[0], device=device, dtype=dtype)
+    actions = torch.as_tensor(history[1], device=device, dtype=dtype)
+    if states.ndim != 2 or states.shape[-1] != STATE_DIM:
+        raise ValueError(f"history.states must have shape (M, {STATE_DIM}), got {tuple(states.shape)}")
+    if actions.ndim != 2 or actions.shape[-1] != ACTION_DIM:
+        raise ValueError(f"history.actions must have shape (M, {ACTION_DIM}), got {tuple(actions.shape)}")
+    if states.shape[0] != actions.shape[0]:
+        raise ValueError(f"history.states ({states.shape[0]} rows) and history.actions "
+                         f"({actions.shape[0]} rows) must have the same length M")
+    if max_steps is not None and states.shape[0] > max_steps:
+        states, actions = states[-max_steps:], actions[-max_steps:]
+    return History(states, actions)
+
+
+# --- DBM ----------------------------------------------------------------------------------------
+
+
+class DBMContext(NamedTuple):
+    v_w: Tensor | None  # () estimated wheel-edge speed at the current state; None for an empty history
+
+
+class DBMDynamics:
+    """The paper's DBM (``optcar_core.dynamics.dbm``, RK4 steps of ``dt``) as an MPPI rollout model.
+
+    ``params`` are one vehicle's, with float fields (as ``dbm.load_params`` and system identification
+    give them); any array fields are converted once to the device and dtype here.
+    """
+
+    def __init__(self, params: DBMParams, *, device: str | torch.device = "cpu",
+                 dtype: torch.dtype = torch.float32, dt: float = 0.02):
+        if not dt > 0.0:
+            raise ValueError(f"DBMDynamics dt must be positive, got {dt!r}")
+        self.device = torch.device(device)
+        self.dtype = dtype
+        self.dt = float(dt)
+        self.params = params.as_arrays(torch.zeros((), device=self.device, dtype=dtype))
+
+    def wheel_speed(self, history: History) -> Tensor | None:
+        """The Euler-discretised wheel model run over ``history`` (module docstring); ``()`` or None."""
+        history = _as_history(history, self.device, self.dtype)
+        steps = history.states.shape[0]
+        if steps == 0:
+            return None
+        p = self.params
+        h = self.dt / p.wheel_time_constant
+        a = 1.0 - h
+        powers = torch.arange(steps - 1, -1, -1, device=self.device, dtype=self.dtype)  # M-1-k
+        commands = clip(history.actions[:, 0], p.wheel_speed_min, p.wheel_speed_max)
+        start = history.states[0, VX]
+        return (a ** float(steps)) * start + (h * (a ** powers) * commands).sum(-1)
+
+    def prepare(self, history: History | None, state: Tensor | None = None) -> DBMContext:
+        """The wheel-speed estimate (None for no history); ``state`` is accepted for the protocol."""
+        return DBMContext(None if history is None else self.wheel_speed(history))
+
+    def rollout(self, state: Array, actions: Array, context: DBMContext) -> Tensor:
+        """DBM states ``s_{t+1..t+N}`` ``(K, N, 13)`` from ``state (13,)`` with the context's ``v_w``."""
+        state = _as_state(state, self.device, self.dtype)
+        actions = _as_actions(actions, self.device, self.dtype)
+        x0 = dbm.from_state13(state, context.v_w)
+        x0 = x0.expand(actions.shape[0], dbm.X_DIM)
+        return dbm.to_state13(dbm.rollout(x0, actions, self.params, self.dt))
+
+
+# --- FKD ----------------------------------------------------------------------------------------
+
+
+@dataclass(eq=False)
+class FKDContext:
+    """One control step's history and its context ``c`` (computed once, for one current state)."""
+
+    history: History
+    c: Context = None
+    state: Any = None  # the current-state object ``c`` was computed for (None: not encoded yet)
+
+
+class FKDDynamics:
+    """A forward kinodynamic model (arch optcar, anycar or nocontext) as an MPPI rollout model.
+
+    The model is moved to ``device`` and ``dtype`` and put in eval mode (in place). A history longer
+    than the model's ``config.history`` is cut to its last steps.
+
+    ``prepare(history, state)`` encodes at once. ``prepare(history)`` alone (the current state not
+    passed) defers the encoding to the first ``rollout``, which encodes with its ``state`` and keeps
+    ``c`` in the context; later rollouts with the same state object reuse it, a different state object
+    is encoded afresh. Either way one step costs one ``encode``.
+    """
+
+    def __init__(self, model: FKD, *, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32):
+        if not isinstance(model, FKD):
+            raise ValueError(f"FKDDynamics needs an FKD model (arch optcar, anycar or nocontext), "
+                             f"got {type(model).__name__}")
+        self.device = torch.device(device)
+        self.dtype = dtype
+        self.model = model.to(device=self.device, dtype=dtype).eval()
+        self.dt = float(model.config.dt)
+
+    def prepare(self, history: History | None, state: Array | None = None) -> FKDContext:
+        if history is None:  # only arch nocontext does without one
+            history = History(torch.zeros(0, STATE_DIM), torch.zeros(0, ACTION_DIM))
+        history = _as_history(history, self.device, self.dtype, max_steps=self.model.config.history)
+        if self.model.has_history and history.states.shape[0] == 0:
+            raise ValueError(f"FKDDynamics: arch {self.model.config.arch!r} needs at least one history step")
+        context = FKDContext(history)
+        if state is not None:
+            self._encode(context, state)
+        return context
+
+    @torch.no_grad()
+    def _encode(self, context: FKDContext, state: Array) -> None:
+        current = _as_state(state, self.device, self.dtype)
+        h = context.history
+        context.c = self.model.encode(h.states[None], h.actions[None], current[None])
+        context.state = state
+
+    @torch.no_grad()
+    def rollout(self, state: Array, actions: Array, context: FKDContext) -> Tensor:
+        """World-frame predicted states ``(K, N, 13)`` (body velocities by finite differences, module docstring)."""
+        if context.state is not state:
+            self._encode(context, state)
+        current = _as_state(state, self.device, self.dtype)[None]
+        actions = _as_actions(actions, self.device, self.dtype)
+        pred = self.model.rollout(current, actions, context.c)
+        positions, quaternions = to_world(pred, current)
+        linear = quat_rotate(quat_conj(pred.dq), pred.dp) / self.dt
+        angular = quat_to_rotvec(pred.dq) / self.dt
+        return torch.cat([positions, quaternions, linear, angular], -1)
+
+
+# --- IKD ----------------------------------------------------------------------------------------
+
+
+class IKDCommand:
+    """Appendix D: the commands ``a_{t..t+N-1}`` ``(N, 2)`` that an IKD model gives for planned states.
+
+    ``__call__(history, state, planned_states (N, 13))``: ``planned_states`` are ``s^des_{t+1..t+N}`` in
+    the world frame, e.g. the nominal trajectory of a DBM-MPPI step from ``state``. The commands are
+    returned as the model emits them (not clipped to the action limits). The model is moved to
+    ``device`` and ``dtype`` and put in eval mode (in place).
+    """
+
+    def __init__(self, ikd_model: IKD, *, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32):
+        if not isinstance(ikd_model, IKD):
+            raise ValueError(f"IKDCommand needs an IKD model (arch 'ikd'), got {type(ikd_model).__name__}")
+        self.device = torch.device(device)
+        self.dtype = dtype
+        self.model = ikd_model.to(device=self.device, dtype=dtype).eval()
+
+    @torch.no_grad()
+    def __call__(self, history: History, state: Array, planned_states: Array) -> Tensor:
+        history = _as_history(history, self.device, self.dtype, max_steps=self.model.config.history)
+        if history.states.shape[0] == 0:
+            raise ValueError("IKDCommand needs at least one history step")
+        current = _as_state(state, self.device, self.dtype)[None]
+        planned = torch.as_tensor(planned_states, device=self.device, dtype=self.dtype)
+        if planned.ndim != 2 or planned.shape[-1] != STATE_DIM:
+            raise ValueError(f"planned_states must have shape (N, {STATE_DIM}), got {tuple(planned.shape)}")
+        c = self.model.encode(history.states[None], history.actions[None], current)
+        return self.model.rollout(current, planned[None], c)[0]
