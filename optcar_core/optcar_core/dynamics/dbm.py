@@ -256,8 +256,30 @@ def step(x: Array, u: Array, params: DBMParams, dt: float) -> Array:
     return x + (dt / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
 
 
+_NUMPY_BELOW = 10_000  # vehicles: below this, a CPU tensor rollout runs faster through numpy
+
+
+def _numpy_is_faster(x0: Array, actions: Array, params: DBMParams | _Coeffs) -> bool:
+    import torch
+
+    tensors = (x0, actions)
+    return (all(isinstance(t, torch.Tensor) and t.device.type == "cpu" and not t.requires_grad for t in tensors)
+            and x0.numel() < _NUMPY_BELOW * X_DIM
+            and not any(isinstance(v, torch.Tensor) for v in (params if isinstance(params, _Coeffs) else
+                                                                [v for _, v in params._items()])))
+
+
 def rollout(x0: Array, actions: Array, params: DBMParams, dt: float) -> Array:
-    """States after each of the N actions: ``x0 (..., 7)``, ``actions (..., N, 2)`` -> ``(..., N, 7)``."""
+    """States after each of the N actions: ``x0 (..., 7)``, ``actions (..., N, 2)`` -> ``(..., N, 7)``.
+
+    Small CPU tensor batches (no grad) are integrated through numpy views, which is several times
+    faster there than torch's per-operation overhead; the result is a tensor either way.
+    """
+    if _numpy_is_faster(x0, actions, params):
+        import torch
+
+        out = rollout(x0.detach().numpy(), actions.detach().numpy(), params, dt)
+        return torch.from_numpy(out)
     xp = namespace(x0, actions)
     p = _coefficients(params, x0)
     states = []
