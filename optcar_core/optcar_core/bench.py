@@ -23,7 +23,8 @@ from .dynamics import dbm, plant
 from .dynamics.terrain import load_terrain
 from .summary import emit, format_table, progress
 
-__all__ = ["DynamicsResult", "hardware", "time_step", "bench_dynamics", "bench_train", "add_arguments", "run"]
+__all__ = ["DynamicsResult", "hardware", "time_step", "bench_dynamics", "bench_train", "bench_mppi", "add_arguments",
+           "run"]
 
 DT = 0.02
 
@@ -213,8 +214,87 @@ def bench_train(*, arch: str, batch: int, steps: int, device: str, data: str | N
     return result
 
 
+def _percentiles(samples_ms: list[float]) -> tuple[float, float]:
+    a = np.asarray(samples_ms)
+    return float(np.percentile(a, 50)), float(np.percentile(a, 99))
+
+
+def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: int = 200,
+               checkpoint: str | None = None, warmup: int = 10) -> dict[str, object]:
+    """Latency of whole MPPI steps (sampling, rollout, cost, update, reading the action back) and,
+    in the same run, of the bare rollout-model forward for the same K x N batch."""
+    import dataclasses
+
+    from .control.cost import TrackingCost, TrackingCostConfig
+    from .control.dynamics import DBMDynamics, FKDDynamics, History
+    from .control.mppi import MPPI, MPPIConfig
+    from .models.checkpoint import load_checkpoint
+    from .models.fkd import FKDConfig, build_model
+    from .reference import Path
+
+    dev, dtype = torch.device(device), torch.float32
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
+    path = Path.figure8(amplitude=8.3)
+    start = path.start_pose()
+    state = torch.tensor(dbm.to_state13(np.array([start.x, start.y, start.yaw, 3.0, 0.0, 0.0, 3.0])), dtype=dtype,
+                         device=dev)
+    if model == "dbm":
+        dynamics = DBMDynamics(dbm.load_params("target"), device=dev, dtype=dtype)
+        m = 250
+        source = "target DBM"
+    else:
+        if checkpoint:
+            net, _ = load_checkpoint(checkpoint, map_location=dev, expect_arch=model)
+            source = checkpoint
+        else:
+            torch.manual_seed(0)
+            net = build_model(FKDConfig(arch=model, horizon=max(horizon, 50)))
+            source = "randomly initialised"
+        dynamics = FKDDynamics(net, device=dev, dtype=dtype)
+        m = net.config.history
+    history = History(state.expand(m, -1).clone(), torch.tensor([[3.0, 0.0]], dtype=dtype, device=dev).expand(m, -1).clone())
+    cost = TrackingCost(path, dataclasses.replace(TrackingCostConfig(), v_ref=4.0, horizon=horizon), device=dev,
+                        dtype=dtype)
+    controller = MPPI(MPPIConfig(samples=samples, horizon=horizon), dynamics, cost, device=dev, dtype=dtype)
+
+    step_ms = []
+    for k in range(warmup + steps):
+        sync()
+        t0 = time.perf_counter()
+        controller.step(state, history).action.cpu()
+        t1 = time.perf_counter()
+        if k >= warmup:
+            step_ms.append((t1 - t0) * 1e3)
+
+    context = dynamics.prepare(history, state)
+    actions = torch.zeros((samples, horizon, 2), dtype=dtype, device=dev) + torch.tensor([3.0, 0.05], dtype=dtype,
+                                                                                           device=dev)
+    forward_ms = []
+    with torch.no_grad():
+        for k in range(warmup + steps):
+            sync()
+            t0 = time.perf_counter()
+            dynamics.rollout(state, actions, context)
+            sync()
+            if k >= warmup:
+                forward_ms.append((time.perf_counter() - t0) * 1e3)
+    p50, p99 = _percentiles(step_ms)
+    f50, f99 = _percentiles(forward_ms)
+    return {"benchmark": "mppi", "model": model, "weights": source, "device": str(dev), "samples": samples,
+            "horizon": horizon, "steps": steps, "p50_ms": p50, "p99_ms": p99, "model_forward_p50_ms": f50,
+            "model_forward_p99_ms": f99, "step_over_forward_p50": p50 / f50, "hardware": hardware()}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="bench", required=True)
+    mp = sub.add_parser("mppi", help="latency of a whole MPPI step and of the bare rollout-model forward")
+    mp.add_argument("--model", default="dbm", choices=["dbm", "optcar", "anycar", "nocontext"])
+    mp.add_argument("--checkpoint", default=None, help="FKD checkpoint (default: a randomly initialised model)")
+    mp.add_argument("--device", default="cpu")
+    mp.add_argument("--samples", type=int, default=600)
+    mp.add_argument("--horizon", type=int, default=50)
+    mp.add_argument("--steps", type=int, default=200, help="timed steps after warm-up (at least 200)")
+    mp.add_argument("--json", action="store_true", help="print the summary as one JSON object (last stdout line)")
     t = sub.add_parser("train", help="training windows/s: bare model vs the whole trainer step")
     t.add_argument("--arch", default="optcar", choices=["optcar", "anycar", "nocontext", "ikd"])
     t.add_argument("--batch", type=int, default=4096)
@@ -237,6 +317,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.bench == "mppi":
+        if args.steps < 200:
+            raise ValueError("optcar bench mppi: --steps must be at least 200")
+        if args.samples < 2 or args.horizon < 1:
+            raise ValueError("optcar bench mppi: --samples must be >= 2 and --horizon >= 1")
+        result = bench_mppi(model=args.model, device=args.device, samples=args.samples, horizon=args.horizon,
+                            steps=args.steps, checkpoint=args.checkpoint)
+        text = "\n".join(f"{k}: {v:.3f}" if isinstance(v, float) else f"{k}: {v}"
+                         for k, v in result.items() if k != "hardware")
+        emit(result, as_json=args.json, text=text)
+        return 0
     if args.bench == "train":
         if args.batch < 1 or args.steps < 1:
             raise ValueError("optcar bench train: --batch and --steps must be positive")

@@ -47,3 +47,18 @@ def test_bench_train_reports_bare_and_trainer_throughput(tmp_path):
     assert result["bare_windows_per_s"] > 0 and result["trainer_windows_per_s"] > 0
     assert result["trainer_over_bare"] == pytest.approx(result["trainer_windows_per_s"] / result["bare_windows_per_s"])
     assert result["data_path"] == "memory-mapped" and result["parameters"] > 100_000
+
+
+@pytest.mark.parametrize("model", ["dbm", "optcar"])
+def test_bench_mppi_json_has_the_contract_fields(model):
+    out = run_optcar("bench", "mppi", "--model", model, "--samples", "8", "--horizon", "5", "--json")
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    for key in ("p50_ms", "p99_ms", "model_forward_p50_ms", "samples", "horizon", "device", "model"):
+        assert key in result
+    assert result["samples"] == 8 and result["horizon"] == 5 and result["steps"] >= 200
+    assert 0 < result["p50_ms"] <= result["p99_ms"]
+
+
+def test_bench_mppi_refuses_fewer_than_200_steps():
+    out = run_optcar("bench", "mppi", "--steps", "10", check=False)
+    assert out.returncode == 2 and "200" in out.stderr

@@ -1,6 +1,7 @@
 """``optcar eval``: evaluation of trained models, one sub-subcommand per kind of evaluation.
 
     optcar eval open-loop --model A.pt B.pt --data DIR     prediction errors on corpus windows
+    optcar eval closed-loop --controller dbm --terrain road    MPPI along the figure-8 in simulated time
 
 Each kind lives in its own module with ``add_arguments(parser)`` and ``run(args) -> int``, listed in
 ``SUBCOMMANDS`` (a closed-loop evaluation joins it the same way).
@@ -15,6 +16,7 @@ __all__ = ["SUBCOMMANDS", "add_arguments", "run"]
 
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "open-loop": ("optcar_core.eval.open_loop", "prediction errors of checkpoints on the same corpus windows"),
+    "closed-loop": ("optcar_core.eval.closed_loop", "MPPI (DBM, FKD or IKD) along the figure-8 on a plant"),
 }
 
 

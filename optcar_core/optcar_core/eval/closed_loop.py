@@ -1,0 +1,225 @@
+"""In-process closed loop: plant + MPPI + reference, stepping at 50 Hz in simulated time.
+
+``run_closed_loop`` drives a plant (the DBM with the target parameters, or the terrain plant on a
+terrain preset) along the appendix-B figure-8 with MPPI, starting at rest on the curve at
+theta = 0. The controller's rollout model is the DBM (the paper's DBM baseline, with the parameters
+identified for that terrain: here the plant's linearisation, or the true DBM when the plant is the
+DBM itself), an FKD checkpoint, or DBM-MPPI planning with an IKD model inverting the plan into
+commands (appendix D). Time is simulated, so a run is deterministic for a seed whatever the CPU.
+
+The ROS stack's PWM/PD actuation chain does not exist yet; commands go to the plant directly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path as FilePath
+from typing import Any
+
+import numpy as np
+import torch
+
+from .. import metrics
+from ..control.cost import TrackingCost, TrackingCostConfig
+from ..control.dynamics import DBMDynamics, FKDDynamics, History, IKDCommand
+from ..control.mppi import MPPI, MPPIConfig
+from ..dynamics import dbm, plant
+from ..models.checkpoint import load_checkpoint
+from ..reference import LOW_TRACTION_AMPLITUDE, ROAD_AMPLITUDE, Path
+from ..state import PX, PY, VX, VY
+from ..summary import emit, format_table, progress
+
+__all__ = ["ClosedLoopConfig", "ClosedLoopRun", "run_closed_loop", "add_arguments", "run"]
+
+DT = 0.02
+CONTROLLERS = ("dbm", "fkd", "ikd")
+
+
+@dataclass(frozen=True)
+class ClosedLoopConfig:
+    controller: str = "dbm"
+    plant: str = "plant"          # "plant" (terrain plant) or "dbm" (the target DBM itself)
+    terrain: str = "road"
+    speed: float = 4.0            # v_ref, m/s
+    seconds: float = 15.0
+    amplitude: float | None = None  # figure-8 A; default 8.3 on road, 15 elsewhere
+    history: int = 250            # M, the history the controller sees
+    seed: int = 0
+    mppi: MPPIConfig = field(default_factory=MPPIConfig)
+    cost: TrackingCostConfig = field(default_factory=TrackingCostConfig)
+
+    def __post_init__(self) -> None:
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"ClosedLoopConfig.controller must be one of {', '.join(CONTROLLERS)}, "
+                             f"got {self.controller!r}")
+        if self.plant not in ("plant", "dbm"):
+            raise ValueError(f"ClosedLoopConfig.plant must be 'plant' or 'dbm', got {self.plant!r}")
+        if not 0.0 < self.speed <= 8.0:
+            raise ValueError(f"ClosedLoopConfig.speed must be in (0, 8] m/s, got {self.speed!r}")
+        if not self.seconds > 0.0:
+            raise ValueError(f"ClosedLoopConfig.seconds must be positive, got {self.seconds!r}")
+        if self.history < 1:
+            raise ValueError(f"ClosedLoopConfig.history must be >= 1, got {self.history!r}")
+
+
+@dataclass(frozen=True)
+class ClosedLoopRun:
+    t: np.ndarray           # (T,)
+    states: np.ndarray      # (T, 13) the plant's 13-D state before each command
+    actions: np.ndarray     # (T, 2) the commands applied
+    solve_ms: np.ndarray    # (T,) wall time of each controller step (for information, not a benchmark)
+    tte: float
+    vte: float
+
+
+class _HistoryBuffer:
+    """The last M states and actions, oldest first, padded at the start with the first state at rest."""
+
+    def __init__(self, m: int, state: np.ndarray):
+        self.states = np.repeat(state[None], m, 0)
+        self.actions = np.zeros((m, 2))
+
+    def push(self, state: np.ndarray, action: np.ndarray) -> None:
+        self.states = np.concatenate([self.states[1:], state[None]])
+        self.actions = np.concatenate([self.actions[1:], action[None]])
+
+    def tensors(self, device: torch.device, dtype: torch.dtype) -> History:
+        """``s_{t-M} .. s_{t-1}`` and ``a_{t-M} .. a_{t-1}`` (``a_k`` applied in ``s_k``); the current state is apart."""
+        return History(torch.as_tensor(self.states, dtype=dtype, device=device),
+                       torch.as_tensor(self.actions, dtype=dtype, device=device))
+
+
+def _plant(cfg: ClosedLoopConfig):
+    """(step(x, u), observe(x) -> 13-D, x0, DBM parameters for the controller) for the chosen plant."""
+    path_amplitude = cfg.amplitude
+    world = plant.TerrainPlant(terrain=cfg.terrain, dt=DT)
+    if path_amplitude is None:
+        path_amplitude = ROAD_AMPLITUDE if world.terrain.name == "road" else LOW_TRACTION_AMPLITUDE
+    path = Path.figure8(amplitude=path_amplitude)
+    start = path.start_pose()
+    if cfg.plant == "dbm":
+        params = dbm.load_params("target")
+        x0 = np.array([start.x, start.y, start.yaw, 0.0, 0.0, 0.0, 0.0])
+        return (lambda x, u: dbm.step(x, u, params, DT)), dbm.to_state13, x0, params, path
+    x0 = world.initial_state(px=start.x, py=start.y, yaw=start.yaw)
+    return world.step, world.to_state13, x0, world.dbm_params(), path
+
+
+def run_closed_loop(cfg: ClosedLoopConfig, *, model: str | FilePath | None = None, device: str = "cpu",
+                    show_progress: bool = False) -> ClosedLoopRun:
+    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
+                       ("cpu" if device == "auto" else device))
+    dtype = torch.float32
+    step_plant, observe, x, dbm_params, path = _plant(cfg)
+    cost = TrackingCost(path, dataclasses.replace(cfg.cost, v_ref=cfg.speed, horizon=cfg.mppi.horizon, dt=DT),
+                        device=dev, dtype=dtype)
+    ikd = None
+    if cfg.controller == "fkd":
+        if model is None:
+            raise ValueError("--controller fkd needs --model CKPT")
+        fkd_model, _ = load_checkpoint(model, map_location=dev)
+        if fkd_model.config.arch == "ikd":
+            raise ValueError(f"{model}: an IKD checkpoint; use --controller ikd")
+        dynamics = FKDDynamics(fkd_model, device=dev, dtype=dtype)
+    else:
+        dynamics = DBMDynamics(dbm_params, device=dev, dtype=dtype)
+        if cfg.controller == "ikd":
+            if model is None:
+                raise ValueError("--controller ikd needs --model CKPT of arch ikd")
+            ikd_model, _ = load_checkpoint(model, map_location=dev, expect_arch="ikd")
+            ikd = IKDCommand(ikd_model, device=dev)
+    controller = MPPI(cfg.mppi, dynamics, cost, device=dev, dtype=dtype)
+
+    n = int(round(cfg.seconds / DT))
+    state = observe(x)
+    buffer = _HistoryBuffer(cfg.history, state)
+    states, actions, solve_ms = [], [], []
+    for _ in progress(range(n), desc=f"closed loop ({cfg.controller})", unit="step", disable=not show_progress,
+                      leave=False):
+        state = observe(x)
+        history = buffer.tensors(dev, dtype)
+        started = time.perf_counter()
+        result = controller.step(torch.as_tensor(state, dtype=dtype, device=dev), history, None)
+        command = result.action
+        if ikd is not None:
+            command = ikd(history, torch.as_tensor(state, dtype=dtype, device=dev), result.nominal_trajectory)[0]
+        u = command.detach().cpu().double().numpy()  # the one host sync of the step
+        solve_ms.append((time.perf_counter() - started) * 1e3)
+        states.append(state)
+        actions.append(u)
+        buffer.push(state, u)
+        x = step_plant(x, u)
+        if not np.all(np.isfinite(x)):
+            raise FloatingPointError(f"the plant state became non-finite at t = {len(states) * DT:.2f} s")
+    states_a = np.array(states)
+    speed = np.hypot(states_a[:, VX], states_a[:, VY])
+    return ClosedLoopRun(np.arange(n) * DT, states_a, np.array(actions), np.array(solve_ms),
+                         float(metrics.tte(states_a[:, [PX, PY]], path)), float(metrics.vte(speed, cfg.speed)))
+
+
+def _plot(runs: list[ClosedLoopRun], cfg: ClosedLoopConfig, out: FilePath) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    _, _, _, _, path = _plant(cfg)
+    fig, ax = plt.subplots(figsize=(8, 6))
+    ax.plot(path.xy[:, 0], path.xy[:, 1], "k--", lw=1, label="reference")
+    for i, r in enumerate(runs):
+        ax.plot(r.states[:, PX], r.states[:, PY], lw=1.3, label=f"run {i + 1}: TTE {r.tte:.3f} m")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title(f"{cfg.controller}-MPPI on the {cfg.plant} ({cfg.terrain}), v_ref = {cfg.speed:g} m/s")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--controller", choices=CONTROLLERS, default="dbm")
+    parser.add_argument("--model", type=FilePath, default=None, help="checkpoint for --controller fkd or ikd")
+    parser.add_argument("--plant", choices=("plant", "dbm"), default="plant")
+    parser.add_argument("--terrain", default="road")
+    parser.add_argument("--speed", type=float, default=4.0)
+    parser.add_argument("--seconds", type=float, default=15.0)
+    parser.add_argument("--repeats", type=int, default=3, help="runs with seeds seed, seed+1, ...")
+    parser.add_argument("--samples", type=int, default=None, help="MPPI samples K (default from the config)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--plot", type=FilePath, default=None, help="write a bird's-eye PNG here")
+    parser.add_argument("--json", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.repeats < 1:
+        raise ValueError("--repeats must be >= 1")
+    runs, rows = [], []
+    for r in range(args.repeats):
+        mppi_cfg = MPPIConfig()
+        changes: dict[str, Any] = {"seed": args.seed + r}
+        if args.samples is not None:
+            changes["samples"] = args.samples
+        mppi_cfg = dataclasses.replace(mppi_cfg, **changes)
+        cfg = ClosedLoopConfig(controller=args.controller, plant=args.plant, terrain=args.terrain, speed=args.speed,
+                               seconds=args.seconds, seed=args.seed + r, mppi=mppi_cfg)
+        result = run_closed_loop(cfg, model=args.model, device=args.device, show_progress=True)
+        runs.append(result)
+        rows.append({"run": r + 1, "seed": args.seed + r, "tte_m": result.tte, "vte_mps": result.vte,
+                     "solve_ms_p50": float(np.percentile(result.solve_ms, 50))})
+    if args.plot is not None:
+        _plot(runs, cfg, args.plot)
+    summary = {"command": "eval closed-loop", "controller": args.controller, "plant": args.plant,
+               "terrain": args.terrain, "speed": args.speed, "seconds": args.seconds, "runs": rows,
+               "tte_mean_m": float(np.mean([r.tte for r in runs])), "vte_mean_mps": float(np.mean([r.vte for r in runs])),
+               "plot": str(args.plot) if args.plot else None}
+    text = format_table(rows, ["run", "seed", "tte_m", "vte_mps", "solve_ms_p50"]) + \
+        f"\n\nmean TTE {summary['tte_mean_m']:.4f} m, mean VTE {summary['vte_mean_mps']:.4f} m/s"
+    emit(summary, as_json=args.json, text=text)
+    return 0
