@@ -220,7 +220,7 @@ def _percentiles(samples_ms: list[float]) -> tuple[float, float]:
 
 
 def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: int = 200,
-               checkpoint: str | None = None, warmup: int = 10) -> dict[str, object]:
+               checkpoint: str | None = None, warmup: int = 10, compile_model: bool = False) -> dict[str, object]:
     """Latency of whole MPPI steps (sampling, rollout, cost, update, reading the action back) and,
     in the same run, of the bare rollout-model forward for the same K x N batch."""
     import dataclasses
@@ -239,7 +239,7 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     state = torch.tensor(dbm.to_state13(np.array([start.x, start.y, start.yaw, 3.0, 0.0, 0.0, 3.0])), dtype=dtype,
                          device=dev)
     if model == "dbm":
-        dynamics = DBMDynamics(dbm.load_params("target"), device=dev, dtype=dtype)
+        dynamics = forward_model = DBMDynamics(dbm.load_params("target"), device=dev, dtype=dtype)
         m = 250
         source = "target DBM"
     else:
@@ -250,7 +250,9 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
             torch.manual_seed(0)
             net = build_model(FKDConfig(arch=model, horizon=max(horizon, 50)))
             source = "randomly initialised"
-        dynamics = FKDDynamics(net, device=dev, dtype=dtype)
+        forward_model = FKDDynamics(net, device=dev, dtype=dtype)  # the eager forward, for the ratio
+        dynamics = (FKDDynamics(net, device=dev, dtype=dtype, compile_for=(samples, horizon)) if compile_model
+                    else forward_model)
         m = net.config.history
     history = History(state.expand(m, -1).clone(), torch.tensor([[3.0, 0.0]], dtype=dtype, device=dev).expand(m, -1).clone())
     cost = TrackingCost(path, dataclasses.replace(TrackingCostConfig(), v_ref=4.0, horizon=horizon), device=dev,
@@ -266,7 +268,7 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
         if k >= warmup:
             step_ms.append((t1 - t0) * 1e3)
 
-    context = dynamics.prepare(history, state)
+    context = forward_model.prepare(history, state)
     actions = torch.zeros((samples, horizon, 2), dtype=dtype, device=dev) + torch.tensor([3.0, 0.05], dtype=dtype,
                                                                                            device=dev)
     forward_ms = []
@@ -274,13 +276,14 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
         for k in range(warmup + steps):
             sync()
             t0 = time.perf_counter()
-            dynamics.rollout(state, actions, context)
+            forward_model.rollout(state, actions, context)
             sync()
             if k >= warmup:
                 forward_ms.append((time.perf_counter() - t0) * 1e3)
     p50, p99 = _percentiles(step_ms)
     f50, f99 = _percentiles(forward_ms)
-    return {"benchmark": "mppi", "model": model, "weights": source, "device": str(dev), "samples": samples,
+    return {"benchmark": "mppi", "model": model, "weights": source, "device": str(dev), "compile": compile_model,
+            "samples": samples,
             "horizon": horizon, "steps": steps, "p50_ms": p50, "p99_ms": p99, "model_forward_p50_ms": f50,
             "model_forward_p99_ms": f99, "step_over_forward_p50": p50 / f50, "hardware": hardware()}
 
@@ -294,6 +297,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mp.add_argument("--samples", type=int, default=600)
     mp.add_argument("--horizon", type=int, default=50)
     mp.add_argument("--steps", type=int, default=200, help="timed steps after warm-up (at least 200)")
+    mp.add_argument("--compile", action="store_true",
+                    help="torch.compile the FKD rollout at construction (the forward figure stays eager)")
     mp.add_argument("--json", action="store_true", help="print the summary as one JSON object (last stdout line)")
     t = sub.add_parser("train", help="training windows/s: bare model vs the whole trainer step")
     t.add_argument("--arch", default="optcar", choices=["optcar", "anycar", "nocontext", "ikd"])
@@ -323,7 +328,7 @@ def run(args: argparse.Namespace) -> int:
         if args.samples < 2 or args.horizon < 1:
             raise ValueError("optcar bench mppi: --samples must be >= 2 and --horizon >= 1")
         result = bench_mppi(model=args.model, device=args.device, samples=args.samples, horizon=args.horizon,
-                            steps=args.steps, checkpoint=args.checkpoint)
+                            steps=args.steps, checkpoint=args.checkpoint, compile_model=args.compile)
         text = "\n".join(f"{k}: {v:.3f}" if isinstance(v, float) else f"{k}: {v}"
                          for k, v in result.items() if k != "hardware")
         emit(result, as_json=args.json, text=text)

@@ -187,9 +187,15 @@ class FKDDynamics:
     passed) defers the encoding to the first ``rollout``, which encodes with its ``state`` and keeps
     ``c`` in the context; later rollouts with the same state object reuse it, a different state object
     is encoded afresh. Either way one step costs one ``encode``.
+
+    ``compile_for=(K, N)`` compiles the rollout (model, integration and velocities) with
+    ``torch.compile`` for K samples and for the 1-sample plan rollout, and runs both once here, so
+    that compilation never falls inside a control period. Other shapes still work, eagerly
+    recompiled on first use.
     """
 
-    def __init__(self, model: FKD, *, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32):
+    def __init__(self, model: FKD, *, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32,
+                 compile_for: tuple[int, int] | None = None):
         if not isinstance(model, FKD):
             raise ValueError(f"FKDDynamics needs an FKD model (arch optcar, anycar or nocontext), "
                              f"got {type(model).__name__}")
@@ -197,6 +203,17 @@ class FKDDynamics:
         self.dtype = dtype
         self.model = model.to(device=self.device, dtype=dtype).eval()
         self.dt = float(model.config.dt)
+        self._predict = self._states
+        if compile_for is not None:
+            samples, horizon = compile_for
+            self._predict = torch.compile(self._states, dynamic=False)
+            m = self.model.config.history if self.model.has_history else 0
+            state = torch.zeros(STATE_DIM, device=self.device, dtype=dtype)
+            state[6] = 1.0
+            context = self.prepare(History(state.expand(m, -1), torch.zeros(m, ACTION_DIM, device=self.device,
+                                                                             dtype=dtype)), state)
+            for k in (samples, 1):
+                self.rollout(state, torch.zeros(k, horizon, ACTION_DIM, device=self.device, dtype=dtype), context)
 
     def prepare(self, history: History | None, state: Array | None = None) -> FKDContext:
         if history is None:  # only arch nocontext does without one
@@ -222,8 +239,10 @@ class FKDDynamics:
         if context.state is not state:
             self._encode(context, state)
         current = _as_state(state, self.device, self.dtype)[None]
-        actions = _as_actions(actions, self.device, self.dtype)
-        pred = self.model.rollout(current, actions, context.c)
+        return self._predict(current, _as_actions(actions, self.device, self.dtype), context.c)
+
+    def _states(self, current: Tensor, actions: Tensor, c: Any) -> Tensor:
+        pred = self.model.rollout(current, actions, c)
         positions, quaternions = to_world(pred, current)
         linear = quat_rotate(quat_conj(pred.dq), pred.dp) / self.dt
         angular = quat_to_rotvec(pred.dq) / self.dt

@@ -264,3 +264,22 @@ def test_ikd_command_inverts_planned_states_into_actions():
         command(history, state, planned[None])
     with pytest.raises(ValueError, match="needs an IKD model"):
         IKDCommand(moving_model())
+
+
+def test_compiled_fkd_rollout_matches_eager_and_is_ready_at_construction():
+    import torch
+
+    from optcar_core.control.dynamics import FKDDynamics, History
+    from optcar_core.models.fkd import FKDConfig, build_model
+
+    torch.manual_seed(0)
+    model = build_model(FKDConfig(history=8, horizon=6, d_model=16, ff=32, heads=2))
+    eager = FKDDynamics(model)
+    compiled = FKDDynamics(model, compile_for=(4, 6))
+    state = torch.zeros(13)
+    state[6], state[7] = 1.0, 2.0
+    history = History(state.expand(8, -1).clone(), torch.rand(8, 2))
+    actions = torch.rand(4, 6, 2)
+    a = eager.rollout(state, actions, eager.prepare(history, state))
+    b = compiled.rollout(state, actions, compiled.prepare(history, state))
+    torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
