@@ -288,8 +288,59 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
             "model_forward_p99_ms": f99, "step_over_forward_p50": p50 / f50, "hardware": hardware()}
 
 
+def bench_mppi_scaling(*, models: list[str], device: str, samples: list[int], horizons: list[int],
+                       base_samples: int, base_horizon: int, steps: int) -> list[dict[str, object]]:
+    """MPPI step latency over a samples sweep (at ``base_horizon``) and a horizon sweep (at ``base_samples``)."""
+    grid = [(m, k, base_horizon, "samples") for m in models for k in samples] + \
+           [(m, base_samples, n, "horizon") for m in models for n in horizons]
+    rows = []
+    for model, k, n, sweep in progress(grid, desc="mppi scaling", unit="config"):
+        r = bench_mppi(model=model, device=device, samples=k, horizon=n, steps=steps, warmup=3)
+        rows.append({"model": model, "sweep": sweep, "samples": k, "horizon": n, "p50_ms": r["p50_ms"],
+                     "p99_ms": r["p99_ms"], "model_forward_p50_ms": r["model_forward_p50_ms"]})
+    return rows
+
+
+def plot_mppi_scaling(rows: list[dict[str, object]], path: str, *, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for ax, sweep, x in ((axes[0], "samples", "samples"), (axes[1], "horizon", "horizon")):
+        for model in sorted({r["model"] for r in rows}):
+            pts = sorted((r[x], r["p50_ms"], r["p99_ms"]) for r in rows if r["model"] == model and r["sweep"] == sweep)
+            if pts:
+                xs, p50, p99 = zip(*pts)
+                line, = ax.plot(xs, p50, "o-", label=f"{model} p50")
+                ax.plot(xs, p99, "--", color=line.get_color(), alpha=0.6, label=f"{model} p99")
+        ax.axhline(20.0, color="k", lw=0.8, ls=":", label="20 ms control period")
+        ax.set_xscale("log" if sweep == "samples" else "linear")
+        ax.set_yscale("log")
+        ax.set_xlabel("samples K" if sweep == "samples" else "horizon N")
+        ax.set_ylabel("MPPI step [ms]")
+        ax.legend(fontsize=8)
+    axes[0].set_title("latency vs samples")
+    axes[1].set_title("latency vs horizon")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="bench", required=True)
+    sc = sub.add_parser("mppi-scaling", help="MPPI latency vs samples and horizon, with a plot")
+    sc.add_argument("--models", nargs="+", default=["dbm", "optcar"], choices=["dbm", "optcar", "anycar", "nocontext"])
+    sc.add_argument("--device", default="cpu")
+    sc.add_argument("--samples", nargs="+", type=int, default=[128, 512, 2048, 8192])
+    sc.add_argument("--horizons", nargs="+", type=int, default=[25, 50, 100])
+    sc.add_argument("--base-samples", type=int, default=512, help="samples of the horizon sweep")
+    sc.add_argument("--base-horizon", type=int, default=50, help="horizon of the samples sweep")
+    sc.add_argument("--steps", type=int, default=20, help="timed steps per configuration")
+    sc.add_argument("--plot", default=None, help="write the scaling plot (PNG) here")
+    sc.add_argument("--json", action="store_true")
     mp = sub.add_parser("mppi", help="latency of a whole MPPI step and of the bare rollout-model forward")
     mp.add_argument("--model", default="dbm", choices=["dbm", "optcar", "anycar", "nocontext"])
     mp.add_argument("--checkpoint", default=None, help="FKD checkpoint (default: a randomly initialised model)")
@@ -322,6 +373,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.bench == "mppi-scaling":
+        if args.steps < 1 or min(args.samples) < 2 or min(args.horizons) < 1:
+            raise ValueError("optcar bench mppi-scaling: --steps >= 1, --samples >= 2 and --horizons >= 1")
+        rows = bench_mppi_scaling(models=args.models, device=args.device, samples=args.samples,
+                                  horizons=args.horizons, base_samples=args.base_samples,
+                                  base_horizon=args.base_horizon, steps=args.steps)
+        hw = hardware()
+        if args.plot:
+            plot_mppi_scaling(rows, args.plot, title=f"MPPI step latency on {hw.get('gpu', hw['cpu'])} ({args.device})")
+        emit({"benchmark": "mppi-scaling", "device": args.device, "rows": rows, "plot": args.plot, "hardware": hw},
+             as_json=args.json,
+             text=format_table(rows, ["model", "sweep", "samples", "horizon", "p50_ms", "p99_ms", "model_forward_p50_ms"]))
+        return 0
     if args.bench == "mppi":
         if args.steps < 200:
             raise ValueError("optcar bench mppi: --steps must be at least 200")

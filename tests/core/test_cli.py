@@ -62,3 +62,12 @@ def test_bench_mppi_json_has_the_contract_fields(model):
 def test_bench_mppi_refuses_fewer_than_200_steps():
     out = run_optcar("bench", "mppi", "--steps", "10", check=False)
     assert out.returncode == 2 and "200" in out.stderr
+
+
+def test_bench_mppi_scaling_sweeps_both_axes_and_plots(tmp_path):
+    out = run_optcar("bench", "mppi-scaling", "--models", "dbm", "--samples", "8", "16", "--horizons", "5", "10",
+                     "--base-samples", "8", "--steps", "2", "--plot", str(tmp_path / "s.png"), "--json")
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert [(r["sweep"], r["samples"], r["horizon"]) for r in result["rows"]] == [
+        ("samples", 8, 50), ("samples", 16, 50), ("horizon", 8, 5), ("horizon", 8, 10)]
+    assert (tmp_path / "s.png").stat().st_size > 5000
