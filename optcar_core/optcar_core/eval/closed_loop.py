@@ -7,7 +7,9 @@ identified for that terrain: here the plant's linearisation, or the true DBM whe
 DBM itself), an FKD checkpoint, or DBM-MPPI planning with an IKD model inverting the plan into
 commands (appendix D). Time is simulated, so a run is deterministic for a seed whatever the CPU.
 
-The ROS stack's PWM/PD actuation chain does not exist yet; commands go to the plant directly.
+With ``actuation="pwm"`` each command goes through the actuation chain of ``control.pwm`` (PD
+velocity loop, ESC and servo pulse maps, slew limits) and the plant is driven by the inverted
+pulses, as the mock vehicle does; with ``"direct"`` the command reaches the plant as it is.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from .. import metrics
 from ..control.cost import TrackingCost, TrackingCostConfig
 from ..control.dynamics import DBMDynamics, FKDDynamics, History, IKDCommand
 from ..control.mppi import MPPI, MPPIConfig
+from ..control.pwm import ActuationConfig, PwmController, plant_command
 from ..dynamics import dbm, plant
 from ..models.checkpoint import load_checkpoint
 from ..reference import LOW_TRACTION_AMPLITUDE, ROAD_AMPLITUDE, Path
@@ -47,11 +50,15 @@ class ClosedLoopConfig:
     seconds: float = 15.0
     amplitude: float | None = None  # figure-8 A; default 8.3 on road, 15 elsewhere
     history: int = 250            # M, the history the controller sees
+    actuation: str = "direct"     # "direct", or "pwm" through the PD loop and pulse maps
     seed: int = 0
     mppi: MPPIConfig = field(default_factory=MPPIConfig)
     cost: TrackingCostConfig = field(default_factory=TrackingCostConfig)
+    pwm: ActuationConfig = field(default_factory=ActuationConfig)
 
     def __post_init__(self) -> None:
+        if self.actuation not in ("direct", "pwm"):
+            raise ValueError(f"ClosedLoopConfig.actuation must be 'direct' or 'pwm', got {self.actuation!r}")
         if self.controller not in CONTROLLERS:
             raise ValueError(f"ClosedLoopConfig.controller must be one of {', '.join(CONTROLLERS)}, "
                              f"got {self.controller!r}")
@@ -132,6 +139,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, *, model: str | FilePath | None = Non
             ikd_model, _ = load_checkpoint(model, map_location=dev, expect_arch="ikd")
             ikd = IKDCommand(ikd_model, device=dev)
     controller = MPPI(cfg.mppi, dynamics, cost, device=dev, dtype=dtype)
+    pwm = PwmController(cfg.pwm) if cfg.actuation == "pwm" else None
 
     n = int(round(cfg.seconds / DT))
     state = observe(x)
@@ -151,7 +159,11 @@ def run_closed_loop(cfg: ClosedLoopConfig, *, model: str | FilePath | None = Non
         states.append(state)
         actions.append(u)
         buffer.push(state, u)
-        x = step_plant(x, u)
+        if pwm is not None:
+            pulses = pwm.update(float(u[0]), float(u[1]), float(state[VX]), DT)
+            x = step_plant(x, np.array(plant_command(pulses, cfg.pwm)))
+        else:
+            x = step_plant(x, u)
         if not np.all(np.isfinite(x)):
             raise FloatingPointError(f"the plant state became non-finite at t = {len(states) * DT:.2f} s")
     states_a = np.array(states)
@@ -187,6 +199,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", type=FilePath, default=None, help="checkpoint for --controller fkd or ikd")
     parser.add_argument("--plant", choices=("plant", "dbm"), default="plant")
     parser.add_argument("--terrain", default="road")
+    parser.add_argument("--actuation", choices=("direct", "pwm"), default="direct",
+                        help="pwm: through the PD velocity loop and the ESC/servo pulse maps")
     parser.add_argument("--speed", type=float, default=4.0)
     parser.add_argument("--seconds", type=float, default=15.0)
     parser.add_argument("--repeats", type=int, default=3, help="runs with seeds seed, seed+1, ...")
@@ -208,7 +222,7 @@ def run(args: argparse.Namespace) -> int:
             changes["samples"] = args.samples
         mppi_cfg = dataclasses.replace(mppi_cfg, **changes)
         cfg = ClosedLoopConfig(controller=args.controller, plant=args.plant, terrain=args.terrain, speed=args.speed,
-                               seconds=args.seconds, seed=args.seed + r, mppi=mppi_cfg)
+                               seconds=args.seconds, seed=args.seed + r, mppi=mppi_cfg, actuation=args.actuation)
         result = run_closed_loop(cfg, model=args.model, device=args.device, show_progress=True)
         runs.append(result)
         rows.append({"run": r + 1, "seed": args.seed + r, "tte_m": result.tte, "vte_mps": result.vte,

@@ -61,3 +61,11 @@ def test_command_line_json_and_plot(tmp_path):
 def test_fkd_without_a_model_is_a_clear_error():
     with pytest.raises(ValueError, match="--model"):
         run_closed_loop(ClosedLoopConfig(controller="fkd", seconds=0.1))
+
+
+def test_closed_loop_through_the_pwm_chain_still_tracks():
+    cfg = ClosedLoopConfig(controller="dbm", plant="dbm", speed=2.0, seconds=6.0, actuation="pwm",
+                           mppi=dataclasses.replace(MPPIConfig(), samples=128))
+    run = run_closed_loop(cfg)
+    assert run.tte < 0.1, run.tte
+    assert abs(np.hypot(*run.states[-1, 7:9]) - 2.0) < 0.3

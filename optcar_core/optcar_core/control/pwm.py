@@ -1,0 +1,169 @@
+"""The actuation chain below MPPI: a PD velocity loop and the ESC and servo pulse-width maps.
+
+MPPI commands ``[v_cmd, steer]``. On the car these become two RC pulse widths:
+
+- **ESC.** A normalised drive effort ``e`` in [-1, 1] maps linearly to a pulse width:
+  neutral at ``e = 0``, ``max_us`` at ``e = 1`` and ``min_us`` at ``e = -1``. Each half has its own
+  slope, because RC calibrations are rarely symmetric.
+- **PD velocity loop.** ``e = v_cmd / v_full + kp (v_cmd - v) + kd d(v_cmd - v)/dt``, where
+  ``v_full`` is the speed that full forward effort gives in steady state: the feedforward. ``e`` is
+  clamped to [-1, 1].
+- **Servo.** The steering angle maps linearly onto [min_us, max_us] with ``steer_max`` at the ends.
+- **Slew limits.** Both pulse widths are limited in microseconds per second, and then hard-clamped
+  to the calibrated range whatever the input (a non-finite input gives neutral).
+
+The mock vehicle inverts the maps: a pulse gives back the effort or the angle, and the plant is
+driven with the wheel-speed set-point ``e * v_full`` (``e * v_reverse`` below neutral).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+__all__ = ["PulseRange", "EscMap", "ServoMap", "PDVelocityGains", "ActuationConfig", "Pulses", "PwmController",
+           "esc_effort", "servo_angle", "plant_command"]
+
+
+def _finite(*values: float) -> bool:
+    return all(isinstance(v, (int, float)) and math.isfinite(v) for v in values)
+
+
+@dataclass(frozen=True)
+class PulseRange:
+    """A calibrated pulse range in microseconds: ``min_us < neutral_us < max_us``."""
+
+    neutral_us: float = 1500.0
+    min_us: float = 1000.0
+    max_us: float = 2000.0
+
+    def __post_init__(self) -> None:
+        if not (_finite(self.neutral_us, self.min_us, self.max_us) and self.min_us < self.neutral_us < self.max_us):
+            raise ValueError(f"PulseRange needs min_us < neutral_us < max_us, got {self.min_us!r}, "
+                             f"{self.neutral_us!r}, {self.max_us!r}")
+
+    def clamp(self, us: float) -> float:
+        return self.neutral_us if not math.isfinite(us) else min(self.max_us, max(self.min_us, us))
+
+
+@dataclass(frozen=True)
+class EscMap:
+    pulses: PulseRange = field(default_factory=PulseRange)
+    v_full: float = 8.0        # m/s at full forward effort, steady state (the feedforward scale)
+    v_reverse: float = 2.0     # m/s at full reverse effort
+    slew_us_per_s: float = 4000.0
+
+    def __post_init__(self) -> None:
+        for name in ("v_full", "v_reverse", "slew_us_per_s"):
+            if not (_finite(getattr(self, name)) and getattr(self, name) > 0.0):
+                raise ValueError(f"EscMap.{name} must be positive, got {getattr(self, name)!r}")
+
+    def to_us(self, effort: float) -> float:
+        p = self.pulses
+        if not math.isfinite(effort):
+            return p.neutral_us
+        effort = min(1.0, max(-1.0, effort))
+        span = (p.max_us - p.neutral_us) if effort >= 0.0 else (p.neutral_us - p.min_us)
+        return p.clamp(p.neutral_us + effort * span)
+
+
+@dataclass(frozen=True)
+class ServoMap:
+    pulses: PulseRange = field(default_factory=PulseRange)
+    steer_max: float = 0.41    # rad at max_us (and -steer_max at min_us)
+    slew_us_per_s: float = 6000.0
+
+    def __post_init__(self) -> None:
+        for name in ("steer_max", "slew_us_per_s"):
+            if not (_finite(getattr(self, name)) and getattr(self, name) > 0.0):
+                raise ValueError(f"ServoMap.{name} must be positive, got {getattr(self, name)!r}")
+
+    def to_us(self, angle: float) -> float:
+        p = self.pulses
+        if not math.isfinite(angle):
+            return p.neutral_us
+        x = min(1.0, max(-1.0, angle / self.steer_max))
+        span = (p.max_us - p.neutral_us) if x >= 0.0 else (p.neutral_us - p.min_us)
+        return p.clamp(p.neutral_us + x * span)
+
+
+@dataclass(frozen=True)
+class PDVelocityGains:
+    kp: float = 0.15    # effort per m/s of speed error
+    kd: float = 0.0     # effort per m/s^2
+    def __post_init__(self) -> None:
+        if not (_finite(self.kp, self.kd) and self.kp >= 0.0 and self.kd >= 0.0):
+            raise ValueError(f"PDVelocityGains need finite kp, kd >= 0, got {self.kp!r}, {self.kd!r}")
+
+
+@dataclass(frozen=True)
+class ActuationConfig:
+    esc: EscMap = field(default_factory=EscMap)
+    servo: ServoMap = field(default_factory=ServoMap)
+    gains: PDVelocityGains = field(default_factory=PDVelocityGains)
+
+
+class Pulses(NamedTuple):
+    esc_us: float
+    servo_us: float
+
+
+class PwmController:
+    """The stateful chain: PD loop, maps and slew limits. ``neutral()`` forgets the loop's history."""
+
+    def __init__(self, config: ActuationConfig = ActuationConfig()):
+        self.config = config
+        self.neutral()
+
+    def neutral(self) -> Pulses:
+        c = self.config
+        self._last = Pulses(c.esc.pulses.neutral_us, c.servo.pulses.neutral_us)
+        self._last_error: float | None = None
+        return self._last
+
+    def update(self, v_cmd: float, steer: float, v_measured: float, dt: float) -> Pulses:
+        c = self.config
+        if not (math.isfinite(v_cmd) and math.isfinite(v_measured) and dt > 0.0):
+            self._last_error = None
+            target = Pulses(c.esc.pulses.neutral_us, self._last.servo_us)
+        else:
+            error = v_cmd - v_measured
+            d_error = 0.0 if self._last_error is None else (error - self._last_error) / dt
+            self._last_error = error
+            scale = c.esc.v_full if v_cmd >= 0.0 else c.esc.v_reverse
+            effort = v_cmd / scale + c.gains.kp * error + c.gains.kd * d_error
+            target = Pulses(c.esc.to_us(effort), c.servo.to_us(steer))
+        esc = _slew(self._last.esc_us, target.esc_us, c.esc.slew_us_per_s * dt)
+        servo = _slew(self._last.servo_us, target.servo_us, c.servo.slew_us_per_s * dt)
+        self._last = Pulses(c.esc.pulses.clamp(esc), c.servo.pulses.clamp(servo))
+        return self._last
+
+
+def _slew(previous: float, target: float, step: float) -> float:
+    return previous + min(step, max(-step, target - previous))
+
+
+def esc_effort(us: float, esc: EscMap) -> float:
+    """The effort in [-1, 1] that a pulse width stands for (inverse of ``EscMap.to_us``)."""
+    p = esc.pulses
+    us = p.clamp(us)
+    if us >= p.neutral_us:
+        return (us - p.neutral_us) / (p.max_us - p.neutral_us)
+    return (us - p.neutral_us) / (p.neutral_us - p.min_us)
+
+
+def servo_angle(us: float, servo: ServoMap) -> float:
+    """The steering angle that a pulse width stands for (inverse of ``ServoMap.to_us``)."""
+    p = servo.pulses
+    us = p.clamp(us)
+    if us >= p.neutral_us:
+        return servo.steer_max * (us - p.neutral_us) / (p.max_us - p.neutral_us)
+    return servo.steer_max * (us - p.neutral_us) / (p.neutral_us - p.min_us)
+
+
+def plant_command(pulses: Pulses, config: ActuationConfig) -> tuple[float, float]:
+    """``[d_w, steer]`` for a plant driven by these pulses (what the mock vehicle applies)."""
+    effort = esc_effort(pulses.esc_us, config.esc)
+    d_w = effort * (config.esc.v_full if effort >= 0.0 else config.esc.v_reverse)
+    return d_w, servo_angle(pulses.servo_us, config.servo)
