@@ -269,6 +269,17 @@ class MPPI:
             self._perturb = torch.compile(_perturb, dynamic=False)
             self._update = torch.compile(_update, dynamic=False)
         self.reset()
+        if c.compile:
+            self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Run the compiled math once on zeros, so that compilation never falls inside a control period."""
+        c = self.config
+        knots = torch.zeros_like(self._knots)
+        nominal, _, noise = self._perturb(knots, self._basis, self._sigma, self._plan, self._previous, self._min,
+                                          self._max, self._rate, torch.empty_like(self._actions))
+        self._update(torch.zeros(c.samples, device=self.device, dtype=self.dtype), noise, nominal, self._sigma_inv2,
+                     c.control_cost, c.lambda_)
 
     @property
     def plan(self) -> torch.Tensor:

@@ -299,3 +299,32 @@ def test_config_round_trips_through_yaml(tmp_path):
     (tmp_path / "bad.yaml").write_text("noise_sigma: [0.5, -1.0]\n")
     with pytest.raises(ConfigError, match="bad.yaml.*noise_sigma"):
         load_record(MPPIConfig, tmp_path / "bad.yaml")
+
+
+def test_compiled_math_is_warmed_up_at_construction(monkeypatch):
+    """With compile=True both compiled functions run once in the constructor, not in the first step."""
+    import optcar_core.control.mppi as mppi_module
+
+    calls = []
+
+    def fake_compile(fn, **kwargs):
+        def wrapped(*args):
+            calls.append(fn.__name__)
+            return fn(*args)
+        return wrapped
+
+    monkeypatch.setattr(mppi_module.torch, "compile", fake_compile)
+
+    class Zero:
+        def prepare(self, history, state=None):
+            return None
+
+        def rollout(self, state, actions, context):
+            return torch.zeros(actions.shape[0], actions.shape[1], 13)
+
+        def __call__(self, trajectory, actions, ref):
+            return trajectory[..., 0].sum(-1)
+
+    zero = Zero()
+    mppi_module.MPPI(mppi_module.MPPIConfig(samples=8, horizon=6, compile=True), zero, zero)
+    assert calls == ["_perturb", "_update"]
