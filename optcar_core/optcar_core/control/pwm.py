@@ -46,6 +46,20 @@ class PulseRange:
     def clamp(self, us: float) -> float:
         return self.neutral_us if not math.isfinite(us) else min(self.max_us, max(self.min_us, us))
 
+    def from_unit(self, x: float) -> float:
+        """The pulse for ``x`` in [-1, 1]: neutral at 0, each half scaled to its own end (non-finite: neutral)."""
+        if not math.isfinite(x):
+            return self.neutral_us
+        x = min(1.0, max(-1.0, x))
+        half = (self.max_us - self.neutral_us) if x >= 0.0 else (self.neutral_us - self.min_us)
+        return self.clamp(self.neutral_us + x * half)
+
+    def to_unit(self, us: float) -> float:
+        """The inverse of ``from_unit`` (the pulse clamped to the range first)."""
+        us = self.clamp(us)
+        half = (self.max_us - self.neutral_us) if us >= self.neutral_us else (self.neutral_us - self.min_us)
+        return (us - self.neutral_us) / half
+
 
 @dataclass(frozen=True)
 class EscMap:
@@ -60,12 +74,7 @@ class EscMap:
                 raise ValueError(f"EscMap.{name} must be positive, got {getattr(self, name)!r}")
 
     def to_us(self, effort: float) -> float:
-        p = self.pulses
-        if not math.isfinite(effort):
-            return p.neutral_us
-        effort = min(1.0, max(-1.0, effort))
-        span = (p.max_us - p.neutral_us) if effort >= 0.0 else (p.neutral_us - p.min_us)
-        return p.clamp(p.neutral_us + effort * span)
+        return self.pulses.from_unit(effort)
 
 
 @dataclass(frozen=True)
@@ -80,12 +89,7 @@ class ServoMap:
                 raise ValueError(f"ServoMap.{name} must be positive, got {getattr(self, name)!r}")
 
     def to_us(self, angle: float) -> float:
-        p = self.pulses
-        if not math.isfinite(angle):
-            return p.neutral_us
-        x = min(1.0, max(-1.0, angle / self.steer_max))
-        span = (p.max_us - p.neutral_us) if x >= 0.0 else (p.neutral_us - p.min_us)
-        return p.clamp(p.neutral_us + x * span)
+        return self.pulses.from_unit(angle / self.steer_max)
 
 
 @dataclass(frozen=True)
@@ -146,20 +150,12 @@ def _slew(previous: float, target: float, step: float) -> float:
 
 def esc_effort(us: float, esc: EscMap) -> float:
     """The effort in [-1, 1] that a pulse width stands for (inverse of ``EscMap.to_us``)."""
-    p = esc.pulses
-    us = p.clamp(us)
-    if us >= p.neutral_us:
-        return (us - p.neutral_us) / (p.max_us - p.neutral_us)
-    return (us - p.neutral_us) / (p.neutral_us - p.min_us)
+    return esc.pulses.to_unit(us)
 
 
 def servo_angle(us: float, servo: ServoMap) -> float:
     """The steering angle that a pulse width stands for (inverse of ``ServoMap.to_us``)."""
-    p = servo.pulses
-    us = p.clamp(us)
-    if us >= p.neutral_us:
-        return servo.steer_max * (us - p.neutral_us) / (p.max_us - p.neutral_us)
-    return servo.steer_max * (us - p.neutral_us) / (p.neutral_us - p.min_us)
+    return servo.steer_max * servo.pulses.to_unit(us)
 
 
 def plant_command(pulses: Pulses, config: ActuationConfig) -> tuple[float, float]:

@@ -99,13 +99,17 @@ class _HistoryBuffer:
                        torch.as_tensor(self.actions, dtype=dtype, device=device))
 
 
+def _reference(cfg: ClosedLoopConfig, world: plant.TerrainPlant) -> Path:
+    amplitude = cfg.amplitude
+    if amplitude is None:
+        amplitude = ROAD_AMPLITUDE if world.terrain.name == "road" else LOW_TRACTION_AMPLITUDE
+    return Path.figure8(amplitude=amplitude)
+
+
 def _plant(cfg: ClosedLoopConfig):
-    """(step(x, u), observe(x) -> 13-D, x0, DBM parameters for the controller) for the chosen plant."""
-    path_amplitude = cfg.amplitude
+    """(step(x, u), observe(x) -> 13-D, x0, DBM parameters for the controller, reference) for the chosen plant."""
     world = plant.TerrainPlant(terrain=cfg.terrain, dt=DT)
-    if path_amplitude is None:
-        path_amplitude = ROAD_AMPLITUDE if world.terrain.name == "road" else LOW_TRACTION_AMPLITUDE
-    path = Path.figure8(amplitude=path_amplitude)
+    path = _reference(cfg, world)
     start = path.start_pose()
     if cfg.plant == "dbm":
         params = dbm.load_params("target")
@@ -178,7 +182,7 @@ def _plot(runs: list[ClosedLoopRun], cfg: ClosedLoopConfig, out: FilePath) -> No
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    _, _, _, _, path = _plant(cfg)
+    path = _reference(cfg, plant.TerrainPlant(terrain=cfg.terrain, dt=DT))
     fig, ax = plt.subplots(figsize=(8, 6))
     ax.plot(path.xy[:, 0], path.xy[:, 1], "k--", lw=1, label="reference")
     for i, r in enumerate(runs):
