@@ -220,9 +220,15 @@ def _percentiles(samples_ms: list[float]) -> tuple[float, float]:
 
 
 def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: int = 200,
-               checkpoint: str | None = None, warmup: int = 10, compile_model: bool = False) -> dict[str, object]:
+               checkpoint: str | None = None, warmup: int = 10, compile_model: bool = False,
+               cuda_graph: bool = False, bf16: bool = False) -> dict[str, object]:
     """Latency of whole MPPI steps (sampling, rollout, cost, update, reading the action back) and,
-    in the same run, of the bare rollout-model forward for the same K x N batch."""
+    in the same run, of the bare rollout-model forward for the same K x N batch (eager, fp32; and
+    replayed from a CUDA graph when ``cuda_graph``).
+
+    ``compile_model`` compiles the rollout model, the cost and MPPI's own math; ``cuda_graph``
+    captures the whole step (CUDA); ``bf16`` runs an FKD network under bf16 autocast (CUDA).
+    """
     import dataclasses
 
     from .control.cost import TrackingCost, TrackingCostConfig
@@ -233,13 +239,18 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     from .reference import Path
 
     dev, dtype = torch.device(device), torch.float32
+    if (cuda_graph or bf16) and dev.type != "cuda":
+        raise ValueError("optcar bench mppi: --cuda-graph and --bf16 need a CUDA device")
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     path = Path.figure8(amplitude=8.3)
     start = path.start_pose()
     state = torch.tensor(dbm.to_state13(np.array([start.x, start.y, start.yaw, 3.0, 0.0, 0.0, 3.0])), dtype=dtype,
                          device=dev)
+    compile_for = (samples, horizon) if compile_model else None
     if model == "dbm":
-        dynamics = forward_model = DBMDynamics(dbm.load_params("target"), device=dev, dtype=dtype)
+        params = dbm.load_params("target")
+        forward_model = DBMDynamics(params, device=dev, dtype=dtype)
+        dynamics = DBMDynamics(params, device=dev, dtype=dtype, compile_for=compile_for) if compile_model else forward_model
         m = 250
         source = "target DBM"
     else:
@@ -250,14 +261,19 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
             torch.manual_seed(0)
             net = build_model(FKDConfig(arch=model, horizon=max(horizon, 50)))
             source = "randomly initialised"
-        forward_model = FKDDynamics(net, device=dev, dtype=dtype)  # the eager forward, for the ratio
-        dynamics = (FKDDynamics(net, device=dev, dtype=dtype, compile_for=(samples, horizon)) if compile_model
-                    else forward_model)
+        forward_model = FKDDynamics(net, device=dev, dtype=dtype)  # the eager fp32 forward, for the ratio
+        dynamics = forward_model
+        if compile_model or bf16:
+            dynamics = FKDDynamics(net, device=dev, dtype=dtype, compile_for=compile_for,
+                                   autocast=torch.bfloat16 if bf16 else None)
         m = net.config.history
     history = History(state.expand(m, -1).clone(), torch.tensor([[3.0, 0.0]], dtype=dtype, device=dev).expand(m, -1).clone())
     cost = TrackingCost(path, dataclasses.replace(TrackingCostConfig(), v_ref=4.0, horizon=horizon), device=dev,
-                        dtype=dtype)
-    controller = MPPI(MPPIConfig(samples=samples, horizon=horizon), dynamics, cost, device=dev, dtype=dtype)
+                        dtype=dtype, compile=compile_model)
+    config = MPPIConfig(samples=samples, horizon=horizon, compile=compile_model, cuda_graph=cuda_graph)
+    controller = MPPI(config, dynamics, cost, device=dev, dtype=dtype)
+    if cuda_graph:
+        controller.capture(state, history)
 
     step_ms = []
     for k in range(warmup + steps):
@@ -271,31 +287,54 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     context = forward_model.prepare(history, state)
     actions = torch.zeros((samples, horizon, 2), dtype=dtype, device=dev) + torch.tensor([3.0, 0.05], dtype=dtype,
                                                                                            device=dev)
-    forward_ms = []
-    with torch.no_grad():
+
+    def time_forward(fn) -> list[float]:
+        out = []
         for k in range(warmup + steps):
             sync()
             t0 = time.perf_counter()
-            forward_model.rollout(state, actions, context)
+            fn()
             sync()
             if k >= warmup:
-                forward_ms.append((time.perf_counter() - t0) * 1e3)
+                out.append((time.perf_counter() - t0) * 1e3)
+        return out
+
+    with torch.no_grad():
+        forward_ms = time_forward(lambda: forward_model.rollout(state, actions, context))
+        graph_ms = None
+        if cuda_graph:
+            side = torch.cuda.Stream(dev)
+            side.wait_stream(torch.cuda.current_stream(dev))
+            with torch.cuda.stream(side):
+                for _ in range(3):
+                    forward_model.rollout(state, actions, context)
+            torch.cuda.current_stream(dev).wait_stream(side)
+            graph = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(graph):
+                forward_model.rollout(state, actions, context)
+            graph_ms = time_forward(graph.replay)
     p50, p99 = _percentiles(step_ms)
     f50, f99 = _percentiles(forward_ms)
-    return {"benchmark": "mppi", "model": model, "weights": source, "device": str(dev), "compile": compile_model,
-            "samples": samples,
-            "horizon": horizon, "steps": steps, "p50_ms": p50, "p99_ms": p99, "model_forward_p50_ms": f50,
-            "model_forward_p99_ms": f99, "step_over_forward_p50": p50 / f50, "hardware": hardware()}
+    result: dict[str, object] = {
+        "benchmark": "mppi", "model": model, "weights": source, "device": str(dev), "compile": compile_model,
+        "cuda_graph": cuda_graph, "bf16": bf16, "samples": samples, "horizon": horizon, "steps": steps,
+        "p50_ms": p50, "p99_ms": p99, "model_forward_p50_ms": f50, "model_forward_p99_ms": f99,
+        "step_over_forward_p50": p50 / f50}
+    if graph_ms is not None:
+        g50, g99 = _percentiles(graph_ms)
+        result |= {"model_forward_graph_p50_ms": g50, "model_forward_graph_p99_ms": g99}
+    result["hardware"] = hardware()
+    return result
 
 
 def bench_mppi_scaling(*, models: list[str], device: str, samples: list[int], horizons: list[int],
-                       base_samples: int, base_horizon: int, steps: int) -> list[dict[str, object]]:
+                       base_samples: int, base_horizon: int, steps: int, **options: bool) -> list[dict[str, object]]:
     """MPPI step latency over a samples sweep (at ``base_horizon``) and a horizon sweep (at ``base_samples``)."""
     grid = [(m, k, base_horizon, "samples") for m in models for k in samples] + \
            [(m, base_samples, n, "horizon") for m in models for n in horizons]
     rows = []
     for model, k, n, sweep in progress(grid, desc="mppi scaling", unit="config"):
-        r = bench_mppi(model=model, device=device, samples=k, horizon=n, steps=steps, warmup=3)
+        r = bench_mppi(model=model, device=device, samples=k, horizon=n, steps=steps, warmup=3, **options)
         rows.append({"model": model, "sweep": sweep, "samples": k, "horizon": n, "p50_ms": r["p50_ms"],
                      "p99_ms": r["p99_ms"], "model_forward_p50_ms": r["model_forward_p50_ms"]})
     return rows
@@ -329,6 +368,14 @@ def plot_mppi_scaling(rows: list[dict[str, object]], path: str, *, title: str) -
     plt.close(fig)
 
 
+def _add_speed_flags(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--compile", action="store_true",
+                        help="torch.compile the rollout model, the cost and MPPI's math at construction "
+                             "(the bare forward figure stays eager)")
+    parser.add_argument("--cuda-graph", action="store_true", help="capture the whole MPPI step in a CUDA graph")
+    parser.add_argument("--bf16", action="store_true", help="run the FKD network under bf16 autocast (CUDA)")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="bench", required=True)
     sc = sub.add_parser("mppi-scaling", help="MPPI latency vs samples and horizon, with a plot")
@@ -340,6 +387,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sc.add_argument("--base-horizon", type=int, default=50, help="horizon of the samples sweep")
     sc.add_argument("--steps", type=int, default=20, help="timed steps per configuration")
     sc.add_argument("--plot", default=None, help="write the scaling plot (PNG) here")
+    _add_speed_flags(sc)
     sc.add_argument("--json", action="store_true")
     mp = sub.add_parser("mppi", help="latency of a whole MPPI step and of the bare rollout-model forward")
     mp.add_argument("--model", default="dbm", choices=["dbm", "optcar", "anycar", "nocontext"])
@@ -348,8 +396,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mp.add_argument("--samples", type=int, default=600)
     mp.add_argument("--horizon", type=int, default=50)
     mp.add_argument("--steps", type=int, default=200, help="timed steps after warm-up (at least 200)")
-    mp.add_argument("--compile", action="store_true",
-                    help="torch.compile the FKD rollout at construction (the forward figure stays eager)")
+    _add_speed_flags(mp)
     mp.add_argument("--json", action="store_true", help="print the summary as one JSON object (last stdout line)")
     t = sub.add_parser("train", help="training windows/s: bare model vs the whole trainer step")
     t.add_argument("--arch", default="optcar", choices=["optcar", "anycar", "nocontext", "ikd"])
@@ -378,7 +425,8 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("optcar bench mppi-scaling: --steps >= 1, --samples >= 2 and --horizons >= 1")
         rows = bench_mppi_scaling(models=args.models, device=args.device, samples=args.samples,
                                   horizons=args.horizons, base_samples=args.base_samples,
-                                  base_horizon=args.base_horizon, steps=args.steps)
+                                  base_horizon=args.base_horizon, steps=args.steps, compile_model=args.compile,
+                                  cuda_graph=args.cuda_graph, bf16=args.bf16)
         hw = hardware()
         if args.plot:
             plot_mppi_scaling(rows, args.plot, title=f"MPPI step latency on {hw.get('gpu', hw['cpu'])} ({args.device})")
@@ -392,7 +440,8 @@ def run(args: argparse.Namespace) -> int:
         if args.samples < 2 or args.horizon < 1:
             raise ValueError("optcar bench mppi: --samples must be >= 2 and --horizon >= 1")
         result = bench_mppi(model=args.model, device=args.device, samples=args.samples, horizon=args.horizon,
-                            steps=args.steps, checkpoint=args.checkpoint, compile_model=args.compile)
+                            steps=args.steps, checkpoint=args.checkpoint, compile_model=args.compile,
+                            cuda_graph=args.cuda_graph, bf16=args.bf16)
         text = "\n".join(f"{k}: {v:.3f}" if isinstance(v, float) else f"{k}: {v}"
                          for k, v in result.items() if k != "hardware")
         emit(result, as_json=args.json, text=text)

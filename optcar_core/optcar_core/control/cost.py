@@ -23,6 +23,11 @@ with ``gamma = 0.97`` and ``lateral_factor = 15`` as in the paper. The paper giv
 branch where the figure-8 crosses itself) and precomputes the ``N`` reference points and headings on
 the cost's device. ``TrackingCost.__call__`` then scores ``K`` rollouts with batched tensor operations
 only: no host synchronisation.
+
+CUDA graphs. The search hint lives in a persistent tensor that ``prepare`` updates in place, so once a
+first (whole-path) search has set it, ``prepare`` is a fixed sequence of kernels that MPPI can capture
+together with the rest of its step (``graph_ready``; ``snapshot``/``restore`` let it undo warm-up
+steps). With ``compile=True`` the scoring is wrapped in ``torch.compile``.
 """
 
 from __future__ import annotations
@@ -109,7 +114,7 @@ class TrackingCost:
     """
 
     def __init__(self, path: Path, config: TrackingCostConfig = TrackingCostConfig(), *,
-                 device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32):
+                 device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32, compile: bool = False):
         if not isinstance(path, Path):
             raise ValueError(f"TrackingCost path must be an optcar_core.reference.Path, got {type(path).__name__}")
         self.path = path
@@ -119,22 +124,40 @@ class TrackingCost:
         steps = torch.arange(1, config.horizon + 1, device=self.device, dtype=dtype)
         self._offsets = (config.v_ref * config.dt) * steps  # s_t - s0
         self._weights = config.gamma ** steps  # gamma^t
-        self._hint: Tensor | None = None
+        self._hint = torch.zeros((), device=self.device, dtype=dtype)
+        self._has_hint = False
+        self._score = torch.compile(self._score_eager, dynamic=False) if compile else self._score_eager
 
     def reset(self, s_hint: float | Tensor | None = None) -> None:
         """Forget the previous step; the next ``prepare`` searches around ``s_hint`` or the whole path."""
-        self._hint = None if s_hint is None else torch.as_tensor(s_hint, device=self.device, dtype=self.dtype)
+        self._has_hint = s_hint is not None
+        if self._has_hint:
+            self._hint.copy_(torch.as_tensor(s_hint, device=self.device, dtype=self.dtype))
+
+    @property
+    def graph_ready(self) -> bool:
+        """True once ``prepare`` is a fixed kernel sequence (a search hint is set): it may be captured."""
+        return self._has_hint
+
+    def snapshot(self) -> tuple[bool, Tensor]:
+        """The state that ``prepare`` changes, for ``restore``."""
+        return self._has_hint, self._hint.clone()
+
+    def restore(self, snapshot: tuple[bool, Tensor]) -> None:
+        self._has_hint = snapshot[0]
+        self._hint.copy_(snapshot[1])
 
     def prepare(self, state: Array) -> RefContext:
         """The reference for the step planned from ``state (13,)`` (a tensor or array)."""
         state = torch.as_tensor(state, device=self.device, dtype=self.dtype)
         if state.shape != (13,):
             raise ValueError(f"TrackingCost.prepare state must have shape (13,), got {tuple(state.shape)}")
-        if self._hint is None:
-            near = self.path.closest(state[PX:PY + 1])
-        else:
+        if self._has_hint:
             near = self.path.closest(state[PX:PY + 1], hint_s=self._hint, window=self.config.search_window)
-        self._hint = near.s
+        else:
+            near = self.path.closest(state[PX:PY + 1])
+        self._hint.copy_(near.s)
+        self._has_hint = True
         ref = self.path.at_arclength(near.s + self._offsets)
         return RefContext(near.s, near.distance, ref.point, ref.heading)
 
@@ -161,5 +184,8 @@ class TrackingCost:
     def __call__(self, trajectory: Tensor, actions: Tensor, ref_context: RefContext) -> Tensor:
         """Costs ``(K,)`` of ``trajectory (K, N', 13)`` (states 1..N'); ``actions`` are not used here
         (MPPI adds its own control cost)."""
+        return self._score(trajectory, ref_context)
+
+    def _score_eager(self, trajectory: Tensor, ref_context: RefContext) -> Tensor:
         stage = self.stage_costs(trajectory, ref_context)
         return (stage * self._weights[: stage.shape[-1]].to(stage.dtype)).sum(-1)

@@ -24,6 +24,12 @@ history actions, ``v_w = a^M v_long,0 + h sum_k a^(M-1-k) clip(d_w,k)``, which i
 (one batched expression, no per-step loop). An empty history gives ``v_w = v_long`` of the current
 state (``dbm.from_state13``'s rolling-without-slip default).
 
+Input delay. With ``delay_steps = D`` (the actuators' transport delay, in control steps) an action
+takes effect ``D`` steps after it is issued, so the rollout from ``s_t`` applies the last ``D``
+history actions ``a_{t-D..t-1}`` (already issued, not yet effective) first and then the candidate
+sequence: ``[a_{t-D}, ..., a_{t-1}, u_0, ..., u_{N-D-1}]``. A history shorter than ``D`` is padded
+with its oldest action (zeros for none).
+
 ``FKDDynamics`` (any ``optcar_core.models.fkd`` forward model). The context ``c`` is computed once per
 step with batch 1 and broadcast over the ``K`` sequences (the history is never copied ``K`` times).
 Positions and orientations come from ``fkd.to_world``. The model predicts poses only, so the body
@@ -40,6 +46,7 @@ with ``dp_k``, ``dq_k`` the model's body-frame increments (``dq_k = q_{k-1}^-1 â
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol, runtime_checkable
 
@@ -120,6 +127,7 @@ def _as_history(history: History, device: torch.device, dtype: torch.dtype, *,
 
 class DBMContext(NamedTuple):
     v_w: Tensor | None  # () estimated wheel-edge speed at the current state; None for an empty history
+    pending: Tensor | None = None  # (D, 2) issued actions not yet effective (delay_steps D > 0)
 
 
 class DBMDynamics:
@@ -130,13 +138,25 @@ class DBMDynamics:
     """
 
     def __init__(self, params: DBMParams, *, device: str | torch.device = "cpu",
-                 dtype: torch.dtype = torch.float32, dt: float = 0.02):
+                 dtype: torch.dtype = torch.float32, dt: float = 0.02,
+                 compile_for: tuple[int, int] | None = None, delay_steps: int = 0):
         if not dt > 0.0:
             raise ValueError(f"DBMDynamics dt must be positive, got {dt!r}")
+        if isinstance(delay_steps, bool) or not isinstance(delay_steps, int) or delay_steps < 0:
+            raise ValueError(f"DBMDynamics delay_steps must be an integer >= 0, got {delay_steps!r}")
+        self.delay_steps = delay_steps
         self.device = torch.device(device)
         self.dtype = dtype
         self.dt = float(dt)
         self.params = params.as_arrays(torch.zeros((), device=self.device, dtype=dtype))
+        self._integrate = self._states
+        if compile_for is not None:
+            samples, horizon = compile_for
+            self._integrate = torch.compile(self._states, dynamic=False)
+            x0 = torch.zeros(dbm.X_DIM, device=self.device, dtype=dtype)
+            pending = torch.zeros(delay_steps, ACTION_DIM, device=self.device, dtype=dtype) if delay_steps else None
+            for k in (samples, 1):  # the K samples and MPPI's 1-sample plan rollout
+                self._integrate(x0, torch.zeros(k, horizon, ACTION_DIM, device=self.device, dtype=dtype), pending)
 
     def wheel_speed(self, history: History) -> Tensor | None:
         """The Euler-discretised wheel model run over ``history`` (module docstring); ``()`` or None."""
@@ -153,15 +173,36 @@ class DBMDynamics:
         return (a ** float(steps)) * start + (h * (a ** powers) * commands).sum(-1)
 
     def prepare(self, history: History | None, state: Tensor | None = None) -> DBMContext:
-        """The wheel-speed estimate (None for no history); ``state`` is accepted for the protocol."""
-        return DBMContext(None if history is None else self.wheel_speed(history))
+        """The wheel-speed estimate (None for no history) and the pending actions; ``state`` is
+        accepted for the protocol."""
+        v_w = None if history is None else self.wheel_speed(history)
+        return DBMContext(v_w, self.pending_actions(history) if self.delay_steps else None)
+
+    def pending_actions(self, history: History | None) -> Tensor:
+        """``a_{t-D..t-1}`` ``(D, 2)``, padded with the oldest history action (zeros for none)."""
+        d = self.delay_steps
+        if history is None or len(history[1]) == 0:
+            return torch.zeros(d, ACTION_DIM, device=self.device, dtype=self.dtype)
+        actions = torch.as_tensor(history[1], device=self.device, dtype=self.dtype)[-d:]
+        if actions.shape[0] < d:
+            actions = torch.cat([actions[:1].expand(d - actions.shape[0], -1), actions])
+        return actions
 
     def rollout(self, state: Array, actions: Array, context: DBMContext) -> Tensor:
         """DBM states ``s_{t+1..t+N}`` ``(K, N, 13)`` from ``state (13,)`` with the context's ``v_w``."""
         state = _as_state(state, self.device, self.dtype)
         actions = _as_actions(actions, self.device, self.dtype)
-        x0 = dbm.from_state13(state, context.v_w)
+        pending = context.pending if self.delay_steps else None
+        if self.delay_steps and pending is None:
+            pending = self.pending_actions(None)
+        return self._integrate(dbm.from_state13(state, context.v_w), actions, pending)
+
+    def _states(self, x0: Tensor, actions: Tensor, pending: Tensor | None = None) -> Tensor:
         x0 = x0.expand(actions.shape[0], dbm.X_DIM)
+        if pending is not None:  # the input delay (module docstring)
+            n = actions.shape[1]
+            effective = torch.cat([pending.expand(actions.shape[0], -1, -1), actions], 1)[:, :n]
+            actions = effective
         return dbm.to_state13(dbm.rollout(x0, actions, self.params, self.dt))
 
 
@@ -188,14 +229,17 @@ class FKDDynamics:
     ``c`` in the context; later rollouts with the same state object reuse it, a different state object
     is encoded afresh. Either way one step costs one ``encode``.
 
-    ``compile_for=(K, N)`` compiles the rollout (model, integration and velocities) with
-    ``torch.compile`` for K samples and for the 1-sample plan rollout, and runs both once here, so
-    that compilation never falls inside a control period. Other shapes still work, eagerly
+    ``compile_for=(K, N)`` compiles the encoder and the rollout (model, integration and velocities)
+    with ``torch.compile`` for K samples and for the 1-sample plan rollout, and runs both once here,
+    so that compilation never falls inside a control period. Other shapes still work, eagerly
     recompiled on first use.
+
+    ``autocast`` (e.g. ``torch.bfloat16``, CUDA only) runs the network under ``torch.autocast``; the
+    increments are integrated into poses and velocities in ``dtype``.
     """
 
     def __init__(self, model: FKD, *, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32,
-                 compile_for: tuple[int, int] | None = None):
+                 compile_for: tuple[int, int] | None = None, autocast: torch.dtype | None = None):
         if not isinstance(model, FKD):
             raise ValueError(f"FKDDynamics needs an FKD model (arch optcar, anycar or nocontext), "
                              f"got {type(model).__name__}")
@@ -203,10 +247,15 @@ class FKDDynamics:
         self.dtype = dtype
         self.model = model.to(device=self.device, dtype=dtype).eval()
         self.dt = float(model.config.dt)
+        if autocast is not None and self.device.type != "cuda":
+            raise ValueError(f"FKDDynamics autocast is for CUDA devices, got device {self.device}")
+        self.autocast = autocast
         self._predict = self._states
+        self._encoder = self._context
         if compile_for is not None:
             samples, horizon = compile_for
             self._predict = torch.compile(self._states, dynamic=False)
+            self._encoder = torch.compile(self._context, dynamic=False)
             m = self.model.config.history if self.model.has_history else 0
             state = torch.zeros(STATE_DIM, device=self.device, dtype=dtype)
             state[6] = 1.0
@@ -229,9 +278,18 @@ class FKDDynamics:
     @torch.no_grad()
     def _encode(self, context: FKDContext, state: Array) -> None:
         current = _as_state(state, self.device, self.dtype)
-        h = context.history
-        context.c = self.model.encode(h.states[None], h.actions[None], current[None])
+        context.c = self._encoder(context.history.states, context.history.actions, current)
         context.state = state
+
+    def _network(self):
+        if self.autocast is None:
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=self.autocast)
+
+    def _context(self, states: Tensor, actions: Tensor, current: Tensor) -> Context:
+        with self._network():
+            c = self.model.encode(states[None], actions[None], current[None])
+        return c if c is None or self.autocast is None else _cast(c, self.dtype)
 
     @torch.no_grad()
     def rollout(self, state: Array, actions: Array, context: FKDContext) -> Tensor:
@@ -242,11 +300,24 @@ class FKDDynamics:
         return self._predict(current, _as_actions(actions, self.device, self.dtype), context.c)
 
     def _states(self, current: Tensor, actions: Tensor, c: Any) -> Tensor:
-        pred = self.model.rollout(current, actions, c)
+        with self._network():
+            pred = self.model.rollout(current, actions, c)
+        if self.autocast is not None:
+            pred = _cast(pred, self.dtype)
         positions, quaternions = to_world(pred, current)
         linear = quat_rotate(quat_conj(pred.dq), pred.dp) / self.dt
         angular = quat_to_rotvec(pred.dq) / self.dt
         return torch.cat([positions, quaternions, linear, angular], -1)
+
+
+def _cast(value: Any, dtype: torch.dtype) -> Any:
+    """Tensors (also inside tuples such as a Prediction or a context) cast to ``dtype``."""
+    if isinstance(value, Tensor):
+        return value.to(dtype)
+    if isinstance(value, tuple):
+        cast = [_cast(v, dtype) for v in value]
+        return type(value)(*cast) if hasattr(value, "_fields") else tuple(cast)
+    return value
 
 
 # --- IKD ----------------------------------------------------------------------------------------

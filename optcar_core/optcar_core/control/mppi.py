@@ -54,7 +54,19 @@ Warm start. After each step the plan is shifted left by one step and its last ac
 contexts are prepared once per step.
 
 The whole step runs on the controller's device with static shapes, and nothing inside it copies to
-the host. With ``config.compile`` the sampling and update math is wrapped in ``torch.compile``.
+the host. With ``config.compile`` the sampling, update and projection math is wrapped in
+``torch.compile`` (and compiled at construction).
+
+CUDA graphs. With ``config.cuda_graph`` (CUDA only) the whole step -- ``dynamics.prepare``,
+``cost.prepare``, sampling, rollouts, cost, update, plan rollout and warm-start shift -- is captured
+once into a ``torch.cuda.CUDAGraph`` per history length and then replayed: one launch per control
+step instead of hundreds. Inputs are copied into the graph's static buffers; the returned
+``MPPIResult`` then holds the graph's output buffers, which the next step overwrites (read what you
+need, e.g. ``result.action``, before stepping again). Capture happens on the first step whose cost
+is ``graph_ready`` (``TrackingCost`` after its first whole-path search), or at once with
+``capture(state, history)``. The warm-up runs that capture needs are undone (plan, ``a_{-1}``, the
+random stream and the cost's ``snapshot``), so capturing does not change the controller's behaviour.
+A step with an explicit ``reference_context`` runs eagerly.
 """
 
 from __future__ import annotations
@@ -100,7 +112,8 @@ class MPPIConfig:
     control_cost: float = 0.0  # gamma, weight of the information-theoretic control-cost term (module docstring)
     iterations: int = 1  # sampling passes per control step
     seed: int = 0
-    compile: bool = False  # wrap the sampling and update math in torch.compile
+    compile: bool = False  # wrap the sampling, update and projection math in torch.compile
+    cuda_graph: bool = False  # capture the whole step into a CUDA graph and replay it (CUDA only)
 
     def __post_init__(self) -> None:
         def fail(field: str, why: str) -> None:
@@ -221,6 +234,11 @@ def _perturb(knots: torch.Tensor, basis: torch.Tensor, sigma: torch.Tensor, plan
     return nominal, actions, actions - nominal
 
 
+def _project(plan: torch.Tensor, previous: torch.Tensor, action_min: torch.Tensor, action_max: torch.Tensor,
+             rate_max: torch.Tensor) -> torch.Tensor:
+    return limit_actions(plan[None], previous, action_min, action_max, rate_max)[0]
+
+
 def _update(state_costs: torch.Tensor, noise: torch.Tensor, nominal: torch.Tensor, sigma_inv2: torch.Tensor,
             control_weight: float, lambda_: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Total costs ``S (K,)``, weights ``w (K,)`` and the updated plan ``u + sum_k w_k eps_k``."""
@@ -265,9 +283,14 @@ class MPPI:
         self._generator = torch.Generator(device=self.device)
         self._perturb: Callable[..., Any] = _perturb
         self._update: Callable[..., Any] = _update
+        self._project: Callable[..., Any] = _project
         if c.compile:
             self._perturb = torch.compile(_perturb, dynamic=False)
             self._update = torch.compile(_update, dynamic=False)
+            self._project = torch.compile(_project, dynamic=False)
+        if c.cuda_graph and self.device.type != "cuda":
+            raise ValueError(f"MPPI: config.cuda_graph needs a CUDA device, got {self.device}")
+        self._graphs: dict[Any, _CapturedStep] = {}
         self.reset()
         if c.compile:
             self._warm_up()
@@ -280,6 +303,7 @@ class MPPI:
                                           self._max, self._rate, torch.empty_like(self._actions))
         self._update(torch.zeros(c.samples, device=self.device, dtype=self.dtype), noise, nominal, self._sigma_inv2,
                      c.control_cost, c.lambda_)
+        self._project(self._plan, self._previous, self._min, self._max, self._rate)
 
     @property
     def plan(self) -> torch.Tensor:
@@ -304,7 +328,7 @@ class MPPI:
             self._plan.copy_(nominal)
         self._plan.copy_(torch.clamp(self._plan, min=self._min, max=self._max))
         self._set_previous(self._plan[0] if previous_action is None else previous_action, "reset")
-        self._generator.manual_seed(c.seed)
+        self._generator.manual_seed(c.seed)  # captured graphs read the registered generator's state at replay
 
     def shift(self) -> None:
         """Warm start: the plan moves one step earlier and its last action is repeated."""
@@ -319,12 +343,65 @@ class MPPI:
         (by default the action this controller returned last, or the reset one), e.g. with the last
         action of the history when something else drove the car.
         """
-        c = self.config
         state = torch.as_tensor(state, dtype=self.dtype, device=self.device)
         if state.ndim != 1:
             raise ValueError(f"MPPI.step: state must be one state vector (13,), got shape {tuple(state.shape)}")
         if previous_action is not None:
             self._set_previous(previous_action, "step")
+        if self.config.cuda_graph and reference_context is None and getattr(self.cost, "graph_ready", True):
+            captured = self._graphs.get(_history_key(history))
+            if captured is None:
+                captured = self._capture(state, history)
+            captured.load(state, history)
+            captured.graph.replay()
+            return captured.result if return_samples else captured.result._replace(samples=None)
+        return self._step(state, history, reference_context, return_samples)
+
+    def capture(self, state: Any, history: Any = None) -> None:
+        """Capture the CUDA graph for histories shaped like ``history`` now (``config.cuda_graph``),
+        from a representative ``state``; the controller's state is left as it was."""
+        if not self.config.cuda_graph:
+            raise ValueError("MPPI.capture needs config.cuda_graph")
+        state = torch.as_tensor(state, dtype=self.dtype, device=self.device)
+        cost_state = self._cost_snapshot()
+        if not getattr(self.cost, "graph_ready", True):
+            self.cost.prepare(state)  # the first, whole-path search, undone below
+        self._capture(state, history)
+        self._cost_restore(cost_state)
+
+    def _capture(self, state: torch.Tensor, history: Any) -> _CapturedStep:
+        inputs = _CapturedStep.inputs(state, history, self.device, self.dtype)
+        saved = (self._plan.clone(), self._previous.clone(), self._generator.get_state(), self._cost_snapshot())
+        current = torch.cuda.current_stream(self.device)
+        side = torch.cuda.Stream(self.device)
+        side.wait_stream(current)
+        with torch.cuda.stream(side):  # warm-up outside the graph (lazy initialisation, compilation)
+            for _ in range(3):
+                self._step(inputs[0], inputs[1], None, True)
+        current.wait_stream(side)
+        self._plan.copy_(saved[0])
+        self._previous.copy_(saved[1])
+        self._generator.set_state(saved[2])
+        self._cost_restore(saved[3])
+        graph = torch.cuda.CUDAGraph()
+        graph.register_generator_state(self._generator)
+        with torch.cuda.graph(graph):
+            result = self._step(inputs[0], inputs[1], None, True)
+        self._cost_restore(saved[3])
+        captured = _CapturedStep(graph, inputs[0], inputs[1], result)
+        self._graphs[_history_key(history)] = captured
+        return captured
+
+    def _cost_snapshot(self) -> Any:
+        snapshot = getattr(self.cost, "snapshot", None)
+        return None if snapshot is None else snapshot()
+
+    def _cost_restore(self, saved: Any) -> None:
+        if saved is not None:
+            self.cost.restore(saved)
+
+    def _step(self, state: torch.Tensor, history: Any, reference_context: Any, return_samples: bool) -> MPPIResult:
+        c = self.config
         context = self.dynamics.prepare(history, state)
         ref_context = self.cost.prepare(state) if reference_context is None else reference_context
         for _ in range(c.iterations):
@@ -340,7 +417,7 @@ class MPPI:
             if tuple(state_costs.shape) != (c.samples,):
                 raise ValueError(f"MPPI.step: cost returned shape {tuple(state_costs.shape)}, expected ({c.samples},)")
             costs, weights, plan = self._update(state_costs, noise, nominal, self._sigma_inv2, c.control_cost, c.lambda_)
-            self._plan.copy_(limit_actions(plan[None], self._previous, self._min, self._max, self._rate)[0])
+            self._plan.copy_(self._project(plan, self._previous, self._min, self._max, self._rate))
 
         plan = self._plan.clone()
         nominal_trajectory = self.dynamics.rollout(state, plan[None], context)[0]
@@ -368,3 +445,29 @@ class MPPI:
         if action.shape != (ACTION_DIM,):
             raise ValueError(f"MPPI.{where}: previous_action must have shape ({ACTION_DIM},), got {tuple(action.shape)}")
         self._previous.copy_(torch.clamp(action, min=self._min, max=self._max))
+
+
+def _history_key(history: Any) -> Any:
+    return None if history is None else tuple(history[0].shape)
+
+
+class _CapturedStep(NamedTuple):
+    """One captured step: the graph, its static inputs and its output buffers."""
+
+    graph: torch.cuda.CUDAGraph
+    state: torch.Tensor
+    history: Any  # a History of static tensors, or None
+    result: MPPIResult
+
+    @staticmethod
+    def inputs(state: torch.Tensor, history: Any, device: torch.device, dtype: torch.dtype) -> tuple[torch.Tensor, Any]:
+        if history is None:
+            return state.clone(), None
+        fields = [torch.as_tensor(h, device=device, dtype=dtype).clone() for h in history]
+        return state.clone(), type(history)(*fields) if hasattr(history, "_fields") else tuple(fields)
+
+    def load(self, state: torch.Tensor, history: Any) -> None:
+        self.state.copy_(state)
+        if history is not None:
+            for static, value in zip(self.history, history):
+                static.copy_(torch.as_tensor(value), non_blocking=True)

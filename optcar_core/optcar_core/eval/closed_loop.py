@@ -107,16 +107,17 @@ def _reference(cfg: ClosedLoopConfig, world: plant.TerrainPlant) -> Path:
 
 
 def _plant(cfg: ClosedLoopConfig):
-    """(step(x, u), observe(x) -> 13-D, x0, DBM parameters for the controller, reference) for the chosen plant."""
+    """(step(x, u), observe(x) -> 13-D, x0, DBM parameters for the controller, its input delay in steps,
+    reference) for the chosen plant."""
     world = plant.TerrainPlant(terrain=cfg.terrain, dt=DT)
     path = _reference(cfg, world)
     start = path.start_pose()
     if cfg.plant == "dbm":
         params = dbm.load_params("target")
         x0 = np.array([start.x, start.y, start.yaw, 0.0, 0.0, 0.0, 0.0])
-        return (lambda x, u: dbm.step(x, u, params, DT)), dbm.to_state13, x0, params, path
+        return (lambda x, u: dbm.step(x, u, params, DT)), dbm.to_state13, x0, params, 0, path
     x0 = world.initial_state(px=start.x, py=start.y, yaw=start.yaw)
-    return world.step, world.to_state13, x0, world.dbm_params(), path
+    return world.step, world.to_state13, x0, world.dbm_params(), world.vehicle.delay_steps, path
 
 
 def run_closed_loop(cfg: ClosedLoopConfig, *, model: str | FilePath | None = None, device: str = "cpu",
@@ -124,7 +125,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, *, model: str | FilePath | None = Non
     dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
                        ("cpu" if device == "auto" else device))
     dtype = torch.float32
-    step_plant, observe, x, dbm_params, path = _plant(cfg)
+    step_plant, observe, x, dbm_params, delay_steps, path = _plant(cfg)
     cost = TrackingCost(path, dataclasses.replace(cfg.cost, v_ref=cfg.speed, horizon=cfg.mppi.horizon, dt=DT),
                         device=dev, dtype=dtype)
     ikd = None
@@ -136,7 +137,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, *, model: str | FilePath | None = Non
             raise ValueError(f"{model}: an IKD checkpoint; use --controller ikd")
         dynamics = FKDDynamics(fkd_model, device=dev, dtype=dtype)
     else:
-        dynamics = DBMDynamics(dbm_params, device=dev, dtype=dtype)
+        dynamics = DBMDynamics(dbm_params, device=dev, dtype=dtype, delay_steps=delay_steps)
         if cfg.controller == "ikd":
             if model is None:
                 raise ValueError("--controller ikd needs --model CKPT of arch ikd")

@@ -283,3 +283,66 @@ def test_compiled_fkd_rollout_matches_eager_and_is_ready_at_construction():
     a = eager.rollout(state, actions, eager.prepare(history, state))
     b = compiled.rollout(state, actions, compiled.prepare(history, state))
     torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
+
+
+def test_compiled_rollouts_are_warmed_up_at_construction(monkeypatch):
+    """compile_for=(K, N) compiles and runs the DBM rollout for K samples and for the 1-sample plan
+    rollout in the constructor; later rollouts go through the compiled function and match eager."""
+    import optcar_core.control.dynamics as module
+
+    shapes = []
+
+    def fake_compile(fn, **kwargs):
+        def wrapped(x0, actions, pending=None):
+            shapes.append(tuple(actions.shape))
+            return fn(x0, actions, pending)
+        return wrapped
+
+    monkeypatch.setattr(module.torch, "compile", fake_compile)
+    compiled = DBMDynamics(PARAMS, dtype=torch.float64, compile_for=(5, 7))
+    assert shapes == [(5, 7, 2), (1, 7, 2)]
+    eager = DBMDynamics(PARAMS, dtype=torch.float64)
+    state, actions = planar_state(), random_actions(5, 7)
+    ctx = eager.prepare(random_history(10), state)
+    assert_allclose(compiled.rollout(state, actions, ctx).numpy(), eager.rollout(state, actions, ctx).numpy(), atol=0)
+    assert shapes[-1] == (5, 7, 2)
+
+
+def test_fkd_autocast_is_for_cuda_only():
+    with pytest.raises(ValueError, match="autocast is for CUDA"):
+        FKDDynamics(moving_model(), autocast=torch.bfloat16)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_fkd_bf16_rollout_stays_close_to_fp32():
+    """bf16 autocast changes the network's arithmetic only: poses integrate in fp32 and stay within a
+    few centimetres of the fp32 rollout over the horizon (bf16 keeps 8 significand bits, ~0.4 % per op)."""
+    model = moving_model()
+    fp32 = FKDDynamics(model, device="cuda", dtype=torch.float32)
+    bf16 = FKDDynamics(model, device="cuda", dtype=torch.float32, autocast=torch.bfloat16)
+    history, state = random_history(8, dtype=torch.float32), planar_state(dtype=torch.float32)
+    actions = random_actions(16, 10, dtype=torch.float32).cuda()
+    a = fp32.rollout(state.cuda(), actions, fp32.prepare(history, state.cuda()))
+    b = bf16.rollout(state.cuda(), actions, bf16.prepare(history, state.cuda()))
+    assert b.dtype == torch.float32 and torch.isfinite(b).all()
+    travelled = (a[:, -1, :2] - state[:2].cuda()).norm(dim=-1).max()
+    assert (b[..., :2] - a[..., :2]).norm(dim=-1).max() <= 0.05 * travelled + 1e-3
+
+
+def test_input_delay_applies_the_pending_history_actions_first():
+    """delay_steps = 2: the rollout of u_0..u_{N-1} equals the undelayed rollout of
+    [a_{t-2}, a_{t-1}, u_0, ..., u_{N-3}] (the module docstring's sequence)."""
+    history, state = random_history(10), planar_state()
+    actions = random_actions(3, 6)
+    delayed = DBMDynamics(PARAMS, dtype=torch.float64, delay_steps=2)
+    plain = DBMDynamics(PARAMS, dtype=torch.float64)
+    ctx = delayed.prepare(history, state)
+    assert_allclose(ctx.pending.numpy(), history.actions[-2:].numpy())
+    shifted = torch.cat([history.actions[-2:].expand(3, -1, -1), actions[:, :4]], 1)
+    assert_allclose(delayed.rollout(state, actions, ctx).numpy(),
+                    plain.rollout(state, shifted, plain.prepare(history, state)).numpy(), atol=0)
+    short = delayed.pending_actions(History(history.states[:1], history.actions[:1]))
+    assert_allclose(short.numpy(), history.actions[:1].expand(2, -1).numpy())  # padded with the oldest
+    assert_allclose(delayed.pending_actions(None).numpy(), np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="delay_steps"):
+        DBMDynamics(PARAMS, delay_steps=-1)

@@ -327,4 +327,60 @@ def test_compiled_math_is_warmed_up_at_construction(monkeypatch):
 
     zero = Zero()
     mppi_module.MPPI(mppi_module.MPPIConfig(samples=8, horizon=6, compile=True), zero, zero)
-    assert calls == ["_perturb", "_update"]
+    assert calls == ["_perturb", "_update", "_project"]
+
+
+def test_cuda_graph_needs_a_cuda_device():
+    zero = Integrator(0.1)
+    with pytest.raises(ValueError, match="cuda_graph needs a CUDA device"):
+        MPPI(MPPIConfig(samples=8, horizon=6, cuda_graph=True), zero, ToTarget((0.0, 0.0)))
+
+
+CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+
+
+def figure8_controller(device, **config):
+    from optcar_core.control.cost import TrackingCost, TrackingCostConfig
+    from optcar_core.control.dynamics import DBMDynamics
+    from optcar_core.dynamics import dbm
+    from optcar_core.reference import Path
+
+    path = Path.figure8(amplitude=8.3)
+    start = path.start_pose()
+    state = torch.tensor(dbm.to_state13(np.array([start.x, start.y, start.yaw, 3.0, 0.0, 0.0, 3.0])),
+                         dtype=torch.float32, device=device)
+    cost = TrackingCost(path, TrackingCostConfig(v_ref=3.0, horizon=30), device=device)
+    dynamics = DBMDynamics(dbm.load_params("target"), device=device)
+    mppi = MPPI(MPPIConfig(samples=256, horizon=30, **config), dynamics, cost, device=device)
+    return mppi, state
+
+
+@CUDA
+def test_cuda_graph_replays_the_eager_step():
+    """The captured step is the eager step: same actions, plans and weights over several steps, with
+    the capture (and its warm-up runs) leaving the controller's state untouched."""
+    eager, state = figure8_controller("cuda")
+    graphed, _ = figure8_controller("cuda", cuda_graph=True)
+    history = (state.expand(40, -1).clone(), torch.tensor([[3.0, 0.0]], device="cuda").expand(40, -1).clone())
+    graphed.capture(state, history)
+    assert len(graphed._graphs) == 1
+    assert_allclose(graphed.plan.cpu(), eager.plan.cpu())
+    for _ in range(5):
+        a = eager.step(state, history)
+        b = graphed.step(state, history)
+        assert_allclose(b.action.cpu(), a.action.cpu(), atol=1e-5)
+        assert_allclose(b.plan.cpu(), a.plan.cpu(), atol=1e-5)
+        assert_allclose(b.weights.cpu(), a.weights.cpu(), atol=1e-6)
+        state = a.nominal_trajectory[0].clone()
+    assert len(graphed._graphs) == 1  # one graph per history shape, replayed
+
+
+@CUDA
+def test_cuda_graph_captures_lazily_after_the_first_search():
+    """Without capture(), the first step (whole-path search) runs eagerly and the second captures."""
+    graphed, state = figure8_controller("cuda", cuda_graph=True, compile=True)
+    graphed.step(state, None)
+    assert graphed._graphs == {}
+    graphed.step(state, None)
+    assert list(graphed._graphs) == [None]
+
