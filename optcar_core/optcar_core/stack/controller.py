@@ -1,0 +1,478 @@
+"""The controller runtime behind the mppi_controller node: one ``step`` per control period.
+
+``ControllerRuntime`` builds MPPI (``control.mppi``) with the paper's tracking cost (``control.cost``)
+against a reference, and one rollout model, as ``eval.closed_loop`` does:
+
+- ``model = "dbm"``: the DBM with the parameters named by ``sysid`` (a vehicle preset, a YAML path, or
+  ``"plant:<terrain>"`` for the terrain plant's linearisation on that terrain, what ``eval.closed_loop``
+  gives its DBM controller);
+- a checkpoint path of arch optcar, anycar or nocontext: that FKD model;
+- a checkpoint path of arch ikd: DBM-MPPI (``sysid``) plans, and the IKD model inverts the planned
+  states into the command (appendix D). The command is clipped to the MPPI action box.
+
+Names used below: ``n`` history rows given to ``step`` (oldest first, ``actions[k]`` applied in
+``states[k]``, the current state apart, as ``control.dynamics.History``); ``M`` the rows used
+(``ControllerConfig.history``, capped at the checkpoint's own history length); ``M_min`` the rows needed
+before driving (``min_history``, by default ``M`` for a model with a history and 1 otherwise); ``K``,
+``N`` MPPI's samples and horizon.
+
+``step`` never raises. Too short a history, or no reference yet, gives the neutral action ``[0, 0]``
+with ``Level.WARN`` and does not run MPPI. An exception inside the MPPI step (or a non-finite action or
+plan) gives neutral with ``Level.ERROR``, counts in ``errors`` and resets MPPI, so the next step starts
+again from the reset plan. A neutral step that follows a driving one also resets MPPI (and the cost's
+closest-point hint): the old plan is stale once the car has been held at neutral. The last history
+action is passed to MPPI as the previously applied action (its rate limit starts from what the car was
+actually given). The loop time of every step, neutral ones included, goes into ``stats``.
+
+The reset plan. By default (``reset_plan = "cruise"``) a reset plan is ``[v_ref, 0]`` at every step,
+from a standing start (``a_{-1} = 0``), so the nominal sample is a rate-limited ramp up to ``v_ref``.
+MPPI's own zero plan starts unreliably from rest: the tracking cost scores the planar speed
+``hypot(vx, vy)``, and near standstill the paper's DBM slides sideways (its known standstill
+artefact), so with a few dozen to a few hundred samples the best sample was often a reverse or a
+sideways creep. On the terrain plant through the PWM chain, from rest, K = 32 and 64, seeds 0-3: with the
+zero plan the car had not started after 1 s in 11 of 16 runs (N = 25 and 50); with the cruise plan it
+drove off in 8 of 8 runs at N = 50 and 7 of 8 at N = 20. ``"zero"`` keeps MPPI's default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path as FilePath
+from typing import Any, Mapping, NamedTuple
+
+import numpy as np
+import torch
+import yaml
+
+from ..config import ConfigError, record_from_mapping
+from ..control.cost import TrackingCost, TrackingCostConfig
+from ..control.dynamics import DBMDynamics, FKDDynamics, History, IKDCommand
+from ..control.mppi import MPPI, MPPIConfig
+from ..dynamics import dbm, plant
+from ..dynamics.dbm import DBMParams
+from ..models.checkpoint import load_checkpoint
+from ..reference import DEFAULT_SAMPLES, FIGURE8_WIDTH, ROAD_AMPLITUDE, Path
+from ..state import STATE_DIM
+from .loop_stats import LoopStats
+
+__all__ = ["ReferenceConfig", "ControllerConfig", "Level", "ControlOutput", "ControllerRuntime",
+           "load_controller_config"]
+
+ACTION_DIM = 2
+REFERENCE_KINDS = ("figure8", "topic")
+RESET_PLANS = ("cruise", "zero")
+_PLANT_SYSID = "plant:"
+
+
+def _number(value: Any) -> bool:
+    return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+
+
+def _integer(value: Any, low: int) -> bool:
+    return not isinstance(value, bool) and isinstance(value, int) and value >= low
+
+
+@dataclass(frozen=True)
+class ReferenceConfig:
+    """Where the reference comes from: the figure-8 (``Path.figure8``) or a path topic."""
+
+    kind: str = "figure8"             # "figure8", or "topic" (points arrive through set_reference_points)
+    amplitude: float = ROAD_AMPLITUDE  # figure-8 A (m); 15 on low-traction terrains
+    width: float = FIGURE8_WIDTH      # figure-8 width factor w
+    samples: int = DEFAULT_SAMPLES    # figure-8 vertices
+    theta_start: float = 0.0          # figure-8 theta at s = 0
+    closed_tolerance: float = 0.5     # m: a topic path whose ends are this close is closed
+
+    def __post_init__(self) -> None:
+        if self.kind not in REFERENCE_KINDS:
+            raise ValueError(f"ReferenceConfig.kind must be one of {', '.join(REFERENCE_KINDS)}, got {self.kind!r}")
+        for name in ("amplitude", "width"):
+            if not (_number(getattr(self, name)) and getattr(self, name) > 0.0):
+                raise ValueError(f"ReferenceConfig.{name} must be a positive number, got {getattr(self, name)!r}")
+        if not _integer(self.samples, 8):
+            raise ValueError(f"ReferenceConfig.samples must be an integer >= 8, got {self.samples!r}")
+        if not _number(self.theta_start):
+            raise ValueError(f"ReferenceConfig.theta_start must be a finite number, got {self.theta_start!r}")
+        if not (_number(self.closed_tolerance) and self.closed_tolerance >= 0.0):
+            raise ValueError(f"ReferenceConfig.closed_tolerance must be a number >= 0, got {self.closed_tolerance!r}")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Settings of the controller runtime; every field is a YAML key or a node parameter (dotted for the
+    nested records: ``mppi.samples``, ``cost.v_ref``, ``reference.kind``)."""
+
+    model: str = "dbm"                # "dbm", or a checkpoint path (.pt) of arch optcar/anycar/nocontext/ikd
+    sysid: str = "target"             # DBM parameters: vehicle preset, YAML path or "plant:<terrain>"
+    device: str = "cpu"               # torch device, or "auto" (CUDA when available)
+    history: int = 250                # M given to FKD models (capped at the checkpoint's history)
+    min_history: int | None = None    # rows needed before driving; None: M for a model with a history, else 1
+    period: float = 0.02              # s, the control period and deadline; must equal mppi.dt
+    rollout_markers: int = 16         # sampled rollouts returned for visualisation when asked
+    compile: bool = False             # torch.compile the MPPI math and the FKD rollout
+    reset_plan: str = "cruise"        # the plan after a reset: "cruise" ([v_ref, 0] throughout) or "zero"
+    delay_steps: int = 0              # actuation transport delay (control steps) that DBM rollouts compensate
+    mppi: MPPIConfig = field(default_factory=MPPIConfig)
+    cost: TrackingCostConfig = field(default_factory=TrackingCostConfig)  # horizon and dt follow mppi
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+
+    def __post_init__(self) -> None:
+        def fail(name: str, why: str) -> None:
+            raise ValueError(f"ControllerConfig.{name} {why}, got {getattr(self, name)!r}")
+
+        for name in ("model", "sysid", "device"):
+            value = getattr(self, name)
+            if not isinstance(value, (str, os.PathLike)) or not os.fspath(value):
+                fail(name, "must be a non-empty string")
+        if not _integer(self.history, 1):
+            fail("history", "must be an integer >= 1")
+        if self.min_history is not None and not _integer(self.min_history, 0):
+            fail("min_history", "must be an integer >= 0 (or null for the model's default)")
+        if self.min_history is not None and self.min_history > self.history:
+            fail("min_history", f"must not exceed history ({self.history})")
+        if not (_number(self.period) and self.period > 0.0):
+            fail("period", "must be a positive number of seconds")
+        if not _integer(self.rollout_markers, 0):
+            fail("rollout_markers", "must be an integer >= 0")
+        if not _integer(self.delay_steps, 0) or self.delay_steps >= getattr(self.mppi, "horizon", 1 << 30):
+            fail("delay_steps", f"must be an integer >= 0 and below mppi.horizon ({self.mppi.horizon})")
+        if not isinstance(self.compile, bool):
+            fail("compile", "must be true or false")
+        if self.reset_plan not in RESET_PLANS:
+            fail("reset_plan", f"must be one of {', '.join(RESET_PLANS)}")
+        for name, cls in (("mppi", MPPIConfig), ("cost", TrackingCostConfig), ("reference", ReferenceConfig)):
+            if not isinstance(getattr(self, name), cls):
+                fail(name, f"must be a {cls.__name__}")
+        # The warm start shifts the plan by one MPPI step per control period.
+        if abs(self.mppi.dt - self.period) > 1e-9:
+            raise ValueError(f"ControllerConfig.period ({self.period!r} s) must equal mppi.dt ({self.mppi.dt!r} s): "
+                             "the plan is shifted by one step per control period")
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any], *, source: str = "controller config") -> "ControllerConfig":
+        """From a mapping of fields; nested records as mappings or as dotted keys (``"mppi.samples"``),
+        the form that ROS 2 parameters take. Errors (``ConfigError``) name the field."""
+        return record_from_mapping(cls, _nest(data, source), source=source)
+
+
+def _nest(data: Mapping[str, Any], source: str) -> dict[str, Any]:
+    """``{"mppi.samples": 32}`` -> ``{"mppi": {"samples": 32}}``; plain keys pass through."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{source}: expected a mapping of ControllerConfig fields, got {type(data).__name__}")
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        parts = str(key).split(".")
+        node = out
+        for i, part in enumerate(parts[:-1]):
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ConfigError(f"{source}: field '{'.'.join(parts[:i + 1])}' is given both as a value "
+                                  f"and as a record (key {key!r})")
+            node = child
+        leaf = parts[-1]
+        if isinstance(value, Mapping):
+            value = _nest(value, f"{source}: field '{key}'")
+            existing = node.get(leaf)
+            if isinstance(existing, dict):
+                existing.update(value)
+                continue
+        elif isinstance(node.get(leaf), dict):
+            raise ConfigError(f"{source}: field '{key}' is given both as a value and as a record")
+        node[leaf] = value
+    return out
+
+
+def load_controller_config(source: str | FilePath | Mapping[str, Any]) -> ControllerConfig:
+    """A ``ControllerConfig`` from a YAML file path or a mapping (node parameters, dotted keys allowed)."""
+    if isinstance(source, Mapping):
+        return ControllerConfig.from_mapping(source)
+    path = FilePath(source)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ControllerConfig file ({exc.strerror})") from exc
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
+    return ControllerConfig.from_mapping(data if data is not None else {}, source=str(path))
+
+
+class Level(enum.Enum):
+    """How a step went; the values are diagnostic_msgs/DiagnosticStatus levels."""
+
+    OK = 0
+    WARN = 1
+    ERROR = 2
+
+
+class ControlOutput(NamedTuple):
+    action: np.ndarray                # (2,) [v_cmd, steer]; neutral = zeros
+    level: Level
+    message: str
+    plan: np.ndarray | None           # (N, 13) nominal predicted trajectory
+    rollouts: np.ndarray | None       # (k, N, 13) a subset of the samples (only with want_rollouts)
+    context: np.ndarray | None        # (d,) the FKD context c_t (None for the DBM and IKD)
+    loop_ms: float
+
+
+class _NoReference:
+    """The cost before the first reference arrives (``step`` never lets MPPI reach it)."""
+
+    def prepare(self, state: Any) -> Any:
+        raise RuntimeError("no reference yet")
+
+    def __call__(self, trajectory: Any, actions: Any, ref_context: Any) -> Any:
+        raise RuntimeError("no reference yet")
+
+    def reset(self, s_hint: Any = None) -> None:
+        pass
+
+
+class _Tapped:
+    """A dynamics object that keeps the last context it prepared (to report the FKD context)."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.last_context: Any = None
+
+    def prepare(self, history: History | None, state: Any = None) -> Any:
+        self.last_context = None
+        self.last_context = self.inner.prepare(history, state)
+        return self.last_context
+
+    def rollout(self, state: Any, actions: Any, context: Any) -> torch.Tensor:
+        return self.inner.rollout(state, actions, context)
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError) as exc:
+        raise ValueError(f"ControllerConfig.device {name!r} is not a torch device ({exc})") from exc
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"ControllerConfig.device is {name!r} but CUDA is not available here")
+    return device
+
+
+def _dbm_params(sysid: str) -> DBMParams:
+    try:
+        if sysid.startswith(_PLANT_SYSID):
+            return plant.linearised_dbm_params(plant.PlantParams(), sysid[len(_PLANT_SYSID):])
+        return dbm.load_params(sysid)
+    except ValueError as exc:
+        raise ConfigError(f"ControllerConfig.sysid {sysid!r}: {exc}") from exc
+
+
+class ControllerRuntime:
+    """MPPI with its model, cost and reference, stepped once per control period (module docstring)."""
+
+    def __init__(self, config: ControllerConfig = ControllerConfig()) -> None:
+        if not isinstance(config, ControllerConfig):
+            raise ValueError(f"ControllerRuntime: config must be a ControllerConfig, got {type(config).__name__}")
+        self.config = c = config
+        self.device = _device(os.fspath(c.device))
+        self.dtype = torch.float32
+        mppi_cfg = dataclasses.replace(c.mppi, compile=c.mppi.compile or c.compile)
+        self._cost_config = dataclasses.replace(c.cost, horizon=mppi_cfg.horizon, dt=mppi_cfg.dt)
+        self._ikd: IKDCommand | None = None
+        model_history: int | None = None  # the model's M, None for a model without a history
+        compile_for = (mppi_cfg.samples, mppi_cfg.horizon) if c.compile else None
+        model = os.fspath(c.model)
+        if model == "dbm":
+            dynamics: Any = DBMDynamics(_dbm_params(os.fspath(c.sysid)), device=self.device, dtype=self.dtype,
+                                        dt=mppi_cfg.dt, delay_steps=c.delay_steps, compile_for=compile_for)
+            self.model_name = "dbm"
+        else:
+            path = FilePath(model)
+            net, _ = load_checkpoint(path, map_location=self.device)
+            mc = net.config
+            if abs(mc.dt - mppi_cfg.dt) > 1e-9:
+                raise ValueError(f"{path}: the model's dt ({mc.dt} s) differs from mppi.dt ({mppi_cfg.dt} s)")
+            if mc.horizon < mppi_cfg.horizon:
+                raise ValueError(f"{path}: the model predicts {mc.horizon} steps, fewer than mppi.horizon "
+                                 f"({mppi_cfg.horizon})")
+            if net.has_history:
+                model_history = mc.history
+            if mc.arch == "ikd":
+                self._ikd = IKDCommand(net, device=self.device, dtype=self.dtype)
+                dynamics = DBMDynamics(_dbm_params(os.fspath(c.sysid)), device=self.device, dtype=self.dtype,
+                                       dt=mppi_cfg.dt, delay_steps=c.delay_steps, compile_for=compile_for)
+            else:
+                dynamics = FKDDynamics(net, device=self.device, dtype=self.dtype, compile_for=compile_for)
+            self.model_name = f"{mc.arch}:{path.name}"
+        self.history = c.history if model_history is None else min(c.history, model_history)
+        if c.min_history is not None:
+            self.min_history = c.min_history
+        else:
+            self.min_history = self.history if model_history is not None else 1
+        if self.min_history > self.history:
+            raise ValueError(f"ControllerConfig.min_history ({self.min_history}) exceeds the history used "
+                             f"({self.history}, the checkpoint's limit)")
+        if model_history is not None and self.min_history < 1:
+            raise ValueError(f"ControllerConfig.min_history must be >= 1 for {self.model_name}, which needs a history")
+
+        self._path: Path | None = None
+        cost: Any = _NoReference()
+        if c.reference.kind == "figure8":
+            r = c.reference
+            self._path = Path.figure8(r.amplitude, r.width, r.samples, theta_start=r.theta_start)
+            cost = TrackingCost(self._path, self._cost_config, device=self.device, dtype=self.dtype)
+        self.mppi = MPPI(mppi_cfg, _Tapped(dynamics), cost, device=self.device, dtype=self.dtype)
+        self._action_min = torch.tensor(mppi_cfg.action_min, dtype=self.dtype, device=self.device)
+        self._action_max = torch.tensor(mppi_cfg.action_max, dtype=self.dtype, device=self.device)
+        self._reset_nominal = torch.zeros((mppi_cfg.horizon, ACTION_DIM), dtype=self.dtype, device=self.device)
+        if c.reset_plan == "cruise":
+            self._reset_nominal[:, 0] = self._cost_config.v_ref
+        self.mppi.reset(self._reset_nominal, previous_action=torch.zeros(ACTION_DIM))
+        k = min(c.rollout_markers, mppi_cfg.samples)
+        self._marker_index = torch.as_tensor(np.unique(np.round(np.linspace(0, mppi_cfg.samples - 1, k)).astype(int)),
+                                             device=self.device) if k else None
+        self.stats = LoopStats(deadline_ms=c.period * 1e3)
+        self.errors = 0
+        self._fresh = True  # MPPI is at its reset plan
+
+    # --- reference ----------------------------------------------------------------------------------
+
+    @property
+    def path(self) -> Path | None:
+        """The reference path in use (None before the first points of kind "topic")."""
+        return self._path
+
+    def set_reference_points(self, points: Any) -> None:
+        """Track the path through ``points (n, 2)`` (odom frame) from now on, whatever the reference kind.
+
+        The path is closed when its ends meet within ``reference.closed_tolerance``. The MPPI plan is kept
+        (a warm start); the closest-point search starts afresh. Bad points raise ``ValueError``.
+        """
+        pts = np.asarray(points, dtype=float)
+        if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 2:
+            raise ValueError(f"reference points must have shape (n >= 2, 2), got {pts.shape}")
+        if not np.all(np.isfinite(pts)):
+            raise ValueError("reference points must be finite")
+        closed = pts.shape[0] >= 3 and float(np.hypot(*(pts[-1] - pts[0]))) <= self.config.reference.closed_tolerance
+        path = Path.from_points(pts, closed=closed)
+        self.mppi.cost = TrackingCost(path, self._cost_config, device=self.device, dtype=self.dtype)
+        self._path = path
+
+    # --- stepping -------------------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """A new run, or the history was reset: MPPI back to its reset plan and seed, a standing start
+        (``a_{-1} = 0``), and the cost's closest-point hint forgotten."""
+        self.mppi.reset(self._reset_nominal, previous_action=torch.zeros(ACTION_DIM))
+        reset_cost = getattr(self.mppi.cost, "reset", None)
+        if callable(reset_cost):
+            reset_cost()
+        self._fresh = True
+
+    def step(self, *, states: Any, actions: Any, current_state: Any, want_rollouts: bool = False) -> ControlOutput:
+        """The command for ``current_state (13,)`` given the history ``states (n, 13)`` and ``actions (n, 2)``
+        (oldest first, ``n`` may be below ``M``; only the last ``M`` rows are used). Never raises."""
+        started = time.perf_counter()
+        try:
+            out = self._step(states, actions, current_state, want_rollouts)
+        except Exception as exc:  # the control loop must go on: report, go neutral, start afresh
+            out = self._failed(f"{type(exc).__name__}: {exc}")
+        loop_ms = (time.perf_counter() - started) * 1e3
+        self.stats.record(loop_ms)
+        return out._replace(loop_ms=loop_ms)
+
+    def warm_up(self) -> bool:
+        """One MPPI step at rest at the reference's start, then ``reset``: first-call allocations and
+        compilation happen here, not in a control period. False (nothing done) without a reference."""
+        if self._path is None:
+            return False
+        start = self._path.start_pose()
+        state = torch.zeros(STATE_DIM, dtype=self.dtype, device=self.device)
+        state[0], state[1], state[5], state[6] = start.x, start.y, math.sin(0.5 * start.yaw), math.cos(0.5 * start.yaw)
+        m = self.history  # the shape of every step once the history is full
+        history = History(state.expand(m, -1).clone(), torch.zeros(m, ACTION_DIM, dtype=self.dtype, device=self.device))
+        try:
+            result = self.mppi.step(state, history)
+            if self._ikd is not None:
+                self._ikd(history, state, result.nominal_trajectory)
+            result.action.cpu()
+            if getattr(self.mppi.config, "cuda_graph", False):
+                self.mppi.capture(state, history)
+        finally:
+            self.reset()
+        return True
+
+    def _neutral(self, level: Level, message: str) -> ControlOutput:
+        return ControlOutput(np.zeros(ACTION_DIM), level, message, None, None, None, 0.0)
+
+    def _failed(self, message: str) -> ControlOutput:
+        self.errors += 1
+        try:
+            self.reset()
+        except Exception as exc:  # pragma: no cover - MPPI.reset does not fail on a valid runtime
+            message += f" (and the reset failed: {type(exc).__name__}: {exc})"
+        return self._neutral(Level.ERROR, message)
+
+    def _hold(self, message: str) -> ControlOutput:
+        if not self._fresh:
+            self.reset()
+        return self._neutral(Level.WARN, message)
+
+    def _step(self, states: Any, actions: Any, current_state: Any, want_rollouts: bool) -> ControlOutput:
+        states = np.asarray(states)
+        actions = np.asarray(actions)
+        current = np.asarray(current_state)
+        if states.ndim != 2 or states.shape[1] != STATE_DIM:
+            raise ValueError(f"history states must have shape (n, {STATE_DIM}), got {states.shape}")
+        if actions.shape != (states.shape[0], ACTION_DIM):
+            raise ValueError(f"history actions must have shape ({states.shape[0]}, {ACTION_DIM}), got {actions.shape}")
+        if current.shape != (STATE_DIM,):
+            raise ValueError(f"current_state must have shape ({STATE_DIM},), got {current.shape}")
+        if self._path is None:
+            return self._hold("no reference yet")
+        rows = min(states.shape[0], self.history)
+        if rows < self.min_history:
+            return self._hold(f"history {rows}/{self.min_history} steps")
+        states, actions = states[states.shape[0] - rows:], actions[actions.shape[0] - rows:]
+        for name, value in (("current_state", current), ("history states", states), ("history actions", actions)):
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"{name} hold non-finite values")
+
+        kw = dict(dtype=self.dtype, device=self.device)
+        history = History(torch.as_tensor(states, **kw), torch.as_tensor(actions, **kw))
+        state = torch.as_tensor(current, **kw)
+        previous = history.actions[-1] if rows else None
+        self._fresh = False
+        result = self.mppi.step(state, history, previous_action=previous, return_samples=want_rollouts)
+        command = result.action
+        if self._ikd is not None:
+            command = self._ikd(history, state, result.nominal_trajectory)[0]
+            command = torch.clamp(command, min=self._action_min, max=self._action_max)
+        parts = [command.reshape(-1), result.nominal_trajectory.reshape(-1)]
+        context = self._context()
+        if context is not None:
+            parts.append(context)
+        host = torch.cat(parts).detach().to("cpu", torch.float64).numpy()  # the one host sync of the step
+        n_plan = result.nominal_trajectory.numel()
+        action, plan = host[:ACTION_DIM], host[ACTION_DIM:ACTION_DIM + n_plan].reshape(-1, STATE_DIM)
+        if not (np.all(np.isfinite(action)) and np.all(np.isfinite(plan))):
+            raise FloatingPointError(f"MPPI gave a non-finite {'action' if not np.all(np.isfinite(action)) else 'plan'}")
+        rollouts = None
+        if want_rollouts and self._marker_index is not None and result.samples is not None:
+            rollouts = result.samples.trajectories[self._marker_index].detach().to("cpu", torch.float64).numpy()
+        return ControlOutput(action.copy(), Level.OK, "ok", plan.copy(), rollouts,
+                             host[ACTION_DIM + n_plan:].copy() if context is not None else None, 0.0)
+
+    def _context(self) -> torch.Tensor | None:
+        """The FKD context ``(d,)`` of this step: optcar's summary token, the mean of anycar's tokens."""
+        if self._ikd is not None:
+            return None
+        ctx = getattr(self.mppi.dynamics, "last_context", None)
+        c = getattr(ctx, "c", None)
+        if not isinstance(c, torch.Tensor):
+            return None
+        return c[0] if c.ndim == 2 else c[0].mean(0)
