@@ -37,8 +37,12 @@ $(COLCON_STAMP): $(SETUP_STAMP) $(ROS_SOURCES)
 test: setup
 	$(VPY) -m pytest $(PYTEST_ARGS)
 
+DEMO_OUT ?= runs/demo
+
+# The ROS closed loop of the README: the whole stack against the mock vehicle, in lockstep sim time.
 demo: setup
-	$(VPY) -m optcar_core.cli demo
+	rm -rf $(DEMO_OUT)
+	bash launch_scripts/sim_closed_loop.sh --terrain road --speed 4 --seconds 15 --out $(DEMO_OUT)
 
 bench: setup
 	$(VPY) -m optcar_core.cli bench dynamics

@@ -30,3 +30,45 @@ fi
 export OPTCAR_PYTHON
 OPTCAR_CONFIG_DIR="$OPTCAR_ROOT/optcar_ros/config"
 export OPTCAR_CONFIG_DIR
+
+# --- process management: every process a launcher starts is stopped when it exits --------------
+# optcar_start NAME CMD...   start CMD in the background, its output in $OPTCAR_LOG_DIR/NAME.log
+# optcar_stop NAME           SIGINT, then SIGTERM, then SIGKILL, a few seconds apart
+# The EXIT/INT/TERM trap stops whatever is still running, also on failure or Ctrl-C.
+OPTCAR_LOG_DIR="${OPTCAR_LOG_DIR:-$(mktemp -d -t optcar-logs.XXXXXX)}"
+export OPTCAR_LOG_DIR
+declare -gA OPTCAR_PIDS=()
+
+optcar_start() {
+  local name="$1"; shift
+  "$@" >"$OPTCAR_LOG_DIR/$name.log" 2>&1 &
+  OPTCAR_PIDS[$name]=$!
+}
+
+optcar_alive() { kill -0 "${OPTCAR_PIDS[$1]}" 2>/dev/null; }
+
+optcar_stop() {
+  local name="$1" pid="${OPTCAR_PIDS[$1]:-}" sig waited
+  [ -n "$pid" ] || return 0
+  for sig in INT TERM KILL; do
+    kill -0 "$pid" 2>/dev/null || break
+    kill -s "$sig" "$pid" 2>/dev/null || true
+    for waited in 1 2 3 4 5 6 7 8 9 10; do
+      kill -0 "$pid" 2>/dev/null || break
+      sleep 0.5
+    done
+  done
+  wait "$pid" 2>/dev/null || true
+  unset "OPTCAR_PIDS[$name]"
+}
+
+optcar_stop_all() {
+  local name
+  for name in "${!OPTCAR_PIDS[@]}"; do optcar_stop "$name"; done
+}
+
+optcar_log_tail() { echo "--- $1 (last lines of $OPTCAR_LOG_DIR/$1.log)" >&2; tail -n 25 "$OPTCAR_LOG_DIR/$1.log" >&2 || true; }
+
+trap 'optcar_stop_all' EXIT
+trap 'optcar_stop_all; exit 130' INT
+trap 'optcar_stop_all; exit 143' TERM

@@ -19,5 +19,13 @@ setup(
     ],
     install_requires=["setuptools"],
     zip_safe=True,
-    entry_points={"console_scripts": []},
+    entry_points={"console_scripts": [
+        "odom_ingest = optcar_ros.odom_ingest:main",
+        "history_buffer = optcar_ros.history_buffer:main",
+        "mppi_controller = optcar_ros.mppi_controller:main",
+        "pwm_output = optcar_ros.pwm_output:main",
+        "mock_vehicle = optcar_ros.mock_vehicle:main",
+        "optcar_compose = optcar_ros.compose:main",
+        "bag_recorder = optcar_ros.recorder:main",
+    ]},
 )

@@ -259,8 +259,9 @@ class FKDDynamics:
             m = self.model.config.history if self.model.has_history else 0
             state = torch.zeros(STATE_DIM, device=self.device, dtype=dtype)
             state[6] = 1.0
-            context = self.prepare(History(state.expand(m, -1), torch.zeros(m, ACTION_DIM, device=self.device,
-                                                                             dtype=dtype)), state)
+            history = History(state.expand(m, -1).contiguous(),  # contiguous like a real history: no recompile
+                              torch.zeros(m, ACTION_DIM, device=self.device, dtype=dtype))
+            context = self.prepare(history, state)
             for k in (samples, 1):
                 self.rollout(state, torch.zeros(k, horizon, ACTION_DIM, device=self.device, dtype=dtype), context)
 

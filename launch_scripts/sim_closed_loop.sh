@@ -1,0 +1,104 @@
+#!/usr/bin/env bash
+# The whole stack against the mock vehicle, in lockstep simulated time, over DDS on this machine.
+#
+#   launch_scripts/sim_closed_loop.sh --terrain road --speed 4 --seconds 15 --out DIR [--model CKPT|dbm]
+#
+# Starts the bag recorder (every topic, into DIR/bag, MCAP), the composed stack (odom_ingest,
+# history_buffer, mppi_controller, pwm_output) and the mock vehicle with optcar_ros/config/sim.yaml,
+# waits for the run to complete, stops everything, and writes DIR/summary.json (tte, vte, steps,
+# loop_p50_ms, loop_p99_ms, deadline_misses, ...) and DIR/birdseye.png from the recorded bag.
+# Exits 0 once the run has completed. Default controller: the shipped checkpoint
+# (checkpoints/optcar.pt) when one exists, otherwise DBM-MPPI.
+set -euo pipefail
+# shellcheck source=common.sh
+source "$(dirname "$0")/common.sh"
+
+terrain=road speed=4 seconds=15 out="" model="" samples="" timeout_s=1800
+usage() { sed -n '2,12p' "$0" >&2; exit 2; }
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --terrain) terrain="$2"; shift 2 ;;
+    --speed) speed="$2"; shift 2 ;;
+    --seconds) seconds="$2"; shift 2 ;;
+    --out) out="$2"; shift 2 ;;
+    --model) model="$2"; shift 2 ;;
+    --samples) samples="$2"; shift 2 ;;
+    --timeout) timeout_s="$2"; shift 2 ;;
+    -h|--help) usage ;;
+    *) echo "sim_closed_loop: unknown argument '$1'" >&2; usage ;;
+  esac
+done
+[ -n "$out" ] || { echo "sim_closed_loop: --out DIR is required" >&2; exit 2; }
+if [ -e "$out/bag" ]; then echo "sim_closed_loop: $out/bag exists; choose a new --out" >&2; exit 2; fi
+mkdir -p "$out"
+out="$(cd "$out" && pwd)"
+if [ -z "$model" ]; then
+  if [ -f "$OPTCAR_ROOT/checkpoints/optcar.pt" ]; then model="$OPTCAR_ROOT/checkpoints/optcar.pt"; else model=dbm; fi
+fi
+amplitude=$([ "$terrain" = road ] && echo 8.3 || echo 15.0)
+as_float() { case "$1" in *.*|*[eE]*) echo "$1" ;; *) echo "$1.0" ;; esac; }  # ROS parameters are typed
+speed=$(as_float "$speed"); seconds=$(as_float "$seconds")
+
+# The run's own parameters, on top of sim.yaml (a later --params-file wins).
+{
+  echo "mppi_controller:"
+  echo "  ros__parameters:"
+  echo "    model: \"$model\""
+  echo "    sysid: \"plant:$terrain\""
+  echo "    cost: {v_ref: $speed}"
+  echo "    reference: {kind: figure8, amplitude: $amplitude}"
+  [ -n "$samples" ] && echo "    mppi: {samples: $samples}"
+  echo "mock_vehicle:"
+  echo "  ros__parameters:"
+  echo "    terrain: \"$terrain\""
+  echo "    seconds: $seconds"
+  echo "    amplitude: $amplitude"
+  echo "    odom_subscribers: 2        # odom_ingest and the recorder"
+} >"$out/params.yaml"
+
+ros_args=(--ros-args --params-file "$OPTCAR_CONFIG_DIR/sim.yaml" --params-file "$out/params.yaml")
+echo "sim_closed_loop: terrain $terrain, $speed m/s, $seconds s, model $model; ROS_DOMAIN_ID $ROS_DOMAIN_ID; logs in $OPTCAR_LOG_DIR" >&2
+optcar_start recorder "$OPTCAR_PYTHON" -m optcar_ros.recorder --ros-args -p "output_dir:=$out/bag" -p use_sim_time:=true
+optcar_start stack "$OPTCAR_PYTHON" -m optcar_ros.compose "${ros_args[@]}"
+# The mock vehicle starts the clock soon after it sees the stack; by then the recorder must record the
+# stack's topics, or the first commands are missing from the bag (its discovery can lag by seconds).
+waited=0
+until grep -q "recording /optcar/cmd " "$OPTCAR_LOG_DIR/recorder.log" 2>/dev/null; do
+  for name in stack recorder; do
+    if ! optcar_alive "$name"; then
+      echo "sim_closed_loop: the $name process stopped before the run started" >&2
+      optcar_log_tail "$name"; exit 1
+    fi
+  done
+  if [ "$waited" -gt 1200 ]; then
+    echo "sim_closed_loop: the recorder did not subscribe to /optcar/cmd within 60 s" >&2
+    optcar_log_tail recorder; exit 1
+  fi
+  sleep 0.05; waited=$((waited + 1))
+done
+optcar_start mock "$OPTCAR_PYTHON" -m optcar_ros.mock_vehicle "${ros_args[@]}"
+
+start=$SECONDS
+while optcar_alive mock; do
+  for name in stack recorder; do
+    if ! optcar_alive "$name"; then
+      echo "sim_closed_loop: the $name process stopped before the run completed" >&2
+      optcar_log_tail "$name"; exit 1
+    fi
+  done
+  if [ $((SECONDS - start)) -gt "$timeout_s" ]; then
+    echo "sim_closed_loop: no completion within $timeout_s s" >&2; optcar_log_tail mock; exit 1
+  fi
+  sleep 0.5
+done
+if ! wait "${OPTCAR_PIDS[mock]}"; then
+  echo "sim_closed_loop: the mock vehicle failed" >&2; optcar_log_tail mock; exit 1
+fi
+unset "OPTCAR_PIDS[mock]"
+optcar_stop stack
+optcar_stop recorder
+cp "$OPTCAR_LOG_DIR"/*.log "$out/" 2>/dev/null || true
+
+"$OPTCAR_PYTHON" -m optcar_core.eval.sim_report --bag "$out/bag" --v-ref "$speed" --amplitude "$amplitude" \
+  --out "$out" --json >"$out/summary.json"
+"$OPTCAR_PYTHON" -c 'import json, sys; s = json.load(open(sys.argv[1])); print("\n".join(f"{k}: {v}" for k, v in s.items()))' "$out/summary.json"

@@ -1,0 +1,47 @@
+# The stack on the car: odom_ingest, history_buffer, mppi_controller, pwm_output.
+# Used by optcar_ros/launch/vehicle_launch.py and launch_scripts/vehicle.sh (--ros-args --params-file).
+# Every key is a declared parameter; an unknown key or a value out of range stops the node at start-up.
+/**:
+  ros__parameters:
+    actuation:                  # calibrate with docs/deployment.md; both maps are hard-clamped to [min_us, max_us]
+      esc:
+        pulses: {neutral_us: 1500.0, min_us: 1000.0, max_us: 2000.0}
+        v_full: 8.0             # m/s at full forward effort (feedforward scale)
+        v_reverse: 2.0          # m/s at full reverse effort
+        slew_us_per_s: 4000.0
+      servo:
+        pulses: {neutral_us: 1500.0, min_us: 1100.0, max_us: 1900.0}
+        steer_max: 0.41         # rad at max_us
+        slew_us_per_s: 6000.0
+      gains: {kp: 0.15, kd: 0.0}
+
+odom_ingest:
+  ros__parameters:
+    odom_topic: /odom           # SuperOdometry's output
+    frame_id: odom
+    child_frame_id: base_link
+    max_age: 0.2
+    jump_distance: 0.5
+    max_gap: 0.1
+
+history_buffer:
+  ros__parameters:
+    steps: 250
+
+mppi_controller:
+  ros__parameters:
+    trigger: timer              # 50 Hz on the node clock
+    max_history_age: 0.1
+    model: dbm                  # or the path of a checkpoint (.pt)
+    sysid: target               # DBM parameters when model is dbm
+    device: auto
+    delay_steps: 2
+    mppi: {samples: 600, horizon: 50}
+    cost: {v_ref: 4.0}
+    reference: {kind: figure8, amplitude: 8.3}
+
+pwm_output:
+  ros__parameters:
+    backend: sysfs              # topic | sysfs | pca9685
+    watchdog_timeout: 0.1
+    sysfs: {root: /sys/class/pwm, chip: 0, esc_channel: 0, servo_channel: 1}

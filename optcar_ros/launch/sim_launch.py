@@ -1,0 +1,40 @@
+"""The stack against the mock vehicle in lockstep sim time (full ROS 2 install):
+``ros2 launch optcar_ros sim_launch.py terrain:=road speed:=4.0 seconds:=15.0``.
+
+The same nodes, ``config/sim.yaml`` and run overrides as ``launch_scripts/sim_closed_loop.sh``, which
+also records the bag and writes the summary; use that script for the contract run.
+"""
+
+import os
+import tempfile
+
+from ament_index_python.packages import get_package_share_directory
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument, OpaqueFunction
+from launch.substitutions import LaunchConfiguration
+from launch_ros.actions import Node
+
+
+def _nodes(context):
+    terrain = LaunchConfiguration("terrain").perform(context)
+    speed = float(LaunchConfiguration("speed").perform(context))
+    seconds = float(LaunchConfiguration("seconds").perform(context))
+    amplitude = 8.3 if terrain == "road" else 15.0
+    overrides = tempfile.NamedTemporaryFile("w", suffix=".yaml", prefix="optcar-sim-", delete=False)
+    with overrides:  # per-node sections, as the shell launcher writes them
+        overrides.write(f"mppi_controller:\n  ros__parameters:\n    sysid: 'plant:{terrain}'\n"
+                        f"    cost: {{v_ref: {speed}}}\n    reference: {{kind: figure8, amplitude: {amplitude}}}\n"
+                        f"mock_vehicle:\n  ros__parameters:\n    terrain: '{terrain}'\n    seconds: {seconds}\n"
+                        f"    amplitude: {amplitude}\n")
+    sim = os.path.join(get_package_share_directory("optcar_ros"), "config", "sim.yaml")
+    return [Node(package="optcar_ros", executable="optcar_compose", output="screen", parameters=[sim, overrides.name]),
+            Node(package="optcar_ros", executable="mock_vehicle", output="screen", parameters=[sim, overrides.name])]
+
+
+def generate_launch_description():
+    return LaunchDescription([
+        DeclareLaunchArgument("terrain", default_value="road"),
+        DeclareLaunchArgument("speed", default_value="4.0"),
+        DeclareLaunchArgument("seconds", default_value="15.0"),
+        OpaqueFunction(function=_nodes),
+    ])

@@ -1,0 +1,89 @@
+"""What every OptCar node shares: QoS profiles, the diagnostics publisher and the process entry point."""
+
+from __future__ import annotations
+
+import signal
+import sys
+from typing import Callable, Mapping, Sequence
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+
+from .convert import diagnostics_to_message
+from .params import ParameterError
+
+__all__ = ["STACK_QOS", "SENSOR_QOS", "Diagnostics", "run_nodes"]
+
+STACK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+SENSOR_QOS = qos_profile_sensor_data
+
+
+class Diagnostics:
+    """Publishes one node's DiagnosticStatus (name ``optcar/<node>``) on ``/diagnostics``."""
+
+    def __init__(self, node: Node):
+        self.node = node
+        self.name = f"optcar/{node.get_name()}"
+        self._pub = node.create_publisher(DiagnosticArray, "/diagnostics", STACK_QOS)
+        self.level = "OK"
+
+    def publish(self, level: str, message: str, values: Mapping[str, object]) -> None:
+        self.level = level
+        stamp = self.node.get_clock().now().to_msg()
+        self._pub.publish(diagnostics_to_message(stamp, self.name, level, message, values))
+
+
+def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None, *,
+              multithreaded: bool = False) -> int:
+    """Create the nodes, spin them in one executor until SIGINT/SIGTERM, and clean up.
+
+    A node whose parameters are refused (``ParameterError``) or whose configuration fails
+    (``ValueError``) ends the process with status 2 and the message on stderr: fail fast.
+    """
+    rclpy.init(args=args)
+    nodes: list[Node] = []
+    executor = MultiThreadedExecutor() if multithreaded else SingleThreadedExecutor()
+    stop = {"flag": False}
+
+    def on_signal(signum, frame):  # stop spinning; the finally block closes everything
+        stop["flag"] = True
+        executor.wake()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    status = 0
+    try:
+        for make in factories:
+            node = make()
+            nodes.append(node)
+            executor.add_node(node)
+        while rclpy.ok() and not stop["flag"] and not any(getattr(n, "finished", False) for n in nodes):
+            executor.spin_once(timeout_sec=0.1)
+    except (ParameterError, ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        status = 2
+    except Exception as exc:  # e.g. a hardware backend that cannot open: fail fast, with the cause
+        print(f"error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        status = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        for node in reversed(nodes):
+            close = getattr(node, "close", None)
+            if close is not None:
+                try:
+                    close()
+                except Exception as exc:  # closing must reach every node
+                    print(f"error while closing {node.get_name()}: {exc}", file=sys.stderr)
+            executor.remove_node(node)
+            node.destroy_node()
+        executor.shutdown()
+        if rclpy.ok():
+            rclpy.shutdown()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    if status == 0:
+        status = max((getattr(n, "exit_status", 0) for n in nodes), default=0)
+    return status

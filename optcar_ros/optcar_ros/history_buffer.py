@@ -1,0 +1,91 @@
+"""history_buffer: the last M grid states and the commands applied in them, for the controller.
+
+Subscribes ``/optcar/state`` (nav_msgs/Odometry), ``/optcar/cmd`` (sensor_msgs/JointState) and
+``/optcar/reset`` (std_msgs/String); publishes ``/optcar/history`` (std_msgs/Float32MultiArray,
+``(n+1) x 15``: the layout is in ``optcar_core.stack.history``) after every state, and
+``/optcar/history_valid`` (std_msgs/Bool: full and consecutive). A reset clears it. The pairing is
+``optcar_core.stack.history.HistoryAssembler``; this node only converts messages.
+"""
+
+from __future__ import annotations
+
+from nav_msgs.msg import Odometry
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool, Float32MultiArray, String
+
+from optcar_core.stack.history import HistoryAssembler, pack
+
+from .common import STACK_QOS, Diagnostics, run_nodes
+from .convert import ConversionError, history_to_message, message_to_command, odometry_to_sample
+from .params import check_unknown, declare_values
+
+__all__ = ["HistoryBufferNode", "main"]
+
+
+class HistoryBufferNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("history_buffer", **kwargs)
+        declare_values(self, {"steps": (250, "M: history length in grid steps"),
+                              "dt": (0.02, "grid period [s]"),
+                              "diagnostics_period": (1.0, "seconds of node clock between diagnostics")},
+                       ranges={"steps": (1, 100000), "dt": (0.001, 1.0), "diagnostics_period": (0.01, 60.0)})
+        check_unknown(self)
+        self.assembler = HistoryAssembler(self.get_parameter("steps").value, dt=self.get_parameter("dt").value)
+        self.history_pub = self.create_publisher(Float32MultiArray, "/optcar/history", STACK_QOS)
+        self.valid_pub = self.create_publisher(Bool, "/optcar/history_valid", STACK_QOS)
+        self.diagnostics = Diagnostics(self)
+        # odom_ingest publishes a reset just before the state that caused it. The executor serves ready
+        # subscriptions in creation order, so with the reset subscription first a reset that arrives
+        # with its state clears the history before that state is appended (and not after, which would
+        # publish one history spanning the jump and then drop the new segment's first state).
+        self.create_subscription(String, "/optcar/reset", self.on_reset, STACK_QOS)
+        self.create_subscription(Odometry, "/optcar/state", self.on_state, STACK_QOS)
+        self.create_subscription(JointState, "/optcar/cmd", self.on_command, STACK_QOS)
+        self.refused = 0
+        self.resets = 0
+        self._diag_period = self.get_parameter("diagnostics_period").value
+        self._last_diag = None
+
+    def on_command(self, msg: JointState) -> None:
+        try:
+            stamp, action = message_to_command(msg)
+            self.assembler.on_command(stamp, action)
+        except (ConversionError, ValueError) as exc:
+            self.refused += 1
+            self.get_logger().warn(f"/optcar/cmd refused: {exc}", throttle_duration_sec=1.0)
+
+    def on_reset(self, msg: String) -> None:
+        self.resets += 1
+        self.get_logger().info(f"history cleared: {msg.data}")
+        self.assembler.clear()
+
+    def on_state(self, msg: Odometry) -> None:
+        try:
+            sample = odometry_to_sample(msg)
+            self.assembler.on_state(sample.stamp, sample.state)
+        except (ConversionError, ValueError) as exc:
+            self.refused += 1
+            self.get_logger().warn(f"/optcar/state refused: {exc}", throttle_duration_sec=1.0)
+            return
+        snapshot = self.assembler.snapshot()
+        if snapshot is None:
+            return
+        self.history_pub.publish(history_to_message(msg.header.stamp, pack(snapshot)))
+        self.valid_pub.publish(Bool(data=bool(snapshot.valid)))
+        now = sample.stamp
+        if self._last_diag is None or now - self._last_diag >= self._diag_period or now < self._last_diag:
+            self._last_diag = now
+            values = dict(self.assembler.counts) | {"rows": len(snapshot.stamps), "valid": snapshot.valid,
+                                                    "refused": self.refused, "resets": self.resets}
+            level = "OK" if snapshot.valid else "WARN"
+            self.diagnostics.publish(level, "full" if snapshot.valid else
+                                     f"filling: {len(snapshot.stamps)}/{self.assembler.steps} steps", values)
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_nodes([HistoryBufferNode], args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

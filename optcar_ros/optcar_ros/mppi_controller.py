@@ -1,0 +1,167 @@
+"""mppi_controller: MPPI at 50 Hz over the history, publishing the command and what it predicted.
+
+Subscribes ``/optcar/history`` (std_msgs/Float32MultiArray) and, with ``reference.kind: topic``,
+``/optcar/reference`` (nav_msgs/Path). Publishes ``/optcar/cmd`` (sensor_msgs/JointState, stamped
+with the state it was planned from), ``~/plan`` (nav_msgs/Path), ``~/rollouts``
+(visualization_msgs/MarkerArray, only while subscribed), ``~/context`` (std_msgs/Float32MultiArray)
+and ``/diagnostics`` (loop time p50/p99, deadline misses, errors).
+
+``trigger: timer`` (the vehicle) runs a step every ``period`` on the node clock in the controller's
+own callback group, from the latest history; a history older than ``max_history_age`` gives
+neutral. ``trigger: history`` (lockstep simulation) runs one step per history message, so each
+simulated step gets exactly one command. The control itself is
+``optcar_core.stack.controller.ControllerRuntime``: neutral until the history is long enough, and
+neutral with an error diagnostic (never a crash) when the model throws or returns non-finite values.
+"""
+
+from __future__ import annotations
+
+from nav_msgs.msg import Path as PathMsg
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float32MultiArray
+from visualization_msgs.msg import MarkerArray
+
+from optcar_core.stack.controller import ControllerConfig, ControllerRuntime
+from optcar_core.stack.history import unpack
+
+from .common import STACK_QOS, Diagnostics, run_nodes
+from .convert import (ConversionError, command_to_message, message_to_history, message_to_points, path_to_message,
+                      rollouts_to_markers, vector_to_message)
+from .params import ParameterError, check_unknown, declare_record, declare_values
+
+__all__ = ["MppiControllerNode", "main"]
+
+RANGES = {
+    "history": (1, 100000), "min_history": (-1, 100000), "period": (0.001, 1.0), "rollout_markers": (0, 1000),
+    "mppi.samples": (2, 1_000_000), "mppi.horizon": (1, 1000), "mppi.dt": (0.001, 1.0), "mppi.lambda_": (1e-9, 1e9),
+    "mppi.knot_spacing": (1, 1000), "mppi.control_cost": (0.0, 1e6), "mppi.iterations": (1, 100),
+    "mppi.seed": (0, 2**31 - 1), "cost.v_ref": (0.0, 20.0), "cost.gamma": (1e-6, 1.0), "cost.w_p": (0.0, 1e6),
+    "cost.w_psi": (0.0, 1e6), "cost.w_v": (0.0, 1e6), "cost.lateral_factor": (0.0, 1e6),
+    "cost.search_window": (0.01, 1000.0), "reference.amplitude": (0.1, 1000.0), "delay_steps": (0, 50),
+}
+DESCRIPTIONS = {
+    "model": "'dbm', or a checkpoint path (.pt)",
+    "sysid": "DBM parameters: vehicle preset, YAML path, or 'plant:<terrain>'",
+    "device": "torch device: cpu, cuda, cuda:N or auto",
+    "history": "M: history steps given to the model",
+    "min_history": "history steps needed before driving",
+    "period": "control period and deadline [s]; equals mppi.dt",
+    "delay_steps": "actuation delay [control steps] that the DBM rollout compensates",
+    "mppi.samples": "K: sampled action sequences",
+    "mppi.horizon": "N: horizon steps",
+    "cost.v_ref": "reference speed [m/s]",
+    "reference.kind": "'figure8' or 'topic' (/optcar/reference)",
+    "reference.amplitude": "figure-8 amplitude A [m]",
+}
+
+
+class MppiControllerNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("mppi_controller", **kwargs)
+        declare_values(self, {
+            "trigger": ("timer", "'timer' (period on the node clock) or 'history' (one step per history message)"),
+            "max_history_age": (0.1, "[s] older history (node clock) gives neutral in trigger 'timer'"),
+            "diagnostics_every": (10, "control steps between diagnostics (and on every level change)"),
+        }, ranges={"max_history_age": (0.0, 60.0), "diagnostics_every": (1, 100000)})
+        self.params = declare_record(self, ControllerConfig, descriptions=DESCRIPTIONS, ranges=RANGES)
+        check_unknown(self)
+        self.trigger = self.get_parameter("trigger").value
+        if self.trigger not in ("timer", "history"):
+            raise ParameterError(f"node 'mppi_controller': parameter 'trigger' must be 'timer' or 'history', "
+                                 f"got {self.trigger!r}")
+        self.max_age = self.get_parameter("max_history_age").value
+        self.every = self.get_parameter("diagnostics_every").value
+        self.config = self.params.read()
+        self.runtime = ControllerRuntime(self.config)
+        self.runtime.warm_up()
+        self.add_on_set_parameters_callback(self.params.validate)
+
+        self.group = MutuallyExclusiveCallbackGroup()
+        self.cmd_pub = self.create_publisher(JointState, "/optcar/cmd", STACK_QOS)
+        self.plan_pub = self.create_publisher(PathMsg, "~/plan", STACK_QOS)
+        self.rollouts_pub = self.create_publisher(MarkerArray, "~/rollouts", STACK_QOS)
+        self.context_pub = self.create_publisher(Float32MultiArray, "~/context", STACK_QOS)
+        self.diagnostics = Diagnostics(self)
+        self.create_subscription(Float32MultiArray, "/optcar/history", self.on_history, STACK_QOS,
+                                 callback_group=self.group)
+        if self.config.reference.kind == "topic":
+            self.create_subscription(PathMsg, "/optcar/reference", self.on_reference, STACK_QOS,
+                                     callback_group=self.group)
+        if self.trigger == "timer":
+            self.create_timer(self.config.period, self.control_step, callback_group=self.group)
+        self.latest = None  # (stamp message, packed history)
+        self.steps = 0
+        self.history_valid = False
+        self._level = None
+        self.get_logger().info(f"controller ready: {self.runtime.model_name}, K = {self.config.mppi.samples}, "
+                               f"N = {self.config.mppi.horizon}, trigger {self.trigger}")
+
+    def on_history(self, msg: Float32MultiArray) -> None:
+        try:
+            stamp, packed = message_to_history(msg)
+        except ConversionError as exc:
+            self.get_logger().error(f"/optcar/history refused: {exc}", throttle_duration_sec=1.0)
+            return
+        self.latest = (stamp, packed)
+        if self.trigger == "history":
+            self.control_step()
+
+    def on_reference(self, msg: PathMsg) -> None:
+        try:
+            self.runtime.set_reference_points(message_to_points(msg))
+        except (ConversionError, ValueError) as exc:
+            self.diagnostics.publish("ERROR", f"reference refused: {exc}", self._values())
+
+    def control_step(self) -> None:
+        if self.latest is None:
+            return self._publish_neutral(None, "WARN", "no history yet")
+        stamp, packed = self.latest
+        if self.trigger == "timer":
+            age = self.get_clock().now().nanoseconds * 1e-9 - stamp
+            if age > self.max_age:
+                return self._publish_neutral(stamp, "WARN", f"history stale ({age:.3f} s old)")
+        history = unpack(packed)
+        self.history_valid = history.states.shape[0] >= self.runtime.history
+        want_rollouts = self.rollouts_pub.get_subscription_count() > 0
+        out = self.runtime.step(states=history.states, actions=history.actions, current_state=history.current_state,
+                                want_rollouts=want_rollouts)
+        self.cmd_pub.publish(command_to_message(stamp, out.action))
+        if out.plan is not None:
+            self.plan_pub.publish(path_to_message(stamp, out.plan))
+        if out.rollouts is not None:
+            self.rollouts_pub.publish(rollouts_to_markers(stamp, out.rollouts))
+        if out.context is not None:
+            self.context_pub.publish(vector_to_message(out.context))
+        self._count_and_report(out.level.name, out.message)
+
+    def _publish_neutral(self, stamp, level: str, message: str) -> None:
+        now = self.get_clock().now().to_msg() if stamp is None else stamp
+        self.cmd_pub.publish(command_to_message(now, (0.0, 0.0)))
+        self._count_and_report(level, message)
+
+    def _count_and_report(self, level: str, message: str) -> None:
+        self.steps += 1
+        if level != self._level or self.steps % self.every == 0:
+            if level != self._level and level != "OK":
+                # one call site per severity: rclpy refuses a call site whose severity changes
+                if level == "ERROR":
+                    self.get_logger().error(f"controller {level}: {message}")
+                else:
+                    self.get_logger().warn(f"controller {level}: {message}")
+            self._level = level
+            self.diagnostics.publish(level, message, self._values())
+
+    def _values(self) -> dict:
+        return self.runtime.stats.as_dict() | {"steps": self.steps, "errors": self.runtime.errors,
+                                               "history_valid": self.history_valid,
+                                               "model": self.runtime.model_name}
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_nodes([MppiControllerNode], args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,242 @@
+"""Node parameters from the core's dataclass records: typed, described, ranged and validated.
+
+Every node keeps its settings in an ``optcar_core`` dataclass (``ControllerConfig``,
+``MockVehicleConfig``, ...). ``declare_record`` declares one ROS parameter per field, nested records
+flattened to dotted names (``mppi.samples``, ``actuation.esc.pulses.neutral_us``), with the type
+taken from the annotation, a description, and the ranges given. ``read_record`` builds the record
+back from the parameters, so the dataclass's own checks apply. A bad value therefore fails at start-up
+with a message that names the parameter (``ParameterError``); at run time the node's on-set callback
+(``RecordParameters.validate``) refuses a change the record would refuse.
+
+ROS parameters have no null, so an optional field is declared with a sentinel: ``-1`` for an optional
+integer and ``0.0`` for an optional positive float both mean "None" (the description says so).
+A parameter in the parameters file that no node declares is an error too: a typo must not pass
+silently.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from typing import Any, Iterable, Mapping
+
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType, SetParametersResult
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException, ParameterException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+__all__ = ["ParameterError", "RecordParameters", "declare_record", "read_record", "declare_values", "check_unknown"]
+
+_NONE_INT = -1
+_NONE_FLOAT = 0.0
+
+
+class ParameterError(ValueError):
+    """A parameter that is missing, of the wrong type, out of range or refused by its record."""
+
+
+class _Field(typing.NamedTuple):
+    name: str       # dotted parameter name
+    kind: str       # "bool", "int", "float", "str", "floats"
+    optional: bool
+    default: Any
+
+
+def _kind(hint: Any) -> tuple[str, bool, Any]:
+    """(kind, optional, nested record type or None) of a field annotation."""
+    optional = False
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        optional = len(args) < len(typing.get_args(hint))
+        hint = args[0] if len(args) == 1 else hint
+        origin = typing.get_origin(hint)
+    if dataclasses.is_dataclass(hint):
+        return "record", optional, hint
+    if hint is bool:
+        return "bool", optional, None
+    if hint is int:
+        return "int", optional, None
+    if hint is float:
+        return "float", optional, None
+    if hint is str or hint is typing.Any:
+        return "str", optional, None
+    if origin in (tuple, list):
+        return "floats", optional, None
+    raise TypeError(f"no ROS parameter type for annotation {hint!r}")
+
+
+def _fields(cls: type, prefix: str, default: Any) -> list[_Field]:
+    hints = typing.get_type_hints(cls)
+    out = []
+    for f in dataclasses.fields(cls):
+        kind, optional, nested = _kind(hints[f.name])
+        name = f"{prefix}{f.name}"
+        value = getattr(default, f.name)
+        if kind == "record":
+            out.extend(_fields(nested, f"{name}.", value))
+        else:
+            out.append(_Field(name, kind, optional, value))
+    return out
+
+
+_TYPES = {"bool": ParameterType.PARAMETER_BOOL, "int": ParameterType.PARAMETER_INTEGER,
+          "float": ParameterType.PARAMETER_DOUBLE, "str": ParameterType.PARAMETER_STRING,
+          "floats": ParameterType.PARAMETER_DOUBLE_ARRAY}
+
+
+def _ros_value(field: _Field) -> Any:
+    value = field.default
+    if value is None:
+        return _NONE_INT if field.kind == "int" else _NONE_FLOAT if field.kind == "float" else ""
+    if field.kind == "floats":
+        return [float(v) for v in value]
+    if field.kind == "float":
+        return float(value)
+    if field.kind == "str":
+        return str(value)
+    return value
+
+
+def _record_value(field: _Field, value: Any) -> Any:
+    if field.optional and ((field.kind == "int" and value == _NONE_INT)
+                           or (field.kind == "float" and value == _NONE_FLOAT) or (field.kind == "str" and value == "")):
+        return None
+    if field.kind == "floats":
+        return tuple(float(v) for v in value)
+    return value
+
+
+def _descriptor(field: _Field, description: str, ranges: Mapping[str, tuple[float, float]],
+                read_only: bool) -> ParameterDescriptor:
+    text = description
+    if field.optional:
+        text += {"int": " (-1: none / the default)", "float": " (0.0: none / the default)"}.get(field.kind, "")
+    d = ParameterDescriptor(name=field.name, type=_TYPES[field.kind], description=text, read_only=read_only)
+    if field.name in ranges:
+        lo, hi = ranges[field.name]
+        if field.kind == "int":
+            d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+        elif field.kind == "float":
+            d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+        d.additional_constraints = f"range [{lo}, {hi}]" + (" or the 'none' sentinel" if field.optional else "")
+    return d
+
+
+def _nest(flat: Mapping[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in flat.items():
+        node = out
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = value
+    return out
+
+
+def _declare(node: Node, name: str, value: Any, descriptor: ParameterDescriptor) -> None:
+    try:
+        node.declare_parameter(name, value, descriptor)
+    except (InvalidParameterValueException, InvalidParameterTypeException, ParameterException) as exc:
+        override = getattr(node, "_parameter_overrides", {}).get(name)
+        given = "" if override is None else f" (given {override.value!r})"
+        raise ParameterError(f"node '{node.get_name()}': parameter '{name}'{given} is invalid: "
+                             f"{descriptor.description}; {descriptor.additional_constraints or 'see the type'}"
+                             f" [{type(exc).__name__}: {exc}]") from exc
+
+
+class RecordParameters:
+    """One record's parameters on a node: ``declare_record`` returns this."""
+
+    def __init__(self, node: Node, cls: type, prefix: str, fields: list[_Field], live: frozenset[str]):
+        self.node, self.cls, self.prefix, self.fields, self.live = node, cls, prefix, fields, live
+        self._by_name = {f.name: f for f in fields}
+
+    @property
+    def names(self) -> list[str]:
+        return [f.name for f in self.fields]
+
+    def values(self, overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """The record's fields as a nested mapping (``overrides``: parameter name -> new ROS value)."""
+        flat = {}
+        for f in self.fields:
+            value = (overrides or {}).get(f.name, None)
+            if value is None:
+                value = self.node.get_parameter(f.name).value
+            flat[f.name[len(self.prefix):]] = _record_value(f, value)
+        return _nest(flat)
+
+    def read(self, overrides: Mapping[str, Any] | None = None) -> Any:
+        from optcar_core.config import record_from_mapping
+
+        try:
+            return record_from_mapping(self.cls, self.values(overrides),
+                                       source=f"node '{self.node.get_name()}' parameters")
+        except (ValueError, TypeError) as exc:
+            raise ParameterError(f"node '{self.node.get_name()}': {exc}") from exc
+
+    def validate(self, params: Iterable[Parameter]) -> SetParametersResult:
+        """On-set check: refuse changes to non-live fields and values the record refuses."""
+        changes = {p.name: p.value for p in params if p.name in self._by_name}
+        if not changes:
+            return SetParametersResult(successful=True)
+        frozen = sorted(set(changes) - self.live)
+        if frozen:
+            return SetParametersResult(successful=False,
+                                       reason=f"{', '.join(frozen)}: read-only at run time, restart the node")
+        try:
+            self.read(changes)
+        except ParameterError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+
+def declare_record(node: Node, cls: type, *, prefix: str = "", default: Any = None,
+                   descriptions: Mapping[str, str] | None = None,
+                   ranges: Mapping[str, tuple[float, float]] | None = None,
+                   live: Iterable[str] = ()) -> RecordParameters:
+    """Declare a parameter per field of the dataclass ``cls`` (defaults from ``default`` or ``cls()``).
+
+    ``descriptions`` and ``ranges`` are keyed by the full parameter name; ``live`` names the
+    parameters that may change at run time (the others are read-only). Raises ``ParameterError``.
+    """
+    default = cls() if default is None else default
+    fields = _fields(cls, prefix, default)
+    descriptions, ranges, live = descriptions or {}, ranges or {}, frozenset(live)
+    for f in fields:
+        text = descriptions.get(f.name, f"{cls.__name__}.{f.name[len(prefix):]}")
+        _declare(node, f.name, _ros_value(f), _descriptor(f, text, ranges, f.name not in live))
+    return RecordParameters(node, cls, prefix, fields, live)
+
+
+def read_record(params: RecordParameters, overrides: Mapping[str, Any] | None = None) -> Any:
+    """The record built from the node's current parameters (``overrides``: parameter name -> new ROS
+    value, as in an on-set callback). The record's own checks apply; raises ``ParameterError``."""
+    return params.read(overrides)
+
+
+def declare_values(node: Node, values: Mapping[str, tuple[Any, str]], *,
+                   ranges: Mapping[str, tuple[float, float]] | None = None, live: Iterable[str] = ()) -> None:
+    """Declare plain parameters ``name -> (default, description)`` (the type from the default)."""
+    ranges, live = ranges or {}, frozenset(live)
+    for name, (value, text) in values.items():
+        kind = ("bool" if isinstance(value, bool) else "int" if isinstance(value, int) else
+                "float" if isinstance(value, float) else "floats" if isinstance(value, (list, tuple)) else "str")
+        field = _Field(name, kind, False, value)
+        _declare(node, name, _ros_value(field), _descriptor(field, text, ranges, name not in live))
+
+
+def check_unknown(node: Node, *, shared: tuple[str, ...] = ("actuation.",)) -> None:
+    """Refuse parameters given to the node (parameters file, command line) that it does not declare.
+
+    Parameters under a ``shared`` prefix (given to every node with ``/**`` in a parameters file) are
+    only checked by the nodes that declare parameters under that prefix.
+    """
+    overrides = getattr(node, "_parameter_overrides", {})
+    declared = list(node._parameters)
+    unknown = sorted(n for n in overrides if not node.has_parameter(n)
+                     and not any(n.startswith(p) and not any(d.startswith(p) for d in declared) for p in shared))
+    if unknown:
+        raise ParameterError(f"node '{node.get_name()}': unknown parameter(s) {', '.join(unknown)} "
+                             f"(declared: {', '.join(sorted(declared))})")

@@ -1,0 +1,180 @@
+"""optcar_ros.params and the nodes' parameters: records as ROS parameters, parameters files that fail
+fast with the parameter named, and run-time changes (read-only, live, invalid)."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.parameter import Parameter
+
+from optcar_core.control.pwm import ActuationConfig, EscMap, PDVelocityGains, PulseRange
+from optcar_core.stack.mock_vehicle import MockVehicleConfig
+from optcar_core.stack.odometry import IngestConfig
+from optcar_ros import params as params_module
+from optcar_ros.mppi_controller import MppiControllerNode
+from optcar_ros.odom_ingest import OdomIngestNode
+from optcar_ros.params import ParameterError, check_unknown, declare_record, read_record
+from optcar_ros.pwm_output import PwmOutputNode
+
+pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:lark.*")]  # rosidl's parser
+
+
+@contextlib.contextmanager
+def ros_context(args: list[str] | None = None):
+    """A context of its own (its global arguments, e.g. a parameters file); every node made with
+    ``make(cls, ...)`` is destroyed on the way out."""
+    context = rclpy.Context()
+    rclpy.init(context=context, args=args)
+    nodes = []
+
+    def make(cls, *a, **kw):
+        node = cls(*a, context=context, **kw)
+        nodes.append(node)
+        return node
+
+    try:
+        yield make
+    finally:
+        for node in nodes:
+            node.destroy_node()
+        rclpy.shutdown(context=context)
+
+
+@pytest.fixture
+def params_file(tmp_path):
+    """``params_file(text)``: ``--ros-args --params-file FILE`` for that YAML."""
+    count = iter(range(1000))
+
+    def write(text: str) -> list[str]:
+        path = tmp_path / f"params_{next(count)}.yaml"
+        path.write_text(text)
+        return ["--ros-args", "--params-file", str(path)]
+
+    return write
+
+
+# --------------------------------------------------------------------------- records as parameters
+
+
+def test_module_exports_exist():
+    assert all(hasattr(params_module, name) for name in params_module.__all__)
+
+
+def test_ingest_config_round_trip_with_overrides():
+    with ros_context() as make:
+        node = make(rclpy.node.Node, "probe",
+                    parameter_overrides=[Parameter("max_gap", value=0.25), Parameter("frame_id", value="map")])
+        record = declare_record(node, IngestConfig, ranges={"max_gap": (0.001, 10.0)},
+                                descriptions={"max_gap": "the gap [s]"})
+        check_unknown(node)
+        assert read_record(record) == dataclasses.replace(IngestConfig(), max_gap=0.25, frame_id="map")
+        descriptor = node.describe_parameter("max_gap")
+        assert descriptor.read_only and descriptor.description == "the gap [s]"
+        assert (descriptor.floating_point_range[0].from_value, descriptor.floating_point_range[0].to_value) \
+            == (0.001, 10.0)
+        assert node.get_parameter("jump_yaw").type_ == Parameter.Type.DOUBLE
+        # an on-set override goes through the record's own checks without changing the parameter
+        assert read_record(record, {"max_gap": 0.5}).max_gap == 0.5
+        with pytest.raises(ParameterError, match="max_gap"):
+            read_record(record, {"max_gap": 0.01})  # below dt = 0.02
+        assert node.get_parameter("max_gap").value == 0.25
+
+
+def test_actuation_config_round_trip_with_prefix_and_a_non_default_record():
+    default = ActuationConfig(esc=EscMap(pulses=PulseRange(1490.0, 1010.0, 1990.0), v_full=7.5),
+                              gains=PDVelocityGains(kp=0.2, kd=0.01))
+    with ros_context() as make:
+        node = make(rclpy.node.Node, "probe")
+        record = declare_record(node, ActuationConfig, prefix="actuation.", default=default,
+                                live=("actuation.gains.kp",))
+        assert "actuation.esc.pulses.neutral_us" in record.names and "actuation.gains.kd" in record.names
+        assert node.get_parameter("actuation.esc.pulses.min_us").value == 1010.0
+        assert read_record(record) == default
+        assert not node.describe_parameter("actuation.gains.kp").read_only
+        assert node.describe_parameter("actuation.gains.kd").read_only
+
+
+def test_optional_and_tuple_fields_round_trip_through_their_sentinels():
+    with ros_context() as make:
+        node = make(rclpy.node.Node, "probe")
+        record = declare_record(node, MockVehicleConfig)
+        # amplitude None is declared as the 0.0 sentinel; noise_std as a double array
+        assert node.get_parameter("amplitude").value == 0.0
+        np.testing.assert_array_equal(node.get_parameter("noise_std").value, [0.01, 0.005, 0.05, 0.02])
+        assert read_record(record) == MockVehicleConfig()
+        assert read_record(record, {"amplitude": 15.0}).amplitude == 15.0
+
+
+# --------------------------------------------------------------------------- parameters files at start-up
+
+
+@pytest.mark.parametrize("text, cls, name, why", [
+    ("odom_ingest:\n  ros__parameters:\n    max_gap: 20.0\n", OdomIngestNode, "'max_gap' (given 20.0)", "range"),
+    ("odom_ingest:\n  ros__parameters:\n    max_gapp: 0.2\n", OdomIngestNode, "unknown parameter(s) max_gapp",
+     "unknown"),
+    ("odom_ingest:\n  ros__parameters:\n    max_gap: fast\n", OdomIngestNode, "'max_gap' (given 'fast')", "STRING"),
+    ("odom_ingest:\n  ros__parameters:\n    max_gap: 1\n", OdomIngestNode, "'max_gap' (given 1)", "INTEGER"),
+    ("odom_ingest:\n  ros__parameters:\n    max_gap: 0.01\n", OdomIngestNode, "max_gap", "at least dt"),
+    ("/**:\n  ros__parameters:\n    actuation: {esc: {pulses: {max_us: 3000.0}}}\n", PwmOutputNode,
+     "'actuation.esc.pulses.max_us' (given 3000.0)", "range [500.0, 2500.0]"),
+    ("/**:\n  ros__parameters:\n    actuation: {esc: {pulse: {max_us: 1900.0}}}\n", PwmOutputNode,
+     "unknown parameter(s) actuation.esc.pulse.max_us", "declared"),
+    ("pwm_output:\n  ros__parameters:\n    backend: can\n", PwmOutputNode, "'backend'", "'can'"),
+    ("mppi_controller:\n  ros__parameters:\n    mppi: {sampels: 32}\n", MppiControllerNode,
+     "unknown parameter(s) mppi.sampels", "declared"),
+    ("mppi_controller:\n  ros__parameters:\n    mppi: {samples: 1}\n", MppiControllerNode,
+     "'mppi.samples' (given 1)", "range [2, 1000000]"),
+    ("mppi_controller:\n  ros__parameters:\n    trigger: clock\n", MppiControllerNode, "'trigger'", "'clock'"),
+])
+def test_a_bad_parameters_file_fails_in_the_constructor_naming_the_parameter(params_file, text, cls, name, why):
+    with ros_context(params_file(text)) as make:
+        with pytest.raises(ParameterError) as info:
+            make(cls)
+    message = str(info.value)
+    assert name in message and why in message, message
+
+
+def test_shared_actuation_keys_are_checked_only_by_the_nodes_that_declare_them(params_file):
+    # /** gives every node the actuation block: odom_ingest (no actuation.* parameters) ignores it,
+    # pwm_output reads it
+    text = ("/**:\n  ros__parameters:\n    actuation: {esc: {pulses: {max_us: 1900.0}}}\n"
+            "odom_ingest:\n  ros__parameters:\n    max_gap: 0.2\n")
+    with ros_context(params_file(text)) as make:
+        ingest = make(OdomIngestNode)
+        pwm = make(PwmOutputNode)
+        assert ingest.ingest.config.max_gap == 0.2 and not ingest.has_parameter("actuation.esc.pulses.max_us")
+        assert pwm.actuation.esc.pulses.max_us == 1900.0
+
+
+# --------------------------------------------------------------------------- changes at run time
+
+
+def test_read_only_parameters_are_refused_at_run_time_with_the_reason():
+    with ros_context() as make:
+        ingest = make(OdomIngestNode)
+        pwm = make(PwmOutputNode)
+        (result,) = ingest.set_parameters([Parameter("max_gap", value=0.2)])
+        assert not result.successful and "read-only" in result.reason and "max_gap" in result.reason
+        assert ingest.get_parameter("max_gap").value == 0.1 and ingest.ingest.config.max_gap == 0.1
+        (result,) = pwm.set_parameters([Parameter("actuation.gains.kp", value=0.3)])
+        assert not result.successful and "actuation.gains.kp" in result.reason
+        assert pwm.actuation.gains.kp == 0.15
+        (result,) = pwm.set_parameters([Parameter("backend", value="sysfs")])
+        assert not result.successful and "read-only" in result.reason
+
+
+def test_live_watchdog_timeout_is_accepted_and_invalid_values_refused():
+    with ros_context() as make:
+        pwm = make(PwmOutputNode)
+        assert pwm.watchdog.timeout == 0.1
+        (result,) = pwm.set_parameters([Parameter("watchdog_timeout", value=0.5)])
+        assert result.successful, result.reason
+        assert pwm.watchdog.timeout == 0.5 and pwm.get_parameter("watchdog_timeout").value == 0.5
+        for bad, why in ((-0.5, "out of range"), (20.0, "out of range"), (1, "Wrong parameter type")):
+            (result,) = pwm.set_parameters([Parameter("watchdog_timeout", value=bad)])
+            assert not result.successful and why in result.reason, (bad, result.reason)
+        assert pwm.watchdog.timeout == 0.5 and pwm.get_parameter("watchdog_timeout").value == 0.5

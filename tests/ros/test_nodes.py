@@ -1,0 +1,441 @@
+"""The stack's nodes in-process over loopback DDS: each test runs the node(s) under test and a helper
+node on one executor of its own context, feeds inputs, spins until the outputs arrive (with a
+wall-clock deadline) and checks them."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+import rclpy
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.qos import qos_profile_sensor_data
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool, Float32MultiArray, String
+
+from optcar_core.geometry import quat_from_yaw, yaw_from_quat
+from optcar_core.reference import Path
+from optcar_core.stack.history import HistorySnapshot, pack
+from optcar_core.stack.odometry import DropReason, ResetReason
+from optcar_ros import convert as cv
+from optcar_ros.common import STACK_QOS
+from optcar_ros.history_buffer import HistoryBufferNode
+from optcar_ros.mock_vehicle import MockVehicleNode
+from optcar_ros.mppi_controller import MppiControllerNode
+from optcar_ros.odom_ingest import OdomIngestNode
+from optcar_ros.pwm_output import PwmOutputNode
+
+pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:lark.*")]  # rosidl's parser
+
+NS = 1_000_000_000
+DT_NS = 20_000_000  # dt = 0.02 s
+T0_NS = 100 * NS    # the first grid stamp of the fed odometry: 100 s = grid index 5000
+
+
+def stamp_ns(stamp) -> int:
+    return stamp.sec * NS + stamp.nanosec
+
+
+def ns_time(ns: int) -> Time:
+    return Time(sec=ns // NS, nanosec=ns % NS)
+
+
+class Ros:
+    """Nodes on one executor of a context of their own; ``spin_until`` with a wall-clock deadline."""
+
+    def __init__(self, context, executor):
+        self.context, self.executor, self.nodes = context, executor, []
+
+    def add(self, node):
+        self.nodes.append(node)
+        self.executor.add_node(node)
+        return node
+
+    def node(self, cls, **kwargs):
+        """A stack node (its class) or a plain helper node (a name)."""
+        if isinstance(cls, str):
+            return self.add(rclpy.create_node(cls, context=self.context, **kwargs))
+        return self.add(cls(context=self.context, **kwargs))
+
+    def spin_until(self, predicate, timeout=10.0, what="the condition"):
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            assert time.monotonic() < deadline, f"timed out after {timeout} s waiting for {what}"
+            self.executor.spin_once(timeout_sec=0.005)
+
+    def spin_for(self, seconds):
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            self.executor.spin_once(timeout_sec=0.005)
+
+    def wait_matched(self, *endpoints, timeout=10.0):
+        """Both ends of every publisher/subscription pair know each other (a best-effort reader that has
+        not matched the writer yet would lose the first message)."""
+        def matched(e):
+            return (e.get_subscription_count() if hasattr(e, "get_subscription_count") else e.get_publisher_count()) > 0
+        self.spin_until(lambda: all(matched(e) for e in endpoints), timeout, "DDS matching")
+
+
+@pytest.fixture
+def ros():
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    executor = SingleThreadedExecutor(context=context)
+    r = Ros(context, executor)
+    try:
+        yield r
+    finally:
+        for node in reversed(r.nodes):
+            executor.remove_node(node)
+            node.destroy_node()
+        executor.shutdown()
+        rclpy.shutdown(context=context)
+
+
+def subscription(node, topic):
+    (sub,) = [s for s in node.subscriptions if s.topic_name == topic]
+    return sub
+
+
+def publisher(node, topic):
+    (pub,) = [p for p in node.publishers if p.topic_name == topic]
+    return pub
+
+
+class _Collected(list):
+    sub = None
+
+
+def collect(helper, msg_type, topic, qos=STACK_QOS):
+    """A list that fills with ``(time.monotonic(), msg)`` as messages arrive; ``.sub`` is the subscription."""
+    got = _Collected()
+    got.sub = helper.create_subscription(msg_type, topic, lambda m: got.append((time.monotonic(), m)), qos)
+    return got
+
+
+def diagnostics_of(got, name):
+    return [e for _, m in got for e in cv.message_to_diagnostics(m) if e.name == name]
+
+
+def set_sim_time(ros, clock_pub, t_ns, nodes):
+    """Publish /clock (best-effort readers: re-sent until every node's clock shows it, for up to 10 s)."""
+    for _ in range(20):
+        clock_pub.publish(Clock(clock=ns_time(t_ns)))
+        try:
+            ros.spin_until(lambda: all(n.get_clock().now().nanoseconds == t_ns for n in nodes), timeout=0.5)
+            return
+        except AssertionError:
+            continue
+    raise AssertionError(f"no node clock reached /clock {t_ns} ns")
+
+
+def line_state(k: int, *, yaw=0.5, v=2.0, x0=3.0, y0=-1.0) -> np.ndarray:
+    """The 13-D state at grid step ``k`` of a car driving straight at ``v`` m/s with heading ``yaw``."""
+    s = np.zeros(13)
+    d = v * k * 0.02
+    s[0], s[1] = x0 + d * math.cos(yaw), y0 + d * math.sin(yaw)
+    s[3:7] = quat_from_yaw(np.array(yaw))
+    s[7] = v
+    return s
+
+
+# --------------------------------------------------------------------------- odom_ingest
+
+
+def test_odom_ingest_passes_good_samples_drops_bad_ones_and_signals_a_jump(ros):
+    ingest = ros.node(OdomIngestNode, parameter_overrides=[Parameter("use_sim_time", value=True),
+                                                           Parameter("diagnostics_period", value=0.01)])
+    helper = ros.node("helper")
+    odom_pub = helper.create_publisher(Odometry, "/odom", qos_profile_sensor_data)
+    clock_pub = helper.create_publisher(Clock, "/clock", 10)
+    states, resets = collect(helper, Odometry, "/optcar/state"), collect(helper, String, "/optcar/reset")
+    diags = collect(helper, DiagnosticArray, "/diagnostics")
+    ros.wait_matched(odom_pub, subscription(ingest, "/odom"), clock_pub, states.sub, resets.sub, diags.sub,
+                     publisher(ingest, "/optcar/state"), publisher(ingest, "/optcar/reset"))
+
+    def feed(k, state, *, at=None, nan=False):
+        """Odometry stamped at grid step ``k`` while the sim clock shows step ``at`` (default ``k``)."""
+        set_sim_time(ros, clock_pub, T0_NS + (k if at is None else at) * DT_NS, [ingest])
+        msg = cv.state_to_odometry(ns_time(T0_NS + k * DT_NS), state)
+        if nan:
+            msg.pose.pose.position.x = float("nan")
+        received = ingest.ingest.counts.received
+        odom_pub.publish(msg)
+        ros.spin_until(lambda: ingest.ingest.counts.received == received + 1, what=f"/odom sample {k}")
+
+    for k in range(10):
+        feed(k, line_state(k))
+    feed(10, line_state(10), nan=True)      # dropped: non-finite
+    feed(5, line_state(5), at=9)            # dropped: out of order (0.1 s behind, not a clock jump)
+    for k in range(10, 15):
+        feed(k, line_state(k))
+    ros.spin_until(lambda: len(states) == 15, what="15 grid states")
+
+    # on the grid at 50 Hz: every good sample comes out unchanged, with its own stamp
+    assert [stamp_ns(m.header.stamp) for _, m in states] == [T0_NS + k * DT_NS for k in range(15)]
+    np.testing.assert_allclose([cv.odometry_to_sample(m).state for _, m in states],
+                               [line_state(k) for k in range(15)], rtol=0, atol=1e-12)
+    assert {(m.header.frame_id, m.child_frame_id) for _, m in states} == {("odom", "base_link")}
+    counts = ingest.ingest.counts
+    assert (counts.received, counts.accepted, counts.published) == (17, 15, 15)
+    assert counts.dropped[DropReason.NON_FINITE] == 1 and counts.dropped[DropReason.OUT_OF_ORDER] == 1
+    assert sum(counts.dropped.values()) == 2 and not resets
+    ros.spin_until(lambda: any(e.values["received"] == "17" for e in diagnostics_of(diags, "optcar/odom_ingest")),
+                   what="the diagnostics after the last sample")
+    last = diagnostics_of(diags, "optcar/odom_ingest")[-1]
+    assert last.level == "WARN" and last.message == "2 samples dropped"
+    assert {k: last.values[k] for k in ("dropped", "dropped_non_finite", "dropped_out_of_order", "published",
+                                        "resets")} == {"dropped": "2", "dropped_non_finite": "1",
+                                                       "dropped_out_of_order": "1", "published": "15", "resets": "0"}
+
+    # a 5 m pose step: a localisation jump; the jumped sample starts a new segment and is published
+    jumped = line_state(15)
+    jumped[0] += 5.0
+    feed(15, jumped)
+    ros.spin_until(lambda: resets and len(states) == 16, what="the reset and the jumped state")
+    assert [m.data for _, m in resets] == ["localisation_jump"]
+    assert ingest.ingest.counts.resets[ResetReason.LOCALISATION_JUMP] == 1
+    np.testing.assert_allclose(cv.odometry_to_sample(states[-1][1]).state, jumped, atol=1e-12)
+
+
+# --------------------------------------------------------------------------- history_buffer
+
+
+def test_history_buffer_grows_holds_commands_becomes_valid_and_clears_on_reset(ros):
+    buffer = ros.node(HistoryBufferNode, parameter_overrides=[Parameter("steps", value=5)])
+    helper = ros.node("helper")
+    state_pub = helper.create_publisher(Odometry, "/optcar/state", STACK_QOS)
+    cmd_pub = helper.create_publisher(JointState, "/optcar/cmd", STACK_QOS)
+    reset_pub = helper.create_publisher(String, "/optcar/reset", STACK_QOS)
+    histories = collect(helper, Float32MultiArray, "/optcar/history")
+    valid = collect(helper, Bool, "/optcar/history_valid")
+    ros.wait_matched(state_pub, cmd_pub, reset_pub, histories.sub, valid.sub, subscription(buffer, "/optcar/state"),
+                     subscription(buffer, "/optcar/cmd"), subscription(buffer, "/optcar/reset"))
+
+    def state(k):
+        ros_stamp = ns_time(T0_NS + k * DT_NS)
+        n = len(histories)
+        state_pub.publish(cv.state_to_odometry(ros_stamp, line_state(k)))
+        ros.spin_until(lambda: len(histories) == n + 1 and len(valid) == n + 1, what=f"the history after state {k}")
+        return histories[-1][1], valid[-1][1].data
+
+    def command(k, action):
+        n = buffer.assembler.counts["commands"]
+        cmd_pub.publish(cv.command_to_message(ns_time(T0_NS + k * DT_NS), action))
+        ros.spin_until(lambda: buffer.assembler.counts["commands"] == n + 1, what=f"command {k}")
+
+    action = {k: np.array([1.0 + k, 0.01 * k]) for k in range(8) if k != 3}  # none planned from state 3
+    for k in range(8):
+        msg, ok = state(k)
+        stamp, packed = cv.message_to_history(msg)
+        n = min(k, 5)
+        assert stamp == (T0_NS + k * DT_NS) / NS and packed.shape == (n + 1, 15)
+        rows = range(k - n, k)
+        np.testing.assert_allclose(packed[:n, :13], np.reshape([line_state(j) for j in rows], (n, 13)),
+                                   atol=1e-5)  # float32
+        np.testing.assert_allclose(packed[n, :13], line_state(k), atol=1e-5)
+        assert np.all(packed[n, 13:] == 0.0)
+        # zero-order hold: state 3 holds command 2
+        held = [action.get(j, action.get(j - 1)) for j in rows]
+        np.testing.assert_allclose(packed[:n, 13:].reshape(-1, 2), np.reshape(held, (-1, 2)), rtol=1e-6)
+        assert ok == (k >= 5)
+        if k in action:
+            command(k, action[k])
+
+    reset_pub.publish(String(data="localisation_jump"))
+    ros.spin_until(lambda: buffer.resets == 1, what="the reset")
+    msg, ok = state(8)
+    _, packed = cv.message_to_history(msg)
+    assert packed.shape == (1, 15) and not ok
+    msg, ok = state(9)  # the pending commands were cleared with the history: state 8 holds neutral
+    _, packed = cv.message_to_history(msg)
+    assert packed.shape == (2, 15) and np.all(packed[0, 13:] == 0.0) and not ok
+
+
+def test_a_localisation_jump_through_odom_ingest_clears_the_history(ros):
+    ingest = ros.node(OdomIngestNode, parameter_overrides=[Parameter("max_age", value=0.0)])
+    buffer = ros.node(HistoryBufferNode, parameter_overrides=[Parameter("steps", value=5)])
+    helper = ros.node("helper")
+    odom_pub = helper.create_publisher(Odometry, "/odom", qos_profile_sensor_data)
+    histories = collect(helper, Float32MultiArray, "/optcar/history")
+    ros.wait_matched(odom_pub, subscription(ingest, "/odom"), histories.sub, publisher(ingest, "/optcar/state"),
+                     publisher(ingest, "/optcar/reset"), subscription(buffer, "/optcar/reset"))
+
+    def feed(k, state):
+        n = len(histories)
+        odom_pub.publish(cv.state_to_odometry(ns_time(T0_NS + k * DT_NS), state))
+        ros.spin_until(lambda: len(histories) > n, what=f"the history after odometry {k}")
+        ros.spin_for(0.02)  # let a reset published with the state arrive too
+
+    for k in range(8):
+        feed(k, line_state(k))
+    _, packed = cv.message_to_history(histories[-1][1])
+    assert packed.shape == (6, 15)
+    for k in range(8, 12):  # the same line, 5 m further along x
+        feed(k, line_state(k, x0=8.0))
+    ros.spin_until(lambda: cv.message_to_history(histories[-1][1])[0] == (T0_NS + 11 * DT_NS) / NS)
+    assert ingest.ingest.counts.resets[ResetReason.LOCALISATION_JUMP] == 1 and buffer.resets == 1
+    after = [cv.message_to_history(m)[1] for _, m in histories[8:]]
+    # the reset reached the buffer before the jumped state: rows restart from it, none spans the jump
+    assert [len(p) for p in after] == [1, 2, 3, 4]
+    for p in after:
+        np.testing.assert_allclose(p[:, 0], [line_state(k, x0=8.0)[0] for k in range(8, 8 + len(p))], atol=1e-5)
+
+
+# --------------------------------------------------------------------------- mppi_controller
+
+
+def packed_history(n: int, *, v=0.0):
+    """``n`` rows of a car at the figure-8 start pose (A = 8.3, at rest), then the current state."""
+    start = Path.figure8(amplitude=8.3).start_pose()
+    s = np.zeros(13)
+    s[0], s[1] = start.x, start.y
+    s[3:7] = quat_from_yaw(np.array(start.yaw))
+    s[7] = v
+    snapshot = HistorySnapshot(np.arange(n) * 0.02, np.tile(s, (n, 1)), np.zeros((n, 2)), n * 0.02, s, False)
+    return pack(snapshot)
+
+
+def test_mppi_controller_neutral_until_min_history_then_drives_and_survives_a_failing_step(ros, monkeypatch):
+    controller = ros.node(MppiControllerNode, parameter_overrides=[
+        Parameter("trigger", value="history"), Parameter("model", value="dbm"), Parameter("sysid", value="target"),
+        Parameter("mppi.samples", value=32), Parameter("mppi.horizon", value=20), Parameter("history", value=10),
+        Parameter("min_history", value=3), Parameter("diagnostics_every", value=1)])
+    helper = ros.node("helper")
+    history_pub = helper.create_publisher(Float32MultiArray, "/optcar/history", STACK_QOS)
+    cmds, diags = collect(helper, JointState, "/optcar/cmd"), collect(helper, DiagnosticArray, "/diagnostics")
+    ros.wait_matched(history_pub, subscription(controller, "/optcar/history"), cmds.sub, diags.sub)
+
+    def step(n):
+        """Publish a history of ``n`` rows; return the command and the diagnostics it gave."""
+        t = ns_time(T0_NS + n * DT_NS)
+        c, d = len(cmds), len(diagnostics_of(diags, "optcar/mppi_controller"))
+        history_pub.publish(cv.history_to_message(t, packed_history(n)))
+        ros.spin_until(lambda: len(cmds) == c + 1 and len(diagnostics_of(diags, "optcar/mppi_controller")) == d + 1,
+                       what=f"the command for history {n}")
+        msg = cmds[-1][1]
+        assert stamp_ns(msg.header.stamp) == stamp_ns(t)  # stamped with the history's current stamp
+        return cv.message_to_command(msg)[1], diagnostics_of(diags, "optcar/mppi_controller")[-1]
+
+    for n in range(3):
+        action, diag = step(n)
+        assert np.all(action == 0.0)
+        assert diag.level == "WARN" and diag.message == f"history {n}/3 steps"
+    action, diag = step(3)
+    assert diag.level == "OK" and action[0] > 0.0  # from rest along the figure-8: forward
+    assert {"loop_p50_ms", "loop_p99_ms", "deadline_misses", "steps", "errors", "history_valid", "model"} \
+        <= set(diag.values)
+    assert diag.values["model"] == "dbm" and diag.values["errors"] == "0" and diag.values["steps"] == "4"
+    assert diag.values["history_valid"] == "False" and float(diag.values["loop_p50_ms"]) > 0.0
+
+    def fail(*args, **kwargs):
+        raise RuntimeError("injected MPPI failure")
+
+    monkeypatch.setattr(controller.runtime.mppi, "step", fail)
+    action, diag = step(4)
+    assert np.all(action == 0.0)
+    assert diag.level == "ERROR" and "injected MPPI failure" in diag.message and diag.values["errors"] == "1"
+    monkeypatch.undo()
+    action, diag = step(10)
+    assert diag.level == "OK" and action[0] > 0.0 and diag.values["history_valid"] == "True"
+    assert controller.runtime.errors == 1 and controller.steps == 6
+
+
+# --------------------------------------------------------------------------- pwm_output
+
+
+def test_pwm_output_clamps_to_the_calibrated_range_and_goes_neutral_when_commands_stop(ros):
+    pwm = ros.node(PwmOutputNode, parameter_overrides=[
+        Parameter("watchdog_timeout", value=0.1),
+        Parameter("actuation.servo.pulses.min_us", value=1100.0),
+        Parameter("actuation.servo.pulses.max_us", value=1900.0)])
+    helper = ros.node("helper")
+    cmd_pub = helper.create_publisher(JointState, "/optcar/cmd", STACK_QOS)
+    state_pub = helper.create_publisher(Odometry, "/optcar/state", STACK_QOS)
+    pulses = collect(helper, JointState, "/optcar/pwm")
+    ros.wait_matched(cmd_pub, state_pub, pulses.sub, subscription(pwm, "/optcar/cmd"),
+                     subscription(pwm, "/optcar/state"))
+
+    def run(seconds, *, command):
+        """Publish a state (and the command) every 20 ms of wall time for ``seconds``; the last send time."""
+        k, start, last = 0, time.monotonic(), None
+        while time.monotonic() < start + seconds:
+            stamp = ns_time(T0_NS + k * DT_NS)
+            state_pub.publish(cv.state_to_odometry(stamp, line_state(0, v=0.0)))
+            if command is not None:
+                cmd_pub.publish(cv.command_to_message(stamp, command))
+                last = (time.monotonic(), stamp)
+            k += 1
+            ros.spin_for(start + k * 0.02 - time.monotonic())
+        return last
+
+    sent_at, last_stamp = run(0.8, command=(100.0, 1.0))  # 100 m/s and 1 rad: far beyond the maps
+    driving = [m for _, m in pulses]
+    esc = np.array([m.position[0] for m in driving])
+    servo = np.array([m.position[1] for m in driving])
+    assert len(driving) >= 20 and pwm.commands >= 30
+    assert np.all((esc >= 1000.0) & (esc <= 2000.0)) and np.all((servo >= 1100.0) & (servo <= 1900.0))
+    # slew 4000 us/s = 80 us per 20 ms step: full throttle after 7 steps, then held at max_us
+    assert esc.max() == 2000.0 and esc[-1] == 2000.0 and servo[-1] == 1900.0
+    n = len(pulses)
+    run(0.3, command=None)  # states keep coming, commands stop
+    neutral = [(t, m) for t, m in pulses[n:] if tuple(m.position) == (1500.0, 1500.0)]
+    assert neutral, [tuple(m.position) for _, m in pulses[n:]]
+    first_t, first = neutral[0]
+    assert first_t - sent_at <= 0.15, f"neutral {first_t - sent_at:.3f} s after the last command"
+    assert all(tuple(m.position) == (1500.0, 1500.0) for t, m in pulses[n:] if t >= first_t)
+    assert stamp_ns(first.header.stamp) == stamp_ns(last_stamp)  # not the next step's: lockstep-safe
+    assert pwm.watchdog_trips == 1 and pwm.holding_neutral
+
+
+# --------------------------------------------------------------------------- mock_vehicle
+
+
+def test_mock_vehicle_starts_when_connected_and_steps_once_per_current_pulses(ros):
+    mock = ros.node(MockVehicleNode, parameter_overrides=[
+        Parameter("seconds", value=0.1), Parameter("start_delay", value=0.0),
+        Parameter("lockstep_timeout", value=60.0)])
+    helper = ros.node("helper")
+    odom, clock = collect(helper, Odometry, "/odom"), collect(helper, Clock, "/clock")
+    ros.wait_matched(odom.sub, clock.sub, publisher(mock, "/odom"))
+    ros.spin_for(0.3)  # /odom is subscribed, but no /optcar/pwm publisher yet: it waits
+    assert not mock.started and not odom and not clock
+    pwm_pub = helper.create_publisher(JointState, "/optcar/pwm", STACK_QOS)
+    ros.wait_matched(pwm_pub, subscription(mock, "/optcar/pwm"))
+    ros.spin_until(lambda: odom and clock, what="the t = 0 odometry and clock")
+    assert mock.started and mock.steps == 0 and stamp_ns(clock[-1][1].clock) == 0
+    start = Path.figure8(amplitude=8.3).start_pose()
+    s0 = cv.odometry_to_sample(odom[-1][1])
+    assert s0.stamp == 0.0 and (s0.frame_id, s0.child_frame_id) == ("odom", "base_link")
+    np.testing.assert_allclose([s0.state[0], s0.state[1], yaw_from_quat(s0.state[3:7])], list(start), atol=1e-9)
+
+    def pulse(stamp_s, esc=1650.0, servo=1550.0):
+        pwm_pub.publish(cv.pulses_to_message(stamp_s, esc, servo))
+
+    for k in range(3):
+        pulse(0.02 * k)  # stamped at the current step
+        ros.spin_until(lambda: mock.steps == k + 1 and len(odom) == k + 2 and len(clock) == k + 2,
+                       what=f"step {k + 1}")
+        assert stamp_ns(clock[-1][1].clock) == (k + 1) * DT_NS and stamp_ns(odom[-1][1].header.stamp) == (k + 1) * DT_NS
+    pulse(0.02, esc=1500.0, servo=1500.0)  # an old stamp (now t = 0.06): held, but time does not move
+    ros.spin_for(0.3)
+    assert mock.steps == 3 and len(clock) == 4 and mock.vehicle.time == pytest.approx(0.06)
+    assert tuple(mock.vehicle.pulses) == (1500.0, 1500.0)
+    for k in range(3, 5):
+        pulse(0.02 * k)
+        ros.spin_until(lambda: mock.steps == k + 1 and len(odom) == k + 2, what=f"step {k + 1}")
+    assert mock.finished and mock.timeouts == 0 and mock.vehicle.time == pytest.approx(0.1)
+    # the odometry is the plant's trajectory (no noise): the car moved under the forward pulses
+    truth = [s for _, s in mock.vehicle.trajectory]
+    np.testing.assert_allclose([cv.odometry_to_sample(m).state for _, m in odom], truth, atol=1e-12)
+    assert truth[-1][7] > 0.0
+    pulse(0.1)  # the run is over: nothing advances
+    ros.spin_for(0.2)
+    assert mock.steps == 5 and len(odom) == 6
