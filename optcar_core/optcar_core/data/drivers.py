@@ -24,8 +24,12 @@ Names used below:
 - velocity noise: white ``N(0, noise_std^2)`` on each step's speed command, clipped to the limits
   (the paper's section 5 uses ``noise_std = 0.2`` m/s).
 
-Pure pursuit on random closed paths is closed-loop: ``PathFollower`` computes the steering from the
-current states inside a simulation loop, vectorised over the vehicles that share a path.
+Pure pursuit on random closed paths is closed-loop: ``PathFollower`` (or the functional
+``pursuit_on_paths``) computes the steering from the current states inside a simulation loop. The
+paths are padded to one segment count and flattened (``PathBatch``), so that every vehicle, on
+whichever path, is served by the same fixed set of batched operations: a gather of ``width``
+candidate segments around its previous projection, an argmin, and one sorted search over all
+paths for the look-ahead point.
 """
 
 from __future__ import annotations
@@ -37,8 +41,8 @@ from typing import Any, NamedTuple, Sequence
 import numpy as np
 import torch
 
-from ..backend import Array, like, namespace
-from ..control.pure_pursuit import PurePursuitConfig, pure_pursuit
+from ..backend import Array, clip, like, namespace
+from ..control.pure_pursuit import PurePursuitCommand, PurePursuitConfig
 from ..reference import Path
 
 __all__ = [
@@ -52,6 +56,13 @@ __all__ = [
     "velocity_noise",
     "random_commands",
     "random_closed_path",
+    "random_closed_path_bounds",
+    "PathBatch",
+    "PathProjection",
+    "path_batch",
+    "closest_on_paths",
+    "point_on_paths",
+    "pursuit_on_paths",
     "PathFollower",
 ]
 
@@ -320,12 +331,281 @@ def random_closed_path(rng: np.random.Generator, *, radius: tuple[float, float] 
     return Path.from_points(xy, closed=True)
 
 
+def random_closed_path_bounds(radius: tuple[float, float], *, window: float, modes: int = 3,
+                              amplitude: float = 0.2, spacing: float = 0.15) -> tuple[int, int]:
+    """Upper bounds ``(segments, width)`` over every ``random_closed_path(radius=radius, ...)``.
+
+    ``segments``: its segment count ``N(R0)``, which grows with ``R0``, so the bound is at
+    ``radius[1]``. ``width``: the candidate segments of a closest-point search within ``window``
+    metres of arc length (``2 half + 1``, ``half = ceil(window / shortest segment) + 1``). A segment
+    is a chord between radii ``r >= R0 (1 - amplitude H)`` (``H = sum 1/k``, ``k = 2..modes+1``)
+    ``2 pi / N`` apart, so at least ``c(R0, N) = 2 R0 (1 - amplitude H) sin(pi / N)``. While ``N``
+    stays constant ``c`` grows with ``R0``; where ``N`` steps up, ``c`` drops, and the smallest of
+    those drops is the first. So the shortest chord is the lesser of ``c`` at ``radius[0]`` and
+    just past the first step above it. With these sizes fixed, batches of random paths keep one shape.
+    """
+    def samples(r0: float) -> int:
+        return int(np.clip(math.ceil(2.0 * math.pi * r0 * (1.0 + amplitude) / spacing), 64, 20_000))
+
+    def chord(r0: float, n: int) -> float:
+        return 2.0 * r0 * (1.0 - amplitude * harmonic) * math.sin(math.pi / n)
+
+    harmonic = sum(1.0 / k for k in range(2, modes + 2))
+    n_lo = samples(radius[0])
+    shortest = chord(radius[0], n_lo)
+    if n_lo < samples(radius[1]):
+        step_up = n_lo * spacing / (2.0 * math.pi * (1.0 + amplitude))   # where N becomes n_lo + 1
+        shortest = min(shortest, chord(max(radius[0], step_up), n_lo + 1))
+    half = int(math.ceil(window / (shortest * (1.0 - 1e-9)))) + 1
+    return samples(radius[1]), 2 * half + 1
+
+
+# --- pure pursuit batched over vehicles on many paths --------------------------------------------------
+
+
+class PathBatch(NamedTuple):
+    """``P`` paths, padded and flattened, plus the look-ups of ``m`` vehicles on them.
+
+    Each path has a row of ``R = W + S + W`` segment entries (``S`` the most segments of any path,
+    ``W`` the candidates of a windowed search): entry ``W + j`` of path ``p``'s row, at flat index
+    ``p * R + W + j``, holds segment ``j`` for ``j`` in ``[-W, S + W)``, wrapped round a closed path
+    and clamped to its ends on an open one. So the ``W`` consecutive candidates from any start in
+    ``[-W, S)`` are a plain gather (no modulo). ``keys`` (float64) holds vertex ``j`` of path ``p`` at
+    ``p * (S + 1) + j``: its arc length (rounded to the query dtype first) plus ``p * stride``,
+    padded with the path's length; ``stride`` is a power of two above every length, so one sorted
+    search over all paths finds each vehicle's segment, exactly as a search of its own path would.
+    """
+
+    ax: Array          # (P * R,) segment start x
+    ay: Array
+    dx: Array          # segment vector
+    dy: Array
+    inv_len2: Array    # 1 / |segment|^2
+    seg_len: Array
+    seg_s: Array       # arc length at the segment start
+    keys: Array        # (P * (S + 1),) float64, sorted
+    segments: int      # S
+    width: int         # W
+    seg_base: Array    # (m,) int64: p * R + W, the flat index of segment 0 of each vehicle's path p
+    key_base: Array    # (m,) int64: p * (S + 1)
+    key_offset: Array  # (m,) float64: p * stride
+    length: Array      # (m,) path length L
+    n_seg: Array       # (m,) int64
+    half: Array        # (m,) int64: half window, in segments
+    span: Array        # (m,) int64: 2 half + 1 (windowed), or n_seg where the window covers the path
+    local: Array       # (m,) bool: windowed search (else the whole path)
+    closed: Array      # (m,) bool
+    all_closed: bool
+    any_closed: bool
+
+
+class PathProjection(NamedTuple):
+    s: Array         # arc length of the projection (wrapped on a closed path)
+    distance: Array  # from the query point to the path
+    segment: Array   # int64 segment index, within the vehicle's own path
+
+
+def _int_like(values: np.ndarray, ref: Array) -> Array:
+    """Host integers as int64 of ``ref``'s kind and device."""
+    if isinstance(ref, torch.Tensor):
+        return torch.as_tensor(values, dtype=torch.int64, device=ref.device)
+    return np.asarray(values, dtype=np.int64)
+
+
+def _mask_like(values: np.ndarray, ref: Array) -> Array:
+    if isinstance(ref, torch.Tensor):
+        return torch.as_tensor(values, dtype=torch.bool, device=ref.device)
+    return np.asarray(values, dtype=bool)
+
+
+def _f64(x: Array) -> Array:
+    return x.to(torch.float64) if isinstance(x, torch.Tensor) else x.astype(np.float64)
+
+
+def _arange(n: int, ref: Array) -> Array:
+    return torch.arange(n, device=ref.device) if isinstance(ref, torch.Tensor) else np.arange(n)
+
+
+def _gather(table: Array, index: Array) -> Array:
+    """``table[index]`` for a 1-D table (a flat ``index_select``: far cheaper than advanced indexing)."""
+    if isinstance(table, torch.Tensor):
+        return table.index_select(0, index.reshape(-1)).view(index.shape)
+    return table[index]
+
+
+def _search_elements(ref: Array) -> int:
+    """Elements per piece of a whole-path search (as ``reference.Path.closest`` chunks its own)."""
+    if not isinstance(ref, torch.Tensor):
+        return 1 << 16
+    return 1 << 22 if ref.device.type != "cpu" else 1 << 18
+
+
+def path_batch(paths: Sequence[Path], path_index: Sequence[int] | np.ndarray, *, like_array: Array,
+               window: float, segments: int = 0, width: int = 0) -> PathBatch:
+    """The ``PathBatch`` of vehicles ``i`` following ``paths[path_index[i]]`` (arrays like ``like_array``).
+
+    ``window`` is the search window (m of arc length) of ``closest_on_paths`` with a hint.
+    ``segments`` and ``width`` are minimum sizes (``random_closed_path_bounds``): batches padded
+    to the same sizes have the same shapes, which a compiled step needs.
+    """
+    index = np.asarray(path_index, dtype=np.int64).reshape(-1)
+    if not len(paths):
+        raise ValueError("path_batch needs at least one path")
+    if index.size and (index.min() < 0 or index.max() >= len(paths)):
+        raise ValueError(f"path_index must lie in [0, {len(paths)}), got {index.min()}..{index.max()}")
+    if not window > 0.0:
+        raise ValueError(f"path_batch window must be > 0, got {window}")
+    n_seg = np.array([p.n_segments for p in paths], dtype=np.int64)
+    s_max = max(int(segments), int(n_seg.max()))
+    half = np.array([int(math.ceil(window / float(np.min(np.diff(p.s))))) + 1 for p in paths], dtype=np.int64)
+    local = 2 * half + 1 < n_seg
+    span = np.where(local, 2 * half + 1, n_seg)
+    used = np.unique(index)
+    w = max(int(width), int(span[used].max()) if used.size else 1)
+    row = w + s_max + w
+
+    table = np.zeros((7, len(paths), row))
+    vertex_s = np.zeros((len(paths), s_max + 1))
+    for p, path in enumerate(paths):
+        d = np.diff(path.xy, axis=0)
+        values = np.stack([path.xy[:-1, 0], path.xy[:-1, 1], d[:, 0], d[:, 1], 1.0 / np.sum(d * d, axis=1),
+                           np.diff(path.s), path.s[:-1]])
+        j = np.arange(-w, s_max + w)
+        j = j % path.n_segments if path.closed else np.clip(j, 0, path.n_segments - 1)
+        table[:, p] = values[:, j]
+        vertex_s[p, : path.n_segments + 1] = path.s
+        vertex_s[p, path.n_segments + 1:] = path.s[-1]
+    lengths = np.array([p.length for p in paths])
+    stride = 2.0 ** math.ceil(math.log2(float(lengths.max()) + 1.0))
+    # Keys from the arc lengths as the query dtype holds them, so comparisons match a per-path search.
+    rounded = _f64(like(vertex_s, like_array))
+    keys = rounded + like(np.arange(len(paths))[:, None] * stride, rounded)
+    closed = np.array([p.closed for p in paths])
+    flat = [like(table[r].reshape(-1), like_array) for r in range(7)]
+    return PathBatch(
+        *flat, keys=keys.reshape(-1), segments=s_max, width=w,
+        seg_base=_int_like(index * row + w, like_array), key_base=_int_like(index * (s_max + 1), like_array),
+        key_offset=like(index * stride, rounded), length=like(lengths[index], like_array),
+        n_seg=_int_like(n_seg[index], like_array), half=_int_like(half[index], like_array),
+        span=_int_like(span[index], like_array),
+        local=_mask_like(local[index], like_array), closed=_mask_like(closed[index], like_array),
+        all_closed=bool(closed[used].all()) if used.size else True, any_closed=bool(closed[used].any()),
+    )
+
+
+def _wrap_s(b: PathBatch, s: Array) -> Array:
+    """Arc lengths wrapped into ``[0, L)`` on closed paths, clamped to ``[0, L]`` on open ones."""
+    xp = namespace(s)
+    if b.all_closed:
+        return s % b.length
+    clamped = clip(s, 0.0, b.length)
+    return xp.where(b.closed, s % b.length, clamped) if b.any_closed else clamped
+
+
+def _wrap_segment(b: PathBatch, j: Array) -> Array:
+    """Segment numbers ``j`` (any integers) wrapped round closed paths, clamped on open ones."""
+    xp = namespace(j)
+    if b.all_closed:
+        return j % b.n_seg
+    clamped = clip(j, 0, b.n_seg - 1)
+    return xp.where(b.closed, j % b.n_seg, clamped) if b.any_closed else clamped
+
+
+def _segment_of(b: PathBatch, s: Array) -> Array:
+    """Index of the segment holding (wrapped) arc length ``s`` on each vehicle's path."""
+    found = _searchsorted_right(b.keys, _f64(s) + b.key_offset) - 1 - b.key_base
+    return clip(found, 0, b.n_seg - 1)
+
+
+def _searchsorted_right(seq: Array, values: Array) -> Array:
+    if isinstance(seq, torch.Tensor):
+        return torch.searchsorted(seq, values.contiguous(), right=True)
+    return np.searchsorted(seq, values, side="right")
+
+
+def _nearest(b: PathBatch, px: Array, py: Array, start: Array, span: Array, base: Array,
+             width: int) -> tuple[Array, Array]:
+    """Offset ``k`` and parameter ``t`` of the nearest of the ``width`` consecutive segments from
+    ``start`` (of which the first ``span`` count) to each point; flat index ``base + start + k``."""
+    xp = namespace(px)
+    o = _arange(width, px)
+    idx = (base + start)[:, None] + o[None, :]
+    ax, ay, dx, dy, inv = (_gather(a, idx) for a in (b.ax, b.ay, b.dx, b.dy, b.inv_len2))
+    ux, uy = px[:, None] - ax, py[:, None] - ay
+    t = xp.clip((ux * dx + uy * dy) * inv, 0.0, 1.0)
+    ex, ey = ux - t * dx, uy - t * dy
+    d2 = xp.where(o[None, :] < span[:, None], ex * ex + ey * ey, xp.inf)
+    k = xp.argmin(d2, 1)
+    return k, _take(t, k[:, None])[:, 0]
+
+
+def closest_on_paths(b: PathBatch, xy: Array, s_hint: Array | None = None) -> PathProjection:
+    """Each vehicle's projection onto its own path, as ``Path.closest`` would give it.
+
+    With ``s_hint (m,)`` the search covers the segments within the batch's window of arc length
+    around it (a fixed number of batched operations); without, the whole path (in pieces that
+    bound the memory: for a first call, not for a control loop).
+    """
+    xp = namespace(xy)
+    px, py = xy[:, 0], xy[:, 1]
+    if s_hint is None:
+        rows = max(1, _search_elements(px) // b.segments)
+        seg, t = [], []
+        for lo in range(0, max(px.shape[0], 1), rows):
+            sl = slice(lo, lo + rows)
+            k, tk = _nearest(b, px[sl], py[sl], xp.zeros_like(b.n_seg[sl]), b.n_seg[sl], b.seg_base[sl], b.segments)
+            seg.append(k)
+            t.append(tk)
+        seg, t = xp.concatenate(seg), xp.concatenate(t)
+    else:
+        centre = _segment_of(b, _wrap_s(b, like(s_hint, px)))
+        start = xp.where(b.local, centre - b.half, xp.zeros_like(centre))
+        if b.all_closed:
+            start = start % b.n_seg   # in [0, S): the padded rows hold the W segments after it
+        k, t = _nearest(b, px, py, start, b.span, b.seg_base, b.width)
+        seg = _wrap_segment(b, start + k)
+    flat = b.seg_base + seg
+    qx = b.ax[flat] + t * b.dx[flat]
+    qy = b.ay[flat] + t * b.dy[flat]
+    s = b.seg_s[flat] + t * b.seg_len[flat]
+    if b.all_closed:
+        s = s % b.length
+    elif b.any_closed:
+        s = xp.where(b.closed, s % b.length, s)
+    return PathProjection(s, xp.sqrt((px - qx) ** 2 + (py - qy) ** 2), seg)
+
+
+def point_on_paths(b: PathBatch, s: Array) -> tuple[Array, Array]:
+    """``(x, y)`` at arc length ``s (m,)`` on each vehicle's path (wrapped or clamped, as ``Path.at_arclength``)."""
+    s = _wrap_s(b, s)
+    flat = b.seg_base + _segment_of(b, s)
+    t = clip((s - b.seg_s[flat]) / b.seg_len[flat], 0.0, 1.0)
+    return b.ax[flat] + t * b.dx[flat], b.ay[flat] + t * b.dy[flat]
+
+
+def pursuit_on_paths(b: PathBatch, xy: Array, yaw: Array, speed: Array, *, s_hint: Array,
+                     config: PurePursuitConfig = PurePursuitConfig()) -> PurePursuitCommand:
+    """``control.pure_pursuit`` for every vehicle of the batch on its own path, in one batched pass.
+
+    ``s_hint (m,)``: the previous projection (``closest_on_paths(b, xy).s`` at the start). The
+    search window is the batch's (``path_batch(window=config.search_window)``).
+    """
+    xp = namespace(xy)
+    near = closest_on_paths(b, xy, s_hint)
+    lookahead = xp.clip(config.lookahead_time * xp.abs(speed), config.lookahead_min, None) + xp.zeros_like(near.s)
+    tx, ty = point_on_paths(b, near.s + lookahead)
+    dx, dy = tx - xy[:, 0], ty - xy[:, 1]
+    alpha = xp.atan2(dy, dx) - yaw
+    steer = xp.atan2(2.0 * config.wheelbase * xp.sin(alpha), xp.sqrt(dx * dx + dy * dy))
+    return PurePursuitCommand(xp.clip(steer, -config.steer_max, config.steer_max), near.s, near.distance)
+
+
 class PathFollower:
     """Pure pursuit for ``n`` vehicles, vehicle ``i`` following ``paths[path_index[i]]``.
 
     Call it once per control step with the vehicles' poses; it keeps each vehicle's arc-length
-    hint between calls (the first call projects onto the whole path). One ``pure_pursuit`` call
-    per path, vectorised over the vehicles on it.
+    hint between calls (the first call projects onto the whole path). All paths are served by one
+    batched ``pursuit_on_paths`` call (``path_batch`` built once per array kind, dtype and device).
     """
 
     def __init__(self, paths: Sequence[Path], path_index: Sequence[int] | np.ndarray, *,
@@ -338,36 +618,33 @@ class PathFollower:
         self.paths = list(paths)
         self.path_index = index
         self.config = config
-        self._rows = [(p, np.flatnonzero(index == p)) for p in range(len(paths)) if np.any(index == p)]
-        self._device_rows: list[tuple[int, Array]] | None = None
+        self._batches: dict[tuple[str, str, str], PathBatch] = {}
         self._s: Array | None = None
         self.cross_track: Array | None = None
 
     def __len__(self) -> int:
         return self.path_index.size
 
+    def batch(self, like_array: Array) -> PathBatch:
+        """The ``PathBatch`` in ``like_array``'s kind, dtype and device (built once)."""
+        kind = "torch" if isinstance(like_array, torch.Tensor) else "numpy"
+        key = (kind, str(like_array.dtype), str(getattr(like_array, "device", "cpu")))
+        if key not in self._batches:
+            self._batches[key] = path_batch(self.paths, self.path_index, like_array=like_array,
+                                            window=self.config.search_window)
+        return self._batches[key]
+
     def __call__(self, xy: Array, yaw: Array, speed: Array) -> Array:
         """Steering ``(n,)`` for vehicles at ``xy (n, 2)`` with ``yaw`` and ``speed (n,)``."""
         xp = namespace(xy)
         if xy.shape != (len(self), 2):
             raise ValueError(f"PathFollower expects xy of shape ({len(self)}, 2), got {tuple(xy.shape)}")
-        if self._device_rows is None:
-            if isinstance(xy, torch.Tensor):
-                self._device_rows = [(p, torch.as_tensor(r, device=xy.device)) for p, r in self._rows]
-            else:
-                self._device_rows = list(self._rows)
-        steer = xp.zeros_like(yaw)
-        cross = xp.zeros_like(yaw)
-        first = self._s is None
-        s = xp.zeros_like(yaw) if first else self._s
-        for p, rows in self._device_rows:
-            path = self.paths[p]
-            pos = xy[rows]
-            hint = path.closest(pos).s if first else s[rows]
-            cmd = pure_pursuit(pos, yaw[rows], speed[rows], path, s_hint=hint, config=self.config)
-            steer[rows] = cmd.steer
-            s[rows] = cmd.s
-            cross[rows] = cmd.cross_track
-        self._s = s
-        self.cross_track = cross
-        return steer
+        if not len(self):
+            self._s = self.cross_track = xp.zeros_like(yaw)
+            return xp.zeros_like(yaw)
+        b = self.batch(xy)
+        hint = closest_on_paths(b, xy).s if self._s is None else self._s
+        cmd = pursuit_on_paths(b, xy, yaw, speed, s_hint=hint, config=self.config)
+        self._s = cmd.s
+        self.cross_track = cmd.cross_track
+        return cmd.steer

@@ -27,7 +27,8 @@ uniformly, independently per vehicle:
 - terrains: ``terrain_variants`` per chunk, cycling through the presets (``terrains``, default all
   of ``terrain.terrain_presets()``) from a random offset, each with every friction coefficient
   (base and patches) times one ``mu_scale`` draw, clipped to ``mu_limits``. Vehicles are spread
-  evenly over the variants; the plant runs one batch per variant.
+  evenly over the variants; the plant runs all of them in one batch, each vehicle with its own
+  terrain's coefficients and friction patches.
 
 The transport delay is applied here, per vehicle, on both models: the command issued at step
 ``k`` acts from step ``k + delay_steps`` (before that the vehicle keeps its initial command), so the
@@ -43,37 +44,58 @@ steering comes from each step's state). A vehicle starts at rest or, with probab
 pose within ``±start_spread`` m, path followers near a random point of their path.
 
 ``actions[:, k]`` is the command issued at state ``k`` (the dynamics apply it after the delay);
-the last one is issued but never applied. Arrays are float32, simulated batched in torch on the
-chosen device, ``chunk_size`` vehicles at a time. Randomness: per chunk ``c``, a numpy generator
-seeded from ``(seed, c)`` draws the vehicles, terrains, paths and starts, and a torch generator on
-the device (seeded from it) draws the commands; the same seed, chunk size and device give
-bit-identical arrays.
+the last one is issued but never applied. Arrays are float32, ``chunk_size`` vehicles at a time.
+Randomness: per chunk ``c``, a numpy generator seeded from ``(seed, c)`` draws the vehicles,
+terrains, paths and starts, and a torch generator on the device (seeded from it) draws the
+commands; the same seed, chunk size, device and compile setting give bit-identical arrays.
+
+How a chunk runs (the GPU wants few, large kernel launches and no host round trips):
+
+- everything random is drawn before the loop: the host draws, then the whole chunk's commands
+  (Bézier profiles, noise) on the device, stored time-major ``(T, n, 2)``;
+- vehicles are laid out DBM first, then plant; one control step (``_control_step``) is a fixed
+  set of batched operations whatever the number of vehicles, paths or terrains: pure pursuit of
+  every path follower at once (``drivers.pursuit_on_paths`` on padded paths), the delay line
+  (a shift register of the last ``D + 1`` commands, ``D`` the largest delay, and a gather), one DBM
+  step and one plant step (``_plant_step``: ``plant._terms`` with per-vehicle coefficients);
+- each step's planar state and issued command go into preallocated device buffers; the 13-D
+  export, the divergence check and the copy to the host happen once per chunk, in slabs;
+- on CUDA the step runs through ``torch.compile`` (``compile=``, ``--compile``/``--no-compile``);
+  on a CPU it runs on zero-copy numpy views of the tensors (faster at CPU batch sizes).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import math
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path as FilePath
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 import torch
 
 from .. import __version__
+from ..backend import Array, clip, like, namespace
 from ..config import load_record, record_to_mapping
 from ..control.pure_pursuit import PurePursuitConfig
 from ..dynamics import dbm, plant
 from ..dynamics.terrain import Terrain, load_terrain, terrain_presets
+from ..state import from_planar
 from ..summary import emit, progress
 from .drivers import (
-    PathFollower,
+    PathBatch,
     SpeedProfileConfig,
     SteeringWalkConfig,
+    closest_on_paths,
+    path_batch,
+    pursuit_on_paths,
     random_closed_path,
+    random_closed_path_bounds,
     random_commands,
     random_speed_profile,
     velocity_noise,
@@ -89,12 +111,18 @@ __all__ = [
     "sample_vehicles",
     "randomised_terrains",
     "resolve_device",
+    "default_chunk_size",
     "generate_corpus",
     "add_arguments",
     "run",
 ]
 
 DT = 0.02
+_MAX_CHUNK = 1 << 20
+_CHUNK_DEVICE_BYTES = 16 << 30
+# Peak device bytes per vehicle-step of a chunk: the command draws (Bezier profiles, noise), the
+# time-major commands and planar records; the export works in slabs.
+_DEVICE_BYTES_PER_VEHICLE_STEP = 100
 MODELS: tuple[str, ...] = ("dbm", "plant")
 DRIVERS: tuple[str, ...] = ("random_walk", "pure_pursuit")
 
@@ -261,7 +289,7 @@ def _dbm_params(vehicles: dict[str, np.ndarray], variant_of: np.ndarray, terrain
     return out
 
 
-# --- one chunk -----------------------------------------------------------------------------------------
+# --- the batched simulation of one chunk ----------------------------------------------------------------
 
 
 def resolve_device(device: str) -> torch.device:
@@ -286,52 +314,313 @@ def _split(n: int, fraction: float, rng: np.random.Generator) -> np.ndarray:
     return rng.permutation(mask)
 
 
-def _simulate(step: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], x0: torch.Tensor,
-              to13: Callable[[torch.Tensor], torch.Tensor], commands: torch.Tensor, delay: torch.Tensor,
-              initial_command: torch.Tensor, follower: PathFollower | None, pursuit_rows: torch.Tensor | None,
-              steer_noise: torch.Tensor | None, steer_limit: float, bar: Any) -> tuple[torch.Tensor, torch.Tensor]:
-    """Roll ``x0 (m, S)`` through ``commands (m, T, 2)``; closed-loop steering for ``pursuit_rows``."""
-    m, steps = commands.shape[:2]
-    d_max = int(delay.max()) if m else 0
-    # history[:, j] holds the command issued d_max - j steps ago (j = d_max: this step's).
-    history = initial_command[:, None, :].expand(m, d_max + 1, 2).clone()
-    pick = (d_max - delay).view(m, 1, 1).expand(m, 1, 2)
-    x = x0
-    states, actions = [], []
-    for k in range(steps):
-        states.append(to13(x))
-        u = commands[:, k].clone()
-        if follower is not None:
-            sub = x[pursuit_rows]
-            steer = follower(sub[:, 0:2], sub[:, 2], sub[:, 3]) + steer_noise[:, k]
-            u[pursuit_rows, 1] = steer.clamp(-steer_limit, steer_limit)
-        actions.append(u)
-        if k == steps - 1:
-            break
-        history = torch.cat([history[:, 1:], u[:, None]], 1)
-        x = step(x, torch.gather(history, 1, pick)[:, 0])
-        bar.update(m)
-    return torch.stack(states, 1), torch.stack(actions, 1)
+# Plant coefficients that depend on the base vehicle only (RandomisationConfig has no range for
+# them): the same in every chunk, so they stay Python floats (cheaper, and constant for a compiled step).
+_BASE_COEFFS = frozenset({"v_min", "v_max", "inv_j", "c_x", "e_x", "c_y", "e_y", "grip", "inv_sig_x",
+                          "inv_sig_y", "tau_c", "eps2", "inv_v_roll"})
 
 
-def _on_device(step: Callable, to13: Callable, params: Any, device: torch.device) -> tuple[Callable, Callable]:
-    """``step(x, u)`` and ``to13(x)`` on torch tensors of ``device``, with ``params`` converted once.
+class _Patches(NamedTuple):
+    """The friction patches of every terrain variant as ``P`` slots in listing order, ``(P,)`` each.
 
-    On a CPU the dynamics run on zero-copy numpy views of the tensors: the same float32 arithmetic,
-    several times faster than torch for the small batches of a CPU run.
+    Vehicle ``i`` sees only its own terrain's slots (``active[i]``); where several contain a point
+    the last one wins, and a slot without its own rolling resistance keeps the one below, as in
+    ``terrain.surface_at``. A circle slot has an empty rectangle and the other way round.
     """
-    if device.type != "cpu":
-        p = params.as_arrays(torch.zeros((), dtype=torch.float32, device=device))
-        return (lambda x, u: step(x, u, p)), to13
-    p = params.as_arrays(np.zeros((), dtype=np.float32))
-    return (lambda x, u: torch.from_numpy(step(x.numpy(), u.numpy(), p)),
-            lambda x: torch.from_numpy(to13(x.numpy())))
+
+    cx: Array
+    cy: Array
+    r2: Array        # radius^2 (-1: no circle)
+    x0: Array        # rectangle (x0 = +inf: no rectangle)
+    y0: Array
+    x1: Array
+    y1: Array
+    mu: Array
+    crr: Array
+    rank: Array      # int64 1..P
+    crr_rank: Array  # rank where the slot sets a rolling resistance, else 0
+    active: Array    # (n, P) bool
+
+
+class _PlantBatch(NamedTuple):
+    """The terrain plant of ``n`` vehicles, each on its own terrain variant, for ``_plant_step``."""
+
+    c: Any                        # plant._Coeffs: per-vehicle tensors (constant ones as floats)
+    mu: Array                     # (n,) base friction of each vehicle's terrain
+    crr: Array                    # (n,) its extra rolling-resistance coefficient
+    decay: tuple[Any, Any, Any, Any]  # exp(-h/2 / T_esc), exp(-h / T_esc), the same for the servo
+    patches: _Patches | None
+    substeps: int
+
+
+@functools.lru_cache(maxsize=16)
+def _patch_slots(config: GenerateConfig) -> int:
+    """The most patch slots any chunk can need: the variants cycle the presets from a random offset."""
+    names = list(config.randomisation.terrains) or terrain_presets()
+    counts = [len(load_terrain(name).patches) for name in names]
+    v = config.terrain_variants
+    return max(sum(counts[(o + i) % len(counts)] for i in range(v)) for o in range(len(counts)))
+
+
+def _plant_batch(vehicles: dict[str, np.ndarray], rows: np.ndarray, variant_of: np.ndarray,
+                 terrains: list[Terrain], ref: torch.Tensor, *, patch_slots: int) -> _PlantBatch:
+    """Vehicles ``rows`` on terrains ``terrains[variant_of[rows]]``: ``plant._coeffs`` per variant
+    (float64, on the host), scattered into one per-vehicle array per coefficient."""
+    n = rows.size
+    columns: dict[str, np.ndarray] = {}
+    for v, terrain in enumerate(terrains):
+        sel = np.flatnonzero(variant_of[rows] == v)
+        if sel.size == 0:
+            continue
+        coeffs = plant._coeffs(_plant_params(vehicles, rows[sel]), terrain, np.zeros(()))
+        for name, value in coeffs._asdict().items():
+            if name not in ("has_patches", "terrain"):
+                columns.setdefault(name, np.zeros(n))[sel] = value
+    fields = {name: float(col[0]) if name in _BASE_COEFFS and np.all(col == col[0]) else like(col, ref)
+              for name, col in columns.items()}
+    c = plant._Coeffs(**fields, has_patches=False, terrain=None)
+    substeps = plant.PlantParams().substeps
+    h = DT / substeps
+    decay = (plant._decay(torch, 0.5 * h, c.t_esc, ref), plant._decay(torch, h, c.t_esc, ref),
+             plant._decay(torch, 0.5 * h, c.t_steer, ref), plant._decay(torch, h, c.t_steer, ref))
+
+    slots = [(v, p) for v, t in enumerate(terrains) for p in t.patches]
+    count = max(patch_slots, len(slots))
+    patches = None
+    if count:
+        inf = math.inf
+        g = {name: np.full(count, fill) for name, fill in
+             (("cx", inf), ("cy", 0.0), ("r2", -1.0), ("x0", inf), ("y0", inf), ("x1", -inf), ("y1", -inf),
+              ("mu", 1.0), ("crr", 0.0))}
+        own_crr = np.zeros(count, dtype=bool)
+        slot_variant = np.full(count, -1)
+        for j, (v, p) in enumerate(slots):
+            if p.circle is not None:
+                g["cx"][j], g["cy"][j], r = p.circle
+                g["r2"][j] = r * r
+            else:
+                g["x0"][j], g["y0"][j], g["x1"][j], g["y1"][j] = p.rect
+            g["mu"][j] = p.mu
+            if p.rolling_resistance is not None:
+                g["crr"][j], own_crr[j] = p.rolling_resistance, True
+            slot_variant[j] = v
+        rank = np.arange(1, count + 1)
+        patches = _Patches(**{k: like(a, ref) for k, a in g.items()},
+                           rank=torch.as_tensor(rank, device=ref.device),
+                           crr_rank=torch.as_tensor(np.where(own_crr, rank, 0), device=ref.device),
+                           active=torch.as_tensor(variant_of[rows][:, None] == slot_variant[None, :],
+                                                  device=ref.device))
+    return _PlantBatch(c, like(columns["mu_base"], ref), like(columns["crr_base"], ref), decay, patches, substeps)
+
+
+def _friction(px: Array, py: Array, pb: _PlantBatch) -> tuple[Array, Array]:
+    """``mu`` and the terrain's extra ``c_rr`` at points ``(px, py) (n,)``, one per vehicle's terrain."""
+    pt = pb.patches
+    if pt is None:
+        return pb.mu, pb.crr
+    xp = namespace(px)
+    qx, qy = px[:, None], py[:, None]
+    inside = ((qx - pt.cx) ** 2 + (qy - pt.cy) ** 2 <= pt.r2) | (
+        (qx >= pt.x0) & (qx <= pt.x1) & (qy >= pt.y0) & (qy <= pt.y1))
+    inside = inside & pt.active
+    best = xp.amax(xp.where(inside, pt.rank, 0), 1)          # 1 + the last patch holding the point, or 0
+    best_crr = xp.amax(xp.where(inside, pt.crr_rank, 0), 1)
+    mu = xp.where(best > 0, pt.mu[xp.clip(best - 1, 0, None)], pb.mu)
+    crr = xp.where(best_crr > 0, pt.crr[xp.clip(best_crr - 1, 0, None)], pb.crr)
+    return mu, crr
+
+
+def _surface(y: Array, pb: _PlantBatch) -> Any:
+    """``plant._surface`` with per-vehicle terrains (``y (11, n)``, component first)."""
+    c = pb.c
+    if pb.patches is None:
+        mu_f = mu_r = pb.mu
+        crr_f = crr_r = pb.crr
+    else:
+        xp = namespace(y)
+        px, py, yaw = y[0], y[1], y[2]
+        cy, sy = xp.cos(yaw), xp.sin(yaw)
+        mu_f, crr_f = _friction(px + c.l_f * cy, py + c.l_f * sy, pb)
+        mu_r, crr_r = _friction(px - c.l_r * cy, py - c.l_r * sy, pb)
+    return plant._Surface(
+        bx_f=c.b_x / mu_f, by_f=c.b_yf / mu_f, bx_r=c.b_x / mu_r, by_r=c.b_yr / mu_r,
+        mud_f=c.grip * mu_f, mud_r=c.grip * mu_r, crr_f=c.crr + crr_f, crr_r=c.crr + crr_r, mu_f=mu_f, mu_r=mu_r,
+    )
+
+
+def _plant_step(x: Array, u: Array, pb: _PlantBatch, dt: float) -> Array:
+    """``plant.step`` (no delay line, no process noise) of plant states ``x (n, 13)``, each vehicle
+    on its own terrain: the same RK4 sub-steps and exact lags as ``plant._advance``."""
+    c = pb.c
+    d_w = clip(u[:, 0], c.v_min, c.v_max)
+    steer_cmd = clip(u[:, 1], -c.steer_max, c.steer_max)
+    e_esc_half, e_esc, e_st_half, e_st = pb.decay
+    h = dt / pb.substeps
+    y = plant._rows(x)
+    esc, steer = x[:, 11], x[:, 12]
+    for _ in range(pb.substeps):
+        surf = _surface(y, pb)
+        esc_mid = d_w + (esc - d_w) * e_esc_half
+        steer_mid = steer_cmd + (steer - steer_cmd) * e_st_half
+        esc_end = d_w + (esc - d_w) * e_esc
+        steer_end = steer_cmd + (steer - steer_cmd) * e_st
+        k1 = plant._terms(y, esc, steer, surf, c).deriv
+        k2 = plant._terms(y + (0.5 * h) * k1, esc_mid, steer_mid, surf, c).deriv
+        k3 = plant._terms(y + (0.5 * h) * k2, esc_mid, steer_mid, surf, c).deriv
+        k4 = plant._terms(y + h * k3, esc_end, steer_end, surf, c).deriv
+        y = y + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+        esc, steer = esc_end, steer_end
+    return namespace(x).concatenate([plant._columns(y), esc[:, None], steer[:, None]], -1)
+
+
+class _Sim(NamedTuple):
+    """A chunk's constants for ``_control_step``; vehicles ordered DBM first, then plant."""
+
+    n_dbm: int
+    dbm: Any                         # dbm._Coeffs: per-vehicle tensors
+    plant: _PlantBatch | None
+    pick: Array                      # (n, 1, 2) int64: D - delay_steps of each vehicle
+    pursuit: PathBatch | None        # the path followers' paths
+    pursuit_rows: Array              # (m,) int64 their rows
+    pursuit_config: PurePursuitConfig
+    steer_limit: float
+
+
+def _push_delayed(line: Array, u: Array, pick: Array) -> tuple[Array, Array]:
+    """Push the commands ``u (n, 2)`` issued now into ``line (n, D + 1, 2)`` (oldest first) and return
+    it with the command each vehicle applies now: the one issued ``D - pick`` steps ago."""
+    line = namespace(line).concatenate([line[:, 1:], u[:, None]], 1)
+    return line, _take_rows(line, pick)
+
+
+def _take_rows(line: Array, pick: Array) -> Array:
+    if isinstance(line, torch.Tensor):
+        return torch.gather(line, 1, pick)[:, 0]
+    return np.take_along_axis(line, pick, 1)[:, 0]
+
+
+def _with_steering(command: Array, rows: Array, steer: Array) -> Array:
+    """``command (n, 2)`` with the steering of ``rows`` replaced by ``steer``."""
+    if isinstance(command, torch.Tensor):
+        return torch.stack([command[:, 0], command[:, 1].index_copy(0, rows, steer)], -1)
+    out = command.copy()
+    out[rows, 1] = steer
+    return out
+
+
+def _control_step(sim: _Sim, x_dbm: Array, x_plant: Array, line: Array, s: Array | None, command: Array,
+                  noise: Array) -> tuple[Array, ...]:
+    """One control step of the whole chunk, a fixed set of batched operations.
+
+    ``command (n, 2)``: this step's open-loop commands; the path followers' steering replaces
+    theirs (pure pursuit from the current states plus ``noise (m,)``; ``s (m,)`` their arc-length
+    hints). Returns the next ``x_dbm``, ``x_plant``, ``line`` and ``s``, and this step's planar
+    states ``(n, 6)`` ``[px, py, yaw, v_long, v_lat, r]`` and issued commands ``(n, 2)``.
+    """
+    xp = namespace(x_dbm)
+    planar = xp.concatenate([x_dbm[:, :6], x_plant[:, :6]], 0)
+    u = command
+    if sim.pursuit is not None:
+        sub = planar.index_select(0, sim.pursuit_rows) if xp is torch else planar[sim.pursuit_rows]
+        pp = pursuit_on_paths(sim.pursuit, sub[:, 0:2], sub[:, 2], sub[:, 3], s_hint=s, config=sim.pursuit_config)
+        steer = xp.clip(pp.steer + noise, -sim.steer_limit, sim.steer_limit)
+        u = _with_steering(command, sim.pursuit_rows, steer)
+        s = pp.s
+    line, applied = _push_delayed(line, u, sim.pick)
+    if sim.dbm is not None:
+        x_dbm = dbm.step(x_dbm, applied[: sim.n_dbm], sim.dbm, DT)
+    if sim.plant is not None:
+        x_plant = _plant_step(x_plant, applied[sim.n_dbm:], sim.plant, DT)
+    return x_dbm, x_plant, line, s, planar, u
+
+
+class _Stepper:
+    """``_control_step``, through ``torch.compile`` when asked (one graph, no breaks). If a compiled
+    call fails (compiling happens at the first call of each shape), it warns and runs eagerly from
+    then on: the step is functional, so there is nothing to undo."""
+
+    def __init__(self, compile: bool, *, backend: str | Callable = "inductor") -> None:
+        self.compiled = compile
+        self._fn = (torch.compile(_control_step, fullgraph=True, dynamic=False, backend=backend) if compile
+                    else _control_step)
+
+    def __call__(self, *args: Any) -> tuple[Array, ...]:
+        if not self.compiled:
+            return _control_step(*args)
+        try:
+            return self._fn(*args)
+        except Exception as exc:
+            first = str(exc).splitlines()[0] if str(exc) else ""
+            warnings.warn(f"generate: the compiled control step failed ({type(exc).__name__}: {first}); "
+                          "running it eagerly", RuntimeWarning)
+            self.compiled, self._fn = False, _control_step
+            return _control_step(*args)
+
+
+def _as_numpy(obj: Any) -> Any:
+    """Zero-copy numpy views of the CPU tensors in ``obj`` (nested NamedTuples and tuples)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.numpy()
+    if isinstance(obj, tuple):
+        values = [_as_numpy(v) for v in obj]
+        return type(obj)(*values) if hasattr(obj, "_fields") else tuple(values)
+    return obj
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _export(rec: torch.Tensor, cmd: torch.Tensor, inv: np.ndarray, sloped: list[tuple[Any, np.ndarray]],
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Host arrays ``states (n, T, 13)`` and ``actions (n, T, 2)`` in vehicle order from the
+    time-major records (internal order ``inv``), in slabs of vehicles; ``sloped``: ``(slope,
+    vehicle ids)`` exported tilted onto their slope plane. On a CPU through numpy views."""
+    steps, n = rec.shape[:2]
+    states = np.empty((n, steps, 13), dtype=np.float32)
+    actions = np.empty((n, steps, 2), dtype=np.float32)
+    on_cpu = rec.device.type == "cpu"
+    if on_cpu:
+        rec, cmd, order = rec.numpy(), cmd.numpy(), inv
+    else:
+        order = torch.as_tensor(inv, device=rec.device)
+    xp = namespace(rec)
+    slab = max(1, (1 << (22 if on_cpu else 26)) // (steps * 13))
+    for lo in range(0, n, slab):
+        hi = min(n, lo + slab)
+        idx = order[lo:hi]
+        planar = xp.moveaxis(rec[:, idx], 0, 1)
+        s13 = from_planar(*(planar[..., i] for i in range(6)))
+        for slope, ids in sloped:
+            sel = ids[(ids >= lo) & (ids < hi)] - lo
+            if sel.size:
+                at = sel if on_cpu else torch.as_tensor(sel, device=rec.device)
+                s13[at] = plant.to_state13(planar[at], slope=slope)
+        a = xp.moveaxis(cmd[:, idx], 0, 1)
+        if on_cpu:
+            states[lo:hi], actions[lo:hi] = s13, a
+        else:
+            torch.from_numpy(states[lo:hi]).copy_(s13)
+            torch.from_numpy(actions[lo:hi]).copy_(a)
+    return states, actions
 
 
 def _chunk(n: int, first_id: int, steps: int, rng: np.random.Generator, gen: torch.Generator,
-           device: torch.device, config: GenerateConfig, bar: Any) -> tuple[np.ndarray, np.ndarray, dict]:
+           device: torch.device, config: GenerateConfig, bar: Any, *, stepper: Callable | None = None,
+           times: dict[str, float] | None = None,
+           backend: str | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Simulate ``n`` vehicles for ``steps`` states: host arrays ``states``, ``actions`` and labels.
+
+    ``backend``: ``torch``, or ``numpy`` (zero-copy views of the CPU tensors: the same float32
+    arithmetic, faster than torch's per-operation overhead at CPU batch sizes). The default is
+    numpy on a CPU unless ``stepper`` is compiled.
+    """
     rc = config.randomisation
     f32 = torch.float32
+    stepper = stepper or _control_step
+    times = times if times is not None else {}
+    t0 = time.perf_counter()
 
     def dev(a: np.ndarray, dtype: torch.dtype = f32) -> torch.Tensor:
         return torch.as_tensor(np.ascontiguousarray(a), dtype=dtype, device=device)
@@ -363,13 +652,14 @@ def _chunk(n: int, first_id: int, steps: int, rng: np.random.Generator, gen: tor
             py[rows] = at.point[:, 1] + lateral * np.cos(at.heading)
             yaw[rows] = at.heading + rng.normal(0.0, 0.1, rows.size)
 
-    # Commands on the device.
+    # Commands on the device, for the whole chunk at once.
     commands = torch.zeros((n, steps, 2), dtype=f32, device=device)
     ol_rows = np.flatnonzero(~is_pp)
     if ol_rows.size:
         ol = random_commands(ol_rows.size, steps, dt=DT, generator=gen, speed=config.speed,
                              steering=config.steering, initial_speed=dev(v0[ol_rows]), dtype=f32)
         commands[dev(ol_rows, torch.long)] = ol.actions
+        del ol
     steer_noise = None
     if pp_rows.size:
         sp = config.pursuit_speed
@@ -377,51 +667,94 @@ def _chunk(n: int, first_id: int, steps: int, rng: np.random.Generator, gen: tor
                                        initial=dev(v0[pp_rows]), dtype=f32)
         v_cmd = velocity_noise(profile.speed, generator=gen, std=sp.noise_std, v_min=sp.v_min, v_max=sp.v_max)
         commands[dev(pp_rows, torch.long), :, 0] = v_cmd
+        del profile, v_cmd
         steer_noise = config.pursuit_steer_noise * torch.randn((n, steps), generator=gen, device=device, dtype=f32)
 
-    states = torch.zeros((n, steps, 13), dtype=f32, device=device)
-    actions = torch.zeros((n, steps, 2), dtype=f32, device=device)
-    ref = torch.zeros((), dtype=f32, device=device)
-    steer_limit = config.steering.steer_max
-    groups = [("dbm", np.flatnonzero(is_dbm), None)]
-    groups += [("plant", np.flatnonzero(~is_dbm & (variant_of == v)), v) for v in range(len(terrains))]
-    for model, rows, variant in groups:
-        if rows.size == 0:
-            continue
-        if model == "dbm":
-            params = dbm.DBMParams(**{k: v[rows] for k, v in dbm_fields.items()})
-            x0 = torch.stack([dev(px[rows]), dev(py[rows]), dev(yaw[rows]), dev(v0[rows]),
-                              *([torch.zeros(rows.size, dtype=f32, device=device)] * 2), dev(v0[rows])], -1)
-            step, to13 = _on_device(lambda x, u, p: dbm.step(x, u, p, DT), dbm.to_state13, params, device)
-        else:
-            vehicle = _plant_params(vehicles, rows)
-            terrain = terrains[variant]
-            x0 = plant.initial_state(vehicle.as_arrays(ref), (rows.size,), px=dev(px[rows]), py=dev(py[rows]),
-                                     yaw=dev(yaw[rows]), v_long=dev(v0[rows]), like_array=ref)
-            step, to13 = _on_device(lambda x, u, p, t=terrain: plant.step(x, u, p, t, DT),
-                                    lambda x, s=terrain.slope: plant.to_state13(x, slope=s), vehicle, device)
-        local_pp = np.flatnonzero(is_pp[rows])
-        follower = None
-        if local_pp.size:
-            # The driver assumes the target car's geometry whatever the vehicle (it does not know it).
-            follower = PathFollower(paths, path_of[rows[local_pp]], config=PurePursuitConfig(steer_max=steer_limit))
-        idx = dev(rows, torch.long)
-        initial_command = torch.stack([dev(v0[rows]), torch.zeros(rows.size, dtype=f32, device=device)], -1)
-        s, a = _simulate(step, x0, to13, commands[idx], dev(vehicles["delay_steps"][rows], torch.long),
-                         initial_command, follower, dev(local_pp, torch.long) if local_pp.size else None,
-                         steer_noise[idx][dev(local_pp, torch.long)] if local_pp.size else None, steer_limit, bar)
-        states[idx] = s
-        actions[idx] = a
+    # Internal layout: the DBM vehicles, then the plant's; per-step records are time-major.
+    order = np.concatenate([np.flatnonzero(is_dbm), np.flatnonzero(~is_dbm)])
+    inv = np.empty(n, dtype=np.int64)
+    inv[order] = np.arange(n)
+    n_dbm = int(is_dbm.sum())
+    order_dev = dev(order, torch.long)
+    cmd = commands[order_dev].transpose(0, 1).contiguous()          # (T, n, 2)
+    del commands
+    follow = np.flatnonzero(is_pp[order])                            # internal rows of the path followers
+    noise = torch.zeros((steps, 0), dtype=f32, device=device)
+    if steer_noise is not None:
+        noise = steer_noise[dev(order[follow], torch.long)].transpose(0, 1).contiguous()   # (T, m)
+    del steer_noise
 
-    states_host = states.cpu().numpy()
-    actions_host = actions.cpu().numpy()
-    bad = ~np.isfinite(states_host).reshape(n, -1).all(1)
-    if bad.any():
-        i = int(np.argmax(bad))
+    ref = torch.zeros((), dtype=f32, device=device)
+    d_max = rc.delay_steps[1]
+    delay = vehicles["delay_steps"][order]
+    initial = torch.stack([dev(v0[order]), torch.zeros(n, dtype=f32, device=device)], -1)
+    line = initial[:, None, :].expand(n, d_max + 1, 2).contiguous()
+    pick = dev(d_max - delay, torch.long).view(n, 1, 1).expand(n, 1, 2).contiguous()
+
+    dbm_rows, plant_rows = order[:n_dbm], order[n_dbm:]
+    dbm_params = None
+    x_dbm = torch.zeros((0, dbm.X_DIM), dtype=f32, device=device)
+    if dbm_rows.size:
+        # Converted once into the coefficient record that dbm.step takes as it is.
+        dbm_params = dbm._coefficients(dbm.DBMParams(**{k: v[dbm_rows] for k, v in dbm_fields.items()}), ref)
+        zeros = torch.zeros(dbm_rows.size, dtype=f32, device=device)
+        x_dbm = torch.stack([dev(px[dbm_rows]), dev(py[dbm_rows]), dev(yaw[dbm_rows]), dev(v0[dbm_rows]),
+                             zeros, zeros, dev(v0[dbm_rows])], -1)
+    plant_batch = None
+    x_plant = torch.zeros((0, plant.CORE_DIM), dtype=f32, device=device)
+    if plant_rows.size:
+        plant_batch = _plant_batch(vehicles, plant_rows, variant_of, terrains, ref, patch_slots=_patch_slots(config))
+        x_plant = plant.initial_state(_plant_params(vehicles, plant_rows).as_arrays(ref), (plant_rows.size,),
+                                      px=dev(px[plant_rows]), py=dev(py[plant_rows]), yaw=dev(yaw[plant_rows]),
+                                      v_long=dev(v0[plant_rows]), like_array=ref)
+
+    steer_limit = config.steering.steer_max
+    # The driver assumes the target car's geometry whatever the vehicle (it does not know it).
+    pp_config = PurePursuitConfig(steer_max=steer_limit)
+    pursuit, s = None, None
+    if follow.size:
+        segments, width = random_closed_path_bounds(config.path_radius, window=pp_config.search_window)
+        pursuit = path_batch(paths, path_of[order[follow]], like_array=ref, window=pp_config.search_window,
+                             segments=segments, width=width)
+        xy0 = torch.stack([dev(px[order[follow]]), dev(py[order[follow]])], -1)
+        s = closest_on_paths(pursuit, xy0).s
+    sim = _Sim(n_dbm, dbm_params, plant_batch, pick, pursuit, dev(follow, torch.long), pp_config, steer_limit)
+    _sync(device)
+    t1 = time.perf_counter()
+
+    rec = torch.empty((steps, n, 6), dtype=f32, device=device)
+    if backend is None:
+        backend = "numpy" if device.type == "cpu" and not getattr(stepper, "compiled", False) else "torch"
+    if backend == "numpy":
+        if device.type != "cpu":
+            raise ValueError(f"generate: the numpy backend runs on the CPU only, not on {device}")
+        sim, x_dbm, x_plant, line, s, cmd_k, noise_k, rec_k = _as_numpy((sim, x_dbm, x_plant, line, s, cmd, noise, rec))
+        run = _control_step
+    else:
+        cmd_k, noise_k, rec_k, run = cmd, noise, rec, stepper
+    for k in range(steps):
+        x_dbm, x_plant, line, s, planar, u = run(sim, x_dbm, x_plant, line, s, cmd_k[k], noise_k[k])
+        rec_k[k] = planar
+        cmd_k[k] = u
+        if k == 0:
+            _sync(device)
+            times["first_step"] = times.get("first_step", 0.0) + time.perf_counter() - t1
+        if k < steps - 1:
+            bar.update(n)
+    finite = torch.isfinite(rec).all(2).all(0).cpu().numpy()[inv]    # also the end of the chunk's device work
+    t2 = time.perf_counter()
+    if not finite.all():
+        i = int(np.argmin(finite))
         raise FloatingPointError(
             f"generate: the {'dbm' if is_dbm[i] else 'plant'} rollout of vehicle {first_id + i} on terrain "
             f"{terrains[variant_of[i]].name!r} diverged (mass {vehicles['mass'][i]:.3g} kg, delay "
             f"{vehicles['delay_steps'][i]} steps); narrow the RandomisationConfig ranges")
+    sloped = [(t.slope, np.flatnonzero(~is_dbm & (variant_of == v))) for v, t in enumerate(terrains)
+              if t.slope.grade != 0.0]
+    states_host, actions_host = _export(rec, cmd, inv, sloped)
+    t3 = time.perf_counter()
+    for name, dt_s in (("setup", t1 - t0), ("simulate", t2 - t1), ("export", t3 - t2)):
+        times[name] = times.get(name, 0.0) + dt_s
 
     mu = np.array([t.mu for t in terrains])[variant_of]
     labels = {
@@ -465,15 +798,29 @@ def _counts(values: np.ndarray) -> dict[str, int]:
     return {str(k): int(c) for k, c in zip(names, counts)}
 
 
+def default_chunk_size(device: torch.device, steps: int) -> int:
+    """Vehicles per chunk when none is given: 4096 on a CPU; on CUDA the largest power of two up to
+    2^20 whose chunk needs at most about 16 GiB of device memory (262,144 vehicles at 500 steps)."""
+    if device.type != "cuda":
+        return 4096
+    chunk = _MAX_CHUNK
+    while chunk > 1024 and chunk * steps * _DEVICE_BYTES_PER_VEHICLE_STEP > _CHUNK_DEVICE_BYTES:
+        chunk //= 2
+    return chunk
+
+
 def generate_corpus(out: str | FilePath, *, vehicles: int, seconds: float, seed: int = 0, device: str = "auto",
                     config: GenerateConfig = GenerateConfig(), chunk_size: int | None = None,
                     shard_trajectories: int = 1024, overwrite: bool = False,
-                    progress_bar: bool = True) -> dict[str, Any]:
+                    progress_bar: bool = True, compile: bool | None = None) -> dict[str, Any]:
     """Simulate ``vehicles`` randomised vehicles for ``seconds`` each and write the corpus to ``out``.
 
     Returns the summary: counts, ``steps`` (states per trajectory), throughput, output size and the
-    corpus ``manifest_hash``. ``chunk_size`` vehicles are simulated at a time (default 4096 on a CPU,
-    32768 on a GPU); the output depends on it, on the seed and on the device.
+    corpus ``manifest_hash``, plus ``time_s`` (seconds spent in chunk set-up, simulation, export to
+    the host and writing; ``first_step`` is part of ``simulate`` and holds any compilation) and
+    ``simulate_vehicle_steps_per_s`` (the simulation alone). ``chunk_size`` vehicles are simulated at
+    a time (default ``default_chunk_size``); the output depends on it, on the seed and on the device.
+    ``compile``: run the control step through ``torch.compile`` (default: on CUDA only).
     """
     if isinstance(vehicles, bool) or not isinstance(vehicles, (int, np.integer)) or vehicles < 1:
         raise ValueError(f"vehicles must be a positive integer, got {vehicles!r}")
@@ -493,7 +840,8 @@ def generate_corpus(out: str | FilePath, *, vehicles: int, seconds: float, seed:
         raise ValueError(f"output directory {out} exists and is not empty; "
                          "pass overwrite=True (--overwrite) to replace it")
     dev = resolve_device(device)
-    chunk = min(int(vehicles), chunk_size or (32768 if dev.type == "cuda" else 4096))
+    chunk = min(int(vehicles), chunk_size or default_chunk_size(dev, steps))
+    stepper = _Stepper(dev.type == "cuda" if compile is None else bool(compile))
     n_chunks = -(-int(vehicles) // chunk)
     metadata = {"generator": "optcar generate", "optcar_version": __version__, "dt": DT, "seed": int(seed),
                 "seconds": float(seconds), "vehicles": int(vehicles), "chunk_size": chunk,
@@ -507,17 +855,23 @@ def generate_corpus(out: str | FilePath, *, vehicles: int, seconds: float, seed:
         raise ValueError(str(exc)) from None
     bar = progress(total=int(vehicles) * (steps - 1), desc="generate", unit="veh-step", unit_scale=True,
                    disable=not progress_bar)
+    times = {"setup": 0.0, "first_step": 0.0, "simulate": 0.0, "export": 0.0, "write": 0.0}
     with writer, bar, torch.inference_mode():
         for c in range(n_chunks):
             n = min(chunk, int(vehicles) - c * chunk)
             rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(c,)))
             gen = torch.Generator(device=dev).manual_seed(int(rng.integers(0, 2**63 - 1)))
-            states, actions, labels = _chunk(n, c * chunk, steps, rng, gen, dev, config, bar)
+            states, actions, labels = _chunk(n, c * chunk, steps, rng, gen, dev, config, bar,
+                                             stepper=stepper, times=times)
+            t = time.perf_counter()
             writer.add(states, actions, labels=labels)
+            del states, actions
+            times["write"] += time.perf_counter() - t
             models.append(labels["model"])
             drivers.append(labels["driver"])
             terrains.append(labels["terrain"])
-    elapsed = time.perf_counter() - start
+    t = time.perf_counter()
+    elapsed = t - start
     corpus = open_corpus(out)
     return {
         "command": "generate",
@@ -535,6 +889,9 @@ def generate_corpus(out: str | FilePath, *, vehicles: int, seconds: float, seed:
         "vehicle_steps": int(vehicles) * (steps - 1),
         "elapsed_s": elapsed,
         "vehicle_steps_per_s": int(vehicles) * (steps - 1) / max(elapsed, 1e-9),
+        "simulate_vehicle_steps_per_s": int(vehicles) * (steps - 1) / max(times["simulate"], 1e-9),
+        "compiled": stepper.compiled,
+        "time_s": times,
         "bytes": _directory_bytes(out),
         "manifest_hash": corpus.manifest_hash,
         "models": _counts(np.concatenate(models)),
@@ -553,7 +910,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda or cuda:N")
     parser.add_argument("--chunk", type=int, default=None,
-                        help="vehicles simulated at once (default 4096 on CPU, 32768 on CUDA)")
+                        help="vehicles simulated at once (default 4096 on CPU; on CUDA up to 1,048,576 within "
+                             "about 16 GiB: 262,144 at 500 steps)")
+    parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
+                        help="torch.compile the control step (default: on for CUDA, off for CPU)")
     parser.add_argument("--shard", type=int, default=1024, help="trajectories per shard (default 1024)")
     parser.add_argument("--config", default=None, help="YAML file of GenerateConfig fields (overrides the defaults)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing corpus in --out")
@@ -573,7 +933,9 @@ def _text(s: dict[str, Any]) -> str:
         ("trajectories", f"{s['trajectories']:,} x {s['steps']} states ({s['seconds']:g} s at dt {s['dt']} s), "
                          f"{s['shards']} shard(s)"),
         ("throughput", f"{s['vehicle_steps_per_s']:,.0f} vehicle-steps/s on {s['device']} "
-                       f"({s['elapsed_s']:.1f} s in all)"),
+                       f"({s['elapsed_s']:.1f} s in all); simulation alone "
+                       f"{s['simulate_vehicle_steps_per_s']:,.0f}{' (compiled)' if s['compiled'] else ''}"),
+        ("time", ", ".join(f"{k} {v:.2f} s" for k, v in s["time_s"].items())),
         ("size", f"{size:,.1f} MiB" if size >= 1.0 else f"{s['bytes'] / 1024:,.1f} KiB"),
         ("manifest", s["manifest_hash"]),
     ]
@@ -585,6 +947,6 @@ def run(args: argparse.Namespace) -> int:
     summary = generate_corpus(args.out, vehicles=args.vehicles, seconds=args.seconds, seed=args.seed,
                               device=args.device, config=config, chunk_size=args.chunk,
                               shard_trajectories=args.shard, overwrite=args.overwrite,
-                              progress_bar=not args.no_progress)
+                              progress_bar=not args.no_progress, compile=args.compile)
     emit(summary, as_json=args.json, text=_text(summary))
     return 0

@@ -5,12 +5,17 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose
 
+from optcar_core.control.pure_pursuit import PurePursuitConfig, pure_pursuit
 from optcar_core.data.drivers import (
     PathFollower,
     SpeedProfileConfig,
     SteeringWalkConfig,
     bezier_profile,
+    closest_on_paths,
+    path_batch,
+    pursuit_on_paths,
     random_closed_path,
+    random_closed_path_bounds,
     random_commands,
     random_speed_profile,
     random_walk_steering,
@@ -189,3 +194,68 @@ def test_path_follower_works_on_torch():
     assert_allclose(steer.numpy(), steer[0].item(), atol=1e-3)
     with pytest.raises(ValueError, match="path_index"):
         PathFollower([Path.circle(8.0)], [0, 1])
+
+
+def _mixed_paths_and_vehicles(rng, n=240):
+    # Random closed loops, an open straight (clamped ends) and the figure-8 (crossing branches);
+    # vehicles near a random point of their path, some beyond the straight's ends.
+    paths = [random_closed_path(rng) for _ in range(3)] + [Path.straight(20.0, samples=60), Path.figure8()]
+    index = rng.integers(0, len(paths), n)
+    xy = np.stack([paths[p].at_arclength(rng.uniform(-3.0, paths[p].length + 3.0)).point for p in index])
+    xy = xy + rng.normal(0.0, 0.5, xy.shape)
+    return paths, index, xy, rng.uniform(-np.pi, np.pi, n), rng.uniform(-2.0, 8.0, n)
+
+
+@pytest.mark.parametrize("kind", ["numpy", "torch"])
+def test_batched_pursuit_matches_pure_pursuit_path_by_path(kind):
+    # One pursuit_on_paths call for vehicles on five paths gives what pure_pursuit gives for each
+    # path's vehicles alone: the same float32 arithmetic, so numpy agrees exactly and torch to the
+    # last bit of its vectorised atan2.
+    rng = np.random.default_rng(11)
+    paths, index, xy, yaw, speed = _mixed_paths_and_vehicles(rng)
+    cast = (lambda a: torch.tensor(a, dtype=torch.float32)) if kind == "torch" else (lambda a: a.astype(np.float32))
+    xy, yaw, speed = cast(xy), cast(yaw), cast(speed)
+    config = PurePursuitConfig()
+    b = path_batch(paths, index, like_array=xy, window=config.search_window)
+    start = closest_on_paths(b, xy)
+    hint = start.s + cast(rng.normal(0.0, 0.4, len(index)))
+    got = pursuit_on_paths(b, xy, yaw, speed, s_hint=hint, config=config)
+    for p, path in enumerate(paths):
+        rows = np.flatnonzero(index == p)
+        at = torch.as_tensor(rows) if kind == "torch" else rows
+        assert_allclose(np.asarray(start.s)[rows], np.asarray(path.closest(xy[at]).s), atol=0.0)
+        want = pure_pursuit(xy[at], yaw[at], speed[at], path, s_hint=hint[at], config=config)
+        assert_allclose(np.asarray(got.s)[rows], np.asarray(want.s), atol=0.0, err_msg=f"path {p}")
+        assert_allclose(np.asarray(got.cross_track)[rows], np.asarray(want.cross_track), atol=0.0)
+        assert_allclose(np.asarray(got.steer)[rows], np.asarray(want.steer), atol=0.0 if kind == "numpy" else 1e-6)
+
+
+def test_padding_a_path_batch_changes_nothing():
+    # Larger segment and candidate counts (the fixed sizes of a compiled step) give the same answers.
+    rng = np.random.default_rng(12)
+    paths, index, xy, yaw, speed = _mixed_paths_and_vehicles(rng, n=60)
+    tight = path_batch(paths, index, like_array=xy, window=4.0)
+    padded = path_batch(paths, index, like_array=xy, window=4.0, segments=tight.segments + 100,
+                        width=tight.width + 40)
+    assert padded.ax.shape[0] == 5 * (2 * (tight.width + 40) + tight.segments + 100)
+    hint = closest_on_paths(tight, xy).s
+    a = pursuit_on_paths(tight, xy, yaw, speed, s_hint=hint)
+    b = pursuit_on_paths(padded, xy, yaw, speed, s_hint=hint)
+    for u, v in zip(a, b):
+        np.testing.assert_array_equal(u, v)
+
+
+def test_random_closed_path_bounds_hold():
+    # radius (5, 25), window 4 m: N(25) = ceil(2 pi 25 1.2 / 0.15) = 1257 segments. Chords are at
+    # least 2 R0 (1 - 0.2 (1/2 + 1/3 + 1/4)) sin(pi / N) = 1.5667 R0 sin(pi / N): at R0 = 5 (N = 252)
+    # 0.097653 m, and just past the step to N = 253 (R0 = 252 * 0.15 / (2 pi 1.2) = 5.01338 m)
+    # 0.097528 m, the shortest; half = ceil(4 / 0.097528) + 1 = 43, width 2 * 43 + 1 = 87.
+    segments, width = random_closed_path_bounds((5.0, 25.0), window=4.0)
+    assert (segments, width) == (1257, 87)
+    rng = np.random.default_rng(13)
+    for radius in [(5.0, 25.0), (0.5, 1.4), (1.25, 1.3)]:   # the last two cross the 64-vertex floor
+        segments, width = random_closed_path_bounds(radius, window=4.0)
+        for _ in range(30):
+            path = random_closed_path(rng, radius=radius)
+            b = path_batch([path], [0], like_array=np.zeros(1), window=4.0)
+            assert path.n_segments <= segments and b.width <= width, radius

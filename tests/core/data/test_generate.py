@@ -1,14 +1,26 @@
+import collections
 import dataclasses
 import json
 import numpy as np
 import pytest
 import torch
 from numpy.testing import assert_allclose
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from optcar_core import cli, state
 from optcar_core.data.generate import (
+    DT,
+    GenerateConfig,
     RandomisationConfig,
-    _simulate,
+    _chunk,
+    _control_step,
+    _friction,
+    _plant_batch,
+    _plant_params,
+    _plant_step,
+    _push_delayed,
+    _Stepper,
+    default_chunk_size,
     generate_corpus,
     randomised_terrains,
     resolve_device,
@@ -16,7 +28,7 @@ from optcar_core.data.generate import (
 )
 from optcar_core.data.store import open_corpus
 from optcar_core.dynamics import dbm, plant
-from optcar_core.dynamics.terrain import load_terrain, terrain_presets
+from optcar_core.dynamics.terrain import FrictionPatch, Terrain, load_terrain, surface_at, terrain_presets
 
 
 @pytest.fixture(scope="module")
@@ -45,6 +57,11 @@ def test_shapes_finiteness_and_summary(corpus):
     assert summary["vehicle_steps"] == 8 * 199 and summary["vehicle_steps_per_s"] > 0
     assert summary["manifest_hash"] == c.manifest_hash and summary["bytes"] > states.nbytes
     assert summary["models"] == {"dbm": 4, "plant": 4}
+    # The phases add up to no more than the whole run; on a CPU nothing is compiled by default.
+    assert set(summary["time_s"]) == {"setup", "first_step", "simulate", "export", "write"}
+    assert sum(v for k, v in summary["time_s"].items() if k != "first_step") <= summary["elapsed_s"]
+    assert summary["simulate_vehicle_steps_per_s"] >= summary["vehicle_steps_per_s"]
+    assert summary["compiled"] is False
 
 
 def test_labels_and_variety(corpus):
@@ -118,27 +135,23 @@ def test_bad_arguments_are_clear_errors(tmp_path):
         RandomisationConfig(delay_steps=(-1, 2))
 
 
-def test_delay_applies_the_command_issued_d_steps_earlier():
-    # A fake model that records the applied command: x_{k+1} = applied v_cmd. Commands issued at
-    # step k are v = 10 + k; with delay d the state after step k is 10 + k - d, or the initial
-    # command 5 while k < d.
-    steps, delays = 8, torch.tensor([0, 1, 3])
-    commands = torch.zeros((3, steps, 2))
-    commands[..., 0] = 10.0 + torch.arange(steps, dtype=torch.float32)
-    x0 = torch.zeros((3, 1))
-
-    class Bar:
-        def update(self, n):
-            pass
-
-    states, actions = _simulate(lambda x, u: u[:, :1].clone(), x0,
-                                lambda x: x.expand(-1, 13), commands, delays,
-                                torch.tensor([[5.0, 0.0]] * 3), None, None, None, 0.41, Bar())
-    assert torch.equal(actions, commands)
-    k = torch.arange(steps - 1, dtype=torch.float32)
-    for i, d in enumerate(delays.tolist()):
-        expect = torch.where(k >= d, 10.0 + k - d, torch.tensor(5.0))
-        assert torch.equal(states[i, 1:, 0], expect), (d, states[i, :, 0])
+@pytest.mark.parametrize("kind", ["torch", "numpy"])
+def test_delay_applies_the_command_issued_d_steps_earlier(kind):
+    # The command issued at step k is v = 10 + k; with delay d the one applied at step k is
+    # 10 + k - d, or the initial command 5 while k < d. The line holds D + 1 = 4 commands.
+    delays = np.array([0, 1, 3])
+    d_max = 3
+    line = np.tile([5.0, 0.0], (3, d_max + 1, 1))
+    pick = np.broadcast_to((d_max - delays)[:, None, None], (3, 1, 2)).copy()
+    if kind == "torch":
+        line, pick = torch.tensor(line), torch.tensor(pick)
+    for k in range(8):
+        u = np.tile([10.0 + k, 0.1 * k], (3, 1))
+        line, applied = _push_delayed(line, torch.tensor(u) if kind == "torch" else u, pick)
+        expect = np.where(k >= delays, 10.0 + k - delays, 5.0)
+        assert_allclose(np.asarray(applied)[:, 0], expect, atol=0.0, err_msg=f"step {k}")
+        assert_allclose(np.asarray(applied)[:, 1], np.where(k >= delays, 0.1 * (k - delays), 0.0), atol=1e-12)
+    assert tuple(line.shape) == (3, 4, 2)
 
 
 def test_target_is_the_linearised_default_plant_on_the_road():
@@ -182,14 +195,173 @@ def test_cli_json_summary_with_a_config_file(tmp_path, capsys):
     config = tmp_path / "generate.yaml"
     config.write_text("pursuit_fraction: 0.0\nrandomisation:\n  terrains: [road]\n")
     argv = ["generate", "--out", str(out), "--vehicles", "4", "--seconds", "1", "--device", "cpu", "--seed", "2",
-            "--config", str(config), "--no-progress", "--json"]
+            "--config", str(config), "--no-progress", "--json", "--no-compile"]
     assert cli.main(argv) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 1
     summary = json.loads(lines[0])
     assert summary["trajectories"] == 4 and summary["steps"] == 50 and summary["seed"] == 2
     assert summary["terrains"] == {"road": 4} and summary["drivers"] == {"random_walk": 4}
+    assert summary["compiled"] is False
     assert open_corpus(out).metadata["config"]["randomisation"]["terrains"] == ["road"]
     assert summary["manifest_hash"] == open_corpus(out).manifest_hash
     assert cli.main(argv) == 2
     assert "--overwrite" in capsys.readouterr().err
+
+
+# --- the batched control step ---------------------------------------------------------------------------
+
+
+class _Bar:
+    def update(self, n):
+        pass
+
+
+def _run_chunk(n=24, steps=6, seed=0, config=GenerateConfig(), **kwargs):
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0,)))
+    gen = torch.Generator().manual_seed(int(rng.integers(0, 2**63 - 1)))
+    with torch.inference_mode():
+        return _chunk(n, 0, steps, rng, gen, torch.device("cpu"), config, _Bar(), **kwargs)
+
+
+def test_friction_lookup_matches_surface_at_per_vehicle_terrain():
+    # Three terrains in one batch: flat road, the patchy vegetation_dirt, and one where a circle
+    # (mu 0.3, no rolling resistance of its own) lies inside a rectangle (mu 0.5, c_rr 0.2): inside
+    # the circle the circle's mu wins and the rectangle's c_rr is kept (0.3, 0.2).
+    nested = Terrain(name="nested", mu=0.8, rolling_resistance=0.01, patches=(
+        FrictionPatch(mu=0.5, rect=(-5.0, -5.0, 5.0, 5.0), rolling_resistance=0.2),
+        FrictionPatch(mu=0.3, circle=(0.0, 0.0, 2.0))))
+    terrains = [load_terrain("road"), load_terrain("vegetation_dirt"), nested]
+    rng = np.random.default_rng(3)
+    n = 600
+    variant_of = np.arange(n) % 3
+    pb = _plant_batch(sample_vehicles(n, rng), np.arange(n), variant_of, terrains,
+                      torch.zeros((), dtype=torch.float64), patch_slots=0)
+    px, py = rng.uniform(-16.0, 16.0, n), rng.uniform(-8.0, 8.0, n)
+    px[2], py[2] = 0.5, 0.5   # a "nested" vehicle (2 % 3 == 2) inside both of its patches
+    mu, crr = (t.numpy() for t in _friction(torch.tensor(px), torch.tensor(py), pb))
+    for v, t in enumerate(terrains):
+        sel = variant_of == v
+        want = surface_at(t, px[sel], py[sel])
+        np.testing.assert_array_equal(mu[sel], want.mu, err_msg=t.name)
+        np.testing.assert_array_equal(crr[sel], want.rolling_resistance, err_msg=t.name)
+    assert_allclose([mu[2], crr[2]], [0.3, 0.2])
+    assert len(np.unique(mu[variant_of == 1])) >= 4  # the lookup did hit several dirt patches
+
+
+def test_batched_plant_matches_plant_step_on_every_terrain():
+    # One _plant_step over vehicles on all four mu-scaled presets (patches, slope, cart) equals
+    # plant.step of each terrain's vehicles on their own, in float64, to rounding.
+    rng = np.random.default_rng(7)
+    n = 48
+    vehicles = sample_vehicles(n, rng)
+    terrains = randomised_terrains(4, rng)
+    variant_of = rng.permutation(np.arange(n) % 4)
+    rows = np.arange(n)
+    ref = torch.zeros((), dtype=torch.float64)
+    pb = _plant_batch(vehicles, rows, variant_of, terrains, ref, patch_slots=0)
+    params = _plant_params(vehicles, rows)
+    x = plant.initial_state(params, (n,), px=rng.uniform(-14, 14, n), py=rng.uniform(-7, 7, n),
+                            yaw=rng.uniform(-3, 3, n), v_long=rng.uniform(0, 6, n))
+    xt = torch.tensor(x)
+    expect = x.copy()
+    for k in range(8):
+        u = np.stack([rng.uniform(-3.0, 9.0, n), rng.uniform(-0.5, 0.5, n)], -1)  # beyond the limits too
+        xt = _plant_step(xt, torch.tensor(u), pb, DT)
+        for v, terrain in enumerate(terrains):
+            sel = np.flatnonzero(variant_of == v)
+            expect[sel] = plant.step(expect[sel], u[sel], _plant_params(vehicles, sel), terrain, DT)
+    assert_allclose(xt.numpy(), expect, rtol=1e-10, atol=1e-10)
+    assert np.ptp(expect[:, 3]) > 1.0  # they moved differently
+
+
+class _Ops(TorchDispatchMode):
+    def __init__(self):
+        super().__init__()
+        self.counts = collections.Counter()
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.counts[func.overloadpacket.__name__] += 1
+        return func(*args, **(kwargs or {}))
+
+
+class _CountThirdStep:
+    def __init__(self):
+        self.calls, self.ops = 0, None
+
+    def __call__(self, *args):
+        self.calls += 1
+        if self.calls != 3:
+            return _control_step(*args)
+        with _Ops() as m:
+            out = _control_step(*args)
+        self.ops = m.counts
+        return out
+
+
+def test_one_control_step_is_the_same_few_ops_whatever_the_paths_terrains_and_vehicles():
+    # The torch step (as on a GPU) runs the same aten operations for 24 vehicles on 1 path and 4
+    # terrain variants as for 96 vehicles on 6 paths and 8 variants: nothing loops over them.
+    # It reads no value back to the host and copies nothing from it.
+    small, large = _CountThirdStep(), _CountThirdStep()
+    _run_chunk(24, config=GenerateConfig(paths_per_chunk=1, terrain_variants=4), stepper=small, backend="torch")
+    _run_chunk(96, config=GenerateConfig(paths_per_chunk=6, terrain_variants=8), stepper=large, backend="torch")
+    assert small.ops == large.ops
+    assert not {"_local_scalar_dense", "item", "nonzero", "is_nonzero", "lift_fresh"} & set(small.ops)
+    assert 1000 < sum(small.ops.values()) < 2500   # the two models' arithmetic, once (was ~9000, growing)
+
+
+def test_numpy_and_torch_backends_agree():
+    # The same draws run on numpy views or as torch ops: float32 rounding apart, the same corpus.
+    # The plant agrees tightly; the DBM amplifies rounding at standstill (its signed-v_long slip
+    # angle), so only most of its vehicles do.
+    a = _run_chunk(32, steps=25, seed=5, backend="numpy")
+    b = _run_chunk(32, steps=25, seed=5, backend="torch")
+    err = np.abs(a[0] - b[0]).max(axis=(1, 2))
+    model = a[2]["model"]
+    assert err[model == "plant"].max() < 1e-4
+    assert np.median(err[model == "dbm"]) < 1e-4
+    open_loop = a[2]["driver"] == "random_walk"
+    np.testing.assert_array_equal(a[1][open_loop], b[1][open_loop])
+
+
+def test_the_control_step_compiles_as_one_graph_reused_across_chunks():
+    graphs = []
+
+    def backend(gm, example_inputs):
+        graphs.append(gm)
+        return gm.forward
+
+    torch._dynamo.reset()
+    try:
+        stepper = _Stepper(True, backend=backend)
+        first = _run_chunk(16, steps=4, seed=0, stepper=stepper)
+        second = _run_chunk(16, steps=4, seed=1, stepper=stepper)
+    finally:
+        torch._dynamo.reset()
+    assert stepper.compiled and len(graphs) == 1  # fullgraph: no breaks; a new chunk reuses it
+    eager = _run_chunk(16, steps=4, seed=1, backend="torch")
+    np.testing.assert_array_equal(second[0], eager[0])
+    assert not np.array_equal(first[0], second[0])
+
+
+def test_a_failing_compile_falls_back_to_eager_with_a_warning():
+    stepper = _Stepper(False)
+
+    def broken(*args):
+        raise RuntimeError("no compiler here")
+
+    stepper.compiled, stepper._fn = True, broken
+    with pytest.warns(RuntimeWarning, match="no compiler here"):
+        states, _, _ = _run_chunk(8, steps=3, stepper=stepper, backend="torch")
+    assert not stepper.compiled
+    np.testing.assert_array_equal(states, _run_chunk(8, steps=3, backend="torch")[0])
+
+
+def test_default_chunk_sizes():
+    # CPU: 4096. CUDA: the largest power of two <= 2^20 with chunk * steps * 100 B <= 16 GiB:
+    # 500 steps -> 2^34 / 5e4 = 343,597 -> 262,144; 100 steps -> 1.7 M -> capped at 1,048,576;
+    # 3000 steps -> 57,266 -> 32,768.
+    assert default_chunk_size(torch.device("cpu"), 500) == 4096
+    cuda = torch.device("cuda")
+    assert [default_chunk_size(cuda, s) for s in (500, 100, 3000)] == [262_144, 1_048_576, 32_768]
