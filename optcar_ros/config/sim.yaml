@@ -13,7 +13,7 @@
         pulses: {neutral_us: 1500.0, min_us: 1100.0, max_us: 1900.0}
         steer_max: 0.41
         slew_us_per_s: 6000.0
-      gains: {kp: 0.15, kd: 0.0}
+      gains: {kp: 0.0, kd: 0.0}   # feedforward only, as the DBM assumes; a small kp absorbs ESC calibration error
 
 odom_ingest:
   ros__parameters:
@@ -29,7 +29,7 @@ mppi_controller:
     model: dbm
     sysid: "plant:road"         # the plant's linearised DBM on the terrain
     device: cpu
-    delay_steps: 2              # the plant's transport delay
+    delay_steps: 4              # the plant's 2-step transport delay + its 50 ms servo lag (about 2 steps)
     mppi: {samples: 600, horizon: 50}
     cost: {v_ref: 4.0}
     reference: {kind: figure8, amplitude: 8.3}

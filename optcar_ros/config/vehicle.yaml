@@ -13,7 +13,7 @@
         pulses: {neutral_us: 1500.0, min_us: 1100.0, max_us: 1900.0}
         steer_max: 0.41         # rad at max_us
         slew_us_per_s: 6000.0
-      gains: {kp: 0.15, kd: 0.0}
+      gains: {kp: 0.0, kd: 0.0}   # feedforward only, as the DBM assumes; a small kp absorbs ESC calibration error
 
 odom_ingest:
   ros__parameters:
@@ -35,7 +35,7 @@ mppi_controller:
     model: dbm                  # or the path of a checkpoint (.pt)
     sysid: target               # DBM parameters when model is dbm
     device: auto
-    delay_steps: 2
+    delay_steps: 4              # transport delay + servo lag, in control steps: measure it on the car
     mppi: {samples: 600, horizon: 50}
     cost: {v_ref: 4.0}
     reference: {kind: figure8, amplitude: 8.3}

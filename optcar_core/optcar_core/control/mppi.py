@@ -103,7 +103,8 @@ class MPPIConfig:
     horizon: int = 50  # N steps
     dt: float = 0.02  # s per step; the limits below are per step
     lambda_: float = 0.1  # temperature, in units of the cost (tuned on the figure-8 at 2 m/s with TrackingCost's unit weights)
-    noise_sigma: tuple[float, float] = (0.8, 0.12)  # per-step std of [v_cmd (m/s), steer (rad)]
+    noise_sigma: tuple[float, float] = (0.8, 0.06)  # per-step std of [v_cmd (m/s), steer (rad)]; 0.06 tracked
+    # the road figure-8 at 4 m/s 25-30 % better than 0.12 (smoother steering), see docs/benchmarks.md
     knot_spacing: int = 5  # steps between noise knots; 1 gives white noise
     interpolation: str = "cubic"  # between knots: "cubic" (natural spline) or "linear"
     action_min: tuple[float, float] = (-2.0, -0.41)

@@ -94,7 +94,9 @@ class ServoMap:
 
 @dataclass(frozen=True)
 class PDVelocityGains:
-    kp: float = 0.15    # effort per m/s of speed error
+    kp: float = 0.0     # effort per m/s of speed error: 0 leaves the feedforward alone, which is what the
+    # DBM's wheel model assumes (d_w = v_cmd); with kp > 0 the speed loop becomes stiffer than MPPI
+    # predicts. Raise it a little on a car whose ESC calibration (v_full) is off.
     kd: float = 0.0     # effort per m/s^2
     def __post_init__(self) -> None:
         if not (_finite(self.kp, self.kd) and self.kp >= 0.0 and self.kd >= 0.0):

@@ -7,6 +7,12 @@ identified for that terrain: here the plant's linearisation, or the true DBM whe
 DBM itself), an FKD checkpoint, or DBM-MPPI planning with an IKD model inverting the plan into
 commands (appendix D). Time is simulated, so a run is deterministic for a seed whatever the CPU.
 
+The DBM controller compensates the plant's actuation delay (``DBMDynamics(delay_steps=...)``): the
+transport delay (2 steps) plus the 50 ms steering-servo lag counted as 2 more steps, so 4 by default
+(``plant_delay_steps``). Without it the DBM expects its steering to act about 50 ms sooner than it
+does, over-steers, and at 4 m/s settles into a lateral limit cycle (TTE 0.26 m instead of 0.008 m on
+the road; docs/benchmarks.md). The DBM plant itself has no delay.
+
 With ``actuation="pwm"`` each command goes through the actuation chain of ``control.pwm`` (PD
 velocity loop, ESC and servo pulse maps, slew limits) and the plant is driven by the inverted
 pulses, as the mock vehicle does; with ``"direct"`` the command reaches the plant as it is.
@@ -35,7 +41,7 @@ from ..reference import LOW_TRACTION_AMPLITUDE, ROAD_AMPLITUDE, Path
 from ..state import PX, PY, VX, VY
 from ..summary import emit, format_table, progress
 
-__all__ = ["ClosedLoopConfig", "ClosedLoopRun", "run_closed_loop", "add_arguments", "run"]
+__all__ = ["ClosedLoopConfig", "ClosedLoopRun", "plant_delay_steps", "run_closed_loop", "add_arguments", "run"]
 
 DT = 0.02
 CONTROLLERS = ("dbm", "fkd", "ikd")
@@ -51,12 +57,17 @@ class ClosedLoopConfig:
     amplitude: float | None = None  # figure-8 A; default 8.3 on road, 15 elsewhere
     history: int = 250            # M, the history the controller sees
     actuation: str = "direct"     # "direct", or "pwm" through the PD loop and pulse maps
+    delay_steps: int | None = None  # DBM rollout input delay; None: the plant's (module docstring)
     seed: int = 0
     mppi: MPPIConfig = field(default_factory=MPPIConfig)
     cost: TrackingCostConfig = field(default_factory=TrackingCostConfig)
     pwm: ActuationConfig = field(default_factory=ActuationConfig)
 
     def __post_init__(self) -> None:
+        if self.delay_steps is not None and (isinstance(self.delay_steps, bool) or not isinstance(self.delay_steps, int)
+                                             or not 0 <= self.delay_steps < self.mppi.horizon):
+            raise ValueError(f"ClosedLoopConfig.delay_steps must be an integer in [0, mppi.horizon), "
+                             f"got {self.delay_steps!r}")
         if self.actuation not in ("direct", "pwm"):
             raise ValueError(f"ClosedLoopConfig.actuation must be 'direct' or 'pwm', got {self.actuation!r}")
         if self.controller not in CONTROLLERS:
@@ -106,6 +117,12 @@ def _reference(cfg: ClosedLoopConfig, world: plant.TerrainPlant) -> Path:
     return Path.figure8(amplitude=amplitude)
 
 
+def plant_delay_steps(vehicle: plant.PlantParams) -> int:
+    """The input delay, in control steps, that a DBM rollout should assume for this plant: the
+    transport delay plus the servo's first-order lag counted as its time constant in steps."""
+    return vehicle.delay_steps + int(round(vehicle.steer_time_constant / DT))
+
+
 def _plant(cfg: ClosedLoopConfig):
     """(step(x, u), observe(x) -> 13-D, x0, DBM parameters for the controller, its input delay in steps,
     reference) for the chosen plant."""
@@ -117,7 +134,7 @@ def _plant(cfg: ClosedLoopConfig):
         x0 = np.array([start.x, start.y, start.yaw, 0.0, 0.0, 0.0, 0.0])
         return (lambda x, u: dbm.step(x, u, params, DT)), dbm.to_state13, x0, params, 0, path
     x0 = world.initial_state(px=start.x, py=start.y, yaw=start.yaw)
-    return world.step, world.to_state13, x0, world.dbm_params(), world.vehicle.delay_steps, path
+    return world.step, world.to_state13, x0, world.dbm_params(), plant_delay_steps(world.vehicle), path
 
 
 def run_closed_loop(cfg: ClosedLoopConfig, *, model: str | FilePath | None = None, device: str = "cpu",
@@ -126,6 +143,8 @@ def run_closed_loop(cfg: ClosedLoopConfig, *, model: str | FilePath | None = Non
                        ("cpu" if device == "auto" else device))
     dtype = torch.float32
     step_plant, observe, x, dbm_params, delay_steps, path = _plant(cfg)
+    if cfg.delay_steps is not None:
+        delay_steps = cfg.delay_steps
     cost = TrackingCost(path, dataclasses.replace(cfg.cost, v_ref=cfg.speed, horizon=cfg.mppi.horizon, dt=DT),
                         device=dev, dtype=dtype)
     ikd = None
@@ -211,6 +230,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=3, help="runs with seeds seed, seed+1, ...")
     parser.add_argument("--samples", type=int, default=None, help="MPPI samples K (default from the config)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--delay-steps", type=int, default=None,
+                        help="input delay of the DBM rollouts (default: the plant's transport delay + servo lag)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--plot", type=FilePath, default=None, help="write a bird's-eye PNG here")
     parser.add_argument("--json", action="store_true")
@@ -227,7 +248,8 @@ def run(args: argparse.Namespace) -> int:
             changes["samples"] = args.samples
         mppi_cfg = dataclasses.replace(mppi_cfg, **changes)
         cfg = ClosedLoopConfig(controller=args.controller, plant=args.plant, terrain=args.terrain, speed=args.speed,
-                               seconds=args.seconds, seed=args.seed + r, mppi=mppi_cfg, actuation=args.actuation)
+                               seconds=args.seconds, seed=args.seed + r, mppi=mppi_cfg, actuation=args.actuation,
+                               delay_steps=args.delay_steps)
         result = run_closed_loop(cfg, model=args.model, device=args.device, show_progress=True)
         runs.append(result)
         rows.append({"run": r + 1, "seed": args.seed + r, "tte_m": result.tte, "vte_mps": result.vte,

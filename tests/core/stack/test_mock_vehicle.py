@@ -5,7 +5,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 from optcar_core.config import ConfigError
-from optcar_core.control.pwm import ActuationConfig, EscMap, PulseRange, PwmController, ServoMap
+from optcar_core.control.pwm import ActuationConfig, EscMap, PDVelocityGains, PulseRange, PwmController, ServoMap
 from optcar_core.reference import Path
 from optcar_core.stack.mock_vehicle import MockVehicle, MockVehicleConfig, load_mock_vehicle_config
 from optcar_core.state import PX, PY, VX, yaw_of
@@ -98,7 +98,8 @@ def test_latency_delays_samples_by_whole_periods(rate, latency, lag):
 def test_inversion_matches_the_pwm_chain():
     # An asymmetric calibration, to see that the vehicle inverts with its own config.actuation
     actuation = ActuationConfig(esc=EscMap(pulses=PulseRange(1520.0, 1200.0, 1900.0)),
-                                servo=ServoMap(pulses=PulseRange(1480.0, 1100.0, 1900.0), steer_max=0.4))
+                                servo=ServoMap(pulses=PulseRange(1480.0, 1100.0, 1900.0), steer_max=0.4),
+                                gains=PDVelocityGains(kp=0.15))
     car = MockVehicle(MockVehicleConfig(actuation=actuation))
     pwm = PwmController(actuation)
     for _ in range(20):  # past the slew limits
