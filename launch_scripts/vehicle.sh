@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The stack on the car without `ros2 launch`: odom_ingest, history_buffer, mppi_controller and
-# pwm_output composed in one process with optcar_ros/config/vehicle.yaml.
+# The stack on the car without `ros2 launch`, with optcar_ros/config/vehicle.yaml: odom_ingest,
+# history_buffer and mppi_controller composed in one process, and pwm_output in a second one, so
+# that its watchdog sets neutral whatever happens to the controller's process.
 #
 #   launch_scripts/vehicle.sh [--params FILE] [extra --ros-args ...]
 #
@@ -13,9 +14,12 @@ params="$OPTCAR_CONFIG_DIR/vehicle.yaml"
 if [ "${1:-}" = "--params" ]; then params="$2"; shift 2; fi
 [ -f "$params" ] || { echo "vehicle.sh: no parameters file $params" >&2; exit 2; }
 echo "vehicle.sh: $params; ROS_DOMAIN_ID $ROS_DOMAIN_ID, discovery $ROS_AUTOMATIC_DISCOVERY_RANGE" >&2
-"$OPTCAR_PYTHON" -m optcar_ros.compose --ros-args --params-file "$params" "$@" &  # output to this terminal
+# Output goes to this terminal. If either process ends, the other is stopped too.
+"$OPTCAR_PYTHON" -m optcar_ros.pwm_output --ros-args --params-file "$params" "$@" &
+OPTCAR_PIDS[pwm]=$!
+"$OPTCAR_PYTHON" -m optcar_ros.compose --nodes odom_ingest,history_buffer,mppi_controller \
+  --ros-args --params-file "$params" "$@" &
 OPTCAR_PIDS[stack]=$!
 status=0
-wait "${OPTCAR_PIDS[stack]}" || status=$?
-unset "OPTCAR_PIDS[stack]"
+wait -n "${OPTCAR_PIDS[pwm]}" "${OPTCAR_PIDS[stack]}" || status=$?
 exit "$status"

@@ -1,7 +1,8 @@
 """The stack on the car (full ROS 2 Jazzy install): ``ros2 launch optcar_ros vehicle_launch.py``.
 
-``composed:=true`` (the default) runs the four nodes in one process (``optcar_compose``), lowest
-latency; ``composed:=false`` runs them as separate processes. ``params:=FILE`` replaces
+``composed:=true`` (the default) runs odom_ingest, history_buffer and mppi_controller in one process
+(``optcar_compose``), lowest latency, and pwm_output in its own, so that its watchdog is independent
+of the controller's process; ``composed:=false`` runs every node as a separate process. ``params:=FILE`` replaces
 ``config/vehicle.yaml``. Without ``ros2 launch``, ``launch_scripts/vehicle.sh`` does the same.
 """
 
@@ -26,8 +27,10 @@ def generate_launch_description():
         DeclareLaunchArgument("composed", default_value="true", description="all nodes in one process"),
         # No name here: a node-name remap would rename every node of the composed process.
         Node(package="optcar_ros", executable="optcar_compose", parameters=[params], output="screen",
-             condition=IfCondition(composed)),
+             arguments=["--nodes", ",".join(NODES[:3])], condition=IfCondition(composed)),
+        Node(package="optcar_ros", executable="pwm_output", name="pwm_output", parameters=[params],
+             output="screen"),
     ]
     actions += [Node(package="optcar_ros", executable=n, name=n, parameters=[params], output="screen",
-                     condition=UnlessCondition(composed)) for n in NODES]
+                     condition=UnlessCondition(composed)) for n in NODES[:3]]
     return LaunchDescription(actions)

@@ -8,7 +8,7 @@ from typing import Callable, Mapping, Sequence
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
@@ -36,8 +36,7 @@ class Diagnostics:
         self._pub.publish(diagnostics_to_message(stamp, self.name, level, message, values))
 
 
-def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None, *,
-              multithreaded: bool = False) -> int:
+def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None) -> int:
     """Create the nodes, spin them in one executor until SIGINT/SIGTERM, and clean up.
 
     A node whose parameters are refused (``ParameterError``) or whose configuration fails
@@ -45,7 +44,7 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
     """
     rclpy.init(args=args)
     nodes: list[Node] = []
-    executor = MultiThreadedExecutor() if multithreaded else SingleThreadedExecutor()
+    executor = SingleThreadedExecutor()  # compose.py says why not the multi-threaded one
     stop = {"flag": False}
 
     def on_signal(signum, frame):  # stop spinning; the finally block closes everything
