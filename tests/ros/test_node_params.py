@@ -162,7 +162,7 @@ def test_read_only_parameters_are_refused_at_run_time_with_the_reason():
         assert ingest.get_parameter("max_gap").value == 0.1 and ingest.ingest.config.max_gap == 0.1
         (result,) = pwm.set_parameters([Parameter("actuation.gains.kp", value=0.3)])
         assert not result.successful and "actuation.gains.kp" in result.reason
-        assert pwm.actuation.gains.kp == 0.15
+        assert pwm.actuation.gains.kp == PDVelocityGains().kp  # unchanged
         (result,) = pwm.set_parameters([Parameter("backend", value="sysfs")])
         assert not result.successful and "read-only" in result.reason
 
