@@ -1,0 +1,221 @@
+"""The whole stack as separate processes over DDS (loopback, the test's domain): the closed-loop contract
+run of launch_scripts/sim_closed_loop.sh, a run with faulty odometry injected from the test, and
+parameters files that must stop the composed stack at start-up."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import pytest
+import rclpy
+from nav_msgs.msg import Odometry
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import qos_profile_sensor_data
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
+from rosgraph_msgs.msg import Clock
+
+from optcar_ros import convert as cv
+
+pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:lark.*")]  # rosbags' parser
+
+ROOT = Path(__file__).resolve().parents[2]
+LAUNCHER = ROOT / "launch_scripts" / "sim_closed_loop.sh"
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+SUMMARY_KEYS = {"tte", "vte", "steps", "loop_p50_ms", "loop_p99_ms", "deadline_misses"}
+TTE_BOUND = 0.10  # m: the contract on the road figure-8 at 4 m/s
+
+
+class Run(NamedTuple):
+    returncode: int
+    out: Path
+    logs: Path
+    wall_s: float
+    stdout: str
+    stderr: str
+
+    def why(self) -> str:
+        tails = [f"--- {log.name}\n" + "\n".join(log.read_text().splitlines()[-15:])
+                 for log in sorted(self.logs.glob("*.log"))]
+        return f"exit {self.returncode} after {self.wall_s:.0f} s\n{self.stderr[-3000:]}\n" + "\n".join(tails)
+
+    @property
+    def summary(self) -> dict:
+        return json.loads((self.out / "summary.json").read_text())
+
+
+def stack_env(logs: Path) -> dict[str, str]:
+    """The test's own domain and LOCALHOST discovery (the launcher forces LOCALHOST anyway)."""
+    env = os.environ.copy()
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["ROS_DOMAIN_ID"] = os.environ["ROS_DOMAIN_ID"]
+    env["OPTCAR_LOG_DIR"] = str(logs)
+    env["OPTCAR_PYTHON"] = sys.executable
+    return env
+
+
+def start_run(tmp: Path, *args: str) -> tuple[subprocess.Popen, Path, Path]:
+    out, logs = tmp / "run", tmp / "logs"
+    logs.mkdir(parents=True)
+    proc = subprocess.Popen(["bash", str(LAUNCHER), "--terrain", "road", "--speed", "4", *args, "--out", str(out)],
+                            cwd=ROOT, env=stack_env(logs), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return proc, out, logs
+
+
+def finish_run(proc: subprocess.Popen, out: Path, logs: Path, started: float, timeout: float) -> Run:
+    try:
+        stdout, stderr = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.terminate()  # the launcher's trap stops its children
+        stdout, stderr = proc.communicate(timeout=60)
+    return Run(proc.returncode, out, logs, time.monotonic() - started, stdout, stderr)
+
+
+def read_bag(bag: Path) -> tuple[dict[str, int], list[tuple[str, object]]]:
+    """``({topic: message count}, [(topic, message)] for /diagnostics)``."""
+    with AnyReader([bag], default_typestore=TYPESTORE) as reader:
+        counts = {t: i.msgcount for t, i in reader.topics.items()}
+        conns = [c for c in reader.connections if c.topic == "/diagnostics"]
+        diags = [(c.topic, reader.deserialize(raw, c.msgtype)) for c, _, raw in reader.messages(connections=conns)]
+    return counts, diags
+
+
+def last_status(diags, name: str) -> dict[str, str]:
+    found = [{kv.key: kv.value for kv in s.values} for _, m in diags for s in m.status if s.name == name]
+    assert found, f"no /diagnostics status named {name!r} in the bag"
+    return found[-1]
+
+
+# --------------------------------------------------------------------------- the contract run
+
+
+@pytest.fixture(scope="module")
+def contract_run(tmp_path_factory) -> Run:
+    """One 15 s road run at 4 m/s per session (about a minute)."""
+    started = time.monotonic()
+    proc, out, logs = start_run(tmp_path_factory.mktemp("contract"), "--seconds", "15")
+    run = finish_run(proc, out, logs, started, timeout=400)
+    print(f"\ncontract run: {run.wall_s:.1f} s wall", file=sys.stderr)
+    return run
+
+
+def test_contract_run_completes_with_a_bag_a_summary_and_a_plot(contract_run):
+    run = contract_run
+    assert run.returncode == 0, run.why()
+    counts, diags = read_bag(run.out / "bag")
+    assert counts.get("/odom", 0) >= 750 and counts.get("/optcar/cmd", 0) > 0, counts
+    summary = run.summary
+    print(f"contract summary: {summary}", file=sys.stderr)
+    assert SUMMARY_KEYS <= set(summary), sorted(summary)
+    assert last_status(diags, "optcar/mock_vehicle")["steps"] == "750"  # the run itself was complete
+    assert summary["steps"] == counts["/optcar/cmd"]
+    # steps counts the commands in the bag: fewer than 750 means the recorder subscribed late
+    assert summary["steps"] >= 750, f"{summary['steps']} commands in the bag (15 s at 50 Hz is 750)"
+    assert math.isfinite(summary["tte"]) and math.isfinite(summary["loop_p50_ms"])
+    png = run.out / "birdseye.png"
+    assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    controller = last_status(diags, "optcar/mppi_controller")
+    assert controller["errors"] == "0" and controller["model"] == "dbm"
+
+
+def test_contract_run_tracks_the_figure8(contract_run):
+    assert contract_run.returncode == 0, contract_run.why()
+    tte = contract_run.summary["tte"]
+    print(f"contract TTE: {tte:.4f} m", file=sys.stderr)
+    assert tte <= TTE_BOUND, f"TTE {tte:.4f} m > {TTE_BOUND} m"
+
+
+# --------------------------------------------------------------------------- faulty odometry
+
+
+def test_faulty_odometry_is_dropped_counted_and_the_stack_keeps_driving(tmp_path):
+    """NaN and old-stamp /odom from a second publisher (best effort, like a sensor, so the recorder's
+    reliable /odom reader does not take them into the bag) while a 5 s run drives."""
+    started = time.monotonic()
+    proc, out, logs = start_run(tmp_path, "--seconds", "5", "--samples", "64")
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    executor = SingleThreadedExecutor(context=context)
+    node = rclpy.create_node("fault_injector", context=context)
+    executor.add_node(node)
+    sim = {"t": None}
+    node.create_subscription(Clock, "/clock", lambda m: sim.update(t=cv.time_to_seconds(m.clock)), 10)
+    sent = {"nan": 0, "old": 0}
+    try:
+        def spin_until(predicate, timeout, what):
+            deadline = time.monotonic() + timeout
+            while not predicate():
+                assert proc.poll() is None, f"the run ended while waiting for {what}"
+                assert time.monotonic() < deadline, f"timed out waiting for {what}"
+                executor.spin_once(timeout_sec=0.02)
+
+        recorder_log = logs / "recorder.log"
+        spin_until(lambda: recorder_log.exists() and "recording /odom" in recorder_log.read_text(), 90,
+                   "the recorder to record /odom")
+        spin_until(lambda: sim["t"] is not None and sim["t"] >= 1.0, 90, "1 s of simulated driving")
+        pub = node.create_publisher(Odometry, "/odom", qos_profile_sensor_data)
+        spin_until(lambda: pub.get_subscription_count() > 0, 30, "odom_ingest to match the fault publisher")
+        for i in range(6):
+            t = sim["t"]
+            good = [8.3, 0.0, 0.0, 0.0, 0.0, 0.7071067811865476, 0.7071067811865476] + [0.0] * 6
+            if i % 2 == 0:
+                msg = cv.state_to_odometry(t, good)
+                msg.pose.pose.position.x = float("nan")
+                sent["nan"] += 1
+            else:
+                msg = cv.state_to_odometry(t - 0.3, good)  # behind the last accepted sample, not a clock jump
+                sent["old"] += 1
+            pub.publish(msg)
+            deadline = time.monotonic() + 0.1
+            while time.monotonic() < deadline:  # spaced out: the reader keeps only the last 5 samples
+                executor.spin_once(timeout_sec=0.01)
+        node.destroy_publisher(pub)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+        run = finish_run(proc, out, logs, started, timeout=300)
+    print(f"\nfault run: {run.wall_s:.1f} s wall", file=sys.stderr)
+    assert run.returncode == 0, run.why()
+    counts, diags = read_bag(out / "bag")
+    ingest = last_status(diags, "optcar/odom_ingest")
+    assert int(ingest["dropped_non_finite"]) == sent["nan"] == 3, ingest
+    assert int(ingest["dropped_out_of_order"]) == sent["old"] == 3, ingest
+    assert ingest["resets"] == "0", ingest
+    summary = run.summary
+    print(f"fault summary: {summary}", file=sys.stderr)
+    assert counts["/odom"] <= 251  # the mock's t = 0 .. 5 s only: the faults are not in the bag
+    assert math.isfinite(summary["tte"]) and summary["duration_s"] >= 4.0, summary
+    # every step got its command: no lockstep timeout, one controller step per state (the diagnostics
+    # come every 10 steps); the commands in the bag are fewer only if the recorder subscribed late
+    mock = last_status(diags, "optcar/mock_vehicle")
+    assert mock["steps"] == "250" and mock["lockstep_timeouts"] == "0", mock
+    controller = last_status(diags, "optcar/mppi_controller")
+    assert controller["errors"] == "0" and int(controller["steps"]) >= 240, controller
+    assert 225 <= summary["steps"] <= 251, summary
+
+
+# --------------------------------------------------------------------------- fail fast
+
+
+@pytest.mark.parametrize("text, name", [
+    ("mppi_controller:\n  ros__parameters:\n    cost: {v_ref: 50.0}\n", "'cost.v_ref' (given 50.0)"),
+    ("pwm_output:\n  ros__parameters:\n    watchdog_timout: 0.2\n", "unknown parameter(s) watchdog_timout"),
+])
+def test_a_bad_parameters_file_stops_the_composed_stack_with_status_2(tmp_path, text, name):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(text)
+    started = time.monotonic()
+    proc = subprocess.run([sys.executable, "-m", "optcar_ros.compose", "--ros-args", "--params-file", str(bad)],
+                          cwd=ROOT, env=stack_env(tmp_path), capture_output=True, text=True, timeout=60)
+    wall = time.monotonic() - started
+    print(f"\nbad parameters ({name}): exit {proc.returncode} after {wall:.1f} s", file=sys.stderr)
+    assert proc.returncode == 2, proc.stderr
+    assert name in proc.stderr and wall < 30.0, (wall, proc.stderr)
