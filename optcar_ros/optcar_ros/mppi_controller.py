@@ -16,6 +16,8 @@ neutral with an error diagnostic (never a crash) when the model throws or return
 
 from __future__ import annotations
 
+import dataclasses
+
 from nav_msgs.msg import Path as PathMsg
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
@@ -64,6 +66,7 @@ class MppiControllerNode(Node):
             "trigger": ("timer", "'timer' (period on the node clock) or 'history' (one step per history message)"),
             "max_history_age": (0.1, "[s] older history (node clock) gives neutral in trigger 'timer'"),
             "diagnostics_every": (10, "control steps between diagnostics (and on every level change)"),
+            "model_path": ("", "checkpoint to load (.pt); when set it replaces 'model'"),
         }, ranges={"max_history_age": (0.0, 60.0), "diagnostics_every": (1, 100000)})
         self.params = declare_record(self, ControllerConfig, descriptions=DESCRIPTIONS, ranges=RANGES)
         check_unknown(self)
@@ -74,6 +77,9 @@ class MppiControllerNode(Node):
         self.max_age = self.get_parameter("max_history_age").value
         self.every = self.get_parameter("diagnostics_every").value
         self.config = self.params.read()
+        model_path = self.get_parameter("model_path").value
+        if model_path:
+            self.config = dataclasses.replace(self.config, model=model_path)
         self.runtime = ControllerRuntime(self.config)
         self.runtime.warm_up()
         self.add_on_set_parameters_callback(self.params.validate)
