@@ -27,5 +27,6 @@ setup(
         "mock_vehicle = optcar_ros.mock_vehicle:main",
         "optcar_compose = optcar_ros.compose:main",
         "bag_recorder = optcar_ros.recorder:main",
+        "bag_player = optcar_ros.player:main",
     ]},
 )

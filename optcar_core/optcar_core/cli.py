@@ -5,6 +5,7 @@
     optcar bench dynamics               throughput of the batched DBM / plant step
     optcar demo                         drive the figure-8 in the hardware-free world and plot it
     optcar eval open-loop --model CKPT  prediction errors of checkpoints on corpus windows, side by side
+    optcar bag to-dataset BAG --out DIR recorded driving (rosbag2) -> a corpus; optcar bag info BAG
 
 Every long-running subcommand shows a progress bar on stderr and ends with a summary; with
 ``--json`` the summary is one JSON object on stdout. Each subcommand lives in its own module with
@@ -27,6 +28,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("optcar_core.bench", "benchmarks (results go in docs/benchmarks.md)"),
     "demo": ("optcar_core.eval.world_demo", "figure-8 in the hardware-free world, with a plot"),
     "eval": ("optcar_core.eval.cli", "evaluate trained models (open-loop prediction errors)"),
+    "bag": ("optcar_core.bag_cli", "rosbag2 bags: to-dataset (recorded driving -> corpus), info"),
+    "replay": ("optcar_core.eval.replay", "offline evaluation along a recorded bag: open-loop errors, would-be commands"),
 }
 
 

@@ -1,28 +1,41 @@
 """Recorded driving into the stack (full ROS 2 install): ``ros2 launch optcar_ros replay_launch.py bag:=BAG``.
 
-``ros2 bag play --clock`` republishes the bag's ``/odom`` with its original timing and publishes
-``/clock``; ingest, history and the controller run on sim time against it (pwm_output is left out,
-so nothing reaches hardware), and the controller's would-be commands can be recorded with
-``ros2 bag record /optcar/cmd``.
+The project's ``bag_player`` republishes the bag's ``/odom`` with its original timing (times ``rate``)
+and publishes ``/clock``; ingest, history and the controller run on sim time against it with sim.yaml
+(``trigger: history``: one command per replayed state; pwm_output is left out, so nothing reaches
+hardware), and ``bag_recorder`` records the controller's would-be commands into ``out`` (default
+``<bag>_replay``). ``launch_scripts/replay.sh`` does the same without ``ros2 launch``.
 """
 
 import os
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, ExecuteProcess
-from launch.substitutions import LaunchConfiguration
+from launch.actions import DeclareLaunchArgument, EmitEvent, RegisterEventHandler
+from launch.event_handlers import OnProcessExit
+from launch.events import Shutdown
+from launch.substitutions import LaunchConfiguration, PythonExpression
 from launch_ros.actions import Node
 
 
 def generate_launch_description():
-    params = os.path.join(get_package_share_directory("optcar_ros"), "config", "vehicle.yaml")
-    sim_time = {"use_sim_time": True}
+    params = os.path.join(get_package_share_directory("optcar_ros"), "config", "sim.yaml")
+    bag, rate = LaunchConfiguration("bag"), LaunchConfiguration("rate")
+    player = Node(package="optcar_ros", executable="bag_player", name="bag_player", output="screen",
+                  parameters=[{"bag": bag, "rate": rate, "topics": ["/odom"], "wait_for": ["/odom"],
+                               "start_delay": 1.0}])
     return LaunchDescription([
         DeclareLaunchArgument("bag", description="rosbag2 directory to replay"),
         DeclareLaunchArgument("rate", default_value="1.0"),
-        ExecuteProcess(cmd=["ros2", "bag", "play", LaunchConfiguration("bag"), "--clock", "--rate",
-                            LaunchConfiguration("rate"), "--topics", "/odom"], output="screen"),
-        *[Node(package="optcar_ros", executable=n, name=n, parameters=[params, sim_time], output="screen")
-          for n in ("odom_ingest", "history_buffer", "mppi_controller")],
+        DeclareLaunchArgument("out", default_value=PythonExpression(["'", bag, "' + '_replay'"]),
+                              description="new bag directory for the would-be commands"),
+        Node(package="optcar_ros", executable="bag_recorder", name="bag_recorder", output="screen",
+             parameters=[{"output_dir": LaunchConfiguration("out"), "use_sim_time": True,
+                          "topics": ["/optcar/cmd", "/diagnostics", "/mppi_controller/plan"]}]),
+        # No name here: a node-name remap would rename every node of the composed process.
+        Node(package="optcar_ros", executable="optcar_compose", output="screen",
+             arguments=["--nodes", "odom_ingest,history_buffer,mppi_controller"], parameters=[params]),
+        player,
+        # the player exits at the end of the bag: stop everything (the recorder closes its bag on SIGINT)
+        RegisterEventHandler(OnProcessExit(target_action=player, on_exit=[EmitEvent(event=Shutdown())])),
     ])

@@ -6,6 +6,19 @@ bag connection whose message definition and type hash come from the rosbags ROS 
 so ``ros2 bag`` and Foxglove read the bag. A message's bag timestamp is the node clock's ``now()``
 in ns at receipt (simulated time under ``use_sim_time``).
 
+Splitting: with ``split_size_mb`` and/or ``split_seconds`` > 0 the recorder closes the current bag
+cleanly once it holds that many MB (10^6 bytes, file plus pending chunk) or spans that many seconds of
+bag time, and continues in a new bag directory next to it: ``<out_dir>``, ``<out_dir>_1``,
+``<out_dir>_2``, ... (rosbags writes one MCAP file per bag, so each split is a complete bag of its own
+with its own metadata.yaml; ``BagRecorder.paths`` lists them).
+
+Crash safety: rosbags' MCAP writer only closes a chunk at 1 MiB and keeps it in memory until then. The
+recorder closes the pending chunk itself once it holds ``chunk_bytes`` (default 64 KiB) or every
+``flush_period`` s of wall time (whichever first), and flushes the file to the OS. So a SIGKILL (or a
+power cut after the OS has written) loses at most the last ``flush_period`` s: the file is readable by a
+streaming MCAP reader (``mcap.reader.NonSeekingReader``) up to the last complete chunk. SIGINT/SIGTERM
+close the bag cleanly (summary, index, metadata.yaml).
+
 QoS: every subscription is keep-last 100. It is reliable unless some publisher of the topic only
 offers best effort (a reliable reader never matches a best-effort writer, e.g. sensor-data
 odometry), and transient-local only if every publisher is (late-joiner latching), as rosbag2 does.
@@ -22,6 +35,7 @@ from functools import partial
 from pathlib import Path
 
 import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import SingleThreadedExecutor
@@ -41,10 +55,12 @@ from rosbags.rosbag2 import Writer
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
 from rosbags.typesys import Stores, get_typestore
 
-__all__ = ["BagRecorder", "DEPTH", "POLL_PERIOD", "main"]
+__all__ = ["BagRecorder", "CHUNK_BYTES", "DEPTH", "FLUSH_PERIOD", "POLL_PERIOD", "main", "split_path"]
 
 DEPTH = 100  # keep-last depth of every recording subscription
 POLL_PERIOD = 1.0  # s, steady (wall) clock: topic discovery runs even while sim time stands still
+CHUNK_BYTES = 64 * 1024  # uncompressed MCAP chunk size at which the pending chunk goes to disk
+FLUSH_PERIOD = 1.0  # s, steady clock: a non-empty pending chunk goes to disk at least this often
 _NS = 1_000_000_000
 _ROSOUT = "/rosout"
 
@@ -53,6 +69,12 @@ def _message_class(msgtype: str):
     """The rclpy message class of ``"pkg/msg/Name"``."""
     pkg, kind, name = msgtype.split("/")
     return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+
+
+def split_path(out_dir: Path, k: int) -> Path:
+    """The directory of the ``k``-th bag (0-based) of a split recording into ``out_dir``."""
+    out_dir = Path(out_dir)
+    return out_dir if k == 0 else out_dir.with_name(f"{out_dir.name}_{k}")
 
 
 def _is_hidden(topic: str) -> bool:
@@ -98,30 +120,44 @@ class BagRecorder:
     publishes itself (so also ``/rosout`` and ``/parameter_events``); a list records those topics
     (resolved against the node's namespace) once each has a publisher. Topics are looked up at
     construction and then every ``POLL_PERIOD`` s. ``compression=True`` zstd-compresses the MCAP
-    chunks. Call ``close()`` to finish the bag; callbacks may come from any executor thread.
+    chunks. ``split_size_mb`` / ``split_seconds`` (0: never) split the recording into several bags
+    (see the module docstring); ``chunk_bytes`` and ``flush_period`` bound what a crash can lose.
+    Call ``close()`` to finish the bag; callbacks may come from any executor thread.
     """
 
     def __init__(self, node: Node, out_dir: Path, *, topics: list[str] | None = None,
-                 compression: bool = False) -> None:
+                 compression: bool = False, split_size_mb: float = 0.0, split_seconds: float = 0.0,
+                 chunk_bytes: int = CHUNK_BYTES, flush_period: float = FLUSH_PERIOD) -> None:
         self.path = Path(out_dir)
         if self.path.exists():
             raise FileExistsError(f"bag directory {self.path} exists already; BagRecorder writes a new bag")
+        for name, value in (("split_size_mb", split_size_mb), ("split_seconds", split_seconds),
+                            ("chunk_bytes", chunk_bytes), ("flush_period", flush_period)):
+            if not value >= 0:
+                raise ValueError(f"bag {self.path}: {name} must be >= 0, got {value}")
         self._node = node
         self._wanted = None if topics is None else {node.resolve_topic_name(t) for t in topics}
         self._typestore = get_typestore(Stores.ROS2_JAZZY)
-        self._writer = Writer(self.path, version=Writer.VERSION_LATEST, storage_plugin=StoragePlugin.MCAP)
-        if compression:
-            self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
-        self._writer.open()
+        self._compression = compression
+        self._split_bytes = int(split_size_mb * 1e6)
+        self._split_ns = int(split_seconds * _NS)
+        self._chunk_bytes = int(chunk_bytes)
         self._lock = threading.Lock()
         self._closed = False
         self._clock = node.get_clock()
         self._types: dict[str, str] = {}
+        self._offered: dict[str, list] = {}
         self._connections: dict[str, object] = {}
         self._subscriptions: dict[str, object] = {}
         self._counts: dict[str, int] = {}
         self._skipped: set[str] = set()
-        self._timer = node.create_timer(POLL_PERIOD, self.poll, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._paths: list[Path] = []
+        self._writer = None
+        self._bag_start_ns: int | None = None
+        self._open_next()
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._timer = node.create_timer(POLL_PERIOD, self.poll, clock=steady)
+        self._flush_timer = node.create_timer(flush_period, self.flush, clock=steady) if flush_period > 0 else None
         self.poll()
 
     # ------------------------------------------------------------------ state
@@ -147,6 +183,61 @@ class BagRecorder:
     @property
     def closed(self) -> bool:
         return self._closed
+
+    @property
+    def paths(self) -> list[Path]:
+        """Every bag directory of this recording so far, in order (one unless it split)."""
+        return list(self._paths)
+
+    # --------------------------------------------------------- bags, chunks
+
+    def _open_next(self) -> None:
+        """Open the next bag of the recording (lock held or not yet shared) with every known topic."""
+        path = split_path(self.path, len(self._paths))
+        if path.exists():
+            raise FileExistsError(f"bag directory {path} exists already; BagRecorder writes a new bag")
+        writer = Writer(path, version=Writer.VERSION_LATEST, storage_plugin=StoragePlugin.MCAP)
+        if self._compression:
+            writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+        writer.open()
+        self._writer, self._bag_start_ns = writer, None
+        self._paths.append(path)
+        for topic, msgtype in self._types.items():
+            self._connections[topic] = self._add_connection(topic, msgtype)
+
+    def _add_connection(self, topic: str, msgtype: str):
+        return self._writer.add_connection(topic, msgtype, typestore=self._typestore,
+                                           offered_qos_profiles=[_offered_qos(p) for p in self._offered[topic]])
+
+    def _storage(self):
+        """rosbags' MCAP storage writer when it has the chunk internals we rely on, else None."""
+        storage = getattr(self._writer, "storage", None)
+        if all(hasattr(storage, a) for a in ("chunk", "close_chunk", "bio")):
+            return storage
+        return None
+
+    def _flush_chunk(self, storage) -> None:
+        if storage.chunk.msgs:  # schema/channel records alone do not make a chunk worth writing
+            storage.close_chunk()
+        storage.bio.flush()
+
+    def _bag_bytes(self, storage) -> int:
+        return storage.bio.tell() + storage.chunk.bio.tell() if storage is not None else 0
+
+    def flush(self) -> None:
+        """Write the pending chunk (if it holds messages) to the file and flush it to the OS."""
+        with self._lock:
+            if self._closed:
+                return
+            storage = self._storage()
+            if storage is not None:
+                self._flush_chunk(storage)
+
+    def _split(self) -> None:
+        """Close the current bag cleanly and continue in the next one (lock held)."""
+        self._writer.close()
+        self._open_next()
+        self._node.get_logger().info(f"bag {self.path}: split, now writing {self._paths[-1]}")
 
     # -------------------------------------------------------------- discovery
 
@@ -192,11 +283,10 @@ class BagRecorder:
         with self._lock:
             if self._closed:
                 return
-            self._connections[topic] = self._writer.add_connection(
-                topic, msgtype, typestore=self._typestore,
-                offered_qos_profiles=[_offered_qos(p) for p in offered])
+            self._offered[topic] = offered
+            self._connections[topic] = self._add_connection(topic, msgtype)
             self._counts[topic] = 0
-        self._types[topic] = msgtype
+            self._types[topic] = msgtype
         self._subscriptions[topic] = self._node.create_subscription(
             cls, topic, partial(self._on_message, topic), _reader_qos(offered), raw=True)
         self._node.get_logger().info(f"bag {self.path}: recording {topic} [{msgtype}]")
@@ -206,8 +296,18 @@ class BagRecorder:
         with self._lock:
             if self._closed:
                 return
+            storage = self._storage()
+            if self._bag_start_ns is not None and (
+                    (self._split_ns and stamp - self._bag_start_ns >= self._split_ns)
+                    or (self._split_bytes and self._bag_bytes(storage) >= self._split_bytes)):
+                self._split()
+                storage = self._storage()
+            if self._bag_start_ns is None:
+                self._bag_start_ns = stamp
             self._writer.write(self._connections[topic], stamp, data)
             self._counts[topic] += 1
+            if storage is not None and storage.chunk.bio.tell() >= self._chunk_bytes:
+                self._flush_chunk(storage)
 
     # ------------------------------------------------------------------ close
 
@@ -219,7 +319,8 @@ class BagRecorder:
             self._closed = True  # from here on callbacks write nothing
         node = self._node
         # The node may already be destroyed, which destroyed these with it; the bag must still close.
-        for entity, destroy in [(self._timer, node.destroy_timer)] + [
+        timers = [t for t in (self._timer, self._flush_timer) if t is not None]
+        for entity, destroy in [(t, node.destroy_timer) for t in timers] + [
                 (s, node.destroy_subscription) for s in self._subscriptions.values()]:
             try:
                 destroy(entity)
@@ -245,11 +346,27 @@ def _parameter(node: Node, name: str):
         return None
 
 
+_NUMERIC = {  # name -> (default, description); ints and doubles both accepted ("-p split_seconds:=5")
+    "split_size_mb": (0.0, "split into a new bag after this many MB (10^6 bytes); 0: never"),
+    "split_seconds": (0.0, "split into a new bag after this many seconds of bag time; 0: never"),
+    "chunk_size_kb": (CHUNK_BYTES / 1024, "MCAP chunk size in KiB: what a crash can lose at most"),
+    "flush_seconds": (FLUSH_PERIOD, "[s, wall] the pending chunk goes to disk at least this often; 0: never"),
+}
+
+
+def _numeric(node: Node, name: str) -> float:
+    value = node.get_parameter(name).value
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
+        raise ValueError(f"node 'bag_recorder': parameter '{name}' must be a number >= 0, got {value!r}")
+    return float(value)
+
+
 def main(args: list[str] | None = None) -> int:
     """The ``bag_recorder`` node: records until SIGINT or SIGTERM, then closes the bag cleanly.
 
-    Parameters: ``output_dir`` (string, required: the new bag directory) and ``topics``
-    (string array; empty or unset records all topics).
+    Parameters: ``output_dir`` (string, required: the new bag directory), ``topics`` (string array;
+    empty or unset records all topics), ``compression`` (bool, zstd chunks), ``split_size_mb``,
+    ``split_seconds``, ``chunk_size_kb`` and ``flush_seconds`` (see ``BagRecorder``).
     """
     context = rclpy.Context()
     # Own handlers rather than rclpy's: either signal only ends the spin loop, so the bag is
@@ -262,14 +379,22 @@ def main(args: list[str] | None = None) -> int:
         node = rclpy.create_node("bag_recorder", context=context)
         node.declare_parameter("output_dir", Parameter.Type.STRING)
         node.declare_parameter("topics", Parameter.Type.STRING_ARRAY)
+        node.declare_parameter("compression", False)
+        for name, (default, text) in _NUMERIC.items():
+            node.declare_parameter(name, default, ParameterDescriptor(description=text, dynamic_typing=True))
         output_dir = _parameter(node, "output_dir")
         if not output_dir:
             node.get_logger().fatal("bag_recorder: parameter 'output_dir' (string) is required")
             return 2
         topics = list(_parameter(node, "topics") or []) or None
         try:
-            recorder = BagRecorder(node, Path(output_dir), topics=topics)
-        except FileExistsError as exc:
+            numbers = {name: _numeric(node, name) for name in _NUMERIC}
+            recorder = BagRecorder(node, Path(output_dir), topics=topics,
+                                   compression=bool(node.get_parameter("compression").value),
+                                   split_size_mb=numbers["split_size_mb"], split_seconds=numbers["split_seconds"],
+                                   chunk_bytes=int(numbers["chunk_size_kb"] * 1024),
+                                   flush_period=numbers["flush_seconds"])
+        except (FileExistsError, ValueError) as exc:
             node.get_logger().fatal(str(exc))
             return 2
         executor = SingleThreadedExecutor(context=context)
@@ -282,7 +407,8 @@ def main(args: list[str] | None = None) -> int:
         if recorder is not None:
             recorder.close()
             counts = recorder.counts
-            print(f"bag_recorder: wrote {sum(counts.values())} messages on {len(counts)} topics to {recorder.path}",
+            where = ", ".join(str(p) for p in recorder.paths)
+            print(f"bag_recorder: wrote {sum(counts.values())} messages on {len(counts)} topics to {where}",
                   file=sys.stderr)
         if node is not None:
             node.destroy_node()

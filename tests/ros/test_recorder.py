@@ -93,7 +93,8 @@ def test_records_all_topics_and_both_readers_agree(ros, tmp_path):
         odom_pub.publish(cv.state_to_odometry(100.0 + 0.02 * k, _state(k)))
     for k in range(4):
         cmd_pub.publish(cv.command_to_message(100.0 + 0.02 * k, [1.0 + k, -0.1 * k]))
-    ros.spin_until(lambda: recorder.counts == {"/odom": 5, "/optcar/cmd": 4})
+    # (other topics may appear: a publisher left over from another test in this domain)
+    ros.spin_until(lambda: recorder.counts.get("/odom") == 5 and recorder.counts.get("/optcar/cmd") == 4)
     # /rosout and /parameter_events are published by the recorder's own node too: not recorded
     # (compared as a subset: a publisher left over from another test in this domain may be recorded)
     assert recorder.topics.items() >= {"/odom": "nav_msgs/msg/Odometry",
@@ -218,3 +219,111 @@ def test_main_in_a_child_process_closes_the_bag_on_a_signal(ros, tmp_path, sig):
     assert f"wrote {len(got)} messages on 1 topics" in log.read_text()
     summary, _ = _read_mcap(bag)
     assert summary.statistics.message_count == len(got)
+
+
+# ------------------------------------------------------------------ splitting, crash safety
+
+
+def _read_all(bags):
+    """(topic, bag ns, message) of every bag in order, and each bag's (first, last) bag time."""
+    msgs, spans = [], []
+    for bag in bags:
+        _, m = _read_rosbags(bag)
+        msgs += m
+        spans.append((m[0][1], m[-1][1]))
+    return msgs, spans
+
+
+def test_split_by_size_gives_several_complete_bags(ros, tmp_path):
+    talker, rec_node = ros.node("talker"), ros.node("recorder")
+    odom_pub, _ = _publishers(talker)
+    # An Odometry is about 0.75 kB of CDR (two 36-double covariances), so 60 of them are about 45 kB.
+    # A bag's fixed part (header, the Odometry schema text, the summary) is about 5-8 kB, and it may
+    # reach the file before the first message, so the limit must be well above it: 20 kB gives 3-6 bags.
+    recorder = BagRecorder(rec_node, tmp_path / "bag", topics=["/odom"], split_size_mb=0.02, chunk_bytes=1024)
+    ros.spin_until(lambda: odom_pub.get_subscription_count())
+    sent = 60
+    for k in range(sent):
+        odom_pub.publish(cv.state_to_odometry(float(k), _state(k)))
+        ros.spin_until(lambda: recorder.counts["/odom"] == k + 1)
+    recorder.close()
+    paths = recorder.paths
+    assert paths[0] == tmp_path / "bag" and paths[1:] == [tmp_path / f"bag_{k}" for k in range(1, len(paths))]
+    assert 2 <= len(paths) <= 10
+    msgs, _ = _read_all(paths)  # every split is a complete bag (metadata.yaml, summary) readable by rosbags
+    assert [m.pose.pose.position.x for _, _, m in msgs] == [0.5 * k for k in range(sent)]
+    for bag in paths:
+        summary, _ = _read_mcap(bag)
+        assert summary.statistics.message_count >= 1
+        # the limit, plus the message written when it was crossed, plus the summary (schema text, indexes, ~5 kB)
+        assert (bag / f"{bag.name}.mcap").stat().st_size < 0.02e6 + 1000 + 8000
+
+
+def test_split_by_duration_under_sim_time(ros, tmp_path):
+    talker = ros.node("talker")
+    rec_node = ros.node("recorder", parameter_overrides=[Parameter("use_sim_time", value=True)])
+    clock_pub = talker.create_publisher(Clock, "/clock", 10)
+    cmd_pub = talker.create_publisher(JointState, "/optcar/cmd", 10)
+    recorder = BagRecorder(rec_node, tmp_path / "bag", topics=["/optcar/cmd"], split_seconds=1.0)
+    ros.spin_until(lambda: clock_pub.get_subscription_count() and cmd_pub.get_subscription_count())
+    # 25 commands at 0.1 s sim-time steps from t = 0.0 to 2.4 s: bags [0, 1), [1, 2), [2, 2.4]
+    for k in range(25):
+        clock_pub.publish(Clock(clock=cv.seconds_to_time(0.1 * k + 1e-4)))
+        ros.spin_until(lambda: rec_node.get_clock().now().nanoseconds == round((0.1 * k + 1e-4) * 1e9))
+        cmd_pub.publish(cv.command_to_message(0.1 * k, [float(k), 0.0]))
+        ros.spin_until(lambda: recorder.counts["/optcar/cmd"] == k + 1)
+    recorder.close()
+    assert len(recorder.paths) == 3
+    msgs, spans = _read_all(recorder.paths)
+    assert [m.velocity[0] for _, _, m in msgs] == [float(k) for k in range(25)]
+    starts = [s * 1e-9 for s, _ in spans]
+    np.testing.assert_allclose(starts, [0.0001, 1.0001, 2.0001], atol=1e-6)  # each bag starts at a split
+    assert all(e - s < 1_000_000_000 for s, e in spans)
+
+
+def _child(tmp_path, *params):
+    bag, log = tmp_path / "bag", tmp_path / "child.log"
+    args = ["bag_recorder", "--ros-args", "-p", f"output_dir:={bag}", "-p", "topics:=['/optcar/cmd']"]
+    for p in params:
+        args += ["-p", p]
+    code = f"import sys; from optcar_ros.recorder import main; sys.exit(main({args!r}))"
+    with open(log, "w") as err:
+        child = subprocess.Popen([sys.executable, "-c", code], env=os.environ.copy(), cwd=ROOT,
+                                 stdout=subprocess.DEVNULL, stderr=err)
+    return child, bag, log
+
+
+def test_sigkill_leaves_a_streamable_prefix(ros, tmp_path):
+    from mcap.exceptions import McapError
+    from mcap.reader import NonSeekingReader
+
+    child, bag, log = _child(tmp_path, "flush_seconds:=0.2")
+    talker = ros.node("talker")
+    cmd_pub = talker.create_publisher(JointState, "/optcar/cmd", 10)
+    try:
+        ros.spin_until(lambda: "recording /optcar/cmd" in log.read_text() or child.poll() is not None, timeout=30.0)
+        assert child.poll() is None, log.read_text()
+        sent = 40
+        for k in range(sent):
+            cmd_pub.publish(cv.command_to_message(0.02 * k, [float(k), 0.0]))
+            ros.spin_until(lambda: True)
+            time.sleep(0.02)
+        time.sleep(0.8)  # several flush periods: everything received is on disk
+        child.kill()
+        child.wait(timeout=10.0)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+    assert child.returncode == -signal.SIGKILL
+    assert not (bag / "metadata.yaml").exists()  # a crash: the bag was never closed
+    got = []
+    with open(bag / "bag.mcap", "rb") as f:
+        try:
+            # streaming, in file order: the log-time-ordered mode buffers to the end and yields nothing
+            for _, channel, message in NonSeekingReader(f).iter_messages(log_time_order=False):
+                got.append(TYPESTORE.deserialize_cdr(message.data, "sensor_msgs/msg/JointState").velocity[0])
+        except (McapError, EOFError, ValueError):
+            pass  # the file ends without a footer (or inside a record): the end of the readable prefix
+    # everything received up to 0.8 s before the kill is in complete chunks
+    assert len(got) >= 10 and got == list(np.arange(sent - len(got), sent, dtype=float))

@@ -1,0 +1,104 @@
+#!/usr/bin/env bash
+# Recorded driving into the stack, over DDS on this machine: what would the controller have commanded?
+#
+#   launch_scripts/replay.sh BAG [--out DIR] [--model CKPT|dbm] [--rate R] [--samples K] [--params FILE] [--timeout S]
+#
+# Starts the bag recorder (/optcar/cmd, /diagnostics, /mppi_controller/plan into DIR/bag, stamped with
+# the bag's time), then the composed stack WITHOUT pwm_output (odom_ingest, history_buffer,
+# mppi_controller with optcar_ros/config/sim.yaml: use_sim_time, and `trigger: history`, so each
+# replayed state gets one command), then the bag player (BAG's /odom with its original timing times R,
+# and /clock). Waits for the player to finish, stops everything (also on failure or Ctrl-C) and prints
+# where the would-be commands are. Default DIR: BAG's directory/replay; default model as in
+# sim_closed_loop.sh (checkpoints/optcar.pt if shipped, else dbm). FILE: extra parameters (a later file wins).
+set -euo pipefail
+# shellcheck source=common.sh
+source "$(dirname "$0")/common.sh"
+
+usage() { sed -n '2,13p' "$0" >&2; exit 2; }
+bag="" out="" model="" rate=1.0 samples="" extra="" timeout_s=1800
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --out) out="$2"; shift 2 ;;
+    --model) model="$2"; shift 2 ;;
+    --rate) rate="$2"; shift 2 ;;
+    --samples) samples="$2"; shift 2 ;;
+    --params) extra="$2"; shift 2 ;;
+    --timeout) timeout_s="$2"; shift 2 ;;
+    -h|--help) usage ;;
+    -*) echo "replay: unknown argument '$1'" >&2; usage ;;
+    *) [ -z "$bag" ] || { echo "replay: one BAG only (got '$bag' and '$1')" >&2; usage; }; bag="$1"; shift ;;
+  esac
+done
+[ -n "$bag" ] || { echo "replay: BAG is required" >&2; usage; }
+[ -e "$bag" ] || { echo "replay: bag $bag does not exist" >&2; exit 2; }
+[ -z "$extra" ] || [ -f "$extra" ] || { echo "replay: parameters file $extra does not exist" >&2; exit 2; }
+bag="$(cd "$(dirname "$bag")" && pwd)/$(basename "$bag")"
+[ -n "$out" ] || out="$(dirname "$bag")/replay"
+if [ -e "$out/bag" ]; then echo "replay: $out/bag exists; choose a new --out" >&2; exit 2; fi
+mkdir -p "$out"
+out="$(cd "$out" && pwd)"
+if [ -z "$model" ]; then
+  if [ -f "$OPTCAR_ROOT/checkpoints/optcar.pt" ]; then model="$OPTCAR_ROOT/checkpoints/optcar.pt"; else model=dbm; fi
+fi
+as_float() { case "$1" in *.*|*[eE]*) echo "$1" ;; *) echo "$1.0" ;; esac; }  # ROS parameters are typed
+rate=$(as_float "$rate")
+
+{
+  echo "mppi_controller:"
+  echo "  ros__parameters:"
+  echo "    model: \"$model\""
+  echo "    trigger: history            # replay: one command per replayed state"
+  [ -n "$samples" ] && echo "    mppi: {samples: $samples}"
+  true
+} >"$out/params.yaml"
+ros_args=(--ros-args --params-file "$OPTCAR_CONFIG_DIR/sim.yaml" --params-file "$out/params.yaml")
+[ -z "$extra" ] || ros_args+=(--params-file "$extra")
+
+echo "replay: $bag at rate $rate, model $model; ROS_DOMAIN_ID $ROS_DOMAIN_ID; logs in $OPTCAR_LOG_DIR" >&2
+optcar_start recorder "$OPTCAR_PYTHON" -m optcar_ros.recorder --ros-args -p "output_dir:=$out/bag" \
+  -p use_sim_time:=true -p "topics:=['/optcar/cmd', '/diagnostics', '/mppi_controller/plan']"
+optcar_start stack "$OPTCAR_PYTHON" -m optcar_ros.compose --nodes odom_ingest,history_buffer,mppi_controller \
+  "${ros_args[@]}"
+# The player starts once /odom has a subscriber; by then the recorder must record the controller's
+# commands, or the first would-be commands are missing from the bag.
+waited=0
+until grep -q "recording /optcar/cmd " "$OPTCAR_LOG_DIR/recorder.log" 2>/dev/null; do
+  for name in stack recorder; do
+    if ! optcar_alive "$name"; then
+      echo "replay: the $name process stopped before the replay started" >&2
+      optcar_log_tail "$name"; exit 1
+    fi
+  done
+  if [ "$waited" -gt 1200 ]; then
+    echo "replay: the recorder did not subscribe to /optcar/cmd within 60 s" >&2
+    optcar_log_tail recorder; exit 1
+  fi
+  sleep 0.05; waited=$((waited + 1))
+done
+optcar_start player "$OPTCAR_PYTHON" -m optcar_ros.player --ros-args -p "bag:=$bag" -p "rate:=$rate" \
+  -p "topics:=['/odom']" -p "wait_for:=['/odom']" -p start_delay:=1.0
+
+start=$SECONDS
+while optcar_alive player; do
+  for name in stack recorder; do
+    if ! optcar_alive "$name"; then
+      echo "replay: the $name process stopped before the replay completed" >&2
+      optcar_log_tail "$name"; exit 1
+    fi
+  done
+  if [ $((SECONDS - start)) -gt "$timeout_s" ]; then
+    echo "replay: no completion within $timeout_s s" >&2; optcar_log_tail player; exit 1
+  fi
+  sleep 0.2
+done
+if ! wait "${OPTCAR_PIDS[player]}"; then
+  echo "replay: the bag player failed" >&2; optcar_log_tail player; exit 1
+fi
+unset "OPTCAR_PIDS[player]"
+sleep 1  # the last states' commands are still on their way to the recorder
+optcar_stop stack
+optcar_stop recorder
+cp "$OPTCAR_LOG_DIR"/*.log "$out/" 2>/dev/null || true
+grep -h "bag_player\|finished, published" "$out/player.log" | tail -n 1 >&2 || true
+grep -h "bag_recorder: wrote" "$out/recorder.log" >&2 || true
+echo "replay: the would-be commands (/optcar/cmd, /diagnostics, /mppi_controller/plan) are in $out/bag"

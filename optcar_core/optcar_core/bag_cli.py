@@ -1,0 +1,102 @@
+"""``optcar bag``: rosbag2 bags of the stack.
+
+    optcar bag to-dataset BAG... --out DIR [--terrain NAME] [--json]   recorded driving -> a training corpus
+    optcar bag info BAG [--json]                                        topics, types, counts and problems
+
+Exit status: 0 when something usable was read (problems are reported on stderr and in the
+summary), 1 when nothing usable remains, 2 for bad arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from .bags import BagError, open_bag
+
+__all__ = ["add_arguments", "run", "info"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="bag", required=True)
+    to = sub.add_parser("to-dataset", help="convert bags into a trajectory corpus (the format of optcar generate)")
+    to.add_argument("bags", nargs="+", metavar="BAG", help="rosbag2 directories or .mcap files")
+    to.add_argument("--out", required=True, help="output corpus directory")
+    to.add_argument("--terrain", default=None, help="terrain label of the trajectories (default 'unknown')")
+    to.add_argument("--steps", type=int, default=None, help="states per corpus trajectory T (default 500)")
+    to.add_argument("--history", type=int, default=None, help="M (default 250)")
+    to.add_argument("--horizon", type=int, default=None, help="N (default 50)")
+    to.add_argument("--odom-topic", default=None, help="odometry topic (default /odom)")
+    to.add_argument("--cmd-topic", default=None, help="command topic (default /optcar/cmd)")
+    to.add_argument("--overwrite", action="store_true", help="replace an existing corpus in --out")
+    to.add_argument("--no-progress", action="store_true", help="no progress bar")
+    to.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    inf = sub.add_parser("info", help="topics, message types and counts of a bag, and what is wrong with it")
+    inf.add_argument("bag_path", metavar="BAG")
+    inf.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+
+
+def info(path: str) -> dict[str, Any]:
+    """``{"bag", "topics": [{"name", "msgtype", "count"}], "messages", "problems"}``; ``BagError`` if unreadable."""
+    with open_bag(path) as bag:
+        topics = [t._asdict() for t in bag.topics.values()]
+        return {"bag": str(path), "topics": topics, "messages": sum(t["count"] for t in topics),
+                "problems": list(bag.problems)}
+
+
+def _to_dataset_text(s: dict[str, Any]) -> str:
+    lines = [f"corpus       {s['out']}: {s['trajectories']} trajectories x {s['steps']} states, "
+             f"{s['windows']:,} windows ({s['stored_windows']:,} stored)",
+             f"bags         {s['usable_bags']} of {s['bags']} usable; {s['segments']} segments, "
+             f"{s['kept_seconds']:.1f} s kept, {s['dropped_seconds']:.1f} s dropped",
+             f"time         {s['elapsed_s']:.2f} s for {s['odom_messages']:,} odometry messages",
+             f"manifest     {s['manifest_hash']}"]
+    for r in s["reports"]:
+        lines.append(f"  {r['bag']}: kept {len(r['kept'])} segments, dropped {len(r['dropped'])} spans, "
+                     f"{len(r['splits'])} splits")
+        reasons: dict[str, list[int]] = {}
+        for d in r["dropped"]:
+            reasons.setdefault(d["reason"], []).append(d["steps"])
+        for reason, steps in reasons.items():
+            lines.append(f"    dropped {reason}: {len(steps)} spans, {sum(steps)} grid states")
+        for p in r["problems"]:
+            lines.append(f"    problem: {p}")
+    return "\n".join(lines)
+
+
+def _config(args: argparse.Namespace):
+    from .data.from_bag import ToDatasetConfig
+
+    overrides = {k: v for k, v in (("steps", args.steps), ("history", args.history), ("horizon", args.horizon),
+                                   ("odom_topic", args.odom_topic), ("cmd_topic", args.cmd_topic)) if v is not None}
+    return ToDatasetConfig(**overrides)
+
+
+def run(args: argparse.Namespace) -> int:
+    from .summary import emit
+
+    if args.bag == "info":
+        try:
+            summary = info(args.bag_path)
+        except BagError as exc:
+            print(f"optcar bag info: error: {exc}", file=sys.stderr)
+            return 1
+        text = "\n".join([f"bag {summary['bag']}: {summary['messages']} messages"] +
+                         [f"  {t['name']:<32} {t['msgtype']:<40} {t['count']}" for t in summary["topics"]] +
+                         [f"  problem: {p}" for p in summary["problems"]])
+        emit(summary, as_json=args.json, text=text)
+        return 0 if summary["messages"] else 1
+    from .data.from_bag import bags_to_dataset
+
+    try:
+        summary = bags_to_dataset(args.bags, args.out, terrain=args.terrain, config=_config(args),
+                                  show_progress=not args.no_progress, overwrite=args.overwrite)
+    except BagError as exc:
+        print(f"optcar bag to-dataset: error: {exc}", file=sys.stderr)
+        return 1
+    for r in summary["reports"]:
+        for p in r["problems"]:
+            print(f"optcar bag to-dataset: warning: {p}", file=sys.stderr)
+    emit(summary, as_json=args.json, text=_to_dataset_text(summary))
+    return 0

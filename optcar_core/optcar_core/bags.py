@@ -1,0 +1,414 @@
+"""rosbag2 bags of the stack's topics: read (MCAP or sqlite3) and write (MCAP), without a ROS install.
+
+Reading goes through rosbags (``AnyReader``) for complete bags. An MCAP file that rosbags cannot
+open (cut off by a crash or a full disk, so without its summary and footer, or a bag directory
+without ``metadata.yaml``) is read record by record with the ``mcap`` stream reader up to the
+first unreadable byte; what was lost is recorded in ``Bag.problems``. Messages are deserialised
+with the shared rosbags ROS 2 Jazzy typestore (``typestore()``), and the writer takes its schema
+text from the same typestore, so ``ros2 bag``, Foxglove and mcap-ros2-support read the bags.
+
+Names: ``t_ns`` is a message's bag (log) time in integer ns; a *stamp* is a ``header.stamp`` in
+seconds (float). No ROS import here.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections import defaultdict
+from pathlib import Path
+from typing import Any, Iterator, NamedTuple
+
+import numpy as np
+
+from .state import STATE_DIM
+
+__all__ = [
+    "BagError",
+    "TopicInfo",
+    "STACK_TOPICS",
+    "Bag",
+    "open_bag",
+    "BagWriter",
+    "typestore",
+    "OdomArrays",
+    "read_odometry",
+    "CommandArrays",
+    "read_commands",
+    "stamp_seconds",
+    "time_msg",
+    "odometry_msg",
+    "command_msg",
+]
+
+_NS = 1_000_000_000
+
+STACK_TOPICS: dict[str, str] = {
+    "/odom": "nav_msgs/msg/Odometry",
+    "/optcar/state": "nav_msgs/msg/Odometry",
+    "/optcar/reset": "std_msgs/msg/String",
+    "/optcar/history": "std_msgs/msg/Float32MultiArray",
+    "/optcar/history_valid": "std_msgs/msg/Bool",
+    "/optcar/cmd": "sensor_msgs/msg/JointState",
+    "/optcar/pwm": "sensor_msgs/msg/JointState",
+    "/optcar/reference": "nav_msgs/msg/Path",
+    "/mppi_controller/plan": "nav_msgs/msg/Path",
+    "/mppi_controller/rollouts": "visualization_msgs/msg/MarkerArray",
+    "/mppi_controller/context": "std_msgs/msg/Float32MultiArray",
+    "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+    "/clock": "rosgraph_msgs/msg/Clock",
+}
+
+
+class BagError(ValueError):
+    """A bag cannot give what was asked; the message names the bag path and the topic or field."""
+
+
+class TopicInfo(NamedTuple):
+    name: str
+    msgtype: str
+    count: int
+
+
+@functools.lru_cache(maxsize=1)
+def typestore():
+    """The shared rosbags typestore (``Stores.ROS2_JAZZY``)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def stamp_seconds(stamp) -> float:
+    """A ``builtin_interfaces/Time`` in seconds."""
+    return (int(stamp.sec) * _NS + int(stamp.nanosec)) / _NS
+
+
+# --- reading ----------------------------------------------------------------------------------------
+
+
+class _Source:
+    """What a reader backend provides: topics and raw CDR messages of one topic in log-time order."""
+
+    topics: dict[str, TopicInfo]
+
+    def raw(self, topic: str) -> Iterator[tuple[int, bytes]]:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+
+class _RosbagsSource(_Source):
+    def __init__(self, path: Path):
+        from rosbags.highlevel import AnyReader
+
+        self._reader = AnyReader([path], default_typestore=typestore())
+        self._reader.open()
+        counts: dict[str, list] = {}
+        for c in self._reader.connections:
+            entry = counts.setdefault(c.topic, [c.msgtype, 0])
+            entry[1] += int(c.msgcount)
+        self.topics = {t: TopicInfo(t, m, n) for t, (m, n) in sorted(counts.items())}
+
+    def raw(self, topic: str) -> Iterator[tuple[int, bytes]]:
+        conns = [c for c in self._reader.connections if c.topic == topic]
+        for _, t_ns, data in self._reader.messages(connections=conns):
+            yield int(t_ns), data
+
+    def close(self) -> None:
+        self._reader.close()
+
+
+class _McapScanSource(_Source):
+    """Every readable message of one or more MCAP files, scanned record by record (kept in memory)."""
+
+    def __init__(self, files: list[Path], problems: list[str]):
+        from mcap.records import Channel, Message, Schema
+        from mcap.stream_reader import StreamReader
+
+        schemas: dict[int, str] = {}
+        self._messages: dict[str, list[tuple[int, bytes]]] = defaultdict(list)
+        types: dict[str, str] = {}
+        for file in files:
+            channels: dict[int, str] = {}
+            read = 0
+            try:
+                with open(file, "rb") as f:
+                    for record in StreamReader(f, skip_magic=False).records:
+                        if isinstance(record, Schema):
+                            schemas[record.id] = record.name
+                        elif isinstance(record, Channel):
+                            channels[record.id] = record.topic
+                            types.setdefault(record.topic, schemas.get(record.schema_id, "?"))
+                        elif isinstance(record, Message) and record.channel_id in channels:
+                            self._messages[channels[record.channel_id]].append((int(record.log_time), record.data))
+                            read += 1
+            except Exception as exc:  # noqa: BLE001 - any decoding failure marks the end of the readable part
+                size = file.stat().st_size
+                problems.append(f"bag file {file}: truncated or damaged ({type(exc).__name__}: {exc}); "
+                                f"read the {read} messages before the damage ({size} bytes in the file)")
+        for msgs in self._messages.values():
+            msgs.sort(key=lambda m: m[0])
+        self.topics = {t: TopicInfo(t, types[t], len(self._messages.get(t, ()))) for t in sorted(types)}
+
+    def raw(self, topic: str) -> Iterator[tuple[int, bytes]]:
+        yield from self._messages.get(topic, ())
+
+
+class Bag:
+    """An open bag: a rosbag2 directory (MCAP or sqlite3) or a single ``.mcap`` file.
+
+    ``topics``: topic -> ``TopicInfo``; ``problems``: what was wrong but survivable (a truncated
+    file, reordered stamps found by the readers below, ...), each naming the bag. Use as a context
+    manager or call ``close``.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self.problems: list[str] = []
+        self._source = self._open()
+        self.topics: dict[str, TopicInfo] = self._source.topics
+
+    def _open(self) -> _Source:
+        path = self.path
+        if not path.exists():
+            raise BagError(f"bag {path}: no such file or directory")
+        if path.is_file():
+            if path.suffix != ".mcap":
+                raise BagError(f"bag {path}: a single file must be an .mcap file (or give the rosbag2 directory)")
+            return self._scan([path])
+        mcaps = sorted(path.glob("*.mcap"))
+        if (path / "metadata.yaml").is_file():
+            try:
+                return _RosbagsSource(path)
+            except Exception as exc:  # noqa: BLE001 - rosbags raises several kinds; fall back below
+                if not mcaps:
+                    raise BagError(f"bag {path}: cannot be read: {type(exc).__name__}: {exc}") from None
+                self.problems.append(f"bag {path}: rosbags cannot open it ({exc}); reading its MCAP files directly")
+        elif mcaps:
+            self.problems.append(f"bag {path}: no metadata.yaml (the recorder did not finish); "
+                                 f"reading its MCAP files directly")
+        else:
+            raise BagError(f"bag {path}: not a rosbag2 directory (no metadata.yaml and no .mcap file)")
+        return self._scan(mcaps)
+
+    def _scan(self, files: list[Path]) -> _Source:
+        return _McapScanSource(files, self.problems)
+
+    def close(self) -> None:
+        self._source.close()
+
+    def __enter__(self) -> Bag:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"Bag({str(self.path)!r}, topics={len(self.topics)}, problems={len(self.problems)})"
+
+    def info(self, topic: str, *, msgtype: str | None = None) -> TopicInfo:
+        """The topic's ``TopicInfo``; ``BagError`` if it is missing, empty or of another type than ``msgtype``."""
+        info = self.topics.get(topic)
+        want = f" ({msgtype})" if msgtype else ""
+        if info is None:
+            have = ", ".join(self.topics) or "none"
+            raise BagError(f"bag {self.path}: topic {topic}{want} is missing (topics: {have})")
+        if msgtype is not None and info.msgtype != msgtype:
+            raise BagError(f"bag {self.path}: topic {topic} has type {info.msgtype}, expected {msgtype}")
+        if info.count == 0:
+            raise BagError(f"bag {self.path}: topic {topic}{want} has no messages")
+        return info
+
+    def raw(self, topic: str, *, msgtype: str | None = None) -> Iterator[tuple[int, bytes]]:
+        """``(t_ns, CDR bytes)`` of ``topic`` in log-time order (checks as ``info``)."""
+        self.info(topic, msgtype=msgtype)
+        return self._source.raw(topic)
+
+    def messages(self, topic: str, *, msgtype: str | None = None) -> Iterator[tuple[int, Any]]:
+        """``(t_ns, deserialised message)`` of ``topic`` in log-time order; ``BagError`` if the topic is
+        missing, empty or of another type than ``msgtype``, or a message does not deserialise."""
+        info = self.info(topic, msgtype=msgtype)
+        deserialize = typestore().deserialize_cdr
+        if info.msgtype not in typestore().fielddefs:
+            raise BagError(f"bag {self.path}: topic {topic} has type {info.msgtype}, "
+                           f"which is not in the ROS 2 Jazzy typestore")
+        for t_ns, data in self._source.raw(topic):
+            try:
+                msg = deserialize(data, info.msgtype)
+            except Exception as exc:  # noqa: BLE001
+                raise BagError(f"bag {self.path}: topic {topic}: a message at t = {t_ns} ns does not "
+                               f"deserialise as {info.msgtype}: {exc}") from None
+            yield t_ns, msg
+
+
+def open_bag(path: str | os.PathLike) -> Bag:
+    """Open a rosbag2 directory or an ``.mcap`` file; ``BagError`` names the path if it cannot be read."""
+    return Bag(path)
+
+
+# --- writing ----------------------------------------------------------------------------------------
+
+
+class BagWriter:
+    """Writes a new rosbag2 MCAP bag directory ``path`` (optionally zstd-compressed chunks).
+
+    ``add(topic, msgtype, t_ns, msg)`` takes typestore message objects (``typestore().types[msgtype]``);
+    each topic's first message fixes its type. ``close`` writes the summary and ``metadata.yaml``.
+    """
+
+    def __init__(self, path: str | os.PathLike, *, compression: bool = False):
+        from rosbags.rosbag2 import Writer
+        from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
+
+        self.path = Path(path)
+        if self.path.exists():
+            raise FileExistsError(f"bag {self.path} exists already; BagWriter writes a new bag")
+        self._writer = Writer(self.path, version=Writer.VERSION_LATEST, storage_plugin=StoragePlugin.MCAP)
+        if compression:
+            self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+        self._writer.open()
+        self._connections: dict[str, tuple[str, Any]] = {}
+        self.counts: dict[str, int] = {}
+        self._closed = False
+
+    def add(self, topic: str, msgtype: str, t_ns: int, msg) -> None:
+        if self._closed:
+            raise BagError(f"bag {self.path}: BagWriter is closed")
+        entry = self._connections.get(topic)
+        if entry is None:
+            if msgtype not in typestore().fielddefs:
+                raise BagError(f"bag {self.path}: topic {topic}: type {msgtype} is not in the ROS 2 Jazzy typestore")
+            entry = (msgtype, self._writer.add_connection(topic, msgtype, typestore=typestore()))
+            self._connections[topic] = entry
+            self.counts[topic] = 0
+        elif entry[0] != msgtype:
+            raise BagError(f"bag {self.path}: topic {topic} has type {entry[0]}, got a {msgtype} message")
+        self._writer.write(entry[1], int(t_ns), typestore().serialize_cdr(msg, msgtype))
+        self.counts[topic] += 1
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._writer.close()
+
+    def __enter__(self) -> BagWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# --- the stack's topics as arrays --------------------------------------------------------------------
+
+
+class OdomArrays(NamedTuple):
+    """``stamps`` (n,) header stamps in s; ``states`` (n, 13) with the twist in the child (body) frame;
+    ``frame_ids``, ``child_frame_ids`` (n,) str arrays; ``log_ns`` (n,) int64 bag times. In bag order."""
+
+    stamps: np.ndarray
+    states: np.ndarray
+    frame_ids: np.ndarray
+    child_frame_ids: np.ndarray
+    log_ns: np.ndarray
+
+
+def _count_reordered(bag: Bag, topic: str, stamps: np.ndarray) -> None:
+    back = int(np.count_nonzero(np.diff(stamps) <= 0.0)) if stamps.size > 1 else 0
+    if back:
+        bag.problems.append(f"bag {bag.path}: topic {topic}: {back} of {stamps.size} messages have a header "
+                            f"stamp at or before the previous one (reordered or duplicated stamps)")
+
+
+def read_odometry(bag: Bag, topic: str = "/odom") -> OdomArrays:
+    """Every ``nav_msgs/Odometry`` of ``topic`` as arrays (``BagError`` if missing, empty or mistyped)."""
+    n = bag.info(topic, msgtype="nav_msgs/msg/Odometry").count
+    stamps = np.empty(n)
+    states = np.empty((n, STATE_DIM))
+    log_ns = np.empty(n, dtype=np.int64)
+    frames, children = [], []
+    i = 0
+    for t_ns, m in bag.messages(topic, msgtype="nav_msgs/msg/Odometry"):
+        if i == n:  # a count lower than the messages (not expected, but never overrun)
+            stamps, states, log_ns = (np.concatenate([a, np.empty_like(a)]) for a in (stamps, states, log_ns))
+            n *= 2
+        h, p, tw = m.header, m.pose.pose, m.twist.twist
+        pos, q, v, w = p.position, p.orientation, tw.linear, tw.angular
+        stamps[i] = (h.stamp.sec * _NS + h.stamp.nanosec) / _NS
+        states[i] = (pos.x, pos.y, pos.z, q.x, q.y, q.z, q.w, v.x, v.y, v.z, w.x, w.y, w.z)
+        log_ns[i] = t_ns
+        frames.append(h.frame_id)
+        children.append(m.child_frame_id)
+        i += 1
+    stamps, states, log_ns = stamps[:i], states[:i], log_ns[:i]
+    _count_reordered(bag, topic, stamps)
+    return OdomArrays(stamps, states, np.array(frames, dtype=str), np.array(children, dtype=str), log_ns)
+
+
+class CommandArrays(NamedTuple):
+    """``stamps`` (n,) header stamps in s; ``actions`` (n, 2) ``[v_cmd, steer]``; in bag order."""
+
+    stamps: np.ndarray
+    actions: np.ndarray
+
+
+def read_commands(bag: Bag, topic: str = "/optcar/cmd") -> CommandArrays:
+    """Every ``/optcar/cmd`` JointState (``drive`` velocity, ``steering`` position) as arrays.
+
+    A message without the joints or their values is skipped and counted in ``bag.problems``;
+    ``BagError`` if the topic is missing, empty or mistyped, or no message is usable.
+    """
+    stamps, actions, bad, first_bad = [], [], 0, ""
+    for _, m in bag.messages(topic, msgtype="sensor_msgs/msg/JointState"):
+        names = list(m.name)
+        try:
+            i, j = names.index("drive"), names.index("steering")
+            a = (float(m.velocity[i]), float(m.position[j]))
+        except (ValueError, IndexError):
+            bad += 1
+            first_bad = first_bad or f"names {names}, {len(m.velocity)} velocities, {len(m.position)} positions"
+            continue
+        stamps.append((m.header.stamp.sec * _NS + m.header.stamp.nanosec) / _NS)
+        actions.append(a)
+    if bad:
+        bag.problems.append(f"bag {bag.path}: topic {topic}: skipped {bad} JointState messages without joint "
+                            f"'drive' (velocity) and 'steering' (position) (first: {first_bad})")
+    if not stamps:
+        raise BagError(f"bag {bag.path}: topic {topic}: no usable command (JointState 'drive'/'steering')")
+    out = CommandArrays(np.array(stamps), np.array(actions, dtype=np.float64).reshape(-1, 2))
+    _count_reordered(bag, topic, out.stamps)
+    return out
+
+
+# --- message builders (typestore objects for BagWriter.add) --------------------------------------------
+
+
+def time_msg(stamp: float):
+    """``builtin_interfaces/Time`` of ``stamp`` s (rounded to the ns)."""
+    sec, nsec = divmod(int(round(stamp * _NS)), _NS)
+    return typestore().types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec)
+
+
+def odometry_msg(stamp: float, state, *, frame_id: str = "odom", child_frame_id: str = "base_link"):
+    """``nav_msgs/Odometry`` of a 13-D state (twist in the body frame), zero covariances."""
+    T = typestore().types
+    s = [float(v) for v in state]
+    vec = T["geometry_msgs/msg/Vector3"]
+    return T["nav_msgs/msg/Odometry"](
+        header=T["std_msgs/msg/Header"](stamp=time_msg(stamp), frame_id=frame_id),
+        child_frame_id=child_frame_id,
+        pose=T["geometry_msgs/msg/PoseWithCovariance"](
+            pose=T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=s[0], y=s[1], z=s[2]),
+                                             orientation=T["geometry_msgs/msg/Quaternion"](x=s[3], y=s[4], z=s[5], w=s[6])),
+            covariance=np.zeros(36)),
+        twist=T["geometry_msgs/msg/TwistWithCovariance"](
+            twist=T["geometry_msgs/msg/Twist"](linear=vec(x=s[7], y=s[8], z=s[9]), angular=vec(x=s[10], y=s[11], z=s[12])),
+            covariance=np.zeros(36)))
+
+
+def command_msg(stamp: float, v_cmd: float, steer: float):
+    """The ``/optcar/cmd`` JointState: ``drive`` velocity[0] = v_cmd, ``steering`` position[1] = steer."""
+    T = typestore().types
+    return T["sensor_msgs/msg/JointState"](
+        header=T["std_msgs/msg/Header"](stamp=time_msg(stamp), frame_id=""), name=["drive", "steering"],
+        position=np.array([0.0, float(steer)]), velocity=np.array([float(v_cmd), 0.0]), effort=np.zeros(0))

@@ -1,0 +1,177 @@
+"""Bag -> corpus: windows from 200 Hz odometry with jitter and a gap, ZOH actions, bad input, the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from optcar_core.bags import BagWriter, command_msg, odometry_msg
+from optcar_core.cli import main
+from optcar_core.data.from_bag import (
+    ToDatasetConfig,
+    bag_to_segments,
+    bags_to_dataset,
+    cut_trajectories,
+    resample_odometry,
+)
+from optcar_core.data.store import open_corpus
+from optcar_core.data.windows import WindowIndex
+from optcar_core.geometry import yaw_from_quat
+from optcar_core.stack.odometry import IngestConfig
+
+ODOM, CMD = "nav_msgs/msg/Odometry", "sensor_msgs/msg/JointState"
+W, V = 0.3, 2.0  # yaw rate rad/s, world speed along x m/s
+CONFIG = ToDatasetConfig(steps=350)  # M = 250, N = 50
+
+
+def _state(t: float) -> np.ndarray:
+    yaw = W * t
+    return np.array([V * t, 0.0, 0.0, 0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2),
+                     V * np.cos(yaw), -V * np.sin(yaw), 0.0, 0.0, 0.0, W])
+
+
+def _odom_stamps() -> np.ndarray:
+    rng = np.random.default_rng(0)
+    a = 9.9995 + 0.005 * np.arange(1600)                  # segment A: 9.9995 .. 17.9945
+    b = a[-1] + 0.5 + 0.005 * np.arange(600)              # a 0.5 s gap, then B: 18.4945 .. 21.4895
+    t = np.concatenate([a, b])
+    jitter = rng.uniform(-0.001, 0.001, t.size)
+    jitter[[0, 1599, 1600, 2199]] = 0.0                    # the ends of both segments exactly as above
+    return t + jitter
+
+
+def _write_drive(path, *, odom=True, cmd=True, odom_type=ODOM):
+    """Odometry at ``_odom_stamps`` and 50 Hz commands stamped 7 ms after each grid time from 10.00 s
+    (``v_cmd = 0.01 k``, ``steer = -0.001 k``), written interleaved in time order."""
+    records = []
+    if odom:
+        for t in _odom_stamps():
+            msg = odometry_msg(t, _state(t)) if odom_type == ODOM else command_msg(t, 0.0, 0.0)
+            records.append((t, "/odom", odom_type, msg))
+    if cmd:
+        for k in range(500, 1080):
+            t = k * 0.02 + 0.007
+            records.append((t, "/optcar/cmd", CMD, command_msg(t, 0.01 * k, -0.001 * k)))
+    records.sort(key=lambda r: r[0])
+    with BagWriter(path) as w:
+        for t, topic, msgtype, msg in records:
+            w.add(topic, msgtype, int(t * 1e9), msg)
+    return path
+
+
+def test_jittered_200hz_with_a_gap_gives_the_expected_windows(tmp_path):
+    segments, report = bag_to_segments(_write_drive(tmp_path / "bag"), CONFIG)
+    # Segment A: odometry 9.9995 .. 17.9945 s -> grid 10.00 .. 17.98 (k = 500 .. 899, 400 states).
+    # The first command is stamped 10.007, so 10.00 has none (1 state dropped, no_command) and
+    # 10.02 .. 17.98 (399 states) is kept. Gap 0.5 s > 0.1 s: split. Segment B: 18.4945 .. 21.4895 s
+    # -> grid 18.50 .. 21.48 (150 states) < max(M + N + 1, T) = 350: dropped (short).
+    # Windows of A: 399 - (250 + 50) = 99.
+    assert report.kept == [(pytest.approx(10.02), pytest.approx(17.98), 399)]
+    assert [(d.reason, d.steps) for d in report.dropped] == [("no_command", 1), ("short", 150)]
+    assert [r for _, r in report.splits] == ["gap"]
+    assert report.counts["windows"] == 99
+    assert report.counts["odom_messages"] == 2200 and report.counts["dropped"] == 0
+    (seg,) = segments
+    assert_allclose(seg.stamps, 0.02 * np.arange(501, 900), atol=1e-9)
+    # Position is linear in time, and the orientation turns at a constant rate: both exact on the grid.
+    assert_allclose(seg.states[:, 0], V * seg.stamps, atol=1e-9)
+    dyaw = yaw_from_quat(seg.states[:, 3:7]) - W * seg.stamps
+    # (slerp's small-angle series of geometry.quat_slerp is accurate to about 1e-8 rad here)
+    assert_allclose(np.remainder(dyaw + np.pi, 2 * np.pi) - np.pi, 0.0, atol=1e-7)
+    # ZOH: the action at g_k is the command stamped g_{k-1} + 0.007 s, v = 0.01 (k - 1), steer = -0.001 (k - 1).
+    k = np.arange(501, 900) - 1
+    assert_allclose(seg.actions, np.stack([0.01 * k, -0.001 * k], 1))
+
+
+def test_to_dataset_writes_a_corpus_the_trainer_reads(tmp_path):
+    bag = _write_drive(tmp_path / "bag")
+    summary = bags_to_dataset([bag], tmp_path / "corpus", terrain="road", config=CONFIG, show_progress=False)
+    # 399 states, T = 350, stride P = 350 - 300 = 50: starts [0] and the tail piece at 399 - 350 = 49.
+    # Each piece holds 350 - 300 = 50 windows: 100 stored, of which 99 distinct (start 49 + 0 twice).
+    assert cut_trajectories(399, steps=350, span=300) == [0, 49]
+    assert (summary["trajectories"], summary["windows"], summary["stored_windows"]) == (2, 99, 100)
+    corpus = open_corpus(tmp_path / "corpus")
+    assert corpus.steps == 350 and corpus.dt == 0.02
+    assert corpus.metadata["terrain"] == "road" and corpus.metadata["generator"] == "optcar bag to-dataset"
+    assert list(corpus.labels("terrain")) == ["road", "road"]
+    assert_allclose(corpus.labels("start_s"), [10.02, 10.02 + 49 * 0.02], atol=1e-9)
+    assert len(WindowIndex(corpus, history=250, horizon=50)) == 100
+    states, actions = corpus.trajectory(1)
+    assert_allclose(states[:, 0], V * (10.02 + 0.02 * (49 + np.arange(350))), atol=1e-4)  # float32
+    assert_allclose(actions[0], [0.01 * 549, -0.001 * 549], rtol=1e-6)
+
+
+def test_bad_input_is_reported_naming_bag_and_topic(tmp_path):
+    no_cmd = _write_drive(tmp_path / "no_cmd", cmd=False)
+    segments, report = bag_to_segments(no_cmd, CONFIG)
+    assert segments == [] and any(str(no_cmd) in p and "/optcar/cmd" in p and "missing" in p for p in report.problems)
+    wrong = _write_drive(tmp_path / "wrong", odom_type=CMD)
+    segments, report = bag_to_segments(wrong, CONFIG)
+    assert segments == [] and any("/odom has type sensor_msgs/msg/JointState, expected nav_msgs" in p
+                                  for p in report.problems)
+    segments, report = bag_to_segments(tmp_path / "nowhere", CONFIG)
+    assert segments == [] and "no such file" in report.problems[0]
+
+
+def test_truncated_bag_uses_the_readable_part(tmp_path):
+    bag = _write_drive(tmp_path / "bag")
+    (file,) = bag.glob("*.mcap")
+    data = file.read_bytes()
+    file.write_bytes(data[: int(len(data) * 0.7)])
+    segments, report = bag_to_segments(bag, ToDatasetConfig(steps=301))
+    assert any("truncated or damaged" in p for p in report.problems)
+    assert 0 < report.counts["odom_messages"] < 2200 and len(segments) >= 1
+
+
+def test_cli_exit_codes_and_json(tmp_path, capsys):
+    good = _write_drive(tmp_path / "good")
+    bad = _write_drive(tmp_path / "bad", cmd=False)
+    rc = main(["bag", "to-dataset", str(good), str(bad), "--out", str(tmp_path / "c"), "--steps", "350",
+               "--terrain", "road", "--json", "--no-progress"])
+    out = capsys.readouterr()
+    assert rc == 0
+    summary = json.loads(out.out)
+    assert summary["usable_bags"] == 1 and summary["trajectories"] == 2
+    assert f"bag {bad}" in out.err and "/optcar/cmd" in out.err
+    rc = main(["bag", "to-dataset", str(bad), "--out", str(tmp_path / "d"), "--no-progress"])
+    assert rc == 1 and "nothing usable" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
+    assert main(["bag", "info", str(good), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert {t["name"]: t["count"] for t in info["topics"]} == {"/odom": 2200, "/optcar/cmd": 580}
+
+
+@pytest.mark.parametrize("rate", [20.0, 400.0])
+def test_any_rate_and_the_vectorized_engine_equals_the_ingest(rate):
+    # Messy odometry at `rate`: jitter, a NaN, a non-unit quaternion, a wrong frame, a reordered pair,
+    # a localisation jump, a gap and a clock jump; both engines give the same grid, resets and counts.
+    rng = np.random.default_rng(int(rate))
+    n = int(rate * 12)
+    h = 1.0 / rate
+    t = 5.0 + h * np.arange(n) + rng.uniform(-0.1, 0.1, n) * h
+    t[n // 2:] += 0.3
+    t[3 * n // 4:] -= 4.0
+    t[[10, 11]] = t[[11, 10]]
+    states = np.stack([_state(x) for x in t])
+    states[n // 3:, 1] += 1.0
+    states[20, 0] = np.nan
+    states[30, 6] = 1.2
+    frames = np.array(["odom"] * n)
+    frames[40] = "map"
+    children = np.array(["base_link"] * n)
+    cfg = IngestConfig(max_age=0.0)
+    a_runs, a_resets, a_counts = resample_odometry(t, states, frames, children, cfg)
+    b_runs, b_resets, b_counts = resample_odometry(t, states, frames, children, cfg, engine="ingest")
+    assert a_counts.as_dict() == b_counts.as_dict()
+    reasons = [r.reason.value for r in a_resets]
+    assert reasons == [r.reason.value for r in b_resets]
+    assert {"localisation_jump", "gap", "clock_jump"} <= set(reasons)
+    assert_allclose([r.stamp for r in a_resets], [r.stamp for r in b_resets], rtol=0, atol=0)
+    assert [r.k.tolist() for r in a_runs] == [r.k.tolist() for r in b_runs]
+    for ra, rb in zip(a_runs, b_runs):
+        assert_allclose(ra.states, rb.states, rtol=0, atol=1e-12)
+    # 12 s of odometry: most of its 600 grid steps are emitted (the splits cost a few each).
+    assert 0.8 * 600 < sum(r.k.size for r in a_runs) <= 600
