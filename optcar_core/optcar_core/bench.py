@@ -23,7 +23,7 @@ from .dynamics import dbm, plant
 from .dynamics.terrain import load_terrain
 from .summary import emit, format_table, progress
 
-__all__ = ["DynamicsResult", "hardware", "time_step", "bench_dynamics", "bench_train", "bench_mppi", "add_arguments",
+__all__ = ["DynamicsResult", "hardware", "time_step", "bench_dynamics", "bench_train", "bench_mppi", "bench_bag", "add_arguments",
            "run"]
 
 DT = 0.02
@@ -214,6 +214,44 @@ def bench_train(*, arch: str, batch: int, steps: int, device: str, data: str | N
     return result
 
 
+def bench_bag(*, seconds: float, rate_hz: float, workdir: str) -> dict[str, object]:
+    """Bag -> corpus conversion speed: write ``seconds`` of odometry at ``rate_hz`` (with 0.5 ms
+    stamp jitter, a circle at 3 m/s) and commands at 50 Hz into an MCAP bag, then time
+    ``bags_to_dataset`` on it. The figure is hours of odometry converted per minute."""
+    import shutil
+    from pathlib import Path as FilePath
+
+    from .bags import BagWriter, command_msg, odometry_msg
+    from .data.from_bag import bags_to_dataset
+
+    root = FilePath(workdir)
+    if root.exists():
+        shutil.rmtree(root)
+    root.mkdir(parents=True)
+    n = int(seconds * rate_hz)
+    rng = np.random.default_rng(0)
+    stamps = 1000.0 + np.arange(n) / rate_hz + rng.uniform(-5e-4, 5e-4, n)
+    every = max(1, int(round(rate_hz / 50.0)))
+    start = time.perf_counter()
+    with BagWriter(root / "bag") as writer:
+        for i in progress(range(n), desc="write bag", unit="msg"):
+            t = float(stamps[i])
+            yaw = 0.2 * t
+            state = (3.0 * t, 0.0, 0.0, 0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2), 3.0 * np.cos(yaw),
+                     -3.0 * np.sin(yaw), 0.0, 0.0, 0.0, 0.2)
+            writer.add("/odom", "nav_msgs/msg/Odometry", int(t * 1e9), odometry_msg(t, state))
+            if i % every == 0:
+                writer.add("/optcar/cmd", "sensor_msgs/msg/JointState", int(t * 1e9), command_msg(t, 3.0, 0.1))
+    written = time.perf_counter() - start
+    start = time.perf_counter()
+    summary = bags_to_dataset([root / "bag"], root / "corpus", terrain="road", show_progress=False)
+    convert = time.perf_counter() - start
+    shutil.rmtree(root)
+    return {"benchmark": "bag", "odometry_seconds": seconds, "rate_hz": rate_hz, "write_s": written,
+            "convert_s": convert, "hours_per_minute": seconds / 3600.0 / (convert / 60.0),
+            "trajectories": summary.get("trajectories"), "windows": summary.get("windows"), "hardware": hardware()}
+
+
 def _percentiles(samples_ms: list[float]) -> tuple[float, float]:
     a = np.asarray(samples_ms)
     return float(np.percentile(a, 50)), float(np.percentile(a, 99))
@@ -398,6 +436,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mp.add_argument("--steps", type=int, default=200, help="timed steps after warm-up (at least 200)")
     _add_speed_flags(mp)
     mp.add_argument("--json", action="store_true", help="print the summary as one JSON object (last stdout line)")
+    bg = sub.add_parser("bag", help="bag -> corpus conversion speed (hours of odometry per minute)")
+    bg.add_argument("--seconds", type=float, default=3600.0, help="length of the synthetic drive")
+    bg.add_argument("--rate", type=float, default=200.0, help="odometry rate, Hz")
+    bg.add_argument("--workdir", default="/tmp/optcar-bench-bag", help="scratch folder (removed afterwards)")
+    bg.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     t = sub.add_parser("train", help="training windows/s: bare model vs the whole trainer step")
     t.add_argument("--arch", default="optcar", choices=["optcar", "anycar", "nocontext", "ikd"])
     t.add_argument("--batch", type=int, default=4096)
@@ -445,6 +488,12 @@ def run(args: argparse.Namespace) -> int:
         text = "\n".join(f"{k}: {v:.3f}" if isinstance(v, float) else f"{k}: {v}"
                          for k, v in result.items() if k != "hardware")
         emit(result, as_json=args.json, text=text)
+        return 0
+    if args.bench == "bag":
+        if not (args.seconds > 0 and args.rate > 0):
+            raise ValueError("optcar bench bag: --seconds and --rate must be positive")
+        result = bench_bag(seconds=args.seconds, rate_hz=args.rate, workdir=args.workdir)
+        emit(result, as_json=args.json, text="\n".join(f"{k}: {v}" for k, v in result.items() if k != "hardware"))
         return 0
     if args.bench == "train":
         if args.batch < 1 or args.steps < 1:
