@@ -132,6 +132,36 @@ def test_contract_run_tracks_the_figure8(contract_run):
     assert tte <= TTE_BOUND, f"TTE {tte:.4f} m > {TTE_BOUND} m"
 
 
+def test_the_contract_bag_reads_the_same_with_rosbags_and_mcap_ros2_support(contract_run):
+    """The stack's own bag, read by two independent readers: optcar_core.bags (rosbags with the Jazzy
+    typestore) and mcap-ros2-support (which parses the schema text stored in the file)."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from optcar_core.bags import open_bag
+
+    assert contract_run.returncode == 0, contract_run.why()
+    bag_dir = contract_run.out / "bag"
+    with open_bag(bag_dir) as bag:
+        ours = {name: info.count for name, info in bag.topics.items() if info.count}  # mcap lists messages only
+        odom = [(m.header.stamp.sec, m.header.stamp.nanosec, m.pose.pose.position.x, m.pose.pose.orientation.w)
+                for _, m in bag.messages("/odom")]
+        cmds = [(m.velocity[0], m.position[1]) for _, m in bag.messages("/optcar/cmd")]
+    theirs: dict[str, int] = {}
+    their_odom, their_cmds = [], []
+    for path in sorted(bag_dir.glob("*.mcap")):
+        with path.open("rb") as f:
+            for _, channel, _, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+                theirs[channel.topic] = theirs.get(channel.topic, 0) + 1
+                if channel.topic == "/odom":
+                    their_odom.append((msg.header.stamp.sec, msg.header.stamp.nanosec, msg.pose.pose.position.x,
+                                       msg.pose.pose.orientation.w))
+                elif channel.topic == "/optcar/cmd":
+                    their_cmds.append((msg.velocity[0], msg.position[1]))
+    assert ours == theirs and ours["/odom"] >= 750
+    assert odom == their_odom and cmds == their_cmds
+
+
 # --------------------------------------------------------------------------- faulty odometry
 
 
