@@ -67,6 +67,48 @@ optcar_stop_all() {
   for name in "${!OPTCAR_PIDS[@]}"; do optcar_stop "$name"; done
 }
 
+# optcar_wait_for_log NAME PATTERN SECONDS WATCHED...
+#   until NAME's log holds PATTERN; fails (status 1, with the log tail) if a WATCHED process stops
+#   first or SECONDS pass
+optcar_wait_for_log() {
+  local name="$1" pattern="$2" seconds="$3" watched ticks=0; shift 3
+  until grep -q -- "$pattern" "$OPTCAR_LOG_DIR/$name.log" 2>/dev/null; do
+    for watched in "$@"; do
+      if ! optcar_alive "$watched"; then
+        echo "optcar: the $watched process stopped while waiting for '$pattern' in $name's log" >&2
+        optcar_log_tail "$watched"; return 1
+      fi
+    done
+    if [ "$ticks" -ge $((seconds * 20)) ]; then
+      echo "optcar: no '$pattern' in $name's log within $seconds s" >&2; optcar_log_tail "$name"; return 1
+    fi
+    sleep 0.05; ticks=$((ticks + 1))
+  done
+}
+
+# optcar_supervise MAIN SECONDS WATCHED...
+#   until the MAIN process exits (returning its status); fails (status 1, with the log tail) if a
+#   WATCHED process stops first or SECONDS pass
+optcar_supervise() {
+  local main="$1" seconds="$2" watched start=$SECONDS status=0; shift 2
+  while optcar_alive "$main"; do
+    for watched in "$@"; do
+      if ! optcar_alive "$watched"; then
+        echo "optcar: the $watched process stopped before $main completed" >&2
+        optcar_log_tail "$watched"; return 1
+      fi
+    done
+    if [ $((SECONDS - start)) -gt "$seconds" ]; then
+      echo "optcar: $main did not complete within $seconds s" >&2; optcar_log_tail "$main"; return 1
+    fi
+    sleep 0.2
+  done
+  wait "${OPTCAR_PIDS[$main]}" || status=$?
+  unset "OPTCAR_PIDS[$main]"
+  [ "$status" -eq 0 ] || { echo "optcar: $main failed (status $status)" >&2; optcar_log_tail "$main"; }
+  return "$status"
+}
+
 optcar_log_tail() { echo "--- $1 (last lines of $OPTCAR_LOG_DIR/$1.log)" >&2; tail -n 25 "$OPTCAR_LOG_DIR/$1.log" >&2 || true; }
 
 trap 'optcar_stop_all' EXIT

@@ -61,40 +61,11 @@ optcar_start stack "$OPTCAR_PYTHON" -m optcar_ros.compose --nodes odom_ingest,hi
   "${ros_args[@]}"
 # The player starts once /odom has a subscriber; by then the recorder must record the controller's
 # commands, or the first would-be commands are missing from the bag.
-waited=0
-until grep -q "recording /optcar/cmd " "$OPTCAR_LOG_DIR/recorder.log" 2>/dev/null; do
-  for name in stack recorder; do
-    if ! optcar_alive "$name"; then
-      echo "replay: the $name process stopped before the replay started" >&2
-      optcar_log_tail "$name"; exit 1
-    fi
-  done
-  if [ "$waited" -gt 1200 ]; then
-    echo "replay: the recorder did not subscribe to /optcar/cmd within 60 s" >&2
-    optcar_log_tail recorder; exit 1
-  fi
-  sleep 0.05; waited=$((waited + 1))
-done
+optcar_wait_for_log recorder "recording /optcar/cmd " 60 stack recorder || exit 1
 optcar_start player "$OPTCAR_PYTHON" -m optcar_ros.player --ros-args -p "bag:=$bag" -p "rate:=$rate" \
   -p "topics:=['/odom']" -p "wait_for:=['/odom']" -p start_delay:=1.0
 
-start=$SECONDS
-while optcar_alive player; do
-  for name in stack recorder; do
-    if ! optcar_alive "$name"; then
-      echo "replay: the $name process stopped before the replay completed" >&2
-      optcar_log_tail "$name"; exit 1
-    fi
-  done
-  if [ $((SECONDS - start)) -gt "$timeout_s" ]; then
-    echo "replay: no completion within $timeout_s s" >&2; optcar_log_tail player; exit 1
-  fi
-  sleep 0.2
-done
-if ! wait "${OPTCAR_PIDS[player]}"; then
-  echo "replay: the bag player failed" >&2; optcar_log_tail player; exit 1
-fi
-unset "OPTCAR_PIDS[player]"
+optcar_supervise player "$timeout_s" stack recorder || exit 1
 sleep 1  # the last states' commands are still on their way to the recorder
 optcar_stop stack
 optcar_stop recorder

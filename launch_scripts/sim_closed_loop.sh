@@ -62,39 +62,10 @@ optcar_start recorder "$OPTCAR_PYTHON" -m optcar_ros.recorder --ros-args -p "out
 optcar_start stack "$OPTCAR_PYTHON" -m optcar_ros.compose "${ros_args[@]}"
 # The mock vehicle starts the clock soon after it sees the stack; by then the recorder must record the
 # stack's topics, or the first commands are missing from the bag (its discovery can lag by seconds).
-waited=0
-until grep -q "recording /optcar/cmd " "$OPTCAR_LOG_DIR/recorder.log" 2>/dev/null; do
-  for name in stack recorder; do
-    if ! optcar_alive "$name"; then
-      echo "sim_closed_loop: the $name process stopped before the run started" >&2
-      optcar_log_tail "$name"; exit 1
-    fi
-  done
-  if [ "$waited" -gt 1200 ]; then
-    echo "sim_closed_loop: the recorder did not subscribe to /optcar/cmd within 60 s" >&2
-    optcar_log_tail recorder; exit 1
-  fi
-  sleep 0.05; waited=$((waited + 1))
-done
+optcar_wait_for_log recorder "recording /optcar/cmd " 60 stack recorder || exit 1
 optcar_start mock "$OPTCAR_PYTHON" -m optcar_ros.mock_vehicle "${ros_args[@]}"
 
-start=$SECONDS
-while optcar_alive mock; do
-  for name in stack recorder; do
-    if ! optcar_alive "$name"; then
-      echo "sim_closed_loop: the $name process stopped before the run completed" >&2
-      optcar_log_tail "$name"; exit 1
-    fi
-  done
-  if [ $((SECONDS - start)) -gt "$timeout_s" ]; then
-    echo "sim_closed_loop: no completion within $timeout_s s" >&2; optcar_log_tail mock; exit 1
-  fi
-  sleep 0.5
-done
-if ! wait "${OPTCAR_PIDS[mock]}"; then
-  echo "sim_closed_loop: the mock vehicle failed" >&2; optcar_log_tail mock; exit 1
-fi
-unset "OPTCAR_PIDS[mock]"
+optcar_supervise mock "$timeout_s" stack recorder || exit 1
 optcar_stop stack
 optcar_stop recorder
 cp "$OPTCAR_LOG_DIR"/*.log "$out/" 2>/dev/null || true

@@ -50,3 +50,14 @@ def test_importing_every_core_module_loads_no_ros_module():
             "print(' '.join(sorted(m for m in sys.modules)))")
     loaded = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.split()
     assert [m for m in loaded if is_ros_module(m)] == []
+
+
+def test_test_files_have_unique_basenames():
+    """pytest imports test modules by basename (there are no __init__.py files): two test files of
+    the same name in different folders stop the whole collection."""
+    from collections import Counter
+    from pathlib import Path
+
+    tests = Path(__file__).resolve().parents[1]
+    names = Counter(p.name for p in tests.rglob("test_*.py"))
+    assert [n for n, c in names.items() if c > 1] == []

@@ -42,10 +42,13 @@ from ..backend import Array, clip, like, namespace
 from ..config import load_record, save_record
 from ..geometry import quat_from_rotvec, quat_mul
 from ..state import from_planar, to_planar
+from . import dbm
 from .dbm import DBMParams
 from .terrain import Slope, Terrain, load_terrain, surface_at
 
 __all__ = [
+    "PLANT_SPEC",
+    "dbm_params_for",
     "GRAVITY",
     "STATE_FIELDS",
     "CORE_DIM",
@@ -752,6 +755,17 @@ def linearised_dbm_params(vehicle: PlantParams, terrain: Terrain | str) -> DBMPa
         rolling_resistance=(vehicle.rolling_resistance + terrain.rolling_resistance) * c.n_total + c.cart_roll,
         drag_coefficient=vehicle.drag_coefficient,
     )
+
+
+PLANT_SPEC = "plant:"
+
+
+def dbm_params_for(spec: str) -> DBMParams:
+    """DBM parameters named by ``spec``: a vehicle preset or YAML path (``dbm.load_params``), or
+    ``plant:<terrain>`` for this plant's linearisation on that terrain (``linearised_dbm_params``)."""
+    if spec.startswith(PLANT_SPEC):
+        return linearised_dbm_params(PlantParams(), spec[len(PLANT_SPEC):])
+    return dbm.load_params(spec)
 
 
 # --- convenience wrapper ------------------------------------------------------------------------------

@@ -78,7 +78,7 @@ __all__ = [
     "run",
 ]
 
-_PLANT = "plant:"
+_PLANT = plant.PLANT_SPEC
 _TIME_LABEL = "time"
 
 
@@ -143,9 +143,7 @@ class Predictor(NamedTuple):
 def dbm_params(spec: str) -> DBMParams:
     """DBM parameters from a vehicle preset, a YAML path or ``plant:<terrain>`` (the controller's ``sysid``)."""
     try:
-        if spec.startswith(_PLANT):
-            return plant.linearised_dbm_params(plant.PlantParams(), spec[len(_PLANT):])
-        return dbm.load_params(spec)
+        return plant.dbm_params_for(spec)
     except ValueError as exc:
         raise ValueError(f"--dbm {spec!r}: {exc}") from exc
 

@@ -53,7 +53,7 @@ from ..config import ConfigError, record_from_mapping
 from ..control.cost import TrackingCost, TrackingCostConfig
 from ..control.dynamics import DBMDynamics, FKDDynamics, History, IKDCommand
 from ..control.mppi import MPPI, MPPIConfig
-from ..dynamics import dbm, plant
+from ..dynamics import plant
 from ..dynamics.dbm import DBMParams
 from ..models.checkpoint import load_checkpoint
 from ..reference import DEFAULT_SAMPLES, FIGURE8_WIDTH, ROAD_AMPLITUDE, Path
@@ -66,7 +66,6 @@ __all__ = ["ReferenceConfig", "ControllerConfig", "Level", "ControlOutput", "Con
 ACTION_DIM = 2
 REFERENCE_KINDS = ("figure8", "topic")
 RESET_PLANS = ("cruise", "zero")
-_PLANT_SYSID = "plant:"
 
 
 def _number(value: Any) -> bool:
@@ -264,9 +263,7 @@ def _device(name: str) -> torch.device:
 
 def _dbm_params(sysid: str) -> DBMParams:
     try:
-        if sysid.startswith(_PLANT_SYSID):
-            return plant.linearised_dbm_params(plant.PlantParams(), sysid[len(_PLANT_SYSID):])
-        return dbm.load_params(sysid)
+        return plant.dbm_params_for(sysid)
     except ValueError as exc:
         raise ConfigError(f"ControllerConfig.sysid {sysid!r}: {exc}") from exc
 
