@@ -152,3 +152,24 @@ def test_stack_topics_types_are_in_the_typestore():
     assert STACK_TOPICS["/odom"] == ODOM and STACK_TOPICS["/optcar/cmd"] == CMD
     missing = [t for t in STACK_TOPICS.values() if t not in typestore().fielddefs]
     assert missing == []
+
+
+def test_sqlite3_bags_read_like_mcap(tmp_path):
+    """A rosbag2 sqlite3 bag (what older `ros2 bag record` writes) reads through the same Bag API."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from optcar_core.bags import typestore
+
+    store = typestore()
+    n = 40
+    states = _states(n)
+    with Writer(tmp_path / "sq", version=8, storage_plugin=StoragePlugin.SQLITE3) as writer:
+        odom = writer.add_connection("/odom", ODOM, typestore=store)
+        for i in range(n):
+            raw = store.serialize_cdr(odometry_msg(100.0 + 0.02 * i, states[i]), ODOM)
+            writer.write(odom, 1_000 + i, raw)
+    with open_bag(tmp_path / "sq") as bag:
+        assert bag.topics["/odom"].count == n
+        arrays = read_odometry(bag)
+    assert_allclose(arrays.stamps, 100.0 + 0.02 * np.arange(n), atol=1e-9)
+    assert_allclose(arrays.states[:, :3], states[:, :3])
