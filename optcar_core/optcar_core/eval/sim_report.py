@@ -1,4 +1,4 @@
-"""The report of a closed-loop ROS run, from its rosbag2 bag (read with rosbags; no ROS import).
+"""The report of a closed-loop ROS run, from its rosbag2 bag (read with optcar_core.bags; no ROS import).
 
 Names used below:
 
@@ -54,49 +54,23 @@ class ReportError(ValueError):
     """The bag lacks what the report needs; the message names the bag and the topic or field."""
 
 
-def _seconds(stamp) -> float:
-    return (int(stamp.sec) * _NS + int(stamp.nanosec)) / _NS
-
-
 def _read(bag: FilePath) -> tuple[np.ndarray, np.ndarray, list[tuple[float, float]], dict[str, str] | None]:
     """``(odom stamps (T,), odom xy|vx|vy (T, 4), [(cmd stamp, v_cmd)], last controller values)``."""
-    from rosbags.highlevel import AnyReader, AnyReaderError
-    from rosbags.typesys import Stores, get_typestore
+    from ..bags import BagError, open_bag, read_commands, read_odometry
 
     try:
-        reader = AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY))
-        reader.open()
-    except (AnyReaderError, OSError) as exc:
-        raise ReportError(f"bag {bag}: cannot be read: {exc}") from None
-    try:
-        for topic, msgtype in _TYPES.items():
-            info = reader.topics.get(topic)
-            if info is None or info.msgcount == 0:
-                raise ReportError(f"bag {bag}: no messages on {topic} ({msgtype})")
-            if info.msgtype != msgtype:
-                raise ReportError(f"bag {bag}: {topic} has type {info.msgtype}, expected {msgtype}")
-        connections = [c for c in reader.connections if c.topic in _TYPES]
-        stamps, odom, cmds, controller = [], [], [], None
-        for conn, _, raw in reader.messages(connections=connections):
-            msg = reader.deserialize(raw, conn.msgtype)
-            if conn.topic == ODOM_TOPIC:
-                p, v = msg.pose.pose.position, msg.twist.twist.linear
-                stamps.append(_seconds(msg.header.stamp))
-                odom.append((p.x, p.y, v.x, v.y))
-            elif conn.topic == CMD_TOPIC:
-                if "drive" not in msg.name:
-                    raise ReportError(f"bag {bag}: {CMD_TOPIC} JointState.name has no joint 'drive' (got {msg.name})")
-                i = msg.name.index("drive")
-                if len(msg.velocity) <= i:
-                    raise ReportError(f"bag {bag}: {CMD_TOPIC} JointState.velocity has no entry for joint 'drive'")
-                cmds.append((_seconds(msg.header.stamp), float(msg.velocity[i])))
-            else:
+        with open_bag(bag) as source:
+            odom = read_odometry(source, ODOM_TOPIC)
+            cmds = read_commands(source, CMD_TOPIC)
+            controller = None
+            for _, msg in source.messages(DIAGNOSTICS_TOPIC, msgtype=_TYPES[DIAGNOSTICS_TOPIC]):
                 for status in msg.status:
                     if status.name == CONTROLLER_STATUS:
                         controller = {kv.key: kv.value for kv in status.values}
-    finally:
-        reader.close()
-    return np.array(stamps), np.array(odom, dtype=np.float64).reshape(-1, 4), cmds, controller
+    except BagError as exc:
+        raise ReportError(str(exc)) from None
+    xy_v = odom.states[:, [0, 1, 7, 8]]  # px, py, vx, vy
+    return odom.stamps, xy_v, list(zip(cmds.stamps.tolist(), cmds.actions[:, 0].tolist())), controller
 
 
 def _value(values: dict[str, str], key: str, kind: type, bag: FilePath) -> float | int:

@@ -121,7 +121,7 @@ def test_report_without_out_dir_writes_no_plot(tmp_path, figure8):
 @pytest.mark.parametrize("topic", ["/odom", "/optcar/cmd", "/diagnostics"])
 def test_missing_topic_names_the_bag_and_topic(tmp_path, figure8, topic):
     bag = write_bag(tmp_path / "run", skip={topic})
-    with pytest.raises(ReportError, match=f"bag {bag}: no messages on {topic}"):
+    with pytest.raises(ReportError, match=f"bag {bag}: topic {topic} .* is missing"):
         report_from_bag(bag, path=figure8, v_ref=4.0)
 
 
@@ -141,7 +141,7 @@ def test_a_run_that_never_drives_and_a_missing_bag(tmp_path, figure8):
     bag = write_bag(tmp_path / "parked", drive_v=0.0)
     with pytest.raises(ReportError, match=r"\|drive velocity\| > 0"):
         report_from_bag(bag, path=figure8, v_ref=4.0)
-    with pytest.raises(ReportError, match=f"bag {tmp_path / 'nothing'}: cannot be read"):
+    with pytest.raises(ReportError, match=f"bag {tmp_path / 'nothing'}: no such file"):
         report_from_bag(tmp_path / "nothing", path=figure8, v_ref=4.0)
     with pytest.raises(ValueError, match="v_ref"):
         report_from_bag(bag, path=figure8, v_ref=math.nan)
