@@ -47,7 +47,6 @@ _TYPES = {
     CMD_TOPIC: "sensor_msgs/msg/JointState",
     DIAGNOSTICS_TOPIC: "diagnostic_msgs/msg/DiagnosticArray",
 }
-_NS = 1_000_000_000
 
 
 class ReportError(ValueError):
