@@ -319,7 +319,8 @@ def train(cfg: TrainConfig, *, data: str | Path, out: str | Path, device: str = 
         train_sampler = sampler(train_index, batch_size=cfg.batch_size, seed=cfg.seed, drop_last=False)
     val_sampler = None
     if len(val_index) > cfg.max_val_windows:  # validate on whole trajectories, about max_val_windows windows
-        keep = max(1, cfg.max_val_windows // val_index.windows_per_trajectory)
+        # whole trajectories while their windows (fewer in a short, padded one) stay within the limit
+        keep = max(1, int(np.searchsorted(val_index.cumulative[1:], cfg.max_val_windows, side="right")))
         val_index = val_index.subset(val_index.trajectories[:keep])
     if len(val_index) >= ctx.world:
         val_sampler = sampler(val_index, batch_size=cfg.batch_size, shuffle=False)

@@ -15,11 +15,12 @@ its length ``L`` counts states.
    of the state it was planned from) is at or before ``g_k``. A step whose latest command is older
    than ``cmd_timeout`` (the car's watchdog has set neutral by then) or that has none has no known
    action: the segment is split there (``no_command``).
-3. A segment with ``L < max(M + N + 1, T)`` is dropped (``short``): ``M + N + 1`` states hold one
-   window. A kept segment is cut into trajectories of ``T`` states starting at ``0, P, 2P, ...``
-   with ``P = T - (M + N)``, plus one ending at the segment's end when the last does not; so every
-   window of the segment is in the corpus, the last few of a segment possibly twice. A segment
-   holds ``L - (M + N)`` distinct windows.
+3. A segment with ``L < M + N + 1`` is dropped (``short``): ``M + N + 1`` states hold one window.
+   A kept segment is cut into pieces starting at ``0, P, 2P, ...`` with ``P = T - (M + N)``: each
+   holds ``min(T, L - start)`` states and the pieces go on until one reaches the segment's end. A
+   piece shorter than ``T`` (a segment with ``L < T``, or the remainder of a longer one) is written
+   padded to ``T`` with its length (``CorpusWriter.add(lengths=...)``), and windows never reach the
+   padding. So every one of the segment's ``L - (M + N)`` windows is in the corpus exactly once.
 
 Everything dropped is reported with its reason and span (``ConversionReport``); a bag that cannot
 give anything (missing or mistyped topic, empty bag, ...) reports why and yields no segment. A
@@ -78,7 +79,7 @@ class ToDatasetConfig:
     dt: float = 0.02                  # s: grid period (overrides ingest.dt)
     history: int = 250                # M
     horizon: int = 50                 # N
-    steps: int = 500                  # T: states per corpus trajectory (>= M + N + 1)
+    steps: int = 500                  # T: states per corpus trajectory (>= M + N + 1); shorter pieces are padded
     max_gap: float = 0.1              # s: a longer odometry gap splits (overrides ingest.max_gap)
     cmd_timeout: float = 0.1          # s: a step whose latest command is older has no known action
     odom_topic: str = "/odom"
@@ -103,8 +104,8 @@ class ToDatasetConfig:
 
     @property
     def min_steps(self) -> int:
-        """Shortest kept segment, in states: ``max(M + N + 1, T)``."""
-        return max(self.history + self.horizon + 1, self.steps)
+        """Shortest kept segment, in states: ``M + N + 1`` (one window)."""
+        return self.history + self.horizon + 1
 
 
 class Segment(NamedTuple):
@@ -426,15 +427,14 @@ def bag_to_segments(bag_path: str | os.PathLike, config: ToDatasetConfig = ToDat
 
 
 def cut_trajectories(length: int, *, steps: int, span: int) -> list[int]:
-    """Start indices of the ``steps``-state trajectories cut from a segment of ``length`` states so that
-    every window of ``span + 1`` states lies in one (module docstring, step 3)."""
-    if length < steps:
+    """Start indices of the pieces of at most ``steps`` states cut from a segment of ``length`` states so
+    that every window of ``span + 1`` states lies in exactly one (module docstring, step 3). The piece at
+    ``start`` holds ``min(steps, length - start)`` states, at least ``span + 1``; none if ``length <= span``."""
+    if length <= span:
         return []
     stride = steps - span
-    starts = list(range(0, length - steps + 1, stride))
-    if starts[-1] + steps < length:
-        starts.append(length - steps)
-    return starts
+    # The last piece starts at the first multiple of P from which the segment's end is within T states.
+    return list(range(0, length - steps + stride, stride)) if length > steps else [0]
 
 
 # --- many bags into a corpus ----------------------------------------------------------------------------
@@ -471,12 +471,15 @@ def bags_to_dataset(bags: Iterable[str | os.PathLike], out_dir: str | os.PathLik
     with writer:
         for path, segments, _ in results:
             for seg in segments:
-                starts = cut_trajectories(seg.stamps.size, steps=config.steps, span=span)
-                idx = np.asarray(starts)[:, None] + np.arange(config.steps)
-                writer.add(seg.states[idx], seg.actions[idx],
+                length = seg.stamps.size
+                starts = np.asarray(cut_trajectories(length, steps=config.steps, span=span), dtype=np.int64)
+                lengths = np.minimum(config.steps, length - starts)
+                # Past a short piece's end the index repeats its last state; the writer pads it anyway.
+                idx = np.minimum(starts[:, None] + np.arange(config.steps), length - 1)
+                writer.add(seg.states[idx], seg.actions[idx], lengths=lengths,
                            labels={"terrain": terrain or "unknown", "model": "real", "bag": path.name,
                                    "segment": number, "start_s": seg.stamps[starts]})
-                stored += len(starts) * (config.steps - span)
+                stored += int((lengths - span).sum())
                 number += 1
     corpus = open_corpus(out_dir)
     elapsed = time.perf_counter() - start

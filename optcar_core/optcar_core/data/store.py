@@ -11,8 +11,14 @@ Names used throughout (docs/data.md has the full format):
 - labels: one value per trajectory. A numeric column is stored as int64 (bool and integer input)
   or float64 (floating input); a string column is stored as int32 codes into a vocabulary that
   the manifest holds, in order of first appearance.
-- a shard: the directory ``shard_NNNNN/`` with ``states.npy``, ``actions.npy`` and
-  ``labels/<name>.npy``, all written with ``np.save`` so ``np.load(mmap_mode="r")`` maps them.
+- ``L`` (``lengths``): the valid states of a trajectory, ``2 <= L <= T`` (``T`` unless the writer
+  was told otherwise). Steps ``L .. T - 1`` are padding: the writer fills them with the last valid
+  state and zero actions, and no window reaches them (``windows.WindowIndex``).
+- a shard: the directory ``shard_NNNNN/`` with ``states.npy``, ``actions.npy``,
+  ``labels/<name>.npy`` and, only when one of its trajectories is shorter than ``T``,
+  ``lengths.npy`` (int64 ``(n,)``); all written with ``np.save`` so ``np.load(mmap_mode="r")``
+  maps them. A shard without ``lengths.npy`` (every corpus written before lengths existed) has
+  ``L = T`` for all its trajectories.
 - the content hash ``manifest_hash``: sha256 of the canonical JSON (sorted keys, no spaces) of
   the format, version, ``T``, ``dt``, the label schema and vocabularies, and per shard its ``n``
   and the sha256 of each file. It identifies the data, so metadata and the creation time are not
@@ -62,6 +68,7 @@ ACTION_DIM = len(ACTION_FIELDS)
 _LABEL_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _SHARD_DIR = re.compile(r"^shard_\d{5,}$")
 _CHUNK = 1 << 22
+_LENGTHS = "lengths.npy"
 
 
 class CorpusError(ValueError):
@@ -171,6 +178,16 @@ def _label_column(name: str, value: object, n: int) -> np.ndarray:
     return arr
 
 
+def _pad(states: np.ndarray, actions: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Copies with steps ``k >= L_j`` of trajectory ``j`` set to its last valid state and zero actions."""
+    k = np.arange(states.shape[1])
+    pad = k[None, :] >= lengths[:, None]  # (n, T)
+    last = np.minimum(k[None, :], lengths[:, None] - 1)  # (n, T): k, or L_j - 1 in the padding
+    states = np.take_along_axis(states, last[:, :, None], axis=1)  # a copy: the caller's array is untouched
+    actions = np.where(pad[:, :, None], np.float32(0.0), actions).astype(np.float32)
+    return np.ascontiguousarray(states), np.ascontiguousarray(actions)
+
+
 class CorpusWriter:
     """Writes trajectories into shards of ``shard_trajectories`` and a manifest.
 
@@ -262,9 +279,16 @@ class CorpusWriter:
         """Trajectories added so far (written or buffered)."""
         return sum(s["n"] for s in self._shards) + self._buffered
 
-    def add(self, states: object, actions: object, *, labels: Mapping[str, object] | None = None) -> None:
+    def add(self, states: object, actions: object, *, labels: Mapping[str, object] | None = None,
+            lengths: object | None = None) -> None:
         """Append ``n`` trajectories: ``states[n, T, 13]``, ``actions[n, T, 2]`` (or one trajectory
-        without the leading axis) and one label value per trajectory (a scalar applies to all)."""
+        without the leading axis) and one label value per trajectory (a scalar applies to all).
+
+        ``lengths`` (``(n,)`` integers in ``[2, T]``, or one for all; default ``T``) are the valid
+        states of each trajectory. The writer overwrites the padding ``states[j, L_j:]`` with
+        ``states[j, L_j - 1]`` and ``actions[j, L_j:]`` with zeros (so what the caller left there,
+        even non-finite values, never reaches the corpus), and stores the lengths.
+        """
         if self._closed:
             raise RuntimeError(f"CorpusWriter for {self.path} is closed; open a new one to write more")
         states = _as_float32(states, "states")
@@ -290,6 +314,9 @@ class CorpusWriter:
                 f"every trajectory of a corpus has the same T: this corpus has T = {self.steps}, "
                 f"the new states have T = {steps}"
             )
+        lens = self._check_lengths(lengths, n, steps)
+        if (lens < steps).any():
+            states, actions = _pad(states, actions, lens)
         for name, arr in (("states", states), ("actions", actions)):
             bad = ~np.isfinite(arr).reshape(n, -1).all(axis=1)
             if bad.any():
@@ -297,10 +324,28 @@ class CorpusWriter:
         columns = self._check_labels(dict(labels or {}), n)
         if n == 0:
             return
-        self._buffer.append((states, actions, columns))
+        self._buffer.append((states, actions, columns, lens))
         self._buffered += n
         while self._buffered >= self.shard_trajectories:
             self._write_shard(self.shard_trajectories)
+
+    @staticmethod
+    def _check_lengths(lengths: object, n: int, steps: int) -> np.ndarray:
+        if lengths is None:
+            return np.full(n, steps, dtype=np.int64)
+        if isinstance(lengths, torch.Tensor):
+            lengths = lengths.detach().cpu().numpy()
+        arr = np.asarray(lengths)
+        if arr.ndim == 0:
+            arr = np.full(n, arr)
+        if arr.shape != (n,):
+            raise ValueError(f"lengths must have shape ({n},) (one per trajectory), got {arr.shape}")
+        if arr.dtype.kind not in "iu":
+            raise ValueError(f"lengths must be integers, got dtype {arr.dtype}")
+        arr = arr.astype(np.int64)
+        if n and (arr.min() < 2 or arr.max() > steps):
+            raise ValueError(f"lengths must be in [2, T = {steps}], got values in [{arr.min()}, {arr.max()}]")
+        return arr
 
     def _check_labels(self, labels: dict[str, object], n: int) -> dict[str, np.ndarray]:
         for name in labels:
@@ -346,25 +391,26 @@ class CorpusWriter:
         lookup = np.array([codes[str(v)] for v in uniq], dtype=np.int32)
         return lookup[inverse.reshape(-1)]
 
-    def _take(self, count: int) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    def _take(self, count: int) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray]:
         parts, taken = [], 0
         while taken < count:
-            s, a, lab = self._buffer[0]
+            s, a, lab, lens = self._buffer[0]
             k = min(count - taken, s.shape[0])
-            parts.append((s[:k], a[:k], {name: v[:k] for name, v in lab.items()}))
+            parts.append((s[:k], a[:k], {name: v[:k] for name, v in lab.items()}, lens[:k]))
             if k == s.shape[0]:
                 self._buffer.pop(0)
             else:
-                self._buffer[0] = (s[k:], a[k:], {name: v[k:] for name, v in lab.items()})
+                self._buffer[0] = (s[k:], a[k:], {name: v[k:] for name, v in lab.items()}, lens[k:])
             taken += k
         self._buffered -= count
         states = np.concatenate([p[0] for p in parts]) if len(parts) > 1 else parts[0][0]
         actions = np.concatenate([p[1] for p in parts]) if len(parts) > 1 else parts[0][1]
         labels = {name: np.concatenate([p[2][name] for p in parts]) for name in parts[0][2]}
-        return states, actions, labels
+        lengths = np.concatenate([p[3] for p in parts])
+        return states, actions, labels, lengths
 
     def _write_shard(self, count: int) -> None:
-        states, actions, labels = self._take(count)
+        states, actions, labels, lengths = self._take(count)
         name = f"shard_{len(self._shards):05d}"
         shard_dir = self.path / name
         shard_dir.mkdir()
@@ -376,6 +422,8 @@ class CorpusWriter:
             if self._schema[col]["kind"] == "string":
                 values = self._encode(col, values)
             files[f"labels/{col}.npy"] = _save(shard_dir / "labels" / f"{col}.npy", values)
+        if (lengths < self.steps).any():  # absent when all are T: such a shard is byte-identical to before
+            files[_LENGTHS] = _save(shard_dir / _LENGTHS, lengths)
         self._shards.append({"name": name, "n": int(states.shape[0]), "files": files})
         self._write_manifest(complete=False)
 
@@ -439,6 +487,7 @@ class Shard(NamedTuple):
     states: np.memmap  # (n, T, 13) float32, read-only
     actions: np.memmap  # (n, T, 2) float32, read-only
     labels: dict[str, np.ndarray]  # name -> (n,) codes or values
+    lengths: np.ndarray | None = None  # (n,) int64 valid states, or None: all T
 
 
 def _need(manifest: Mapping[str, Any], key: str, kind: type | tuple[type, ...], where: Path) -> Any:
@@ -467,6 +516,21 @@ class Corpus:
         self.metadata: dict[str, Any] = manifest.get("metadata", {})
         self.n_trajectories: int = sum(s.n for s in shards)
         self._offsets = np.array([s.offset for s in shards] + [self.n_trajectories], dtype=np.int64)
+        lengths = np.concatenate([np.full(s.n, self.steps, dtype=np.int64) if s.lengths is None
+                                  else np.asarray(s.lengths, dtype=np.int64) for s in shards]) \
+            if shards else np.zeros(0, dtype=np.int64)
+        lengths.setflags(write=False)
+        self._lengths = lengths
+
+    def lengths(self) -> np.ndarray:
+        """The valid states ``L`` of every trajectory, ``(n_trajectories,)`` int64 (read-only): ``T`` for
+        all in a corpus written without lengths. Steps ``L .. T - 1`` of a trajectory are padding."""
+        return self._lengths
+
+    @property
+    def variable_length(self) -> bool:
+        """Whether some trajectory is shorter than ``T``."""
+        return bool(self._lengths.size) and int(self._lengths.min()) < self.steps
 
     def __len__(self) -> int:
         return self.n_trajectories
@@ -512,7 +576,8 @@ class Corpus:
         return shard, traj_idx - self._offsets[shard]
 
     def trajectory(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        """``(states[T, 13], actions[T, 2])`` of trajectory ``i`` (read-only memory-mapped views)."""
+        """``(states[T, 13], actions[T, 2])`` of trajectory ``i`` (read-only memory-mapped views, padding
+        included: ``lengths()[i]`` states are valid)."""
         i = int(i)
         shard, local = self._locate(np.array([i], dtype=np.int64))
         s = self.shards[int(shard[0])]
@@ -626,6 +691,8 @@ def open_corpus(path: str | os.PathLike, *, verify: bool = False, allow_incomple
         d = path / name
         expected = {"states.npy": [n, steps, STATE_DIM], "actions.npy": [n, steps, ACTION_DIM]}
         expected.update({f"labels/{col}.npy": [n] for col in labels_meta})
+        if _LENGTHS in files:
+            expected[_LENGTHS] = [n]
         if set(files) != set(expected):
             raise CorpusError(f"{where}: manifest field 'shards[{i}].files' lists {sorted(files)}, expected {sorted(expected)}")
         arrays = {}
@@ -637,8 +704,14 @@ def open_corpus(path: str | os.PathLike, *, verify: bool = False, allow_incomple
             codes = arrays[f"labels/{col}.npy"]
             if spec["kind"] == "string" and n and (codes.min() < 0 or codes.max() >= len(spec["vocabulary"])):
                 raise CorpusError(f"{where}: codes of label {col!r} in {d} fall outside its vocabulary")
+        lengths = arrays.get(_LENGTHS)
+        if lengths is not None:
+            if lengths.dtype.kind not in "iu":
+                raise CorpusError(f"{where}: shard file {d / _LENGTHS} holds {lengths.dtype.str}, expected integers")
+            if n and (lengths.min() < 2 or lengths.max() > steps):
+                raise CorpusError(f"{where}: lengths in {d / _LENGTHS} fall outside [2, steps = {steps}]")
         shards.append(Shard(name, n, offset, arrays["states.npy"], arrays["actions.npy"],
-                            {col: arrays[f"labels/{col}.npy"] for col in labels_meta}))
+                            {col: arrays[f"labels/{col}.npy"] for col in labels_meta}, lengths))
         offset += n
     if manifest.get("n_trajectories", offset) != offset:
         raise CorpusError(f"{where}: manifest field 'n_trajectories' is {manifest['n_trajectories']}, the shards hold {offset}")

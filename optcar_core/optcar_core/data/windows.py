@@ -10,10 +10,13 @@ Names used throughout (docs/data.md draws the indexing):
       current state    s_t                   (1)      future actions   a_t .. a_{t+N-1}     (N)
       future states    s_{t+1} .. s_{t+N}    (N)
 
-  where ``a_k`` is applied between ``s_k`` and ``s_{k+1}``. A trajectory of ``T`` states holds
-  ``floor((T - (M + N + 1)) / stride) + 1`` windows (none if ``T < M + N + 1``), with starts
-  ``0, stride, 2 stride, ...``; a flat window index ``f`` is window ``f mod c`` of the ``f div c``-th
-  trajectory of the index (``c`` windows per trajectory, the same for all since ``T`` is).
+  where ``a_k`` is applied between ``s_k`` and ``s_{k+1}``. A trajectory of ``L`` valid states
+  (``Corpus.lengths()``; ``L = T`` unless it was written shorter) holds
+  ``c = floor((L - (M + N + 1)) / stride) + 1`` windows (none if ``L < M + N + 1``), with starts
+  ``0, stride, 2 stride, ...``, so no window reaches the padding past ``L``. With ``C_j`` the
+  cumulative count of the index's trajectories before the ``j``-th, a flat window index ``f`` is
+  window ``f - C_j`` of the ``j``-th trajectory, ``j`` the last with ``C_j <= f`` (a binary search;
+  ``f div c``, ``f mod c`` when every trajectory has ``L = T``).
 - Targets: the body-frame SE(3) increments ``(dp_k, dq_k)``, ``k = 1 .. N``, of the poses
   ``[s_t, s_{t+1}, ..., s_{t+N}]`` (``geometry.increments``). ``dq`` is sign-canonicalised to a
   non-negative real part: ``q`` and ``-q`` are one rotation, and a stored trajectory may flip sign
@@ -72,6 +75,8 @@ class WindowIndex:
 
     ``trajectories`` (default: all) are corpus trajectory numbers; they are kept sorted and
     unique. ``index[flat]`` maps an array of flat indices to ``(traj, start)`` int64 arrays.
+    ``counts[j]`` is the number of windows of ``trajectories[j]`` (fewer for a trajectory shorter
+    than ``T``, possibly none); ``windows_per_trajectory`` is that of a full ``T``-state trajectory.
     """
 
     def __init__(
@@ -103,20 +108,32 @@ class WindowIndex:
             if traj.size and (traj[0] < 0 or traj[-1] >= corpus.n_trajectories):
                 raise ValueError(f"trajectories must be in [0, {corpus.n_trajectories}) for corpus {corpus.path}")
         self.trajectories = traj
+        lengths = corpus.lengths()[traj]
+        self.counts = np.where(lengths >= self.span, (lengths - self.span) // self.stride + 1, 0).astype(np.int64)
+        # uniform: every trajectory has the full count, so divmod maps flat indices (as before lengths existed)
+        self.uniform = bool((self.counts == self.windows_per_trajectory).all())
+        self.cumulative = np.concatenate([[0], np.cumsum(self.counts)]).astype(np.int64)  # (n + 1,)
+        self._len = int(self.cumulative[-1])
 
     def __len__(self) -> int:
-        return int(self.trajectories.size) * self.windows_per_trajectory
+        return self._len
 
     def __repr__(self) -> str:
+        per = (f"{self.windows_per_trajectory}" if self.uniform
+               else f"<= {self.windows_per_trajectory} (variable lengths)")
         return (f"WindowIndex({len(self)} windows: {self.trajectories.size} trajectories x "
-                f"{self.windows_per_trajectory}, history={self.history}, horizon={self.horizon}, stride={self.stride})")
+                f"{per}, history={self.history}, horizon={self.horizon}, stride={self.stride})")
 
     def __getitem__(self, flat: object) -> tuple[np.ndarray, np.ndarray]:
         flat = flat.cpu().numpy() if isinstance(flat, torch.Tensor) else flat
         flat = np.asarray(flat, dtype=np.int64)
         if flat.size and (flat.min() < 0 or flat.max() >= len(self)):
             raise IndexError(f"window index out of range [0, {len(self)})")
-        row, k = np.divmod(flat, self.windows_per_trajectory)
+        if self.uniform:
+            row, k = np.divmod(flat, self.windows_per_trajectory)
+        else:
+            row = np.searchsorted(self.cumulative, flat, side="right") - 1
+            k = flat - self.cumulative[row]
         return self.trajectories[row], k * self.stride
 
     def subset(self, trajectories: object) -> WindowIndex:
@@ -358,13 +375,18 @@ class ResidentWindowSampler(WindowSampler):
             raise ValueError(f"ResidentWindowSampler: device {self.device} differs from the corpus copy's {resident.device}")
         self.resident = resident
         self._trajectories = torch.as_tensor(index.trajectories, device=self.device)
+        self._cumulative = torch.as_tensor(index.cumulative, device=self.device)
 
     def __iter__(self) -> Iterator[Window]:
         idx = self.index
         mine = self.epoch_indices().to(self.device)
         for b in range(len(self)):
             flat = mine[b * self.batch_size:(b + 1) * self.batch_size]
-            row, k = flat // idx.windows_per_trajectory, flat % idx.windows_per_trajectory
+            if idx.uniform:
+                row, k = flat // idx.windows_per_trajectory, flat % idx.windows_per_trajectory
+            else:
+                row = torch.searchsorted(self._cumulative, flat, right=True) - 1
+                k = flat - self._cumulative[row]
             traj, start = self._trajectories[row], k * idx.stride
             states, actions = self.resident.gather(traj, start, idx.span)
             yield _assemble((states, actions[:, :-1], traj, start), idx.history, self.device, False)

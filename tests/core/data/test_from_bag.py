@@ -6,7 +6,8 @@ import json
 
 import numpy as np
 import pytest
-from numpy.testing import assert_allclose
+import torch
+from numpy.testing import assert_allclose, assert_array_equal
 
 from optcar_core.bags import BagWriter, command_msg, odometry_msg
 from optcar_core.cli import main
@@ -18,7 +19,7 @@ from optcar_core.data.from_bag import (
     resample_odometry,
 )
 from optcar_core.data.store import open_corpus
-from optcar_core.data.windows import WindowIndex
+from optcar_core.data.windows import WindowIndex, WindowSampler
 from optcar_core.geometry import yaw_from_quat
 from optcar_core.stack.odometry import IngestConfig
 
@@ -67,7 +68,7 @@ def test_jittered_200hz_with_a_gap_gives_the_expected_windows(tmp_path):
     # Segment A: odometry 9.9995 .. 17.9945 s -> grid 10.00 .. 17.98 (k = 500 .. 899, 400 states).
     # The first command is stamped 10.007, so 10.00 has none (1 state dropped, no_command) and
     # 10.02 .. 17.98 (399 states) is kept. Gap 0.5 s > 0.1 s: split. Segment B: 18.4945 .. 21.4895 s
-    # -> grid 18.50 .. 21.48 (150 states) < max(M + N + 1, T) = 350: dropped (short).
+    # -> grid 18.50 .. 21.48 (150 states) < M + N + 1 = 301: dropped (short).
     # Windows of A: 399 - (250 + 50) = 99.
     assert report.kept == [(pytest.approx(10.02), pytest.approx(17.98), 399)]
     assert [(d.reason, d.steps) for d in report.dropped] == [("no_command", 1), ("short", 150)]
@@ -89,19 +90,85 @@ def test_jittered_200hz_with_a_gap_gives_the_expected_windows(tmp_path):
 def test_to_dataset_writes_a_corpus_the_trainer_reads(tmp_path):
     bag = _write_drive(tmp_path / "bag")
     summary = bags_to_dataset([bag], tmp_path / "corpus", terrain="road", config=CONFIG, show_progress=False)
-    # 399 states, T = 350, stride P = 350 - 300 = 50: starts [0] and the tail piece at 399 - 350 = 49.
-    # Each piece holds 350 - 300 = 50 windows: 100 stored, of which 99 distinct (start 49 + 0 twice).
-    assert cut_trajectories(399, steps=350, span=300) == [0, 49]
-    assert (summary["trajectories"], summary["windows"], summary["stored_windows"]) == (2, 99, 100)
-    corpus = open_corpus(tmp_path / "corpus")
+    # 399 states, T = 350, stride P = 350 - 300 = 50: a full piece at 0 (350 states, windows 0 .. 49) and
+    # the remainder at 50 (399 - 50 = 349 states, padded to 350; windows 50 .. 98, 349 - 300 = 49 of them).
+    # 50 + 49 = 99 windows stored, each once: the 399 - 300 = 99 distinct windows of the segment.
+    assert cut_trajectories(399, steps=350, span=300) == [0, 50]
+    assert (summary["trajectories"], summary["windows"], summary["stored_windows"]) == (2, 99, 99)
+    corpus = open_corpus(tmp_path / "corpus", verify=True)
     assert corpus.steps == 350 and corpus.dt == 0.02
+    assert_array_equal(corpus.lengths(), [350, 349])
     assert corpus.metadata["terrain"] == "road" and corpus.metadata["generator"] == "optcar bag to-dataset"
     assert list(corpus.labels("terrain")) == ["road", "road"]
-    assert_allclose(corpus.labels("start_s"), [10.02, 10.02 + 49 * 0.02], atol=1e-9)
-    assert len(WindowIndex(corpus, history=250, horizon=50)) == 100
+    assert_allclose(corpus.labels("start_s"), [10.02, 10.02 + 50 * 0.02], atol=1e-9)
+    index = WindowIndex(corpus, history=250, horizon=50)
+    assert len(index) == 99
+    traj, start = index[np.arange(99)]
+    assert_array_equal(traj, [0] * 50 + [1] * 49)
+    assert_array_equal(start, np.r_[np.arange(50), np.arange(49)])
     states, actions = corpus.trajectory(1)
-    assert_allclose(states[:, 0], V * (10.02 + 0.02 * (49 + np.arange(350))), atol=1e-4)  # float32
-    assert_allclose(actions[0], [0.01 * 549, -0.001 * 549], rtol=1e-6)
+    assert_allclose(states[:349, 0], V * (10.02 + 0.02 * (50 + np.arange(349))), atol=1e-4)  # float32
+    assert_allclose(actions[0], [0.01 * 550, -0.001 * 550], rtol=1e-6)
+    # The padding step 349: the last valid state again, a zero action.
+    assert_array_equal(states[349], states[348])
+    assert_array_equal(actions[349], [0.0, 0.0])
+
+
+def test_cut_trajectories_counts_by_hand():
+    # span 300 (M + N), T = 350, P = 50. A piece at s holds min(350, L - s) states, L - s - 300 windows.
+    assert cut_trajectories(300, steps=350, span=300) == []          # 300 states: no window
+    assert cut_trajectories(301, steps=350, span=300) == [0]         # one piece of 301: 1 window
+    assert cut_trajectories(350, steps=350, span=300) == [0]         # exactly T: 50 windows
+    assert cut_trajectories(351, steps=350, span=300) == [0, 50]     # 350 + 301 states: 50 + 1 = 51
+    assert cut_trajectories(400, steps=350, span=300) == [0, 50]     # two full pieces: 100 = 400 - 300
+    assert cut_trajectories(401, steps=350, span=300) == [0, 50, 100]  # 50 + 50 + 1 = 101
+    for length in range(301, 1000, 7):  # every window once: the counts add up to L - 300
+        starts = np.array(cut_trajectories(length, steps=350, span=300))
+        assert (np.minimum(350, length - starts) - 300).min() >= 1
+        assert (np.minimum(350, length - starts) - 300).sum() == length - 300
+
+
+def _write_segment(path, n_odom: int):
+    """Odometry at exactly 200 Hz from 9.9995 s (``n_odom`` samples) and the 50 Hz commands of ``_write_drive``."""
+    records = [(t, "/odom", ODOM, odometry_msg(t, _state(t))) for t in 9.9995 + 0.005 * np.arange(n_odom)]
+    for k in range(500, 1080):
+        t = k * 0.02 + 0.007
+        records.append((t, "/optcar/cmd", CMD, command_msg(t, 0.01 * k, -0.001 * k)))
+    records.sort(key=lambda r: r[0])
+    with BagWriter(path) as w:
+        for t, topic, msgtype, msg in records:
+            w.add(topic, msgtype, int(t * 1e9), msg)
+    return path
+
+
+def test_segment_shorter_than_t_is_kept_padded(tmp_path):
+    # 1402 odometry samples: 9.9995 .. 17.0045 s -> grid 10.00 .. 17.00 (351 states); 10.00 has no command,
+    # so 10.02 .. 17.00 = 350 states are kept. With the default T = 500 (> 350) this was dropped before;
+    # now it is one trajectory of length 350, padded to 500, holding 350 - (250 + 50) = 50 windows.
+    bag = _write_segment(tmp_path / "bag", 1402)
+    summary = bags_to_dataset([bag], tmp_path / "corpus", config=ToDatasetConfig(), show_progress=False)
+    (report,) = summary["reports"]
+    assert [k["steps"] for k in report["kept"]] == [350]
+    assert [d["reason"] for d in report["dropped"]] == ["no_command"]
+    assert (summary["trajectories"], summary["steps"], summary["windows"], summary["stored_windows"]) == (1, 500, 50, 50)
+    corpus = open_corpus(tmp_path / "corpus")
+    assert_array_equal(corpus.lengths(), [350])
+    index = WindowIndex(corpus, history=250, horizon=50)
+    assert len(index) == 50
+    traj, start = index[np.arange(50)]
+    assert_array_equal(traj, 0)
+    assert_array_equal(start, np.arange(50))
+    assert start.max() + index.span == 350  # the last window ends at the last valid state, none reaches 350+
+    # Every window read through the sampler is recorded data: px = V t on the grid of the segment.
+    windows = list(WindowSampler(corpus, index, batch_size=16, seed=0))
+    assert sum(w.start.numel() for w in windows) == 50
+    for w in windows:
+        t = 10.02 + 0.02 * (w.start[:, None] + 250 + 1 + torch.arange(50))  # times of the future states
+        assert_allclose(w.future_states[..., 0].numpy(), V * t.numpy(), atol=1e-4)
+        assert (w.start + index.span <= 350).all()
+    states, actions = corpus.trajectory(0)
+    assert_array_equal(states[350:], np.broadcast_to(states[349], (150, 13)))
+    assert_array_equal(actions[350:], 0.0)
 
 
 def test_bad_input_is_reported_naming_bag_and_topic(tmp_path):

@@ -366,3 +366,83 @@ def test_open_by_manifest_path_and_empty_corpus(tmp_path):
         pass
     e = open_corpus(tmp_path / "e")
     assert e.n_trajectories == 0 and e.shards == ()
+
+
+# --- per-trajectory valid lengths -----------------------------------------------------------------
+
+
+def test_lengths_round_trip_with_padding(tmp_path):
+    rng = np.random.default_rng(11)
+    s1, a1 = batch(rng, 3)
+    s2, a2 = batch(rng, 3)
+    s1[2, 2:] = np.nan  # padding past L = 2 may hold anything: the writer overwrites it
+    given = s1.copy()
+    with CorpusWriter(tmp_path / "c", shard_trajectories=2) as w:
+        w.add(s1, a1, lengths=np.array([T, 5, 2], dtype=np.int32))
+        w.add(s2, a2)  # no lengths: all T
+    assert_array_equal(s1, given, strict=True)  # the caller's array is not modified
+    c = open_corpus(tmp_path / "c", verify=True)
+    # Shards of 2: [T, 5], [2, T], [T, T]; only the first two hold a shorter trajectory.
+    assert_array_equal(c.lengths(), [T, 5, 2, T, T, T])
+    assert c.lengths().dtype == np.int64 and c.variable_length
+    assert [store._LENGTHS in s["files"] for s in c.manifest["shards"]] == [True, True, False]
+    assert [s.lengths is not None for s in c.shards] == [True, True, False]
+    states = np.concatenate([s1, s2]).astype(np.float32)
+    actions = np.concatenate([a1, a2]).astype(np.float32)
+    for j, length in enumerate([T, 5, 2, T, T, T]):
+        got_s, got_a = c.trajectory(j)
+        assert_array_equal(got_s[:length], states[j, :length])  # the valid part bit-exact
+        assert_array_equal(got_a[:length], actions[j, :length])
+        assert_array_equal(got_s[length:], np.broadcast_to(states[j, length - 1], (T - length, 13)))
+        assert_array_equal(got_a[length:], np.zeros((T - length, 2)))
+    with pytest.raises(ValueError):
+        c.lengths()[0] = 3  # read-only
+
+
+def test_corpus_without_lengths_opens_as_before(tmp_path):
+    # A writer never given lengths (or given all T) writes no lengths.npy: the same files, manifest and
+    # content hash as before lengths existed, and readers see L = T everywhere.
+    write_example(tmp_path / "old")
+    rng = np.random.default_rng(0)
+    s1, a1 = batch(rng, 5)
+    c = open_corpus(tmp_path / "old")
+    assert all(set(s["files"]) == {"states.npy", "actions.npy", "labels/code.npy", "labels/mass.npy",
+                                   "labels/model.npy", "labels/terrain.npy"} for s in c.manifest["shards"])
+    assert not any((tmp_path / "old" / s.name / "lengths.npy").exists() for s in c.shards)
+    assert_array_equal(c.lengths(), np.full(11, T))
+    assert not c.variable_length
+    with CorpusWriter(tmp_path / "a", shard_trajectories=2) as w:
+        w.add(s1, a1)
+    with CorpusWriter(tmp_path / "b", shard_trajectories=2) as w:
+        w.add(s1, a1, lengths=T)
+    assert open_corpus(tmp_path / "a").manifest_hash == open_corpus(tmp_path / "b").manifest_hash
+    with CorpusWriter(tmp_path / "e"):
+        pass
+    assert open_corpus(tmp_path / "e").lengths().shape == (0,)
+
+
+def test_lengths_are_validated(tmp_path):
+    rng = np.random.default_rng(12)
+    s, a = batch(rng, 2)
+    w = CorpusWriter(tmp_path / "c")
+    for bad, match in (([T, T + 1], r"lengths must be in \[2, T = 12\]"), ([1, T], r"lengths must be in"),
+                       ([T], r"lengths must have shape \(2,\)"), ([5.0, 6.0], "lengths must be integers")):
+        with pytest.raises(ValueError, match=match):
+            w.add(s, a, lengths=np.array(bad))
+    nan = s.copy()
+    nan[0, 3, 0] = np.nan  # inside the valid part of L = 5: still refused
+    with pytest.raises(ValueError, match="states of 1 of 2 trajectories are not finite"):
+        w.add(nan, a, lengths=[5, T])
+    w.close()
+
+
+def test_lengths_outside_the_trajectory_are_refused(tmp_path):
+    rng = np.random.default_rng(13)
+    path = tmp_path / "c"
+    with CorpusWriter(path) as w:
+        w.add(*batch(rng, 2), lengths=[4, T])
+    np.save(path / "shard_00000" / "lengths.npy", np.array([4, T + 1], dtype=np.int64))
+    edit_manifest(path, lambda m: m["shards"][0]["files"]["lengths.npy"].update(
+        sha256=store.file_sha256(path / "shard_00000" / "lengths.npy")))
+    with pytest.raises(CorpusError, match=r"lengths in .*shard_00000/lengths.npy fall outside \[2, steps = 12\]"):
+        open_corpus(path, verify=True)

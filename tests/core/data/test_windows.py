@@ -275,3 +275,89 @@ def test_resident_sampler_gives_the_same_batches_as_the_memory_mapped_one(tmp_pa
     for wa, wb in zip(a, b):
         for name, x, y in zip(wa._fields, wa, wb):
             assert torch.equal(x, y), name
+
+
+# --- trajectories shorter than T (Corpus.lengths) -------------------------------------------------
+
+LENGTHS = np.array([20, 9, 8, 15, 2, 20, 10])  # T = 20; with M = 5, N = 3 a window spans 9 states
+
+
+@pytest.fixture(scope="module")
+def mixed(tmp_path_factory):
+    """7 trajectories of T = 20 in shards of 3 with valid lengths ``LENGTHS``; the raw arrays hold
+    NaN past each length, so a window that reached the padding would not match them."""
+    rng = np.random.default_rng(3)
+    states = driving(rng, 7, 20).astype(np.float32)
+    actions = rng.uniform([-2.0, -0.41], [8.0, 0.41], size=(7, 20, 2)).astype(np.float32)
+    path = tmp_path_factory.mktemp("mixed") / "c"
+    with CorpusWriter(path, shard_trajectories=3) as w:
+        w.add(states, actions, lengths=LENGTHS)
+    pad = np.arange(20)[None, :] >= LENGTHS[:, None]
+    states[pad], actions[pad] = np.nan, np.nan
+    return open_corpus(path), states, actions
+
+
+def brute_force(lengths: np.ndarray, trajectories, span: int, stride: int) -> list[tuple[int, int]]:
+    return [(int(j), i) for j in sorted(set(trajectories)) for i in range(0, int(lengths[j]) - span + 1, stride)]
+
+
+@pytest.mark.parametrize("stride", [1, 2, 3, 4])
+@pytest.mark.parametrize("trajectories", [None, [6, 1, 4, 1, 0], [4], [2, 5]])
+def test_windows_respect_lengths_by_brute_force(mixed, stride, trajectories):
+    c, _, _ = mixed
+    idx = WindowIndex(c, history=M, horizon=N, stride=stride, trajectories=trajectories)
+    expected = brute_force(LENGTHS, range(7) if trajectories is None else trajectories, M + N + 1, stride)
+    assert len(idx) == len(expected)
+    traj, start = idx[np.arange(len(idx))]
+    assert list(zip(traj.tolist(), start.tolist())) == expected
+    assert (start + idx.span <= LENGTHS[traj]).all()
+    # The counts by hand for stride 1: L - 9 + 1 = [12, 1, 0, 7, 0, 12, 2], 34 in all.
+    if stride == 1 and trajectories is None:
+        assert_array_equal(idx.counts, [12, 1, 0, 7, 0, 12, 2])
+        assert len(idx) == 34 and not idx.uniform and idx.windows_per_trajectory == 12
+    with pytest.raises(IndexError):
+        idx[np.array([len(idx)])]
+
+
+def test_mixed_length_windows_are_slices_of_the_valid_part(mixed):
+    c, states, actions = mixed
+    idx = WindowIndex(c, history=M, horizon=N)
+    w = make_windows(c, idx, np.arange(len(idx)))
+    assert torch.isfinite(w.future_states).all() and torch.isfinite(w.future_actions).all()
+    for b, (j, i) in enumerate(zip(w.trajectory.tolist(), w.start.tolist())):
+        assert_array_equal(w.history_states[b].numpy(), states[j, i:i + M])
+        assert_array_equal(w.current_state[b].numpy(), states[j, i + M])
+        assert_array_equal(w.future_states[b].numpy(), states[j, i + M + 1:i + M + N + 1])  # NaN past L
+        assert_array_equal(w.future_actions[b].numpy(), actions[j, i + M:i + M + N])
+
+
+def test_mixed_length_samplers_visit_every_window_once(mixed):
+    from optcar_core.data.windows import ResidentCorpus, ResidentWindowSampler
+
+    c, _, _ = mixed
+    idx = WindowIndex(c, history=M, horizon=N, stride=2)  # counts [6, 1, 0, 4, 0, 6, 1] = 18
+    assert len(idx) == 18
+    pairs = epoch_pairs(WindowSampler(c, idx, batch_size=5, seed=1))
+    assert sorted(pairs) == brute_force(LENGTHS, range(7), M + N + 1, 2)
+    a = list(WindowSampler(c, idx, batch_size=5, seed=1, prefetch=2))
+    b = list(ResidentWindowSampler(ResidentCorpus(c, "cpu"), idx, batch_size=5, seed=1))
+    assert len(a) == len(b) == 4
+    for wa, wb in zip(a, b):
+        for name, x, y in zip(wa._fields, wa, wb):
+            assert torch.equal(x, y), name
+    train, val = idx.split(0.3, seed=0)
+    assert len(train) + len(val) == 18
+    assert set(epoch_pairs(WindowSampler(c, train, batch_size=4))).isdisjoint(
+        epoch_pairs(WindowSampler(c, val, batch_size=4)))
+
+
+def test_full_length_corpus_keeps_the_divmod_map(small):
+    c, _, _ = small
+    idx = WindowIndex(c, history=M, horizon=N, stride=2)  # 10 trajectories of T = 20: 6 windows each
+    assert idx.uniform
+    assert_array_equal(idx.counts, np.full(10, 6))
+    assert_array_equal(idx.cumulative, 6 * np.arange(11))
+    flat = np.arange(len(idx))
+    traj, start = idx[flat]
+    assert_array_equal(traj, idx.trajectories[flat // 6])
+    assert_array_equal(start, flat % 6 * 2)
