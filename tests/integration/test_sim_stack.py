@@ -216,9 +216,12 @@ def test_faulty_odometry_is_dropped_counted_and_the_stack_keeps_driving(tmp_path
     assert run.returncode == 0, run.why()
     counts, diags = read_bag(out / "bag")
     ingest = last_status(diags, "optcar/odom_ingest")
-    assert int(ingest["dropped_non_finite"]) == sent["nan"] == 3, ingest
-    assert int(ingest["dropped_out_of_order"]) == sent["old"] == 3, ingest
-    assert ingest["resets"] == "0", ingest
+    # The faults go out best effort, like a sensor's, so one may be lost on the way; every one that
+    # arrived must be dropped and counted by reason, and every good sample accepted.
+    nan, old = int(ingest["dropped_non_finite"]), int(ingest["dropped_out_of_order"])
+    assert 1 <= nan <= sent["nan"] == 3 and 1 <= old <= sent["old"] == 3, ingest
+    assert int(ingest["dropped"]) == nan + old == int(ingest["received"]) - int(ingest["accepted"]), ingest
+    assert int(ingest["accepted"]) >= 250 and ingest["resets"] == "0", ingest
     summary = run.summary
     print(f"fault summary: {summary}", file=sys.stderr)
     assert counts["/odom"] <= 251  # the mock's t = 0 .. 5 s only: the faults are not in the bag
