@@ -16,7 +16,7 @@ from typing import Any, Mapping, TypeVar
 
 import yaml
 
-__all__ = ["ConfigError", "record_from_mapping", "load_record", "save_record", "record_to_mapping",
+__all__ = ["ConfigError", "record_from_mapping", "load_record", "read_yaml", "save_record", "record_to_mapping",
            "preset_names", "load_preset"]
 
 T = TypeVar("T")
@@ -101,18 +101,23 @@ def record_from_mapping(cls: type[T], data: Mapping[str, Any], *, source: str = 
         raise ConfigError(f"{source}: {exc}") from exc
 
 
-def load_record(cls: type[T], path: str | Path) -> T:
-    """Read the dataclass ``cls`` from the YAML file at ``path``."""
+def read_yaml(path: str | Path, what: str) -> Any:
+    """The YAML document at ``path`` (``{}`` for an empty file); errors name the file and ``what`` it holds."""
     path = Path(path)
     try:
         text = path.read_text()
     except OSError as exc:
-        raise ConfigError(f"{path}: cannot read {cls.__name__} file ({exc.strerror})") from exc
+        raise ConfigError(f"{path}: cannot read {what} file ({exc.strerror})") from exc
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
-    return record_from_mapping(cls, data if data is not None else {}, source=str(path))
+    return data if data is not None else {}
+
+
+def load_record(cls: type[T], path: str | Path) -> T:
+    """Read the dataclass ``cls`` from the YAML file at ``path``."""
+    return record_from_mapping(cls, read_yaml(path, cls.__name__), source=str(path))
 
 
 def record_to_mapping(record: Any) -> dict[str, Any]:

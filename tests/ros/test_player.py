@@ -4,9 +4,7 @@ import time
 
 import numpy as np
 import pytest
-import rclpy
 from nav_msgs.msg import Odometry
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.serialization import serialize_message
 from rosbags.rosbag2 import Writer
@@ -43,34 +41,9 @@ def _write_bag(path):
     return path
 
 
-@pytest.fixture
-def ros():
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    executor = SingleThreadedExecutor(context=context)
-
-    class Ros:
-        def node(self, name, **kwargs):
-            n = rclpy.create_node(name, context=context, **kwargs)
-            executor.add_node(n)
-            return n
-
-        def player(self, **params):
-            n = BagPlayerNode(context=context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
-            executor.add_node(n)
-            return n
-
-        def spin_until(self, predicate, timeout=10.0):
-            deadline = time.monotonic() + timeout
-            while not predicate():
-                assert time.monotonic() < deadline, "timed out"
-                executor.spin_once(timeout_sec=0.005)
-
-    try:
-        yield Ros()
-    finally:
-        executor.shutdown()
-        rclpy.shutdown(context=context)
+def start_player(ros, **params):
+    """A bag_player node on the test's executor, with these parameters."""
+    return ros.node(BagPlayerNode, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
 
 
 class Listener:
@@ -88,7 +61,7 @@ class Listener:
 def test_rate_two_plays_in_half_the_wall_time_with_the_bag_clock(ros, tmp_path):
     bag = _write_bag(tmp_path / "bag")
     listener = Listener(ros.node("listener"))
-    player = ros.player(bag=str(bag), rate=2.0, wait_for=["/optcar/cmd", "/odom", "/clock"], start_delay=0.3)
+    player = start_player(ros, bag=str(bag), rate=2.0, wait_for=["/optcar/cmd", "/odom", "/clock"], start_delay=0.3)
     ros.spin_until(lambda: player.finished)
     ros.spin_until(lambda: len(listener.cmds) == N_CMD and len(listener.odom) == 3, timeout=2.0)
     arrivals = np.array([a for a, _, _ in listener.cmds])
@@ -111,7 +84,7 @@ def test_rate_two_plays_in_half_the_wall_time_with_the_bag_clock(ros, tmp_path):
 def test_start_offset_topics_and_no_clock(ros, tmp_path):
     bag = _write_bag(tmp_path / "bag")
     listener = Listener(ros.node("listener"))
-    player = ros.player(bag=str(bag), rate=4.0, start_offset=0.45, topics=["/optcar/cmd"], clock=False,
+    player = start_player(ros, bag=str(bag), rate=4.0, start_offset=0.45, topics=["/optcar/cmd"], clock=False,
                         wait_for=["/optcar/cmd"], start_delay=0.3)
     ros.spin_until(lambda: player.finished)
     ros.spin_until(lambda: len(listener.cmds) == 6, timeout=2.0)
@@ -124,7 +97,7 @@ def test_start_offset_topics_and_no_clock(ros, tmp_path):
 def test_loop_starts_over(ros, tmp_path):
     bag = _write_bag(tmp_path / "bag")
     listener = Listener(ros.node("listener"))
-    player = ros.player(bag=str(bag), rate=10.0, loop=True, topics=["/optcar/cmd"], wait_for=["/optcar/cmd"],
+    player = start_player(ros, bag=str(bag), rate=10.0, loop=True, topics=["/optcar/cmd"], wait_for=["/optcar/cmd"],
                         start_delay=0.3)
     ros.spin_until(lambda: len(listener.cmds) >= 2 * N_CMD + 1, timeout=5.0)
     assert not player.finished and player.loops >= 2
@@ -136,9 +109,9 @@ def test_loop_starts_over(ros, tmp_path):
 
 def test_bad_bag_or_topic_names_them(ros, tmp_path):
     with pytest.raises(ParameterError, match="'bag'"):
-        ros.player()
+        start_player(ros, )
     with pytest.raises(ParameterError, match=str(tmp_path / "nothing")):
-        ros.player(bag=str(tmp_path / "nothing"))
+        start_player(ros, bag=str(tmp_path / "nothing"))
     bag = _write_bag(tmp_path / "bag")
     with pytest.raises(ValueError, match=rf"bag {bag}: no topic /optcar/pwm"):
-        ros.player(bag=str(bag), topics=["/optcar/pwm"])
+        start_player(ros, bag=str(bag), topics=["/optcar/pwm"])

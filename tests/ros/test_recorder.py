@@ -9,10 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import rclpy
 from mcap.reader import make_reader
 from nav_msgs.msg import Odometry
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from rosbags.highlevel import AnyReader
@@ -27,32 +25,6 @@ pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWa
 
 ROOT = Path(__file__).resolve().parents[2]
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
-
-
-@pytest.fixture
-def ros():
-    """A context of its own and one executor; nodes made with ``ros.node(name)`` spin on it."""
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    executor = SingleThreadedExecutor(context=context)
-
-    class Ros:
-        def node(self, name, **kwargs):
-            n = rclpy.create_node(name, context=context, **kwargs)
-            executor.add_node(n)
-            return n
-
-        def spin_until(self, predicate, timeout=10.0):
-            deadline = time.monotonic() + timeout
-            while not predicate():
-                assert time.monotonic() < deadline, "timed out waiting for DDS"
-                executor.spin_once(timeout_sec=0.02)
-
-    try:
-        yield Ros()
-    finally:
-        executor.shutdown()
-        rclpy.shutdown(context=context)
 
 
 def _state(k):

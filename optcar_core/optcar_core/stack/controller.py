@@ -47,9 +47,8 @@ from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 import torch
-import yaml
 
-from ..config import ConfigError, record_from_mapping
+from ..config import ConfigError, read_yaml, record_from_mapping
 from ..control.cost import TrackingCost, TrackingCostConfig
 from ..control.dynamics import DBMDynamics, FKDDynamics, History, IKDCommand
 from ..control.mppi import MPPI, MPPIConfig
@@ -190,16 +189,7 @@ def load_controller_config(source: str | FilePath | Mapping[str, Any]) -> Contro
     """A ``ControllerConfig`` from a YAML file path or a mapping (node parameters, dotted keys allowed)."""
     if isinstance(source, Mapping):
         return ControllerConfig.from_mapping(source)
-    path = FilePath(source)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read ControllerConfig file ({exc.strerror})") from exc
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
-    return ControllerConfig.from_mapping(data if data is not None else {}, source=str(path))
+    return ControllerConfig.from_mapping(read_yaml(source, "ControllerConfig"), source=str(source))
 
 
 class Level(enum.Enum):
