@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import sys
 import time
 from dataclasses import asdict, dataclass
 from typing import Callable
@@ -277,6 +278,7 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     from .reference import Path
 
     dev, dtype = torch.device(device), torch.float32
+    began = time.perf_counter()
     if (cuda_graph or bf16) and dev.type != "cuda":
         raise ValueError("optcar bench mppi: --cuda-graph and --bf16 need a CUDA device")
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
@@ -310,8 +312,12 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
                         dtype=dtype, compile=compile_model)
     config = MPPIConfig(samples=samples, horizon=horizon, compile=compile_model, cuda_graph=cuda_graph)
     controller = MPPI(config, dynamics, cost, device=dev, dtype=dtype)
+    built_s = time.perf_counter() - began
+    print(f"bench mppi: {model} built (compiled: {compile_model}) in {built_s:.1f} s", file=sys.stderr, flush=True)
     if cuda_graph:
         controller.capture(state, history)
+    setup_s = time.perf_counter() - began
+    print(f"bench mppi: {model} ready in {setup_s:.1f} s", file=sys.stderr, flush=True)
 
     step_ms = []
     for k in range(warmup + steps):
@@ -357,6 +363,7 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
         "benchmark": "mppi", "model": model, "weights": source, "device": str(dev), "compile": compile_model,
         "cuda_graph": cuda_graph, "bf16": bf16, "samples": samples, "horizon": horizon, "steps": steps,
         "p50_ms": p50, "p99_ms": p99, "model_forward_p50_ms": f50, "model_forward_p99_ms": f99,
+        "build_s": built_s, "setup_s": setup_s,
         "step_over_forward_p50": p50 / f50}
     if graph_ms is not None:
         g50, g99 = _percentiles(graph_ms)

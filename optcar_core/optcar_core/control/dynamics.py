@@ -150,9 +150,15 @@ class DBMDynamics:
         self.dt = float(dt)
         self.params = params.as_arrays(torch.zeros((), device=self.device, dtype=dtype))
         self._integrate = self._states
+        self._step = None
         if compile_for is not None:
             samples, horizon = compile_for
-            self._integrate = torch.compile(self._states, dynamic=False)
+            if self.device.type == "cuda":
+                # One fused kernel per RK4 step, looped here (and replayed from MPPI's CUDA graph):
+                # compiling the unrolled N-step rollout as one graph takes minutes on the GPU.
+                self._step = torch.compile(self._rk4_step, dynamic=False)
+            else:
+                self._integrate = torch.compile(self._states, dynamic=False)
             x0 = torch.zeros(dbm.X_DIM, device=self.device, dtype=dtype)
             pending = torch.zeros(delay_steps, ACTION_DIM, device=self.device, dtype=dtype) if delay_steps else None
             for k in (samples, 1):  # the K samples and MPPI's 1-sample plan rollout
@@ -203,7 +209,16 @@ class DBMDynamics:
             n = actions.shape[1]
             effective = torch.cat([pending.expand(actions.shape[0], -1, -1), actions], 1)[:, :n]
             actions = effective
-        return dbm.to_state13(dbm.rollout(x0, actions, self.params, self.dt))
+        if self._step is None:
+            return dbm.to_state13(dbm.rollout(x0, actions, self.params, self.dt))
+        states, x = [], x0
+        for k in range(actions.shape[1]):
+            x = self._step(x, actions[:, k])
+            states.append(x)
+        return dbm.to_state13(torch.stack(states, 1))
+
+    def _rk4_step(self, x: Tensor, u: Tensor) -> Tensor:
+        return dbm.step(x, u, self.params, self.dt)
 
 
 # --- FKD ----------------------------------------------------------------------------------------

@@ -321,7 +321,7 @@ def test_fkd_bf16_rollout_stays_close_to_fp32():
     fp32 = FKDDynamics(model, device="cuda", dtype=torch.float32)
     bf16 = FKDDynamics(model, device="cuda", dtype=torch.float32, autocast=torch.bfloat16)
     history, state = random_history(8, dtype=torch.float32), planar_state(dtype=torch.float32)
-    actions = random_actions(16, 10, dtype=torch.float32).cuda()
+    actions = random_actions(16, SMALL["horizon"], dtype=torch.float32).cuda()
     a = fp32.rollout(state.cuda(), actions, fp32.prepare(history, state.cuda()))
     b = bf16.rollout(state.cuda(), actions, bf16.prepare(history, state.cuda()))
     assert b.dtype == torch.float32 and torch.isfinite(b).all()
@@ -346,3 +346,17 @@ def test_input_delay_applies_the_pending_history_actions_first():
     assert_allclose(delayed.pending_actions(None).numpy(), np.zeros((2, 2)))
     with pytest.raises(ValueError, match="delay_steps"):
         DBMDynamics(PARAMS, delay_steps=-1)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_dbm_compiled_per_step_on_cuda_matches_the_eager_rollout():
+    """On CUDA ``compile_for`` compiles one RK4 step (looped N times), not the unrolled rollout:
+    the states agree with the eager rollout to float32 rounding."""
+    eager = DBMDynamics(PARAMS, device="cuda", dtype=torch.float32)
+    compiled = DBMDynamics(PARAMS, device="cuda", dtype=torch.float32, compile_for=(8, 6))
+    assert compiled._step is not None
+    state = planar_state(dtype=torch.float32).cuda()
+    actions = random_actions(8, 6, dtype=torch.float32).cuda()
+    a = eager.rollout(state, actions, eager.prepare(None, state))
+    b = compiled.rollout(state, actions, compiled.prepare(None, state))
+    assert_allclose(b.cpu().numpy(), a.cpu().numpy(), atol=1e-5, rtol=1e-5)
