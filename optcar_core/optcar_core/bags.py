@@ -168,6 +168,7 @@ class Bag:
         self.problems: list[str] = []
         self._source = self._open()
         self.topics: dict[str, TopicInfo] = self._source.topics
+        self.custom_data: dict[str, str] = self._read_custom_data()
 
     def _open(self) -> _Source:
         path = self.path
@@ -191,6 +192,21 @@ class Bag:
         else:
             raise BagError(f"bag {path}: not a rosbag2 directory (no metadata.yaml and no .mcap file)")
         return self._scan(mcaps)
+
+    def _read_custom_data(self) -> dict[str, str]:
+        """rosbag2's ``custom_data`` from ``metadata.yaml`` ({} for a bare .mcap file or none recorded)."""
+        meta = self.path / "metadata.yaml"
+        if not meta.is_file():
+            return {}
+        import yaml
+
+        try:
+            info = (yaml.safe_load(meta.read_text()) or {}).get("rosbag2_bagfile_information", {})
+        except yaml.YAMLError as exc:
+            self.problems.append(f"bag {self.path}: metadata.yaml does not parse ({exc}); no custom_data")
+            return {}
+        data = info.get("custom_data") or {}
+        return {str(k): str(v) for k, v in data.items()} if isinstance(data, dict) else {}
 
     def _scan(self, files: list[Path]) -> _Source:
         return _McapScanSource(files, self.problems)
@@ -255,9 +271,12 @@ class BagWriter:
 
     ``add(topic, msgtype, t_ns, msg)`` takes typestore message objects (``typestore().types[msgtype]``);
     each topic's first message fixes its type. ``close`` writes the summary and ``metadata.yaml``.
+    ``custom_data`` (string keys and values) goes into ``metadata.yaml`` as rosbag2's ``custom_data``;
+    ``Bag.custom_data`` reads it back (``optcar collect`` stores ``optcar.terrain`` there).
     """
 
-    def __init__(self, path: str | os.PathLike, *, compression: bool = False):
+    def __init__(self, path: str | os.PathLike, *, compression: bool = False,
+                 custom_data: dict[str, str] | None = None):
         from rosbags.rosbag2 import Writer
         from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
 
@@ -267,6 +286,10 @@ class BagWriter:
         self._writer = Writer(self.path, version=Writer.VERSION_LATEST, storage_plugin=StoragePlugin.MCAP)
         if compression:
             self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+        for key, value in (custom_data or {}).items():
+            if not isinstance(key, str) or not isinstance(value, str):
+                raise BagError(f"bag {self.path}: custom_data {key!r}: keys and values must be strings")
+            self._writer.set_custom_data(key, value)
         self._writer.open()
         self._connections: dict[str, tuple[str, Any]] = {}
         self.counts: dict[str, int] = {}

@@ -85,6 +85,19 @@ def test_single_mcap_file_opens(tmp_path):
         assert read_odometry(bag).states.shape == (20, 13)
 
 
+def test_custom_data_round_trip(tmp_path):
+    """rosbag2's custom_data goes into metadata.yaml and reads back; a bare .mcap file has none."""
+    with BagWriter(tmp_path / "bag", custom_data={"optcar.terrain": "road", "note": "a: b"}) as w:
+        w.add("/odom", ODOM, 1_000, odometry_msg(1.0, _states(1)[0]))
+    with open_bag(tmp_path / "bag") as bag:
+        assert bag.custom_data == {"optcar.terrain": "road", "note": "a: b"}
+    (file,) = (tmp_path / "bag").glob("*.mcap")
+    with open_bag(file) as bag:
+        assert bag.custom_data == {}
+    with pytest.raises(BagError, match="strings"):
+        BagWriter(tmp_path / "other", custom_data={"seed": 3})
+
+
 def test_missing_topic_wrong_type_and_empty_bag_name_bag_and_topic(tmp_path):
     _write(tmp_path / "bag", n=8)
     with open_bag(tmp_path / "bag") as bag:
