@@ -1,0 +1,258 @@
+r"""``optcar synth``: targeted synthetic rollouts of system-identified DBMs (paper section 4.3).
+
+    optcar synth --params road=road.yaml grass=grass.yaml ... --out DIR [--windows 400000]
+                 [--seconds 10] [--seed K] [--plot PNG] [--json]
+
+Each ``--params`` file is a DBM identified on one terrain (``optcar sysid``), given as
+``TERRAIN=PATH`` or as a path whose file stem names the terrain. For each terrain ``e`` the
+calibrated model ``F_psi_e`` is rolled out from randomised initial speeds under randomised commands
+(the paper's implementation details):
+
+- speed: a Bézier velocity profile within ``[-2, 8]`` m/s plus white velocity noise of
+  ``sigma = 0.2`` m/s, clipped to the limits (``data.drivers.random_commands``);
+- steering: a reflected random walk within ``±0.41`` rad;
+- ``seconds`` (10 s) at ``dt = 0.02`` per trajectory, starting at the profile's first speed with
+  the wheel speed matched (rolling), at the origin with a random heading.
+
+The trajectory count follows from the window budget: a trajectory of ``T = seconds / dt`` states gives
+``T - (M + N)`` windows of history ``M`` and horizon ``N`` (the model's 250 and 50), so the default
+400K windows over four terrains is 500 rollouts of 500 states per terrain. The corpus has the format
+of ``optcar generate`` (docs/data.md) with ``"generator": "optcar synth"`` in its metadata and the
+labels ``terrain``, ``model = "synthetic"`` and ``params`` (the file), so that the fine-tuning recipes
+can tell it from real data. Generation is deterministic for a seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from . import __version__
+from .config import ConfigError, load_record, record_to_mapping
+from .data.drivers import Commands, SpeedProfileConfig, SteeringWalkConfig, random_commands
+from .data.store import CorpusWriter, open_corpus
+from .dynamics import dbm
+from .summary import emit, format_table, progress
+
+__all__ = ["GENERATOR", "SynthConfig", "TerrainParams", "parse_params", "synth_commands", "rollouts",
+           "synthesise", "plot_coverage", "add_arguments", "run"]
+
+GENERATOR = "optcar synth"
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """What ``optcar synth`` rolls out (defaults: the paper's implementation details)."""
+
+    windows: int = 400_000         # over all terrains; sets the trajectory count (module docstring)
+    seconds: float = 10.0          # per trajectory
+    dt: float = 0.02
+    history: int = 250             # M, for the window count only
+    horizon: int = 50              # N
+    speed: SpeedProfileConfig = field(default_factory=SpeedProfileConfig)       # [-2, 8] m/s, sigma 0.2
+    steering: SteeringWalkConfig = field(default_factory=SteeringWalkConfig)   # ±0.41 rad
+    chunk: int = 256               # rollouts integrated at a time
+
+    def __post_init__(self) -> None:
+        for name in ("windows", "history", "horizon", "chunk"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"SynthConfig.{name} must be a positive integer, got {value!r}")
+        for name in ("seconds", "dt"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"SynthConfig.{name} must be a positive number, got {value!r}")
+        if self.steps <= self.history + self.horizon:
+            raise ValueError(f"SynthConfig.seconds = {self.seconds} s gives {self.steps} states, not more than "
+                             f"history + horizon = {self.history + self.horizon}: no window would fit")
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.seconds / self.dt))
+
+    @property
+    def windows_per_trajectory(self) -> int:
+        return self.steps - (self.history + self.horizon)
+
+    def trajectories_per_terrain(self, terrains: int) -> int:
+        return max(1, math.ceil(self.windows / (terrains * self.windows_per_trajectory)))
+
+
+class TerrainParams(NamedTuple):
+    terrain: str
+    path: Path
+    params: dbm.DBMParams
+
+
+def parse_params(items: list[str] | tuple[str, ...]) -> list[TerrainParams]:
+    """``TERRAIN=PATH`` or ``PATH`` (the terrain is the file stem) -> loaded DBM parameters."""
+    out: list[TerrainParams] = []
+    for item in items:
+        name, sep, path = item.partition("=")
+        path = Path(path if sep else name)
+        terrain = name if sep else path.stem
+        if not terrain:
+            raise ValueError(f"--params {item!r}: empty terrain name (give TERRAIN=PATH)")
+        if not path.is_file():
+            raise ValueError(f"--params {item!r}: {path} is not a file")
+        try:
+            params = dbm.load_params(path)
+        except (ConfigError, ValueError, TypeError) as exc:
+            raise ValueError(f"--params {path}: not DBM parameters: {exc}") from None
+        out.append(TerrainParams(terrain, path, params))
+    if not out:
+        raise ValueError("optcar synth: no --params given")
+    names = [t.terrain for t in out]
+    if len(set(names)) != len(names):
+        raise ValueError(f"optcar synth: a terrain is given twice in --params: {names}")
+    return out
+
+
+def synth_commands(n: int, config: SynthConfig, rng: np.random.Generator) -> Commands:
+    """The randomised commands ``(n, T, 2)`` and their noise-free Bézier profiles."""
+    return random_commands(n, config.steps, dt=config.dt, generator=rng, speed=config.speed,
+                           steering=config.steering)
+
+
+def rollouts(params: dbm.DBMParams, n: int, config: SynthConfig, rng: np.random.Generator
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` rollouts of the DBM: 13-D states ``(n, T, 13)`` and the commands ``(n, T, 2)`` (float64).
+
+    The command at step k is applied from state k to k + 1 (the corpus convention); the last one
+    is never applied.
+    """
+    commands = synth_commands(n, config, rng).actions
+    v0 = commands[:, 0, 0]
+    yaw0 = rng.uniform(-math.pi, math.pi, n)
+    x0 = np.stack([np.zeros(n), np.zeros(n), yaw0, v0, np.zeros(n), np.zeros(n), v0], -1)
+    traj = dbm.rollout(x0, commands[:, :-1], params, config.dt)      # states 1 .. T-1
+    planar = np.concatenate([x0[:, None], traj], 1)
+    if not np.isfinite(planar).all():
+        bad = int(np.flatnonzero(~np.isfinite(planar).all((1, 2)))[0])
+        raise FloatingPointError(f"optcar synth: a DBM rollout diverged (trajectory {bad}); check the parameters")
+    return dbm.to_state13(planar), commands
+
+
+def synthesise(out: str | Path, terrains: list[TerrainParams], *, config: SynthConfig = SynthConfig(), seed: int = 0,
+               overwrite: bool = False, show_progress: bool = True) -> dict[str, Any]:
+    """Write the synthetic corpus for ``terrains`` to ``out``; returns the summary (coverage included)."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    start = time.perf_counter()
+    per_terrain = config.trajectories_per_terrain(len(terrains))
+    metadata = {"generator": GENERATOR, "optcar_version": __version__, "dt": config.dt, "seed": seed,
+                "config": record_to_mapping(config),
+                "params": {t.terrain: {"path": str(t.path), **record_to_mapping(t.params)} for t in terrains}}
+    try:
+        writer = CorpusWriter(out, metadata=metadata, overwrite=overwrite)
+    except FileExistsError as exc:
+        raise ValueError(str(exc)) from None
+    coverage: dict[str, dict[str, float]] = {}
+    bar = progress(total=per_terrain * len(terrains), desc="synth", unit="rollout", disable=not show_progress)
+    with writer, bar:
+        for i, t in enumerate(terrains):
+            rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(i,)))
+            speeds, slips, lateral = [], [], []
+            done = 0
+            while done < per_terrain:
+                n = min(config.chunk, per_terrain - done)
+                states, actions = rollouts(t.params, n, config, rng)
+                writer.add(states.astype(np.float32), actions.astype(np.float32),
+                           labels={"terrain": t.terrain, "model": "synthetic", "params": str(t.path)})
+                vx, vy, r = states[..., 7], states[..., 8], states[..., 12]
+                speeds.append(np.abs(vx).ravel())
+                moving = np.abs(vx) > 0.5
+                slips.append(np.abs(np.arctan2(vy, np.abs(vx)))[moving])
+                lateral.append(np.abs(vx * r).ravel())
+                done += n
+                bar.update(n)
+            speed, slip, lat = (np.concatenate(a) for a in (speeds, slips, lateral))
+            coverage[t.terrain] = {"trajectories": per_terrain, "speed_p50": float(np.median(speed)),
+                                   "speed_max": float(speed.max()), "above_6_m_s": float((speed > 6.0).mean()),
+                                   "slip_p95_rad": float(np.percentile(slip, 95)) if slip.size else 0.0,
+                                   "lateral_accel_p95": float(np.percentile(lat, 95))}
+    corpus = open_corpus(out)
+    windows = corpus.n_trajectories * config.windows_per_trajectory
+    return {"command": "synth", "out": str(out), "terrains": [t.terrain for t in terrains],
+            "trajectories": corpus.n_trajectories, "trajectories_per_terrain": per_terrain,
+            "steps": corpus.steps, "dt": config.dt, "seconds": config.seconds, "windows": windows,
+            "seed": seed, "elapsed_s": time.perf_counter() - start, "manifest_hash": corpus.manifest_hash,
+            "coverage": coverage}
+
+
+def plot_coverage(out_dir: str | Path, path: str | Path) -> Path:
+    """Histograms of speed and body slip angle per terrain of the synthetic corpus at ``out_dir``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    corpus = open_corpus(out_dir)
+    terrains = corpus.labels("terrain")
+    fig, (ax_v, ax_b) = plt.subplots(1, 2, figsize=(10, 3.6))
+    for name in sorted(set(terrains)):
+        idx = np.flatnonzero(terrains == name)[:200]
+        states = np.stack([corpus.trajectory(int(i))[0] for i in idx])
+        vx, vy = states[..., 7].ravel(), states[..., 8].ravel()
+        ax_v.hist(vx, bins=60, histtype="step", density=True, label=name)
+        moving = np.abs(vx) > 0.5
+        ax_b.hist(np.degrees(np.arctan2(vy[moving], np.abs(vx[moving]))), bins=60, histtype="step", density=True,
+                  label=name)
+    ax_v.set_xlabel("longitudinal speed [m/s]")
+    ax_b.set_xlabel("body slip angle [deg] (|v| > 0.5 m/s)")
+    for ax in (ax_v, ax_b):
+        ax.set_ylabel("density")
+        ax.legend(fontsize=8)
+    fig.suptitle("optcar synth: coverage of the synthetic rollouts")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# --- command line -------------------------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--params", nargs="+", required=True, metavar="[TERRAIN=]PARAMS.yaml",
+                        help="identified DBM parameters, one file per terrain (optcar sysid)")
+    parser.add_argument("--out", required=True, type=Path, help="output corpus directory")
+    parser.add_argument("--config", type=Path, default=None, help="SynthConfig YAML; flags below override it")
+    parser.add_argument("--windows", type=int, default=None, help="windows over all terrains (default 400000)")
+    parser.add_argument("--seconds", type=float, default=None, help="length of each rollout (default 10 s)")
+    parser.add_argument("--history", type=int, default=None, help="M for the window count (default 250)")
+    parser.add_argument("--horizon", type=int, default=None, help="N for the window count (default 50)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing corpus in --out")
+    parser.add_argument("--plot", type=Path, default=None, help="write the coverage histograms (PNG) here")
+    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = load_record(SynthConfig, args.config) if args.config else SynthConfig()
+    changes = {k: getattr(args, k) for k in ("windows", "seconds", "history", "horizon") if getattr(args, k) is not None}
+    try:
+        cfg = dataclasses.replace(cfg, **changes)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"optcar synth: {exc}") from exc
+    summary = synthesise(args.out, parse_params(args.params), config=cfg, seed=args.seed, overwrite=args.overwrite,
+                         show_progress=not args.no_progress)
+    if args.plot:
+        summary["plot"] = str(plot_coverage(args.out, args.plot))
+    rows = [{"terrain": name, **{k: (f"{v:.3g}" if isinstance(v, float) else v) for k, v in c.items()}}
+            for name, c in summary["coverage"].items()]
+    text = (f"wrote {summary['trajectories']:,} rollouts of {summary['seconds']:g} s ({summary['windows']:,} windows) "
+            f"to {summary['out']} in {summary['elapsed_s']:.1f} s\n"
+            + format_table(rows, ["terrain", "trajectories", "speed_p50", "speed_max", "above_6_m_s", "slip_p95_rad",
+                                  "lateral_accel_p95"]))
+    emit(summary, as_json=args.json, text=text)
+    return 0

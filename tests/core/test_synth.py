@@ -1,0 +1,95 @@
+import argparse
+import json
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from optcar_core import synth
+from optcar_core.data.store import open_corpus
+from optcar_core.dynamics import dbm
+
+SMALL = synth.SynthConfig(windows=400, seconds=2.0, history=20, horizon=10)  # 100 states, 70 windows each
+
+
+def params_file(tmp_path, name, **changes):
+    path = tmp_path / f"{name}.yaml"
+    dbm.save_params(dbm.load_params().replace(**changes), path)
+    return path
+
+
+def test_trajectory_count_follows_the_window_budget():
+    # The paper's default: 10 s at 0.02 s is 500 states, 500 - (250 + 50) = 200 windows each, so
+    # 400K windows over four terrains is 400000 / (4 * 200) = 500 rollouts per terrain.
+    cfg = synth.SynthConfig()
+    assert (cfg.steps, cfg.windows_per_trajectory, cfg.trajectories_per_terrain(4)) == (500, 200, 500)
+    # 400 windows over 2 terrains at 70 windows a rollout: ceil(400 / 140) = 3 per terrain.
+    assert SMALL.trajectories_per_terrain(2) == 3
+    with pytest.raises(ValueError, match="no window would fit"):
+        synth.SynthConfig(seconds=5.0)  # 250 states <= 300
+
+
+def test_commands_stay_in_range_with_the_paper_velocity_noise():
+    cfg = synth.SynthConfig(seconds=20.0)
+    commands = synth.synth_commands(400, cfg, np.random.default_rng(0))
+    v, steer = commands.actions[..., 0], commands.actions[..., 1]
+    assert v.min() >= -2.0 and v.max() <= 8.0
+    assert np.abs(steer).max() <= 0.41
+    assert v.min() < -1.0 and v.max() > 7.5 and np.abs(steer).max() > 0.4  # the whole box is used
+    # The noise is white N(0, 0.2^2) on the Bézier profile, clipped at the limits: away from them
+    # the deviation's standard deviation is 0.2 and its lag-1 autocorrelation 0.
+    clean = commands.profile.speed
+    inside = (clean > -1.0) & (clean < 7.0)
+    noise = (v - clean)[inside]
+    assert_allclose(noise.std(), 0.2, rtol=0.02)
+    assert abs(noise.mean()) < 0.005
+    d = v - clean
+    both = inside[:, 1:] & inside[:, :-1]
+    assert abs(np.corrcoef(d[:, 1:][both], d[:, :-1][both])[0, 1]) < 0.02
+
+
+def test_rollouts_follow_the_identified_dbm(tmp_path):
+    """The stored states are the DBM's own rollout: re-integrating each stored step reproduces the next."""
+    params = dbm.load_params().replace(cornering_stiffness_front=250.0, drive_constant=18.0)
+    states, actions = synth.rollouts(params, 5, SMALL, np.random.default_rng(3))
+    assert states.shape == (5, 100, 13) and actions.shape == (5, 100, 2)
+    x = dbm.from_state13(states[:, :-1])
+    # v_w is not in the 13-D state; it starts equal to v_long and follows its own filter, so
+    # compare the observable part one step ahead from a rollout that carries v_w along.
+    again = dbm.rollout(np.concatenate([x[:, 0, :6], states[:, 0, 7:8]], -1), actions[:, :-1], params, 0.02)
+    assert_allclose(dbm.to_state13(again), states[:, 1:], atol=1e-9)
+    assert_allclose(states[:, 0, 7], actions[:, 0, 0])  # starts rolling at the first command's speed
+
+
+def test_synthesise_writes_a_labelled_deterministic_corpus(tmp_path):
+    terrains = synth.parse_params([f"road={params_file(tmp_path, 'a')}",
+                                   str(params_file(tmp_path, 'grass', cornering_stiffness_rear=200.0))])
+    assert [t.terrain for t in terrains] == ["road", "grass"]
+    one = synth.synthesise(tmp_path / "one", terrains, config=SMALL, seed=4, show_progress=False)
+    two = synth.synthesise(tmp_path / "two", terrains, config=SMALL, seed=4, show_progress=False)
+    other = synth.synthesise(tmp_path / "three", terrains, config=SMALL, seed=5, show_progress=False)
+    assert one["manifest_hash"] == two["manifest_hash"] != other["manifest_hash"]
+    corpus = open_corpus(tmp_path / "one")
+    assert corpus.n_trajectories == 6 and corpus.steps == 100 and one["windows"] == 6 * 70
+    assert corpus.manifest["metadata"]["generator"] == synth.GENERATOR
+    assert list(corpus.labels("terrain")) == ["road"] * 3 + ["grass"] * 3
+    assert set(corpus.labels("model")) == {"synthetic"}
+    assert set(one["coverage"]) == {"road", "grass"}
+
+
+def test_cli_summary_and_bad_params(tmp_path, capsys):
+    parser = argparse.ArgumentParser()
+    synth.add_arguments(parser)
+    path = params_file(tmp_path, "road")
+    assert synth.run(parser.parse_args(["--params", str(path), "--out", str(tmp_path / "c"), "--windows", "100",
+                                        "--seconds", "2", "--history", "20", "--horizon", "10", "--no-progress",
+                                        "--plot", str(tmp_path / "c.png"), "--json"])) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["trajectories"] == 2 and (tmp_path / "c.png").stat().st_size > 0
+    with pytest.raises(ValueError, match="missing.yaml"):
+        synth.parse_params([str(tmp_path / "missing.yaml")])
+    (tmp_path / "bad.yaml").write_text("mass: -1\n")
+    with pytest.raises(ValueError, match="bad.yaml"):
+        synth.parse_params([str(tmp_path / "bad.yaml")])
+    with pytest.raises(ValueError, match="twice"):
+        synth.parse_params([str(path), f"road={path}"])
