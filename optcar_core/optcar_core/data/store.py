@@ -56,6 +56,7 @@ __all__ = [
     "open_corpus",
     "content_hash",
     "file_sha256",
+    "concat_corpora",
 ]
 
 FORMAT = "optcar-trajectory-corpus"
@@ -716,3 +717,98 @@ def open_corpus(path: str | os.PathLike, *, verify: bool = False, allow_incomple
     if manifest.get("n_trajectories", offset) != offset:
         raise CorpusError(f"{where}: manifest field 'n_trajectories' is {manifest['n_trajectories']}, the shards hold {offset}")
     return Corpus(path, manifest, tuple(shards))
+
+
+# --- concatenating corpora ----------------------------------------------------------------------
+
+_CONCAT_GENERATOR = "concat_corpora"
+_MISSING_STRING = "unknown"
+
+
+def _concat_schema(corpora: list[Corpus]) -> dict[str, str]:
+    """Label name -> ``"string"``, ``"int"`` or ``"float"`` of the concatenation (``source`` excluded).
+
+    A label missing from some source is filled with ``"unknown"`` (strings) or NaN there, so a
+    numeric label missing anywhere is float; a label that is a string in one source and numeric in
+    another is an error naming both.
+    """
+    kinds: dict[str, tuple[str, Corpus]] = {}
+    schema: dict[str, str] = {}
+    for c in corpora:
+        for name, spec in c.manifest["labels"].items():
+            if name == "source":
+                continue
+            kind = "string" if spec["kind"] == "string" else ("float" if np.dtype(spec["dtype"]).kind == "f" else "int")
+            if name in kinds and (kinds[name][0] == "string") != (kind == "string"):
+                first, where = kinds[name]
+                what = {True: "strings", False: "numbers"}
+                raise ValueError(f"concat_corpora: label {name!r} holds {what[first == 'string']} in {where.path} "
+                                 f"but {what[kind == 'string']} in {c.path}")
+            kinds.setdefault(name, (kind, c))
+            schema[name] = "float" if schema.get(name) == "float" else kind
+    for name in schema:
+        if schema[name] == "int" and any(name not in c.manifest["labels"] for c in corpora):
+            schema[name] = "float"  # NaN where it is missing
+    return schema
+
+
+def concat_corpora(sources: list[str | os.PathLike | Corpus] | tuple[str | os.PathLike | Corpus, ...],
+                   out: str | os.PathLike, *,
+                   overwrite: bool = False, shard_trajectories: int = 1024) -> Corpus:
+    """Write one corpus at ``out`` holding every trajectory of ``sources``, source by source, in order.
+
+    - ``T`` is the longest source's; a trajectory of a shorter source keeps its valid length ``L``
+      and is padded past it (``CorpusWriter.add(lengths=...)``).
+    - Labels are the union of the sources' labels; where a source lacks one, a string label is
+      ``"unknown"`` and a numeric one NaN (a numeric label missing from some source is stored as
+      float64 everywhere). The label ``source`` names each trajectory's source directory (as given;
+      it replaces a ``source`` label of the sources).
+    - The metadata records ``generator: "concat_corpora"``, ``dt`` and ``sources``: per source its
+      ``path``, ``resolved`` path, ``manifest_hash``, ``n_trajectories``, ``steps`` and metadata.
+
+    Sources of different ``dt`` are an error naming both, and so is ``out`` being a source.
+    Returns the written corpus, opened.
+    """
+    if isinstance(sources, (str, os.PathLike, Corpus)):
+        sources = [sources]
+    corpora = [s if isinstance(s, Corpus) else open_corpus(s) for s in sources]
+    if not corpora:
+        raise ValueError("concat_corpora: no source corpus given")
+    out = Path(out)
+    for c in corpora:
+        if c.path.resolve() == out.resolve():
+            raise ValueError(f"concat_corpora: the output {out} is also a source corpus")
+        if not math.isclose(c.dt, corpora[0].dt, rel_tol=1e-9, abs_tol=0.0):
+            raise ValueError(f"concat_corpora: corpus {corpora[0].path} has dt = {corpora[0].dt} s but corpus "
+                             f"{c.path} has dt = {c.dt} s; resample one of them first")
+    steps = max((c.steps for c in corpora if c.n_trajectories), default=None)
+    schema = _concat_schema(corpora)
+    metadata = {"generator": _CONCAT_GENERATOR, "dt": corpora[0].dt,
+                "sources": [{"path": os.fspath(c.path), "resolved": str(c.path.resolve()),
+                             "manifest_hash": c.manifest_hash, "n_trajectories": c.n_trajectories,
+                             "steps": c.steps, "metadata": c.metadata} for c in corpora]}
+    with CorpusWriter(out, shard_trajectories=shard_trajectories, metadata=metadata, overwrite=overwrite) as w:
+        for c in corpora:
+            vocab = {name: np.array(c.vocabulary(name), dtype=str) for name in c.label_names
+                     if c.manifest["labels"][name]["kind"] == "string"}
+            for shard in c.shards:
+                for lo in range(0, shard.n, shard_trajectories):  # bounded memory for large shards
+                    hi = min(shard.n, lo + shard_trajectories)
+                    n = hi - lo
+                    states = np.zeros((n, steps, STATE_DIM), dtype=np.float32)
+                    actions = np.zeros((n, steps, ACTION_DIM), dtype=np.float32)
+                    states[:, :c.steps] = shard.states[lo:hi]
+                    actions[:, :c.steps] = shard.actions[lo:hi]
+                    lengths = (np.full(n, c.steps, dtype=np.int64) if shard.lengths is None
+                               else np.asarray(shard.lengths[lo:hi], dtype=np.int64))
+                    labels: dict[str, object] = {"source": np.full(n, os.fspath(c.path))}
+                    for name, kind in schema.items():
+                        if name not in c.manifest["labels"]:
+                            labels[name] = np.full(n, _MISSING_STRING) if kind == "string" else np.full(n, np.nan)
+                            continue
+                        values = np.asarray(shard.labels[name][lo:hi])
+                        if kind == "string":
+                            values = vocab[name][values] if n else np.zeros(0, dtype=str)
+                        labels[name] = values.astype(np.float64) if kind == "float" else values
+                    w.add(states, actions, labels=labels, lengths=lengths)
+    return open_corpus(out)
