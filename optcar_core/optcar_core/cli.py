@@ -6,6 +6,11 @@
     optcar demo                         drive the figure-8 in the hardware-free world and plot it
     optcar eval open-loop --model CKPT  prediction errors of checkpoints on corpus windows, side by side
     optcar bag to-dataset BAG --out DIR recorded driving (rosbag2) -> a corpus; optcar bag info BAG
+    optcar collect --terrain T --out BAG  drive the terrain plant with a data-collection policy
+    optcar sysid --data BAG|DIR --out P   identify the DBM's terrain parameters (least squares)
+    optcar synth --params P --out DIR     targeted synthetic rollouts of identified DBMs
+    optcar finetune --init CKPT --data DIR... --recipe R --out CKPT   fine-tuning recipes
+    optcar adapt --bags DIR --init CKPT --out DIR   the whole specialisation chain, with a report
 
 Every long-running subcommand shows a progress bar on stderr and ends with a summary; with
 ``--json`` the summary is one JSON object on stdout. Each subcommand lives in its own module with
@@ -30,6 +35,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("optcar_core.eval.cli", "evaluate trained models (open-loop prediction errors)"),
     "bag": ("optcar_core.bag_cli", "rosbag2 bags: to-dataset (recorded driving -> corpus), info"),
     "replay": ("optcar_core.eval.replay", "offline evaluation along a recorded bag: open-loop errors, would-be commands"),
+    "collect": ("optcar_core.collect", "drive the terrain plant with a data-collection policy into a bag"),
+    "sysid": ("optcar_core.sysid", "identify the DBM's terrain parameters from recorded driving"),
+    "synth": ("optcar_core.synth", "targeted synthetic rollouts of identified DBMs -> a corpus"),
+    "finetune": ("optcar_core.finetune", "fine-tune a pretrained model with a named recipe"),
+    "adapt": ("optcar_core.adapt", "bags -> sysid -> synthetic data -> fine-tuning -> report, in one command"),
 }
 
 

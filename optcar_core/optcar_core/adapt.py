@@ -1,0 +1,482 @@
+"""``optcar adapt``: the whole specialisation chain of the paper's section 4.3 in one command.
+
+    optcar adapt --bags DIR --init CKPT --recipe ft-rs --out DIR [--vehicle target] [--epochs N]
+                 [--synth-windows N] [--holdout 0.2] [--device D] [--json]
+
+Stages, each recorded in ``OUT/adapt.json`` when it completes, so that running the same command
+again after an interruption continues where it stopped (the fine-tuning itself resumes from its
+last completed epoch):
+
+1. ``datasets``: every bag under ``--bags`` (a rosbag2 directory or an ``.mcap`` file, searched
+   recursively) is grouped by terrain: the ``optcar.terrain_name``/``optcar.terrain`` entry that
+   ``optcar collect`` writes into the bag's metadata, else the name of the folder holding the bag
+   below ``--bags``. Each terrain's bags become one corpus (``bags_to_dataset``, with the init
+   model's M and N), split in time: the last ``holdout`` share of each terrain's trajectories is
+   held out for the report, and the one trajectory before them is dropped, since trajectories cut
+   from one drive overlap by M + N states.
+2. ``sysid``: per terrain, the DBM's terrain parameters are fitted on the training part
+   (``optcar sysid``), with a plot of the fit.
+3. ``synth``: targeted rollouts of the identified DBMs (``optcar synth``), when the recipe uses them.
+   A terrain whose fit is worse than the vehicle prior in 1-s open loop uses the prior, with a warning.
+4. ``finetune``: the recipe (``optcar finetune``) from ``--init`` on the training data.
+5. ``report``: open-loop errors of the initial and the adapted model on the held-out real
+   trajectories, per terrain; ``OUT/report.md`` with the sysid fits, the loss curve and the
+   open-loop comparison as plots.
+
+Bad input is reported, not fatal, where going on is sound: a terrain with less than
+``warn_minutes`` of usable driving gets a warning; one whose bags give no usable segment, or too
+little for system identification, is left out of that stage with a warning; only no usable data
+at all, or a model that cannot be loaded, stops the chain.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime as _dt
+import json
+import os
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import __version__
+from .bags import BagError, open_bag
+from .data.from_bag import ToDatasetConfig, bags_to_dataset
+from .data.store import CorpusWriter, concat_corpora, open_corpus
+from .dynamics import dbm
+from .summary import emit, format_table
+
+__all__ = ["AdaptConfig", "STAGES", "AdaptError", "find_bags", "bag_terrain", "adapt", "add_arguments", "run"]
+
+STAGES = ("datasets", "sysid", "synth", "finetune", "report")
+STATE_FILE = "adapt.json"
+STATE_VERSION = 1
+
+
+class AdaptError(ValueError):
+    """The chain cannot go on; the message names the input at fault."""
+
+
+@dataclass(frozen=True)
+class AdaptConfig:
+    recipe: str = "ft-rs"
+    vehicle: str = "target"          # DBM YAML: the fixed parameters and the sysid prior
+    holdout: float = 0.2             # share of each terrain's real trajectories held out for the report
+    warn_minutes: float = 4.0        # less usable driving than this per terrain gets a warning
+    synth_windows: int = 400_000     # over all terrains (the paper's 400K)
+    epochs: int | None = None        # None: the recipe's (200)
+    windows_per_epoch: int | None = None
+    batch_size: int | None = None
+    eval_max_windows: int = 20_000
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.holdout < 0.9:
+            raise ValueError(f"AdaptConfig.holdout must be in (0, 0.9), got {self.holdout!r}")
+        if self.synth_windows < 1:
+            raise ValueError(f"AdaptConfig.synth_windows must be positive, got {self.synth_windows!r}")
+
+
+# --- inputs -------------------------------------------------------------------------------------------
+
+
+def _is_bag(path: Path) -> bool:
+    return (path.is_dir() and ((path / "metadata.yaml").is_file() or any(path.glob("*.mcap")))) or \
+        (path.is_file() and path.suffix == ".mcap")
+
+
+def find_bags(root: str | os.PathLike) -> list[Path]:
+    """Every bag below ``root`` (``root`` itself may be one), sorted."""
+    root = Path(root)
+    if not root.exists():
+        raise AdaptError(f"--bags {root}: no such directory")
+    if _is_bag(root):
+        return [root]
+    found: list[Path] = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        here = Path(dirpath)
+        if _is_bag(here):
+            found.append(here)
+            dirnames.clear()
+            continue
+        found += [here / f for f in filenames if f.endswith(".mcap")]
+        dirnames.sort()
+    if not found:
+        raise AdaptError(f"--bags {root}: no rosbag2 bag (a directory with metadata.yaml or an .mcap file) in it")
+    return sorted(found)
+
+
+def bag_terrain(bag: Path, root: Path) -> str:
+    """The bag's terrain: its recorded ``optcar.terrain_name``/``optcar.terrain``, else its folder below ``root``."""
+    try:
+        with open_bag(bag) as b:
+            data = b.custom_data
+    except BagError:
+        data = {}
+    for key in ("optcar.terrain_name", "optcar.terrain"):
+        if data.get(key):
+            return Path(data[key]).stem if data[key].endswith((".yaml", ".yml")) else data[key]
+    parent = bag.parent if bag.is_file() or bag != root else bag
+    if parent.resolve() != root.resolve():
+        return parent.relative_to(root).parts[0]
+    raise AdaptError(f"bag {bag}: its terrain is unknown: no optcar.terrain in its metadata (optcar collect writes "
+                     f"it) and it is not in a per-terrain folder of {root} (put it in {root}/<terrain>/)")
+
+
+# --- state ------------------------------------------------------------------------------------------------
+
+
+class _State:
+    """``OUT/adapt.json``: the inputs and each completed stage's outputs, rewritten atomically."""
+
+    def __init__(self, out: Path, inputs: dict[str, Any]):
+        self.path = out / STATE_FILE
+        self.data: dict[str, Any] = {"version": STATE_VERSION, "inputs": inputs, "stages": {}, "warnings": []}
+        if self.path.is_file():
+            old = json.loads(self.path.read_text())
+            if old.get("version") != STATE_VERSION or old.get("inputs") != inputs:
+                raise AdaptError(f"{self.path}: an earlier adapt run with other inputs ({old.get('inputs')}) is in "
+                                 f"{out}; use another --out, or remove it to start over")
+            self.data = old
+
+    def done(self, stage: str) -> dict[str, Any] | None:
+        return self.data["stages"].get(stage)
+
+    def complete(self, stage: str, result: dict[str, Any], warnings: list[str]) -> None:
+        self.data["stages"][stage] = result
+        self.data["warnings"] += [f"{stage}: {w}" for w in warnings]
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.data, indent=1, default=str))
+        tmp.replace(self.path)
+
+
+def _say(message: str, quiet: bool) -> None:
+    if not quiet:
+        print(f"optcar adapt: {message}", flush=True, file=__import__("sys").stderr)
+
+
+# --- stages ---------------------------------------------------------------------------------------------------
+
+
+def _copy_trajectories(corpus, indices: np.ndarray, out: Path, metadata: dict[str, Any]) -> None:
+    lengths = corpus.lengths()
+    with CorpusWriter(out, metadata=metadata, overwrite=True) as writer:
+        for i in indices:
+            states, actions = corpus.trajectory(int(i))
+            writer.add(states[None], actions[None], lengths=lengths[[int(i)]],
+                       labels={name: corpus.labels(name)[[int(i)]] for name in corpus.label_names})
+
+
+def _stage_datasets(bags_root: Path, out: Path, cfg: AdaptConfig, history: int, horizon: int, quiet: bool
+                    ) -> tuple[dict[str, Any], list[str]]:
+    warnings: list[str] = []
+    groups: dict[str, list[Path]] = defaultdict(list)
+    for bag in find_bags(bags_root):
+        groups[bag_terrain(bag, bags_root)].append(bag)
+    to_dataset = ToDatasetConfig(history=history, horizon=horizon, steps=max(500, history + horizon + 1))
+    terrains: dict[str, Any] = {}
+    for terrain, bags in sorted(groups.items()):
+        _say(f"datasets: {terrain}: {len(bags)} bag(s)", quiet)
+        whole = out / "real" / f"{terrain}.all"
+        try:
+            summary = bags_to_dataset(bags, whole, terrain=terrain, config=to_dataset, overwrite=True,
+                                      show_progress=not quiet)
+        except BagError as exc:
+            warnings.append(f"{terrain}: no usable driving, left out: {exc}")
+            continue
+        minutes = summary["kept_seconds"] / 60.0
+        if minutes < cfg.warn_minutes:
+            warnings.append(f"{terrain}: only {minutes:.1f} min of usable driving (the paper uses 5 min per "
+                            f"terrain; at least {cfg.warn_minutes:g} min is advised)")
+        corpus = open_corpus(whole)
+        n = corpus.n_trajectories
+        order = np.lexsort((corpus.labels("start_s"), corpus.labels("segment")))  # time order
+        n_held = int(round(cfg.holdout * n))
+        if n < 3 or n_held == 0:
+            warnings.append(f"{terrain}: {n} trajectories, too few to hold any out; all are used for training "
+                            f"and none for this terrain's report")
+            train_idx, held_idx = order, order[:0]
+        else:
+            train_idx, held_idx = order[:n - n_held - 1], order[n - n_held:]
+        meta = dict(corpus.manifest["metadata"])
+        _copy_trajectories(corpus, np.sort(train_idx), out / "real" / terrain, {**meta, "split": "train"})
+        if held_idx.size:
+            _copy_trajectories(corpus, np.sort(held_idx), out / "heldout" / terrain, {**meta, "split": "heldout"})
+        terrains[terrain] = {"bags": [str(b) for b in bags], "minutes": minutes, "trajectories": n,
+                             "train": str(out / "real" / terrain), "train_trajectories": int(train_idx.size),
+                             "heldout": str(out / "heldout" / terrain) if held_idx.size else None,
+                             "heldout_trajectories": int(held_idx.size), "windows": summary["stored_windows"]}
+    if not terrains:
+        raise AdaptError(f"--bags {bags_root}: no terrain gave usable driving:\n  " + "\n  ".join(warnings))
+    return {"terrains": terrains}, warnings
+
+
+def _stage_sysid(datasets: dict[str, Any], out: Path, cfg: AdaptConfig, quiet: bool) -> tuple[dict[str, Any], list[str]]:
+    from . import sysid
+
+    warnings: list[str] = []
+    prior = dbm.load_params(cfg.vehicle)
+    (out / "sysid").mkdir(parents=True, exist_ok=True)
+    results: dict[str, Any] = {}
+    for terrain, info in datasets["terrains"].items():
+        _say(f"sysid: {terrain}", quiet)
+        try:
+            segments = sysid.load_segments([info["train"]])
+            result = sysid.identify(segments, prior, source=f"{terrain} ({info['train']})")
+        except ValueError as exc:
+            warnings.append(f"{terrain}: system identification impossible, no synthetic data for it: {exc}")
+            continue
+        warnings += [f"{terrain}: {w}" for w in result.warnings]
+        params_path = out / "sysid" / f"{terrain}.yaml"
+        dbm.save_params(result.params, params_path,
+                        header=sysid.params_header(result, data=info["train"], vehicle=cfg.vehicle))
+        plot = sysid.plot_fit(result, segments, out / "sysid" / f"{terrain}.png")
+        before, after = result.open_loop_rmse_before, result.open_loop_rmse_after
+        use_fit = after["position"] <= before["position"]
+        if not use_fit:
+            warnings.append(f"{terrain}: the fit predicts 1-s positions worse than the prior "
+                            f"({before['position']:.3f} -> {after['position']:.3f} m); synth uses the prior")
+            dbm.save_params(prior, out / "sysid" / f"{terrain}.synth.yaml",
+                            header=f"the prior ({cfg.vehicle}): the fit of {terrain} was worse in open loop")
+        results[terrain] = {"params": str(params_path), "plot": str(plot), "converged": result.converged,
+                            "used_for_synth": str(params_path if use_fit else out / "sysid" / f"{terrain}.synth.yaml"),
+                            "one_step_rmse_before": result.one_step_rmse_before,
+                            "one_step_rmse_after": result.one_step_rmse_after,
+                            "open_loop_rmse_before": before, "open_loop_rmse_after": after,
+                            "identified": {k: getattr(result.params, k) for k in sysid.IDENTIFIED_PARAMS},
+                            "prior": {k: getattr(prior, k) for k in sysid.IDENTIFIED_PARAMS},
+                            "warnings": result.warnings}
+    return {"terrains": results}, warnings
+
+
+def _stage_synth(sysid_out: dict[str, Any], out: Path, cfg: AdaptConfig, history: int, horizon: int, quiet: bool
+                 ) -> tuple[dict[str, Any], list[str]]:
+    from . import synth
+
+    if not sysid_out["terrains"]:
+        return {"corpus": None}, ["no terrain was identified: fine-tuning goes on without synthetic data"]
+    items = [f"{t}={r['used_for_synth']}" for t, r in sysid_out["terrains"].items()]
+    _say(f"synth: {len(items)} terrain(s), {cfg.synth_windows:,} windows", quiet)
+    config = synth.SynthConfig(windows=cfg.synth_windows, history=history, horizon=horizon)
+    summary = synth.synthesise(out / "synth", synth.parse_params(items), config=config, seed=cfg.seed, overwrite=True,
+                               show_progress=not quiet)
+    return {"corpus": str(out / "synth"), "windows": summary["windows"], "coverage": summary["coverage"]}, []
+
+
+def _stage_finetune(datasets: dict[str, Any], synth_out: dict[str, Any] | None, init: Path, out: Path,
+                    cfg: AdaptConfig, device: str, quiet: bool) -> tuple[dict[str, Any], list[str]]:
+    from .finetune import RECIPES, finetune
+
+    recipe = RECIPES[cfg.recipe]
+    warnings: list[str] = []
+    terrains = datasets["terrains"]
+    if recipe.name == "specialist":
+        if "road" not in terrains:
+            raise AdaptError(f"recipe specialist trains on road data only, and --bags has none "
+                             f"(terrains: {', '.join(terrains)})")
+        real = [terrains["road"]["train"]]
+    else:
+        real = [t["train"] for t in terrains.values()]
+    data = real + ([synth_out["corpus"]] if synth_out and synth_out.get("corpus") and recipe.uses_synthetic else [])
+    if recipe.uses_synthetic and len(data) == len(real):
+        warnings.append(f"recipe {recipe.name}: no synthetic data could be made; it trains on real data only")
+        recipe_name = "ft-r" if recipe.name == "ft-rs" else recipe.name
+    else:
+        recipe_name = recipe.name
+    overrides = {k: v for k, v in (("epochs", cfg.epochs), ("windows_per_epoch", cfg.windows_per_epoch),
+                                   ("batch_size", cfg.batch_size), ("seed", cfg.seed)) if v is not None}
+    model = out / "model.pt"
+    resume = model.is_file() and model.with_name(model.name + ".train-state.pt").is_file()
+    _say(f"finetune: recipe {recipe_name} on {len(data)} corpus(es){' (resuming)' if resume else ''}", quiet)
+    summary = finetune(init=init, data=data, out=model, recipe=recipe_name, overrides=overrides, resume=resume,
+                       device=device, quiet=quiet)
+    return {"model": str(model), "recipe": recipe_name, "data": data, "summary": summary}, warnings
+
+
+def _stage_report(datasets: dict[str, Any], sysid_out: dict[str, Any], synth_out: dict[str, Any] | None,
+                  ft: dict[str, Any], init: Path, out: Path, cfg: AdaptConfig, device: str, quiet: bool,
+                  warnings_so_far: list[str]) -> tuple[dict[str, Any], list[str]]:
+    from .eval.open_loop import evaluate_open_loop, plot_open_loop
+
+    warnings: list[str] = []
+    held = [t["heldout"] for t in datasets["terrains"].values() if t["heldout"]]
+    evaluation = None
+    if not held:
+        warnings.append("no held-out real trajectories: the report has no open-loop comparison")
+    else:
+        data = Path(held[0]) if len(held) == 1 else out / "heldout" / "all"
+        if len(held) > 1:
+            concat_corpora([Path(h) for h in held], data, overwrite=True)
+        initial = out / "initial.pt"   # a link-free copy so that the names in the report read initial / adapted
+        if not initial.is_file():
+            initial.write_bytes(Path(init).read_bytes())
+        adapted = out / "adapted.pt"
+        adapted.write_bytes(Path(ft["model"]).read_bytes())
+        _say("report: open-loop errors on the held-out real trajectories", quiet)
+        evaluation = evaluate_open_loop([initial, adapted], data, by_label=("terrain",), device=device,
+                                        max_windows=cfg.eval_max_windows, seed=cfg.seed)
+        plot_open_loop(evaluation, out / "open_loop.png")
+    report = out / "report.md"
+    report.write_text(_markdown(datasets, sysid_out, synth_out, ft, init, evaluation, cfg,
+                                warnings_so_far + warnings))
+    return {"report": str(report), "open_loop": _headline(evaluation) if evaluation else None}, warnings
+
+
+# --- report ---------------------------------------------------------------------------------------------------
+
+
+def _headline(evaluation: dict[str, Any]) -> dict[str, Any]:
+    """Per model: the overall errors and the per-terrain ones."""
+    out: dict[str, Any] = {}
+    for entry in evaluation["checkpoints"]:
+        out[entry["name"]] = {"overall": entry["overall"],
+                              "terrain": {k: v for k, v in entry.get("labels", {}).get("terrain", {}).items()}}
+    return out
+
+
+def _fmt(v: Any) -> str:
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def _table(rows: list[dict[str, Any]], columns: list[str]) -> str:
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(_fmt(r.get(c, "")) for c in columns) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _markdown(datasets, sysid_out, synth_out, ft, init, evaluation, cfg: AdaptConfig, warnings: list[str]) -> str:
+    rel = lambda p: os.path.basename(str(p))  # noqa: E731 - the plots sit next to the report
+    parts = [f"# optcar adapt: recipe {ft['recipe']}", "",
+             f"{_dt.datetime.now(_dt.timezone.utc):%Y-%m-%d %H:%M} UTC, optcar {__version__}. Initial model: "
+             f"`{init}`. Adapted model: `{ft['model']}`.", ""]
+    if warnings:
+        parts += ["## Warnings", ""] + [f"- {w}" for w in warnings] + [""]
+    parts += ["## Data", "", _table([{"terrain": t, "minutes": i["minutes"], "train trajectories": i["train_trajectories"],
+                                       "held-out trajectories": i["heldout_trajectories"], "bags": len(i["bags"])}
+                                      for t, i in datasets["terrains"].items()],
+                                     ["terrain", "minutes", "train trajectories", "held-out trajectories", "bags"]), ""]
+    parts += ["## System identification", "",
+              "One-step and 1-second open-loop RMSE on the sysid's own held-out blocks, prior → fit.", ""]
+    rows = []
+    for t, r in sysid_out["terrains"].items():
+        rows.append({"terrain": t, "converged": r["converged"],
+                     "1-step v_lat": f"{r['one_step_rmse_before']['v_lat']:.4f} → {r['one_step_rmse_after']['v_lat']:.4f}",
+                     "1-s position [m]": f"{r['open_loop_rmse_before']['position']:.3f} → "
+                                         f"{r['open_loop_rmse_after']['position']:.3f}",
+                     **{k: f"{v:.4g}" for k, v in r["identified"].items()}})
+    if rows:
+        parts += [_table(rows, list(rows[0])), ""]
+        parts += [f"![sysid {t}](sysid/{rel(r['plot'])})" for t, r in sysid_out["terrains"].items()] + [""]
+    if synth_out and synth_out.get("corpus"):
+        parts += ["## Synthetic data", "", f"{synth_out['windows']:,} windows in `{synth_out['corpus']}`.", "",
+                  _table([{"terrain": t, **c} for t, c in synth_out["coverage"].items()],
+                         ["terrain", "trajectories", "speed_p50", "speed_max", "above_6_m_s", "slip_p95_rad"]), ""]
+    s = ft["summary"]
+    trainer = s.get("train", s)
+    first, last = trainer.get("first") or {}, trainer.get("last") or {}
+    parts += ["## Fine-tuning", "", f"Recipe `{ft['recipe']}` on {len(ft['data'])} corpus(es); "
+              f"train loss {_fmt(first.get('train_loss'))} (epoch 1) → {_fmt(last.get('train_loss'))} "
+              f"(epoch {last.get('epoch')}).", ""]
+    loss_png = Path(ft["model"] + ".loss.png")
+    if loss_png.is_file():
+        parts += [f"![loss curve]({rel(loss_png)})", ""]
+    if evaluation:
+        parts += ["## Open-loop error on held-out real trajectories", "",
+                  f"{evaluation['windows']:,} windows; initial vs adapted model, all terrains and per terrain.", ""]
+        keys = [k for k in ("ade_pos_10", "ade_pos_25", "ade_pos_50", "fde_pos_50", "fde_yaw_50")
+                if k in evaluation["checkpoints"][0]["overall"]]
+        rows = []
+        for entry in evaluation["checkpoints"]:
+            rows.append({"model": entry["name"], "terrain": "all", **{k: entry["overall"][k] for k in keys}})
+            for t, g in entry.get("labels", {}).get("terrain", {}).items():
+                rows.append({"model": entry["name"], "terrain": t, **{k: g.get(k) for k in keys}})
+        parts += [_table(rows, ["model", "terrain", *keys]), "", "![open-loop](open_loop.png)", ""]
+    return "\n".join(parts)
+
+
+# --- the chain ------------------------------------------------------------------------------------------------
+
+
+def adapt(*, bags: str | os.PathLike, init: str | os.PathLike, out: str | os.PathLike,
+          config: AdaptConfig = AdaptConfig(), device: str = "auto", quiet: bool = False) -> dict[str, Any]:
+    """Run (or continue) the chain; returns the summary with each stage's result and all warnings."""
+    from .finetune import RECIPES
+    from .models.checkpoint import load_checkpoint
+
+    if config.recipe not in RECIPES:
+        raise AdaptError(f"--recipe {config.recipe!r}: one of {', '.join(RECIPES)}")
+    started = time.perf_counter()
+    bags, init, out = Path(bags), Path(init), Path(out)
+    model, _ = load_checkpoint(init, expect_arch=RECIPES[config.recipe].arch)
+    history, horizon = model.config.history, model.config.horizon
+    out.mkdir(parents=True, exist_ok=True)
+    inputs = {"bags": str(bags.resolve()), "init": str(init.resolve()), **dataclasses.asdict(config)}
+    state = _State(out, inputs)
+
+    def stage(name: str, fn, *args):
+        done = state.done(name)
+        if done is not None:
+            _say(f"{name}: done earlier, skipped", quiet)
+            return done
+        result, warnings = fn(*args)
+        for w in warnings:
+            _say(f"warning: {name}: {w}", quiet)
+        state.complete(name, result, warnings)
+        return result
+
+    datasets = stage("datasets", _stage_datasets, bags, out, config, history, horizon, quiet)
+    sysid_out = stage("sysid", _stage_sysid, datasets, out, config, quiet)
+    synth_out = None
+    if RECIPES[config.recipe].uses_synthetic:
+        synth_out = stage("synth", _stage_synth, sysid_out, out, config, history, horizon, quiet)
+    ft = stage("finetune", _stage_finetune, datasets, synth_out, init, out, config, device, quiet)
+    report = stage("report", lambda: _stage_report(datasets, sysid_out, synth_out, ft, init, out, config, device,
+                                                   quiet, list(state.data["warnings"])))
+    return {"command": "adapt", "out": str(out), "recipe": ft["recipe"], "model": ft["model"],
+            "report": report["report"], "terrains": sorted(datasets["terrains"]), "open_loop": report["open_loop"],
+            "warnings": state.data["warnings"], "elapsed_s": time.perf_counter() - started,
+            "stages": {k: k in state.data["stages"] for k in STAGES}}
+
+
+# --- command line -------------------------------------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--bags", required=True, type=Path,
+                        help="folder of bags (optcar collect, or recorded; per-terrain subfolders if unlabelled)")
+    parser.add_argument("--init", required=True, type=Path, help="the pretrained checkpoint to specialise")
+    parser.add_argument("--recipe", default="ft-rs", help="ft-r, ft-rs, specialist, anycar-ft-r or ikd-ft-r")
+    parser.add_argument("--out", required=True, type=Path, help="work and report folder (run again to resume)")
+    parser.add_argument("--vehicle", default="target", help="DBM vehicle YAML: fixed parameters and sysid prior")
+    parser.add_argument("--holdout", type=float, default=0.2, help="share of real trajectories held out (0.2)")
+    parser.add_argument("--synth-windows", type=int, default=400_000, help="synthetic windows over all terrains")
+    parser.add_argument("--epochs", type=int, default=None, help="fine-tuning epochs (default: the recipe's 200)")
+    parser.add_argument("--windows-per-epoch", type=int, default=None, help="fine-tuning windows per epoch (0: all)")
+    parser.add_argument("--batch-size", type=int, default=None)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("--quiet", action="store_true", help="no progress output")
+    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+
+
+def run(args: argparse.Namespace) -> int:
+    config = AdaptConfig(recipe=args.recipe, vehicle=args.vehicle, holdout=args.holdout,
+                         synth_windows=args.synth_windows, epochs=args.epochs,
+                         windows_per_epoch=args.windows_per_epoch, batch_size=args.batch_size, seed=args.seed)
+    summary = adapt(bags=args.bags, init=args.init, out=args.out, config=config, device=args.device,
+                    quiet=args.quiet or args.json)
+    rows = []
+    for name, r in (summary["open_loop"] or {}).items():
+        rows.append({"model": name, **{k: f"{v:.4g}" for k, v in r["overall"].items()
+                                       if k in ("ade_pos_10", "ade_pos_50", "fde_pos_50")}})
+    text = (f"adapted with recipe {summary['recipe']} on {', '.join(summary['terrains'])}: {summary['model']}\n"
+            + (format_table(rows, ["model", "ade_pos_10", "ade_pos_50", "fde_pos_50"]) + "\n" if rows else "")
+            + f"report: {summary['report']}\n"
+            + (f"{len(summary['warnings'])} warning(s):\n  " + "\n  ".join(summary["warnings"]) if summary["warnings"] else ""))
+    emit(summary, as_json=args.json, text=text)
+    return 0

@@ -1,0 +1,133 @@
+"""``optcar adapt`` end to end at toy scale: collected bags -> datasets -> sysid -> synth -> fine-tune -> report."""
+
+import argparse
+import json
+import shutil
+
+import pytest
+
+from optcar_core import adapt
+from optcar_core.collect import collect
+from optcar_core.models.checkpoint import load_checkpoint
+from optcar_core.models.fkd import FKDConfig
+from optcar_core.dynamics import dbm
+from optcar_core.synth import SynthConfig, parse_params, synthesise
+from optcar_core.train import TrainConfig, train
+
+TINY = FKDConfig(history=20, horizon=10, d_model=16, heads=2, ff=32, encoder_layers=1, decoder_layers=1)
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    """Two terrains of collected driving (1.5 min each, one in a per-terrain folder without metadata
+    terrain use) and a generalist-ish init: a tiny model pretrained briefly on target-DBM rollouts."""
+    root = tmp_path_factory.mktemp("adapt")
+    bags = root / "bags"
+    collect(bags / "road_a", terrain="road", minutes=1.5, seed=1, show_progress=False)
+    collect(bags / "veg" / "run1", terrain="vegetation_dirt", minutes=1.5, seed=2, show_progress=False)
+    params = root / "target.yaml"
+    dbm.save_params(dbm.load_params(), params)
+    synthesise(root / "pre", parse_params([f"sim={params}"]), seed=9, show_progress=False,
+               config=SynthConfig(windows=4000, seconds=2.0, history=20, horizon=10))
+    init = root / "init.pt"
+    train(TrainConfig(model=TINY, epochs=1, batch_size=256), data=root / "pre", out=init, device="cpu", quiet=True)
+    return root, bags, init
+
+
+def run_cli(argv):
+    parser = argparse.ArgumentParser()
+    adapt.add_arguments(parser)
+    return adapt.run(parser.parse_args(argv))
+
+
+def test_bags_are_grouped_by_recorded_terrain_or_folder(toy, tmp_path):
+    root, bags, _ = toy
+    found = adapt.find_bags(bags)
+    assert [p.name for p in found] == ["road_a", "run1"]
+    assert [adapt.bag_terrain(p, bags) for p in found] == ["road", "vegetation_dirt"]
+    # Without the recorded terrain the folder below --bags names it; at the top level nothing does.
+    plain = tmp_path / "plain"
+    shutil.copytree(found[0], plain / "grass" / "b")
+    meta = plain / "grass" / "b" / "metadata.yaml"
+    meta.write_text("\n".join(line for line in meta.read_text().splitlines() if "optcar." not in line))
+    assert adapt.bag_terrain(plain / "grass" / "b", plain) == "grass"
+    with pytest.raises(adapt.AdaptError, match="terrain is unknown"):
+        adapt.bag_terrain(plain / "grass" / "b", plain / "grass" / "b")
+    with pytest.raises(adapt.AdaptError, match="no such directory"):
+        adapt.find_bags(tmp_path / "missing")
+
+
+def test_adapt_end_to_end_resumes_and_reports(toy, tmp_path, capsys):
+    _, bags, init = toy
+    out = tmp_path / "run"
+    argv = ["--bags", str(bags), "--init", str(init), "--out", str(out), "--recipe", "ft-rs", "--epochs", "2",
+            "--synth-windows", "3000", "--batch-size", "256", "--device", "cpu", "--json"]
+    assert run_cli(argv) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["terrains"] == ["road", "vegetation_dirt"]
+    assert all(summary["stages"].values())
+    # 1.5 min per terrain is under the advised 4 min: each terrain is warned about, and the chain goes on.
+    assert sum("min of usable driving" in w for w in summary["warnings"]) == 2
+    for terrain in ("road", "vegetation_dirt"):
+        assert dbm.load_params(out / "sysid" / f"{terrain}.yaml").mass == dbm.load_params().mass
+        assert (out / "sysid" / f"{terrain}.png").stat().st_size > 0
+    model, meta = load_checkpoint(out / "model.pt")
+    assert model.config.history == TINY.history and meta["epochs"] == 2
+    report = (out / "report.md").read_text()
+    for needle in ("## System identification", "## Synthetic data", "## Fine-tuning",
+                   "## Open-loop error on held-out real trajectories", "open_loop.png", "| adapted | all |"):
+        assert needle in report
+    assert (out / "open_loop.png").stat().st_size > 0
+    errors = summary["open_loop"]
+    assert set(errors) == {"initial", "adapted"}
+    # The init never saw the plant; two epochs on its data must predict the held-out plant driving better.
+    assert errors["adapted"]["overall"]["ade_pos_10"] < errors["initial"]["overall"]["ade_pos_10"]
+
+    # A second run finds every stage done and changes nothing; other inputs in the same folder are refused.
+    stamp = (out / "model.pt").stat().st_mtime_ns
+    assert run_cli(argv) == 0
+    capsys.readouterr()
+    assert (out / "model.pt").stat().st_mtime_ns == stamp
+    with pytest.raises(adapt.AdaptError, match="other inputs"):
+        run_cli([*argv[:-1], "--seed", "3"])
+
+
+def test_an_interrupted_fine_tune_resumes(toy, tmp_path, monkeypatch):
+    """The chain stops inside fine-tuning (after the stages before it are recorded); the rerun skips
+    them and resumes the trainer from its last completed epoch."""
+    _, bags, init = toy
+    out = tmp_path / "run"
+    config = adapt.AdaptConfig(recipe="ft-r", epochs=2, batch_size=256)
+    import optcar_core.finetune as finetune_module
+
+    real = finetune_module.finetune
+    calls = []
+
+    def interrupted(**kwargs):
+        calls.append(kwargs["resume"])
+        if len(calls) == 1:
+            real(**{**kwargs, "overrides": {**kwargs["overrides"], "epochs": 2}, "stop_after_epochs": 1})
+            raise KeyboardInterrupt
+        return real(**kwargs)
+
+    monkeypatch.setattr(finetune_module, "finetune", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        adapt.adapt(bags=bags, init=init, out=out, config=config, device="cpu", quiet=True)
+    state = json.loads((out / "adapt.json").read_text())
+    assert set(state["stages"]) == {"datasets", "sysid"}
+    summary = adapt.adapt(bags=bags, init=init, out=out, config=config, device="cpu", quiet=True)
+    assert calls == [False, True]
+    assert load_checkpoint(out / "model.pt")[1]["epochs"] == 2 and summary["recipe"] == "ft-r"
+
+
+def test_bad_inputs_name_the_problem(toy, tmp_path):
+    _, bags, init = toy
+    with pytest.raises(adapt.AdaptError, match="--recipe"):
+        adapt.adapt(bags=bags, init=init, out=tmp_path / "a", config=adapt.AdaptConfig(recipe="nope"), quiet=True)
+    with pytest.raises(ValueError, match="arch"):
+        adapt.adapt(bags=bags, init=init, out=tmp_path / "b", config=adapt.AdaptConfig(recipe="anycar-ft-r"),
+                    quiet=True)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(adapt.AdaptError, match="no rosbag2 bag"):
+        adapt.adapt(bags=empty, init=init, out=tmp_path / "c", quiet=True)
