@@ -28,5 +28,6 @@ setup(
         "optcar_compose = optcar_ros.compose:main",
         "bag_recorder = optcar_ros.recorder:main",
         "bag_player = optcar_ros.player:main",
+        "optcar_healthcheck = optcar_ros.healthcheck:main",
     ]},
 )
