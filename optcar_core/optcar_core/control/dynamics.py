@@ -249,8 +249,9 @@ class FKDDynamics:
     so that compilation never falls inside a control period. Other shapes still work, eagerly
     recompiled on first use.
 
-    ``autocast`` (e.g. ``torch.bfloat16``, CUDA only) runs the network under ``torch.autocast``; the
-    increments are integrated into poses and velocities in ``dtype``.
+    ``autocast`` (``torch.bfloat16``) runs the network under ``torch.autocast`` on the model's device
+    (CUDA, or a CPU whose bf16 matrix units, such as AMX, make it pay); the increments are integrated
+    into poses and velocities in ``dtype``.
     """
 
     def __init__(self, model: FKD, *, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32,
@@ -262,8 +263,8 @@ class FKDDynamics:
         self.dtype = dtype
         self.model = model.to(device=self.device, dtype=dtype).eval()
         self.dt = float(model.config.dt)
-        if autocast is not None and self.device.type != "cuda":
-            raise ValueError(f"FKDDynamics autocast is for CUDA devices, got device {self.device}")
+        if autocast is not None and autocast not in (torch.bfloat16, torch.float16):
+            raise ValueError(f"FKDDynamics autocast must be torch.bfloat16 or torch.float16, got {autocast}")
         self.autocast = autocast
         self._predict = self._states
         self._encoder = self._context

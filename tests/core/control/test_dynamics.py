@@ -308,24 +308,27 @@ def test_compiled_rollouts_are_warmed_up_at_construction(monkeypatch):
     assert shapes[-1] == (5, 7, 2)
 
 
-def test_fkd_autocast_is_for_cuda_only():
-    with pytest.raises(ValueError, match="autocast is for CUDA"):
-        FKDDynamics(moving_model(), autocast=torch.bfloat16)
+def test_fkd_autocast_takes_a_half_precision_dtype():
+    with pytest.raises(ValueError, match="autocast must be"):
+        FKDDynamics(moving_model(), autocast=torch.float64)
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_fkd_bf16_rollout_stays_close_to_fp32():
+DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA"))]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_fkd_bf16_rollout_stays_close_to_fp32(device):
     """bf16 autocast changes the network's arithmetic only: poses integrate in fp32 and stay within a
     few centimetres of the fp32 rollout over the horizon (bf16 keeps 8 significand bits, ~0.4 % per op)."""
     model = moving_model()
-    fp32 = FKDDynamics(model, device="cuda", dtype=torch.float32)
-    bf16 = FKDDynamics(model, device="cuda", dtype=torch.float32, autocast=torch.bfloat16)
-    history, state = random_history(8, dtype=torch.float32), planar_state(dtype=torch.float32)
-    actions = random_actions(16, SMALL["horizon"], dtype=torch.float32).cuda()
-    a = fp32.rollout(state.cuda(), actions, fp32.prepare(history, state.cuda()))
-    b = bf16.rollout(state.cuda(), actions, bf16.prepare(history, state.cuda()))
+    fp32 = FKDDynamics(model, device=device, dtype=torch.float32)
+    bf16 = FKDDynamics(model, device=device, dtype=torch.float32, autocast=torch.bfloat16)
+    history, state = random_history(8, dtype=torch.float32), planar_state(dtype=torch.float32).to(device)
+    actions = random_actions(16, SMALL["horizon"], dtype=torch.float32).to(device)
+    a = fp32.rollout(state, actions, fp32.prepare(history, state))
+    b = bf16.rollout(state, actions, bf16.prepare(history, state))
     assert b.dtype == torch.float32 and torch.isfinite(b).all()
-    travelled = (a[:, -1, :2] - state[:2].cuda()).norm(dim=-1).max()
+    travelled = (a[:, -1, :2] - state[:2]).norm(dim=-1).max()
     assert (b[..., :2] - a[..., :2]).norm(dim=-1).max() <= 0.05 * travelled + 1e-3
 
 
