@@ -15,7 +15,7 @@ import platform
 import sys
 import time
 from dataclasses import asdict, dataclass
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -258,6 +258,21 @@ def _percentiles(samples_ms: list[float]) -> tuple[float, float]:
     return float(np.percentile(a, 50)), float(np.percentile(a, 99))
 
 
+def _bare_transformer(config: Any, device: torch.device, dtype: torch.dtype) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The issue's yardstick: a plain causal transformer of the decoder's size (``decoder_layers`` blocks of
+    width ``d_model``, ``heads`` heads, feed-forward ``ff``), eager, without the FKD's embeddings, FiLM,
+    head or integration."""
+    layer = torch.nn.TransformerEncoderLayer(config.d_model, config.heads, config.ff, dropout=0.0, batch_first=True,
+                                             norm_first=True)
+    net = torch.nn.TransformerEncoder(layer, config.decoder_layers, enable_nested_tensor=False).to(device, dtype).eval()
+    mask = torch.nn.Transformer.generate_square_subsequent_mask(config.horizon, device=device, dtype=dtype)
+
+    def forward(tokens: torch.Tensor) -> torch.Tensor:
+        n = tokens.shape[1]
+        return net(tokens, mask=mask[:n, :n], is_causal=True)
+    return forward
+
+
 def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: int = 200,
                checkpoint: str | None = None, warmup: int = 10, compile_model: bool = False,
                cuda_graph: bool = False, bf16: bool = False) -> dict[str, object]:
@@ -266,7 +281,8 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     replayed from a CUDA graph when ``cuda_graph``).
 
     ``compile_model`` compiles the rollout model, the cost and MPPI's own math; ``cuda_graph``
-    captures the whole step (CUDA); ``bf16`` runs an FKD network under bf16 autocast (CUDA).
+    captures the whole step (CUDA); ``bf16`` runs an FKD network under bf16 autocast (CUDA, or a CPU
+    with bf16 matrix units such as AMX).
     """
     import dataclasses
 
@@ -279,8 +295,10 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
 
     dev, dtype = torch.device(device), torch.float32
     began = time.perf_counter()
-    if (cuda_graph or bf16) and dev.type != "cuda":
-        raise ValueError("optcar bench mppi: --cuda-graph and --bf16 need a CUDA device")
+    if cuda_graph and dev.type != "cuda":
+        raise ValueError("optcar bench mppi: --cuda-graph needs a CUDA device")
+    if bf16 and model == "dbm":
+        raise ValueError("optcar bench mppi: --bf16 is for the FKD models; the DBM runs in float32")
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     path = Path.figure8(amplitude=8.3)
     start = path.start_pose()
@@ -357,6 +375,11 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
             with torch.cuda.graph(graph):
                 forward_model.rollout(state, actions, context)
             graph_ms = time_forward(graph.replay)
+        bare_ms = None
+        if model != "dbm":
+            bare = _bare_transformer(net.config, dev, dtype)
+            tokens = torch.randn(samples, horizon, net.config.d_model, device=dev, dtype=dtype)
+            bare_ms = time_forward(lambda: bare(tokens))
     p50, p99 = _percentiles(step_ms)
     f50, f99 = _percentiles(forward_ms)
     result: dict[str, object] = {
@@ -365,6 +388,9 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
         "p50_ms": p50, "p99_ms": p99, "model_forward_p50_ms": f50, "model_forward_p99_ms": f99,
         "build_s": built_s, "setup_s": setup_s,
         "step_over_forward_p50": p50 / f50}
+    if bare_ms is not None:
+        b50, _ = _percentiles(bare_ms)
+        result |= {"bare_transformer_p50_ms": b50, "step_over_bare_transformer_p50": p50 / b50}
     if graph_ms is not None:
         g50, g99 = _percentiles(graph_ms)
         result |= {"model_forward_graph_p50_ms": g50, "model_forward_graph_p99_ms": g99}
@@ -418,7 +444,7 @@ def _add_speed_flags(parser: argparse.ArgumentParser) -> None:
                         help="torch.compile the rollout model, the cost and MPPI's math at construction "
                              "(the bare forward figure stays eager)")
     parser.add_argument("--cuda-graph", action="store_true", help="capture the whole MPPI step in a CUDA graph")
-    parser.add_argument("--bf16", action="store_true", help="run the FKD network under bf16 autocast (CUDA)")
+    parser.add_argument("--bf16", action="store_true", help="run the FKD network under bf16 autocast (CUDA, or CPU)")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -467,9 +493,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--min-seconds", type=float, default=0.5, help="length of one timing repeat")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    from . import ddp_scaling  # here, not at the top: ddp_scaling imports hardware() from this module
+
+    ddp_scaling.add_arguments(sub.add_parser("ddp-scaling", help="data-parallel pretraining: windows/s, "
+                                             "efficiency and loss curves vs process count, with a plot"))
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.bench == "ddp-scaling":
+        from . import ddp_scaling
+
+        return ddp_scaling.run(args)
     if args.bench == "mppi-scaling":
         if args.steps < 1 or min(args.samples) < 2 or min(args.horizons) < 1:
             raise ValueError("optcar bench mppi-scaling: --steps >= 1, --samples >= 2 and --horizons >= 1")
