@@ -45,3 +45,23 @@ pwm_output:
     backend: sysfs              # topic | sysfs | pca9685
     watchdog_timeout: 0.1
     sysfs: {root: /sys/class/pwm, chip: 0, esc_channel: 0, servo_channel: 1}
+    mode: drive                 # drive (follow /optcar/cmd) | calibrate (sweep the ESC and servo and fit the maps)
+    calibration:                # mode calibrate only, with odom_ingest running (docs/deployment.md). The ESC sweep
+      # drives ~50 m straight (hold_s at each level, neutral settle_s between), the servo sweep circles of
+      # ~1.3 m radius at servo_effort; stop the car by killing the node (it writes neutral on the way out).
+      output: calibration       # directory: calibration.yaml (the fitted actuation: block, a second --params-file),
+      #                           calibration.png and samples.csv
+      esc_levels: [0.1, 0.2, 0.3, 0.4, 0.5]   # forward efforts, servo at neutral
+      reverse: false            # also sweep reverse_levels (a brake-then-reverse ESC brakes on the first)
+      reverse_levels: [-0.2, -0.3]
+      servo_levels: [-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0]   # unit levels of the servo range
+      servo_effort: 0.15        # ESC effort during the servo holds
+      hold_s: 4.0               # s per level; the last steady_fraction of it is the steady state
+      settle_s: 2.0             # s at neutral before each level and at the end
+      steady_fraction: 0.5
+      max_effort: 0.6           # safety cap: a level beyond it stops the node at start-up
+      wheelbase: 0.54           # m, l_f + l_r of the DBM vehicle (vehicles/target.yaml)
+      min_samples: 10           # steady samples a level needs to count
+      min_speed: 0.2            # m/s; slower counts as "did not move" (deadband)
+      steady_tolerance: 0.05    # drift over the steady window before a "not settled" warning
+      asymmetry_tolerance: 0.03 # left/right steer_max difference before a warning

@@ -14,6 +14,17 @@ The watchdog runs on the steady clock, whatever ``use_sim_time`` says: with no f
 fresh state for ``watchdog_timeout`` seconds both outputs go to neutral, and stay there (re-sent every
 ``neutral_resend`` s) until commands and states flow again. A neutral pulse is stamped with the last
 command's stamp, so a lockstep simulator does not take it for the next step's command.
+
+``mode: calibrate`` (``optcar_core.stack.calibration``; docs/deployment.md) ignores ``/optcar/cmd`` and
+plays the calibration plan instead: ESC effort levels with the servo at neutral, then servo levels at a
+low effort, each held ``calibration.hold_s`` with ``calibration.settle_s`` at neutral between them. The
+plan runs on the odometry clock: the first ``/optcar/state`` is ``t = 0`` and each state (at most one per
+``period``) gets the pulses of the hold active at its stamp, stamped with it, so the lockstep mock
+vehicle under ``use_sim_time`` gets one set of pulses per step, as in drive mode. At the end it sends
+neutral, fits the maps and writes ``calibration.yaml`` (the suggested ``actuation:`` block),
+``calibration.png`` and ``samples.csv`` into ``calibration.output``, then keeps sending neutral. If the
+state goes stale for ``watchdog_timeout`` (steady clock) mid-plan, it goes neutral and aborts with an
+ERROR, writing the samples so far (no calibration.yaml); it does not resume.
 """
 
 from __future__ import annotations
@@ -26,20 +37,45 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from optcar_core.control.pwm import ActuationConfig, Pulses, PwmController
+from optcar_core.stack.calibration import CalibrationConfig, CalibrationRun, format_result, straight_distance
 from optcar_core.stack.watchdog import Watchdog
 
 from .common import STACK_QOS, Diagnostics, run_nodes
-from .convert import ConversionError, message_to_command, odometry_to_sample, pulses_to_message
+from .convert import ConversionError, message_to_command, odometry_to_sample, pulses_to_message, time_to_seconds
 from .params import ParameterError, check_unknown, declare_record, declare_values
 
-__all__ = ["PwmOutputNode", "main", "ACTUATION_RANGES"]
+__all__ = ["PwmOutputNode", "main", "ACTUATION_RANGES", "CALIBRATION_RANGES"]
 
 BACKENDS = ("topic", "sysfs", "pca9685")
+MODES = ("drive", "calibrate")
 ACTUATION_RANGES = {
     **{f"actuation.{m}.pulses.{f}": (500.0, 2500.0) for m in ("esc", "servo") for f in ("neutral_us", "min_us", "max_us")},
     "actuation.esc.v_full": (0.1, 100.0), "actuation.esc.v_reverse": (0.1, 100.0),
     "actuation.esc.slew_us_per_s": (1.0, 1e6), "actuation.servo.steer_max": (0.01, 1.5),
     "actuation.servo.slew_us_per_s": (1.0, 1e6), "actuation.gains.kp": (0.0, 100.0), "actuation.gains.kd": (0.0, 100.0),
+}
+CALIBRATION_RANGES = {
+    "calibration.servo_effort": (0.01, 1.0), "calibration.hold_s": (0.05, 600.0), "calibration.settle_s": (0.01, 600.0),
+    "calibration.steady_fraction": (0.05, 1.0), "calibration.max_effort": (0.01, 1.0),
+    "calibration.wheelbase": (0.05, 5.0), "calibration.min_samples": (2, 1_000_000),
+    "calibration.min_speed": (0.001, 10.0), "calibration.steady_tolerance": (0.001, 1.0),
+    "calibration.asymmetry_tolerance": (0.001, 1.0),
+}
+CALIBRATION_DESCRIPTIONS = {
+    "calibration.esc_levels": "forward ESC efforts in (0, max_effort], each held hold_s with the servo at neutral",
+    "calibration.reverse": "also sweep reverse_levels",
+    "calibration.reverse_levels": "reverse ESC efforts in [-max_effort, 0)",
+    "calibration.servo_levels": "servo unit levels in [-1, 1], each held hold_s at servo_effort",
+    "calibration.servo_effort": "ESC effort during the servo holds",
+    "calibration.hold_s": "[s] per level; the last steady_fraction of it is the steady state",
+    "calibration.settle_s": "[s] at neutral before each level and at the end",
+    "calibration.steady_fraction": "the last this much of each hold is the steady state",
+    "calibration.max_effort": "safety cap: a level beyond it is refused at start-up",
+    "calibration.wheelbase": "[m] l_f + l_r: steering angle = atan(wheelbase * yaw_rate / v_long)",
+    "calibration.min_samples": "steady samples a hold needs to count",
+    "calibration.min_speed": "[m/s] slower is 'did not move' (deadband; no curvature)",
+    "calibration.steady_tolerance": "drift over the steady window, as a fraction of the value, before a warning",
+    "calibration.asymmetry_tolerance": "left/right steer_max difference, as a fraction, before a warning",
 }
 
 
@@ -57,20 +93,39 @@ class PwmOutputNode(Node):
             "pca9685.bus": (1, "I2C bus number (/dev/i2c-N)"), "pca9685.address": (0x40, "I2C address"),
             "pca9685.frequency_hz": (50.0, "PWM frequency [Hz]"), "pca9685.esc_channel": (0, "ESC channel"),
             "pca9685.servo_channel": (1, "servo channel"),
+            "mode": ("drive", "'drive' (follow /optcar/cmd) or 'calibrate' (play the ESC/servo calibration plan)"),
+            "calibration.output": ("calibration", "mode calibrate: directory for calibration.yaml, calibration.png "
+                                                  "and samples.csv (created)"),
         }, ranges={"watchdog_timeout": (0.001, 10.0), "neutral_resend": (0.001, 10.0), "period": (0.001, 1.0),
                    "pca9685.address": (0x03, 0x77), "pca9685.frequency_hz": (24.0, 1526.0)},
             live=("watchdog_timeout",))
         self.params = declare_record(self, ActuationConfig, prefix="actuation.", ranges=ACTUATION_RANGES)
+        self.calibration_params = declare_record(self, CalibrationConfig, prefix="calibration.",
+                                                 descriptions=CALIBRATION_DESCRIPTIONS, ranges=CALIBRATION_RANGES)
         check_unknown(self)
         self.actuation = self.params.read()
         self.backend_name = self.get_parameter("backend").value
         if self.backend_name not in BACKENDS:
             raise ParameterError(f"node 'pwm_output': parameter 'backend' must be one of {', '.join(BACKENDS)}, "
                                  f"got {self.backend_name!r}")
+        self.mode = self.get_parameter("mode").value
+        if self.mode not in MODES:
+            raise ParameterError(f"node 'pwm_output': parameter 'mode' must be one of {', '.join(MODES)}, "
+                                 f"got {self.mode!r}")
         self.period = self.get_parameter("period").value
         self.resend = self.get_parameter("neutral_resend").value
         self._steady = clock
-        self.watchdog = Watchdog(self.get_parameter("watchdog_timeout").value, clock=clock)
+        self.calibration = None
+        if self.mode == "calibrate":
+            self.calibration = CalibrationRun(self.calibration_params.read(), self.actuation, period=self.period)
+            self.calibration_output = self.get_parameter("calibration.output").value
+            if not self.calibration_output:
+                raise ParameterError("node 'pwm_output': parameter 'calibration.output' must name a directory "
+                                     "in mode calibrate")
+            self.calibration_files = {}
+        # calibrate mode watches the state only: there are no commands to wait for
+        channels = ("state",) if self.calibration is not None else ("command", "state")
+        self.watchdog = Watchdog(self.get_parameter("watchdog_timeout").value, channels=channels, clock=clock)
         self.add_on_set_parameters_callback(self._on_set)
         self.pwm = PwmController(self.actuation)
         self.pulses = self.pwm.neutral()
@@ -90,6 +145,12 @@ class PwmOutputNode(Node):
         self.watchdog_trips = 0
         self._last_neutral = -float("inf")
         self.commands = 0
+        if self.calibration is not None:
+            run = self.calibration
+            self.get_logger().info(
+                f"calibrate mode: {len(run.plan)} holds, {run.duration:.1f} s, about "
+                f"{straight_distance(run.plan, self.actuation):.0f} m of straight driving; starts with the first "
+                f"/optcar/state, writes to {self.calibration_output}; /optcar/cmd is ignored")
 
     def _open_hardware(self):
         from optcar_core.hardware import open_backend
@@ -109,17 +170,58 @@ class PwmOutputNode(Node):
                 if not (isinstance(p.value, float) and p.value > 0.0):
                     result.successful, result.reason = False, "watchdog_timeout must be a positive number of seconds"
                     return result
-                self.watchdog = Watchdog(p.value, clock=self._steady)
+                self.watchdog = Watchdog(p.value, channels=self.watchdog.channels, clock=self._steady)
         return result
 
     def on_state(self, msg: Odometry) -> None:
         try:
-            self.v_measured = float(odometry_to_sample(msg).state[7])  # body-frame vx
+            state = odometry_to_sample(msg).state
         except (ConversionError, ValueError):
             return
+        self.v_measured = float(state[7])  # body-frame vx
         self.watchdog.feed("state")
+        if self.calibration is not None:
+            self._calibration_step(msg.header.stamp, float(state[7]), float(state[12]))
+
+    def _calibration_step(self, stamp, v_long: float, yaw_rate: float) -> None:
+        run = self.calibration
+        step = run.update(time_to_seconds(stamp), v_long, yaw_rate)
+        if step.pulses is not None:
+            self.last_stamp = stamp
+            self.pulses = step.pulses
+            self._write(stamp, step.pulses)
+        if step.event == "started":
+            self.holding_neutral = False
+            self.get_logger().info("calibration started")
+        if step.event in ("started", "hold") and step.hold >= 0:
+            h = run.plan[step.hold]
+            self.diagnostics.publish("OK", f"calibrating: hold {step.hold + 1}/{len(run.plan)} {h.kind} "
+                                     f"{h.level:+.2f}", self._values())
+        if step.event == "finished":
+            self.holding_neutral = True
+            result = run.finish()
+            self._save("calibration done")
+            level = "WARN" if result.warnings else "OK"
+            self.diagnostics.publish(level, f"calibration done, {len(result.warnings)} warning(s)", self._values())
+
+    def _save(self, what: str) -> None:
+        run = self.calibration
+        log = self.get_logger()
+        try:
+            self.calibration_files = run.save(self.calibration_output)
+        except (OSError, ValueError) as exc:
+            log.error(f"{what}, but writing to {self.calibration_output} failed: {exc}")
+            return
+        report = format_result(run.result, self.actuation)
+        (log.info if run.state == "done" else log.error)(
+            f"{what}: {', '.join(str(p) for p in self.calibration_files.values())}\n{report}")
+        for warning in run.result.warnings:
+            log.warn(f"calibration: {warning}")
 
     def on_command(self, msg: JointState) -> None:
+        if self.calibration is not None:
+            self.get_logger().warn("calibrate mode: /optcar/cmd ignored", throttle_duration_sec=5.0)
+            return
         try:
             stamp, (v_cmd, steer) = message_to_command(msg)
         except ConversionError as exc:
@@ -141,6 +243,19 @@ class PwmOutputNode(Node):
         if not stale:
             return
         now = self._steady()
+        if self.calibration is not None and self.calibration.running:
+            self.watchdog_trips += 1
+            reason = f"no fresh state for {self.watchdog.timeout} s"
+            self.get_logger().error(f"calibration aborted: {reason}: neutral")
+            self.holding_neutral = True
+            self.pulses = self.pwm.neutral()
+            self.calibration.abort(reason)
+            self.exit_status = 1
+            stamp = self.last_stamp if self.last_stamp is not None else self.get_clock().now().to_msg()
+            self._write(stamp, self.pulses)  # neutral before the (slow) files
+            self._save("calibration aborted, samples so far written")
+            self.diagnostics.publish("ERROR", f"calibration aborted: {reason}", self._values())
+            self._last_neutral = self._steady()
         if not self.holding_neutral:
             self.watchdog_trips += 1
             self.get_logger().warn(f"watchdog: no fresh {' or '.join(stale)} for {self.watchdog.timeout} s: neutral")
@@ -151,7 +266,10 @@ class PwmOutputNode(Node):
             self._last_neutral = now
             stamp = self.last_stamp if self.last_stamp is not None else self.get_clock().now().to_msg()
             self._write(stamp, self.pulses)
-            self.diagnostics.publish("WARN", f"neutral: no fresh {' or '.join(stale)}", self._values())
+            if self.calibration is not None and self.calibration.state == "aborted":
+                self.diagnostics.publish("ERROR", f"calibration aborted: {self.calibration.reason}", self._values())
+            else:
+                self.diagnostics.publish("WARN", f"neutral: no fresh {' or '.join(stale)}", self._values())
 
     def _write(self, stamp, pulses: Pulses) -> None:
         if self.pwm_pub is not None:
@@ -160,8 +278,11 @@ class PwmOutputNode(Node):
             self.hardware.write(pulses)
 
     def _values(self) -> dict:
-        return {"esc_us": self.pulses.esc_us, "servo_us": self.pulses.servo_us, "commands": self.commands,
-                "watchdog_trips": self.watchdog_trips, "backend": self.backend_name}
+        values = {"esc_us": self.pulses.esc_us, "servo_us": self.pulses.servo_us, "commands": self.commands,
+                  "watchdog_trips": self.watchdog_trips, "backend": self.backend_name, "mode": self.mode}
+        if self.calibration is not None:
+            values.update(calibration=self.calibration.state, samples=len(self.calibration.samples))
+        return values
 
     def close(self) -> None:
         """Neutral on the way out, and release the hardware."""
