@@ -273,16 +273,47 @@ def _bare_transformer(config: Any, device: torch.device, dtype: torch.dtype) -> 
     return forward
 
 
+PROFILE_STEPS = 20
+
+
+def _profile_steps(step: Callable[[], object], device: torch.device, path: str) -> dict[str, object]:
+    """``PROFILE_STEPS`` steps under torch.profiler: the op table at ``path`` and a per-step summary."""
+    from torch.profiler import ProfilerActivity, profile
+
+    cuda = device.type == "cuda"
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    with profile(activities=activities) as prof:
+        for _ in range(PROFILE_STEPS):
+            step()
+        if cuda:
+            torch.cuda.synchronize(device)
+    events = prof.key_averages()
+    key = "self_device_time_total" if cuda else "self_cpu_time_total"
+    with open(path, "w") as f:
+        f.write(events.table(sort_by=key, row_limit=60))
+    if cuda:  # device kernels only: what a CUDA graph replays
+        kernels = [e for e in prof.events() if getattr(e, "device_type", None) == torch.autograd.DeviceType.CUDA]
+        per_step = len(kernels) / PROFILE_STEPS
+    else:
+        per_step = sum(e.count for e in events) / PROFILE_STEPS
+    top = sorted(events, key=lambda e: getattr(e, key), reverse=True)[:10]
+    return {"path": path, "steps": PROFILE_STEPS, ("kernels_per_step" if cuda else "ops_per_step"): per_step,
+            "top": [{"name": e.key, "calls_per_step": e.count / PROFILE_STEPS,
+                     "ms_per_step": getattr(e, key) / 1e3 / PROFILE_STEPS} for e in top]}
+
+
 def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: int = 200,
                checkpoint: str | None = None, warmup: int = 10, compile_model: bool = False,
-               cuda_graph: bool = False, bf16: bool = False) -> dict[str, object]:
+               cuda_graph: bool = False, bf16: bool = False, profile: str | None = None) -> dict[str, object]:
     """Latency of whole MPPI steps (sampling, rollout, cost, update, reading the action back) and,
     in the same run, of the bare rollout-model forward for the same K x N batch (eager, fp32; and
     replayed from a CUDA graph when ``cuda_graph``).
 
     ``compile_model`` compiles the rollout model, the cost and MPPI's own math; ``cuda_graph``
     captures the whole step (CUDA); ``bf16`` runs an FKD network under bf16 autocast (CUDA, or a CPU
-    with bf16 matrix units such as AMX).
+    with bf16 matrix units such as AMX).  ``profile`` (a path) runs ``PROFILE_STEPS`` more steps under
+    ``torch.profiler`` after the timing and writes its op table there; the summary gets the ops
+    (device kernels on CUDA) per step and the ten that take the most time.
     """
     import dataclasses
 
@@ -346,6 +377,8 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
         if k >= warmup:
             step_ms.append((t1 - t0) * 1e3)
 
+    profiled = _profile_steps(lambda: controller.step(state, history).action.cpu(), dev, profile) if profile else None
+
     context = forward_model.prepare(history, state)
     actions = torch.zeros((samples, horizon, 2), dtype=dtype, device=dev) + torch.tensor([3.0, 0.05], dtype=dtype,
                                                                                            device=dev)
@@ -388,6 +421,8 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
         "p50_ms": p50, "p99_ms": p99, "model_forward_p50_ms": f50, "model_forward_p99_ms": f99,
         "build_s": built_s, "setup_s": setup_s,
         "step_over_forward_p50": p50 / f50}
+    if profiled is not None:
+        result["profile"] = profiled
     if bare_ms is not None:
         b50, _ = _percentiles(bare_ms)
         result |= {"bare_transformer_p50_ms": b50, "step_over_bare_transformer_p50": p50 / b50}
@@ -467,6 +502,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mp.add_argument("--samples", type=int, default=600)
     mp.add_argument("--horizon", type=int, default=50)
     mp.add_argument("--steps", type=int, default=200, help="timed steps after warm-up (at least 200)")
+    mp.add_argument("--profile", default=None, metavar="TXT",
+                    help="profile 20 more steps with torch.profiler; write the op table here")
     _add_speed_flags(mp)
     mp.add_argument("--json", action="store_true", help="print the summary as one JSON object (last stdout line)")
     bg = sub.add_parser("bag", help="bag -> corpus conversion speed (hours of odometry per minute)")
@@ -525,7 +562,7 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("optcar bench mppi: --samples must be >= 2 and --horizon >= 1")
         result = bench_mppi(model=args.model, device=args.device, samples=args.samples, horizon=args.horizon,
                             steps=args.steps, checkpoint=args.checkpoint, compile_model=args.compile,
-                            cuda_graph=args.cuda_graph, bf16=args.bf16)
+                            cuda_graph=args.cuda_graph, bf16=args.bf16, profile=args.profile)
         text = "\n".join(f"{k}: {v:.3f}" if isinstance(v, float) else f"{k}: {v}"
                          for k, v in result.items() if k != "hardware")
         emit(result, as_json=args.json, text=text)

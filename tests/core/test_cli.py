@@ -59,6 +59,20 @@ def test_bench_mppi_json_has_the_contract_fields(model):
     assert 0 < result["p50_ms"] <= result["p99_ms"]
 
 
+def test_bench_mppi_profile_counts_the_ops_of_a_step(tmp_path):
+    """--profile: 20 more steps under torch.profiler; the FKD step's table names the attention op, and the
+    bare transformer yardstick is timed in the same run."""
+    table = tmp_path / "profile.txt"
+    out = run_optcar("bench", "mppi", "--model", "optcar", "--samples", "8", "--horizon", "5", "--profile", str(table),
+                     "--json")
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    profile = result["profile"]
+    assert profile["steps"] == 20 and profile["ops_per_step"] > 100 and len(profile["top"]) == 10
+    assert all(t["ms_per_step"] >= 0 for t in profile["top"])
+    assert "scaled_dot_product_attention" in table.read_text()
+    assert result["bare_transformer_p50_ms"] > 0 and result["step_over_bare_transformer_p50"] > 0
+
+
 def test_bench_mppi_refuses_fewer_than_200_steps():
     out = run_optcar("bench", "mppi", "--steps", "10", check=False)
     assert out.returncode == 2 and "200" in out.stderr
