@@ -149,10 +149,16 @@ class MockVehicleNode(Node):
                                                     child_frame_id=self.frames[1]))
         if self.steps % 50 == 0:
             self.diagnostics.publish("OK", f"t = {self.vehicle.time:.2f} s", self._values())
+        if self.seconds > 0.0 and self.steps % PROGRESS_STEPS == 0:  # launch_scripts show these as progress
+            self.get_logger().info(f"progress: {self.vehicle.time:.1f} / {self.seconds:.1f} s simulated, "
+                                   f"{self.steps} steps, {self.timeouts} lockstep timeouts")
 
     def _values(self) -> dict:
         return {"time": round(self.vehicle.time, 6), "steps": self.steps, "lockstep_timeouts": self.timeouts,
                 "esc_us": self.vehicle.pulses.esc_us, "servo_us": self.vehicle.pulses.servo_us}
+
+
+PROGRESS_STEPS = 125  # a progress log line every 125 steps (2.5 s simulated at dt = 0.02)
 
 
 def main(args: list[str] | None = None) -> int:
