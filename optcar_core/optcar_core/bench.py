@@ -304,7 +304,8 @@ def _profile_steps(step: Callable[[], object], device: torch.device, path: str) 
 
 def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: int = 200,
                checkpoint: str | None = None, warmup: int = 10, compile_model: bool = False,
-               cuda_graph: bool = False, bf16: bool = False, profile: str | None = None) -> dict[str, object]:
+               cuda_graph: bool = False, bf16: bool = False, profile: str | None = None,
+               plan_rollout: bool = True) -> dict[str, object]:
     """Latency of whole MPPI steps (sampling, rollout, cost, update, reading the action back) and,
     in the same run, of the bare rollout-model forward for the same K x N batch (eager, fp32; and
     replayed from a CUDA graph when ``cuda_graph``).
@@ -359,7 +360,8 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     history = History(state.expand(m, -1).clone(), torch.tensor([[3.0, 0.0]], dtype=dtype, device=dev).expand(m, -1).clone())
     cost = TrackingCost(path, dataclasses.replace(TrackingCostConfig(), v_ref=4.0, horizon=horizon), device=dev,
                         dtype=dtype, compile=compile_model)
-    config = MPPIConfig(samples=samples, horizon=horizon, compile=compile_model, cuda_graph=cuda_graph)
+    config = MPPIConfig(samples=samples, horizon=horizon, compile=compile_model, cuda_graph=cuda_graph,
+                        plan_rollout=plan_rollout)
     controller = MPPI(config, dynamics, cost, device=dev, dtype=dtype)
     built_s = time.perf_counter() - began
     print(f"bench mppi: {model} built (compiled: {compile_model}) in {built_s:.1f} s", file=sys.stderr, flush=True)
@@ -417,7 +419,7 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     f50, f99 = _percentiles(forward_ms)
     result: dict[str, object] = {
         "benchmark": "mppi", "model": model, "weights": source, "device": str(dev), "compile": compile_model,
-        "cuda_graph": cuda_graph, "bf16": bf16, "samples": samples, "horizon": horizon, "steps": steps,
+        "cuda_graph": cuda_graph, "bf16": bf16, "plan_rollout": plan_rollout, "samples": samples, "horizon": horizon, "steps": steps,
         "p50_ms": p50, "p99_ms": p99, "model_forward_p50_ms": f50, "model_forward_p99_ms": f99,
         "build_s": built_s, "setup_s": setup_s,
         "step_over_forward_p50": p50 / f50}
@@ -480,6 +482,9 @@ def _add_speed_flags(parser: argparse.ArgumentParser) -> None:
                              "(the bare forward figure stays eager)")
     parser.add_argument("--cuda-graph", action="store_true", help="capture the whole MPPI step in a CUDA graph")
     parser.add_argument("--bf16", action="store_true", help="run the FKD network under bf16 autocast (CUDA, or CPU)")
+    parser.add_argument("--no-plan-rollout", dest="plan_rollout", action="store_false",
+                        help="report the nominal sample's trajectory instead of rolling the updated plan out "
+                             "again (MPPIConfig.plan_rollout = False): one rollout a step fewer")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -547,7 +552,7 @@ def run(args: argparse.Namespace) -> int:
         rows = bench_mppi_scaling(models=args.models, device=args.device, samples=args.samples,
                                   horizons=args.horizons, base_samples=args.base_samples,
                                   base_horizon=args.base_horizon, steps=args.steps, compile_model=args.compile,
-                                  cuda_graph=args.cuda_graph, bf16=args.bf16)
+                                  cuda_graph=args.cuda_graph, bf16=args.bf16, plan_rollout=args.plan_rollout)
         hw = hardware()
         if args.plot:
             plot_mppi_scaling(rows, args.plot, title=f"MPPI step latency on {hw.get('gpu', hw['cpu'])} ({args.device})")
@@ -562,7 +567,8 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("optcar bench mppi: --samples must be >= 2 and --horizon >= 1")
         result = bench_mppi(model=args.model, device=args.device, samples=args.samples, horizon=args.horizon,
                             steps=args.steps, checkpoint=args.checkpoint, compile_model=args.compile,
-                            cuda_graph=args.cuda_graph, bf16=args.bf16, profile=args.profile)
+                            cuda_graph=args.cuda_graph, bf16=args.bf16, profile=args.profile,
+                            plan_rollout=args.plan_rollout)
         text = "\n".join(f"{k}: {v:.3f}" if isinstance(v, float) else f"{k}: {v}"
                          for k, v in result.items() if k != "hardware")
         emit(result, as_json=args.json, text=text)

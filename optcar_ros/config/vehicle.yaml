@@ -36,7 +36,7 @@ mppi_controller:
     sysid: target               # DBM parameters when model is dbm
     device: auto
     delay_steps: 4              # transport delay + servo lag, in control steps: measure it on the car
-    mppi: {samples: 600, horizon: 50}
+    mppi: {samples: 600, horizon: 50, plan_rollout: false}   # ~/plan shows the nominal sample: one rollout a step fewer
     cost: {v_ref: 4.0}
     reference: {kind: figure8, amplitude: 8.3}
 

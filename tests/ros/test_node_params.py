@@ -178,3 +178,22 @@ def test_live_watchdog_timeout_is_accepted_and_invalid_values_refused():
             (result,) = pwm.set_parameters([Parameter("watchdog_timeout", value=bad)])
             assert not result.successful and why in result.reason, (bad, result.reason)
         assert pwm.watchdog.timeout == 0.5 and pwm.get_parameter("watchdog_timeout").value == 0.5
+
+
+def test_the_cars_parameters_file_is_accepted_by_every_node_it_configures():
+    """config/vehicle.yaml (what the image launches) parses: every key is declared, in range and of its
+    type, for each of the four nodes; the car's choices arrive (timer trigger, lean plan rollout)."""
+    from pathlib import Path
+
+    from optcar_ros.history_buffer import HistoryBufferNode
+
+    vehicle = Path(__file__).resolve().parents[2] / "optcar_ros" / "config" / "vehicle.yaml"
+    with ros_context(["--ros-args", "--params-file", str(vehicle)]) as make:
+        make(OdomIngestNode)
+        make(HistoryBufferNode)
+        controller = make(MppiControllerNode)
+        assert controller.get_parameter("trigger").value == "timer"
+        assert controller.get_parameter("mppi.plan_rollout").value is False
+        assert controller.runtime.mppi.config.plan_rollout is False
+        pwm = make(PwmOutputNode, parameter_overrides=[Parameter("backend", value="topic")])
+        assert pwm.mode == "drive"

@@ -115,6 +115,9 @@ class MPPIConfig:
     seed: int = 0
     compile: bool = False  # wrap the sampling, update and projection math in torch.compile
     cuda_graph: bool = False  # capture the whole step into a CUDA graph and replay it (CUDA only)
+    plan_rollout: bool = True  # roll the updated plan out once more for nominal_trajectory and cost_plan;
+    # False: they are the nominal sample's (the plan before this step's update), which saves one rollout a
+    # step: on a GPU that is as many kernel launches as the K-sample rollout (an IKD planner needs True)
 
     def __post_init__(self) -> None:
         def fail(field: str, why: str) -> None:
@@ -164,8 +167,8 @@ class MPPISamples(NamedTuple):
 class MPPIResult(NamedTuple):
     action: torch.Tensor  # (A,) the first action of the updated plan: apply this one
     plan: torch.Tensor  # (N, A) the updated plan (before the warm-start shift)
-    nominal_trajectory: torch.Tensor  # (N, 13) the rollout of the updated plan
-    cost_plan: torch.Tensor  # () the injected cost of the updated plan
+    nominal_trajectory: torch.Tensor  # (N, 13) the rollout of the updated plan (plan_rollout=False: of the nominal sample)
+    cost_plan: torch.Tensor  # () the injected cost of that trajectory
     cost_min: torch.Tensor  # () least state cost among the last iteration's samples
     cost_mean: torch.Tensor  # () mean state cost of the last iteration's samples
     weights: torch.Tensor  # (K,) the last iteration's weights w_k
@@ -421,8 +424,11 @@ class MPPI:
             self._plan.copy_(self._project(plan, self._previous, self._min, self._max, self._rate))
 
         plan = self._plan.clone()
-        nominal_trajectory = self.dynamics.rollout(state, plan[None], context)[0]
-        cost_plan = self.cost(nominal_trajectory[None], plan[None], ref_context)[0]
+        if c.plan_rollout:
+            nominal_trajectory = self.dynamics.rollout(state, plan[None], context)[0]
+            cost_plan = self.cost(nominal_trajectory[None], plan[None], ref_context)[0]
+        else:  # the nominal sample (knots[0] = 0) of the last iteration
+            nominal_trajectory, cost_plan = trajectories[0], state_costs[0]
         samples = None
         if return_samples:
             samples = MPPISamples(actions.clone(), noise, trajectories, state_costs, costs)

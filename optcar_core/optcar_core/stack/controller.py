@@ -290,6 +290,7 @@ class ControllerRuntime:
                 model_history = mc.history
             if mc.arch == "ikd":
                 self._ikd = IKDCommand(net, device=self.device, dtype=self.dtype)
+                mppi_cfg = dataclasses.replace(mppi_cfg, plan_rollout=True)  # the IKD inverts the updated plan
                 dynamics = DBMDynamics(_dbm_params(os.fspath(c.sysid)), device=self.device, dtype=self.dtype,
                                        dt=mppi_cfg.dt, delay_steps=c.delay_steps, compile_for=compile_for)
             else:

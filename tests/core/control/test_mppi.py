@@ -384,3 +384,21 @@ def test_cuda_graph_captures_lazily_after_the_first_search():
     graphed.step(state, None)
     assert list(graphed._graphs) == [None]
 
+
+
+def test_without_the_plan_rollout_the_trajectory_is_the_nominal_samples():
+    """plan_rollout=False changes what nominal_trajectory reports, never the action: the same seed gives
+    the same actions and plans, and the reported trajectory is the rollout of the plan the step started
+    from (the nominal sample), with that sample's cost."""
+    full, state = figure8_controller("cpu")
+    lean, _ = figure8_controller("cpu", plan_rollout=False)
+    for _ in range(3):
+        start_plan = lean._project(lean._plan, lean._previous, lean._min, lean._max, lean._rate).clone()
+        a = full.step(state, None)
+        b = lean.step(state, None, return_samples=True)
+        assert_allclose(b.action.numpy(), a.action.numpy(), atol=0)
+        assert_allclose(b.plan.numpy(), a.plan.numpy(), atol=0)
+        expected = lean.dynamics.rollout(state, start_plan[None], lean.dynamics.prepare(None, state))[0]
+        assert_allclose(b.nominal_trajectory.numpy(), expected.numpy(), atol=1e-5)
+        assert_allclose(b.cost_plan.numpy(), b.samples.state_costs[0].numpy())
+        state = a.nominal_trajectory[0].clone()
