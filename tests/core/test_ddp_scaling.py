@@ -89,27 +89,13 @@ def test_pretrain_command_is_torchrun_with_the_per_rank_batch():
     assert cmd[cmd.index("--windows-per-epoch") + 1] == "100" and "--json" in cmd
 
 
-@pytest.fixture(scope="module")
-def corpus(tmp_path_factory, write_dbm_corpus):
-    """48 DBM trajectories of 80 steps: 80 - (20 + 10 + 1) + 1 = 50 windows each (as in test_train.py)."""
-    rng = np.random.default_rng(0)
-    n, steps = 48, 80
-    x = np.zeros((n, 7))
-    x[:, 2] = rng.uniform(-3, 3, n)
-    x[:, 3] = x[:, 6] = rng.uniform(0.5, 4.0, n)
-    actions = np.zeros((n, steps, 2))
-    actions[..., 0] = np.clip(3.0 + np.cumsum(rng.normal(0, 0.1, (n, steps)), 1), -2, 8)
-    actions[..., 1] = np.clip(np.cumsum(rng.normal(0, 0.03, (n, steps)), 1), -0.41, 0.41)
-    return write_dbm_corpus(tmp_path_factory.mktemp("corpus") / "dbm", x, actions, {"model": ["dbm"] * n})
-
-
 def run_optcar(*args, env=None):
     return subprocess.run([sys.executable, "-m", "optcar_core.cli", *args], capture_output=True, text=True,
                           env=env, timeout=300)
 
 
 @pytest.fixture(scope="module")
-def scaling(corpus, tmp_path_factory):
+def scaling(walk_corpus, tmp_path_factory):
     """``optcar bench ddp-scaling`` at 1 and 2 gloo processes, 2 epochs, global batch 128, a tiny model."""
     root = tmp_path_factory.mktemp("ddp")
     small = TrainConfig(model=FKDConfig(history=20, horizon=10, d_model=32, ff=64), val_fraction=0.15,
@@ -117,8 +103,8 @@ def scaling(corpus, tmp_path_factory):
     save_record(small, root / "small.yaml")
     env = {k: v for k, v in os.environ.items() if k not in ("NCCL_NVLS_ENABLE", "OMP_NUM_THREADS")}
     env["NCCL_DEBUG"] = "WARN"  # passed through and recorded
-    done = run_optcar("bench", "ddp-scaling", "--data", str(corpus), "--processes", "1", "2", "--global-batch", "128",
-                      "--epochs", "2", "--device", "cpu", "--config", str(root / "small.yaml"),
+    done = run_optcar("bench", "ddp-scaling", "--data", str(walk_corpus), "--processes", "1", "2",
+                      "--global-batch", "128", "--epochs", "2", "--device", "cpu", "--config", str(root / "small.yaml"),
                       "--out", str(root / "runs"), "--plot", str(root / "scaling.png"), "--json", env=env)
     assert done.returncode == 0, done.stderr[-3000:]
     return json.loads(done.stdout.strip().splitlines()[-1]), root, done.stderr
@@ -172,14 +158,14 @@ def test_loss_curves_agree_loosely_and_the_plot_exists(scaling):
     assert (root / "scaling.png").stat().st_size > 10000 and summary["plot"] == str(root / "scaling.png")
 
 
-def test_cli_refuses_a_count_that_does_not_divide_the_global_batch(corpus, tmp_path):
-    done = run_optcar("bench", "ddp-scaling", "--data", str(corpus), "--processes", "1", "2", "--global-batch", "127",
-                      "--device", "cpu", "--out", str(tmp_path))
+def test_cli_refuses_a_count_that_does_not_divide_the_global_batch(walk_corpus, tmp_path):
+    done = run_optcar("bench", "ddp-scaling", "--data", str(walk_corpus), "--processes", "1", "2",
+                      "--global-batch", "127", "--device", "cpu", "--out", str(tmp_path))
     assert done.returncode == 2 and "--global-batch 127 is not divisible by --processes 2" in done.stderr
 
 
-def test_a_failed_run_is_an_error_that_names_its_log(corpus, tmp_path):
+def test_a_failed_run_is_an_error_that_names_its_log(walk_corpus, tmp_path):
     with pytest.raises(DDPScalingError, match=r"1-process run failed .*pretrain\.stderr\.log"):
-        bench_ddp_scaling(data=corpus, processes=[1], global_batch=128, epochs=1, device="cpu", out=tmp_path,
+        bench_ddp_scaling(data=walk_corpus, processes=[1], global_batch=128, epochs=1, device="cpu", out=tmp_path,
                           config=tmp_path / "missing.yaml", quiet=True)
     assert "missing.yaml" in (tmp_path / "1" / "pretrain.stderr.log").read_text()

@@ -17,20 +17,6 @@ from optcar_core.train import TrainConfig, lr_factor, train
 SMALL = FKDConfig(history=20, horizon=10, d_model=32, ff=64)
 
 
-@pytest.fixture(scope="module")
-def corpus(tmp_path_factory, write_dbm_corpus):
-    """48 DBM trajectories of 80 steps under random-walk commands: 80 - (20 + 10 + 1) + 1 = 50 windows each."""
-    rng = np.random.default_rng(0)
-    n, steps = 48, 80
-    x = np.zeros((n, 7))
-    x[:, 2] = rng.uniform(-3, 3, n)
-    x[:, 3] = x[:, 6] = rng.uniform(0.5, 4.0, n)
-    actions = np.zeros((n, steps, 2))
-    actions[..., 0] = np.clip(3.0 + np.cumsum(rng.normal(0, 0.1, (n, steps)), 1), -2, 8)
-    actions[..., 1] = np.clip(np.cumsum(rng.normal(0, 0.03, (n, steps)), 1), -0.41, 0.41)
-    return write_dbm_corpus(tmp_path_factory.mktemp("corpus") / "dbm", x, actions, {"model": ["dbm"] * n})
-
-
 def config(**changes):
     base = dict(model=SMALL, epochs=3, batch_size=128, val_fraction=0.15, norm_windows=512, prefetch=0)
     return TrainConfig(**(base | changes))
@@ -45,9 +31,9 @@ def test_lr_schedule_by_hand():
     assert_allclose(lr_factor(100, 100, 10, 0.1), 0.1)
 
 
-def test_training_reduces_loss_and_writes_checkpoint_log_and_plot(corpus, tmp_path):
+def test_training_reduces_loss_and_writes_checkpoint_log_and_plot(walk_corpus, tmp_path):
     out = tmp_path / "m.pt"
-    summary = train(config(epochs=4), data=corpus, out=out, device="cpu", quiet=True)
+    summary = train(config(epochs=4), data=walk_corpus, out=out, device="cpu", quiet=True)
     assert summary["last"]["train_loss"] < 0.7 * summary["first"]["train_loss"]
     assert summary["last"]["val_loss"] < summary["first"]["val_loss"]
     model, meta = load_checkpoint(out, expect_arch="optcar")
@@ -63,13 +49,13 @@ def test_training_reduces_loss_and_writes_checkpoint_log_and_plot(corpus, tmp_pa
     assert (tmp_path / "m.pt.loss.png").stat().st_size > 5000
 
 
-def test_resume_continues_where_the_run_stopped(corpus, tmp_path):
+def test_resume_continues_where_the_run_stopped(walk_corpus, tmp_path):
     full = tmp_path / "full.pt"
-    train(config(epochs=3), data=corpus, out=full, device="cpu", quiet=True)
+    train(config(epochs=3), data=walk_corpus, out=full, device="cpu", quiet=True)
     part = tmp_path / "part.pt"
-    train(config(epochs=3), data=corpus, out=part, device="cpu", quiet=True, stop_after_epochs=2)
+    train(config(epochs=3), data=walk_corpus, out=part, device="cpu", quiet=True, stop_after_epochs=2)
     assert load_checkpoint(part)[1]["epochs"] == 2
-    summary = train(config(epochs=3), data=corpus, out=part, device="cpu", quiet=True, resume=True)
+    summary = train(config(epochs=3), data=walk_corpus, out=part, device="cpu", quiet=True, resume=True)
     assert summary["resumed_from_epoch"] == 2
     a, meta = load_checkpoint(full)
     b, meta_b = load_checkpoint(part)
@@ -78,14 +64,14 @@ def test_resume_continues_where_the_run_stopped(corpus, tmp_path):
         assert_allclose(y.numpy(), x.numpy(), rtol=1e-4, atol=1e-5, err_msg=name)
 
 
-def test_resume_without_a_run_is_a_clear_error(corpus, tmp_path):
+def test_resume_without_a_run_is_a_clear_error(walk_corpus, tmp_path):
     with pytest.raises(ValueError, match="nothing to resume"):
-        train(config(), data=corpus, out=tmp_path / "none.pt", device="cpu", quiet=True, resume=True)
+        train(config(), data=walk_corpus, out=tmp_path / "none.pt", device="cpu", quiet=True, resume=True)
 
 
-def test_ikd_trains(corpus, tmp_path):
+def test_ikd_trains(walk_corpus, tmp_path):
     summary = train(config(model=FKDConfig(arch="ikd", history=20, horizon=10, d_model=32, ff=64), epochs=3),
-                    data=corpus, out=tmp_path / "ikd.pt", device="cpu", quiet=True)
+                    data=walk_corpus, out=tmp_path / "ikd.pt", device="cpu", quiet=True)
     assert summary["last"]["train_loss"] < summary["first"]["train_loss"]
     assert "mae_v_10" in summary["last"]
 
@@ -96,11 +82,11 @@ def free_port():
         return s.getsockname()[1]
 
 
-def test_two_process_gloo_ddp_run(corpus, tmp_path):
+def test_two_process_gloo_ddp_run(walk_corpus, tmp_path):
     out = tmp_path / "ddp.pt"
     env = os.environ | {"OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
-           "--master-port", str(free_port()), "-m", "optcar_core.cli", "pretrain", "--data", str(corpus),
+           "--master-port", str(free_port()), "-m", "optcar_core.cli", "pretrain", "--data", str(walk_corpus),
            "--out", str(out), "--device", "cpu", "--epochs", "2", "--batch-size", "64", "--history", "20",
            "--horizon", "10", "--d-model", "32", "--val-fraction", "0.15", "--json"]
     done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
@@ -112,9 +98,9 @@ def test_two_process_gloo_ddp_run(corpus, tmp_path):
     assert math.isfinite(meta["losses"][-1]["train_loss"])
 
 
-def test_resident_data_path_trains_exactly_like_the_memory_mapped_one(corpus, tmp_path):
-    a = train(config(epochs=2, resident=False), data=corpus, out=tmp_path / "a.pt", device="cpu", quiet=True)
-    b = train(config(epochs=2, resident=True), data=corpus, out=tmp_path / "b.pt", device="cpu", quiet=True)
+def test_resident_data_path_trains_exactly_like_the_memory_mapped_one(walk_corpus, tmp_path):
+    a = train(config(epochs=2, resident=False), data=walk_corpus, out=tmp_path / "a.pt", device="cpu", quiet=True)
+    b = train(config(epochs=2, resident=True), data=walk_corpus, out=tmp_path / "b.pt", device="cpu", quiet=True)
     assert (a["data_path"], b["data_path"]) == ("memory-mapped", "resident")
     assert_allclose(b["last"]["train_loss"], a["last"]["train_loss"], rtol=1e-5)
     assert_allclose(b["last"]["ade_pos_10"], a["last"]["ade_pos_10"], rtol=1e-5)

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 import rclpy
 import yaml
-from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rclpy.parameter import Parameter
@@ -23,40 +22,9 @@ from optcar_ros.common import STACK_QOS
 from optcar_ros.mock_vehicle import MockVehicleNode
 from optcar_ros.pwm_output import PwmOutputNode
 
+from ros_graph import DT_NS, NS, collect, diagnostics_of, ns_time, publisher, subscription
+
 pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:lark.*")]  # rosidl's parser
-
-NS = 1_000_000_000
-DT_NS = 20_000_000
-
-
-def ns_time(ns: int) -> Time:
-    return Time(sec=ns // NS, nanosec=ns % NS)
-
-
-def subscription(node, topic):
-    (sub,) = [s for s in node.subscriptions if s.topic_name == topic]
-    return sub
-
-
-def publisher(node, topic):
-    (pub,) = [p for p in node.publishers if p.topic_name == topic]
-    return pub
-
-
-class _Collected(list):
-    sub = None
-
-
-def collect(helper, msg_type, topic):
-    """A list that fills with ``(time.monotonic(), msg)`` as messages arrive; ``.sub`` is the subscription."""
-    got = _Collected()
-    got.sub = helper.create_subscription(msg_type, topic, lambda m: got.append((time.monotonic(), m)), STACK_QOS)
-    return got
-
-
-def diagnostics_of(got, name):
-    return [e for _, m in got for e in cv.message_to_diagnostics(m) if e.name == name]
-
 
 def rolling_state(v: float) -> np.ndarray:
     """A car at the origin heading +x at ``v`` m/s."""

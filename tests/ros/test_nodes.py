@@ -9,7 +9,6 @@ import time
 
 import numpy as np
 import pytest
-from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rclpy.parameter import Parameter
@@ -30,44 +29,11 @@ from optcar_ros.mppi_controller import MppiControllerNode
 from optcar_ros.odom_ingest import OdomIngestNode
 from optcar_ros.pwm_output import PwmOutputNode
 
+from ros_graph import DT_NS, NS, collect, diagnostics_of, ns_time, publisher, stamp_ns, subscription
+
 pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:lark.*")]  # rosidl's parser
 
-NS = 1_000_000_000
-DT_NS = 20_000_000  # dt = 0.02 s
 T0_NS = 100 * NS    # the first grid stamp of the fed odometry: 100 s = grid index 5000
-
-
-def stamp_ns(stamp) -> int:
-    return stamp.sec * NS + stamp.nanosec
-
-
-def ns_time(ns: int) -> Time:
-    return Time(sec=ns // NS, nanosec=ns % NS)
-
-
-def subscription(node, topic):
-    (sub,) = [s for s in node.subscriptions if s.topic_name == topic]
-    return sub
-
-
-def publisher(node, topic):
-    (pub,) = [p for p in node.publishers if p.topic_name == topic]
-    return pub
-
-
-class _Collected(list):
-    sub = None
-
-
-def collect(helper, msg_type, topic, qos=STACK_QOS):
-    """A list that fills with ``(time.monotonic(), msg)`` as messages arrive; ``.sub`` is the subscription."""
-    got = _Collected()
-    got.sub = helper.create_subscription(msg_type, topic, lambda m: got.append((time.monotonic(), m)), qos)
-    return got
-
-
-def diagnostics_of(got, name):
-    return [e for _, m in got for e in cv.message_to_diagnostics(m) if e.name == name]
 
 
 def set_sim_time(ros, clock_pub, t_ns, nodes):

@@ -44,6 +44,20 @@ def _odom_stamps() -> np.ndarray:
     return t + jitter
 
 
+def _commands():
+    """50 Hz commands stamped 7 ms after the grid, k = 500 .. 1079 (10.007 .. 21.587 s)."""
+    stamps = {k: k * 0.02 + 0.007 for k in range(500, 1080)}
+    return [(t, "/optcar/cmd", CMD, command_msg(t, 0.01 * k, -0.001 * k)) for k, t in stamps.items()]
+
+
+def _write_records(path, records):
+    """``(t, topic, msgtype, msg)`` records into a bag, in time order (log time = t)."""
+    with BagWriter(path) as w:
+        for t, topic, msgtype, msg in sorted(records, key=lambda r: r[0]):
+            w.add(topic, msgtype, int(t * 1e9), msg)
+    return path
+
+
 def _write_drive(path, *, odom=True, cmd=True, odom_type=ODOM):
     """Odometry at ``_odom_stamps`` and 50 Hz commands stamped 7 ms after each grid time from 10.00 s
     (``v_cmd = 0.01 k``, ``steer = -0.001 k``), written interleaved in time order."""
@@ -52,15 +66,7 @@ def _write_drive(path, *, odom=True, cmd=True, odom_type=ODOM):
         for t in _odom_stamps():
             msg = odometry_msg(t, _state(t)) if odom_type == ODOM else command_msg(t, 0.0, 0.0)
             records.append((t, "/odom", odom_type, msg))
-    if cmd:
-        for k in range(500, 1080):
-            t = k * 0.02 + 0.007
-            records.append((t, "/optcar/cmd", CMD, command_msg(t, 0.01 * k, -0.001 * k)))
-    records.sort(key=lambda r: r[0])
-    with BagWriter(path) as w:
-        for t, topic, msgtype, msg in records:
-            w.add(topic, msgtype, int(t * 1e9), msg)
-    return path
+    return _write_records(path, records + (_commands() if cmd else []))
 
 
 def test_jittered_200hz_with_a_gap_gives_the_expected_windows(tmp_path):
@@ -131,14 +137,7 @@ def test_cut_trajectories_counts_by_hand():
 def _write_segment(path, n_odom: int):
     """Odometry at exactly 200 Hz from 9.9995 s (``n_odom`` samples) and the 50 Hz commands of ``_write_drive``."""
     records = [(t, "/odom", ODOM, odometry_msg(t, _state(t))) for t in 9.9995 + 0.005 * np.arange(n_odom)]
-    for k in range(500, 1080):
-        t = k * 0.02 + 0.007
-        records.append((t, "/optcar/cmd", CMD, command_msg(t, 0.01 * k, -0.001 * k)))
-    records.sort(key=lambda r: r[0])
-    with BagWriter(path) as w:
-        for t, topic, msgtype, msg in records:
-            w.add(topic, msgtype, int(t * 1e9), msg)
-    return path
+    return _write_records(path, records + _commands())
 
 
 def test_segment_shorter_than_t_is_kept_padded(tmp_path):
