@@ -93,7 +93,7 @@ optcar_supervise() {
   local main="$1" seconds="$2" watched start=$SECONDS status=0 line shown=""; shift 2
   while optcar_alive "$main"; do
     # the main process's newest "progress:" log line (mock_vehicle logs one every 2.5 s simulated)
-    line=$(grep -a -o "progress: .*" "$OPTCAR_LOG_DIR/$main.log" 2>/dev/null | tail -n 1)
+    line=$(tail -n 100 "$OPTCAR_LOG_DIR/$main.log" 2>/dev/null | grep -a -o "progress: .*" | tail -n 1)
     if [ -n "$line" ] && [ "$line" != "$shown" ]; then echo "optcar: $main $line" >&2; shown="$line"; fi
     for watched in "$@"; do
       if ! optcar_alive "$watched"; then

@@ -36,6 +36,7 @@ import dataclasses
 import datetime as _dt
 import json
 import os
+import sys
 import time
 from collections import defaultdict
 from dataclasses import dataclass
@@ -45,7 +46,7 @@ from typing import Any
 import numpy as np
 
 from . import __version__
-from .bags import BagError, open_bag
+from .bags import BagError, is_bag, open_bag
 from .data.from_bag import ToDatasetConfig, bags_to_dataset
 from .data.store import CorpusWriter, concat_corpora, open_corpus
 from .dynamics import dbm
@@ -85,22 +86,17 @@ class AdaptConfig:
 # --- inputs -------------------------------------------------------------------------------------------
 
 
-def _is_bag(path: Path) -> bool:
-    return (path.is_dir() and ((path / "metadata.yaml").is_file() or any(path.glob("*.mcap")))) or \
-        (path.is_file() and path.suffix == ".mcap")
-
-
 def find_bags(root: str | os.PathLike) -> list[Path]:
     """Every bag below ``root`` (``root`` itself may be one), sorted."""
     root = Path(root)
     if not root.exists():
         raise AdaptError(f"--bags {root}: no such directory")
-    if _is_bag(root):
+    if is_bag(root):
         return [root]
     found: list[Path] = []
     for dirpath, dirnames, filenames in os.walk(root):
         here = Path(dirpath)
-        if _is_bag(here):
+        if is_bag(here):
             found.append(here)
             dirnames.clear()
             continue
@@ -157,19 +153,18 @@ class _State:
 
 def _say(message: str, quiet: bool) -> None:
     if not quiet:
-        print(f"optcar adapt: {message}", flush=True, file=__import__("sys").stderr)
+        print(f"optcar adapt: {message}", flush=True, file=sys.stderr)
 
 
 # --- stages ---------------------------------------------------------------------------------------------------
 
 
 def _copy_trajectories(corpus, indices: np.ndarray, out: Path, metadata: dict[str, Any]) -> None:
-    lengths = corpus.lengths()
+    """The trajectories ``indices`` of ``corpus``, with their valid lengths and labels, as a new corpus."""
+    pairs = [corpus.trajectory(int(i)) for i in indices]
     with CorpusWriter(out, metadata=metadata, overwrite=True) as writer:
-        for i in indices:
-            states, actions = corpus.trajectory(int(i))
-            writer.add(states[None], actions[None], lengths=lengths[[int(i)]],
-                       labels={name: corpus.labels(name)[[int(i)]] for name in corpus.label_names})
+        writer.add(np.stack([s for s, _ in pairs]), np.stack([a for _, a in pairs]), lengths=corpus.lengths()[indices],
+                   labels={name: corpus.labels(name)[indices] for name in corpus.label_names})
 
 
 def _stage_datasets(bags_root: Path, out: Path, cfg: AdaptConfig, history: int, horizon: int, quiet: bool
@@ -301,7 +296,8 @@ def _stage_finetune(datasets: dict[str, Any], synth_out: dict[str, Any] | None, 
 def _stage_report(datasets: dict[str, Any], sysid_out: dict[str, Any], synth_out: dict[str, Any] | None,
                   ft: dict[str, Any], init: Path, out: Path, cfg: AdaptConfig, device: str, quiet: bool,
                   warnings_so_far: list[str]) -> tuple[dict[str, Any], list[str]]:
-    from .eval.open_loop import evaluate_open_loop, plot_open_loop
+    from .eval.open_loop import evaluate_models, plot_open_loop
+    from .models.checkpoint import load_checkpoint
 
     warnings: list[str] = []
     held = [t["heldout"] for t in datasets["terrains"].values() if t["heldout"]]
@@ -312,14 +308,10 @@ def _stage_report(datasets: dict[str, Any], sysid_out: dict[str, Any], synth_out
         data = Path(held[0]) if len(held) == 1 else out / "heldout" / "all"
         if len(held) > 1:
             concat_corpora([Path(h) for h in held], data, overwrite=True)
-        initial = out / "initial.pt"   # a link-free copy so that the names in the report read initial / adapted
-        if not initial.is_file():
-            initial.write_bytes(Path(init).read_bytes())
-        adapted = out / "adapted.pt"
-        adapted.write_bytes(Path(ft["model"]).read_bytes())
+        models = {"initial": load_checkpoint(init)[0], "adapted": load_checkpoint(ft["model"])[0]}
         _say("report: open-loop errors on the held-out real trajectories", quiet)
-        evaluation = evaluate_open_loop([initial, adapted], data, by_label=("terrain",), device=device,
-                                        max_windows=cfg.eval_max_windows, seed=cfg.seed)
+        evaluation = evaluate_models(models, open_corpus(data), by_label=("terrain",), device=device,
+                                     max_windows=cfg.eval_max_windows, seed=cfg.seed)
         plot_open_loop(evaluation, out / "open_loop.png")
     report = out / "report.md"
     report.write_text(_markdown(datasets, sysid_out, synth_out, ft, init, evaluation, cfg,

@@ -29,6 +29,7 @@ __all__ = [
     "STACK_TOPICS",
     "Bag",
     "open_bag",
+    "is_bag",
     "BagWriter",
     "typestore",
     "OdomArrays",
@@ -256,6 +257,15 @@ class Bag:
                 raise BagError(f"bag {self.path}: topic {topic}: a message at t = {t_ns} ns does not "
                                f"deserialise as {info.msgtype}: {exc}") from None
             yield t_ns, msg
+
+
+def is_bag(path: str | os.PathLike) -> bool:
+    """Whether ``path`` looks like a bag ``open_bag`` reads: an ``.mcap`` file, or a directory with a
+    ``metadata.yaml`` or ``.mcap`` files (an unfinished recording has no metadata.yaml yet)."""
+    path = Path(path)
+    if path.is_file():
+        return path.suffix == ".mcap"
+    return path.is_dir() and ((path / "metadata.yaml").is_file() or any(path.glob("*.mcap")))
 
 
 def open_bag(path: str | os.PathLike) -> Bag:

@@ -57,7 +57,7 @@ from .data.windows import WindowIndex, WindowSampler
 from .models.checkpoint import load_checkpoint
 from .models.fkd import FKDConfig, KinodynamicModel
 from .summary import emit, format_table
-from .train import VAL_HORIZONS, TrainConfig, _Dist, _validate, train
+from .train import VAL_HORIZONS, TrainConfig, _Dist, _resolve_device, _side, _validate, train, validation_split
 
 __all__ = ["FinetuneError", "Recipe", "RECIPES", "KINDS", "GENERATORS", "data_kind", "recipe_config", "finetune",
            "add_arguments", "run"]
@@ -305,10 +305,6 @@ def _check_data(rec: Recipe, corpora: list[Corpus]) -> list[dict[str, int]]:
     return all_kinds
 
 
-def _side(out: Path, suffix: str) -> Path:
-    return out.with_name(out.name + suffix)
-
-
 def _training_corpus(corpora: list[Corpus], out: Path, *, resume: bool) -> tuple[Corpus, bool]:
     """The corpus to train on and whether it is the kept concatenation ``CKPT.data/``."""
     if len(corpora) == 1:
@@ -349,25 +345,10 @@ def _world() -> int:
     return int(os.environ.get("WORLD_SIZE", 1))
 
 
-def _device(device: str) -> torch.device:
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    if device == "cuda" and _world() > 1:
-        device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
-    dev = torch.device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"--device {device}: no CUDA device is available")
-    return dev
-
-
 def _val_index(corpus: Corpus, cfg: TrainConfig) -> WindowIndex:
-    """The trainer's validation windows (train.train: split by trajectory, then the max_val_windows cut)."""
+    """The trainer's validation windows (``train.validation_split``)."""
     index = WindowIndex(corpus, history=cfg.model.history, horizon=cfg.model.horizon, stride=cfg.stride)
-    _, val = index.split(cfg.val_fraction, seed=cfg.seed)
-    if len(val) > cfg.max_val_windows:
-        keep = max(1, int(np.searchsorted(val.cumulative[1:], cfg.max_val_windows, side="right")))
-        val = val.subset(val.trajectories[:keep])
-    return val
+    return validation_split(index, cfg)[1]
 
 
 def _held_out(model: KinodynamicModel, corpus: Corpus, val: WindowIndex, cfg: TrainConfig,
@@ -455,7 +436,7 @@ def finetune(*, init: str | os.PathLike, data: str | os.PathLike | Sequence[str 
                                 f"{str(meta['data_manifest_hash'])[:12]}, not {corpus.manifest_hash[:12]} "
                                 f"({corpus.path}); give the same --data, or start afresh without --resume")
 
-    dev = _device(device)
+    dev = _resolve_device(device, _Dist(world=_world(), local_rank=int(os.environ.get("LOCAL_RANK", 0))))
     val = _val_index(corpus, cfg)
     before = _held_out(init_model, corpus, val, cfg, dev)
     trained = train(cfg, data=corpus.path, out=out, device=device, init=init, resume=resume, quiet=quiet,

@@ -90,6 +90,7 @@ from typing import Any, Iterable, NamedTuple, Sequence
 import numpy as np
 
 from . import __version__
+from .bags import is_bag
 from .config import record_to_mapping
 from .dynamics import dbm
 from .dynamics.dbm import DBMParams
@@ -362,12 +363,6 @@ def _is_corpus(path: Path) -> bool:
     return (path.is_dir() and (path / MANIFEST).is_file()) or (path.is_file() and path.name == MANIFEST)
 
 
-def _is_bag(path: Path) -> bool:
-    if path.is_file():
-        return path.suffix == ".mcap"
-    return path.is_dir() and ((path / "metadata.yaml").is_file() or any(path.glob("*.mcap")))
-
-
 def _bag_segments(path: Path, config: SysIdConfig) -> list[DataSegment]:
     from .data.from_bag import ToDatasetConfig, bag_to_segments
 
@@ -464,7 +459,7 @@ def load_segments(paths: Iterable[str | os.PathLike], config: SysIdConfig = SysI
             raise ValueError(f"--data {path}: no such file or directory")
         if _is_corpus(path):
             segments = _corpus_segments(path.parent if path.is_file() else path, config, terrain)
-        elif _is_bag(path):
+        elif is_bag(path):
             segments = _bag_segments(path, config)
         else:
             raise ValueError(f"--data {path}: neither a rosbag2 bag (metadata.yaml or .mcap) nor a corpus "

@@ -45,7 +45,7 @@ from .models.loss import fkd_loss, ikd_loss
 from .reference import wrap_angle
 from .summary import emit, format_table, progress
 
-__all__ = ["TrainConfig", "train", "evaluate", "lr_factor", "add_arguments", "run"]
+__all__ = ["TrainConfig", "train", "evaluate", "validation_split", "lr_factor", "add_arguments", "run"]
 
 VAL_HORIZONS = (10, 25, 50)
 
@@ -206,6 +206,17 @@ def _validate(model: KinodynamicModel, sampler: WindowSampler, cfg: TrainConfig,
 # --- files --------------------------------------------------------------------------------------------
 
 
+def validation_split(index: WindowIndex, cfg: TrainConfig) -> tuple[WindowIndex, WindowIndex]:
+    """The training and validation windows: ``index.split(val_fraction, seed)`` by trajectory, the
+    validation part then cut to whole trajectories holding at most about ``max_val_windows`` windows
+    (fewer in a short, padded one)."""
+    train_index, val_index = index.split(cfg.val_fraction, seed=cfg.seed)
+    if len(val_index) > cfg.max_val_windows:
+        keep = max(1, int(np.searchsorted(val_index.cumulative[1:], cfg.max_val_windows, side="right")))
+        val_index = val_index.subset(val_index.trajectories[:keep])
+    return train_index, val_index
+
+
 def _git_commit() -> str:
     try:
         out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
@@ -265,7 +276,7 @@ def train(cfg: TrainConfig, *, data: str | Path, out: str | Path, device: str = 
     torch.manual_seed(cfg.seed + ctx.rank)
     corpus = open_corpus(data)
     index = WindowIndex(corpus, history=cfg.model.history, horizon=cfg.model.horizon, stride=cfg.stride)
-    train_index, val_index = index.split(cfg.val_fraction, seed=cfg.seed)
+    train_index, val_index = validation_split(index, cfg)
     if len(train_index) == 0:
         raise ValueError(f"{data}: no training windows (corpus has {corpus.n_trajectories} trajectories)")
 
@@ -318,10 +329,6 @@ def train(cfg: TrainConfig, *, data: str | Path, out: str | Path, device: str = 
     if len(train_sampler) == 0:  # fewer windows than one batch: train on what there is
         train_sampler = sampler(train_index, batch_size=cfg.batch_size, seed=cfg.seed, drop_last=False)
     val_sampler = None
-    if len(val_index) > cfg.max_val_windows:  # validate on whole trajectories, about max_val_windows windows
-        # whole trajectories while their windows (fewer in a short, padded one) stay within the limit
-        keep = max(1, int(np.searchsorted(val_index.cumulative[1:], cfg.max_val_windows, side="right")))
-        val_index = val_index.subset(val_index.trajectories[:keep])
     if len(val_index) >= ctx.world:
         val_sampler = sampler(val_index, batch_size=cfg.batch_size, shuffle=False)
     steps_per_epoch = len(train_sampler)

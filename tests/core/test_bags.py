@@ -11,6 +11,7 @@ from optcar_core.bags import (
     BagError,
     BagWriter,
     command_msg,
+    is_bag,
     odometry_msg,
     open_bag,
     read_commands,
@@ -96,6 +97,14 @@ def test_custom_data_round_trip(tmp_path):
         assert bag.custom_data == {}
     with pytest.raises(BagError, match="strings"):
         BagWriter(tmp_path / "other", custom_data={"seed": 3})
+
+
+def test_is_bag_knows_directories_and_mcap_files(tmp_path):
+    _write(tmp_path / "bag", n=5)
+    (file,) = (tmp_path / "bag").glob("*.mcap")
+    (tmp_path / "notes.txt").write_text("x")
+    assert is_bag(tmp_path / "bag") and is_bag(file)
+    assert not is_bag(tmp_path) and not is_bag(tmp_path / "notes.txt") and not is_bag(tmp_path / "missing")
 
 
 def test_missing_topic_wrong_type_and_empty_bag_name_bag_and_topic(tmp_path):

@@ -4,6 +4,7 @@ import re
 
 import numpy as np
 import pytest
+import torch
 import yaml
 from numpy.testing import assert_allclose, assert_array_equal
 
@@ -198,7 +199,7 @@ def test_finetune_lowers_the_held_out_error_on_the_new_car(dirs, init_ckpt, tmp_
     corpus = open_corpus(dirs["real"])
     cfg = ft.recipe_config(ft.RECIPES["ft-r"], TINY, overrides={"epochs": 4, **FAST})
     model, meta = load_checkpoint(out, expect_arch="optcar")
-    again = ft._held_out(model, corpus, ft._val_index(corpus, cfg), cfg, ft._device("cpu"))
+    again = ft._held_out(model, corpus, ft._val_index(corpus, cfg), cfg, torch.device("cpu"))
     assert_allclose([again[k] for k in v["after"]], list(v["after"].values()), rtol=1e-5)
     assert meta["init"] == str(init_ckpt) and meta["epochs"] == 4
     assert (s["recipe"], s["arch"], s["concatenated"], s["train_data"]) == ("ft-r", "optcar", False, str(dirs["real"]))
