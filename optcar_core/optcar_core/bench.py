@@ -305,7 +305,7 @@ def _profile_steps(step: Callable[[], object], device: torch.device, path: str) 
 def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: int = 200,
                checkpoint: str | None = None, warmup: int = 10, compile_model: bool = False,
                cuda_graph: bool = False, bf16: bool = False, profile: str | None = None,
-               plan_rollout: bool = True) -> dict[str, object]:
+               plan_rollout: bool = True, kernel: bool | None = None) -> dict[str, object]:
     """Latency of whole MPPI steps (sampling, rollout, cost, update, reading the action back) and,
     in the same run, of the bare rollout-model forward for the same K x N batch (eager, fp32; and
     replayed from a CUDA graph when ``cuda_graph``).
@@ -314,7 +314,8 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     captures the whole step (CUDA); ``bf16`` runs an FKD network under bf16 autocast (CUDA, or a CPU
     with bf16 matrix units such as AMX).  ``profile`` (a path) runs ``PROFILE_STEPS`` more steps under
     ``torch.profiler`` after the timing and writes its op table there; the summary gets the ops
-    (device kernels on CUDA) per step and the ten that take the most time.
+    (device kernels on CUDA) per step and the ten that take the most time. ``kernel`` is
+    ``DBMDynamics``' choice of the fused Triton rollout (None: wherever it runs, i.e. on CUDA).
     """
     import dataclasses
 
@@ -339,8 +340,9 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     compile_for = (samples, horizon) if compile_model else None
     if model == "dbm":
         params = dbm.load_params("target")
-        forward_model = DBMDynamics(params, device=dev, dtype=dtype)
-        dynamics = DBMDynamics(params, device=dev, dtype=dtype, compile_for=compile_for) if compile_model else forward_model
+        forward_model = DBMDynamics(params, device=dev, dtype=dtype, kernel=kernel)
+        dynamics = (DBMDynamics(params, device=dev, dtype=dtype, compile_for=compile_for, kernel=kernel)
+                    if compile_model else forward_model)
         m = 250
         source = "target DBM"
     else:
@@ -419,7 +421,8 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     f50, f99 = _percentiles(forward_ms)
     result: dict[str, object] = {
         "benchmark": "mppi", "model": model, "weights": source, "device": str(dev), "compile": compile_model,
-        "cuda_graph": cuda_graph, "bf16": bf16, "plan_rollout": plan_rollout, "samples": samples, "horizon": horizon, "steps": steps,
+        "cuda_graph": cuda_graph, "bf16": bf16, "plan_rollout": plan_rollout,
+        "dbm_kernel": bool(getattr(dynamics, "kernel", False)), "samples": samples, "horizon": horizon, "steps": steps,
         "p50_ms": p50, "p99_ms": p99, "model_forward_p50_ms": f50, "model_forward_p99_ms": f99,
         "build_s": built_s, "setup_s": setup_s,
         "step_over_forward_p50": p50 / f50}
@@ -485,6 +488,9 @@ def _add_speed_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-plan-rollout", dest="plan_rollout", action="store_false",
                         help="report the nominal sample's trajectory instead of rolling the updated plan out "
                              "again (MPPIConfig.plan_rollout = False): one rollout a step fewer")
+    parser.add_argument("--no-kernel", dest="kernel", action="store_const", const=False, default=None,
+                        help="DBM: integrate with torch operations, not the fused Triton kernel that CUDA uses "
+                             "by default (control/dbm_kernel.py)")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -552,7 +558,8 @@ def run(args: argparse.Namespace) -> int:
         rows = bench_mppi_scaling(models=args.models, device=args.device, samples=args.samples,
                                   horizons=args.horizons, base_samples=args.base_samples,
                                   base_horizon=args.base_horizon, steps=args.steps, compile_model=args.compile,
-                                  cuda_graph=args.cuda_graph, bf16=args.bf16, plan_rollout=args.plan_rollout)
+                                  cuda_graph=args.cuda_graph, bf16=args.bf16, plan_rollout=args.plan_rollout,
+                                  kernel=args.kernel)
         hw = hardware()
         if args.plot:
             plot_mppi_scaling(rows, args.plot, title=f"MPPI step latency on {hw.get('gpu', hw['cpu'])} ({args.device})")
@@ -568,7 +575,7 @@ def run(args: argparse.Namespace) -> int:
         result = bench_mppi(model=args.model, device=args.device, samples=args.samples, horizon=args.horizon,
                             steps=args.steps, checkpoint=args.checkpoint, compile_model=args.compile,
                             cuda_graph=args.cuda_graph, bf16=args.bf16, profile=args.profile,
-                            plan_rollout=args.plan_rollout)
+                            plan_rollout=args.plan_rollout, kernel=args.kernel)
         text = "\n".join(f"{k}: {v:.3f}" if isinstance(v, float) else f"{k}: {v}"
                          for k, v in result.items() if k != "hardware")
         emit(result, as_json=args.json, text=text)

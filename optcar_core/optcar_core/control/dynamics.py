@@ -59,6 +59,7 @@ from ..dynamics.dbm import DBMParams
 from ..geometry import quat_conj, quat_rotate, quat_to_rotvec
 from ..models.fkd import FKD, IKD, Context, to_world
 from ..state import STATE_DIM, VX
+from . import dbm_kernel
 
 __all__ = ["History", "Dynamics", "DBMContext", "DBMDynamics", "FKDContext", "FKDDynamics", "IKDCommand"]
 
@@ -135,11 +136,15 @@ class DBMDynamics:
 
     ``params`` are one vehicle's, with float fields (as ``dbm.load_params`` and system identification
     give them); any array fields are converted once to the device and dtype here.
+
+    ``kernel``: integrate with the fused Triton kernel of ``control.dbm_kernel`` (one launch for the
+    whole horizon) instead of torch operations. None (the default) uses it wherever it can run
+    on a CUDA device (``dbm_kernel.supports``: Triton, float32, float parameters); True requires it.
     """
 
     def __init__(self, params: DBMParams, *, device: str | torch.device = "cpu",
                  dtype: torch.dtype = torch.float32, dt: float = 0.02,
-                 compile_for: tuple[int, int] | None = None, delay_steps: int = 0):
+                 compile_for: tuple[int, int] | None = None, delay_steps: int = 0, kernel: bool | None = None):
         if not dt > 0.0:
             raise ValueError(f"DBMDynamics dt must be positive, got {dt!r}")
         if isinstance(delay_steps, bool) or not isinstance(delay_steps, int) or delay_steps < 0:
@@ -149,9 +154,20 @@ class DBMDynamics:
         self.dtype = dtype
         self.dt = float(dt)
         self.params = params.as_arrays(torch.zeros((), device=self.device, dtype=dtype))
-        self._integrate = self._states
+        fits = dbm_kernel.supports(params, self.device, dtype)
+        if kernel and not fits:
+            raise ValueError(f"DBMDynamics kernel=True needs Triton, float parameters and float32 on CUDA "
+                             f"(Triton present: {dbm_kernel.available()}, device {self.device}, dtype {dtype})")
+        self.kernel = (fits and self.device.type == "cuda") if kernel is None else bool(kernel)
+        self._integrate = self._fused if self.kernel else self._states
         self._step = None
-        if compile_for is not None:
+        if self.kernel:
+            if compile_for is not None:  # Triton compiles on first launch, for K = 1 apart (it specialises on 1)
+                pending = torch.zeros(delay_steps, ACTION_DIM, device=self.device, dtype=dtype) if delay_steps else None
+                for k in (compile_for[0], 1):
+                    self._integrate(torch.zeros(dbm.X_DIM, device=self.device, dtype=dtype),
+                                    torch.zeros(k, compile_for[1], ACTION_DIM, device=self.device, dtype=dtype), pending)
+        elif compile_for is not None:
             samples, horizon = compile_for
             if self.device.type == "cuda":
                 # One fused kernel per RK4 step, looped here (and replayed from MPPI's CUDA graph):
@@ -216,6 +232,9 @@ class DBMDynamics:
             x = self._step(x, actions[:, k])
             states.append(x)
         return dbm.to_state13(torch.stack(states, 1))
+
+    def _fused(self, x0: Tensor, actions: Tensor, pending: Tensor | None = None) -> Tensor:
+        return dbm_kernel.rollout(x0, actions, pending, self.params, self.dt)
 
     def _rk4_step(self, x: Tensor, u: Tensor) -> Tensor:
         return dbm.step(x, u, self.params, self.dt)

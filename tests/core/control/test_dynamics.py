@@ -355,8 +355,8 @@ def test_input_delay_applies_the_pending_history_actions_first():
 def test_dbm_compiled_per_step_on_cuda_matches_the_eager_rollout():
     """On CUDA ``compile_for`` compiles one RK4 step (looped N times), not the unrolled rollout:
     the states agree with the eager rollout to float32 rounding."""
-    eager = DBMDynamics(PARAMS, device="cuda", dtype=torch.float32)
-    compiled = DBMDynamics(PARAMS, device="cuda", dtype=torch.float32, compile_for=(8, 6))
+    eager = DBMDynamics(PARAMS, device="cuda", dtype=torch.float32, kernel=False)
+    compiled = DBMDynamics(PARAMS, device="cuda", dtype=torch.float32, compile_for=(8, 6), kernel=False)
     assert compiled._step is not None
     state = planar_state(dtype=torch.float32).cuda()
     actions = random_actions(8, 6, dtype=torch.float32).cuda()

@@ -1,0 +1,178 @@
+r"""The DBM rollout of ``DBMDynamics`` as one fused Triton kernel (CUDA), for DBM-MPPI's latency goal.
+
+Why a kernel of its own. A DBM rollout is ``N`` sequential RK4 steps of a 7-D state per sample: a few
+hundred flops per step, no data to speak of. As torch operations, even compiled to one fused kernel per
+RK4 step and replayed from a CUDA graph, it costs ``N`` launches and ``N`` round trips of the state
+through memory; at ``N = 50`` that alone is most of a 2 ms MPPI step. Here every sample's state stays
+in registers for the whole horizon: one launch, ``K / BLOCK`` programs, and the only memory traffic is
+reading the actions and writing the 13-D states.
+
+The kernel computes exactly ``dbm.step`` (appendix C; RK4 with the input held over the step), applies the
+``D`` pending actions first like ``DBMDynamics`` (its docstring), and writes ``dbm.to_state13`` of each
+state. It reads float32 and float parameters only: per-vehicle parameter arrays, other dtypes and CPU
+tensors stay on the torch path (``supports``).
+
+``atan2`` is built from basic operations (an odd degree-17 polynomial for ``atan`` on ``[0, 1]``, fitted
+to 9e-8 rad, with octant reduction) rather than taken from libdevice, so that the kernel also runs
+under Triton's CPU interpreter (``TRITON_INTERPRET=1``), which is how the test suite checks it
+against ``dbm.step`` on a machine without a GPU.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ..dynamics import dbm
+from ..dynamics.dbm import DBMParams
+
+__all__ = ["available", "supports", "rollout"]
+
+try:  # Triton comes with CUDA builds of torch; the CPU build and a bare Jetson image may lack it
+    import triton
+    import triton.language as tl
+except ImportError:  # pragma: no cover - depends on the installation
+    triton = None
+
+INTERPRETED = os.environ.get("TRITON_INTERPRET", "0") == "1"  # Triton's CPU interpreter (tests)
+BLOCK = 64  # samples per program: K = 600 gives 10 programs, each keeping its states in registers
+
+
+def available() -> bool:
+    """True when Triton is importable (the kernel may then run on CUDA tensors)."""
+    return triton is not None
+
+
+def supports(params: DBMParams, device: torch.device, dtype: torch.dtype) -> bool:
+    """Whether ``rollout`` can run for these parameters and tensors: Triton present, float parameters,
+    float32 on a CUDA device (on the CPU under ``TRITON_INTERPRET=1``)."""
+    scalar = all(isinstance(value, (int, float)) for value in dataclasses.astuple(params))
+    on_device = device.type == "cuda" or (INTERPRETED and device.type == "cpu")
+    return available() and scalar and dtype == torch.float32 and on_device
+
+
+def rollout(x0: Tensor, actions: Tensor, pending: Tensor | None, params: DBMParams, dt: float) -> Tensor:
+    """``dbm.to_state13`` of the states after each action: ``x0 (7,)`` the DBM state, ``actions (K, N, 2)``,
+    ``pending (D, 2)`` the issued actions applied before them (None for D = 0) -> ``(K, N, 13)``."""
+    if triton is None:
+        raise RuntimeError("dbm_kernel.rollout needs Triton (pip install triton, or a CUDA build of torch)")
+    samples, horizon, _ = actions.shape
+    actions = actions.contiguous()
+    x0 = x0.reshape(dbm.X_DIM).to(actions.dtype).contiguous()
+    delay = 0 if pending is None else int(pending.shape[0])
+    pending = actions.new_zeros(1, 2) if pending is None else pending.to(actions.dtype).contiguous()
+    out = torch.empty(samples, horizon, 13, device=actions.device, dtype=actions.dtype)
+    p = params
+    _rollout_kernel[(triton.cdiv(samples, BLOCK),)](
+        x0, pending, actions, out, samples,
+        float(p.mass), float(p.yaw_inertia), float(p.l_f), float(p.l_r), float(p.steer_max),
+        float(p.wheel_speed_min), float(p.wheel_speed_max), float(p.wheel_time_constant), float(p.drive_constant),
+        float(p.cornering_stiffness_front), float(p.cornering_stiffness_rear), float(p.rolling_resistance),
+        float(p.drag_coefficient), float(dt),
+        HORIZON=horizon, DELAY=delay, BLOCK=BLOCK,
+    )
+    return out
+
+
+if triton is not None:
+    @triton.jit
+    def _atan2(y: Any, x: Any) -> Any:
+        ax = tl.abs(x)
+        ay = tl.abs(y)
+        big = tl.maximum(ax, ay)
+        a = tl.minimum(ax, ay) / tl.where(big > 0.0, big, 1.0)
+        z = a * a  # atan(a) = a * P(a^2), P's coefficients from highest to lowest below
+        poly = 0.0024567218497395515
+        poly = poly * z - 0.014401350170373917
+        poly = poly * z + 0.03978121653199196
+        poly = poly * z - 0.07234857231378555
+        poly = poly * z + 0.10498946905136108
+        poly = poly * z - 0.14161229133605957
+        poly = poly * z + 0.19985906779766083
+        poly = poly * z - 0.33332598209381104
+        poly = poly * z + 0.9999998807907104
+        r = a * poly
+        r = tl.where(ay > ax, 1.5707963267948966 - r, r)
+        r = tl.where(x < 0.0, 3.141592653589793 - r, r)
+        return tl.where(y < 0.0, -r, r)
+
+    @triton.jit
+    def _derivatives(yaw, v_long, v_lat, r, v_w, d_w, steer, cos_s, sin_s,
+                     mass, inertia, l_f, l_r, t_w, c_a, c_f, c_r, c_roll, c_drag):
+        alpha_f = steer - _atan2(v_lat + r * l_f, v_long)
+        alpha_r = -_atan2(v_lat - r * l_r, tl.abs(v_long))
+        f_drive = 0.5 * c_a * (v_w - v_long)
+        f_front = c_f * alpha_f
+        f_rear = c_r * alpha_r
+        sign = tl.where(v_long > 0.0, 1.0, tl.where(v_long < 0.0, -1.0, 0.0))
+        f_long = f_drive * cos_s + f_drive - f_front * sin_s - c_roll * sign - c_drag * v_long * tl.abs(v_long)
+        f_lat = f_drive * sin_s + f_front * cos_s + f_rear
+        tau_z = (f_drive * sin_s + f_front * cos_s) * l_f - f_rear * l_r
+        cos_y = tl.cos(yaw)
+        sin_y = tl.sin(yaw)
+        return (v_long * cos_y - v_lat * sin_y, v_long * sin_y + v_lat * cos_y, r,
+                f_long / mass + v_lat * r, f_lat / mass - v_long * r, tau_z / inertia, (d_w - v_w) / t_w)
+
+    @triton.jit
+    def _rollout_kernel(x0_ptr, pending_ptr, actions_ptr, out_ptr, samples,
+                        mass, inertia, l_f, l_r, steer_max, vw_min, vw_max, t_w, c_a, c_f, c_r, c_roll, c_drag, dt,
+                        HORIZON: tl.constexpr, DELAY: tl.constexpr, BLOCK: tl.constexpr):
+        k = tl.program_id(0) * BLOCK + tl.arange(0, BLOCK)
+        live = k < samples
+        zero = tl.zeros([BLOCK], dtype=tl.float32)
+        px = zero + tl.load(x0_ptr + 0)
+        py = zero + tl.load(x0_ptr + 1)
+        yaw = zero + tl.load(x0_ptr + 2)
+        v_long = zero + tl.load(x0_ptr + 3)
+        v_lat = zero + tl.load(x0_ptr + 4)
+        r = zero + tl.load(x0_ptr + 5)
+        v_w = zero + tl.load(x0_ptr + 6)
+        h = 0.5 * dt
+        for t in range(HORIZON):
+            # the input delay: steps t < D apply the pending actions, then action t - D of each sample
+            late = t >= DELAY
+            src = actions_ptr + (k * HORIZON + (t - DELAY)) * 2
+            d_w = tl.where(late, tl.load(src, mask=live & late, other=0.0),
+                           tl.load(pending_ptr + t * 2, mask=t < DELAY, other=0.0))
+            steer = tl.where(late, tl.load(src + 1, mask=live & late, other=0.0),
+                             tl.load(pending_ptr + t * 2 + 1, mask=t < DELAY, other=0.0))
+            d_w = tl.minimum(tl.maximum(d_w, vw_min), vw_max)
+            steer = tl.minimum(tl.maximum(steer, -steer_max), steer_max)
+            cos_s = tl.cos(steer)
+            sin_s = tl.sin(steer)
+            k1 = _derivatives(yaw, v_long, v_lat, r, v_w, d_w, steer, cos_s, sin_s,
+                              mass, inertia, l_f, l_r, t_w, c_a, c_f, c_r, c_roll, c_drag)
+            k2 = _derivatives(yaw + h * k1[2], v_long + h * k1[3], v_lat + h * k1[4], r + h * k1[5], v_w + h * k1[6],
+                              d_w, steer, cos_s, sin_s, mass, inertia, l_f, l_r, t_w, c_a, c_f, c_r, c_roll, c_drag)
+            k3 = _derivatives(yaw + h * k2[2], v_long + h * k2[3], v_lat + h * k2[4], r + h * k2[5], v_w + h * k2[6],
+                              d_w, steer, cos_s, sin_s, mass, inertia, l_f, l_r, t_w, c_a, c_f, c_r, c_roll, c_drag)
+            k4 = _derivatives(yaw + dt * k3[2], v_long + dt * k3[3], v_lat + dt * k3[4], r + dt * k3[5],
+                              v_w + dt * k3[6],
+                              d_w, steer, cos_s, sin_s, mass, inertia, l_f, l_r, t_w, c_a, c_f, c_r, c_roll, c_drag)
+            sixth = dt / 6.0
+            px = px + sixth * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
+            py = py + sixth * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
+            yaw = yaw + sixth * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])
+            v_long = v_long + sixth * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3])
+            v_lat = v_lat + sixth * (k1[4] + 2.0 * (k2[4] + k3[4]) + k4[4])
+            r = r + sixth * (k1[5] + 2.0 * (k2[5] + k3[5]) + k4[5])
+            v_w = v_w + sixth * (k1[6] + 2.0 * (k2[6] + k3[6]) + k4[6])
+            # dbm.to_state13: [px, py, 0, 0, 0, sin(yaw/2), cos(yaw/2), v_long, v_lat, 0, 0, 0, r]
+            dst = out_ptr + (k * HORIZON + t) * 13
+            tl.store(dst + 0, px, mask=live)
+            tl.store(dst + 1, py, mask=live)
+            tl.store(dst + 2, zero, mask=live)
+            tl.store(dst + 3, zero, mask=live)
+            tl.store(dst + 4, zero, mask=live)
+            tl.store(dst + 5, tl.sin(0.5 * yaw), mask=live)
+            tl.store(dst + 6, tl.cos(0.5 * yaw), mask=live)
+            tl.store(dst + 7, v_long, mask=live)
+            tl.store(dst + 8, v_lat, mask=live)
+            tl.store(dst + 9, zero, mask=live)
+            tl.store(dst + 10, zero, mask=live)
+            tl.store(dst + 11, zero, mask=live)
+            tl.store(dst + 12, r, mask=live)
