@@ -245,6 +245,9 @@ class Path:
             v.setflags(write=False)
             object.__setattr__(self, name, v)
         object.__setattr__(self, "closed", bool(self.closed))
+        # host floats, so that a compiled (traced) query never reads the numpy arrays back as tensors
+        object.__setattr__(self, "_length", float(arrays["s"][-1]))
+        object.__setattr__(self, "_min_segment", float(np.min(np.diff(arrays["s"]))))
 
     # ---------------------------------------------------------------- constructors
 
@@ -363,7 +366,7 @@ class Path:
 
     @property
     def length(self) -> float:
-        return float(self.s[-1])
+        return self._length
 
     @property
     def n_segments(self) -> int:
@@ -455,7 +458,7 @@ class Path:
         if hint_s is not None:
             if not window > 0.0:
                 raise ValueError(f"closest window must be > 0, got {window}")
-            half = int(math.ceil(window / float(np.min(np.diff(self.s))))) + 1
+            half = int(math.ceil(window / self._min_segment)) + 1
             if 2 * half + 1 < n_seg:
                 hint = self._wrap_s(xp.broadcast_to(like(hint_s, px), batch).reshape(-1))
                 centre = xp.clip(_searchsorted_right(arr.s, hint) - 1, 0, n_seg - 1)

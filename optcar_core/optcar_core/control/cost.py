@@ -27,7 +27,7 @@ only: no host synchronisation.
 CUDA graphs. The search hint lives in a persistent tensor that ``prepare`` updates in place, so once a
 first (whole-path) search has set it, ``prepare`` is a fixed sequence of kernels that MPPI can capture
 together with the rest of its step (``graph_ready``; ``snapshot``/``restore`` let it undo warm-up
-steps). With ``compile=True`` the scoring is wrapped in ``torch.compile``.
+steps). With ``compile=True`` the scoring and the windowed search are wrapped in ``torch.compile``.
 """
 
 from __future__ import annotations
@@ -127,6 +127,8 @@ class TrackingCost:
         self._hint = torch.zeros((), device=self.device, dtype=dtype)
         self._has_hint = False
         self._score = torch.compile(self._score_eager, dynamic=False) if compile else self._score_eager
+        # the windowed search and the N reference points: ~90 small operations eager, a few kernels compiled
+        self._reference = torch.compile(self._reference_eager, dynamic=False) if compile else self._reference_eager
 
     def reset(self, s_hint: float | Tensor | None = None) -> None:
         """Forget the previous step; the next ``prepare`` searches around ``s_hint`` or the whole path."""
@@ -153,11 +155,18 @@ class TrackingCost:
         if state.shape != (13,):
             raise ValueError(f"TrackingCost.prepare state must have shape (13,), got {tuple(state.shape)}")
         if self._has_hint:
-            near = self.path.closest(state[PX:PY + 1], hint_s=self._hint, window=self.config.search_window)
-        else:
-            near = self.path.closest(state[PX:PY + 1])
-        self._hint.copy_(near.s)
+            context = self._reference(state[PX:PY + 1], self._hint)
+        else:  # the first, whole-path search: once per run, eager
+            context = self._reference_eager(state[PX:PY + 1], None)
+        self._hint.copy_(context.s0)
         self._has_hint = True
+        return context
+
+    def _reference_eager(self, xy: Tensor, hint: Tensor | None) -> RefContext:
+        if hint is None:
+            near = self.path.closest(xy)
+        else:
+            near = self.path.closest(xy, hint_s=hint, window=self.config.search_window)
         ref = self.path.at_arclength(near.s + self._offsets)
         return RefContext(near.s, near.distance, ref.point, ref.heading)
 

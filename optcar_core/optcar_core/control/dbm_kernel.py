@@ -7,9 +7,9 @@ through memory; at ``N = 50`` that alone is most of a 2 ms MPPI step. Here every
 in registers for the whole horizon: one launch, ``K / BLOCK`` programs, and the only memory traffic is
 reading the actions and writing the 13-D states.
 
-The kernel computes exactly ``dbm.step`` (appendix C; RK4 with the input held over the step), applies the
-``D`` pending actions first like ``DBMDynamics`` (its docstring), and writes ``dbm.to_state13`` of each
-state. It reads float32 and float parameters only: per-vehicle parameter arrays, other dtypes and CPU
+The kernel reads the 13-D state and the wheel-speed estimate (``dbm.from_state13``), computes exactly
+``dbm.step`` (appendix C; RK4 with the input held over the step), applies the ``D`` pending actions first
+like ``DBMDynamics`` (its docstring), and writes ``dbm.to_state13`` of each state. It reads float32 and float parameters only: per-vehicle parameter arrays, other dtypes and CPU
 tensors stay on the torch path (``supports``).
 
 ``atan2`` is built from basic operations (an odd degree-17 polynomial for ``atan`` on ``[0, 1]``, fitted
@@ -55,25 +55,29 @@ def supports(params: DBMParams, device: torch.device, dtype: torch.dtype) -> boo
     return available() and scalar and dtype == torch.float32 and on_device
 
 
-def rollout(x0: Tensor, actions: Tensor, pending: Tensor | None, params: DBMParams, dt: float) -> Tensor:
-    """``dbm.to_state13`` of the states after each action: ``x0 (7,)`` the DBM state, ``actions (K, N, 2)``,
-    ``pending (D, 2)`` the issued actions applied before them (None for D = 0) -> ``(K, N, 13)``."""
+def rollout(state: Tensor, v_w: Tensor | None, actions: Tensor, pending: Tensor | None, params: DBMParams,
+            dt: float) -> Tensor:
+    """``dbm.to_state13`` of the states after each action, from the 13-D ``state (13,)`` and the wheel speed
+    ``v_w ()`` (None: ``v_long``, as ``dbm.from_state13``), ``actions (K, N, 2)``, and ``pending (D, 2)``
+    the issued actions applied before them (None for D = 0) -> ``(K, N, 13)``. The conversion of the
+    state into the DBM's happens in the kernel too, so a rollout is one launch and no other operation."""
     if triton is None:
         raise RuntimeError("dbm_kernel.rollout needs Triton (pip install triton, or a CUDA build of torch)")
     samples, horizon, _ = actions.shape
     actions = actions.contiguous()
-    x0 = x0.reshape(dbm.X_DIM).to(actions.dtype).contiguous()
+    state = state.reshape(13).to(actions.dtype).contiguous()
+    wheel = state if v_w is None else v_w.reshape(1).to(actions.dtype).contiguous()  # read only with HAS_VW
     delay = 0 if pending is None else int(pending.shape[0])
     pending = actions.new_zeros(1, 2) if pending is None else pending.to(actions.dtype).contiguous()
     out = torch.empty(samples, horizon, 13, device=actions.device, dtype=actions.dtype)
     p = params
     _rollout_kernel[(triton.cdiv(samples, BLOCK),)](
-        x0, pending, actions, out, samples,
+        state, wheel, pending, actions, out, samples,
         float(p.mass), float(p.yaw_inertia), float(p.l_f), float(p.l_r), float(p.steer_max),
         float(p.wheel_speed_min), float(p.wheel_speed_max), float(p.wheel_time_constant), float(p.drive_constant),
         float(p.cornering_stiffness_front), float(p.cornering_stiffness_rear), float(p.rolling_resistance),
         float(p.drag_coefficient), float(dt),
-        HORIZON=horizon, DELAY=delay, BLOCK=BLOCK,
+        HORIZON=horizon, DELAY=delay, HAS_VW=v_w is not None, BLOCK=BLOCK,
     )
     return out
 
@@ -118,19 +122,27 @@ if triton is not None:
                 f_long / mass + v_lat * r, f_lat / mass - v_long * r, tau_z / inertia, (d_w - v_w) / t_w)
 
     @triton.jit
-    def _rollout_kernel(x0_ptr, pending_ptr, actions_ptr, out_ptr, samples,
+    def _rollout_kernel(state_ptr, v_w_ptr, pending_ptr, actions_ptr, out_ptr, samples,
                         mass, inertia, l_f, l_r, steer_max, vw_min, vw_max, t_w, c_a, c_f, c_r, c_roll, c_drag, dt,
-                        HORIZON: tl.constexpr, DELAY: tl.constexpr, BLOCK: tl.constexpr):
+                        HORIZON: tl.constexpr, DELAY: tl.constexpr, HAS_VW: tl.constexpr, BLOCK: tl.constexpr):
         k = tl.program_id(0) * BLOCK + tl.arange(0, BLOCK)
         live = k < samples
         zero = tl.zeros([BLOCK], dtype=tl.float32)
-        px = zero + tl.load(x0_ptr + 0)
-        py = zero + tl.load(x0_ptr + 1)
-        yaw = zero + tl.load(x0_ptr + 2)
-        v_long = zero + tl.load(x0_ptr + 3)
-        v_lat = zero + tl.load(x0_ptr + 4)
-        r = zero + tl.load(x0_ptr + 5)
-        v_w = zero + tl.load(x0_ptr + 6)
+        # dbm.from_state13: position, yaw of the quaternion [qx, qy, qz, qw] (state.yaw_of), body velocities
+        qx = tl.load(state_ptr + 3)
+        qy = tl.load(state_ptr + 4)
+        qz = tl.load(state_ptr + 5)
+        qw = tl.load(state_ptr + 6)
+        px = zero + tl.load(state_ptr + 0)
+        py = zero + tl.load(state_ptr + 1)
+        yaw = zero + _atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        v_long = zero + tl.load(state_ptr + 7)
+        v_lat = zero + tl.load(state_ptr + 8)
+        r = zero + tl.load(state_ptr + 12)
+        if HAS_VW:
+            v_w = zero + tl.load(v_w_ptr)
+        else:
+            v_w = v_long
         h = 0.5 * dt
         for t in range(HORIZON):
             # the input delay: steps t < D apply the pending actions, then action t - D of each sample

@@ -159,14 +159,14 @@ class DBMDynamics:
             raise ValueError(f"DBMDynamics kernel=True needs Triton, float parameters and float32 on CUDA "
                              f"(Triton present: {dbm_kernel.available()}, device {self.device}, dtype {dtype})")
         self.kernel = (fits and self.device.type == "cuda") if kernel is None else bool(kernel)
-        self._integrate = self._fused if self.kernel else self._states
+        self._integrate = self._states
         self._step = None
         if self.kernel:
             if compile_for is not None:  # Triton compiles on first launch, for K = 1 apart (it specialises on 1)
-                pending = torch.zeros(delay_steps, ACTION_DIM, device=self.device, dtype=dtype) if delay_steps else None
+                state = dbm.to_state13(torch.zeros(dbm.X_DIM, device=self.device, dtype=dtype))
                 for k in (compile_for[0], 1):
-                    self._integrate(torch.zeros(dbm.X_DIM, device=self.device, dtype=dtype),
-                                    torch.zeros(k, compile_for[1], ACTION_DIM, device=self.device, dtype=dtype), pending)
+                    actions = torch.zeros(k, compile_for[1], ACTION_DIM, device=self.device, dtype=dtype)
+                    self.rollout(state, actions, DBMContext(state[VX], self.pending_actions(None) if delay_steps else None))
         elif compile_for is not None:
             samples, horizon = compile_for
             if self.device.type == "cuda":
@@ -217,6 +217,8 @@ class DBMDynamics:
         pending = context.pending if self.delay_steps else None
         if self.delay_steps and pending is None:
             pending = self.pending_actions(None)
+        if self.kernel:
+            return dbm_kernel.rollout(state, context.v_w, actions, pending, self.params, self.dt)
         return self._integrate(dbm.from_state13(state, context.v_w), actions, pending)
 
     def _states(self, x0: Tensor, actions: Tensor, pending: Tensor | None = None) -> Tensor:
@@ -232,9 +234,6 @@ class DBMDynamics:
             x = self._step(x, actions[:, k])
             states.append(x)
         return dbm.to_state13(torch.stack(states, 1))
-
-    def _fused(self, x0: Tensor, actions: Tensor, pending: Tensor | None = None) -> Tensor:
-        return dbm_kernel.rollout(x0, actions, pending, self.params, self.dt)
 
     def _rk4_step(self, x: Tensor, u: Tensor) -> Tensor:
         return dbm.step(x, u, self.params, self.dt)

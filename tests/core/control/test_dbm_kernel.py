@@ -48,9 +48,21 @@ for name, x0, actions, steps in (("forward", [1.0, -2.0, 0.7, 3.0, 0.2, 0.5, 3.4
         exact = DBMDynamics(params, kernel=False, delay_steps=delay, dtype=torch.float64)._states(
             x0.double(), actions.double(), None if pending is None else pending.double())
         torch32 = DBMDynamics(params, kernel=False, delay_steps=delay)._states(x0, actions, pending)
-        fused = dbm_kernel.rollout(x0, actions, pending, params, 0.02)
+        fused = dbm_kernel.rollout(dbm.to_state13(x0), x0[6], actions, pending, params, 0.02)
         errors[f"{name}/D={delay}"] = [float((fused.double() - exact)[:, :steps].abs().max()),
                                        float((torch32.double() - exact)[:, :steps].abs().max())]
+# no wheel-speed estimate: v_w = v_long (dbm.from_state13's default)
+x0 = torch.tensor([1.0, -2.0, 0.7, 3.0, 0.2, 0.5, 3.0])
+exact = DBMDynamics(params, kernel=False, dtype=torch.float64)._states(x0.double(), drive.double(), None)
+errors["no v_w"] = [float((dbm_kernel.rollout(dbm.to_state13(x0), None, drive, None, params, 0.02).double() - exact).abs().max()),
+                    float((DBMDynamics(params, kernel=False)._states(x0, drive, None).double() - exact).abs().max())]
+# the glue: DBMDynamics(kernel=True) from a 13-D state, a history's wheel-speed estimate and pending actions
+from optcar_core.control.dynamics import History
+state = dbm.to_state13(torch.tensor([1.0, -2.0, 0.7, 3.0, 0.2, 0.5, 0.0]))
+history = History(state.expand(12, -1).clone(), torch.tensor([[4.0, 0.1]]).expand(12, -1).clone())
+fused, plain = DBMDynamics(params, kernel=True, delay_steps=2), DBMDynamics(params, kernel=False, delay_steps=2)
+errors["DBMDynamics"] = [float((fused.rollout(state, drive, fused.prepare(history, state))
+                                - plain.rollout(state, drive, plain.prepare(history, state))).abs().max()), 1.0]
 print(json.dumps({"interpreted": dbm_kernel.INTERPRETED,
                   "default_kernel_on_cpu": DBMDynamics(params).kernel, "errors": errors}))
 """
@@ -64,11 +76,12 @@ def test_kernel_matches_the_torch_rollout_under_the_interpreter():
     assert done.returncode == 0, done.stderr[-3000:]
     report = json.loads(done.stdout.strip().splitlines()[-1])
     assert report["interpreted"] and report["default_kernel_on_cpu"] is False
-    assert len(report["errors"]) == 4
+    assert len(report["errors"]) == 6
     for case, (fused, torch32) in report["errors"].items():
         # Both run in float32 (the kernel in another order, with a polynomial atan good to 9e-8 rad):
         # against the float64 rollout the kernel is as close as torch's own float32 path, a few ulps of
         # states of magnitude up to ~10 after 30 steps.
+        # ("DBMDynamics" compares the two float32 paths directly: its second number is a placeholder.)
         assert fused <= 3.0 * torch32 + 1e-6 and fused < 1e-5, (case, fused, torch32)
 
 
