@@ -243,6 +243,18 @@ def _project(plan: torch.Tensor, previous: torch.Tensor, action_min: torch.Tenso
     return limit_actions(plan[None], previous, action_min, action_max, rate_max)[0]
 
 
+def _conclude(plan: torch.Tensor, previous: torch.Tensor, action_min: torch.Tensor, action_max: torch.Tensor,
+              rate_max: torch.Tensor, state_costs: torch.Tensor, weights: torch.Tensor, plan_out: torch.Tensor,
+              previous_out: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The last iteration's bookkeeping in one function (one compiled graph, not a dozen launches): the
+    projected plan, its first action and the sample statistics; the warm-start shift of the plan is
+    written into ``plan_out`` and the action into ``previous_out``."""
+    plan = limit_actions(plan[None], previous, action_min, action_max, rate_max)[0]
+    plan_out.copy_(torch.cat([plan[1:], plan[-1:]]))
+    previous_out.copy_(plan[0])
+    return (plan, plan[0].clone(), state_costs.min(), state_costs.mean(), weights.square().sum().reciprocal())
+
+
 def _update(state_costs: torch.Tensor, noise: torch.Tensor, nominal: torch.Tensor, sigma_inv2: torch.Tensor,
             control_weight: float, lambda_: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Total costs ``S (K,)``, weights ``w (K,)`` and the updated plan ``u + sum_k w_k eps_k``."""
@@ -288,10 +300,12 @@ class MPPI:
         self._perturb: Callable[..., Any] = _perturb
         self._update: Callable[..., Any] = _update
         self._project: Callable[..., Any] = _project
+        self._conclude: Callable[..., Any] = _conclude
         if c.compile:
             self._perturb = torch.compile(_perturb, dynamic=False)
             self._update = torch.compile(_update, dynamic=False)
             self._project = torch.compile(_project, dynamic=False)
+            self._conclude = torch.compile(_conclude, dynamic=False)
         if c.cuda_graph and self.device.type != "cuda":
             raise ValueError(f"MPPI: config.cuda_graph needs a CUDA device, got {self.device}")
         self._graphs: dict[Any, _CapturedStep] = {}
@@ -305,9 +319,11 @@ class MPPI:
         knots = torch.zeros_like(self._knots)
         nominal, _, noise = self._perturb(knots, self._basis, self._sigma, self._plan, self._previous, self._min,
                                           self._max, self._rate, torch.empty_like(self._actions))
-        self._update(torch.zeros(c.samples, device=self.device, dtype=self.dtype), noise, nominal, self._sigma_inv2,
-                     c.control_cost, c.lambda_)
+        costs, weights, _ = self._update(torch.zeros(c.samples, device=self.device, dtype=self.dtype), noise, nominal,
+                                         self._sigma_inv2, c.control_cost, c.lambda_)
         self._project(self._plan, self._previous, self._min, self._max, self._rate)
+        self._conclude(self._plan, self._previous, self._min, self._max, self._rate, costs, weights,
+                       self._plan.clone(), self._previous.clone())  # into copies: the plan stays as it is
 
     @property
     def plan(self) -> torch.Tensor:
@@ -408,7 +424,7 @@ class MPPI:
         c = self.config
         context = self.dynamics.prepare(history, state)
         ref_context = self.cost.prepare(state) if reference_context is None else reference_context
-        for _ in range(c.iterations):
+        for iteration in range(c.iterations):
             torch.randn(self._knots.shape, generator=self._generator, out=self._knots)
             self._knots[0].zero_()  # the nominal sample
             nominal, actions, noise = self._perturb(self._knots, self._basis, self._sigma, self._plan, self._previous,
@@ -421,9 +437,12 @@ class MPPI:
             if tuple(state_costs.shape) != (c.samples,):
                 raise ValueError(f"MPPI.step: cost returned shape {tuple(state_costs.shape)}, expected ({c.samples},)")
             costs, weights, plan = self._update(state_costs, noise, nominal, self._sigma_inv2, c.control_cost, c.lambda_)
-            self._plan.copy_(self._project(plan, self._previous, self._min, self._max, self._rate))
-
-        plan = self._plan.clone()
+            if iteration < c.iterations - 1:
+                self._plan.copy_(self._project(plan, self._previous, self._min, self._max, self._rate))
+        # the projected plan, and in the controller's buffers the warm start of the next step: a_{-1} its
+        # first action, the nominal the plan shifted one step earlier with its last action repeated
+        plan, action, cost_min, cost_mean, effective = self._conclude(
+            plan, self._previous, self._min, self._max, self._rate, state_costs, weights, self._plan, self._previous)
         if c.plan_rollout:
             nominal_trajectory = self.dynamics.rollout(state, plan[None], context)[0]
             cost_plan = self.cost(nominal_trajectory[None], plan[None], ref_context)[0]
@@ -432,20 +451,9 @@ class MPPI:
         samples = None
         if return_samples:
             samples = MPPISamples(actions.clone(), noise, trajectories, state_costs, costs)
-        result = MPPIResult(
-            action=plan[0].clone(),
-            plan=plan,
-            nominal_trajectory=nominal_trajectory,
-            cost_plan=cost_plan,
-            cost_min=state_costs.min(),
-            cost_mean=state_costs.mean(),
-            weights=weights,
-            effective_samples=weights.square().sum().reciprocal(),
-            samples=samples,
-        )
-        self._previous.copy_(plan[0])
-        self.shift()
-        return result
+        return MPPIResult(action=action, plan=plan, nominal_trajectory=nominal_trajectory, cost_plan=cost_plan,
+                          cost_min=cost_min, cost_mean=cost_mean, weights=weights, effective_samples=effective,
+                          samples=samples)
 
     def _set_previous(self, action: Any, where: str) -> None:
         action = torch.as_tensor(action, dtype=self.dtype, device=self.device)

@@ -302,7 +302,7 @@ def test_config_round_trips_through_yaml(tmp_path):
 
 
 def test_compiled_math_is_warmed_up_at_construction(monkeypatch):
-    """With compile=True both compiled functions run once in the constructor, not in the first step."""
+    """With compile=True every compiled function runs once in the constructor, not in the first step."""
     import optcar_core.control.mppi as mppi_module
 
     calls = []
@@ -327,7 +327,7 @@ def test_compiled_math_is_warmed_up_at_construction(monkeypatch):
 
     zero = Zero()
     mppi_module.MPPI(mppi_module.MPPIConfig(samples=8, horizon=6, compile=True), zero, zero)
-    assert calls == ["_perturb", "_update", "_project"]
+    assert calls == ["_perturb", "_update", "_project", "_conclude"]
 
 
 def test_cuda_graph_needs_a_cuda_device():
