@@ -9,8 +9,9 @@ reading the actions and writing the 13-D states.
 
 The kernel reads the 13-D state and the wheel-speed estimate (``dbm.from_state13``), computes exactly
 ``dbm.step`` (appendix C; RK4 with the input held over the step), applies the ``D`` pending actions first
-like ``DBMDynamics`` (its docstring), and writes ``dbm.to_state13`` of each state. It reads float32 and float parameters only: per-vehicle parameter arrays, other dtypes and CPU
-tensors stay on the torch path (``supports``).
+like ``DBMDynamics`` (its docstring), and writes ``dbm.to_state13`` of each state. It takes float32 and
+float parameters only: per-vehicle parameter arrays, other dtypes and CPU tensors stay on the torch path
+(``supports``).
 
 ``atan2`` is built from basic operations (an odd degree-17 polynomial for ``atan`` on ``[0, 1]``, fitted
 to 9e-8 rad, with octant reduction) rather than taken from libdevice, so that the kernel also runs
@@ -22,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from typing import Any
 
 import torch
 from torch import Tensor
@@ -71,10 +71,10 @@ def rollout(state: Tensor, v_w: Tensor | None, actions: Tensor, pending: Tensor 
     pending = actions.new_zeros(1, 2) if pending is None else pending.to(actions.dtype).contiguous()
     out = torch.empty(samples, horizon, 13, device=actions.device, dtype=actions.dtype)
     p = params
-    _rollout_kernel[(triton.cdiv(samples, BLOCK),)](
+    _rollout_kernel[(triton.cdiv(samples, BLOCK),)](  # reciprocals: multiplications in the chain, not divisions
         state, wheel, pending, actions, out, samples,
-        float(p.mass), float(p.yaw_inertia), float(p.l_f), float(p.l_r), float(p.steer_max),
-        float(p.wheel_speed_min), float(p.wheel_speed_max), float(p.wheel_time_constant), float(p.drive_constant),
+        1.0 / float(p.mass), 1.0 / float(p.yaw_inertia), float(p.l_f), float(p.l_r), float(p.steer_max),
+        float(p.wheel_speed_min), float(p.wheel_speed_max), 1.0 / float(p.wheel_time_constant), float(p.drive_constant),
         float(p.cornering_stiffness_front), float(p.cornering_stiffness_rear), float(p.rolling_resistance),
         float(p.drag_coefficient), float(dt),
         HORIZON=horizon, DELAY=delay, HAS_VW=v_w is not None, BLOCK=BLOCK,
@@ -84,7 +84,7 @@ def rollout(state: Tensor, v_w: Tensor | None, actions: Tensor, pending: Tensor 
 
 if triton is not None:
     @triton.jit
-    def _atan2(y: Any, x: Any) -> Any:
+    def _atan2(y, x):
         ax = tl.abs(x)
         ay = tl.abs(y)
         big = tl.maximum(ax, ay)
@@ -106,7 +106,7 @@ if triton is not None:
 
     @triton.jit
     def _derivatives(yaw, v_long, v_lat, r, v_w, d_w, steer, cos_s, sin_s,
-                     mass, inertia, l_f, l_r, t_w, c_a, c_f, c_r, c_roll, c_drag):
+                     inv_mass, inv_inertia, l_f, l_r, inv_t_w, c_a, c_f, c_r, c_roll, c_drag):
         alpha_f = steer - _atan2(v_lat + r * l_f, v_long)
         alpha_r = -_atan2(v_lat - r * l_r, tl.abs(v_long))
         f_drive = 0.5 * c_a * (v_w - v_long)
@@ -119,11 +119,13 @@ if triton is not None:
         cos_y = tl.cos(yaw)
         sin_y = tl.sin(yaw)
         return (v_long * cos_y - v_lat * sin_y, v_long * sin_y + v_lat * cos_y, r,
-                f_long / mass + v_lat * r, f_lat / mass - v_long * r, tau_z / inertia, (d_w - v_w) / t_w)
+                f_long * inv_mass + v_lat * r, f_lat * inv_mass - v_long * r, tau_z * inv_inertia,
+                (d_w - v_w) * inv_t_w)
 
     @triton.jit
     def _rollout_kernel(state_ptr, v_w_ptr, pending_ptr, actions_ptr, out_ptr, samples,
-                        mass, inertia, l_f, l_r, steer_max, vw_min, vw_max, t_w, c_a, c_f, c_r, c_roll, c_drag, dt,
+                        inv_mass, inv_inertia, l_f, l_r, steer_max, vw_min, vw_max, inv_t_w, c_a, c_f, c_r, c_roll,
+                        c_drag, dt,
                         HORIZON: tl.constexpr, DELAY: tl.constexpr, HAS_VW: tl.constexpr, BLOCK: tl.constexpr):
         k = tl.program_id(0) * BLOCK + tl.arange(0, BLOCK)
         live = k < samples
@@ -135,7 +137,7 @@ if triton is not None:
         qw = tl.load(state_ptr + 6)
         px = zero + tl.load(state_ptr + 0)
         py = zero + tl.load(state_ptr + 1)
-        yaw = zero + _atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        yaw = _atan2(zero + 2.0 * (qw * qz + qx * qy), zero + 1.0 - 2.0 * (qy * qy + qz * qz))
         v_long = zero + tl.load(state_ptr + 7)
         v_lat = zero + tl.load(state_ptr + 8)
         r = zero + tl.load(state_ptr + 12)
@@ -144,6 +146,7 @@ if triton is not None:
         else:
             v_w = v_long
         h = 0.5 * dt
+        sixth = dt / 6.0
         for t in range(HORIZON):
             # the input delay: steps t < D apply the pending actions, then action t - D of each sample
             late = t >= DELAY
@@ -157,15 +160,16 @@ if triton is not None:
             cos_s = tl.cos(steer)
             sin_s = tl.sin(steer)
             k1 = _derivatives(yaw, v_long, v_lat, r, v_w, d_w, steer, cos_s, sin_s,
-                              mass, inertia, l_f, l_r, t_w, c_a, c_f, c_r, c_roll, c_drag)
+                              inv_mass, inv_inertia, l_f, l_r, inv_t_w, c_a, c_f, c_r, c_roll, c_drag)
             k2 = _derivatives(yaw + h * k1[2], v_long + h * k1[3], v_lat + h * k1[4], r + h * k1[5], v_w + h * k1[6],
-                              d_w, steer, cos_s, sin_s, mass, inertia, l_f, l_r, t_w, c_a, c_f, c_r, c_roll, c_drag)
+                              d_w, steer, cos_s, sin_s,
+                              inv_mass, inv_inertia, l_f, l_r, inv_t_w, c_a, c_f, c_r, c_roll, c_drag)
             k3 = _derivatives(yaw + h * k2[2], v_long + h * k2[3], v_lat + h * k2[4], r + h * k2[5], v_w + h * k2[6],
-                              d_w, steer, cos_s, sin_s, mass, inertia, l_f, l_r, t_w, c_a, c_f, c_r, c_roll, c_drag)
+                              d_w, steer, cos_s, sin_s,
+                              inv_mass, inv_inertia, l_f, l_r, inv_t_w, c_a, c_f, c_r, c_roll, c_drag)
             k4 = _derivatives(yaw + dt * k3[2], v_long + dt * k3[3], v_lat + dt * k3[4], r + dt * k3[5],
-                              v_w + dt * k3[6],
-                              d_w, steer, cos_s, sin_s, mass, inertia, l_f, l_r, t_w, c_a, c_f, c_r, c_roll, c_drag)
-            sixth = dt / 6.0
+                              v_w + dt * k3[6], d_w, steer, cos_s, sin_s,
+                              inv_mass, inv_inertia, l_f, l_r, inv_t_w, c_a, c_f, c_r, c_roll, c_drag)
             px = px + sixth * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
             py = py + sixth * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
             yaw = yaw + sixth * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])

@@ -265,7 +265,8 @@ class FKDDynamics:
     ``compile_for=(K, N)`` compiles the encoder and the rollout (model, integration and velocities)
     with ``torch.compile`` for K samples and for the 1-sample plan rollout, and runs both once here,
     so that compilation never falls inside a control period. Other shapes still work, eagerly
-    recompiled on first use.
+    recompiled on first use. On CUDA the compiled graphs hold the weights frozen (inductor's
+    ``freezing``): a model whose weights change later needs a new ``FKDDynamics``.
 
     ``autocast`` (``torch.bfloat16``) runs the network under ``torch.autocast`` on the model's device
     (CUDA, or a CPU whose bf16 matrix units, such as AMX, make it pay); the increments are integrated
@@ -288,6 +289,9 @@ class FKDDynamics:
         self._encoder = self._context
         if compile_for is not None:
             samples, horizon = compile_for
+            # On CUDA the weights are frozen into the compiled graphs (constant-folded, e.g. their bf16
+            # casts under autocast): 0.56 instead of 0.68 ms a 600 x 50 MPPI step on an H100. The model's
+            # weights must then not change after construction; build a new FKDDynamics for new weights.
             self._predict = torch.compile(self._states, dynamic=False)
             self._encoder = torch.compile(self._context, dynamic=False)
             m = self.model.config.history if self.model.has_history else 0
@@ -295,9 +299,10 @@ class FKDDynamics:
             state[6] = 1.0
             history = History(state.expand(m, -1).contiguous(),  # contiguous like a real history: no recompile
                               torch.zeros(m, ACTION_DIM, device=self.device, dtype=dtype))
-            context = self.prepare(history, state)
-            for k in (samples, 1):
-                self.rollout(state, torch.zeros(k, horizon, ACTION_DIM, device=self.device, dtype=dtype), context)
+            with _freezing(self.device.type == "cuda"):  # read while the first calls trace and compile
+                context = self.prepare(history, state)
+                for k in (samples, 1):
+                    self.rollout(state, torch.zeros(k, horizon, ACTION_DIM, device=self.device, dtype=dtype), context)
 
     def prepare(self, history: History | None, state: Array | None = None) -> FKDContext:
         if history is None:  # only arch nocontext does without one
@@ -343,6 +348,16 @@ class FKDDynamics:
         linear = quat_rotate(quat_conj(pred.dq), pred.dp) / self.dt
         angular = quat_to_rotvec(pred.dq) / self.dt
         return torch.cat([positions, quaternions, linear, angular], -1)
+
+
+def _freezing(enabled: bool) -> Any:
+    """Inductor's weight freezing for the compilations inside this block (dynamo reads the global flag
+    while it traces, so ``torch.compile(options=...)`` alone does not freeze)."""
+    if not enabled:
+        return contextlib.nullcontext()
+    from torch._inductor import config as inductor_config
+
+    return inductor_config.patch(freezing=True)
 
 
 def _cast(value: Any, dtype: torch.dtype) -> Any:

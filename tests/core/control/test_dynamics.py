@@ -363,3 +363,22 @@ def test_dbm_compiled_per_step_on_cuda_matches_the_eager_rollout():
     a = eager.rollout(state, actions, eager.prepare(None, state))
     b = compiled.rollout(state, actions, compiled.prepare(None, state))
     assert_allclose(b.cpu().numpy(), a.cpu().numpy(), atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("freeze", [True, False])
+def test_freezing_holds_the_weights_of_graphs_compiled_inside_it(freeze):
+    """``FKDDynamics`` compiles under ``_freezing`` on CUDA (weights folded into the graph, so that their
+    bf16 casts vanish from the step). The flag must reach dynamo's tracing, not only inductor:
+    a frozen graph keeps computing with the weights it was compiled with, an unfrozen one sees changes."""
+    from optcar_core.control.dynamics import _freezing
+
+    torch._dynamo.reset()
+    net = torch.nn.Linear(4, 3)
+    forward = torch.compile(lambda x: net(x), dynamic=False)
+    x = torch.ones(2, 4)
+    with torch.no_grad():
+        with _freezing(freeze):
+            before = forward(x).clone()
+        net.weight.add_(1.0)
+        after = forward(x)
+    assert torch.equal(before, after) is freeze
