@@ -22,6 +22,7 @@ against ``dbm.step`` on a machine without a GPU.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 
 import torch
@@ -30,7 +31,7 @@ from torch import Tensor
 from ..dynamics import dbm
 from ..dynamics.dbm import DBMParams
 
-__all__ = ["available", "supports", "rollout"]
+__all__ = ["available", "supports", "rollout", "wheel_speed"]
 
 try:  # Triton comes with CUDA builds of torch; the CPU build and a bare Jetson image may lack it
     import triton
@@ -39,6 +40,7 @@ except ImportError:  # pragma: no cover - depends on the installation
     triton = None
 
 INTERPRETED = os.environ.get("TRITON_INTERPRET", "0") == "1"  # Triton's CPU interpreter (tests)
+WHEEL_BLOCK = 256  # history steps per chunk of the wheel-speed sum (M = 250: one)
 BLOCK = 64  # samples per program: K = 600 gives 10 programs, each keeping its states in registers
 
 
@@ -79,6 +81,25 @@ def rollout(state: Tensor, v_w: Tensor | None, actions: Tensor, pending: Tensor 
         float(p.drag_coefficient), float(dt),
         HORIZON=horizon, DELAY=delay, HAS_VW=v_w is not None, BLOCK=BLOCK,
     )
+    return out
+
+
+def wheel_speed(start: Tensor, commands: Tensor, params: DBMParams, dt: float) -> Tensor:
+    """``DBMDynamics.wheel_speed`` in one launch: ``v_w = a^M v_0 + h sum_k a^(M-1-k) clip(d_w,k)`` with
+    ``h = dt / T_w``, ``a = 1 - h``, from the first history state's ``v_long`` ``start (1,)`` (a view) and
+    the ``M`` commanded wheel speeds ``commands (M,)`` (any stride) -> ``()``. ``M`` is a runtime
+    argument: a growing history recompiles only when it needs another chunk of ``WHEEL_BLOCK``."""
+    if triton is None:
+        raise RuntimeError("dbm_kernel.wheel_speed needs Triton (pip install triton, or a CUDA build of torch)")
+    h = float(dt) / float(params.wheel_time_constant)
+    if not 0.0 < h < 1.0:  # a = 1 - h must be positive for the exp2/log2 powers (dt < T_w)
+        raise ValueError(f"dbm_kernel.wheel_speed needs dt < wheel_time_constant, got {dt} and "
+                         f"{params.wheel_time_constant}")
+    out = torch.empty((), device=commands.device, dtype=commands.dtype)
+    steps = commands.shape[0]
+    _wheel_kernel[(1,)](start, commands, out, steps, commands.stride(0), h, math.log2(1.0 - h),
+                        float(params.wheel_speed_min), float(params.wheel_speed_max),
+                        CHUNKS=triton.cdiv(steps, WHEEL_BLOCK), BLOCK=WHEEL_BLOCK)
     return out
 
 
@@ -192,3 +213,16 @@ if triton is not None:
             tl.store(dst + 10, zero, mask=live)
             tl.store(dst + 11, zero, mask=live)
             tl.store(dst + 12, r, mask=live)
+
+    @triton.jit
+    def _wheel_kernel(start_ptr, commands_ptr, out_ptr, steps, stride, h, log2_a, vw_min, vw_max,
+                      CHUNKS: tl.constexpr, BLOCK: tl.constexpr):
+        acc = tl.zeros([BLOCK], dtype=tl.float32)
+        for chunk in range(CHUNKS):
+            k = chunk * BLOCK + tl.arange(0, BLOCK)
+            live = k < steps
+            command = tl.minimum(tl.maximum(tl.load(commands_ptr + k * stride, mask=live, other=0.0), vw_min), vw_max)
+            weight = tl.exp2((steps - 1 - k).to(tl.float32) * log2_a)  # a^(M-1-k)
+            acc += tl.where(live, weight * command, 0.0)
+        decay = tl.exp2(steps * log2_a)  # a^M
+        tl.store(out_ptr, decay * tl.load(start_ptr) + h * tl.sum(acc, axis=0))

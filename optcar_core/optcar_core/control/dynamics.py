@@ -187,6 +187,8 @@ class DBMDynamics:
         if steps == 0:
             return None
         p = self.params
+        if self.kernel and self.dt < p.wheel_time_constant:  # one launch instead of about six, same expression
+            return dbm_kernel.wheel_speed(history.states[0, VX:VX + 1], history.actions[:, 0], p, self.dt)
         h = self.dt / p.wheel_time_constant
         a = 1.0 - h
         powers = torch.arange(steps - 1, -1, -1, device=self.device, dtype=self.dtype)  # M-1-k

@@ -63,6 +63,15 @@ history = History(state.expand(12, -1).clone(), torch.tensor([[4.0, 0.1]]).expan
 fused, plain = DBMDynamics(params, kernel=True, delay_steps=2), DBMDynamics(params, kernel=False, delay_steps=2)
 errors["DBMDynamics"] = [float((fused.rollout(state, drive, fused.prepare(history, state))
                                 - plain.rollout(state, drive, plain.prepare(history, state))).abs().max()), 1.0]
+# the wheel-speed estimate over histories of one chunk, a full one and two chunks (256 steps each)
+from optcar_core.state import from_planar
+for m in (1, 250, 300):
+    states = from_planar(*(torch.randn(m, generator=g) for _ in range(6)))
+    commands = torch.stack([-4.0 + 14.0 * torch.rand(m, generator=g), torch.randn(m, generator=g)], -1)
+    exact = DBMDynamics(params, kernel=False, dtype=torch.float64).wheel_speed(History(states.double(), commands.double()))
+    got = DBMDynamics(params, kernel=True).wheel_speed(History(states, commands))
+    torch32 = DBMDynamics(params, kernel=False).wheel_speed(History(states, commands))
+    errors[f"wheel speed M={m}"] = [abs(float(got) - float(exact)), abs(float(torch32) - float(exact))]
 print(json.dumps({"interpreted": dbm_kernel.INTERPRETED,
                   "default_kernel_on_cpu": DBMDynamics(params).kernel, "errors": errors}))
 """
@@ -76,7 +85,7 @@ def test_kernel_matches_the_torch_rollout_under_the_interpreter():
     assert done.returncode == 0, done.stderr[-3000:]
     report = json.loads(done.stdout.strip().splitlines()[-1])
     assert report["interpreted"] and report["default_kernel_on_cpu"] is False
-    assert len(report["errors"]) == 6
+    assert len(report["errors"]) == 9
     for case, (fused, torch32) in report["errors"].items():
         # Both run in float32 (the kernel in another order, with a polynomial atan good to 9e-8 rad):
         # against the float64 rollout the kernel is as close as torch's own float32 path, a few ulps of
