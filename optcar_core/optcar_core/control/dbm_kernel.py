@@ -70,7 +70,7 @@ def rollout(state: Tensor, v_w: Tensor | None, actions: Tensor, pending: Tensor 
     state = state.reshape(13).to(actions.dtype).contiguous()
     wheel = state if v_w is None else v_w.reshape(1).to(actions.dtype).contiguous()  # read only with HAS_VW
     delay = 0 if pending is None else int(pending.shape[0])
-    pending = actions.new_zeros(1, 2) if pending is None else pending.to(actions.dtype).contiguous()
+    pending = actions if pending is None else pending.to(actions.dtype).contiguous()  # D = 0: never read
     out = torch.empty(samples, horizon, 13, device=actions.device, dtype=actions.dtype)
     p = params
     _rollout_kernel[(triton.cdiv(samples, BLOCK),)](  # reciprocals: multiplications in the chain, not divisions
@@ -144,6 +144,19 @@ if triton is not None:
                 (d_w - v_w) * inv_t_w)
 
     @triton.jit
+    def _action(actions_ptr, pending_ptr, k, live, t, HORIZON: tl.constexpr, DELAY: tl.constexpr):
+        # The action applied at step t (the input delay: the D pending ones first, then action t - D of
+        # each sample); zeros past the horizon.
+        late = t >= DELAY
+        src = actions_ptr + (k * HORIZON + (t - DELAY)) * 2
+        inside = live & late & (t < HORIZON)
+        d_w = tl.where(late, tl.load(src, mask=inside, other=0.0),
+                       tl.load(pending_ptr + t * 2, mask=t < DELAY, other=0.0))
+        steer = tl.where(late, tl.load(src + 1, mask=inside, other=0.0),
+                         tl.load(pending_ptr + t * 2 + 1, mask=t < DELAY, other=0.0))
+        return d_w, steer
+
+    @triton.jit
     def _rollout_kernel(state_ptr, v_w_ptr, pending_ptr, actions_ptr, out_ptr, samples,
                         inv_mass, inv_inertia, l_f, l_r, steer_max, vw_min, vw_max, inv_t_w, c_a, c_f, c_r, c_roll,
                         c_drag, dt,
@@ -168,14 +181,12 @@ if triton is not None:
             v_w = v_long
         h = 0.5 * dt
         sixth = dt / 6.0
+        # Each step's action is loaded one step ahead, so that its memory latency hides behind the
+        # previous step's arithmetic instead of stalling the sequential chain.
+        next_d_w, next_steer = _action(actions_ptr, pending_ptr, k, live, 0, HORIZON, DELAY)
         for t in range(HORIZON):
-            # the input delay: steps t < D apply the pending actions, then action t - D of each sample
-            late = t >= DELAY
-            src = actions_ptr + (k * HORIZON + (t - DELAY)) * 2
-            d_w = tl.where(late, tl.load(src, mask=live & late, other=0.0),
-                           tl.load(pending_ptr + t * 2, mask=t < DELAY, other=0.0))
-            steer = tl.where(late, tl.load(src + 1, mask=live & late, other=0.0),
-                             tl.load(pending_ptr + t * 2 + 1, mask=t < DELAY, other=0.0))
+            d_w, steer = next_d_w, next_steer
+            next_d_w, next_steer = _action(actions_ptr, pending_ptr, k, live, t + 1, HORIZON, DELAY)
             d_w = tl.minimum(tl.maximum(d_w, vw_min), vw_max)
             steer = tl.minimum(tl.maximum(steer, -steer_max), steer_max)
             cos_s = tl.cos(steer)
