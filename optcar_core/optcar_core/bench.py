@@ -23,6 +23,7 @@ import torch
 from .dynamics import dbm, plant
 from .dynamics.terrain import load_terrain
 from .summary import emit, format_table, progress
+from .train import COMPILE_MODES
 
 __all__ = ["DynamicsResult", "hardware", "time_step", "bench_dynamics", "bench_train", "bench_mppi", "bench_bag", "add_arguments",
            "run"]
@@ -529,8 +530,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     t.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     t.add_argument("--data", default=None, help="corpus for the whole-trainer figure (optcar generate)")
     t.add_argument("--compile", action="store_true", help="torch.compile the model")
-    t.add_argument("--compile-mode", default="default",
-                   choices=["default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs"])
+    t.add_argument("--compile-mode", default="default", choices=COMPILE_MODES,
+                   help="torch.compile mode, as `optcar pretrain --compile-mode`")
     t.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p = sub.add_parser("dynamics", help="vehicle-steps/s of the batched DBM and terrain-plant step")
     p.add_argument("--model", nargs="+", default=sorted(CASES), choices=sorted(CASES))

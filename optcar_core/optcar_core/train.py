@@ -45,9 +45,12 @@ from .models.loss import fkd_loss, ikd_loss
 from .reference import wrap_angle
 from .summary import emit, format_table, progress
 
-__all__ = ["TrainConfig", "train", "evaluate", "validation_split", "lr_factor", "add_arguments", "run"]
+__all__ = ["COMPILE_MODES", "TrainConfig", "train", "evaluate", "validation_split", "lr_factor", "add_arguments", "run"]
 
 VAL_HORIZONS = (10, 25, 50)
+
+
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 
 
 @dataclass(frozen=True)
@@ -70,6 +73,7 @@ class TrainConfig:
     seed: int = 0
     bf16: bool = True              # autocast to bfloat16 on CUDA (ignored on CPU)
     compile: bool = False
+    compile_mode: str = "default"  # torch.compile's mode with compile: default, reduce-overhead, max-autotune(-no-cudagraphs)
     prefetch: int = 2
     resident: bool | None = None   # copy the corpus into device memory; None: when it fits on a GPU
 
@@ -82,6 +86,9 @@ class TrainConfig:
         for name in ("lr", "grad_clip"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)!r}")
+        if self.compile_mode not in COMPILE_MODES:
+            raise ValueError(f"TrainConfig.compile_mode must be one of {', '.join(COMPILE_MODES)}, "
+                             f"got {self.compile_mode!r}")
         for name in ("warmup_fraction", "min_lr_fraction", "val_fraction"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ValueError(f"TrainConfig.{name} must be in [0, 1), got {getattr(self, name)!r}")
@@ -312,7 +319,7 @@ def train(cfg: TrainConfig, *, data: str | Path, out: str | Path, device: str = 
     if ctx.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
     if cfg.compile:
-        net = torch.compile(net)
+        net = torch.compile(net, mode=cfg.compile_mode)
 
     resident = cfg.resident if cfg.resident is not None else (dev.type == "cuda" and ResidentCorpus.fits(corpus, dev))
     if resident:
@@ -429,6 +436,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        ("history", int), ("horizon", int), ("d-model", int)):
         parser.add_argument(f"--{name}", type=kind, default=None)
     parser.add_argument("--compile", action="store_true", help="torch.compile the model")
+    parser.add_argument("--compile-mode", default=None, choices=COMPILE_MODES,
+                        help="torch.compile mode (implies --compile); `optcar bench train` compares them")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
 
@@ -439,8 +448,10 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     changes = {k.replace("-", "_"): getattr(args, k.replace("-", "_")) for k in
                ("epochs", "batch_size", "lr", "weight_decay", "val_fraction", "windows_per_epoch", "stride", "seed")
                if getattr(args, k) is not None}
-    if args.compile:
+    if args.compile or args.compile_mode:
         changes["compile"] = True
+    if args.compile_mode:
+        changes["compile_mode"] = args.compile_mode
     try:
         return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, **model_changes), **changes)
     except (TypeError, ValueError) as exc:
