@@ -37,6 +37,7 @@ mppi_controller:
     device: auto
     delay_steps: 4              # transport delay + servo lag, in control steps: measure it on the car
     mppi: {samples: 600, horizon: 50, plan_rollout: false}   # ~/plan shows the nominal sample: one rollout a step fewer
+    # compile, bf16 and mppi.cuda_graph turn on the GPU's fast paths (docs/deployment.md, "The GPU's fast paths")
     cost: {v_ref: 4.0}
     reference: {kind: figure8, amplitude: 8.3}
 

@@ -51,6 +51,8 @@ DESCRIPTIONS = {
     "min_history": "history steps needed before driving",
     "period": "control period and deadline [s]; equals mppi.dt",
     "delay_steps": "actuation delay [control steps] that the DBM rollout compensates",
+    "compile": "torch.compile the MPPI math and the FKD rollout at start-up",
+    "bf16": "run an FKD network under bf16 autocast (CUDA, or a CPU with bf16 matrix units)",
     "mppi.samples": "K: sampled action sequences",
     "mppi.horizon": "N: horizon steps",
     "cost.v_ref": "reference speed [m/s]",

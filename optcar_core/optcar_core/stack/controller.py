@@ -113,6 +113,7 @@ class ControllerConfig:
     period: float = 0.02              # s, the control period and deadline; must equal mppi.dt
     rollout_markers: int = 16         # sampled rollouts returned for visualisation when asked
     compile: bool = False             # torch.compile the MPPI math and the FKD rollout
+    bf16: bool = False                # run an FKD network under bf16 autocast (CUDA, or a CPU with bf16 units)
     reset_plan: str = "cruise"        # the plan after a reset: "cruise" ([v_ref, 0] throughout) or "zero"
     delay_steps: int = 0              # actuation transport delay (control steps) that DBM rollouts compensate
     mppi: MPPIConfig = field(default_factory=MPPIConfig)
@@ -139,8 +140,9 @@ class ControllerConfig:
             fail("rollout_markers", "must be an integer >= 0")
         if not _integer(self.delay_steps, 0) or self.delay_steps >= getattr(self.mppi, "horizon", 1 << 30):
             fail("delay_steps", f"must be an integer >= 0 and below mppi.horizon ({self.mppi.horizon})")
-        if not isinstance(self.compile, bool):
-            fail("compile", "must be true or false")
+        for name in ("compile", "bf16"):
+            if not isinstance(getattr(self, name), bool):
+                fail(name, "must be true or false")
         if self.reset_plan not in RESET_PLANS:
             fail("reset_plan", f"must be one of {', '.join(RESET_PLANS)}")
         for name, cls in (("mppi", MPPIConfig), ("cost", TrackingCostConfig), ("reference", ReferenceConfig)):
@@ -294,7 +296,8 @@ class ControllerRuntime:
                 dynamics = DBMDynamics(_dbm_params(os.fspath(c.sysid)), device=self.device, dtype=self.dtype,
                                        dt=mppi_cfg.dt, delay_steps=c.delay_steps, compile_for=compile_for)
             else:
-                dynamics = FKDDynamics(net, device=self.device, dtype=self.dtype, compile_for=compile_for)
+                dynamics = FKDDynamics(net, device=self.device, dtype=self.dtype, compile_for=compile_for,
+                                       autocast=torch.bfloat16 if c.bf16 else None)
             self.model_name = f"{mc.arch}:{path.name}"
         self.history = c.history if model_history is None else min(c.history, model_history)
         if c.min_history is not None:

@@ -164,6 +164,17 @@ def test_fkd_runtime_runs_and_returns_the_context(tmp_path, arch, context_dim):
         assert out.context.shape == (context_dim,) and np.all(np.isfinite(out.context))
 
 
+def test_bf16_runs_the_fkd_network_under_autocast(tmp_path):
+    """bf16: true reaches FKDDynamics (autocast on the runtime's device); the step still drives."""
+    rt = ControllerRuntime(config(model=str(checkpoint(tmp_path, "optcar")), bf16=True))
+    assert rt.mppi.dynamics.inner.autocast is torch.bfloat16
+    out = rt.step(**history(20))
+    assert out.level is Level.OK and np.all(np.isfinite(out.action))
+    assert ControllerRuntime(config(model=str(checkpoint(tmp_path, "optcar")))).mppi.dynamics.inner.autocast is None
+    with pytest.raises(ValueError, match="ControllerConfig.bf16 must be true or false"):
+        config(bf16="yes")
+
+
 def test_ikd_runtime_plans_with_the_dbm_and_commands_within_the_limits(tmp_path):
     rt = ControllerRuntime(config(model=str(checkpoint(tmp_path, "ikd"))))
     assert rt.model_name == "ikd:ikd.pt" and rt.min_history == 20
