@@ -129,6 +129,10 @@ class TrackingCost:
         self._score = torch.compile(self._score_eager, dynamic=False) if compile else self._score_eager
         # the windowed search and the N reference points: ~90 small operations eager, a few kernels compiled
         self._reference = torch.compile(self._reference_eager, dynamic=False) if compile else self._reference_eager
+        if compile:  # compile the windowed search now, not in the second control step (the first is eager)
+            start = torch.as_tensor(path.xy[0], device=self.device, dtype=dtype)
+            self._reference_eager(start, None)  # the path's device arrays first: their cache is guarded
+            self._reference(start, self._hint)
 
     def reset(self, s_hint: float | Tensor | None = None) -> None:
         """Forget the previous step; the next ``prepare`` searches around ``s_hint`` or the whole path."""

@@ -322,8 +322,13 @@ class MPPI:
         costs, weights, _ = self._update(torch.zeros(c.samples, device=self.device, dtype=self.dtype), noise, nominal,
                                          self._sigma_inv2, c.control_cost, c.lambda_)
         self._project(self._plan, self._previous, self._min, self._max, self._rate)
-        self._conclude(self._plan, self._previous, self._min, self._max, self._rate, costs, weights,
-                       self._plan.clone(), self._previous.clone())  # into copies: the plan stays as it is
+        # With the step's own buffers, aliased as in the step (a_{-1} is read and written): a call with
+        # other aliasing would recompile at the first step. The buffers are put back afterwards.
+        saved = self._plan.clone(), self._previous.clone()
+        self._conclude(self._plan.clone(), self._previous, self._min, self._max, self._rate, costs, weights,
+                       self._plan, self._previous)
+        self._plan.copy_(saved[0])
+        self._previous.copy_(saved[1])
 
     @property
     def plan(self) -> torch.Tensor:

@@ -204,3 +204,18 @@ def test_config_round_trips_through_yaml_and_rejects_bad_values(tmp_path):
                 dict(search_window=0.0), dict(v_ref=float("nan"))):
         with pytest.raises(ValueError, match="TrackingCostConfig." + next(iter(bad))):
             TrackingCostConfig(**bad)
+
+
+def test_compiled_search_compiles_at_construction_not_in_a_control_step():
+    """compile=True compiles the windowed search in the constructor: the steps that follow (the first one
+    searches the whole path eagerly, the later ones the window) trace nothing new."""
+    from torch._dynamo.utils import counters
+
+    path = Path.figure8(amplitude=8.3)
+    cost = TrackingCost(path, TrackingCostConfig(v_ref=4.0), compile=True)
+    compiled = counters["stats"]["unique_graphs"]
+    start = path.start_pose()
+    for k in range(3):
+        pose = (start.x + 0.1 * k, start.y, start.yaw, 3.0, 0.0, 0.0)
+        cost.prepare(from_planar(*(torch.tensor(v) for v in pose)).float())
+    assert counters["stats"]["unique_graphs"] == compiled

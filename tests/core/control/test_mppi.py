@@ -402,3 +402,15 @@ def test_without_the_plan_rollout_the_trajectory_is_the_nominal_samples():
         assert_allclose(b.nominal_trajectory.numpy(), expected.numpy(), atol=1e-5)
         assert_allclose(b.cost_plan.numpy(), b.samples.state_costs[0].numpy())
         state = a.nominal_trajectory[0].clone()
+
+
+def test_compiled_steps_trace_nothing_after_construction():
+    """compile=True compiles at construction with the step's own buffer aliasing (``_conclude`` reads and
+    writes a_{-1}): the first steps compile nothing, so no compilation falls inside a control period."""
+    from torch._dynamo.utils import counters
+
+    mppi = MPPI(MPPIConfig(samples=16, horizon=8, compile=True), Integrator(0.1), ToTarget((1.0, 0.5)))
+    compiled = counters["stats"]["unique_graphs"]
+    for _ in range(3):
+        mppi.step(torch.zeros(13))
+    assert counters["stats"]["unique_graphs"] == compiled
