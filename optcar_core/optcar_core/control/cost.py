@@ -130,7 +130,7 @@ class TrackingCost:
         # the windowed search and the N reference points: ~90 small operations eager, a few kernels compiled
         self._reference = torch.compile(self._reference_eager, dynamic=False) if compile else self._reference_eager
         if compile:  # compile the windowed search now, not in the second control step (the first is eager)
-            start = torch.as_tensor(path.xy[0], device=self.device, dtype=dtype)
+            start = torch.tensor(path.xy[0], device=self.device, dtype=dtype)  # a copy: path.xy is read-only
             self._reference_eager(start, None)  # the path's device arrays first: their cache is guarded
             self._reference(start, self._hint)
 

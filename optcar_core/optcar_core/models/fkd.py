@@ -260,8 +260,14 @@ class Attention(nn.Module):
         if fold:
             x = x.reshape(1, batch * steps, d)
         k, v = self.kv(x if memory is None else memory).chunk(2, -1)
+        q, k, v = self._split(self.q(x)), self._split(k), self._split(v)
+        if q.device.type == "cpu":
+            # The CPU's flash kernel reads strided heads slowly (bf16, 128 x 4 heads x 50 x 16: 2.5 ms
+            # strided, 1.8 ms contiguous); whole OptCar-MPPI steps, compiled bf16: 3-4 % faster.
+            # On CUDA the kernels take the strided heads as they are.
+            q, k, v = q.contiguous(), k.contiguous(), v.contiguous()
         y = F.scaled_dot_product_attention(
-            self._split(self.q(x)), self._split(k), self._split(v),
+            q, k, v,
             dropout_p=self.dropout if self.training else 0.0, is_causal=self.causal,
         )
         y = self.proj(y.transpose(1, 2).flatten(-2))
