@@ -336,17 +336,19 @@ class DecoderBlock(nn.Module):
         self.mlp = FeedForward(config)
         self.film2 = FiLM(d) if conditioning == "film" else None
 
-    def forward(self, h: Tensor, context: Context) -> Tensor:
+    def forward(self, h: Tensor, context: Context, film: tuple[Tensor, ...] | None = None) -> Tensor:
+        """``film``: this block's ``(gamma1, beta1, gamma2, beta2)``, each ``(B, 1, d)``, if already computed
+        (``film_parameters``); by default the block's FiLM layers compute them from ``context``."""
+        if self.film1 is not None and film is None:
+            film = (*self.film1(context), *self.film2(context))
         h = h + self.attn(self.ln1(h))
-        if self.film1 is not None:
-            gamma, beta = self.film1(context)
-            h = gamma * h + beta
+        if film is not None:
+            h = film[0] * h + film[1]
         if self.cross is not None:
             h = h + self.cross(self.ln_cross(h), context)
         h = h + self.mlp(self.ln2(h))
-        if self.film2 is not None:
-            gamma, beta = self.film2(context)
-            h = gamma * h + beta
+        if film is not None:
+            h = film[2] * h + film[3]
         return h
 
 
@@ -496,9 +498,20 @@ class KinodynamicModel(nn.Module):
         h = future_tokens + self.future_pos[:steps] + current[:, None, :]
         if not self.summary and self.has_history and h.shape[0] != batch:
             h = h.expand(batch, -1, -1)  # one action sequence for many histories (cheap: N tokens)
-        for block in self.decoder:
-            h = block(h, c)
+        films = self.film_parameters(c) if self.summary else [None] * len(self.decoder)
+        for block, film in zip(self.decoder, films):
+            h = block(h, c, film)
         return self.decoder_norm(h)
+
+    def film_parameters(self, c: Tensor) -> list[tuple[Tensor, ...]]:
+        """Every decoder block's ``(gamma1, beta1, gamma2, beta2)`` ``(B, 1, d)`` from ``c (B, d)``, as one
+        matrix product over the blocks' stacked FiLM weights: one small GEMM instead of four per block
+        (each a separate kernel launch in an MPPI step). The parameters stay the blocks' own."""
+        layers = [layer for block in self.decoder for film in (block.film1, block.film2)
+                  for layer in (film.gamma, film.beta)]
+        out = F.linear(c, torch.cat([layer.weight for layer in layers]), torch.cat([layer.bias for layer in layers]))
+        out = out.unflatten(-1, (len(self.decoder), 4, self.config.d_model))[:, :, :, None, :]
+        return [tuple(out[:, i, j] for j in range(4)) for i in range(len(self.decoder))]
 
 
 class FKD(KinodynamicModel):

@@ -250,6 +250,24 @@ def test_film_decoder_at_init_is_exactly_the_unconditioned_decoder():
         assert (model.rollout(cs, fa, c).dp - model.rollout(cs, fa, other).dp).abs().max() > 1e-4
 
 
+def test_stacked_film_parameters_are_each_blocks_own():
+    """film_parameters computes every block's gamma/beta in one product over the stacked FiLM weights:
+    the same numbers as each block's FiLM layers, and the same block outputs (float64: to round-off)."""
+    model = randomise(make(small("optcar"))).double()
+    hs, ha, cs, _ = random_inputs("optcar", 3, dtype=torch.float64)
+    h = torch.randn(3, 7, model.config.d_model, dtype=torch.float64)
+    with torch.no_grad():
+        c = model.encode(hs, ha, cs)
+        films = model.film_parameters(c)
+        assert len(films) == model.config.decoder_layers
+        for block, film in zip(model.decoder, films):
+            own = (*block.film1(c), *block.film2(c))
+            for a, b in zip(film, own):
+                assert a.shape == b.shape == (3, 1, model.config.d_model)
+                assert_allclose(a.numpy(), b.numpy(), rtol=0, atol=1e-12)
+            assert_allclose(block(h, c, film).numpy(), block(h, c).numpy(), rtol=0, atol=1e-12)
+
+
 # --- MPPI: one context, K rollouts ----------------------------------------------------------------
 
 
@@ -262,9 +280,12 @@ def test_rollout_broadcasts_one_context_over_k_samples(arch):
     future = random_inputs(arch, k, seed=3, dtype=torch.float64)[3]
     calls = {"encoder": 0, "film_batches": set()}
     hooks = [model.encoder[0].register_forward_hook(lambda *_: calls.__setitem__("encoder", calls["encoder"] + 1))]
-    for m in model.modules():
-        if isinstance(m, fkd.FiLM):
-            hooks.append(m.gamma.register_forward_hook(lambda _m, _i, out: calls["film_batches"].add(out.shape[0])))
+    film_parameters = model.film_parameters
+
+    def counted(c):
+        calls["film_batches"].add(c.shape[0])
+        return film_parameters(c)
+    model.film_parameters = counted
     with torch.no_grad():
         c = model.encode(hs, ha, cs)
         assert calls["encoder"] == 1
