@@ -161,24 +161,21 @@ class DBMDynamics:
         self.kernel = (fits and self.device.type == "cuda") if kernel is None else bool(kernel)
         self._integrate = self._states
         self._step = None
-        if self.kernel:
-            if compile_for is not None:  # Triton compiles on first launch, for K = 1 apart (it specialises on 1)
-                state = dbm.to_state13(torch.zeros(dbm.X_DIM, device=self.device, dtype=dtype))
-                for k in (compile_for[0], 1):
-                    actions = torch.zeros(k, compile_for[1], ACTION_DIM, device=self.device, dtype=dtype)
-                    self.rollout(state, actions, DBMContext(state[VX], self.pending_actions(None) if delay_steps else None))
-        elif compile_for is not None:
-            samples, horizon = compile_for
+        if compile_for is not None and not self.kernel:
             if self.device.type == "cuda":
                 # One fused kernel per RK4 step, looped here (and replayed from MPPI's CUDA graph):
                 # compiling the unrolled N-step rollout as one graph takes minutes on the GPU.
                 self._step = torch.compile(self._rk4_step, dynamic=False)
             else:
                 self._integrate = torch.compile(self._states, dynamic=False)
-            x0 = torch.zeros(dbm.X_DIM, device=self.device, dtype=dtype)
-            pending = torch.zeros(delay_steps, ACTION_DIM, device=self.device, dtype=dtype) if delay_steps else None
-            for k in (samples, 1):  # the K samples and MPPI's 1-sample plan rollout
-                self._integrate(x0, torch.zeros(k, horizon, ACTION_DIM, device=self.device, dtype=dtype), pending)
+        if compile_for is not None:
+            # Compile (torch) or JIT-compile (the Triton kernel, which specialises on K = 1) now, for the K
+            # samples and MPPI's 1-sample plan rollout, so that it never falls inside a control period.
+            samples, horizon = compile_for
+            state = dbm.to_state13(torch.zeros(dbm.X_DIM, device=self.device, dtype=dtype))
+            context = DBMContext(state[VX], self.pending_actions(None) if delay_steps else None)
+            for k in (samples, 1):
+                self.rollout(state, torch.zeros(k, horizon, ACTION_DIM, device=self.device, dtype=dtype), context)
 
     def wheel_speed(self, history: History) -> Tensor | None:
         """The Euler-discretised wheel model run over ``history`` (module docstring); ``()`` or None."""

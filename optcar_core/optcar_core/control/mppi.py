@@ -243,14 +243,19 @@ def _project(plan: torch.Tensor, previous: torch.Tensor, action_min: torch.Tenso
     return limit_actions(plan[None], previous, action_min, action_max, rate_max)[0]
 
 
+def _shifted(plan: torch.Tensor) -> torch.Tensor:
+    """The warm start: ``plan (N, A)`` one step earlier, its last action repeated."""
+    return torch.cat([plan[1:], plan[-1:]])
+
+
 def _conclude(plan: torch.Tensor, previous: torch.Tensor, action_min: torch.Tensor, action_max: torch.Tensor,
               rate_max: torch.Tensor, state_costs: torch.Tensor, weights: torch.Tensor, plan_out: torch.Tensor,
               previous_out: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """The last iteration's bookkeeping in one function (one compiled graph, not a dozen launches): the
     projected plan, its first action and the sample statistics; the warm-start shift of the plan is
     written into ``plan_out`` and the action into ``previous_out``."""
-    plan = limit_actions(plan[None], previous, action_min, action_max, rate_max)[0]
-    plan_out.copy_(torch.cat([plan[1:], plan[-1:]]))
+    plan = _project(plan, previous, action_min, action_max, rate_max)
+    plan_out.copy_(_shifted(plan))
     previous_out.copy_(plan[0])
     return (plan, plan[0].clone(), state_costs.min(), state_costs.mean(), weights.square().sum().reciprocal())
 
@@ -357,7 +362,7 @@ class MPPI:
 
     def shift(self) -> None:
         """Warm start: the plan moves one step earlier and its last action is repeated."""
-        self._plan.copy_(torch.cat([self._plan[1:], self._plan[-1:]]))
+        self._plan.copy_(_shifted(self._plan))
 
     def step(self, state: Any, history: Any = None, reference_context: Any = None, *,
              previous_action: Any = None, return_samples: bool = False) -> MPPIResult:
