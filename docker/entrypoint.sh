@@ -2,7 +2,7 @@
 # Sources ROS and the OptCar workspace, then runs the command (default: the vehicle launch file).
 set -e
 # shellcheck disable=SC1091
-source /opt/ros/jazzy/setup.bash
+source "/opt/ros/${ROS_DISTRO:-jazzy}/setup.bash"
 # shellcheck disable=SC1091
 source /opt/optcar/ws/install/setup.bash
 if [ -z "${ROS_DOMAIN_ID:-}" ]; then

@@ -243,25 +243,18 @@ class PwmOutputNode(Node):
         if not stale:
             return
         now = self._steady()
-        if self.calibration is not None and self.calibration.running:
+        aborting = self.calibration is not None and self.calibration.running
+        if not self.holding_neutral or aborting:
             self.watchdog_trips += 1
-            reason = f"no fresh state for {self.watchdog.timeout} s"
-            self.get_logger().error(f"calibration aborted: {reason}: neutral")
+            if aborting:
+                self.calibration.abort(f"no fresh state for {self.watchdog.timeout} s")
+                self.exit_status = 1
+                self.get_logger().error(f"calibration aborted: {self.calibration.reason}: neutral")
+            else:
+                self.get_logger().warn(f"watchdog: no fresh {' or '.join(stale)} for {self.watchdog.timeout} s: neutral")
             self.holding_neutral = True
             self.pulses = self.pwm.neutral()
-            self.calibration.abort(reason)
-            self.exit_status = 1
-            stamp = self.last_stamp if self.last_stamp is not None else self.get_clock().now().to_msg()
-            self._write(stamp, self.pulses)  # neutral before the (slow) files
-            self._save("calibration aborted, samples so far written")
-            self.diagnostics.publish("ERROR", f"calibration aborted: {reason}", self._values())
-            self._last_neutral = self._steady()
-        if not self.holding_neutral:
-            self.watchdog_trips += 1
-            self.get_logger().warn(f"watchdog: no fresh {' or '.join(stale)} for {self.watchdog.timeout} s: neutral")
-            self.holding_neutral = True
-            self.pulses = self.pwm.neutral()
-            self._last_neutral = -float("inf")
+            self._last_neutral = -float("inf")  # written at once, below
         if now - self._last_neutral >= self.resend:
             self._last_neutral = now
             stamp = self.last_stamp if self.last_stamp is not None else self.get_clock().now().to_msg()
@@ -270,6 +263,8 @@ class PwmOutputNode(Node):
                 self.diagnostics.publish("ERROR", f"calibration aborted: {self.calibration.reason}", self._values())
             else:
                 self.diagnostics.publish("WARN", f"neutral: no fresh {' or '.join(stale)}", self._values())
+        if aborting:  # after the neutral pulse: the files are slow
+            self._save("calibration aborted, samples so far written")
 
     def _write(self, stamp, pulses: Pulses) -> None:
         if self.pwm_pub is not None:

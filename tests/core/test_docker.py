@@ -56,3 +56,16 @@ def test_compose_passes_the_devices_and_the_domain():
     assert "ROS_DOMAIN_ID" in stack["environment"]
     assert any("/sys/class/pwm" in v for v in stack["volumes"]) and any("i2c" in d for d in stack["devices"])
     assert stack["build"]["dockerfile"] == "Dockerfile" and (ROOT / "docker" / stack["build"]["context"]).resolve() == ROOT
+
+
+def test_image_pins_agree_with_the_projects():
+    """docker/requirements.txt says "keep in step with ../requirements.txt": every package pinned in both
+    has the same version."""
+    def pins(path):
+        lines = (line.split("#")[0].strip() for line in path.read_text().splitlines())
+        return dict(line.split("==", 1) for line in lines if "==" in line)
+
+    image, project = pins(ROOT / "docker" / "requirements.txt"), pins(ROOT / "requirements.txt")
+    shared = image.keys() & project.keys()
+    assert {"numpy", "scipy", "PyYAML"} <= shared
+    assert {name: (image[name], project[name]) for name in shared if image[name] != project[name]} == {}

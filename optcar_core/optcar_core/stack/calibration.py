@@ -726,7 +726,10 @@ class CalibrationRun:
                 self.state, self.hold, event = "done", -1, "finished"
             elif sample is None and not event:
                 return CalibrationStep(None, self.hold, "")
-        pulses = pulses_at(self.plan, t) if self.state == "running" else self.neutral
+        if self.state != "running":
+            pulses = self.neutral
+        else:  # the hold found above; pulses_at only outside the holds
+            pulses = self.plan[self.hold].pulses if self.hold >= 0 else pulses_at(self.plan, t)
         if not event and stamp - self._last_write < 0.75 * self.period:
             return CalibrationStep(None, self.hold, "")
         self._last_write = float(stamp)
