@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 
 from . import __version__
-from .bags import BagError, is_bag, open_bag
+from .bags import BagError, is_bag, read_custom_data
 from .data.from_bag import ToDatasetConfig, bags_to_dataset
 from .data.store import CorpusWriter, concat_corpora, open_corpus
 from .dynamics import dbm
@@ -87,16 +87,18 @@ class AdaptConfig:
 
 
 def find_bags(root: str | os.PathLike) -> list[Path]:
-    """Every bag below ``root`` (``root`` itself may be one), sorted."""
+    """Every bag below ``root`` (``root`` itself may be one), sorted: each directory with a rosbag2
+    ``metadata.yaml``, and each other ``.mcap`` file on its own (a bare file, or a chunk of a recording
+    that never closed)."""
     root = Path(root)
     if not root.exists():
         raise AdaptError(f"--bags {root}: no such directory")
-    if is_bag(root):
+    if root.is_file() and is_bag(root) or (root / "metadata.yaml").is_file():
         return [root]
     found: list[Path] = []
     for dirpath, dirnames, filenames in os.walk(root):
         here = Path(dirpath)
-        if is_bag(here):
+        if (here / "metadata.yaml").is_file():
             found.append(here)
             dirnames.clear()
             continue
@@ -110,16 +112,20 @@ def find_bags(root: str | os.PathLike) -> list[Path]:
 def bag_terrain(bag: Path, root: Path) -> str:
     """The bag's terrain: its recorded ``optcar.terrain_name``/``optcar.terrain``, else its folder below ``root``."""
     try:
-        with open_bag(bag) as b:
-            data = b.custom_data
+        data = read_custom_data(bag)
     except BagError:
         data = {}
     for key in ("optcar.terrain_name", "optcar.terrain"):
         if data.get(key):
             return Path(data[key]).stem if data[key].endswith((".yaml", ".yml")) else data[key]
-    parent = bag.parent if bag.is_file() or bag != root else bag
-    if parent.resolve() != root.resolve():
-        return parent.relative_to(root).parts[0]
+    # the folders from root down to the bag's; a bag directory's own name is not a terrain
+    try:
+        folders = (bag.parent if bag.is_file() else bag).resolve().relative_to(root.resolve()).parts
+    except ValueError:  # root is the bag file itself
+        folders = ()
+    folders = folders if bag.is_file() else folders[:-1]
+    if folders:
+        return folders[0]
     raise AdaptError(f"bag {bag}: its terrain is unknown: no optcar.terrain in its metadata (optcar collect writes "
                      f"it) and it is not in a per-terrain folder of {root} (put it in {root}/<terrain>/)")
 

@@ -25,6 +25,7 @@ from .state import STATE_DIM
 
 __all__ = [
     "BagError",
+    "read_custom_data",
     "TopicInfo",
     "STACK_TOPICS",
     "Bag",
@@ -195,19 +196,11 @@ class Bag:
         return self._scan(mcaps)
 
     def _read_custom_data(self) -> dict[str, str]:
-        """rosbag2's ``custom_data`` from ``metadata.yaml`` ({} for a bare .mcap file or none recorded)."""
-        meta = self.path / "metadata.yaml"
-        if not meta.is_file():
-            return {}
-        import yaml
-
         try:
-            info = (yaml.safe_load(meta.read_text()) or {}).get("rosbag2_bagfile_information", {})
-        except yaml.YAMLError as exc:
-            self.problems.append(f"bag {self.path}: metadata.yaml does not parse ({exc}); no custom_data")
+            return read_custom_data(self.path)
+        except BagError as exc:
+            self.problems.append(f"{exc}; no custom_data")
             return {}
-        data = info.get("custom_data") or {}
-        return {str(k): str(v) for k, v in data.items()} if isinstance(data, dict) else {}
 
     def _scan(self, files: list[Path]) -> _Source:
         return _McapScanSource(files, self.problems)
@@ -257,6 +250,22 @@ class Bag:
                 raise BagError(f"bag {self.path}: topic {topic}: a message at t = {t_ns} ns does not "
                                f"deserialise as {info.msgtype}: {exc}") from None
             yield t_ns, msg
+
+
+def read_custom_data(path: str | os.PathLike) -> dict[str, str]:
+    """rosbag2's ``custom_data`` from a bag's ``metadata.yaml``, without opening its storage ({} for a bare
+    .mcap file or none recorded). A metadata.yaml that does not parse is a ``BagError``."""
+    meta = Path(path) / "metadata.yaml"
+    if not meta.is_file():
+        return {}
+    import yaml
+
+    try:
+        info = (yaml.safe_load(meta.read_text()) or {}).get("rosbag2_bagfile_information", {})
+    except yaml.YAMLError as exc:
+        raise BagError(f"bag {path}: metadata.yaml does not parse ({exc})") from None
+    data = info.get("custom_data") or {}
+    return {str(k): str(v) for k, v in data.items()} if isinstance(data, dict) else {}
 
 
 def is_bag(path: str | os.PathLike) -> bool:

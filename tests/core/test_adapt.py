@@ -55,6 +55,18 @@ def test_bags_are_grouped_by_recorded_terrain_or_folder(toy, tmp_path):
         adapt.bag_terrain(plain / "grass" / "b", plain / "grass" / "b")
     with pytest.raises(adapt.AdaptError, match="no such directory"):
         adapt.find_bags(tmp_path / "missing")
+    # Bare .mcap files (no metadata.yaml) are bags one by one, named by their folder; one alone has no terrain.
+    bare = tmp_path / "bare"
+    mcap = next((plain / "grass" / "b").glob("*.mcap"))
+    for name in ("x.mcap", "y.mcap"):
+        (bare / "dirt").mkdir(parents=True, exist_ok=True)
+        shutil.copy(mcap, bare / "dirt" / name)
+    found = adapt.find_bags(bare)
+    assert [p.name for p in found] == ["x.mcap", "y.mcap"]
+    assert [adapt.bag_terrain(p, bare) for p in found] == ["dirt", "dirt"]
+    assert adapt.find_bags(bare / "dirt" / "x.mcap") == [bare / "dirt" / "x.mcap"]
+    with pytest.raises(adapt.AdaptError, match="terrain is unknown"):
+        adapt.bag_terrain(bare / "dirt" / "x.mcap", bare / "dirt" / "x.mcap")
 
 
 def test_adapt_end_to_end_resumes_and_reports(toy, tmp_path, capsys):
