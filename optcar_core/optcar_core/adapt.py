@@ -50,7 +50,7 @@ from .bags import BagError, is_bag, read_custom_data
 from .data.from_bag import ToDatasetConfig, bags_to_dataset
 from .data.store import CorpusWriter, concat_corpora, open_corpus
 from .dynamics import dbm
-from .summary import emit, format_table
+from .summary import emit, format_number, format_table, markdown_table
 
 __all__ = ["AdaptConfig", "STAGES", "AdaptError", "find_bags", "bag_terrain", "adapt", "add_arguments", "run"]
 
@@ -227,8 +227,8 @@ def _stage_sysid(datasets: dict[str, Any], out: Path, cfg: AdaptConfig, quiet: b
     for terrain, info in datasets["terrains"].items():
         _say(f"sysid: {terrain}", quiet)
         try:
-            segments = sysid.load_segments([info["train"]])
-            result = sysid.identify(segments, prior, source=f"{terrain} ({info['train']})")
+            segments = sysid.load_segments([info["train"]], show_progress=not quiet)
+            result = sysid.identify(segments, prior, source=f"{terrain} ({info['train']})", show_progress=not quiet)
         except ValueError as exc:
             warnings.append(f"{terrain}: system identification impossible, no synthetic data for it: {exc}")
             continue
@@ -317,7 +317,7 @@ def _stage_report(datasets: dict[str, Any], sysid_out: dict[str, Any], synth_out
         models = {"initial": load_checkpoint(init)[0], "adapted": load_checkpoint(ft["model"])[0]}
         _say("report: open-loop errors on the held-out real trajectories", quiet)
         evaluation = evaluate_models(models, open_corpus(data), by_label=("terrain",), device=device,
-                                     max_windows=cfg.eval_max_windows, seed=cfg.seed)
+                                     max_windows=cfg.eval_max_windows, seed=cfg.seed, show_progress=not quiet)
         plot_open_loop(evaluation, out / "open_loop.png")
     report = out / "report.md"
     report.write_text(_markdown(datasets, sysid_out, synth_out, ft, init, evaluation, cfg,
@@ -337,16 +337,6 @@ def _headline(evaluation: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _fmt(v: Any) -> str:
-    return f"{v:.4g}" if isinstance(v, float) else str(v)
-
-
-def _table(rows: list[dict[str, Any]], columns: list[str]) -> str:
-    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-    lines += ["| " + " | ".join(_fmt(r.get(c, "")) for c in columns) + " |" for r in rows]
-    return "\n".join(lines)
-
-
 def _markdown(datasets, sysid_out, synth_out, ft, init, evaluation, cfg: AdaptConfig, warnings: list[str]) -> str:
     rel = lambda p: os.path.basename(str(p))  # noqa: E731 - the plots sit next to the report
     parts = [f"# optcar adapt: recipe {ft['recipe']}", "",
@@ -354,10 +344,11 @@ def _markdown(datasets, sysid_out, synth_out, ft, init, evaluation, cfg: AdaptCo
              f"`{init}`. Adapted model: `{ft['model']}`.", ""]
     if warnings:
         parts += ["## Warnings", ""] + [f"- {w}" for w in warnings] + [""]
-    parts += ["## Data", "", _table([{"terrain": t, "minutes": i["minutes"], "train trajectories": i["train_trajectories"],
-                                       "held-out trajectories": i["heldout_trajectories"], "bags": len(i["bags"])}
-                                      for t, i in datasets["terrains"].items()],
-                                     ["terrain", "minutes", "train trajectories", "held-out trajectories", "bags"]), ""]
+    rows = [{"terrain": t, "minutes": i["minutes"], "train trajectories": i["train_trajectories"],
+             "held-out trajectories": i["heldout_trajectories"], "bags": len(i["bags"])}
+            for t, i in datasets["terrains"].items()]
+    parts += ["## Data", "", markdown_table(rows, ["terrain", "minutes", "train trajectories",
+                                                   "held-out trajectories", "bags"]), ""]
     parts += ["## System identification", "",
               "One-step and 1-second open-loop RMSE on the sysid's own held-out blocks, prior → fit.", ""]
     rows = []
@@ -368,19 +359,20 @@ def _markdown(datasets, sysid_out, synth_out, ft, init, evaluation, cfg: AdaptCo
                                          f"{r['open_loop_rmse_after']['position']:.3f}",
                      **{k: f"{v:.4g}" for k, v in r["identified"].items()}})
     if rows:
-        parts += [_table(rows, list(rows[0])), ""]
+        parts += [markdown_table(rows, list(rows[0])), ""]
         parts += [f"![sysid {t}](sysid/{rel(r['plot'])})" for t, r in sysid_out["terrains"].items()] + [""]
     if synth_out and synth_out.get("corpus"):
         parts += ["## Synthetic data", "", f"{synth_out['windows']:,} windows in `{synth_out['corpus']}`.", "",
-                  _table([{"terrain": t, **c} for t, c in synth_out["coverage"].items()],
-                         ["terrain", "trajectories", "speed_p50", "speed_max", "above_6_m_s", "slip_p95_rad"]), ""]
+                  markdown_table([{"terrain": t, **c} for t, c in synth_out["coverage"].items()],
+                                 ["terrain", "trajectories", "speed_p50", "speed_max", "above_6_m_s", "slip_p95_rad"]),
+                  ""]
     s = ft["summary"]
-    trainer = s.get("train", s)
+    trainer = s["train"]
     first, last = trainer.get("first") or {}, trainer.get("last") or {}
     parts += ["## Fine-tuning", "", f"Recipe `{ft['recipe']}` on {len(ft['data'])} corpus(es); "
-              f"train loss {_fmt(first.get('train_loss'))} (epoch 1) → {_fmt(last.get('train_loss'))} "
-              f"(epoch {last.get('epoch')}).", ""]
-    loss_png = Path(ft["model"] + ".loss.png")
+              f"train loss {format_number(first.get('train_loss'))} (epoch 1) → "
+              f"{format_number(last.get('train_loss'))} (epoch {last.get('epoch')}).", ""]
+    loss_png = Path(trainer["plot"])
     if loss_png.is_file():
         parts += [f"![loss curve]({rel(loss_png)})", ""]
     if evaluation:
@@ -393,7 +385,7 @@ def _markdown(datasets, sysid_out, synth_out, ft, init, evaluation, cfg: AdaptCo
             rows.append({"model": entry["name"], "terrain": "all", **{k: entry["overall"][k] for k in keys}})
             for t, g in entry.get("labels", {}).get("terrain", {}).items():
                 rows.append({"model": entry["name"], "terrain": t, **{k: g.get(k) for k in keys}})
-        parts += [_table(rows, ["model", "terrain", *keys]), "", "![open-loop](open_loop.png)", ""]
+        parts += [markdown_table(rows, ["model", "terrain", *keys]), "", "![open-loop](open_loop.png)", ""]
     return "\n".join(parts)
 
 
@@ -445,10 +437,12 @@ def adapt(*, bags: str | os.PathLike, init: str | os.PathLike, out: str | os.Pat
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from .finetune import RECIPES
+
     parser.add_argument("--bags", required=True, type=Path,
                         help="folder of bags (optcar collect, or recorded; per-terrain subfolders if unlabelled)")
     parser.add_argument("--init", required=True, type=Path, help="the pretrained checkpoint to specialise")
-    parser.add_argument("--recipe", default="ft-rs", help="ft-r, ft-rs, specialist, anycar-ft-r or ikd-ft-r")
+    parser.add_argument("--recipe", default="ft-rs", choices=tuple(RECIPES), help="the fine-tuning recipe")
     parser.add_argument("--out", required=True, type=Path, help="work and report folder (run again to resume)")
     parser.add_argument("--vehicle", default="target", help="DBM vehicle YAML: fixed parameters and sysid prior")
     parser.add_argument("--holdout", type=float, default=0.2, help="share of real trajectories held out (0.2)")

@@ -10,7 +10,7 @@ import math
 import sys
 from typing import Any, Iterable, Mapping, Sequence, TextIO
 
-__all__ = ["emit", "format_table", "progress"]
+__all__ = ["emit", "format_table", "format_number", "markdown_table", "progress"]
 
 
 def _plain(value: Any) -> Any:
@@ -38,6 +38,20 @@ def format_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> s
     lines = ["  ".join(c.ljust(w) for c, w in zip(columns, widths)),
              "  ".join("-" * w for w in widths)]
     lines += ["  ".join(v.rjust(w) for v, w in zip(row, widths)) for row in cells]
+    return "\n".join(lines)
+
+
+def format_number(v: Any) -> str:
+    """A report cell: floats to 4 significant digits, "n/a" for NaN or infinity, anything else as ``str``."""
+    if isinstance(v, float):
+        return f"{v:.4g}" if math.isfinite(v) else "n/a"
+    return str(v)
+
+
+def markdown_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> str:
+    """A Markdown table of ``rows`` restricted to ``columns`` (cells by ``format_number``)."""
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(format_number(r.get(c, "")) for c in columns) + " |" for r in rows]
     return "\n".join(lines)
 
 

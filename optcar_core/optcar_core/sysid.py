@@ -776,10 +776,11 @@ def plot_fit(result: SysIdResult, segments: Sequence[Any], path: str | os.PathLi
     mask = np.zeros_like(tr.evaluation)
     mask[seg[keep], k[keep]] = True
     measured = _measured_change(tr.planar, *np.nonzero(mask))
+    errors = {label: _one_step(tr, params, dt, mask) for label, params, _ in models}  # once, not per column
     for col, (j, name) in enumerate(((3, "v_long"), (4, "v_lat"), (5, "yaw_rate"))):
         ax = axes[0, col]
-        for label, params, color in models:
-            err = _one_step(tr, params, dt, mask)
+        for label, _, color in models:
+            err = errors[label]
             ax.plot(measured[:, j], measured[:, j] + err[:, j], ".", ms=2, color=color, alpha=0.5, label=label)
         lim = np.abs(measured[:, j]).max() if len(measured) else 1.0
         ax.plot([-lim, lim], [-lim, lim], "k-", lw=0.8)

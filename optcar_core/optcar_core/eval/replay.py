@@ -54,7 +54,7 @@ from ..models.checkpoint import load_checkpoint
 from ..models.fkd import FKD, KinodynamicModel, parameter_count, to_world
 from ..reference import wrap_angle
 from ..state import PX, PY, QUAT, VX, VY
-from ..summary import emit, format_table, progress
+from ..summary import emit, format_table, markdown_table, progress
 from .open_loop import DEFAULT_HORIZONS, DEFAULT_SPEED_BINS, _bin_name, format_report
 
 __all__ = [
@@ -520,17 +520,6 @@ def plot_birdseye(segments: Sequence[Any], summary: dict[str, Any], predictions:
     return path
 
 
-def _md_table(rows: list[dict[str, Any]], columns: list[str]) -> str:
-    def cell(v: Any) -> str:
-        if isinstance(v, float):
-            return "n/a" if not math.isfinite(v) else f"{v:.4g}"
-        return str(v)
-
-    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-    lines += ["| " + " | ".join(cell(r.get(c, "")) for c in columns) + " |" for r in rows]
-    return "\n".join(lines)
-
-
 def _families(result: dict[str, Any]) -> list[str]:
     return list(dict.fromkeys(k.rsplit("_", 1)[0] for k in result["overall"] if k != "count"))
 
@@ -551,21 +540,21 @@ def format_markdown(summary: dict[str, Any]) -> str:
     lines += ["## Open-loop errors by horizon", ""]
     rows = [{"model": r["name"], "metric": f, **{f"h={h}": r["overall"][f"{f}_{h}"] for h in horizons}}
             for r in results for f in _families(r)]
-    lines += [_md_table(rows, ["model", "metric", *(f"h={h}" for h in horizons)]), ""]
+    lines += [markdown_table(rows, ["model", "metric", *(f"h={h}" for h in horizons)]), ""]
     bins = results[0]["speed_bins"]
     names = [_bin_name(b["low"], b["high"]) for b in bins]
     lines += [f"## By speed of the current state (h={last})", ""]
     rows = [{"model": "", "metric": "instants", **{n: b["count"] for n, b in zip(names, bins)}}]
     rows += [{"model": r["name"], "metric": f"{f}_{last}", **{n: b[f"{f}_{last}"] for n, b in zip(names, r["speed_bins"])}}
              for r in results for f in ("ade_pos", "ade_yaw")]
-    lines += [_md_table(rows, ["model", "metric", *names]), ""]
+    lines += [markdown_table(rows, ["model", "metric", *names]), ""]
     blocks = list(results[0]["labels"][_TIME_LABEL])
     lines += [f"## By time block of {summary['block_seconds']:g} s (h={last})", ""]
     rows = [{"model": "", "metric": "instants", **{b: results[0]["labels"][_TIME_LABEL][b]["count"] for b in blocks}}]
     rows += [{"model": r["name"], "metric": f"{f}_{last}",
               **{b: r["labels"][_TIME_LABEL][b][f"{f}_{last}"] for b in blocks}}
              for r in results for f in ("ade_pos", "ade_yaw")]
-    lines += [_md_table(rows, ["model", "metric", *blocks]), ""]
+    lines += [markdown_table(rows, ["model", "metric", *blocks]), ""]
     cmd = summary.get("commands")
     lines += ["## Would-be commands", ""]
     if cmd is None:
@@ -573,7 +562,7 @@ def format_markdown(summary: dict[str, Any]) -> str:
     else:
         lines += [f"Controller `{cmd['controller']}` with K = {cmd['samples']} samples, reset and stepped "
                   f"{cmd['warm_steps']} times up to each of {cmd['instants']} instants; levels {cmd['levels']}.", "",
-                  _md_table([{"instants driven": cmd["ok"], "mean abs v_cmd diff [m/s]": cmd["mae_v_cmd"],
+                  markdown_table([{"instants driven": cmd["ok"], "mean abs v_cmd diff [m/s]": cmd["mae_v_cmd"],
                               "mean abs steer diff [rad]": cmd["mae_steer"]}],
                             ["instants driven", "mean abs v_cmd diff [m/s]", "mean abs steer diff [rad]"]), ""]
     plots = summary.get("plots") or {}
