@@ -157,9 +157,10 @@ def _synthetic_windows(batch: int, history: int, horizon: int, device: torch.dev
 
 
 def bench_train(*, arch: str, batch: int, steps: int, device: str, data: str | None, compile_model: bool,
-                bf16: bool = True, compile_mode: str = "default") -> dict[str, object]:
+                bf16: bool = True, compile_mode: str = "default", profile: str | None = None) -> dict[str, object]:
     """Training windows/s at ``batch``: the bare model step on synthetic tensors, and the whole
-    trainer step (windows cut from the corpus at ``data``, GPU-resident when it fits) in the same run."""
+    trainer step (windows cut from the corpus at ``data``, GPU-resident when it fits) in the same run.
+    ``profile``: write the op table of ``PROFILE_STEPS`` bare steps there."""
     from .data.store import open_corpus
     from .data.windows import ResidentCorpus, ResidentWindowSampler, WindowIndex, WindowSampler
     from .models.fkd import FKDConfig, build_model, parameter_count
@@ -199,6 +200,8 @@ def bench_train(*, arch: str, batch: int, steps: int, device: str, data: str | N
                                  "device": str(dev), "compile": compile_mode if compile_model else False, "bf16": bf16 and dev.type == "cuda",
                                  "parameters": parameter_count(model), "hardware": hardware()}
     result["bare_windows_per_s"] = timed(iter(lambda: synthetic, None))
+    if profile is not None:
+        result["profile"] = _profile_steps(lambda: train_step(synthetic), dev, profile)
     if data is not None:
         corpus = open_corpus(data)
         index = WindowIndex(corpus, history=cfg.model.history, horizon=cfg.model.horizon)
@@ -295,6 +298,10 @@ def _profile_steps(step: Callable[[], object], device: torch.device, path: str) 
     if cuda:  # device kernels only: what a CUDA graph replays
         kernels = [e for e in prof.events() if getattr(e, "device_type", None) == torch.autograd.DeviceType.CUDA]
         per_step = len(kernels) / PROFILE_STEPS
+        last = sorted(kernels, key=lambda e: e.time_range.start)[-int(per_step):]
+        with open(f"{path}.kernels.txt", "w") as f:  # the last step's kernels in order, to see what to fuse
+            f.writelines(f"{e.time_range.start - last[0].time_range.start:9.1f} us  {e.time_range.elapsed_us():7.1f} us  "
+                         f"{e.name}\n" for e in last)
     else:
         per_step = sum(e.count for e in events) / PROFILE_STEPS
     top = sorted(events, key=lambda e: getattr(e, key), reverse=True)[:10]
@@ -308,8 +315,10 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
                cuda_graph: bool = False, bf16: bool = False, profile: str | None = None,
                plan_rollout: bool = True, kernel: bool | None = None) -> dict[str, object]:
     """Latency of whole MPPI steps (sampling, rollout, cost, update, reading the action back) and,
-    in the same run, of the bare rollout-model forward for the same K x N batch (eager, fp32; and
-    replayed from a CUDA graph when ``cuda_graph``).
+    interleaved with them (one of each per round), of the yardsticks: the bare rollout-model forward
+    for the same K x N batch (eager, fp32; and replayed from a CUDA graph when ``cuda_graph``) and,
+    for the FKD models, the issue's bare transformer. ``step_over_bare_transformer_paired_p50`` is
+    the median of the per-round ratios.
 
     ``compile_model`` compiles the rollout model, the cost and MPPI's own math; ``cuda_graph``
     captures the whole step (CUDA); ``bf16`` runs an FKD network under bf16 autocast (CUDA, or a CPU
@@ -373,35 +382,15 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     setup_s = time.perf_counter() - began
     print(f"bench mppi: {model} ready in {setup_s:.1f} s", file=sys.stderr, flush=True)
 
-    step_ms = []
-    for k in range(warmup + steps):
-        sync()
-        t0 = time.perf_counter()
-        controller.step(state, history).action.cpu()
-        t1 = time.perf_counter()
-        if k >= warmup:
-            step_ms.append((t1 - t0) * 1e3)
-
-    profiled = _profile_steps(lambda: controller.step(state, history).action.cpu(), dev, profile) if profile else None
-
     context = forward_model.prepare(history, state)
     actions = torch.zeros((samples, horizon, 2), dtype=dtype, device=dev) + torch.tensor([3.0, 0.05], dtype=dtype,
                                                                                            device=dev)
-
-    def time_forward(fn) -> list[float]:
-        out = []
-        for k in range(warmup + steps):
-            sync()
-            t0 = time.perf_counter()
-            fn()
-            sync()
-            if k >= warmup:
-                out.append((time.perf_counter() - t0) * 1e3)
-        return out
-
+    # The yardsticks: the eager fp32 rollout forward, that forward replayed from a CUDA graph, and the
+    # issue's bare transformer (FKD models). Timed interleaved with the steps, one call of each per
+    # round, so that a step and its yardsticks see the same machine: on a shared CPU a standalone
+    # forward reads anywhere from 20 to 40 ms from one minute to the next.
+    yardsticks: dict[str, Callable[[], object]] = {"forward": lambda: forward_model.rollout(state, actions, context)}
     with torch.no_grad():
-        forward_ms = time_forward(lambda: forward_model.rollout(state, actions, context))
-        graph_ms = None
         if cuda_graph:
             side = torch.cuda.Stream(dev)
             side.wait_stream(torch.cuda.current_stream(dev))
@@ -412,12 +401,30 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
             graph = torch.cuda.CUDAGraph()
             with torch.cuda.graph(graph):
                 forward_model.rollout(state, actions, context)
-            graph_ms = time_forward(graph.replay)
-        bare_ms = None
+            yardsticks["graph"] = graph.replay
         if model != "dbm":
             bare = _bare_transformer(net.config, dev, dtype)
             tokens = torch.randn(samples, horizon, net.config.d_model, device=dev, dtype=dtype)
-            bare_ms = time_forward(lambda: bare(tokens))
+            yardsticks["bare"] = lambda: bare(tokens)
+
+    def timed(fn: Callable[[], object]) -> float:
+        sync()
+        t0 = time.perf_counter()
+        fn()
+        sync()
+        return (time.perf_counter() - t0) * 1e3
+
+    times: dict[str, list[float]] = {name: [] for name in ("step", *yardsticks)}
+    for k in range(warmup + steps):
+        lap = {"step": timed(lambda: controller.step(state, history).action.cpu())}
+        with torch.no_grad():
+            lap |= {name: timed(fn) for name, fn in yardsticks.items()}
+        if k >= warmup:
+            for name, ms in lap.items():
+                times[name].append(ms)
+
+    profiled = _profile_steps(lambda: controller.step(state, history).action.cpu(), dev, profile) if profile else None
+    step_ms, forward_ms, graph_ms, bare_ms = times["step"], times["forward"], times.get("graph"), times.get("bare")
     p50, p99 = _percentiles(step_ms)
     f50, f99 = _percentiles(forward_ms)
     result: dict[str, object] = {
@@ -431,7 +438,8 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
         result["profile"] = profiled
     if bare_ms is not None:
         b50, _ = _percentiles(bare_ms)
-        result |= {"bare_transformer_p50_ms": b50, "step_over_bare_transformer_p50": p50 / b50}
+        result |= {"bare_transformer_p50_ms": b50, "step_over_bare_transformer_p50": p50 / b50,
+                   "step_over_bare_transformer_paired_p50": float(np.median(np.divide(step_ms, bare_ms)))}
     if graph_ms is not None:
         g50, g99 = _percentiles(graph_ms)
         result |= {"model_forward_graph_p50_ms": g50, "model_forward_graph_p99_ms": g99}
@@ -532,6 +540,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     t.add_argument("--compile", action="store_true", help="torch.compile the model")
     t.add_argument("--compile-mode", default="default", choices=COMPILE_MODES,
                    help="torch.compile mode, as `optcar pretrain --compile-mode`")
+    t.add_argument("--profile", default=None, metavar="TXT",
+                   help="also profile the bare step: the op table goes to TXT, a summary into the JSON")
     t.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p = sub.add_parser("dynamics", help="vehicle-steps/s of the batched DBM and terrain-plant step")
     p.add_argument("--model", nargs="+", default=sorted(CASES), choices=sorted(CASES))
@@ -591,7 +601,8 @@ def run(args: argparse.Namespace) -> int:
         if args.batch < 1 or args.steps < 1:
             raise ValueError("optcar bench train: --batch and --steps must be positive")
         result = bench_train(arch=args.arch, batch=args.batch, steps=args.steps, device=args.device,
-                             data=args.data, compile_model=args.compile, compile_mode=args.compile_mode)
+                             data=args.data, compile_model=args.compile, compile_mode=args.compile_mode,
+                             profile=args.profile)
         text = "\n".join(f"{k}: {v:,.0f}" if isinstance(v, float) and v > 100 else f"{k}: {v}"
                          for k, v in result.items() if k != "hardware")
         emit(result, as_json=args.json, text=text)

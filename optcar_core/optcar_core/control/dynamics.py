@@ -47,6 +47,7 @@ with ``dp_k``, ``dq_k`` the model's body-frame increments (``dq_k = q_{k-1}^-1 â
 from __future__ import annotations
 
 import contextlib
+import warnings
 from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol, runtime_checkable
 
@@ -61,7 +62,8 @@ from ..models.fkd import FKD, IKD, Context, to_world
 from ..state import STATE_DIM, VX
 from . import dbm_kernel
 
-__all__ = ["History", "Dynamics", "DBMContext", "DBMDynamics", "FKDContext", "FKDDynamics", "IKDCommand"]
+__all__ = ["History", "Dynamics", "DBMContext", "DBMDynamics", "FKDContext", "FKDDynamics", "IKDCommand",
+           "cpu_has_bf16"]
 
 ACTION_DIM = 2
 
@@ -283,6 +285,11 @@ class FKDDynamics:
         self.dt = float(model.config.dt)
         if autocast is not None and autocast not in (torch.bfloat16, torch.float16):
             raise ValueError(f"FKDDynamics autocast must be torch.bfloat16 or torch.float16, got {autocast}")
+        if autocast is torch.bfloat16 and self.device.type == "cpu" and not cpu_has_bf16():
+            # measured on an AVX2-only CPU: 194 ms a 128 x 50 OptCar-MPPI step in bf16, 34 ms in float32
+            warnings.warn("FKDDynamics: this CPU has no bf16 units (AVX512-BF16 or AMX), so bf16 autocast is "
+                          "emulated and several times slower than float32; leave bf16 off here", RuntimeWarning,
+                          stacklevel=2)
         self.autocast = autocast
         self._predict = self._states
         self._encoder = self._context
@@ -347,6 +354,11 @@ class FKDDynamics:
         linear = quat_rotate(quat_conj(pred.dq), pred.dp) / self.dt
         angular = quat_to_rotvec(pred.dq) / self.dt
         return torch.cat([positions, quaternions, linear, angular], -1)
+
+
+def cpu_has_bf16() -> bool:
+    """Whether this CPU computes in bf16 natively (AVX512-BF16 or AMX), so that CPU autocast pays."""
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
 def _freezing(enabled: bool) -> Any:

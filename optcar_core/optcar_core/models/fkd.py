@@ -259,8 +259,13 @@ class Attention(nn.Module):
         fold = memory is not None and memory.shape[0] == 1 and batch > 1
         if fold:
             x = x.reshape(1, batch * steps, d)
-        k, v = self.kv(x if memory is None else memory).chunk(2, -1)
-        q, k, v = self._split(self.q(x)), self._split(k), self._split(v)
+        if memory is None:  # self-attention: q, k and v from one product over the stacked weights
+            # (one GEMM launch instead of two; with frozen weights the stacking is folded away)
+            q, k, v = F.linear(x, torch.cat([self.q.weight, self.kv.weight]),
+                               torch.cat([self.q.bias, self.kv.bias])).chunk(3, -1)
+        else:
+            q, (k, v) = self.q(x), self.kv(memory).chunk(2, -1)
+        q, k, v = self._split(q), self._split(k), self._split(v)
         if q.device.type == "cpu":
             # The CPU's flash kernel reads strided heads slowly (bf16, 128 x 4 heads x 50 x 16: 2.5 ms
             # strided, 1.8 ms contiguous); whole OptCar-MPPI steps, compiled bf16: 3-4 % faster.

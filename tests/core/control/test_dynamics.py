@@ -313,6 +313,19 @@ def test_fkd_autocast_takes_a_half_precision_dtype():
         FKDDynamics(moving_model(), autocast=torch.float64)
 
 
+def test_fkd_bf16_on_a_cpu_without_bf16_units_warns():
+    """Emulated bf16 is several times slower than float32 (docs/benchmarks.md): the user is told."""
+    import warnings
+
+    from optcar_core.control.dynamics import cpu_has_bf16
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        FKDDynamics(moving_model(), device="cpu", autocast=torch.bfloat16)
+    slow = [w for w in caught if issubclass(w.category, RuntimeWarning) and "no bf16 units" in str(w.message)]
+    assert len(slow) == (0 if cpu_has_bf16() else 1)
+
+
 DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA"))]
 
 
