@@ -51,10 +51,11 @@ def available() -> bool:
 
 def supports(params: DBMParams, device: torch.device, dtype: torch.dtype) -> bool:
     """Whether ``rollout`` can run for these parameters and tensors: Triton present, float parameters,
-    float32 on a CUDA device (on the CPU under ``TRITON_INTERPRET=1``)."""
+    float32 on a CUDA device (on the CPU under ``TRITON_INTERPRET=1``), and a steering limit of at most 1 rad."""
     scalar = all(isinstance(value, (int, float)) for value in dataclasses.astuple(params))
     on_device = device.type == "cuda" or (INTERPRETED and device.type == "cpu")
-    return available() and scalar and dtype == torch.float32 and on_device
+    steer = scalar and abs(float(params.steer_max)) <= 1.0  # the kernel's sin and cos series hold to 1 rad
+    return available() and scalar and steer and dtype == torch.float32 and on_device
 
 
 def rollout(state: Tensor, v_w: Tensor | None, actions: Tensor, pending: Tensor | None, params: DBMParams,
@@ -109,7 +110,7 @@ if triton is not None:
         ax = tl.abs(x)
         ay = tl.abs(y)
         big = tl.maximum(ax, ay)
-        a = tl.minimum(ax, ay) / tl.where(big > 0.0, big, 1.0)
+        a = tl.fdiv(tl.minimum(ax, ay), tl.where(big > 0.0, big, 1.0), ieee_rounding=False)  # 2 ulp, no IEEE slow path
         z = a * a  # atan(a) = a * P(a^2), P's coefficients from highest to lowest below
         poly = 0.0024567218497395515
         poly = poly * z - 0.014401350170373917
@@ -126,7 +127,24 @@ if triton is not None:
         return tl.where(y < 0.0, -r, r)
 
     @triton.jit
-    def _derivatives(yaw, v_long, v_lat, r, v_w, d_w, steer, cos_s, sin_s,
+    def _sincos_small(x):
+        # sin and cos of |x| <= 1 rad by their Taylor series to x^11 and x^12 (truncation below 2e-10,
+        # under float32 rounding): no libdevice range reduction in the sequential chain
+        z = x * x
+        sin = x * (1.0 - z * 0.16666666666666666 * (1.0 - z * 0.05 * (1.0 - z * 0.023809523809523808 * (
+            1.0 - z * 0.013888888888888888 * (1.0 - z * 0.00909090909090909)))))
+        cos = 1.0 - z * 0.5 * (1.0 - z * 0.08333333333333333 * (1.0 - z * 0.03333333333333333 * (
+            1.0 - z * 0.017857142857142856 * (1.0 - z * 0.011111111111111112 * (1.0 - z * 0.007575757575757576)))))
+        return sin, cos
+
+    @triton.jit
+    def _turned(cos_y, sin_y, delta):
+        # cos and sin of (yaw + delta) from those of yaw, for a stage's small yaw offset delta
+        sin_d, cos_d = _sincos_small(delta)
+        return cos_y * cos_d - sin_y * sin_d, sin_y * cos_d + cos_y * sin_d
+
+    @triton.jit
+    def _derivatives(cos_y, sin_y, v_long, v_lat, r, v_w, d_w, steer, cos_s, sin_s,
                      inv_mass, inv_inertia, l_f, l_r, inv_t_w, c_a, c_f, c_r, c_roll, c_drag):
         alpha_f = steer - _atan2(v_lat + r * l_f, v_long)
         alpha_r = -_atan2(v_lat - r * l_r, tl.abs(v_long))
@@ -137,8 +155,6 @@ if triton is not None:
         f_long = f_drive * cos_s + f_drive - f_front * sin_s - c_roll * sign - c_drag * v_long * tl.abs(v_long)
         f_lat = f_drive * sin_s + f_front * cos_s + f_rear
         tau_z = (f_drive * sin_s + f_front * cos_s) * l_f - f_rear * l_r
-        cos_y = tl.cos(yaw)
-        sin_y = tl.sin(yaw)
         return (v_long * cos_y - v_lat * sin_y, v_long * sin_y + v_lat * cos_y, r,
                 f_long * inv_mass + v_lat * r, f_lat * inv_mass - v_long * r, tau_z * inv_inertia,
                 (d_w - v_w) * inv_t_w)
@@ -172,6 +188,10 @@ if triton is not None:
         px = zero + tl.load(state_ptr + 0)
         py = zero + tl.load(state_ptr + 1)
         yaw = _atan2(zero + 2.0 * (qw * qz + qx * qy), zero + 1.0 - 2.0 * (qy * qy + qz * qz))
+        # The yaw is carried as the half-angle pair (cos, sin)(yaw / 2), which is also what the 13-D
+        # states store, and turned by each step's small increment: no sin or cos of the growing yaw.
+        cos_h = tl.cos(0.5 * yaw)
+        sin_h = tl.sin(0.5 * yaw)
         v_long = zero + tl.load(state_ptr + 7)
         v_lat = zero + tl.load(state_ptr + 8)
         r = zero + tl.load(state_ptr + 12)
@@ -189,22 +209,30 @@ if triton is not None:
             next_d_w, next_steer = _action(actions_ptr, pending_ptr, k, live, t + 1, HORIZON, DELAY)
             d_w = tl.minimum(tl.maximum(d_w, vw_min), vw_max)
             steer = tl.minimum(tl.maximum(steer, -steer_max), steer_max)
-            cos_s = tl.cos(steer)
-            sin_s = tl.sin(steer)
-            k1 = _derivatives(yaw, v_long, v_lat, r, v_w, d_w, steer, cos_s, sin_s,
+            sin_s, cos_s = _sincos_small(steer)  # |steer| <= steer_max <= 1 rad (supports)
+            cos_y = cos_h * cos_h - sin_h * sin_h
+            sin_y = 2.0 * cos_h * sin_h
+            k1 = _derivatives(cos_y, sin_y, v_long, v_lat, r, v_w, d_w, steer, cos_s, sin_s,
                               inv_mass, inv_inertia, l_f, l_r, inv_t_w, c_a, c_f, c_r, c_roll, c_drag)
-            k2 = _derivatives(yaw + h * k1[2], v_long + h * k1[3], v_lat + h * k1[4], r + h * k1[5], v_w + h * k1[6],
+            cos_2, sin_2 = _turned(cos_y, sin_y, h * k1[2])
+            k2 = _derivatives(cos_2, sin_2, v_long + h * k1[3], v_lat + h * k1[4], r + h * k1[5], v_w + h * k1[6],
                               d_w, steer, cos_s, sin_s,
                               inv_mass, inv_inertia, l_f, l_r, inv_t_w, c_a, c_f, c_r, c_roll, c_drag)
-            k3 = _derivatives(yaw + h * k2[2], v_long + h * k2[3], v_lat + h * k2[4], r + h * k2[5], v_w + h * k2[6],
+            cos_3, sin_3 = _turned(cos_y, sin_y, h * k2[2])
+            k3 = _derivatives(cos_3, sin_3, v_long + h * k2[3], v_lat + h * k2[4], r + h * k2[5], v_w + h * k2[6],
                               d_w, steer, cos_s, sin_s,
                               inv_mass, inv_inertia, l_f, l_r, inv_t_w, c_a, c_f, c_r, c_roll, c_drag)
-            k4 = _derivatives(yaw + dt * k3[2], v_long + dt * k3[3], v_lat + dt * k3[4], r + dt * k3[5],
+            cos_4, sin_4 = _turned(cos_y, sin_y, dt * k3[2])
+            k4 = _derivatives(cos_4, sin_4, v_long + dt * k3[3], v_lat + dt * k3[4], r + dt * k3[5],
                               v_w + dt * k3[6], d_w, steer, cos_s, sin_s,
                               inv_mass, inv_inertia, l_f, l_r, inv_t_w, c_a, c_f, c_r, c_roll, c_drag)
             px = px + sixth * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
             py = py + sixth * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
-            yaw = yaw + sixth * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])
+            sin_t, cos_t = _sincos_small(0.5 * sixth * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2]))
+            cos_h, sin_h = cos_h * cos_t - sin_h * sin_t, sin_h * cos_t + cos_h * sin_t
+            norm = 1.5 - 0.5 * (cos_h * cos_h + sin_h * sin_h)  # one Newton step back to the unit circle
+            cos_h = cos_h * norm
+            sin_h = sin_h * norm
             v_long = v_long + sixth * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3])
             v_lat = v_lat + sixth * (k1[4] + 2.0 * (k2[4] + k3[4]) + k4[4])
             r = r + sixth * (k1[5] + 2.0 * (k2[5] + k3[5]) + k4[5])
@@ -216,8 +244,8 @@ if triton is not None:
             tl.store(dst + 2, zero, mask=live)
             tl.store(dst + 3, zero, mask=live)
             tl.store(dst + 4, zero, mask=live)
-            tl.store(dst + 5, tl.sin(0.5 * yaw), mask=live)
-            tl.store(dst + 6, tl.cos(0.5 * yaw), mask=live)
+            tl.store(dst + 5, sin_h, mask=live)
+            tl.store(dst + 6, cos_h, mask=live)
             tl.store(dst + 7, v_long, mask=live)
             tl.store(dst + 8, v_lat, mask=live)
             tl.store(dst + 9, zero, mask=live)

@@ -60,7 +60,8 @@ the host. With ``config.compile`` the sampling, update and projection math is wr
 CUDA graphs. With ``config.cuda_graph`` (CUDA only) the whole step -- ``dynamics.prepare``,
 ``cost.prepare``, sampling, rollouts, cost, update, plan rollout and warm-start shift -- is captured
 once into a ``torch.cuda.CUDAGraph`` per history length and then replayed: one launch per control
-step instead of hundreds. Inputs are copied into the graph's static buffers; the returned
+step instead of hundreds. In the graph ``dynamics.prepare`` is a branch of its own, run beside
+``cost.prepare`` and the sampling, and joined before the first rollout. Inputs are copied into the graph's static buffers; the returned
 ``MPPIResult`` then holds the graph's output buffers, which the next step overwrites (read what you
 need, e.g. ``result.action``, before stepping again). Capture happens on the first step whose cost
 is ``graph_ready`` (``TrackingCost`` after its first whole-path search), or at once with
@@ -314,6 +315,7 @@ class MPPI:
         if c.cuda_graph and self.device.type != "cuda":
             raise ValueError(f"MPPI: config.cuda_graph needs a CUDA device, got {self.device}")
         self._graphs: dict[Any, _CapturedStep] = {}
+        self._fork = torch.cuda.Stream(self.device) if c.cuda_graph else None
         self.reset()
         if c.compile:
             self._warm_up()
@@ -432,13 +434,24 @@ class MPPI:
 
     def _step(self, state: torch.Tensor, history: Any, reference_context: Any, return_samples: bool) -> MPPIResult:
         c = self.config
-        context = self.dynamics.prepare(history, state)
+        # While a CUDA graph is captured, dynamics.prepare (the FKD encoder: dozens of kernels) goes on a
+        # forked stream: the graph then runs it beside the cost's preparation and the sampling, which
+        # do not need its context, and joins the two before the first rollout.
+        fork = self._fork if self._fork is not None and torch.cuda.is_current_stream_capturing() else None
+        if fork is None:
+            context = self.dynamics.prepare(history, state)
+        else:
+            fork.wait_stream(torch.cuda.current_stream(self.device))
+            with torch.cuda.stream(fork):
+                context = self.dynamics.prepare(history, state)
         ref_context = self.cost.prepare(state) if reference_context is None else reference_context
         for iteration in range(c.iterations):
             torch.randn(self._knots.shape, generator=self._generator, out=self._knots)
             self._knots[0].zero_()  # the nominal sample
             nominal, actions, noise = self._perturb(self._knots, self._basis, self._sigma, self._plan, self._previous,
                                                     self._min, self._max, self._rate, self._actions)
+            if fork is not None and iteration == 0:
+                torch.cuda.current_stream(self.device).wait_stream(fork)
             trajectories = self.dynamics.rollout(state, actions, context)
             if tuple(trajectories.shape[:2]) != (c.samples, c.horizon):
                 raise ValueError(f"MPPI.step: dynamics.rollout returned shape {tuple(trajectories.shape)}, "
