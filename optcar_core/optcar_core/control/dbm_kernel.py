@@ -13,6 +13,13 @@ like ``DBMDynamics`` (its docstring), and writes ``dbm.to_state13`` of each stat
 float parameters only: per-vehicle parameter arrays, other dtypes and CPU tensors stay on the torch path
 (``supports``).
 
+The chain has no libdevice transcendentals. The yaw is carried as its half-angle pair
+``(cos, sin)(yaw / 2)`` (what the 13-D states store anyway), RK4's stages turn it by their small yaw
+offsets through the angle-addition formulas, and the sines and cosines of those offsets and of the
+steering angle (at most 1 rad) come from their Taylor series to the 11th and 12th power, whose
+truncation lies below float32 rounding. A step then costs a few hundred FMAs, not a dozen
+range-reduced ``sin``/``cos`` calls.
+
 ``atan2`` is built from basic operations (an odd degree-17 polynomial for ``atan`` on ``[0, 1]``, fitted
 to 9e-8 rad, with octant reduction) rather than taken from libdevice, so that the kernel also runs
 under Triton's CPU interpreter (``TRITON_INTERPRET=1``), which is how the test suite checks it
