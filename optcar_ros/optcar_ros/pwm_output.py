@@ -19,7 +19,8 @@ command's stamp, so a lockstep simulator does not take it for the next step's co
 plays the calibration plan instead: ESC effort levels with the servo at neutral, then servo levels at a
 low effort, each held ``calibration.hold_s`` with ``calibration.settle_s`` at neutral between them. The
 plan runs on the odometry clock: the first ``/optcar/state`` is ``t = 0`` and each state (at most one per
-``period``) gets the pulses of the hold active at its stamp, stamped with it, so the lockstep mock
+``period``) gets the pulses of the hold active at its stamp (reached within the actuation's slew limits,
+as in drive mode), stamped with it, so the lockstep mock
 vehicle under ``use_sim_time`` gets one set of pulses per step, as in drive mode. At the end it sends
 neutral, fits the maps and writes ``calibration.yaml`` (the suggested ``actuation:`` block),
 ``calibration.png`` and ``samples.csv`` into ``calibration.output``, then keeps sending neutral. If the

@@ -143,7 +143,11 @@ def test_stale_odometry_aborts_the_calibration_to_neutral_and_keeps_the_samples(
 
     got = [(t, tuple(m.position)) for t, m in pulses]
     assert (1650.0, 1500.0) in [p for _, p in got]  # the 0.3 effort hold (after 0.1 s of neutral) was played
-    assert set(p for _, p in got) <= {(1500.0, 1500.0), (1650.0, 1500.0)}  # /optcar/cmd was ignored
+    # /optcar/cmd (100 m/s, 1 rad) was ignored: the servo stays at neutral and the ESC moves only between
+    # neutral and the hold, at most 4000 us/s * 0.02 s = 80 us a write (the slew limit)
+    assert all(servo == 1500.0 and 1500.0 <= esc <= 1650.0 for _, (esc, servo) in got)
+    steps = [abs(b[1][0] - a[1][0]) for a, b in zip(writes, writes[1:]) if b[1] != (1500.0, 1500.0)]
+    assert max(steps) <= 80.0 + 1e-9
     assert pwm.commands == 0
     assert got[-1][1] == (1500.0, 1500.0) and (1650.0, 1500.0) in [p for _, p in writes]
     # watchdog 0.2 s, checked every 10 ms: neutral within ~0.21 s of the last state (0.1 s of slack)

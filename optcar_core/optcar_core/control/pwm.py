@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 __all__ = ["PulseRange", "EscMap", "ServoMap", "PDVelocityGains", "ActuationConfig", "Pulses", "PwmController",
-           "esc_effort", "servo_angle", "plant_command"]
+           "slew_toward", "esc_effort", "servo_angle", "plant_command"]
 
 
 def _finite(*values: float) -> bool:
@@ -140,14 +140,18 @@ class PwmController:
             scale = c.esc.v_full if v_cmd >= 0.0 else c.esc.v_reverse
             effort = v_cmd / scale + c.gains.kp * error + c.gains.kd * d_error
             target = Pulses(c.esc.to_us(effort), c.servo.to_us(steer))
-        esc = _slew(self._last.esc_us, target.esc_us, c.esc.slew_us_per_s * dt)
-        servo = _slew(self._last.servo_us, target.servo_us, c.servo.slew_us_per_s * dt)
-        self._last = Pulses(c.esc.pulses.clamp(esc), c.servo.pulses.clamp(servo))
+        self._last = slew_toward(self._last, target, dt, c)
         return self._last
 
 
-def _slew(previous: float, target: float, step: float) -> float:
-    return previous + min(step, max(-step, target - previous))
+def slew_toward(previous: Pulses, target: Pulses, dt: float, config: ActuationConfig) -> Pulses:
+    """``target`` as far as the slew limits allow in ``dt`` s from ``previous``, clamped to the ranges."""
+    def slew(last: float, goal: float, step: float) -> float:
+        return last + min(step, max(-step, goal - last))
+
+    esc = slew(previous.esc_us, target.esc_us, config.esc.slew_us_per_s * dt)
+    servo = slew(previous.servo_us, target.servo_us, config.servo.slew_us_per_s * dt)
+    return Pulses(config.esc.pulses.clamp(esc), config.servo.pulses.clamp(servo))
 
 
 def esc_effort(us: float, esc: EscMap) -> float:

@@ -68,7 +68,7 @@ from typing import Iterable, NamedTuple, Sequence
 import numpy as np
 import yaml
 
-from ..control.pwm import ActuationConfig, Pulses, esc_effort
+from ..control.pwm import ActuationConfig, Pulses, esc_effort, slew_toward
 
 __all__ = ["CalibrationConfig", "Hold", "HOLD_KINDS", "calibration_plan", "plan_duration", "pulses_at",
            "hold_index", "steady_window", "straight_distance", "CalibrationSample", "CalibrationRecorder",
@@ -687,7 +687,10 @@ class CalibrationRun:
     """One calibration session, played on the odometry clock: the first sample's stamp is ``t = 0``,
     every sample is recorded and the pulses are those of the hold active at its stamp, so a lockstep
     simulator gets pulses stamped for its current step and a car gets them at the odometry rate (at
-    most one write per ``period``). ``state``: waiting -> running -> done, or aborted."""
+    most one write per ``period``). While running, the pulses move towards the active hold's within
+    the actuation's slew limits, as in drive mode (a new level is reached within ``hold_s``'s first
+    tens of ms, well before its steady window); once done or aborted they are neutral at once, like
+    the watchdog's. ``state``: waiting -> running -> done, or aborted."""
 
     def __init__(self, config: CalibrationConfig, actuation: ActuationConfig, *, period: float = 0.02):
         self.config, self.actuation, self.period = config, actuation, float(period)
@@ -701,6 +704,7 @@ class CalibrationRun:
         self.result: CalibrationResult | None = None
         self.reason = ""
         self._last_write = -math.inf
+        self._sent = self.neutral
 
     @property
     def running(self) -> bool:
@@ -726,13 +730,15 @@ class CalibrationRun:
                 self.state, self.hold, event = "done", -1, "finished"
             elif sample is None and not event:
                 return CalibrationStep(None, self.hold, "")
+        if not event and stamp - self._last_write < 0.75 * self.period:
+            return CalibrationStep(None, self.hold, "")
         if self.state != "running":
             pulses = self.neutral
         else:  # the hold found above; pulses_at only outside the holds
-            pulses = self.plan[self.hold].pulses if self.hold >= 0 else pulses_at(self.plan, t)
-        if not event and stamp - self._last_write < 0.75 * self.period:
-            return CalibrationStep(None, self.hold, "")
-        self._last_write = float(stamp)
+            target = self.plan[self.hold].pulses if self.hold >= 0 else pulses_at(self.plan, t)
+            since = float(stamp) - self._last_write if math.isfinite(self._last_write) else self.period
+            pulses = slew_toward(self._sent, target, min(max(since, 0.0), 4.0 * self.period), self.actuation)
+        self._last_write, self._sent = float(stamp), pulses
         return CalibrationStep(pulses, self.hold, event)
 
     def finish(self) -> CalibrationResult:

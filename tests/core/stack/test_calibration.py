@@ -311,3 +311,17 @@ def test_an_aborted_run_goes_neutral_and_writes_no_calibration_yaml(tmp_path):
     files = run.save(tmp_path)
     assert sorted(files) == sorted([SAMPLES_CSV, CALIBRATION_PNG]) and not (tmp_path / CALIBRATION_YAML).exists()
     assert len((tmp_path / SAMPLES_CSV).read_text().splitlines()) == 42
+
+
+def test_calibration_pulses_keep_the_slew_limits_and_reach_each_level():
+    """50 Hz odometry: the ESC moves at most slew_us_per_s * 0.02 s = 4000 * 0.02 = 80 us a write, so the
+    0.4 level (1500 + 0.4 * 500 = 1700 us) is reached after ceil(200 / 80) = 3 writes, well inside the hold."""
+    config = CalibrationConfig(esc_levels=(0.4,), servo_levels=(1.0,), hold_s=1.0, settle_s=0.5)
+    run = CalibrationRun(config, NOMINAL, period=0.02)
+    sent = [run.update(0.02 * k, 0.0, 0.0).pulses for k in range(int(run.duration / 0.02))]
+    esc, servo = np.array([p.esc_us for p in sent]), np.array([p.servo_us for p in sent])
+    assert np.abs(np.diff(esc)).max() <= 4000.0 * 0.02 + 1e-9
+    assert np.abs(np.diff(servo)).max() <= 6000.0 * 0.02 + 1e-9
+    ramp = esc[25:29]  # the ESC hold starts at t = 0.5 s
+    assert_allclose(ramp, [1580.0, 1660.0, 1700.0, 1700.0])
+    assert esc.max() == 1700.0 and servo.max() == 1900.0  # each level is reached and held
