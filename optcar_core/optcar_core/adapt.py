@@ -12,8 +12,9 @@ last completed epoch):
    ``optcar collect`` writes into the bag's metadata, else the name of the folder holding the bag
    below ``--bags``. Each terrain's bags become one corpus (``bags_to_dataset``, with the init
    model's M and N), split in time: the last ``holdout`` share of each terrain's trajectories is
-   held out for the report, and the one trajectory before them is dropped, since trajectories cut
-   from one drive overlap by M + N states.
+   held out for the report, and the trajectories before them that share states with the first
+   held-out one are dropped (``holdout_split``: pieces of T states cut every P = T - (M + N) states
+   overlap their next ceil(T / P) - 1 pieces).
 2. ``sysid``: per terrain, the DBM's terrain parameters are fitted on the training part
    (``optcar sysid``), with a plot of the fit.
 3. ``synth``: targeted rollouts of the identified DBMs (``optcar synth``), when the recipe uses them.
@@ -52,7 +53,8 @@ from .data.store import CorpusWriter, concat_corpora, open_corpus
 from .dynamics import dbm
 from .summary import emit, format_number, format_table, markdown_table
 
-__all__ = ["AdaptConfig", "STAGES", "AdaptError", "find_bags", "bag_terrain", "adapt", "add_arguments", "run"]
+__all__ = ["AdaptConfig", "STAGES", "AdaptError", "find_bags", "bag_terrain", "holdout_split", "adapt", "add_arguments",
+           "run"]
 
 STAGES = ("datasets", "sysid", "synth", "finetune", "report")
 STATE_FILE = "adapt.json"
@@ -165,6 +167,20 @@ def _say(message: str, quiet: bool) -> None:
 # --- stages ---------------------------------------------------------------------------------------------------
 
 
+def holdout_split(order: np.ndarray, *, holdout: float, steps: int, span: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """The training and held-out trajectories of ``order`` (time order): the last ``holdout`` share held
+    out, and before it a gap of the ``ceil(T / P) - 1`` pieces that share states with the first held-out
+    one (``T = steps`` states a piece, cut every ``P = T - span`` with ``span = M + N``). None when there
+    are too few trajectories to hold any out with that gap."""
+    n = len(order)
+    stride = steps - span
+    gap = -(-steps // stride) - 1
+    n_held = int(round(holdout * n))
+    if n_held == 0 or n - n_held - gap < 1:
+        return None
+    return order[:n - n_held - gap], order[n - n_held:]
+
+
 def _copy_trajectories(corpus, indices: np.ndarray, out: Path, metadata: dict[str, Any]) -> None:
     """The trajectories ``indices`` of ``corpus``, with their valid lengths and labels, as a new corpus."""
     pairs = [corpus.trajectory(int(i)) for i in indices]
@@ -197,13 +213,13 @@ def _stage_datasets(bags_root: Path, out: Path, cfg: AdaptConfig, history: int, 
         corpus = open_corpus(whole)
         n = corpus.n_trajectories
         order = np.lexsort((corpus.labels("start_s"), corpus.labels("segment")))  # time order
-        n_held = int(round(cfg.holdout * n))
-        if n < 3 or n_held == 0:
+        split = holdout_split(order, holdout=cfg.holdout, steps=to_dataset.steps, span=history + horizon)
+        if split is None:
             warnings.append(f"{terrain}: {n} trajectories, too few to hold any out; all are used for training "
                             f"and none for this terrain's report")
             train_idx, held_idx = order, order[:0]
         else:
-            train_idx, held_idx = order[:n - n_held - 1], order[n - n_held:]
+            train_idx, held_idx = split
         meta = dict(corpus.manifest["metadata"])
         _copy_trajectories(corpus, np.sort(train_idx), out / "real" / terrain, {**meta, "split": "train"})
         if held_idx.size:

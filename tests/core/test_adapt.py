@@ -4,6 +4,7 @@ import argparse
 import json
 import shutil
 
+import numpy as np
 import pytest
 
 from optcar_core import adapt
@@ -143,3 +144,19 @@ def test_bad_inputs_name_the_problem(toy, tmp_path):
     empty.mkdir()
     with pytest.raises(adapt.AdaptError, match="no rosbag2 bag"):
         adapt.adapt(bags=empty, init=init, out=tmp_path / "c", quiet=True)
+
+
+def test_the_holdout_gap_covers_every_piece_that_shares_states():
+    """T = 500 states cut every P = 500 - 300 = 200: piece k spans [200 k, 200 k + 500), so pieces k - 1 and
+    k - 2 reach into piece k (ends 200 k + 300 and 200 k + 100) and k - 3 does not (200 k - 100): a gap of
+    ceil(500 / 200) - 1 = 2. With 20 trajectories and 0.2 held out: 4 held, 2 dropped, 14 trained."""
+    from optcar_core.adapt import holdout_split
+
+    order = np.arange(20)[::-1]
+    train, held = holdout_split(order, holdout=0.2, steps=500, span=300)
+    assert list(held) == [3, 2, 1, 0] and list(train) == list(range(19, 5, -1))
+    # T >= 2 (M + N): only the next piece overlaps, a gap of one
+    train, held = holdout_split(np.arange(10), holdout=0.2, steps=600, span=300)
+    assert list(train) == list(range(7)) and list(held) == [8, 9]
+    assert holdout_split(np.arange(3), holdout=0.2, steps=500, span=300) is None  # 1 held + 2 dropped leaves 0
+    assert holdout_split(np.arange(2), holdout=0.2, steps=500, span=300) is None  # nothing rounds to held out
