@@ -195,17 +195,13 @@ def _real_seconds(corpus: Corpus) -> float:
     """
     lengths = corpus.lengths()
     span = (lengths - 1) * corpus.dt
-    names = corpus.label_names
-    if "segment" not in names or "start_s" not in names:
+    groups = corpus.segment_pieces()
+    if groups is None:
         return float(span.sum())
-    keys = [corpus.labels(n).tolist() for n in ("source", "bag") if n in names] + [corpus.labels("segment").tolist()]
     starts = np.asarray(corpus.labels("start_s"), dtype=np.float64)
-    groups: dict[tuple, list[tuple[float, float]]] = {}
-    for i, key in enumerate(zip(*keys)):
-        groups.setdefault(key, []).append((starts[i], starts[i] + span[i]))
     total = 0.0
-    for intervals in groups.values():
-        intervals.sort()
+    for members in groups:
+        intervals = [(starts[i], starts[i] + span[i]) for i in members]
         lo, hi = intervals[0]
         for a, b in intervals[1:]:
             if a > hi:

@@ -69,9 +69,9 @@ header naming the data, the date, the errors before and after and the warnings.
 
 Data (``load_segments``): rosbag2 bags (a directory with ``metadata.yaml`` or ``*.mcap``, or an
 ``.mcap`` file) through ``data.from_bag.bag_to_segments``, and corpus directories through
-``data.store.open_corpus``; trajectories of a bag-converted corpus (labels ``bag``, ``segment``,
-``start_s``) that are overlapping pieces of one recorded segment are joined back into it, so no
-transition counts twice.
+``data.store.open_corpus``; trajectories of a bag-converted corpus that are overlapping pieces of one
+recorded segment (``Corpus.segment_pieces``: labels ``segment`` and ``start_s``, and ``bag`` and
+``source`` where present) are joined back into it, so no transition counts twice.
 """
 
 from __future__ import annotations
@@ -389,18 +389,13 @@ def _corpus_segments(path: Path, config: SysIdConfig, terrain: str | None) -> li
         if "terrain" not in corpus.label_names:
             raise ValueError(f"--data {path}: the corpus has no 'terrain' label to select terrain {terrain!r} by")
         keep = keep[corpus.labels("terrain") == terrain]
-    names = corpus.label_names
-    if {"bag", "segment", "start_s"} <= set(names) and keep.size:
+    groups = corpus.segment_pieces(keep) if keep.size else None
+    if groups is not None:
         # Pieces of one recorded segment overlap by M + N states (data.from_bag): put them back together.
-        bag, seg, start = corpus.label_codes("bag")[keep], corpus.label_codes("segment")[keep], corpus.labels("start_s")[keep]
-        groups: dict[tuple[int, int], list[int]] = {}
-        for i, b, s in zip(keep.tolist(), bag.tolist(), seg.tolist()):
-            groups.setdefault((b, s), []).append(i)
-        start_of = dict(zip(keep.tolist(), start.tolist()))
+        start = corpus.labels("start_s")
         out = []
-        for members in groups.values():
-            members.sort(key=lambda i: start_of[i])
-            out += _join_pieces(corpus, members, [start_of[i] for i in members], config.dt)
+        for members in groups:
+            out += _join_pieces(corpus, members, [float(start[i]) for i in members], config.dt)
         return out
     out = []
     for i in keep.tolist():

@@ -570,6 +570,22 @@ class Corpus:
             return np.array(self.vocabulary(name), dtype=str)[codes] if codes.size else np.zeros(0, dtype=str)
         return codes
 
+    def segment_pieces(self, indices: np.ndarray | None = None) -> list[list[int]] | None:
+        """The trajectories (all, or ``indices``) grouped into the overlapping pieces of one recorded
+        segment, each group in order of ``start_s``: ``optcar bag to-dataset`` labels its pieces with
+        ``segment`` and ``start_s``, and ``bag`` and ``source`` (after ``concat_corpora``) tell segments
+        of different bags and corpora apart where present. None without ``segment`` and ``start_s``."""
+        names = self.label_names
+        if "segment" not in names or "start_s" not in names:
+            return None
+        indices = np.arange(self.n_trajectories) if indices is None else np.asarray(indices, dtype=np.int64)
+        keys = [self.label_codes(n)[indices].tolist() for n in ("source", "bag", "segment") if n in names]
+        start = self.labels("start_s")[indices].tolist()
+        groups: dict[tuple, list[tuple[float, int]]] = {}
+        for i, key in enumerate(zip(*keys)):
+            groups.setdefault(key, []).append((start[i], int(indices[i])))
+        return [[i for _, i in sorted(members)] for members in groups.values()]
+
     def _locate(self, traj_idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if traj_idx.size and (traj_idx.min() < 0 or traj_idx.max() >= self.n_trajectories):
             raise IndexError(f"trajectory index out of range [0, {self.n_trajectories}) in corpus {self.path}")
