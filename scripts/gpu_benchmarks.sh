@@ -1,0 +1,34 @@
+#!/bin/bash
+# The GPU benchmarks of docs/benchmarks.md in one batch, under one deadline (default 590 s): DBM-MPPI and
+# OptCar-MPPI latency at 600 x 50 (compiled, one CUDA graph, with profiles), a corpus and the training
+# throughput at batch 4096, then the CUDA-only tests. Every result goes under OUT (default runs/gpu) as it
+# comes, so a run cut short still leaves what it finished.
+#   usage: OUT=DIR DEADLINE_S=590 bash scripts/gpu_benchmarks.sh
+set -u
+cd "$(dirname "$0")/.."
+OUT=${OUT:-runs/gpu}
+DEADLINE_S=${DEADLINE_S:-590}
+mkdir -p "$OUT"
+export PYTHONPATH=$PWD/optcar_core${PYTHONPATH:+:$PYTHONPATH}
+start=$(date +%s)
+elapsed() { echo $(( $(date +%s) - start )); }
+budget() { local left=$(( DEADLINE_S - $(elapsed) )); [ "$left" -lt "$1" ] && echo "$left" || echo "$1"; }
+step() {  # step NAME CAP_S COMMAND...: run with at most CAP_S seconds (less when the deadline is nearer)
+    local name=$1 cap; cap=$(budget "$2"); shift 2
+    if [ "$cap" -le 5 ]; then echo "$name: skipped, the deadline has passed"; return; fi
+    timeout "$cap" "$@" > "$OUT/$name.json" 2> "$OUT/$name.err"
+    echo "$name: rc=$? at $(elapsed) s"
+    tail -n 1 "$OUT/$name.json" | cut -c1-600
+}
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$OUT/gpu.txt"
+python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__)" | tee -a "$OUT/gpu.txt"
+mppi="python -m optcar_core.cli bench mppi --device cuda --samples 600 --horizon 50 --steps 300 --no-plan-rollout --compile --cuda-graph --json"
+step dbm 160 $mppi --model dbm --profile "$OUT/dbm.txt"
+step fkd 170 $mppi --model optcar --bf16 --profile "$OUT/fkd.txt"
+step generate 60 python -m optcar_core.cli generate --out /tmp/optcar-corpus --vehicles 4096 --seconds 12 --device cuda --seed 0 --json
+step train 150 python -m optcar_core.cli bench train --batch 4096 --steps 40 --data /tmp/optcar-corpus --compile --profile "$OUT/train.txt" --json
+cap=$(budget 150)
+if [ "$cap" -gt 5 ]; then
+    timeout "$cap" python -m pytest -q -x -p no:cacheprovider tests/core/control -k "cuda or graph or bf16 or per_step or kernel" > "$OUT/cuda_tests.txt" 2>&1
+    echo "cuda tests: rc=$? at $(elapsed) s"; tail -n 3 "$OUT/cuda_tests.txt"
+fi
