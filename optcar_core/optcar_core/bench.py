@@ -298,7 +298,8 @@ def _profile_steps(step: Callable[[], object], device: torch.device, path: str) 
     if cuda:  # device kernels only: what a CUDA graph replays
         kernels = [e for e in prof.events() if getattr(e, "device_type", None) == torch.autograd.DeviceType.CUDA]
         per_step = len(kernels) / PROFILE_STEPS
-        last = sorted(kernels, key=lambda e: e.time_range.start)[-int(per_step):]
+        ordered = sorted(kernels, key=lambda e: e.time_range.start)
+        last = ordered[len(ordered) - round(per_step):]
         with open(f"{path}.kernels.txt", "w") as f:  # the last step's kernels in order, to see what to fuse
             f.writelines(f"{e.time_range.start - last[0].time_range.start:9.1f} us  {e.time_range.elapsed_us():7.1f} us  "
                          f"{e.name}\n" for e in last)

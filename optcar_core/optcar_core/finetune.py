@@ -201,6 +201,9 @@ def _real_seconds(corpus: Corpus) -> float:
     starts = np.asarray(corpus.labels("start_s"), dtype=np.float64)
     total = 0.0
     for members in groups:
+        if len(members) == 1:  # nothing to overlap with (and maybe no start_s: not a bag piece)
+            total += float(span[members[0]])
+            continue
         intervals = [(starts[i], starts[i] + span[i]) for i in members]
         lo, hi = intervals[0]
         for a, b in intervals[1:]:

@@ -409,7 +409,7 @@ def _join_pieces(corpus: Any, members: list[int], starts: list[float], dt: float
     """Pieces (sorted by start) of recorded segments; ones that overlap or touch are joined, later ones winning
     (a piece's last action may be padding, the next piece holds it as an ordinary step)."""
     lengths = corpus.lengths()
-    offsets = [int(round((s - starts[0]) / dt)) for s in starts]
+    offsets = [0] if len(starts) == 1 else [int(round((s - starts[0]) / dt)) for s in starts]  # one: maybe no start_s
     runs: list[list[int]] = []
     end = -math.inf
     for j, (i, off) in enumerate(zip(members, offsets)):

@@ -17,7 +17,8 @@ The chain has no libdevice transcendentals. The yaw is carried as its half-angle
 ``(cos, sin)(yaw / 2)`` (what the 13-D states store anyway), RK4's stages turn it by their small yaw
 offsets through the angle-addition formulas, and the sines and cosines of those offsets and of the
 steering angle (at most 1 rad) come from their Taylor series to the 11th and 12th power, whose
-truncation lies below float32 rounding. A step then costs a few hundred FMAs, not a dozen
+truncation lies below float32 rounding up to 1 rad (2e-10; 1e-6 at 2 rad). The yaw offsets are at
+most ``dt * |r|``: 1 rad at ``dt = 0.02`` s takes a yaw rate of 50 rad/s, far beyond any car's. A step then costs a few hundred FMAs, not a dozen
 range-reduced ``sin``/``cos`` calls.
 
 ``atan2`` is built from basic operations (an odd degree-17 polynomial for ``atan`` on ``[0, 1]``, fitted
@@ -117,7 +118,7 @@ if triton is not None:
         ax = tl.abs(x)
         ay = tl.abs(y)
         big = tl.maximum(ax, ay)
-        a = tl.fdiv(tl.minimum(ax, ay), tl.where(big > 0.0, big, 1.0), ieee_rounding=False)  # 2 ulp, no IEEE slow path
+        a = tl.minimum(ax, ay) / tl.where(big > 0.0, big, 1.0)
         z = a * a  # atan(a) = a * P(a^2), P's coefficients from highest to lowest below
         poly = 0.0024567218497395515
         poly = poly * z - 0.014401350170373917

@@ -158,8 +158,9 @@ class DBMDynamics:
         self.params = params.as_arrays(torch.zeros((), device=self.device, dtype=dtype))
         fits = dbm_kernel.supports(params, self.device, dtype)
         if kernel and not fits:
-            raise ValueError(f"DBMDynamics kernel=True needs Triton, float parameters and float32 on CUDA "
-                             f"(Triton present: {dbm_kernel.available()}, device {self.device}, dtype {dtype})")
+            raise ValueError(f"DBMDynamics kernel=True needs Triton, float parameters, a steering limit of at most "
+                             f"1 rad and float32 on CUDA (Triton present: {dbm_kernel.available()}, device "
+                             f"{self.device}, dtype {dtype}, steer_max {params.steer_max!r})")
         self.kernel = (fits and self.device.type == "cuda") if kernel is None else bool(kernel)
         self._integrate = self._states
         self._step = None

@@ -574,7 +574,9 @@ class Corpus:
         """The trajectories (all, or ``indices``) grouped into the overlapping pieces of one recorded
         segment, each group in order of ``start_s``: ``optcar bag to-dataset`` labels its pieces with
         ``segment`` and ``start_s``, and ``bag`` and ``source`` (after ``concat_corpora``) tell segments
-        of different bags and corpora apart where present. None without ``segment`` and ``start_s``."""
+        of different bags and corpora apart where present. A trajectory without a finite ``start_s`` (one
+        of another kind of corpus, after ``concat_corpora``) is a group of its own. None without
+        ``segment`` and ``start_s``."""
         names = self.label_names
         if "segment" not in names or "start_s" not in names:
             return None
@@ -583,7 +585,8 @@ class Corpus:
         start = self.labels("start_s")[indices].tolist()
         groups: dict[tuple, list[tuple[float, int]]] = {}
         for i, key in enumerate(zip(*keys)):
-            groups.setdefault(key, []).append((start[i], int(indices[i])))
+            own = key if math.isfinite(start[i]) else ("alone", int(indices[i]))
+            groups.setdefault(own, []).append((start[i], int(indices[i])))
         return [[i for _, i in sorted(members)] for members in groups.values()]
 
     def _locate(self, traj_idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -449,16 +449,17 @@ def test_lengths_outside_the_trajectory_are_refused(tmp_path):
 
 
 def test_segment_pieces_group_by_source_bag_and_segment_in_start_order(tmp_path):
-    states = np.zeros((6, 4, 13), dtype=np.float32)
+    states = np.zeros((7, 4, 13), dtype=np.float32)
     states[..., 6] = 1.0
-    actions = np.zeros((6, 4, 2), dtype=np.float32)
-    labels = {"source": np.array(["a", "a", "b", "a", "b", "a"]), "bag": np.array(["run1"] * 6),
-              "segment": np.array([0, 0, 0, 1, 0, 0]), "start_s": np.array([4.0, 0.0, 0.0, 0.0, 2.0, 2.0])}
+    actions = np.zeros((7, 4, 2), dtype=np.float32)
+    labels = {"source": np.array(["a", "a", "b", "a", "b", "a", "a"]), "bag": np.array(["run1"] * 7),
+              "segment": np.array([0, 0, 0, 1, 0, 0, 0]),
+              "start_s": np.array([4.0, 0.0, 0.0, 0.0, 2.0, 2.0, np.nan])}  # 6: no start, not a bag piece
     with CorpusWriter(tmp_path / "c", shard_trajectories=4) as w:
         w.add(states, actions, labels=labels)
     corpus = open_corpus(tmp_path / "c")
     # the same bag and segment in sources a and b are different recordings; in each, ordered by start_s
-    assert sorted(corpus.segment_pieces()) == sorted([[1, 5, 0], [2, 4], [3]])
+    assert sorted(corpus.segment_pieces()) == sorted([[1, 5, 0], [2, 4], [3], [6]])
     assert sorted(corpus.segment_pieces(np.array([0, 2, 4, 5]))) == sorted([[5, 0], [2, 4]])
     with CorpusWriter(tmp_path / "plain", shard_trajectories=4) as w:
         w.add(states, actions)
