@@ -234,7 +234,9 @@ def _perturb(knots: torch.Tensor, basis: torch.Tensor, sigma: torch.Tensor, plan
              rate_max: torch.Tensor, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The projected nominal ``u (N, A)``, the feasible samples ``(K, N, A)`` and their ``eps``."""
     nominal = limit_actions(plan[None], previous, action_min, action_max, rate_max)[0]
-    raw = nominal + torch.matmul(basis, knots) * sigma  # (N, k) @ (K, k, A) -> (K, N, A)
+    eps = torch.matmul(basis, knots) * sigma  # (N, k) @ (K, k, A) -> (K, N, A)
+    eps = torch.cat([torch.zeros_like(eps[:1]), eps[1:]])  # sample 0 is the nominal (fused: no zero-fill launch)
+    raw = nominal + eps
     actions = limit_actions(raw, previous, action_min, action_max, rate_max, out=out)
     return nominal, actions, actions - nominal
 
@@ -446,8 +448,7 @@ class MPPI:
                 context = self.dynamics.prepare(history, state)
         ref_context = self.cost.prepare(state) if reference_context is None else reference_context
         for iteration in range(c.iterations):
-            torch.randn(self._knots.shape, generator=self._generator, out=self._knots)
-            self._knots[0].zero_()  # the nominal sample
+            torch.randn(self._knots.shape, generator=self._generator, out=self._knots)  # knots[0] unused: the nominal
             nominal, actions, noise = self._perturb(self._knots, self._basis, self._sigma, self._plan, self._previous,
                                                     self._min, self._max, self._rate, self._actions)
             if fork is not None and iteration == 0:
