@@ -412,7 +412,12 @@ class MPPI:
         with torch.cuda.stream(side):  # warm-up outside the graph (lazy initialisation, compilation)
             for _ in range(3):
                 self._step(inputs[0], inputs[1], None, True)
+        # and the forked stream's own lazy state (library workspaces are per stream), before it is captured
+        self._fork.wait_stream(side)
+        with torch.cuda.stream(self._fork):
+            self.dynamics.prepare(inputs[1], inputs[0])
         current.wait_stream(side)
+        current.wait_stream(self._fork)
         self._plan.copy_(saved[0])
         self._previous.copy_(saved[1])
         self._generator.set_state(saved[2])
