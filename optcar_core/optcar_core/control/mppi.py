@@ -72,6 +72,7 @@ A step with an explicit ``reference_context`` runs eagerly.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Callable, NamedTuple
@@ -445,12 +446,10 @@ class MPPI:
         # forked stream: the graph then runs it beside the cost's preparation and the sampling, which
         # do not need its context, and joins the two before the first rollout.
         fork = self._fork if self._fork is not None and torch.cuda.is_current_stream_capturing() else None
-        if fork is None:
-            context = self.dynamics.prepare(history, state)
-        else:
+        if fork is not None:
             fork.wait_stream(torch.cuda.current_stream(self.device))
-            with torch.cuda.stream(fork):
-                context = self.dynamics.prepare(history, state)
+        with contextlib.nullcontext() if fork is None else torch.cuda.stream(fork):
+            context = self.dynamics.prepare(history, state)
         ref_context = self.cost.prepare(state) if reference_context is None else reference_context
         for iteration in range(c.iterations):
             torch.randn(self._knots.shape, generator=self._generator, out=self._knots)  # knots[0] unused: the nominal
