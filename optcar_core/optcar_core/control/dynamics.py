@@ -63,7 +63,7 @@ from ..state import STATE_DIM, VX
 from . import dbm_kernel
 
 __all__ = ["History", "Dynamics", "DBMContext", "DBMDynamics", "FKDContext", "FKDDynamics", "IKDCommand",
-           "cpu_has_bf16"]
+           "CPU_SAMPLE_CHUNK", "cpu_has_bf16"]
 
 ACTION_DIM = 2
 
@@ -273,10 +273,18 @@ class FKDDynamics:
     ``autocast`` (``torch.bfloat16``) runs the network under ``torch.autocast`` on the model's device
     (CUDA, or a CPU whose bf16 matrix units, such as AMX, make it pay); the increments are integrated
     into poses and velocities in ``dtype``.
+
+    ``sample_chunk`` runs the K samples through the network that many at a time, inside the same
+    (compiled) call; the predictions are the same, since the samples never meet. On the CPU
+    (default ``CPU_SAMPLE_CHUNK``) that keeps each GEMM's output small enough to stay in cache and lets
+    the compiled graph reuse one chunk's buffers for the next, instead of page-faulting fresh ones:
+    a compiled 128 x 50 rollout went from 28.9 to 25.5 ms on a 2-core AVX2 CPU. On CUDA (default: no
+    chunking) it would only add kernel launches.
     """
 
     def __init__(self, model: FKD, *, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32,
-                 compile_for: tuple[int, int] | None = None, autocast: torch.dtype | None = None):
+                 compile_for: tuple[int, int] | None = None, autocast: torch.dtype | None = None,
+                 sample_chunk: int | None = None):
         if not isinstance(model, FKD):
             raise ValueError(f"FKDDynamics needs an FKD model (arch optcar, anycar or nocontext), "
                              f"got {type(model).__name__}")
@@ -292,6 +300,11 @@ class FKDDynamics:
                           "emulated and several times slower than float32; leave bf16 off here", RuntimeWarning,
                           stacklevel=2)
         self.autocast = autocast
+        if sample_chunk is None:
+            sample_chunk = CPU_SAMPLE_CHUNK if self.device.type == "cpu" else 0
+        if sample_chunk < 0:
+            raise ValueError(f"FKDDynamics sample_chunk must be >= 0 (0: no chunking), got {sample_chunk}")
+        self.sample_chunk = int(sample_chunk)
         self._predict = self._states
         self._encoder = self._context
         if compile_for is not None:
@@ -347,6 +360,13 @@ class FKDDynamics:
         return self._predict(current, _as_actions(actions, self.device, self.dtype), context.c)
 
     def _states(self, current: Tensor, actions: Tensor, c: Any) -> Tensor:
+        chunk = self.sample_chunk
+        if 0 < chunk < actions.shape[0]:
+            return torch.cat([self._chunk_states(current, actions[i:i + chunk], c)
+                              for i in range(0, actions.shape[0], chunk)])
+        return self._chunk_states(current, actions, c)
+
+    def _chunk_states(self, current: Tensor, actions: Tensor, c: Any) -> Tensor:
         with self._network():
             pred = self.model.rollout(current, actions, c)
         if self.autocast is not None:
@@ -355,6 +375,9 @@ class FKDDynamics:
         linear = quat_rotate(quat_conj(pred.dq), pred.dp) / self.dt
         angular = quat_to_rotvec(pred.dq) / self.dt
         return torch.cat([positions, quaternions, linear, angular], -1)
+
+
+CPU_SAMPLE_CHUNK = 32  # FKDDynamics' samples per network pass on the CPU (docs/benchmarks.md)
 
 
 def cpu_has_bf16() -> bool:

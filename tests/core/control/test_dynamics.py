@@ -274,8 +274,8 @@ def test_compiled_fkd_rollout_matches_eager_and_is_ready_at_construction():
 
     torch.manual_seed(0)
     model = build_model(FKDConfig(history=8, horizon=6, d_model=16, ff=32, heads=2))
-    eager = FKDDynamics(model)
-    compiled = FKDDynamics(model, compile_for=(4, 6))
+    eager = FKDDynamics(model, sample_chunk=0)
+    compiled = FKDDynamics(model, compile_for=(4, 6), sample_chunk=3)  # the chunks of 3 and 1 inside one graph
     state = torch.zeros(13)
     state[6], state[7] = 1.0, 2.0
     history = History(state.expand(8, -1).clone(), torch.rand(8, 2))
@@ -306,6 +306,28 @@ def test_compiled_rollouts_are_warmed_up_at_construction(monkeypatch):
     ctx = eager.prepare(random_history(10), state)
     assert_allclose(compiled.rollout(state, actions, ctx).numpy(), eager.rollout(state, actions, ctx).numpy(), atol=0)
     assert shapes[-1] == (5, 7, 2)
+
+
+@pytest.mark.parametrize("arch", ["optcar", "anycar", "nocontext"])
+def test_fkd_rollout_in_sample_chunks_is_the_whole_rollout(arch):
+    """The samples never meet inside the network, so chunks of 3, 3 and 1 of K = 7 give the same
+    predictions as one pass."""
+    model = moving_model(arch)
+    whole = FKDDynamics(model, dtype=torch.float64, sample_chunk=0)
+    chunked = FKDDynamics(model, dtype=torch.float64, sample_chunk=3)
+    state, actions = planar_state(), random_actions(7, 6)
+    history = random_history(10)
+    expected = whole.rollout(state, actions, whole.prepare(history, state))
+    got = chunked.rollout(state, actions, chunked.prepare(history, state))
+    assert_allclose(got.numpy(), expected.numpy(), rtol=1e-12, atol=1e-12)
+
+
+def test_fkd_sample_chunk_defaults_to_the_cpu_chunk_and_rejects_negatives():
+    from optcar_core.control.dynamics import CPU_SAMPLE_CHUNK
+
+    assert FKDDynamics(moving_model(), device="cpu").sample_chunk == CPU_SAMPLE_CHUNK
+    with pytest.raises(ValueError, match="sample_chunk must be >= 0"):
+        FKDDynamics(moving_model(), sample_chunk=-1)
 
 
 def test_fkd_autocast_takes_a_half_precision_dtype():
