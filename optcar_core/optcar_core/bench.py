@@ -432,7 +432,8 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     result: dict[str, object] = {
         "benchmark": "mppi", "model": model, "weights": source, "device": str(dev), "compile": compile_model,
         "cuda_graph": cuda_graph, "bf16": bf16, "plan_rollout": plan_rollout,
-        "dbm_kernel": bool(getattr(dynamics, "kernel", False)), "sample_chunk": getattr(dynamics, "sample_chunk", None), "samples": samples, "horizon": horizon, "steps": steps,
+        "dbm_kernel": bool(getattr(dynamics, "kernel", False)), "sample_chunk": getattr(dynamics, "sample_chunk", None),
+        "samples": samples, "horizon": horizon, "steps": steps,
         "p50_ms": p50, "p99_ms": p99, "model_forward_p50_ms": f50, "model_forward_p99_ms": f99,
         "build_s": built_s, "setup_s": setup_s,
         "step_over_forward_p50": p50 / f50}

@@ -18,8 +18,8 @@ The chain has no libdevice transcendentals. The yaw is carried as its half-angle
 offsets through the angle-addition formulas, and the sines and cosines of those offsets and of the
 steering angle (at most 1 rad) come from their Taylor series to the 11th and 12th power, whose
 truncation lies below float32 rounding up to 1 rad (2e-10; 1e-6 at 2 rad). The yaw offsets are at
-most ``dt * |r|``: 1 rad at ``dt = 0.02`` s takes a yaw rate of 50 rad/s, far beyond any car's. A step then costs a few hundred FMAs, not a dozen
-range-reduced ``sin``/``cos`` calls.
+most ``dt * |r|``: 1 rad at ``dt = 0.02`` s takes a yaw rate of 50 rad/s, far beyond any car's. A
+step then costs a few hundred FMAs, not a dozen range-reduced ``sin``/``cos`` calls.
 
 ``atan2`` is built from basic operations (an odd degree-17 polynomial for ``atan`` on ``[0, 1]``, fitted
 to 9e-8 rad, with octant reduction) rather than taken from libdevice, so that the kernel also runs
