@@ -3,7 +3,8 @@
 # OptCar-MPPI latency at 600 x 50 (compiled, one CUDA graph, with profiles), a corpus and the training
 # throughput at batch 4096, then the CUDA-only tests. Every result goes under OUT (default runs/gpu) as it
 # comes, so a run cut short still leaves what it finished.
-#   usage: OUT=DIR DEADLINE_S=590 bash scripts/gpu_benchmarks.sh
+#   usage: OUT=DIR DEADLINE_S=590 [STEPS="dbm fkd generate train tests"] bash scripts/gpu_benchmarks.sh
+# STEPS picks and orders them (train needs generate before it).
 set -u
 cd "$(dirname "$0")/.."
 OUT=${OUT:-runs/gpu}
@@ -23,12 +24,14 @@ step() {  # step NAME CAP_S COMMAND...: run with at most CAP_S seconds (less whe
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$OUT/gpu.txt"
 python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__)" | tee -a "$OUT/gpu.txt"
 mppi="python -m optcar_core.cli bench mppi --device cuda --samples 600 --horizon 50 --steps 300 --no-plan-rollout --compile --cuda-graph --json"
-step dbm 160 $mppi --model dbm --profile "$OUT/dbm.txt"
-step fkd 170 $mppi --model optcar --bf16 --profile "$OUT/fkd.txt"
-step generate 60 python -m optcar_core.cli generate --out /tmp/optcar-corpus --vehicles 4096 --seconds 12 --device cuda --seed 0 --json
-step train 150 python -m optcar_core.cli bench train --batch 4096 --steps 40 --data /tmp/optcar-corpus --compile --profile "$OUT/train.txt" --json
-cap=$(budget 150)
-if [ "$cap" -gt 5 ]; then
+run_dbm() { step dbm 160 $mppi --model dbm --profile "$OUT/dbm.txt"; }
+run_fkd() { step fkd 170 $mppi --model optcar --bf16 --profile "$OUT/fkd.txt"; }
+run_generate() { step generate 60 python -m optcar_core.cli generate --out /tmp/optcar-corpus --vehicles 4096 --seconds 12 --device cuda --seed 0 --json; }
+run_train() { step train 150 python -m optcar_core.cli bench train --batch 4096 --steps 40 --data /tmp/optcar-corpus --compile --profile "$OUT/train.txt" --json; }
+run_tests() {
+    local cap; cap=$(budget 150)
+    if [ "$cap" -le 5 ]; then echo "tests: skipped, the deadline has passed"; return; fi
     timeout "$cap" python -m pytest -q -x -p no:cacheprovider tests/core/control -k "cuda or graph or bf16 or per_step or kernel" > "$OUT/cuda_tests.txt" 2>&1
     echo "cuda tests: rc=$? at $(elapsed) s"; tail -n 3 "$OUT/cuda_tests.txt"
-fi
+}
+for name in ${STEPS:-dbm fkd generate train tests}; do "run_$name"; done
