@@ -1,26 +1,30 @@
 #!/usr/bin/env bash
 # Recorded driving into the stack, over DDS on this machine: what would the controller have commanded?
 #
-#   launch_scripts/replay.sh BAG [--out DIR] [--model CKPT|dbm] [--rate R] [--samples K] [--params FILE] [--timeout S]
+#   launch_scripts/replay.sh BAG [--out DIR] [--model CKPT|dbm] [--rate R] [--realtime] [--samples K] [--params FILE] [--timeout S]
 #
 # Starts the bag recorder (/optcar/cmd, /diagnostics, /mppi_controller/plan into DIR/bag, stamped with
 # the bag's time), then the composed stack WITHOUT pwm_output (odom_ingest, history_buffer,
 # mppi_controller with optcar_ros/config/sim.yaml: use_sim_time, and `trigger: history`, so each
-# replayed state gets one command), then the bag player (BAG's /odom with its original timing times R,
-# and /clock). Waits for the player to finish, stops everything (also on failure or Ctrl-C) and prints
-# where the would-be commands are. Default DIR: BAG's directory/replay; default model as in
-# sim_closed_loop.sh (checkpoints/optcar.pt if shipped, else dbm). FILE: extra parameters (a later file wins).
+# replayed state gets one command), then the bag player (BAG's /odom and /clock, in lockstep: each
+# state goes out once the controller has answered the one before, and never faster than its original
+# timing times R, so every state is commanded however slow the CPU; --realtime: at the original timing
+# times R, whether the controller keeps up or not). Waits for the player to finish, stops everything
+# (also on failure or Ctrl-C) and prints where the would-be commands are. Default DIR: BAG's
+# directory/replay; default model as in sim_closed_loop.sh (checkpoints/optcar.pt if shipped, else dbm).
+# FILE: extra parameters (a later file wins).
 set -euo pipefail
 # shellcheck source=common.sh
 source "$(dirname "$0")/common.sh"
 
-usage() { sed -n '2,13p' "$0" >&2; exit 2; }
-bag="" out="" model="" rate=1.0 samples="" extra="" timeout_s=1800
+usage() { sed -n '2,15p' "$0" >&2; exit 2; }
+bag="" out="" model="" rate=1.0 samples="" extra="" timeout_s=1800 lockstep_topic=/optcar/cmd
 while [ $# -gt 0 ]; do
   case "$1" in
     --out) out="$2"; shift 2 ;;
     --model) model="$2"; shift 2 ;;
     --rate) rate="$2"; shift 2 ;;
+    --realtime) lockstep_topic=""; shift ;;
     --samples) samples="$2"; shift 2 ;;
     --params) extra="$2"; shift 2 ;;
     --timeout) timeout_s="$2"; shift 2 ;;
@@ -54,7 +58,7 @@ rate=$(as_float "$rate")
 ros_args=(--ros-args --params-file "$OPTCAR_CONFIG_DIR/sim.yaml" --params-file "$out/params.yaml")
 [ -z "$extra" ] || ros_args+=(--params-file "$extra")
 
-echo "replay: $bag at rate $rate, model $model; ROS_DOMAIN_ID $ROS_DOMAIN_ID; logs in $OPTCAR_LOG_DIR" >&2
+echo "replay: $bag at rate $rate${lockstep_topic:+ (lockstep on $lockstep_topic)}, model $model; ROS_DOMAIN_ID $ROS_DOMAIN_ID; logs in $OPTCAR_LOG_DIR" >&2
 optcar_start recorder "$OPTCAR_PYTHON" -m optcar_ros.recorder --ros-args -p "output_dir:=$out/bag" \
   -p use_sim_time:=true -p "topics:=['/optcar/cmd', '/diagnostics', '/mppi_controller/plan']"
 optcar_start stack "$OPTCAR_PYTHON" -m optcar_ros.compose --nodes odom_ingest,history_buffer,mppi_controller \
@@ -63,7 +67,8 @@ optcar_start stack "$OPTCAR_PYTHON" -m optcar_ros.compose --nodes odom_ingest,hi
 # commands, or the first would-be commands are missing from the bag.
 optcar_wait_for_log recorder "recording /optcar/cmd " 60 stack recorder || exit 1
 optcar_start player "$OPTCAR_PYTHON" -m optcar_ros.player --ros-args -p "bag:=$bag" -p "rate:=$rate" \
-  -p "topics:=['/odom']" -p "wait_for:=['/odom']" -p start_delay:=1.0
+  -p "topics:=['/odom']" -p "wait_for:=['/odom']" -p start_delay:=1.0 \
+  ${lockstep_topic:+-p "lockstep_topic:=$lockstep_topic"}
 
 optcar_supervise player "$timeout_s" stack recorder || exit 1
 sleep 1  # the last states' commands are still on their way to the recorder

@@ -1,7 +1,8 @@
 """Recorded driving into the stack (full ROS 2 install): ``ros2 launch optcar_ros replay_launch.py bag:=BAG``.
 
-The project's ``bag_player`` republishes the bag's ``/odom`` with its original timing (times ``rate``)
-and publishes ``/clock``; ingest, history and the controller run on sim time against it with sim.yaml
+The project's ``bag_player`` republishes the bag's ``/odom`` and publishes ``/clock``, in lockstep with
+the controller's ``/optcar/cmd`` (each state once the one before is answered, never faster than its
+original timing times ``rate``; ``lockstep_topic:=''`` plays at that timing whatever the controller does); ingest, history and the controller run on sim time against it with sim.yaml
 (``trigger: history``: one command per replayed state; pwm_output is left out, so nothing reaches
 hardware), and ``bag_recorder`` records the controller's would-be commands into ``out`` (default
 ``<bag>_replay``). ``launch_scripts/replay.sh`` does the same without ``ros2 launch``.
@@ -23,10 +24,12 @@ def generate_launch_description():
     bag, rate = LaunchConfiguration("bag"), LaunchConfiguration("rate")
     player = Node(package="optcar_ros", executable="bag_player", name="bag_player", output="screen",
                   parameters=[{"bag": bag, "rate": rate, "topics": ["/odom"], "wait_for": ["/odom"],
-                               "start_delay": 1.0}])
+                               "start_delay": 1.0, "lockstep_topic": LaunchConfiguration("lockstep_topic")}])
     return LaunchDescription([
         DeclareLaunchArgument("bag", description="rosbag2 directory to replay"),
         DeclareLaunchArgument("rate", default_value="1.0"),
+        DeclareLaunchArgument("lockstep_topic", default_value="/optcar/cmd",
+                              description="the controller's answers to wait for ('' : play at the bag's timing)"),
         DeclareLaunchArgument("out", default_value=PythonExpression(["'", bag, "' + '_replay'"]),
                               description="new bag directory for the would-be commands"),
         Node(package="optcar_ros", executable="bag_recorder", name="bag_recorder", output="screen",

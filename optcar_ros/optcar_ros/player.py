@@ -9,12 +9,22 @@ first log time plus ``start_offset``, ``W0`` the steady-clock time playback star
 on ``use_sim_time`` see the bag's time; it never runs past the next message's log time. The bag's
 own ``/clock``, ``/rosout`` and ``/parameter_events`` are never republished.
 
+Lockstep (``lockstep_topic``, e.g. ``/optcar/cmd``): offline evaluation must not depend on how fast
+the CPU is. After each played message that has a header, the player waits until a message on
+``lockstep_topic`` (of type ``lockstep_type``, with a header) arrives stamped at or after it: the
+stack's answer to that state. Only then does the next message go out, but never before its time at
+``rate`` (which becomes a speed limit), and ``/clock`` holds at the played message's log time
+meanwhile. A state the stack does not answer (one it refuses, such as faulty odometry) releases the
+player after ``lockstep_timeout`` wall seconds; these waits are counted and reported. Answers are
+matched by stamp, so a loop starts over with none.
+
 Playback starts once every topic in ``wait_for`` has a subscriber, plus ``start_delay`` s for the
 matching to complete. At the end the node is ``finished`` (the process exits 0) unless ``loop``,
 which starts over (the clock jumps back to ``T0``).
 
 Parameters: ``bag`` (path, required), ``rate`` (> 0), ``start_offset`` (s), ``loop``, ``topics``
-(empty: all), ``clock``, ``clock_rate_hz``, ``wait_for`` (topics), ``start_delay`` (s, wall).
+(empty: all), ``clock``, ``clock_rate_hz``, ``wait_for`` (topics), ``start_delay`` (s, wall),
+``lockstep_topic`` (empty: off), ``lockstep_type``, ``lockstep_timeout`` (s, wall).
 """
 
 from __future__ import annotations
@@ -62,8 +72,11 @@ class BagPlayerNode(Node):
             "clock": (True, "publish /clock with the bag's log time"),
             "clock_rate_hz": (100.0, "/clock rate between messages"),
             "start_delay": (0.5, "[s, wall] after the wait_for topics have subscribers, before playing"),
+            "lockstep_topic": ("", "after each played message, wait for an answer stamped with it here (empty: off)"),
+            "lockstep_type": ("sensor_msgs/msg/JointState", "message type of lockstep_topic (it must have a header)"),
+            "lockstep_timeout": (1.0, "[s, wall] play on after this long without an answer"),
         }, ranges={"rate": (1e-3, 1e3), "start_offset": (0.0, 1e9), "clock_rate_hz": (0.1, 1000.0),
-                   "start_delay": (0.0, 600.0)})
+                   "start_delay": (0.0, 600.0), "lockstep_timeout": (0.01, 600.0)})
         self.declare_parameter("topics", Parameter.Type.STRING_ARRAY)
         self.declare_parameter("wait_for", Parameter.Type.STRING_ARRAY)
         check_unknown(self)
@@ -103,6 +116,13 @@ class BagPlayerNode(Node):
             self.publishers_by_topic[topic] = self.create_publisher(cls, topic, _QOS)
         self.connections = [c for c in self.connections if c.topic in self.publishers_by_topic]
         self.clock_pub = self.create_publisher(ClockMsg, "/clock", _QOS) if get("clock") else None
+        self.lockstep_timeout = get("lockstep_timeout")
+        self.lockstep_waits = 0  # played messages the stack did not answer within lockstep_timeout
+        self._answered_ns = -1  # newest stamp answered on lockstep_topic
+        self._awaiting = None  # (stamp ns, steady ns) of the played message the stack has yet to answer
+        self.lockstep = bool(get("lockstep_topic"))
+        if self.lockstep:
+            self._subscribe_answers(self.resolve_topic_name(get("lockstep_topic")), get("lockstep_type"))
         start = self.reader.start_time if self.reader.message_count else 0  # an empty bag has no start
         self.t0 = start + int(get("start_offset") * _NS)
         self.counts = {t: 0 for t in self.publishers_by_topic}
@@ -110,7 +130,7 @@ class BagPlayerNode(Node):
         self.finished = False  # run_nodes ends the process once this is set
         self._done_at = None  # steady ns at which the last message went out
         self.exit_status = 0
-        self._pending = None  # (t_ns, topic, bytes) of the next message
+        self._pending = None  # (t_ns, connection, bytes) of the next message
         self._messages = None
         self._wall0 = None  # steady ns at which bag time t0 plays
         self._ready_at = None
@@ -119,6 +139,45 @@ class BagPlayerNode(Node):
         self.timer = self.create_timer(TICK, self.tick, clock=self._steady)
         self.get_logger().info(f"bag {self.bag}: playing {', '.join(self.publishers_by_topic) or 'nothing'} "
                                f"at rate {self.rate}" + (" with /clock" if self.clock_pub else ""))
+
+    def _subscribe_answers(self, topic: str, msgtype: str) -> None:
+        try:
+            cls = _message_class(msgtype)
+        except (ImportError, AttributeError, ValueError) as exc:
+            self.reader.close()
+            raise ParameterError(f"node 'bag_player': parameter 'lockstep_type': no message class "
+                                 f"{msgtype!r} ({exc})") from None
+        if "header" not in cls.get_fields_and_field_types():
+            self.reader.close()
+            raise ParameterError(f"node 'bag_player': parameter 'lockstep_type': {msgtype} has no header "
+                                 f"to match answers by stamp")
+        self.create_subscription(cls, topic, self._on_answer, _QOS)
+        self.lockstep_topic = topic
+
+    def _on_answer(self, msg) -> None:
+        self._answered_ns = max(self._answered_ns, msg.header.stamp.sec * _NS + msg.header.stamp.nanosec)
+
+    def _header_stamp_ns(self, connection, raw) -> int | None:
+        """The header stamp (ns) of a played message, None if its type has no header."""
+        msg = self.reader.deserialize(raw, connection.msgtype)
+        header = getattr(msg, "header", None)
+        return None if header is None else header.stamp.sec * _NS + header.stamp.nanosec
+
+    def _waiting(self, now_ns: int) -> bool:
+        """Lockstep: whether the last played message still waits for the stack's answer."""
+        if self._awaiting is None:
+            return False
+        stamp, since = self._awaiting
+        if self._answered_ns >= stamp:
+            self._awaiting = None
+            return False
+        if now_ns - since < self.lockstep_timeout * _NS:
+            return True
+        self.lockstep_waits += 1
+        self.get_logger().warning(f"no answer on {self.lockstep_topic} within {self.lockstep_timeout} s; "
+                                  f"playing on ({self.lockstep_waits} so far)", throttle_duration_sec=5.0)
+        self._awaiting = None
+        return False
 
     def _strings(self, name: str) -> list[str]:
         try:
@@ -134,10 +193,11 @@ class BagPlayerNode(Node):
         self._pending = self._next()
         self._wall0 = now_ns
         self._last_clock = None
+        self._answered_ns, self._awaiting = -1, None
 
     def _next(self):
         for connection, t_ns, raw in self._messages:
-            return t_ns, connection.topic, raw
+            return t_ns, connection, raw
         return None
 
     def _bag_time(self, now_ns: int) -> int:
@@ -170,14 +230,19 @@ class BagPlayerNode(Node):
                 return
             self._restart(now)
             self._publish_clock(self.t0, now)
+        if self._waiting(now):
+            return
         bag_now = self._bag_time(now)
         while self._pending is not None and self._pending[0] <= bag_now:
-            t_ns, topic, raw = self._pending
+            t_ns, connection, raw = self._pending
             if self._last_clock is None or self._last_clock[0] < t_ns:
                 self._publish_clock(t_ns, now)
-            self.publishers_by_topic[topic].publish(bytes(raw))
-            self.counts[topic] += 1
+            self.publishers_by_topic[connection.topic].publish(bytes(raw))
+            self.counts[connection.topic] += 1
             self._pending = self._next()
+            if self.lockstep and (stamp := self._header_stamp_ns(connection, raw)) is not None:
+                self._awaiting = (stamp, now)
+                return
         if self._pending is None:
             return self._end(now)
         if self._last_clock is None or now - self._last_clock[1] >= self.clock_period_ns:
@@ -192,8 +257,10 @@ class BagPlayerNode(Node):
             self._publish_clock(self.t0, now_ns)
             return
         self._done_at = now_ns
+        lockstep = (f"; {self.lockstep_waits} unanswered within {self.lockstep_timeout} s on {self.lockstep_topic}"
+                    if self.lockstep else "")
         self.get_logger().info(f"bag {self.bag}: finished, published {sum(self.counts.values())} messages "
-                               f"({', '.join(f'{t}: {n}' for t, n in self.counts.items())})")
+                               f"({', '.join(f'{t}: {n}' for t, n in self.counts.items())}){lockstep}")
 
     def close(self) -> None:
         self.reader.close()

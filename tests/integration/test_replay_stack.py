@@ -16,9 +16,9 @@ pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWa
 
 ROOT = Path(__file__).resolve().parents[2]
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
-# The controller must keep up with the replayed 50 Hz odometry in wall time; on a small shared CPU an MPPI
-# step can take 30-80 ms, so the drive is replayed at 0.4 times its speed (4 s of driving in 10 s).
-RATE = "0.4"
+# In lockstep the player waits for the controller's answer to each state, so the rate is only a speed
+# limit: 4 times the bag's speed, which a small shared CPU (an MPPI step of 30-80 ms) never reaches.
+RATE = "4"
 
 
 def _env(logs: Path) -> dict[str, str]:
@@ -53,11 +53,12 @@ def test_replay_of_a_recorded_sim_run_commands_every_state(tmp_path):
     odom = _stamps(tmp_path / "sim" / "bag", "/odom")
     cmds = _stamps(tmp_path / "replay" / "bag", "/optcar/cmd")
     assert len(odom) >= 190  # 4 s at 50 Hz: 200 steps (+ the initial state)
-    # Each replayed state gets one command stamped with it (the DBM needs one state of history, so from the
-    # second state on); commands stamped 0 are the "no history yet" neutral before the first state.
-    planned = np.unique(cmds[cmds > 0])
-    assert np.isin(planned, odom).all()
-    assert len(planned) >= 0.9 * (len(odom) - 1), (len(planned), len(odom))
+    # Each replayed state gets a command stamped with it (the first state is at t = 0, its answer the neutral
+    # of a history too short to plan from); lockstep makes that hold however slow the CPU.
+    assert np.isin(cmds, odom).all()
+    assert np.isin(odom, cmds).all(), np.setdiff1d(odom, cmds)
+    finished = [line for line in (tmp_path / "replay" / "player.log").read_text().splitlines() if "finished" in line]
+    assert f"/odom: {len(odom)}); " in finished[-1] and " unanswered within 1.0 s on /optcar/cmd" in finished[-1]
     with AnyReader([tmp_path / "replay" / "bag"], default_typestore=TYPESTORE) as reader:
         assert {c.topic for c in reader.connections} <= {"/optcar/cmd", "/diagnostics", "/mppi_controller/plan"}
         assert not any(c.topic == "/optcar/pwm" for c in reader.connections)  # no pwm_output in replay

@@ -12,6 +12,7 @@ from rosbags.rosbag2.enums import StoragePlugin
 from rosbags.typesys import Stores, get_typestore
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Header
 
 from optcar_ros import convert as cv
 from optcar_ros.params import ParameterError
@@ -115,3 +116,100 @@ def test_bad_bag_or_topic_names_them(ros, tmp_path):
     bag = _write_bag(tmp_path / "bag")
     with pytest.raises(ValueError, match=rf"bag {bag}: no topic /optcar/pwm"):
         start_player(ros, bag=str(bag), topics=["/optcar/pwm"])
+
+
+N_ODOM = 10  # /odom at T0 + 0.02 s * k, each stamped with its log time: 50 Hz driving
+
+
+def _write_odom_bag(path, spacing_ns=20_000_000):
+    with Writer(path, version=Writer.VERSION_LATEST, storage_plugin=StoragePlugin.MCAP) as writer:
+        odom = writer.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=TYPESTORE)
+        state = np.zeros(13)
+        state[6] = 1.0
+        for k in range(N_ODOM):
+            t = T0 + spacing_ns * k
+            writer.write(odom, t, serialize_message(cv.state_to_odometry(t * 1e-9, state)))
+    return path
+
+
+class SlowStack:
+    """Answers each /odom on /answers, stamped with it, after ``think`` s of spinning (a controller slower
+    than the bag), except the states in ``silent``."""
+
+    def __init__(self, ros, think, silent=()):
+        self.ros, self.think, self.silent = ros, think, set(silent)
+        node = ros.node("slow_stack")
+        self.states = []  # (arrival steady s, stamp ns)
+        node.create_subscription(Odometry, "/odom", lambda m: self.states.append(
+            (time.monotonic(), m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec)), 100)
+        self.answers = node.create_publisher(JointState, "/answers", 100)
+        self.clock = []  # (steady s, bag ns)
+        node.create_subscription(Clock, "/clock", lambda m: self.clock.append(
+            (time.monotonic(), m.clock.sec * 1_000_000_000 + m.clock.nanosec)), 1000)
+
+    def serve(self, player, timeout=20.0, states=None):
+        """Spin and answer until the player finishes (or ``states`` states have arrived)."""
+        deadline, answered = time.monotonic() + timeout, 0
+        while not player.finished and (states is None or len(self.states) < states):
+            assert time.monotonic() < deadline, f"the player did not finish within {timeout} s"
+            self.ros.executor.spin_once(timeout_sec=0.005)
+            if len(self.states) > answered:
+                k, answered = answered, answered + 1
+                self.ros.spin_for(self.think)
+                assert len(self.states) == answered, f"state {k + 1} was played before state {k} was answered"
+                if k not in self.silent:
+                    sec, nsec = divmod(self.states[k][1], 1_000_000_000)
+                    self.answers.publish(JointState(header=Header(stamp=cv.seconds_to_time(sec + nsec * 1e-9))))
+
+
+def test_lockstep_waits_for_each_answer_and_plays_on_after_a_timeout(ros, tmp_path):
+    bag = _write_odom_bag(tmp_path / "bag")
+    stack = SlowStack(ros, think=0.1, silent={3})
+    player = start_player(ros, bag=str(bag), topics=["/odom"], wait_for=["/odom"], start_delay=0.3,
+                          lockstep_topic="/answers", lockstep_timeout=0.4)
+    ros.wait_matched(stack.answers)
+    stack.serve(player)
+    arrivals = np.array([a for a, _ in stack.states])
+    stamps = np.array([s for _, s in stack.states])
+    assert len(stamps) == N_ODOM and player.lockstep_waits == 1  # state 3 was never answered
+    np.testing.assert_array_equal(stamps, T0 + 20_000_000 * np.arange(N_ODOM))
+    gaps = np.diff(arrivals)
+    # 0.02 s apart in the bag, but each waits for the 0.1 s answer; after the silent state, the 0.4 s timeout
+    assert np.all(np.delete(gaps, 3) >= 0.1) and gaps[3] >= 0.4, gaps
+    # /clock holds at the played state's log time while the stack thinks: it never runs ahead of it
+    for (start, stamp), end in zip(stack.states, list(arrivals[1:]) + [np.inf]):
+        during = [c for w, c in stack.clock if start <= w < end]
+        assert all(c <= stamp for c in during), (stamp, during)
+
+
+def test_lockstep_never_plays_faster_than_the_rate(ros, tmp_path):
+    bag = _write_odom_bag(tmp_path / "bag", spacing_ns=100_000_000)  # 0.9 s of driving
+    stack = SlowStack(ros, think=0.0)
+    player = start_player(ros, bag=str(bag), rate=2.0, topics=["/odom"], wait_for=["/odom"], start_delay=0.3,
+                          lockstep_topic="/answers")
+    ros.wait_matched(stack.answers)
+    stack.serve(player)
+    arrivals = np.array([a for a, _ in stack.states])
+    # answered at once, so the bag's timing at rate 2 sets the pace: 0.1 s / 2 = 0.05 s a state
+    assert len(arrivals) == N_ODOM and player.lockstep_waits == 0
+    np.testing.assert_allclose(arrivals[-1] - arrivals[0], 0.45, atol=0.06)
+
+
+def test_lockstep_starts_over_with_a_loop(ros, tmp_path):
+    bag = _write_odom_bag(tmp_path / "bag")
+    stack = SlowStack(ros, think=0.05)
+    player = start_player(ros, bag=str(bag), loop=True, topics=["/odom"], wait_for=["/odom"], start_delay=0.3,
+                          lockstep_topic="/answers")
+    ros.wait_matched(stack.answers)
+    # the second pass's stamps are older than the first pass's answers: each must still wait for its own
+    stack.serve(player, states=N_ODOM + 4)
+    assert player.loops == 1 and player.lockstep_waits == 0
+    assert np.all(np.diff([a for a, _ in stack.states]) >= 0.05)
+
+
+def test_lockstep_needs_a_message_type_with_a_header(ros, tmp_path):
+    bag = _write_odom_bag(tmp_path / "bag")
+    with pytest.raises(ParameterError, match="lockstep_type.*std_msgs/msg/String has no header"):
+        start_player(ros, bag=str(bag), lockstep_topic="/answers", lockstep_type="std_msgs/msg/String")
+    with pytest.raises(ParameterError, match="lockstep_type.*'nope/msg/Nothing'"):
+        start_player(ros, bag=str(bag), lockstep_topic="/answers", lockstep_type="nope/msg/Nothing")
