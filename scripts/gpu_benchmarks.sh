@@ -34,4 +34,6 @@ run_tests() {
     timeout "$cap" python -m pytest -q -x -p no:cacheprovider tests/core/control -k "cuda or graph or bf16 or per_step or kernel" > "$OUT/cuda_tests.txt" 2>&1
     echo "cuda tests: rc=$? at $(elapsed) s"; tail -n 3 "$OUT/cuda_tests.txt"
 }
-for name in ${STEPS:-dbm fkd generate train tests}; do "run_$name"; done
+for name in ${STEPS:-dbm fkd generate train tests}; do
+    if declare -F "run_$name" > /dev/null; then "run_$name"; else echo "STEPS: no benchmark '$name' (dbm fkd generate train tests)" >&2; fi
+done

@@ -55,6 +55,10 @@ _QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=Reliab
                   durability=DurabilityPolicy.VOLATILE)
 
 
+def _stamp_ns(stamp) -> int:
+    return stamp.sec * _NS + stamp.nanosec
+
+
 def _clock_message(t_ns: int) -> ClockMsg:
     msg = ClockMsg()
     msg.clock.sec, msg.clock.nanosec = divmod(int(t_ns), _NS)
@@ -155,13 +159,13 @@ class BagPlayerNode(Node):
         self.lockstep_topic = topic
 
     def _on_answer(self, msg) -> None:
-        self._answered_ns = max(self._answered_ns, msg.header.stamp.sec * _NS + msg.header.stamp.nanosec)
+        self._answered_ns = max(self._answered_ns, _stamp_ns(msg.header.stamp))
 
     def _header_stamp_ns(self, connection, raw) -> int | None:
         """The header stamp (ns) of a played message, None if its type has no header."""
         msg = self.reader.deserialize(raw, connection.msgtype)
         header = getattr(msg, "header", None)
-        return None if header is None else header.stamp.sec * _NS + header.stamp.nanosec
+        return None if header is None else _stamp_ns(header.stamp)
 
     def _waiting(self, now_ns: int) -> bool:
         """Lockstep: whether the last played message still waits for the stack's answer."""
