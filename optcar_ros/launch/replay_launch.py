@@ -5,7 +5,8 @@ the controller's ``/optcar/cmd`` (each state once the one before is answered, ne
 original timing times ``rate``; ``lockstep_topic:=''`` plays at that timing whatever the controller
 does); ingest, history and the controller run on sim time against it with sim.yaml (``trigger:
 history``: one command per replayed state; pwm_output is left out, so nothing reaches hardware), and
-``bag_recorder`` records the controller's would-be commands into ``out`` (default ``<bag>_replay``). ``launch_scripts/replay.sh`` does the same without ``ros2 launch``.
+``bag_recorder`` records the controller's would-be commands into ``out`` (default ``<bag>_replay``).
+``launch_scripts/replay.sh`` does the same without ``ros2 launch``.
 """
 
 import os
