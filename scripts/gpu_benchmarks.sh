@@ -1,9 +1,9 @@
 #!/bin/bash
 # The GPU benchmarks of docs/benchmarks.md in one batch, under one deadline (default 590 s): DBM-MPPI and
 # OptCar-MPPI latency at 600 x 50 (compiled, one CUDA graph, with profiles), a corpus and the training
-# throughput at batch 4096, then the CUDA-only tests. Every result goes under OUT (default runs/gpu) as it
+# throughput at batch 4096, the CUDA-only tests, then the OptCar step with math-path attention (A/B). Every result goes under OUT (default runs/gpu) as it
 # comes, so a run cut short still leaves what it finished.
-#   usage: OUT=DIR DEADLINE_S=590 [STEPS="dbm fkd generate train tests"] bash scripts/gpu_benchmarks.sh
+#   usage: OUT=DIR DEADLINE_S=590 [STEPS="dbm fkd generate train tests fkd_math"] bash scripts/gpu_benchmarks.sh
 # STEPS picks and orders them (train needs generate before it).
 set -u
 cd "$(dirname "$0")/.."
@@ -26,6 +26,7 @@ python -c "import torch, triton; print('torch', torch.__version__, 'triton', tri
 mppi="python -m optcar_core.cli bench mppi --device cuda --samples 600 --horizon 50 --steps 300 --no-plan-rollout --compile --cuda-graph --json"
 run_dbm() { step dbm 160 $mppi --model dbm --profile "$OUT/dbm.txt"; }
 run_fkd() { step fkd 170 $mppi --model optcar --bf16 --profile "$OUT/fkd.txt"; }
+run_fkd_math() { step fkd_math 170 $mppi --model optcar --bf16 --attention math --profile "$OUT/fkd_math.txt"; }
 run_generate() { step generate 60 python -m optcar_core.cli generate --out /tmp/optcar-corpus --vehicles 4096 --seconds 12 --device cuda --seed 0 --json; }
 run_train() { step train 150 python -m optcar_core.cli bench train --batch 4096 --steps 40 --data /tmp/optcar-corpus --compile --profile "$OUT/train.txt" --json; }
 run_tests() {
@@ -34,6 +35,6 @@ run_tests() {
     timeout "$cap" python -m pytest -q -x -p no:cacheprovider tests/core/control -k "cuda or graph or bf16 or per_step or kernel" > "$OUT/cuda_tests.txt" 2>&1
     echo "cuda tests: rc=$? at $(elapsed) s"; tail -n 3 "$OUT/cuda_tests.txt"
 }
-for name in ${STEPS:-dbm fkd generate train tests}; do
-    if declare -F "run_$name" > /dev/null; then "run_$name"; else echo "STEPS: no benchmark '$name' (dbm fkd generate train tests)" >&2; fi
+for name in ${STEPS:-dbm fkd generate train tests fkd_math}; do
+    if declare -F "run_$name" > /dev/null; then "run_$name"; else echo "STEPS: no benchmark '$name' (dbm fkd generate train tests fkd_math)" >&2; fi
 done

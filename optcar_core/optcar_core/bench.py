@@ -20,6 +20,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from .control.dynamics import ATTENTION
 from .dynamics import dbm, plant
 from .dynamics.terrain import load_terrain
 from .summary import emit, format_table, progress
@@ -315,7 +316,7 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
                checkpoint: str | None = None, warmup: int = 10, compile_model: bool = False,
                cuda_graph: bool = False, bf16: bool = False, profile: str | None = None,
                plan_rollout: bool = True, kernel: bool | None = None,
-               sample_chunk: int | None = None) -> dict[str, object]:
+               sample_chunk: int | None = None, attention: str = "auto") -> dict[str, object]:
     """Latency of whole MPPI steps (sampling, rollout, cost, update, reading the action back) and,
     interleaved with them (one of each per round), of the yardsticks: the bare rollout-model forward
     for the same K x N batch (eager, fp32; and replayed from a CUDA graph when ``cuda_graph``) and,
@@ -328,7 +329,8 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     ``torch.profiler`` after the timing and writes its op table there; the summary gets the ops
     (device kernels on CUDA) per step and the ten that take the most time. ``kernel`` is
     ``DBMDynamics``' choice of the fused Triton rollout (None: wherever it runs, i.e. on CUDA).
-    ``sample_chunk`` is ``FKDDynamics``' samples per network pass (None: its per-device default).
+    ``sample_chunk`` is ``FKDDynamics``' samples per network pass (None: its per-device default), and
+    ``attention`` its attention kernel (the eager yardstick keeps torch's choice).
     """
     import dataclasses
 
@@ -369,7 +371,8 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
         # the eager fp32 forward in one pass, for the ratio
         forward_model = FKDDynamics(net, device=dev, dtype=dtype, sample_chunk=0)
         dynamics = FKDDynamics(net, device=dev, dtype=dtype, compile_for=compile_for,
-                               autocast=torch.bfloat16 if bf16 else None, sample_chunk=sample_chunk)
+                               autocast=torch.bfloat16 if bf16 else None, sample_chunk=sample_chunk,
+                               attention=attention)
         m = net.config.history
     history = History(state.expand(m, -1).clone(), torch.tensor([[3.0, 0.0]], dtype=dtype, device=dev).expand(m, -1).clone())
     cost = TrackingCost(path, dataclasses.replace(TrackingCostConfig(), v_ref=4.0, horizon=horizon), device=dev,
@@ -433,6 +436,7 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
         "benchmark": "mppi", "model": model, "weights": source, "device": str(dev), "compile": compile_model,
         "cuda_graph": cuda_graph, "bf16": bf16, "plan_rollout": plan_rollout,
         "dbm_kernel": bool(getattr(dynamics, "kernel", False)), "sample_chunk": getattr(dynamics, "sample_chunk", None),
+        "attention": getattr(dynamics, "attention", None),
         "samples": samples, "horizon": horizon, "steps": steps,
         "p50_ms": p50, "p99_ms": p99, "model_forward_p50_ms": f50, "model_forward_p99_ms": f99,
         "build_s": built_s, "setup_s": setup_s,
@@ -529,6 +533,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                     help="profile 20 more steps with torch.profiler; write the op table here")
     mp.add_argument("--sample-chunk", type=int, default=None, metavar="K",
                     help="FKD: samples per network pass (default: 32 on the CPU, all of them on CUDA; 0: all)")
+    mp.add_argument("--attention", default="auto", choices=["auto", *ATTENTION],
+                    help="FKD: the attention kernel (math: matmuls and a softmax that inductor can fuse; "
+                         "default: torch's choice)")
     _add_speed_flags(mp)
     mp.add_argument("--json", action="store_true", help="print the summary as one JSON object (last stdout line)")
     bg = sub.add_parser("bag", help="bag -> corpus conversion speed (hours of odometry per minute)")
@@ -591,7 +598,8 @@ def run(args: argparse.Namespace) -> int:
         result = bench_mppi(model=args.model, device=args.device, samples=args.samples, horizon=args.horizon,
                             steps=args.steps, checkpoint=args.checkpoint, compile_model=args.compile,
                             cuda_graph=args.cuda_graph, bf16=args.bf16, profile=args.profile,
-                            plan_rollout=args.plan_rollout, kernel=args.kernel, sample_chunk=args.sample_chunk)
+                            plan_rollout=args.plan_rollout, kernel=args.kernel, sample_chunk=args.sample_chunk,
+                            attention=args.attention)
         text = "\n".join(f"{k}: {v:.3f}" if isinstance(v, float) else f"{k}: {v}"
                          for k, v in result.items() if k != "hardware")
         emit(result, as_json=args.json, text=text)

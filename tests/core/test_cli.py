@@ -57,19 +57,20 @@ def test_bench_mppi_json_has_the_contract_fields(model):
         assert key in result
     assert result["samples"] == 8 and result["horizon"] == 5 and result["steps"] >= 200
     assert 0 < result["p50_ms"] <= result["p99_ms"]
+    assert result["attention"] == (None if model == "dbm" else "auto")
 
 
 def test_bench_mppi_profile_counts_the_ops_of_a_step(tmp_path):
-    """--profile: 20 more steps under torch.profiler; the FKD step's table names the attention op, and the
-    bare transformer yardstick is timed in the same run."""
+    """--profile: 20 more steps under torch.profiler; the FKD step's table names the attention op (the math
+    kernel that --attention asked for), and the bare transformer yardstick is timed in the same run."""
     table = tmp_path / "profile.txt"
     out = run_optcar("bench", "mppi", "--model", "optcar", "--samples", "8", "--horizon", "5", "--profile", str(table),
-                     "--json")
+                     "--attention", "math", "--json")
     result = json.loads(out.stdout.strip().splitlines()[-1])
     profile = result["profile"]
     assert profile["steps"] == 20 and profile["ops_per_step"] > 100 and len(profile["top"]) == 10
     assert all(t["ms_per_step"] >= 0 for t in profile["top"])
-    assert "scaled_dot_product_attention" in table.read_text()
+    assert "scaled_dot_product_attention_math" in table.read_text() and result["attention"] == "math"
     assert result["bare_transformer_p50_ms"] > 0 and result["step_over_bare_transformer_p50"] > 0
 
 

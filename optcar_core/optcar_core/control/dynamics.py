@@ -53,6 +53,7 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import torch
 from torch import Tensor
+from torch.nn.attention import SDPBackend, sdpa_kernel
 
 from ..backend import Array, clip
 from ..dynamics import dbm
@@ -63,7 +64,7 @@ from ..state import STATE_DIM, VX
 from . import dbm_kernel
 
 __all__ = ["History", "Dynamics", "DBMContext", "DBMDynamics", "FKDContext", "FKDDynamics", "IKDCommand",
-           "CPU_SAMPLE_CHUNK", "cpu_has_bf16"]
+           "ATTENTION", "CPU_SAMPLE_CHUNK", "cpu_has_bf16"]
 
 ACTION_DIM = 2
 
@@ -280,11 +281,16 @@ class FKDDynamics:
     the compiled graph reuse one chunk's buffers for the next, instead of page-faulting fresh ones:
     a compiled 128 x 50 rollout went from 28.9 to 25.5 ms on a 2-core AVX2 CPU. On CUDA (default: no
     chunking) it would only add kernel launches.
+
+    ``attention`` picks the kernel of the network's ``scaled_dot_product_attention`` (``ATTENTION``):
+    ``"auto"`` leaves the choice to torch; ``"math"`` writes it as matmuls and a softmax, which
+    inductor can fuse with its neighbours (on CUDA that replaces cuDNN's flash kernel for 16-wide heads,
+    which docs/benchmarks.md lists as the next thing to time); the others force one fused kernel.
     """
 
     def __init__(self, model: FKD, *, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32,
                  compile_for: tuple[int, int] | None = None, autocast: torch.dtype | None = None,
-                 sample_chunk: int | None = None):
+                 sample_chunk: int | None = None, attention: str = "auto"):
         if not isinstance(model, FKD):
             raise ValueError(f"FKDDynamics needs an FKD model (arch optcar, anycar or nocontext), "
                              f"got {type(model).__name__}")
@@ -305,6 +311,7 @@ class FKDDynamics:
         if sample_chunk < 0:
             raise ValueError(f"FKDDynamics sample_chunk must be >= 0 (0: no chunking), got {sample_chunk}")
         self.sample_chunk = int(sample_chunk)
+        self.attention = _attention_backend(attention, self.device)
         self._predict = self._states
         self._encoder = self._context
         if compile_for is not None:
@@ -346,8 +353,12 @@ class FKDDynamics:
             return contextlib.nullcontext()
         return torch.autocast(self.device.type, dtype=self.autocast)
 
+    def _attention_kernel(self):
+        # entered inside the compiled functions, so that dynamo traces the choice into the graph
+        return contextlib.nullcontext() if self.attention == "auto" else sdpa_kernel([ATTENTION[self.attention]])
+
     def _context(self, states: Tensor, actions: Tensor, current: Tensor) -> Context:
-        with self._network():
+        with self._network(), self._attention_kernel():
             c = self.model.encode(states[None], actions[None], current[None])
         return c if c is None or self.autocast is None else _cast(c, self.dtype)
 
@@ -367,7 +378,7 @@ class FKDDynamics:
         return self._chunk_states(current, actions, c)
 
     def _chunk_states(self, current: Tensor, actions: Tensor, c: Any) -> Tensor:
-        with self._network():
+        with self._network(), self._attention_kernel():
             pred = self.model.rollout(current, actions, c)
         if self.autocast is not None:
             pred = _cast(pred, self.dtype)
@@ -378,6 +389,18 @@ class FKDDynamics:
 
 
 CPU_SAMPLE_CHUNK = 32  # FKDDynamics' samples per network pass on the CPU (docs/benchmarks.md)
+
+ATTENTION = {"math": SDPBackend.MATH, "flash": SDPBackend.FLASH_ATTENTION,
+             "efficient": SDPBackend.EFFICIENT_ATTENTION, "cudnn": SDPBackend.CUDNN_ATTENTION}
+"""``FKDDynamics(attention=...)``'s kernels besides ``"auto"``; torch has no efficient or cuDNN one on the CPU."""
+
+
+def _attention_backend(name: str, device: torch.device) -> str:
+    if name != "auto" and name not in ATTENTION:
+        raise ValueError(f"FKDDynamics attention must be one of {['auto', *ATTENTION]}, got {name!r}")
+    if device.type == "cpu" and name in ("efficient", "cudnn"):
+        raise ValueError(f"FKDDynamics attention {name!r} needs CUDA; on the CPU use 'auto', 'math' or 'flash'")
+    return name
 
 
 def cpu_has_bf16() -> bool:

@@ -330,6 +330,48 @@ def test_fkd_sample_chunk_defaults_to_the_cpu_chunk_and_rejects_negatives():
         FKDDynamics(moving_model(), sample_chunk=-1)
 
 
+@pytest.mark.parametrize("arch", ["optcar", "anycar"])
+def test_math_attention_predicts_what_the_default_kernel_predicts(arch):
+    """The kernel is an implementation choice: the same softmax attention, so float64 predictions agree
+    to rounding, encoder (bidirectional) and decoder (causal) alike."""
+    model = moving_model(arch)
+    default = FKDDynamics(model, dtype=torch.float64)
+    math = FKDDynamics(model, dtype=torch.float64, attention="math")
+    state, actions, history = planar_state(), random_actions(7, 6), random_history(10)
+    expected = default.rollout(state, actions, default.prepare(history, state))
+    got = math.rollout(state, actions, math.prepare(history, state))
+    assert_allclose(got.numpy(), expected.numpy(), rtol=1e-10, atol=1e-10)
+
+
+def ops_of(fn) -> set[str]:
+    with torch.profiler.profile() as prof:
+        fn()
+    return {e.name for e in prof.events()}
+
+
+def test_math_attention_reaches_the_compiled_graph():
+    """By default the network runs torch's fused CPU flash kernel; compiled with attention="math" it holds
+    batched matmuls instead (the choice is traced into the graph, not only applied to eager calls)."""
+    flash = "aten::_scaled_dot_product_flash_attention_for_cpu"
+    state, actions, history = (planar_state(dtype=torch.float32), random_actions(4, 6, dtype=torch.float32),
+                               random_history(8, dtype=torch.float32))
+    default = FKDDynamics(moving_model())
+    ctx = default.prepare(history, state)
+    assert flash in ops_of(lambda: default.rollout(state, actions, ctx))
+    math = FKDDynamics(moving_model(), compile_for=(4, 6), sample_chunk=0, attention="math")
+    ctx = math.prepare(history, state)
+    ops = ops_of(lambda: math.rollout(state, actions, ctx))
+    assert any("CompiledFxGraph" in op for op in ops), sorted(ops)
+    assert flash not in ops and "aten::bmm" in ops, sorted(ops)
+
+
+def test_fkd_attention_names_the_kernels_and_refuses_cuda_only_ones_on_the_cpu():
+    with pytest.raises(ValueError, match="attention must be one of .*'math'.*got 'fast'"):
+        FKDDynamics(moving_model(), attention="fast")
+    with pytest.raises(ValueError, match="'cudnn' needs CUDA"):
+        FKDDynamics(moving_model(), device="cpu", attention="cudnn")
+
+
 def test_fkd_autocast_takes_a_half_precision_dtype():
     with pytest.raises(ValueError, match="autocast must be"):
         FKDDynamics(moving_model(), autocast=torch.float64)
