@@ -1,8 +1,9 @@
 #!/bin/bash
 # The GPU benchmarks of docs/benchmarks.md in one batch, under one deadline (default 590 s): DBM-MPPI and
 # OptCar-MPPI latency at 600 x 50 (compiled, one CUDA graph, with profiles), a corpus and the training
-# throughput at batch 4096, the CUDA-only tests, then the OptCar step with math-path attention (A/B). Every result goes under OUT (default runs/gpu) as it
-# comes, so a run cut short still leaves what it finished.
+# throughput at batch 4096, the CUDA-only tests, then the OptCar step with math-path attention (A/B).
+# Every result goes under OUT (default runs/gpu) as it comes, so a run cut short still leaves what it
+# finished.
 #   usage: OUT=DIR DEADLINE_S=590 [STEPS="dbm fkd generate train tests fkd_math"] bash scripts/gpu_benchmarks.sh
 # STEPS picks and orders them (train needs generate before it).
 set -u
@@ -35,6 +36,7 @@ run_tests() {
     timeout "$cap" python -m pytest -q -x -p no:cacheprovider tests/core/control -k "cuda or graph or bf16 or per_step or kernel" > "$OUT/cuda_tests.txt" 2>&1
     echo "cuda tests: rc=$? at $(elapsed) s"; tail -n 3 "$OUT/cuda_tests.txt"
 }
-for name in ${STEPS:-dbm fkd generate train tests fkd_math}; do
-    if declare -F "run_$name" > /dev/null; then "run_$name"; else echo "STEPS: no benchmark '$name' (dbm fkd generate train tests fkd_math)" >&2; fi
+all="dbm fkd generate train tests fkd_math"
+for name in ${STEPS:-$all}; do
+    if declare -F "run_$name" > /dev/null; then "run_$name"; else echo "STEPS: no benchmark '$name' ($all)" >&2; fi
 done
