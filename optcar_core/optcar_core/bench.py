@@ -533,7 +533,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                     help="profile 20 more steps with torch.profiler; write the op table here")
     mp.add_argument("--sample-chunk", type=int, default=None, metavar="K",
                     help="FKD: samples per network pass (default: 32 on the CPU, all of them on CUDA; 0: all)")
-    mp.add_argument("--attention", default="auto", choices=["auto", *ATTENTION],
+    mp.add_argument("--attention", default="auto", choices=list(ATTENTION),
                     help="FKD: the attention kernel (math: matmuls and a softmax that inductor can fuse; "
                          "default: torch's choice)")
     _add_speed_flags(mp)

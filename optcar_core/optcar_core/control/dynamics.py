@@ -355,7 +355,8 @@ class FKDDynamics:
 
     def _attention_kernel(self):
         # entered inside the compiled functions, so that dynamo traces the choice into the graph
-        return contextlib.nullcontext() if self.attention == "auto" else sdpa_kernel([ATTENTION[self.attention]])
+        backend = ATTENTION[self.attention]
+        return contextlib.nullcontext() if backend is None else sdpa_kernel([backend])
 
     def _context(self, states: Tensor, actions: Tensor, current: Tensor) -> Context:
         with self._network(), self._attention_kernel():
@@ -390,14 +391,15 @@ class FKDDynamics:
 
 CPU_SAMPLE_CHUNK = 32  # FKDDynamics' samples per network pass on the CPU (docs/benchmarks.md)
 
-ATTENTION = {"math": SDPBackend.MATH, "flash": SDPBackend.FLASH_ATTENTION,
+ATTENTION = {"auto": None, "math": SDPBackend.MATH, "flash": SDPBackend.FLASH_ATTENTION,
              "efficient": SDPBackend.EFFICIENT_ATTENTION, "cudnn": SDPBackend.CUDNN_ATTENTION}
-"""``FKDDynamics(attention=...)``'s kernels besides ``"auto"``; torch has no efficient or cuDNN one on the CPU."""
+"""``FKDDynamics(attention=...)``'s kernels (``"auto"``: torch's choice); torch has no efficient or cuDNN one on
+the CPU."""
 
 
 def _attention_backend(name: str, device: torch.device) -> str:
-    if name != "auto" and name not in ATTENTION:
-        raise ValueError(f"FKDDynamics attention must be one of {['auto', *ATTENTION]}, got {name!r}")
+    if name not in ATTENTION:
+        raise ValueError(f"FKDDynamics attention must be one of {list(ATTENTION)}, got {name!r}")
     if device.type == "cpu" and name in ("efficient", "cudnn"):
         raise ValueError(f"FKDDynamics attention {name!r} needs CUDA; on the CPU use 'auto', 'math' or 'flash'")
     return name
