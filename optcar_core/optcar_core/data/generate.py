@@ -12,8 +12,10 @@ Each of ``vehicles`` randomised vehicles drives one trajectory of ``T = round(se
 - ``plant``: the terrain plant (``dynamics.plant``) on the vehicle's terrain, exported tilted onto
   the slope plane as odometry reports it (``plant.to_state13(x, slope=...)``).
 
-Vehicles are sampled around the target car (``plant.PlantParams()``, whose linearisation on the
-road is ``dbm.load_params("target")``) with the ranges of ``RandomisationConfig``: a multiplier
+Vehicles are sampled around the nominal car of the simulators (``simulator_car.yaml``: the target
+car's spec-sheet mass, geometry and limits, with tire-curve, tire-transient and drivetrain physics
+of its own, so that the target car meets a sim-to-real gap) with the ranges of
+``RandomisationConfig``: a multiplier
 ``*_scale`` on the target value, or the value itself. Every range ``(lo, hi)`` is sampled
 uniformly, independently per vehicle:
 
@@ -24,10 +26,13 @@ uniformly, independently per vehicle:
   (``drive_limit_scale``), rolling resistance and drag: multipliers;
 - ``steer_max`` (rad), the ESC lag (the DBM's ``wheel_time_constant``, s), the servo lag (s) and a
   transport delay of ``delay_steps`` control steps (integers, inclusive): values;
-- terrains: ``terrain_variants`` per chunk, cycling through the presets (``terrains``, default all
-  of ``terrain.terrain_presets()``) from a random offset, each with every friction coefficient
-  (base and patches) times one ``mu_scale`` draw, clipped to ``mu_limits``. Vehicles are spread
-  evenly over the variants; the plant runs all of them in one batch, each vehicle with its own
+- terrains: ``terrain_variants`` per chunk. By default each is procedurally generated
+  (``procedural_terrain``: random base friction, rolling resistance and tire stiffness, half of
+  them sloped, up to six friction patches; never a cart), so the pretraining world holds none of
+  the shipped presets that the experiments test on. With ``terrains`` (preset names or YAML paths)
+  the variants cycle through those from a random offset instead, each with every friction
+  coefficient (base and patches) times one ``mu_scale`` draw, clipped to ``mu_limits``. Vehicles
+  are spread evenly over the variants; the plant runs all of them in one batch, each vehicle with its own
   terrain's coefficients and friction patches.
 
 The transport delay is applied here, per vehicle, on both models: the command issued at step
@@ -84,7 +89,7 @@ from ..backend import Array, clip, like, namespace
 from ..config import load_record, record_to_mapping
 from ..control.pure_pursuit import PurePursuitConfig
 from ..dynamics import dbm, plant
-from ..dynamics.terrain import Terrain, load_terrain, terrain_presets
+from ..dynamics.terrain import FrictionPatch, Slope, Terrain, load_terrain
 from ..state import from_planar
 from ..summary import emit, progress
 from .drivers import (
@@ -106,9 +111,13 @@ __all__ = [
     "DT",
     "MODELS",
     "DRIVERS",
+    "ProceduralTerrainConfig",
     "RandomisationConfig",
     "GenerateConfig",
+    "SIMULATOR_CAR",
+    "base_vehicle",
     "sample_vehicles",
+    "procedural_terrain",
     "randomised_terrains",
     "resolve_device",
     "default_chunk_size",
@@ -137,6 +146,45 @@ def _check_range(owner: str, name: str, value: tuple, *, positive: bool = False)
 
 
 @dataclass(frozen=True)
+class ProceduralTerrainConfig:
+    """Ranges of the procedurally generated pretraining terrains (see ``procedural_terrain``).
+
+    The pretraining world is kept apart from the test world: by default no terrain of the corpus is
+    a shipped preset, none has a cart, and the ranges span more than any one test terrain does.
+    """
+
+    mu: Range = (0.3, 1.1)                         # base friction coefficient
+    rolling_resistance: Range = (0.0, 0.08)        # extra c_rr of the base surface
+    stiffness_scale: Range = (0.6, 1.1)            # tire slip stiffness multiplier
+    slope_probability: float = 0.5                 # of a terrain being sloped at all
+    grade: Range = (0.0, 0.1)                      # rad, when sloped
+    patches: tuple[int, int] = (0, 6)              # count, inclusive
+    patch_size: Range = (1.0, 6.0)                 # m: circle radius, or rectangle half-side
+    patch_spread: float = 25.0                     # m: patch centres within +-spread of the origin
+    patch_mu: Range = (0.25, 1.1)
+    patch_rolling_resistance: Range = (0.0, 0.15)
+
+    def __post_init__(self) -> None:
+        for name in ("mu", "stiffness_scale", "patch_size", "patch_mu"):
+            _check_range("ProceduralTerrainConfig", name, getattr(self, name), positive=True)
+        for name in ("rolling_resistance", "grade", "patch_rolling_resistance"):
+            _check_range("ProceduralTerrainConfig", name, getattr(self, name))
+            if getattr(self, name)[0] < 0.0:
+                raise ValueError(f"ProceduralTerrainConfig.{name} must be non-negative, got {getattr(self, name)!r}")
+        if not self.grade[1] < 1.0:
+            raise ValueError(f"ProceduralTerrainConfig.grade must stay below 1 rad, got {self.grade!r}")
+        if not 0.0 <= self.slope_probability <= 1.0:
+            raise ValueError(f"ProceduralTerrainConfig.slope_probability must be in [0, 1], "
+                             f"got {self.slope_probability!r}")
+        lo, hi = self.patches
+        if not (isinstance(lo, int) and isinstance(hi, int) and 0 <= lo <= hi):
+            raise ValueError(f"ProceduralTerrainConfig.patches must be integers (lo, hi) with 0 <= lo <= hi, "
+                             f"got {self.patches!r}")
+        if not (math.isfinite(self.patch_spread) and self.patch_spread >= 0.0):
+            raise ValueError(f"ProceduralTerrainConfig.patch_spread must be >= 0, got {self.patch_spread!r}")
+
+
+@dataclass(frozen=True)
 class RandomisationConfig:
     """Ranges of the randomised vehicles and terrains (see the module docstring for their use)."""
 
@@ -155,13 +203,15 @@ class RandomisationConfig:
     rolling_resistance_scale: Range = (0.5, 2.0)
     drag_scale: Range = (0.5, 2.0)
     dbm_cornering_scale: Range = (0.6, 1.2)
-    terrains: tuple[str, ...] = ()                 # preset names or YAML paths; () = every preset
-    mu_scale: Range = (0.7, 1.3)
-    mu_limits: Range = (0.15, 1.3)
+    terrains: tuple[str, ...] = ()                 # preset names or YAML paths; () = procedural terrains
+    mu_scale: Range = (0.7, 1.3)                   # presets only
+    mu_limits: Range = (0.15, 1.3)                 # presets only
+    procedural: ProceduralTerrainConfig = ProceduralTerrainConfig()
+    base_vehicle: str = "simulator"                # the car drawn around: simulator, target or a YAML path
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
-            if f.name in ("terrains", "delay_steps"):
+            if f.name in ("terrains", "delay_steps", "procedural", "base_vehicle"):
                 continue
             _check_range("RandomisationConfig", f.name, getattr(self, f.name), positive=True)
         if not 0.0 < self.front_fraction[0] <= self.front_fraction[1] < 1.0:
@@ -208,14 +258,32 @@ class GenerateConfig:
 # --- vehicles and terrains ---------------------------------------------------------------------------
 
 
+SIMULATOR_CAR = FilePath(__file__).with_name("simulator_car.yaml")
+
+
+@functools.lru_cache(maxsize=8)
+def base_vehicle(name_or_path: str = "simulator") -> plant.PlantParams:
+    """The car that the pretraining vehicles are drawn around.
+
+    ``simulator`` (the default): the nominal car of the pretraining simulators, ``simulator_car.yaml``,
+    whose fixed tire and drivetrain physics differ from the target car's (see that file);
+    ``target``: the target car itself (``PlantParams()``), which leaks the car into pretraining and
+    serves only comparisons; anything else: a YAML file of ``PlantParams`` fields.
+    """
+    if name_or_path == "target":
+        return plant.PlantParams()
+    return plant.load_plant_params(SIMULATOR_CAR if name_or_path == "simulator" else name_or_path)
+
+
 def sample_vehicles(n: int, rng: np.random.Generator, config: RandomisationConfig = RandomisationConfig(),
                     base: plant.PlantParams | None = None) -> dict[str, np.ndarray]:
-    """``n`` random vehicles around ``base`` (default the target car): PlantParams fields as ``(n,)`` arrays.
+    """``n`` random vehicles around ``base`` (default ``base_vehicle(config.base_vehicle)``):
+    PlantParams fields as ``(n,)`` arrays.
 
     ``delay_steps`` is an int64 array; the other fields are float64. Fields without a range keep
     ``base``'s value (broadcast).
     """
-    base = base if base is not None else plant.PlantParams()
+    base = base if base is not None else base_vehicle(config.base_vehicle)
     c = config
 
     def u(r: Range) -> np.ndarray:
@@ -254,12 +322,41 @@ def _plant_params(vehicles: dict[str, np.ndarray], rows: np.ndarray) -> plant.Pl
     return plant.PlantParams(**fields, delay_steps=0)
 
 
+def procedural_terrain(rng: np.random.Generator, config: ProceduralTerrainConfig = ProceduralTerrainConfig(),
+                       name: str = "procedural") -> Terrain:
+    """One random terrain: base friction, rolling resistance and tire stiffness, with probability
+    ``slope_probability`` a uniform slope of random grade and heading, and a random number of circle
+    or rectangle friction patches (each its own ``mu`` and rolling resistance). Never a cart."""
+    c = config
+    grade = float(rng.uniform(*c.grade)) if rng.uniform() < c.slope_probability else 0.0
+    heading = float(rng.uniform(-math.pi, math.pi))
+    patches = []
+    for _ in range(int(rng.integers(c.patches[0], c.patches[1] + 1))):
+        cx, cy = rng.uniform(-c.patch_spread, c.patch_spread, 2)
+        size = float(rng.uniform(*c.patch_size))
+        mu, crr = float(rng.uniform(*c.patch_mu)), float(rng.uniform(*c.patch_rolling_resistance))
+        if rng.uniform() < 0.5:
+            patches.append(FrictionPatch(mu=mu, circle=(float(cx), float(cy), size), rolling_resistance=crr))
+        else:
+            aspect = float(rng.uniform(0.3, 1.0))
+            patches.append(FrictionPatch(mu=mu, rect=(float(cx - size), float(cy - size * aspect),
+                                                      float(cx + size), float(cy + size * aspect)),
+                                         rolling_resistance=crr))
+    mu = float(rng.uniform(*c.mu))
+    return Terrain(name=name, mu=mu, description=f"procedural: mu {mu:.2f}, grade {grade:.3f} rad, "
+                   f"{len(patches)} patches", rolling_resistance=float(rng.uniform(*c.rolling_resistance)),
+                   stiffness_scale=float(rng.uniform(*c.stiffness_scale)),
+                   slope=Slope(grade=grade, uphill_heading=heading), patches=tuple(patches))
+
+
 def randomised_terrains(count: int, rng: np.random.Generator,
                         config: RandomisationConfig = RandomisationConfig()) -> list[Terrain]:
-    """``count`` terrains cycling through the configured presets from a random offset, each with its
-    friction coefficients (base and patches) times one ``mu_scale`` draw, clipped to ``mu_limits``."""
-    names = list(config.terrains) or terrain_presets()
-    presets = [load_terrain(name) for name in names]
+    """``count`` terrains: procedural ones (``procedural_terrain``) by default; with ``config.terrains``,
+    the named presets cycled from a random offset, each with its friction coefficients (base and
+    patches) times one ``mu_scale`` draw, clipped to ``mu_limits``."""
+    if not config.terrains:
+        return [procedural_terrain(rng, config.procedural) for _ in range(count)]
+    presets = [load_terrain(name) for name in config.terrains]
     offset = int(rng.integers(len(presets)))
     lo, hi = config.mu_limits
     out = []
@@ -355,10 +452,13 @@ class _PlantBatch(NamedTuple):
 
 @functools.lru_cache(maxsize=16)
 def _patch_slots(config: GenerateConfig) -> int:
-    """The most patch slots any chunk can need: the variants cycle the presets from a random offset."""
-    names = list(config.randomisation.terrains) or terrain_presets()
-    counts = [len(load_terrain(name).patches) for name in names]
+    """The most patch slots any chunk can need: the variants cycle the presets from a random offset,
+    or each procedural terrain has at most ``procedural.patches[1]``."""
     v = config.terrain_variants
+    names = list(config.randomisation.terrains)
+    if not names:
+        return v * config.randomisation.procedural.patches[1]
+    counts = [len(load_terrain(name).patches) for name in names]
     return max(sum(counts[(o + i) % len(counts)] for i in range(v)) for o in range(len(counts)))
 
 

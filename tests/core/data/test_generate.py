@@ -11,6 +11,7 @@ from optcar_core import cli, state
 from optcar_core.data.generate import (
     DT,
     GenerateConfig,
+    ProceduralTerrainConfig,
     RandomisationConfig,
     _chunk,
     _control_step,
@@ -72,7 +73,8 @@ def test_labels_and_variety(corpus):
         assert c.labels(name).shape == (8,), name
     assert set(c.labels("model")) == {"dbm", "plant"}
     assert set(c.labels("driver")) == {"random_walk", "pure_pursuit"}
-    assert len(set(c.labels("terrain"))) >= 3 and set(c.labels("terrain")) <= set(terrain_presets())
+    # The default pretraining world is procedural: no vehicle drives on a shipped (test) preset.
+    assert set(c.labels("terrain")) == {"procedural"} and len(set(c.labels("mu"))) >= 3
     assert c.labels("vehicle").tolist() == list(range(8))
     mass = c.labels("mass")
     assert mass.min() >= 12.0 * 0.7 and mass.max() <= 12.0 * 1.5 and np.ptp(mass) > 0.5
@@ -178,11 +180,34 @@ def test_sampled_vehicles_stay_in_their_ranges():
     plant.PlantParams(**{k: a for k, a in v.items() if k != "delay_steps"})  # valid plant parameters
 
 
-def test_randomised_terrains_cycle_the_presets_and_scale_mu():
+def test_procedural_terrains_are_never_presets_and_never_pull_a_cart():
+    rng = np.random.default_rng(3)
+    cfg = ProceduralTerrainConfig()
+    terrains = randomised_terrains(200, rng, RandomisationConfig())
+    assert all(t.name == "procedural" and t.cart is None for t in terrains)
+    mus = np.array([t.mu for t in terrains])
+    assert mus.min() >= cfg.mu[0] and mus.max() <= cfg.mu[1] and np.ptp(mus) > 0.5
+    grades = np.array([t.slope.grade for t in terrains])
+    # About half sloped (binomial(200, 0.5): 70..130 holds with overwhelming probability), within 0.1 rad.
+    assert 70 <= np.count_nonzero(grades) <= 130 and grades.max() <= cfg.grade[1]
+    counts = [len(t.patches) for t in terrains]
+    assert min(counts) == 0 and max(counts) == cfg.patches[1]
+    kinds = {p.circle is None for t in terrains for p in t.patches}
+    assert kinds == {True, False}  # both rectangles and circles
+    # The same seed draws the same terrains.
+    assert randomised_terrains(5, np.random.default_rng(9)) == randomised_terrains(5, np.random.default_rng(9))
+    with pytest.raises(ValueError, match="ProceduralTerrainConfig.patches"):
+        ProceduralTerrainConfig(patches=(3, 1))
+    with pytest.raises(ValueError, match="ProceduralTerrainConfig.grade"):
+        ProceduralTerrainConfig(grade=(0.0, 1.5))
+
+
+def test_randomised_terrains_cycle_the_named_presets_and_scale_mu():
     rng = np.random.default_rng(1)
-    cfg = RandomisationConfig(mu_scale=(0.5, 0.5))
+    names = ("road", "wet_grass_slope", "vegetation_dirt", "cart_pulling")
+    cfg = RandomisationConfig(mu_scale=(0.5, 0.5), terrains=names)
     terrains = randomised_terrains(4, rng, cfg)
-    assert sorted(t.name for t in terrains) == terrain_presets()
+    assert sorted(t.name for t in terrains) == sorted(names)
     dirt = next(t for t in terrains if t.name == "vegetation_dirt")
     base = load_terrain("vegetation_dirt")
     # Every coefficient halved (0.6 -> 0.3; the 0.35 patches -> 0.175), none under mu_limits[0] = 0.15.
@@ -365,3 +390,17 @@ def test_default_chunk_sizes():
     assert default_chunk_size(torch.device("cpu"), 500) == 4096
     cuda = torch.device("cuda")
     assert [default_chunk_size(cuda, s) for s in (500, 100, 3000)] == [262_144, 1_048_576, 32_768]
+
+
+def test_pretraining_vehicles_are_drawn_around_the_simulator_car_not_the_target():
+    from optcar_core.data.generate import base_vehicle
+    target, sim = plant.PlantParams(), base_vehicle("simulator")
+    # Spec-sheet values agree (the randomisation ranges are multipliers of them) ...
+    assert (sim.mass, sim.l_f, sim.steer_max) == (target.mass, target.l_f, target.steer_max)
+    # ... the fixed tire and drivetrain physics do not, for every vehicle drawn.
+    v = sample_vehicles(50, np.random.default_rng(0))
+    for name in ("tire_e_lat", "tire_c_lat", "relaxation_length_lat", "drivetrain_inertia"):
+        assert np.all(v[name] == getattr(sim, name)) and getattr(sim, name) != getattr(target, name), name
+    assert base_vehicle("target") == target
+    v = sample_vehicles(5, np.random.default_rng(0), RandomisationConfig(base_vehicle="target"))
+    assert np.all(v["tire_e_lat"] == target.tire_e_lat)
