@@ -27,7 +27,13 @@ Names used below and in the code:
 - The weights are ``w_k = exp(-(S_k - min_j S_j) / lambda) / sum_j exp(-(S_j - min_j S_j) / lambda)``
   (they sum to 1; subtracting the minimum only keeps ``exp`` in range). Non-finite costs count as
   the largest finite number: they get no weight unless every sample is non-finite.
-- The update is ``u <- u + sum_k w_k eps_k``.
+- The update is ``u <- u + sum_k w_k eps_k`` (``config.selection = "weighted"``, the default).
+- ``config.selection = "best"`` is the paper's rule instead: the plan becomes the lowest-cost sample
+  itself, ``u <- u + eps_b`` with ``b = argmin_k S_k`` (non-finite costs counted as above; the first
+  index on a tie, so the nominal sample when every cost is non-finite). Its first action is executed
+  and it is the warm start of the next step. The weights are then the one-hot vector of ``b``, so the
+  update formula above still holds and ``effective_samples`` is 1. The argmin is a device tensor that
+  indexes the noise on the device: no host sync, and it captures into the CUDA graph like the rest.
 
 References: G. Williams, A. Aldrich, E. Theodorou, "Model predictive path integral control using
 covariance variable importance sampling", arXiv:1509.01149 (2015); G. Williams et al.,
@@ -46,8 +52,8 @@ Limits. Each perturbed sequence is made feasible before its rollout, step by ste
 with ``a_{-1}`` the previously applied action (clipped to the box). The effective perturbation
 ``eps_k = a_k - u`` is what enters the cost and the update. The nominal plan is projected the same
 way first, so the nominal sample has exactly zero noise, and since the box and rate limits are
-convex the updated plan, a weighted mean of feasible sequences, is feasible too (it is projected
-once more, only to absorb rounding).
+convex the updated plan, a weighted mean of feasible sequences (or one of them), is feasible too (it
+is projected once more, only to absorb rounding).
 
 Warm start. After each step the plan is shifted left by one step and its last action repeated.
 ``config.iterations`` sampling passes refine the plan within one step; the dynamics and cost
@@ -95,6 +101,7 @@ __all__ = [
 
 ACTION_DIM = 2
 INTERPOLATIONS = ("cubic", "linear")
+SELECTIONS = ("weighted", "best")  # how the samples make the new plan (module docstring)
 
 
 @dataclass(frozen=True)
@@ -120,6 +127,8 @@ class MPPIConfig:
     plan_rollout: bool = True  # roll the updated plan out once more for nominal_trajectory and cost_plan;
     # False: they are the nominal sample's (the plan before this step's update), which saves one rollout a
     # step: on a GPU that is as many kernel launches as the K-sample rollout (an IKD planner needs True)
+    selection: str = "weighted"  # the new plan: "weighted" (the cost-weighted mean of the samples) or "best"
+    # (the lowest-cost sample, as the paper's MPPI executes "the first action of the lowest-cost sequence")
 
     def __post_init__(self) -> None:
         def fail(field: str, why: str) -> None:
@@ -138,6 +147,8 @@ class MPPIConfig:
             fail("control_cost", "must be a finite number >= 0")
         if self.interpolation not in INTERPOLATIONS:
             fail("interpolation", f"must be one of {', '.join(INTERPOLATIONS)}")
+        if self.selection not in SELECTIONS:
+            fail("selection", f"must be one of {', '.join(SELECTIONS)}")
         for name in ("noise_sigma", "action_min", "action_max", "rate_max"):
             value = getattr(self, name)
             if not isinstance(value, (tuple, list)) or len(value) != ACTION_DIM:
@@ -173,7 +184,7 @@ class MPPIResult(NamedTuple):
     cost_plan: torch.Tensor  # () the injected cost of that trajectory
     cost_min: torch.Tensor  # () least state cost among the last iteration's samples
     cost_mean: torch.Tensor  # () mean state cost of the last iteration's samples
-    weights: torch.Tensor  # (K,) the last iteration's weights w_k
+    weights: torch.Tensor  # (K,) the last iteration's weights w_k (selection "best": one-hot of the lowest cost)
     effective_samples: torch.Tensor  # () 1 / sum_k w_k^2, between 1 and K
     samples: MPPISamples | None  # only with step(..., return_samples=True)
 
@@ -265,12 +276,20 @@ def _conclude(plan: torch.Tensor, previous: torch.Tensor, action_min: torch.Tens
 
 
 def _update(state_costs: torch.Tensor, noise: torch.Tensor, nominal: torch.Tensor, sigma_inv2: torch.Tensor,
-            control_weight: float, lambda_: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Total costs ``S (K,)``, weights ``w (K,)`` and the updated plan ``u + sum_k w_k eps_k``."""
+            control_weight: float, lambda_: float,
+            best: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Total costs ``S (K,)``, weights ``w (K,)`` and the updated plan ``u + sum_k w_k eps_k``.
+
+    ``best``: the weights are the one-hot vector of ``argmin_k S_k`` and the plan is that sample,
+    ``u + eps_b``, picked on the device (an ``index_select``, no host sync)."""
     control = (noise * (nominal * sigma_inv2)).sum(dim=(1, 2))
     costs = state_costs + (control_weight * lambda_) * control
     big = torch.finfo(costs.dtype).max
     finite = torch.where(torch.isfinite(costs), costs, torch.full_like(costs, big))
+    if best:
+        index = torch.argmin(finite).reshape(1)  # the first one on a tie
+        weights = (torch.arange(costs.shape[0], device=costs.device) == index).to(costs.dtype)
+        return costs, weights, nominal + noise.index_select(0, index)[0]
     weights = torch.exp(-(finite - finite.min()) / lambda_)
     weights = weights / weights.sum()
     return costs, weights, nominal + torch.einsum("k,kna->na", weights, noise)
@@ -330,7 +349,7 @@ class MPPI:
         nominal, _, noise = self._perturb(knots, self._basis, self._sigma, self._plan, self._previous, self._min,
                                           self._max, self._rate, torch.empty_like(self._actions))
         costs, weights, _ = self._update(torch.zeros(c.samples, device=self.device, dtype=self.dtype), noise, nominal,
-                                         self._sigma_inv2, c.control_cost, c.lambda_)
+                                         self._sigma_inv2, c.control_cost, c.lambda_, c.selection == "best")
         self._project(self._plan, self._previous, self._min, self._max, self._rate)
         # With the step's own buffers, aliased as in the step (a_{-1} is read and written): a call with
         # other aliasing would recompile at the first step. The buffers are put back afterwards.
@@ -464,7 +483,8 @@ class MPPI:
             state_costs = self.cost(trajectories, actions, ref_context)
             if tuple(state_costs.shape) != (c.samples,):
                 raise ValueError(f"MPPI.step: cost returned shape {tuple(state_costs.shape)}, expected ({c.samples},)")
-            costs, weights, plan = self._update(state_costs, noise, nominal, self._sigma_inv2, c.control_cost, c.lambda_)
+            costs, weights, plan = self._update(state_costs, noise, nominal, self._sigma_inv2, c.control_cost,
+                                                c.lambda_, c.selection == "best")
             if iteration < c.iterations - 1:
                 self._plan.copy_(self._project(plan, self._previous, self._min, self._max, self._rate))
         # the projected plan, and in the controller's buffers the warm start of the next step: a_{-1} its

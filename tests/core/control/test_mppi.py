@@ -198,6 +198,74 @@ def test_small_temperature_picks_the_best_sample():
     assert_allclose(result.plan.numpy(), result.samples.actions[best].numpy(), atol=1e-12)
 
 
+class FixedCosts:
+    """Cost protocol that scores sample ``k`` with ``costs[k]``, whatever it drives."""
+
+    def __init__(self, costs):
+        self.costs = torch.tensor(costs, dtype=torch.float64)
+
+    def prepare(self, state):
+        return None
+
+    def __call__(self, trajectory, actions, ref_context):
+        return self.costs[:trajectory.shape[0]].to(trajectory)
+
+
+def three_samples(selection, costs=(2.0, 0.5, 1.0)):
+    config = free_config(samples=3, horizon=4, lambda_=1.0, control_cost=0.0, plan_rollout=False,
+                         selection=selection)
+    return MPPI(config, Integrator(config.dt), FixedCosts(costs), dtype=torch.float64)
+
+
+def test_weighted_is_the_default_selection():
+    assert MPPIConfig().selection == "weighted"
+    assert MPPIConfig() == MPPIConfig(selection="weighted")
+
+
+def test_best_selection_executes_the_lowest_cost_samples_first_action():
+    # Three samples scored S = (2.0, 0.5, 1.0) whatever they drive (gamma = 0: S is the state cost).
+    # "best": b = argmin S = 1. The plan is sample 1's sequence itself, the action its first step, the
+    #   weights (0, 1, 0), and the warm start is that sequence shifted one step earlier.
+    # "weighted", lambda = 1: w_k ~ exp(-(S_k - 0.5)) = (e^-1.5, 1, e^-0.5) = (0.223130, 1, 0.606531),
+    #   summing to 1.829661, so w = (0.121952, 0.546549, 0.331498), and the action is sum_k w_k a_k0.
+    best, weighted = three_samples("best"), three_samples("weighted")
+    rb, rw = best.step(ZERO, return_samples=True), weighted.step(ZERO, return_samples=True)
+    actions = rb.samples.actions
+    assert torch.equal(actions, rw.samples.actions)  # same seed, same plan: the same three samples
+    assert_allclose(rb.weights.numpy(), [0.0, 1.0, 0.0], atol=0)
+    assert torch.equal(rb.action, actions[1, 0])
+    assert torch.equal(rb.plan, actions[1])
+    assert torch.equal(best.plan, torch.cat([actions[1, 1:], actions[1, -1:]]))
+    assert torch.equal(best.previous_action, actions[1, 0])
+    assert rb.effective_samples.item() == pytest.approx(1.0)
+    w = np.array([0.121952, 0.546549, 0.331498])
+    assert_allclose(rw.weights.numpy(), w, rtol=1e-5)
+    assert_allclose(rw.action.numpy(), w @ actions[:, 0].numpy(), rtol=1e-5)
+    assert not torch.allclose(rb.action, rw.action)  # the two rules differ on this problem
+
+
+def test_best_selection_skips_non_finite_costs_and_falls_back_to_the_nominal():
+    # NaN and inf count as the largest finite cost: b = argmin (big, 3, big) = 1.
+    mppi = three_samples("best", costs=(float("nan"), 3.0, float("inf")))
+    result = mppi.step(ZERO, return_samples=True)
+    assert torch.equal(result.action, result.samples.actions[1, 0])
+    # Every cost non-finite: the first index of the tie, sample 0, the nominal (here the zero plan).
+    mppi = three_samples("best", costs=(float("nan"),) * 3)
+    result = mppi.step(ZERO, return_samples=True)
+    assert torch.equal(result.plan, torch.zeros(4, 2, dtype=torch.float64))
+    assert_allclose(result.weights.numpy(), [1.0, 0.0, 0.0], atol=0)
+
+
+def test_best_selection_drives_the_integrator_to_the_target():
+    mppi = controller(free_config(samples=256, selection="best", control_cost=0.0))
+    state = ZERO.clone()
+    for _ in range(40):
+        result = mppi.step(state)
+        state = state.clone()
+        state[0:2] += 0.1 * result.action
+    assert_allclose(state[0:2].numpy(), [1.0, -0.5], atol=0.15)
+
+
 def test_non_finite_costs_get_no_weight():
     class Broken(ToTarget):
         def __call__(self, trajectory, actions, goal):
@@ -265,6 +333,7 @@ def test_smooth_noise_keeps_sigma_per_step():
     ("action_max", (INF, 0.41), "action_max"),
     ("rate_max", (0.5, 0.0), "rate_max"),
     ("samples", 2.5, "samples"),
+    ("selection", "median", "selection must be one of weighted, best"),
 ])
 def test_config_validation(field, value, match):
     with pytest.raises(ValueError, match=match):
@@ -293,7 +362,8 @@ def test_protocol_and_shape_errors():
 def test_config_round_trips_through_yaml(tmp_path):
     from optcar_core.config import ConfigError, load_record, save_record
 
-    config = MPPIConfig(samples=64, lambda_=0.5, rate_max=(0.5, INF), interpolation="linear", compile=False)
+    config = MPPIConfig(samples=64, lambda_=0.5, rate_max=(0.5, INF), interpolation="linear", compile=False,
+                        selection="best")
     save_record(config, tmp_path / "mppi.yaml")
     assert load_record(MPPIConfig, tmp_path / "mppi.yaml") == config
     (tmp_path / "bad.yaml").write_text("noise_sigma: [0.5, -1.0]\n")
@@ -356,11 +426,12 @@ def figure8_controller(device, **config):
 
 
 @CUDA
-def test_cuda_graph_replays_the_eager_step():
+@pytest.mark.parametrize("selection", ["weighted", "best"])
+def test_cuda_graph_replays_the_eager_step(selection):
     """The captured step is the eager step: same actions, plans and weights over several steps, with
     the capture (and its warm-up runs) leaving the controller's state untouched."""
-    eager, state = figure8_controller("cuda")
-    graphed, _ = figure8_controller("cuda", cuda_graph=True)
+    eager, state = figure8_controller("cuda", selection=selection)
+    graphed, _ = figure8_controller("cuda", cuda_graph=True, selection=selection)
     history = (state.expand(40, -1).clone(), torch.tensor([[3.0, 0.0]], device="cuda").expand(40, -1).clone())
     graphed.capture(state, history)
     assert len(graphed._graphs) == 1
@@ -402,6 +473,31 @@ def test_without_the_plan_rollout_the_trajectory_is_the_nominal_samples():
         assert_allclose(b.nominal_trajectory.numpy(), expected.numpy(), atol=1e-5)
         assert_allclose(b.cost_plan.numpy(), b.samples.state_costs[0].numpy())
         state = a.nominal_trajectory[0].clone()
+
+
+@CUDA
+def test_best_selection_makes_no_host_sync():
+    """The argmin stays on the device: a whole eager step under the sync debug mode raises on any sync."""
+    mppi, state = figure8_controller("cuda", selection="best")
+    mppi.step(state, None)  # the cost's first, whole-path search may read back; the steps after may not
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        result = mppi.step(state, None)
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+    assert result.weights.sum().item() == pytest.approx(1.0)
+
+
+def test_compiled_best_selection_matches_the_eager_one():
+    """selection "best" through the compiled math (compile=True) gives the eager step's actions and plans."""
+    config = MPPIConfig(samples=16, horizon=8, selection="best")
+    eager = MPPI(config, Integrator(0.1), ToTarget((1.0, 0.5)))
+    compiled = MPPI(dataclasses.replace(config, compile=True), Integrator(0.1), ToTarget((1.0, 0.5)))
+    for _ in range(3):
+        a, b = eager.step(torch.zeros(13)), compiled.step(torch.zeros(13))
+        assert_allclose(b.action.numpy(), a.action.numpy(), atol=1e-6)
+        assert_allclose(b.plan.numpy(), a.plan.numpy(), atol=1e-6)
+        assert torch.equal(b.weights, a.weights)
 
 
 def test_compiled_steps_trace_nothing_after_construction():
