@@ -2,10 +2,17 @@
 
 ``run_closed_loop`` drives a plant (the DBM with the target parameters, or the terrain plant on a
 terrain preset) along the appendix-B figure-8 with MPPI, starting at rest on the curve at
-theta = 0. The controller's rollout model is the DBM (the paper's DBM baseline, with the parameters
-identified for that terrain: here the plant's linearisation, or the true DBM when the plant is the
-DBM itself), an FKD checkpoint, or DBM-MPPI planning with an IKD model inverting the plan into
-commands (appendix D). Time is simulated, so a run is deterministic for a seed whatever the CPU.
+theta = 0. The controller's rollout model is the DBM (the paper's DBM baseline), an FKD checkpoint,
+or DBM-MPPI planning with an IKD model inverting the plan into commands (appendix D). Time is
+simulated, so a run is deterministic for a seed whatever the CPU.
+
+The DBM parameters of the dbm and ikd controllers. With ``dbm_params`` (``--dbm-params FILE``) they
+come from a YAML file with the keys of ``dbm.DBMParams``, such as the one ``optcar sysid`` writes from
+the collected bags: what a real team has, and what the baselines get in the project's protocol. By
+default they are the plant's own linearisation on the terrain (``TerrainPlant.dbm_params()``), or the
+true DBM when the plant is the DBM itself: both are oracles, fine for a quick look and for the
+stack's own tests, not for a comparison of methods. ``ClosedLoopRun.dbm_params`` and the summary say
+which was used.
 
 The DBM controller compensates the plant's actuation delay (``DBMDynamics(delay_steps=...)``): the
 transport delay (2 steps) plus the 50 ms steering-servo lag counted as 2 more steps, so 4 by default
@@ -22,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path as FilePath
@@ -31,9 +39,10 @@ import numpy as np
 import torch
 
 from .. import metrics
+from ..config import ConfigError, load_record
 from ..control.cost import TrackingCost, TrackingCostConfig
 from ..control.dynamics import DBMDynamics, FKDDynamics, History, IKDCommand
-from ..control.mppi import MPPI, MPPIConfig
+from ..control.mppi import MPPI, SELECTIONS, MPPIConfig
 from ..control.pwm import ActuationConfig, PwmController, plant_command
 from ..dynamics import dbm, plant
 from ..models.checkpoint import load_checkpoint
@@ -41,10 +50,13 @@ from ..reference import LOW_TRACTION_AMPLITUDE, ROAD_AMPLITUDE, Path
 from ..state import PX, PY, VX, VY
 from ..summary import emit, format_table, progress
 
-__all__ = ["ClosedLoopConfig", "ClosedLoopRun", "plant_delay_steps", "run_closed_loop", "add_arguments", "run"]
+__all__ = ["ClosedLoopConfig", "ClosedLoopRun", "DBM_SOURCES", "plant_delay_steps", "load_dbm_params",
+           "run_closed_loop", "add_arguments", "run"]
 
 DT = 0.02
 CONTROLLERS = ("dbm", "fkd", "ikd")
+DBM_CONTROLLERS = ("dbm", "ikd")  # the controllers that roll out a DBM
+DBM_SOURCES = ("file", "plant linearisation (oracle)", "true DBM (oracle)")  # where their parameters came from
 
 
 @dataclass(frozen=True)
@@ -58,6 +70,8 @@ class ClosedLoopConfig:
     history: int = 250            # M, the history the controller sees
     actuation: str = "direct"     # "direct", or "pwm" through the PD loop and pulse maps
     delay_steps: int | None = None  # DBM rollout input delay; None: the plant's (module docstring)
+    dbm_params: str | None = None  # YAML of the DBM controller's parameters (optcar sysid's output); None: the
+    # plant's own, an oracle (module docstring). Only for the dbm and ikd controllers
     seed: int = 0
     mppi: MPPIConfig = field(default_factory=MPPIConfig)
     cost: TrackingCostConfig = field(default_factory=TrackingCostConfig)
@@ -81,6 +95,13 @@ class ClosedLoopConfig:
             raise ValueError(f"ClosedLoopConfig.seconds must be positive, got {self.seconds!r}")
         if self.history < 1:
             raise ValueError(f"ClosedLoopConfig.history must be >= 1, got {self.history!r}")
+        if self.dbm_params is not None:
+            if not isinstance(self.dbm_params, (str, os.PathLike)) or not os.fspath(self.dbm_params):
+                raise ValueError(f"ClosedLoopConfig.dbm_params must be a YAML file path or None, "
+                                 f"got {self.dbm_params!r}")
+            if self.controller not in DBM_CONTROLLERS:
+                raise ValueError(f"ClosedLoopConfig.dbm_params is for the {' and '.join(DBM_CONTROLLERS)} "
+                                 f"controllers; the {self.controller} controller rolls out no DBM")
 
 
 @dataclass(frozen=True)
@@ -91,6 +112,9 @@ class ClosedLoopRun:
     solve_ms: np.ndarray    # (T,) wall time of each controller step (for information, not a benchmark)
     tte: float
     vte: float
+    dbm_params: str | None = None  # the controller's DBM parameters: the file, "plant:<terrain>" (the plant's
+    # linearisation) or "target" (the DBM plant's own); None for the fkd controller
+    dbm_params_source: str | None = None  # what they are: one of DBM_SOURCES, None for the fkd controller
 
 
 class _HistoryBuffer:
@@ -123,18 +147,30 @@ def plant_delay_steps(vehicle: plant.PlantParams) -> int:
     return vehicle.delay_steps + int(round(vehicle.steer_time_constant / DT))
 
 
+def load_dbm_params(path: str | os.PathLike) -> dbm.DBMParams:
+    """DBM parameters from the YAML file at ``path`` (the keys of ``DBMParams``, as ``optcar sysid``
+    writes them). A missing, unreadable or malformed file raises ``ConfigError`` naming the file (and
+    the field, where one is at fault)."""
+    try:
+        return load_record(dbm.DBMParams, path)
+    except ConfigError as exc:
+        raise ConfigError(f"ClosedLoopConfig.dbm_params (--dbm-params): {exc}") from exc
+
+
 def _plant(cfg: ClosedLoopConfig):
-    """(step(x, u), observe(x) -> 13-D, x0, DBM parameters for the controller, its input delay in steps,
-    reference) for the chosen plant."""
+    """(step(x, u), observe(x) -> 13-D, x0, the plant's own DBM parameters and what names them, its input
+    delay in steps, reference) for the chosen plant."""
     world = plant.TerrainPlant(terrain=cfg.terrain, dt=DT)
     path = _reference(cfg, world)
     start = path.start_pose()
     if cfg.plant == "dbm":
         params = dbm.load_params("target")
         x0 = np.array([start.x, start.y, start.yaw, 0.0, 0.0, 0.0, 0.0])
-        return (lambda x, u: dbm.step(x, u, params, DT)), dbm.to_state13, x0, params, 0, path
+        own = (params, "target", DBM_SOURCES[2])
+        return (lambda x, u: dbm.step(x, u, params, DT)), dbm.to_state13, x0, own, 0, path
     x0 = world.initial_state(px=start.x, py=start.y, yaw=start.yaw)
-    return world.step, world.to_state13, x0, world.dbm_params(), plant_delay_steps(world.vehicle), path
+    own = (world.dbm_params(), f"{plant.PLANT_SPEC}{world.terrain.name}", DBM_SOURCES[1])
+    return world.step, world.to_state13, x0, own, plant_delay_steps(world.vehicle), path
 
 
 def run_closed_loop(cfg: ClosedLoopConfig, *, model: str | FilePath | None = None, device: str = "cpu",
@@ -142,9 +178,13 @@ def run_closed_loop(cfg: ClosedLoopConfig, *, model: str | FilePath | None = Non
     dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
                        ("cpu" if device == "auto" else device))
     dtype = torch.float32
-    step_plant, observe, x, dbm_params, delay_steps, path = _plant(cfg)
+    step_plant, observe, x, (dbm_params, dbm_name, dbm_source), delay_steps, path = _plant(cfg)
     if cfg.delay_steps is not None:
         delay_steps = cfg.delay_steps
+    if cfg.dbm_params is not None:
+        dbm_params, dbm_name, dbm_source = load_dbm_params(cfg.dbm_params), os.fspath(cfg.dbm_params), DBM_SOURCES[0]
+    if cfg.controller not in DBM_CONTROLLERS:
+        dbm_name = dbm_source = None
     cost = TrackingCost(path, dataclasses.replace(cfg.cost, v_ref=cfg.speed, horizon=cfg.mppi.horizon, dt=DT),
                         device=dev, dtype=dtype)
     ikd = None
@@ -193,7 +233,8 @@ def run_closed_loop(cfg: ClosedLoopConfig, *, model: str | FilePath | None = Non
     states_a = np.array(states)
     speed = np.hypot(states_a[:, VX], states_a[:, VY])
     return ClosedLoopRun(np.arange(n) * DT, states_a, np.array(actions), np.array(solve_ms),
-                         float(metrics.tte(states_a[:, [PX, PY]], path)), float(metrics.vte(speed, cfg.speed)))
+                         float(metrics.tte(states_a[:, [PX, PY]], path)), float(metrics.vte(speed, cfg.speed)),
+                         dbm_name, dbm_source)
 
 
 def _plot(runs: list[ClosedLoopRun], cfg: ClosedLoopConfig, out: FilePath) -> None:
@@ -232,6 +273,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--delay-steps", type=int, default=None,
                         help="input delay of the DBM rollouts (default: the plant's transport delay + servo lag)")
+    parser.add_argument("--dbm-params", default=None, metavar="FILE",
+                        help="YAML of DBM parameters for --controller dbm or ikd, e.g. optcar sysid's output "
+                             "(default: the plant's own linearisation, an oracle)")
+    parser.add_argument("--selection", choices=SELECTIONS, default=MPPIConfig.selection,
+                        help="MPPI's new plan: the cost-weighted mean of the samples, or the lowest-cost sample")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--plot", type=FilePath, default=None, help="write a bird's-eye PNG here")
     parser.add_argument("--json", action="store_true")
@@ -243,13 +289,13 @@ def run(args: argparse.Namespace) -> int:
     runs, rows = [], []
     for r in range(args.repeats):
         mppi_cfg = MPPIConfig()
-        changes: dict[str, Any] = {"seed": args.seed + r}
+        changes: dict[str, Any] = {"seed": args.seed + r, "selection": args.selection}
         if args.samples is not None:
             changes["samples"] = args.samples
         mppi_cfg = dataclasses.replace(mppi_cfg, **changes)
         cfg = ClosedLoopConfig(controller=args.controller, plant=args.plant, terrain=args.terrain, speed=args.speed,
                                seconds=args.seconds, seed=args.seed + r, mppi=mppi_cfg, actuation=args.actuation,
-                               delay_steps=args.delay_steps)
+                               delay_steps=args.delay_steps, dbm_params=args.dbm_params)
         result = run_closed_loop(cfg, model=args.model, device=args.device, show_progress=True)
         runs.append(result)
         rows.append({"run": r + 1, "seed": args.seed + r, "tte_m": result.tte, "vte_mps": result.vte,
@@ -257,10 +303,13 @@ def run(args: argparse.Namespace) -> int:
     if args.plot is not None:
         _plot(runs, cfg, args.plot)
     summary = {"command": "eval closed-loop", "controller": args.controller, "plant": args.plant,
-               "terrain": args.terrain, "speed": args.speed, "seconds": args.seconds, "runs": rows,
+               "terrain": args.terrain, "speed": args.speed, "seconds": args.seconds, "selection": args.selection,
+               "dbm_params": runs[0].dbm_params, "dbm_params_source": runs[0].dbm_params_source, "runs": rows,
                "tte_mean_m": float(np.mean([r.tte for r in runs])), "vte_mean_mps": float(np.mean([r.vte for r in runs])),
                "plot": str(args.plot) if args.plot else None}
     text = format_table(rows, ["run", "seed", "tte_m", "vte_mps", "solve_ms_p50"]) + \
         f"\n\nmean TTE {summary['tte_mean_m']:.4f} m, mean VTE {summary['vte_mean_mps']:.4f} m/s"
+    if summary["dbm_params"] is not None:
+        text += f"\nDBM parameters: {summary['dbm_params']} ({summary['dbm_params_source']})"
     emit(summary, as_json=args.json, text=text)
     return 0
