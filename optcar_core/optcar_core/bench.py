@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from .control.dynamics import ATTENTION
+from .control.mppi import SELECTIONS
 from .dynamics import dbm, plant
 from .dynamics.terrain import load_terrain
 from .summary import emit, format_table, progress
@@ -316,7 +317,8 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
                checkpoint: str | None = None, warmup: int = 10, compile_model: bool = False,
                cuda_graph: bool = False, bf16: bool = False, profile: str | None = None,
                plan_rollout: bool = True, kernel: bool | None = None,
-               sample_chunk: int | None = None, attention: str = "auto") -> dict[str, object]:
+               sample_chunk: int | None = None, attention: str = "auto",
+               selection: str = "weighted") -> dict[str, object]:
     """Latency of whole MPPI steps (sampling, rollout, cost, update, reading the action back) and,
     interleaved with them (one of each per round), of the yardsticks: the bare rollout-model forward
     for the same K x N batch (eager, fp32; and replayed from a CUDA graph when ``cuda_graph``) and,
@@ -330,7 +332,8 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     (device kernels on CUDA) per step and the ten that take the most time. ``kernel`` is
     ``DBMDynamics``' choice of the fused Triton rollout (None: wherever it runs, i.e. on CUDA).
     ``sample_chunk`` is ``FKDDynamics``' samples per network pass (None: its per-device default), and
-    ``attention`` its attention kernel (the eager yardstick keeps torch's choice).
+    ``attention`` its attention kernel (the eager yardstick keeps torch's choice). ``selection`` is
+    ``MPPIConfig.selection`` (the weighted mean of the samples, or the lowest-cost sample).
     """
     import dataclasses
 
@@ -378,7 +381,7 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     cost = TrackingCost(path, dataclasses.replace(TrackingCostConfig(), v_ref=4.0, horizon=horizon), device=dev,
                         dtype=dtype, compile=compile_model)
     config = MPPIConfig(samples=samples, horizon=horizon, compile=compile_model, cuda_graph=cuda_graph,
-                        plan_rollout=plan_rollout)
+                        plan_rollout=plan_rollout, selection=selection)
     controller = MPPI(config, dynamics, cost, device=dev, dtype=dtype)
     built_s = time.perf_counter() - began
     print(f"bench mppi: {model} built (compiled: {compile_model}) in {built_s:.1f} s", file=sys.stderr, flush=True)
@@ -434,7 +437,7 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     f50, f99 = _percentiles(forward_ms)
     result: dict[str, object] = {
         "benchmark": "mppi", "model": model, "weights": source, "device": str(dev), "compile": compile_model,
-        "cuda_graph": cuda_graph, "bf16": bf16, "plan_rollout": plan_rollout,
+        "cuda_graph": cuda_graph, "bf16": bf16, "plan_rollout": plan_rollout, "selection": selection,
         "dbm_kernel": bool(getattr(dynamics, "kernel", False)), "sample_chunk": getattr(dynamics, "sample_chunk", None),
         "attention": getattr(dynamics, "attention", None),
         "samples": samples, "horizon": horizon, "steps": steps,
@@ -536,6 +539,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mp.add_argument("--attention", default="auto", choices=list(ATTENTION),
                     help="FKD: the attention kernel (math: matmuls and a softmax that inductor can fuse; "
                          "default: torch's choice)")
+    mp.add_argument("--selection", default=SELECTIONS[0], choices=SELECTIONS,
+                    help="MPPI's new plan: the cost-weighted mean of the samples, or the lowest-cost sample")
     _add_speed_flags(mp)
     mp.add_argument("--json", action="store_true", help="print the summary as one JSON object (last stdout line)")
     bg = sub.add_parser("bag", help="bag -> corpus conversion speed (hours of odometry per minute)")
@@ -599,7 +604,7 @@ def run(args: argparse.Namespace) -> int:
                             steps=args.steps, checkpoint=args.checkpoint, compile_model=args.compile,
                             cuda_graph=args.cuda_graph, bf16=args.bf16, profile=args.profile,
                             plan_rollout=args.plan_rollout, kernel=args.kernel, sample_chunk=args.sample_chunk,
-                            attention=args.attention)
+                            attention=args.attention, selection=args.selection)
         text = "\n".join(f"{k}: {v:.3f}" if isinstance(v, float) else f"{k}: {v}"
                          for k, v in result.items() if k != "hardware")
         emit(result, as_json=args.json, text=text)

@@ -58,6 +58,16 @@ def test_bench_mppi_json_has_the_contract_fields(model):
     assert result["samples"] == 8 and result["horizon"] == 5 and result["steps"] >= 200
     assert 0 < result["p50_ms"] <= result["p99_ms"]
     assert result["attention"] == (None if model == "dbm" else "auto")
+    assert result["selection"] == "weighted"
+
+
+def test_bench_mppi_times_the_best_sample_selection():
+    out = run_optcar("bench", "mppi", "--model", "dbm", "--samples", "8", "--horizon", "5", "--selection", "best",
+                     "--json")
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["selection"] == "best" and 0 < result["p50_ms"] <= result["p99_ms"]
+    out = run_optcar("bench", "mppi", "--selection", "median", check=False)
+    assert out.returncode == 2 and "--selection" in out.stderr
 
 
 def test_bench_mppi_profile_counts_the_ops_of_a_step(tmp_path):
