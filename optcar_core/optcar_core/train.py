@@ -271,11 +271,14 @@ def _plot_losses(log: list[dict[str, Any]], path: Path) -> None:
 
 
 def train(cfg: TrainConfig, *, data: str | Path, out: str | Path, device: str = "auto", init: str | Path | None = None,
-          resume: bool = False, quiet: bool = False, stop_after_epochs: int | None = None) -> dict[str, Any]:
+          resume: bool = False, quiet: bool = False, stop_after_epochs: int | None = None,
+          stop_after_seconds: float | None = None) -> dict[str, Any]:
     """Train ``cfg.model`` on the corpus at ``data`` and write the checkpoint ``out``; returns the summary.
 
     ``stop_after_epochs`` ends the run early as an interruption would (the schedule still spans
-    ``cfg.epochs``), so that ``resume=True`` can continue it.
+    ``cfg.epochs``), so that ``resume=True`` can continue it. ``stop_after_seconds`` does the same at
+    the end of the last epoch that can finish within that many seconds of the loop's start (judged by
+    the epoch just run), so that a machine lent for minutes at a time trains in resumable chunks.
     """
     out = Path(out)
     ctx = _init_distributed(device if device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -408,9 +411,14 @@ def train(cfg: TrainConfig, *, data: str | Path, out: str | Path, device: str = 
             _plot_losses(log, _side(out, ".loss.png"))
         if ctx.world > 1:
             dist.barrier()
+        if stop_after_seconds is not None and epoch + 1 < last_epoch:
+            late = time.perf_counter() - started + epoch_seconds > stop_after_seconds
+            if _all_mean(torch.tensor(float(late), device=dev), ctx) > 0.0:  # every rank stops together
+                break
 
     summary = {"command": "pretrain", "arch": cfg.model.arch, "out": str(out), "parameters": parameter_count(model),
-               "epochs": cfg.epochs, "resumed_from_epoch": start_epoch if resume else None,
+               "epochs": cfg.epochs, "epochs_done": log[-1]["epoch"] if log else 0,
+               "resumed_from_epoch": start_epoch if resume else None,
                "train_windows": len(train_index), "val_windows": len(val_index), "world_size": ctx.world,
                "device": str(dev), "data_path": "resident" if resident else "memory-mapped",
                "seconds": time.perf_counter() - started,
@@ -435,6 +443,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        ("val-fraction", float), ("windows-per-epoch", int), ("stride", int), ("seed", int),
                        ("history", int), ("horizon", int), ("d-model", int)):
         parser.add_argument(f"--{name}", type=kind, default=None)
+    parser.add_argument("--stop-after-seconds", type=float, default=None,
+                        help="end after the last epoch that fits this many seconds; continue with --resume")
     parser.add_argument("--compile", action="store_true", help="torch.compile the model")
     parser.add_argument("--compile-mode", default=None, choices=COMPILE_MODES,
                         help="torch.compile mode (implies --compile); `optcar bench train` compares them")
@@ -460,7 +470,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    summary = train(cfg, data=args.data, out=args.out, device=args.device, init=args.init, resume=args.resume)
+    summary = train(cfg, data=args.data, out=args.out, device=args.device, init=args.init, resume=args.resume,
+                    stop_after_seconds=args.stop_after_seconds)
     if "RANK" in os.environ and int(os.environ["RANK"]) != 0:
         return 0
     last = summary["last"] or {}

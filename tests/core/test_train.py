@@ -64,6 +64,16 @@ def test_resume_continues_where_the_run_stopped(walk_corpus, tmp_path):
         assert_allclose(y.numpy(), x.numpy(), rtol=1e-4, atol=1e-5, err_msg=name)
 
 
+def test_a_time_budget_stops_after_whole_epochs_and_resume_finishes_the_run(walk_corpus, tmp_path):
+    out = tmp_path / "timed.pt"
+    # A budget of 0 s: the first epoch always runs, then the next would overrun it, so the run stops.
+    summary = train(config(epochs=3), data=walk_corpus, out=out, device="cpu", quiet=True, stop_after_seconds=0.0)
+    assert summary["epochs_done"] == 1 and load_checkpoint(out)[1]["epochs"] == 1
+    summary = train(config(epochs=3), data=walk_corpus, out=out, device="cpu", quiet=True, resume=True,
+                    stop_after_seconds=1e6)
+    assert summary["resumed_from_epoch"] == 1 and summary["epochs_done"] == 3
+
+
 def test_resume_without_a_run_is_a_clear_error(walk_corpus, tmp_path):
     with pytest.raises(ValueError, match="nothing to resume"):
         train(config(), data=walk_corpus, out=tmp_path / "none.pt", device="cpu", quiet=True, resume=True)
