@@ -27,10 +27,11 @@ mppi_controller:
   ros__parameters:
     trigger: history            # sim: one step per history message (lockstep)
     model: dbm
-    sysid: "plant:road"         # the plant's linearised DBM on the terrain
+    sysid: "plant:road"         # the plant's linearised DBM on the terrain (an oracle); optcar sysid's params.yaml
+    #                             gives the DBM a real team would have
     device: cpu
     delay_steps: 4              # the plant's 2-step transport delay + its 50 ms servo lag (about 2 steps)
-    mppi: {samples: 600, horizon: 50}
+    mppi: {samples: 600, horizon: 50, selection: weighted}   # selection: weighted or best (the lowest-cost sample)
     cost: {v_ref: 4.0}
     reference: {kind: figure8, amplitude: 8.3}
 

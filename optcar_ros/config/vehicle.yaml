@@ -33,10 +33,14 @@ mppi_controller:
     trigger: timer              # 50 Hz on the node clock
     max_history_age: 0.1
     model: dbm                  # or the path of a checkpoint (.pt)
-    sysid: target               # DBM parameters when model is dbm
+    sysid: target               # DBM parameters when model is dbm (or ikd): a preset, or optcar sysid's params.yaml
     device: auto
     delay_steps: 4              # transport delay + servo lag, in control steps: measure it on the car
-    mppi: {samples: 600, horizon: 50, plan_rollout: false}   # ~/plan shows the nominal sample: one rollout a step fewer
+    mppi:
+      samples: 600
+      horizon: 50
+      plan_rollout: false       # ~/plan shows the nominal sample: one rollout a step fewer
+      selection: weighted       # the new plan: the cost-weighted mean of the samples, or best (the lowest-cost one)
     # compile, bf16 and mppi.cuda_graph turn on the GPU's fast paths (docs/deployment.md, "The GPU's fast paths")
     cost: {v_ref: 4.0}
     reference: {kind: figure8, amplitude: 8.3}

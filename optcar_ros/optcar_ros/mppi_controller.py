@@ -45,7 +45,8 @@ RANGES = {
 }
 DESCRIPTIONS = {
     "model": "'dbm', or a checkpoint path (.pt)",
-    "sysid": "DBM parameters: vehicle preset, YAML path, or 'plant:<terrain>'",
+    "sysid": "DBM parameters of model 'dbm' and of an IKD checkpoint's planner: vehicle preset, YAML path "
+             "(e.g. optcar sysid's output), or 'plant:<terrain>' (the plant's own linearisation, sim only)",
     "device": "torch device: cpu, cuda, cuda:N or auto",
     "history": "M: history steps given to the model",
     "min_history": "history steps needed before driving",
@@ -55,6 +56,7 @@ DESCRIPTIONS = {
     "bf16": "run an FKD network under bf16 autocast (CUDA, or a CPU with bf16 matrix units)",
     "mppi.samples": "K: sampled action sequences",
     "mppi.horizon": "N: horizon steps",
+    "mppi.selection": "the new plan: 'weighted' (cost-weighted mean of the samples) or 'best' (lowest-cost sample)",
     "cost.v_ref": "reference speed [m/s]",
     "reference.kind": "'figure8' or 'topic' (/optcar/reference)",
     "reference.amplitude": "figure-8 amplitude A [m]",

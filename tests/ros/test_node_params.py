@@ -129,6 +129,8 @@ def test_optional_and_tuple_fields_round_trip_through_their_sentinels():
     ("mppi_controller:\n  ros__parameters:\n    mppi: {samples: 1}\n", MppiControllerNode,
      "'mppi.samples' (given 1)", "range [2, 1000000]"),
     ("mppi_controller:\n  ros__parameters:\n    trigger: clock\n", MppiControllerNode, "'trigger'", "'clock'"),
+    ("mppi_controller:\n  ros__parameters:\n    mppi: {selection: median}\n", MppiControllerNode,
+     "MPPIConfig.selection", "must be one of weighted, best, got 'median'"),
 ])
 def test_a_bad_parameters_file_fails_in_the_constructor_naming_the_parameter(params_file, text, cls, name, why):
     with ros_context(params_file(text)) as make:
@@ -195,5 +197,29 @@ def test_the_cars_parameters_file_is_accepted_by_every_node_it_configures():
         assert controller.get_parameter("trigger").value == "timer"
         assert controller.get_parameter("mppi.plan_rollout").value is False
         assert controller.runtime.mppi.config.plan_rollout is False
+        assert controller.get_parameter("mppi.selection").value == "weighted"
+        assert controller.runtime.mppi.config.selection == "weighted"
         pwm = make(PwmOutputNode, parameter_overrides=[Parameter("backend", value="topic")])
         assert pwm.mode == "drive"
+
+
+def test_the_controller_takes_a_sysid_params_file_and_the_best_selection(params_file, tmp_path):
+    """``sysid: <optcar sysid's params.yaml>`` is the controller's DBM, and ``mppi.selection: best`` reaches
+    MPPI; a missing params file stops the node at start-up with the file named."""
+    from optcar_core.dynamics import dbm
+
+    identified = dataclasses.replace(dbm.load_params("target"), cornering_stiffness_rear=321.0)
+    path = tmp_path / "road.yaml"
+    dbm.save_params(identified, path, header="optcar sysid (a test stand-in)")
+    small = "mppi: {samples: 16, horizon: 10, selection: best}\n"
+    text = f"mppi_controller:\n  ros__parameters:\n    sysid: '{path}'\n    {small}"
+    with ros_context(params_file(text)) as make:
+        controller = make(MppiControllerNode)
+        assert controller.get_parameter("mppi.selection").value == "best"
+        assert controller.runtime.mppi.config.selection == "best"
+        assert controller.runtime.mppi.dynamics.inner.params == identified
+    missing = tmp_path / "nosuch.yaml"
+    text = f"mppi_controller:\n  ros__parameters:\n    sysid: '{missing}'\n    {small}"
+    with ros_context(params_file(text)) as make:
+        with pytest.raises(ValueError, match=r"ControllerConfig.sysid .*nosuch\.yaml: cannot read DBMParams file"):
+            make(MppiControllerNode)

@@ -3,9 +3,10 @@
 ``ControllerRuntime`` builds MPPI (``control.mppi``) with the paper's tracking cost (``control.cost``)
 against a reference, and one rollout model, as ``eval.closed_loop`` does:
 
-- ``model = "dbm"``: the DBM with the parameters named by ``sysid`` (a vehicle preset, a YAML path, or
-  ``"plant:<terrain>"`` for the terrain plant's linearisation on that terrain, what ``eval.closed_loop``
-  gives its DBM controller);
+- ``model = "dbm"``: the DBM with the parameters named by ``sysid``: a vehicle preset, a YAML path (the
+  ``params.yaml`` that ``optcar sysid`` writes: the identified DBM, what the car and the baselines
+  should use), or ``"plant:<terrain>"`` for the terrain plant's own linearisation on that terrain (an
+  oracle of the simulation, what ``eval.closed_loop`` gives its DBM controller without ``dbm_params``);
 - a checkpoint path of arch optcar, anycar or nocontext: that FKD model;
 - a checkpoint path of arch ikd: DBM-MPPI (``sysid``) plans, and the IKD model inverts the planned
   states into the command (appendix D). The command is clipped to the MPPI action box.
@@ -106,7 +107,7 @@ class ControllerConfig:
     nested records: ``mppi.samples``, ``cost.v_ref``, ``reference.kind``)."""
 
     model: str = "dbm"                # "dbm", or a checkpoint path (.pt) of arch optcar/anycar/nocontext/ikd
-    sysid: str = "target"             # DBM parameters: vehicle preset, YAML path or "plant:<terrain>"
+    sysid: str = "target"             # DBM parameters: vehicle preset, YAML path (optcar sysid's) or "plant:<terrain>"
     device: str = "cpu"               # torch device, or "auto" (CUDA when available)
     history: int = 250                # M given to FKD models (capped at the checkpoint's history)
     min_history: int | None = None    # rows needed before driving; None: M for a model with a history, else 1

@@ -261,6 +261,37 @@ def test_bad_config_names_the_field():
         ControllerRuntime(config(device="tpu:0"))
 
 
+def test_sysid_takes_the_params_file_that_optcar_sysid_writes(tmp_path):
+    """``sysid: <params.yaml>`` (what ``optcar sysid --out`` writes with ``dbm.save_params``) is the DBM of
+    model "dbm", in place of a preset or the plant's linearisation; a missing or broken file names itself."""
+    from optcar_core.dynamics import dbm
+
+    target = dbm.load_params("target")
+    identified = dataclasses.replace(target, cornering_stiffness_front=123.0, drive_constant=17.5)
+    path = tmp_path / "road.yaml"
+    dbm.save_params(identified, path, header="optcar sysid (a test stand-in)")
+    rt = ControllerRuntime(config(sysid=str(path)))
+    assert rt.mppi.dynamics.inner.params == identified != target
+    # the file's model is the one MPPI rolls out: the same step plans another trajectory than the preset's
+    plan = rt.step(**history(250)).plan
+    assert not np.allclose(plan, ControllerRuntime(config()).step(**history(250)).plan)
+    with pytest.raises(ConfigError, match=r"ControllerConfig.sysid .*nosuch\.yaml: cannot read"):
+        ControllerRuntime(config(sysid=str(tmp_path / "nosuch.yaml")))
+    (tmp_path / "broken.yaml").write_text(path.read_text().replace("mass:", "mas:"))
+    with pytest.raises(ConfigError, match=r"broken\.yaml: unknown field\(s\) mas"):
+        ControllerRuntime(config(sysid=str(tmp_path / "broken.yaml")))
+
+
+def test_selection_reaches_mppi():
+    assert ControllerRuntime(config()).mppi.config.selection == "weighted"
+    best = ControllerRuntime(ControllerConfig(mppi=dataclasses.replace(MPPI_SMALL, selection="best")))
+    assert best.mppi.config.selection == "best"
+    out = best.step(**history(250), want_rollouts=True)
+    assert out.level is Level.OK
+    with pytest.raises(ConfigError, match="MPPIConfig.selection must be one of weighted, best"):
+        ControllerConfig.from_mapping({"mppi.selection": "median"})
+
+
 def test_cost_horizon_and_dt_follow_mppi():
     rt = ControllerRuntime(ControllerConfig(mppi=MPPI_SMALL, cost=TrackingCostConfig(horizon=50, v_ref=3.0)))
     assert rt.mppi.cost.config.horizon == N and rt.mppi.cost.config.v_ref == 3.0
