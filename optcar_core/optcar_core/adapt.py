@@ -285,8 +285,13 @@ def _stage_synth(sysid_out: dict[str, Any], out: Path, cfg: AdaptConfig, history
     return {"corpus": str(out / "synth"), "windows": summary["windows"], "coverage": summary["coverage"]}, []
 
 
+class _Unfinished(Exception):
+    """The fine-tuning stopped at its time budget; run the chain again to continue it."""
+
+
 def _stage_finetune(datasets: dict[str, Any], synth_out: dict[str, Any] | None, init: Path, out: Path,
-                    cfg: AdaptConfig, device: str, quiet: bool) -> tuple[dict[str, Any], list[str]]:
+                    cfg: AdaptConfig, device: str, quiet: bool,
+                    stop_after_seconds: float | None = None) -> tuple[dict[str, Any], list[str]]:
     from .finetune import RECIPES, finetune
 
     recipe = RECIPES[cfg.recipe]
@@ -311,7 +316,9 @@ def _stage_finetune(datasets: dict[str, Any], synth_out: dict[str, Any] | None, 
     resume = model.is_file() and model.with_name(model.name + ".train-state.pt").is_file()
     _say(f"finetune: recipe {recipe_name} on {len(data)} corpus(es){' (resuming)' if resume else ''}", quiet)
     summary = finetune(init=init, data=data, out=model, recipe=recipe_name, overrides=overrides, resume=resume,
-                       device=device, quiet=quiet)
+                       device=device, quiet=quiet, stop_after_seconds=stop_after_seconds)
+    if summary["train"]["epochs_done"] < summary["config"]["epochs"]:
+        raise _Unfinished(f"finetune: {summary['train']['epochs_done']} of {summary['config']['epochs']} epochs")
     return {"model": str(model), "recipe": recipe_name, "data": data, "summary": summary}, warnings
 
 
@@ -409,8 +416,13 @@ def _markdown(datasets, sysid_out, synth_out, ft, init, evaluation, cfg: AdaptCo
 
 
 def adapt(*, bags: str | os.PathLike, init: str | os.PathLike, out: str | os.PathLike,
-          config: AdaptConfig = AdaptConfig(), device: str = "auto", quiet: bool = False) -> dict[str, Any]:
-    """Run (or continue) the chain; returns the summary with each stage's result and all warnings."""
+          config: AdaptConfig = AdaptConfig(), device: str = "auto", quiet: bool = False,
+          stop_after_seconds: float | None = None) -> dict[str, Any]:
+    """Run (or continue) the chain; returns the summary with each stage's result and all warnings.
+
+    ``stop_after_seconds`` bounds the fine-tuning (whole epochs, as in ``train.train``). When it ends
+    the fine-tuning early, the summary has ``finished: False`` and no report; run again to continue.
+    """
     from .finetune import RECIPES
     from .models.checkpoint import load_checkpoint
 
@@ -440,10 +452,17 @@ def adapt(*, bags: str | os.PathLike, init: str | os.PathLike, out: str | os.Pat
     synth_out = None
     if RECIPES[config.recipe].uses_synthetic:
         synth_out = stage("synth", _stage_synth, sysid_out, out, config, history, horizon, quiet)
-    ft = stage("finetune", _stage_finetune, datasets, synth_out, init, out, config, device, quiet)
+    try:
+        ft = stage("finetune", _stage_finetune, datasets, synth_out, init, out, config, device, quiet,
+                   None if stop_after_seconds is None else stop_after_seconds - (time.perf_counter() - started))
+    except _Unfinished as exc:
+        _say(f"{exc}: stopped at the time budget; run again to continue", quiet)
+        return {"command": "adapt", "out": str(out), "finished": False, "model": str(out / "model.pt"),
+                "warnings": state.data["warnings"], "elapsed_s": time.perf_counter() - started,
+                "stages": {k: k in state.data["stages"] for k in STAGES}}
     report = stage("report", lambda: _stage_report(datasets, sysid_out, synth_out, ft, init, out, config, device,
                                                    quiet, list(state.data["warnings"])))
-    return {"command": "adapt", "out": str(out), "recipe": ft["recipe"], "model": ft["model"],
+    return {"command": "adapt", "out": str(out), "finished": True, "recipe": ft["recipe"], "model": ft["model"],
             "report": report["report"], "terrains": sorted(datasets["terrains"]), "open_loop": report["open_loop"],
             "warnings": state.data["warnings"], "elapsed_s": time.perf_counter() - started,
             "stages": {k: k in state.data["stages"] for k in STAGES}}
@@ -468,6 +487,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, default=None)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="auto")
+    parser.add_argument("--stop-after-seconds", type=float, default=None,
+                        help="end the fine-tuning after the last whole epoch that fits; run again to continue")
     parser.add_argument("--quiet", action="store_true", help="no progress output")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
@@ -477,7 +498,10 @@ def run(args: argparse.Namespace) -> int:
                          synth_windows=args.synth_windows, epochs=args.epochs,
                          windows_per_epoch=args.windows_per_epoch, batch_size=args.batch_size, seed=args.seed)
     summary = adapt(bags=args.bags, init=args.init, out=args.out, config=config, device=args.device,
-                    quiet=args.quiet or args.json)
+                    quiet=args.quiet or args.json, stop_after_seconds=args.stop_after_seconds)
+    if not summary["finished"]:
+        emit(summary, as_json=args.json, text=f"adapt: stopped at the time budget; run again to continue ({args.out})")
+        return 0
     rows = []
     for name, r in (summary["open_loop"] or {}).items():
         rows.append({"model": name, **{k: f"{v:.4g}" for k, v in r["overall"].items()

@@ -389,12 +389,13 @@ def _change(before: Mapping[str, float], after: Mapping[str, float]) -> dict[str
 def finetune(*, init: str | os.PathLike, data: str | os.PathLike | Sequence[str | os.PathLike],
              out: str | os.PathLike, recipe: str | Recipe = "ft-rs", overrides: Mapping[str, Any] | None = None,
              resume: bool = False, device: str = "auto", quiet: bool = False,
-             config: str | os.PathLike | None = None, stop_after_epochs: int | None = None) -> dict[str, Any]:
+             config: str | os.PathLike | None = None, stop_after_epochs: int | None = None,
+             stop_after_seconds: float | None = None) -> dict[str, Any]:
     """Fine-tune the checkpoint ``init`` on the corpora ``data`` with ``recipe``; write ``out``; return the summary.
 
     ``overrides`` are ``TrainConfig`` fields (``epochs``, ``lr``, ``batch_size``, ...) over the
     recipe's defaults and the ``config`` YAML. ``resume`` continues an interrupted run of ``out``
-    (``stop_after_epochs`` interrupts one, as in ``train.train``). Raises ``FinetuneError``
+    (``stop_after_epochs`` and ``stop_after_seconds`` interrupt one, as in ``train.train``). Raises ``FinetuneError``
     (a ``ValueError``) naming the directory or file and the recipe when the data or the init
     checkpoint do not fit the recipe.
     """
@@ -439,7 +440,7 @@ def finetune(*, init: str | os.PathLike, data: str | os.PathLike | Sequence[str 
     val = _val_index(corpus, cfg)
     before = _held_out(init_model, corpus, val, cfg, dev)
     trained = train(cfg, data=corpus.path, out=out, device=device, init=init, resume=resume, quiet=quiet,
-                    stop_after_epochs=stop_after_epochs)
+                    stop_after_epochs=stop_after_epochs, stop_after_seconds=stop_after_seconds)
     last = trained["last"] or {}
     after = {k: last[k] for k in before if k in last}
     if not before:

@@ -160,3 +160,18 @@ def test_the_holdout_gap_covers_every_piece_that_shares_states():
     assert list(train) == list(range(7)) and list(held) == [8, 9]
     assert holdout_split(np.arange(3), holdout=0.2, steps=500, span=300) is None  # 1 held + 2 dropped leaves 0
     assert holdout_split(np.arange(2), holdout=0.2, steps=500, span=300) is None  # nothing rounds to held out
+
+
+def test_a_time_budget_ends_the_fine_tune_unfinished_and_a_rerun_completes_it(toy, tmp_path):
+    _, bags, init = toy
+    out = tmp_path / "timed"
+    config = adapt.AdaptConfig(recipe="ft-r", epochs=2, batch_size=256)
+    # A budget of 0 s: one whole epoch runs, then the chain stops without a report.
+    summary = adapt.adapt(bags=bags, init=init, out=out, config=config, device="cpu", quiet=True,
+                          stop_after_seconds=0.0)
+    assert summary["finished"] is False and not (out / "report.md").exists()
+    assert load_checkpoint(out / "model.pt")[1]["epochs"] == 1
+    assert "finetune" not in json.loads((out / "adapt.json").read_text())["stages"]
+    summary = adapt.adapt(bags=bags, init=init, out=out, config=config, device="cpu", quiet=True)
+    assert summary["finished"] is True and load_checkpoint(out / "model.pt")[1]["epochs"] == 2
+    assert (out / "report.md").is_file()
