@@ -1,11 +1,16 @@
 """rosbag2 bags of the stack's topics: read (MCAP or sqlite3) and write (MCAP), without a ROS install.
 
-Reading goes through rosbags (``AnyReader``) for complete bags. An MCAP file that rosbags cannot
-open (cut off by a crash or a full disk, so without its summary and footer, or a bag directory
-without ``metadata.yaml``) is read record by record with the ``mcap`` stream reader up to the
-first unreadable byte; what was lost is recorded in ``Bag.problems``. Messages are deserialised
-with the shared rosbags ROS 2 Jazzy typestore (``typestore()``), and the writer takes its schema
-text from the same typestore, so ``ros2 bag``, Foxglove and mcap-ros2-support read the bags.
+Every MCAP file is checked first (``mcap_files.scan_mcap``: each chunk decompressed and its CRC
+verified). A whole, undamaged bag directory is then read through rosbags (``AnyReader``). A file
+that is damaged (a chunk that fails its CRC, a truncated file: a crash or a full disk leaves no
+summary and footer), a bare ``.mcap`` file, or a bag directory without ``metadata.yaml`` is read
+record by record with the ``mcap`` stream reader instead, skipping what is damaged: each damaged
+chunk's messages are lost, the other chunks are read, and a truncated file is read up to the first
+unreadable byte. What was lost is in ``Bag.damage`` (``mcap_files.Damage``: which file, which chunk,
+which log-time span, how many messages of which topic) and, as one line each, in ``Bag.problems``.
+Messages are deserialised with the shared rosbags ROS 2 Jazzy typestore (``typestore()``); the
+writer takes its schema text from the same typestore and writes chunk CRCs, so ``ros2 bag``,
+Foxglove and mcap-ros2-support read the bags, and damage to them is found.
 
 Names: ``t_ns`` is a message's bag (log) time in integer ns; a *stamp* is a ``header.stamp`` in
 seconds (float). No ROS import here.
@@ -21,10 +26,12 @@ from typing import Any, Iterator, NamedTuple
 
 import numpy as np
 
+from .mcap_files import Damage, McapScan, rosbag2_writer, scan_mcap
 from .state import STATE_DIM
 
 __all__ = [
     "BagError",
+    "Damage",
     "read_custom_data",
     "TopicInfo",
     "STACK_TOPICS",
@@ -63,7 +70,15 @@ STACK_TOPICS: dict[str, str] = {
 
 
 class BagError(ValueError):
-    """A bag cannot give what was asked; the message names the bag path and the topic or field."""
+    """A bag cannot give what was asked; the message names the bag path and the topic or field.
+
+    ``problems``: the lines behind it, when there are several (each naming its bag), for the caller
+    to print before the one-line message.
+    """
+
+    def __init__(self, message: str, *, problems: tuple[str, ...] | list[str] = ()):
+        super().__init__(message)
+        self.problems: tuple[str, ...] = tuple(problems)
 
 
 class TopicInfo(NamedTuple):
@@ -104,6 +119,7 @@ class _RosbagsSource(_Source):
     def __init__(self, path: Path):
         from rosbags.highlevel import AnyReader
 
+        self._path = path
         self._reader = AnyReader([path], default_typestore=typestore())
         self._reader.open()
         counts: dict[str, list] = {}
@@ -114,63 +130,67 @@ class _RosbagsSource(_Source):
 
     def raw(self, topic: str) -> Iterator[tuple[int, bytes]]:
         conns = [c for c in self._reader.connections if c.topic == topic]
-        for _, t_ns, data in self._reader.messages(connections=conns):
-            yield int(t_ns), data
+        try:
+            for _, t_ns, data in self._reader.messages(connections=conns):
+                yield int(t_ns), data
+        except Exception as exc:  # noqa: BLE001 - rosbags' errors are of several kinds; the files were checked
+            raise BagError(f"bag {self._path}: topic {topic}: rosbags cannot read it "
+                           f"({type(exc).__name__}: {exc})") from None
 
     def close(self) -> None:
         self._reader.close()
 
 
 class _McapScanSource(_Source):
-    """Every readable message of one or more MCAP files, scanned record by record (kept in memory)."""
+    """The readable messages of one or more MCAP files, walked record by record around the damage.
 
-    def __init__(self, files: list[Path], problems: list[str]):
-        from mcap.records import Channel, Message, Schema
-        from mcap.stream_reader import StreamReader
+    One decoding pass at construction gives the topics, types and counts (and the damage); ``raw``
+    walks the files again for one topic, so memory holds one topic's messages at a time.
+    """
 
-        schemas: dict[int, str] = {}
-        self._messages: dict[str, list[tuple[int, bytes]]] = defaultdict(list)
+    def __init__(self, files: list[Path]):
+        self._files = files
+        self.scans: list[McapScan] = [scan_mcap(f, decode=True) for f in files]
         types: dict[str, str] = {}
-        for file in files:
-            channels: dict[int, str] = {}
-            read = 0
-            try:
-                with open(file, "rb") as f:
-                    for record in StreamReader(f, skip_magic=False).records:
-                        if isinstance(record, Schema):
-                            schemas[record.id] = record.name
-                        elif isinstance(record, Channel):
-                            channels[record.id] = record.topic
-                            types.setdefault(record.topic, schemas.get(record.schema_id, "?"))
-                        elif isinstance(record, Message) and record.channel_id in channels:
-                            self._messages[channels[record.channel_id]].append((int(record.log_time), record.data))
-                            read += 1
-            except Exception as exc:  # noqa: BLE001 - any decoding failure marks the end of the readable part
-                size = file.stat().st_size
-                problems.append(f"bag file {file}: truncated or damaged ({type(exc).__name__}: {exc}); "
-                                f"read the {read} messages before the damage ({size} bytes in the file)")
-        for msgs in self._messages.values():
-            msgs.sort(key=lambda m: m[0])
-        self.topics = {t: TopicInfo(t, types[t], len(self._messages.get(t, ()))) for t in sorted(types)}
+        counts: dict[str, int] = defaultdict(int)
+        for scan in self.scans:
+            for topic, msgtype in scan.topics.items():
+                types.setdefault(topic, msgtype)
+            for topic, n in scan.counts.items():
+                counts[topic] += n
+        self.topics = {t: TopicInfo(t, types[t], counts.get(t, 0)) for t in sorted(types)}
 
     def raw(self, topic: str) -> Iterator[tuple[int, bytes]]:
-        yield from self._messages.get(topic, ())
+        messages: list[tuple[int, bytes]] = []
+        for file in self._files:
+            scan_mcap(file, on_message=lambda _, t, data: messages.append((t, data)), topics={topic})
+        messages.sort(key=lambda m: m[0])
+        yield from messages
 
 
 class Bag:
     """An open bag: a rosbag2 directory (MCAP or sqlite3) or a single ``.mcap`` file.
 
-    ``topics``: topic -> ``TopicInfo``; ``problems``: what was wrong but survivable (a truncated
-    file, reordered stamps found by the readers below, ...), each naming the bag. Use as a context
-    manager or call ``close``.
+    ``topics``: topic -> ``TopicInfo``; ``damage``: what could not be read (``mcap_files.Damage``,
+    each naming its file); ``scans``: per MCAP file, what the check found (chunks, chunks without a
+    CRC, which cannot be verified, whether the file is whole); ``problems``: everything wrong but
+    survivable, one line each, naming the bag (the damage, a missing metadata.yaml, reordered stamps
+    found by the readers below, ...). Use as a context manager or call ``close``.
     """
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
         self.problems: list[str] = []
+        self.damage: list[Damage] = []
+        self.scans: list[McapScan] = []
         self._source = self._open()
         self.topics: dict[str, TopicInfo] = self._source.topics
         self.custom_data: dict[str, str] = self._read_custom_data()
+
+    @property
+    def intact(self) -> bool:
+        """Whether nothing of the bag was lost: no damage, and every MCAP file whole."""
+        return not self.damage and all(s.complete for s in self.scans)
 
     def _open(self) -> _Source:
         path = self.path
@@ -182,12 +202,17 @@ class Bag:
             return self._scan([path])
         mcaps = sorted(path.glob("*.mcap"))
         if (path / "metadata.yaml").is_file():
-            try:
-                return _RosbagsSource(path)
-            except Exception as exc:  # noqa: BLE001 - rosbags raises several kinds; fall back below
-                if not mcaps:
-                    raise BagError(f"bag {path}: cannot be read: {type(exc).__name__}: {exc}") from None
-                self.problems.append(f"bag {path}: rosbags cannot open it ({exc}); reading its MCAP files directly")
+            checks = [self._check(f) for f in mcaps]
+            if all(c.intact for c in checks):
+                try:
+                    source = _RosbagsSource(path)
+                except Exception as exc:  # noqa: BLE001 - rosbags raises several kinds; fall back below
+                    if not mcaps:
+                        raise BagError(f"bag {path}: cannot be read: {type(exc).__name__}: {exc}") from None
+                    self.problems.append(f"bag {path}: rosbags cannot open it ({exc}); reading its MCAP files directly")
+                else:
+                    self.scans = checks
+                    return source
         elif mcaps:
             self.problems.append(f"bag {path}: no metadata.yaml (the recorder did not finish); "
                                  f"reading its MCAP files directly")
@@ -195,15 +220,29 @@ class Bag:
             raise BagError(f"bag {path}: not a rosbag2 directory (no metadata.yaml and no .mcap file)")
         return self._scan(mcaps)
 
+    def _check(self, file: Path) -> McapScan:
+        try:
+            return scan_mcap(file)
+        except OSError as exc:
+            raise BagError(f"bag {self.path}: file {file} cannot be read: {exc}") from None
+
+    def _scan(self, files: list[Path]) -> _Source:
+        try:
+            source = _McapScanSource(files)
+        except OSError as exc:
+            raise BagError(f"bag {self.path}: cannot be read: {exc}") from None
+        self.scans = source.scans
+        for scan in source.scans:
+            self.damage += scan.damage
+        self.problems += [d.describe() for d in self.damage]
+        return source
+
     def _read_custom_data(self) -> dict[str, str]:
         try:
             return read_custom_data(self.path)
         except BagError as exc:
             self.problems.append(f"{exc}; no custom_data")
             return {}
-
-    def _scan(self, files: list[Path]) -> _Source:
-        return _McapScanSource(files, self.problems)
 
     def close(self) -> None:
         self._source.close()
@@ -237,19 +276,38 @@ class Bag:
 
     def messages(self, topic: str, *, msgtype: str | None = None) -> Iterator[tuple[int, Any]]:
         """``(t_ns, deserialised message)`` of ``topic`` in log-time order; ``BagError`` if the topic is
-        missing, empty or of another type than ``msgtype``, or a message does not deserialise."""
+        missing, empty or of another type than ``msgtype``, or no message of it deserialises.
+
+        A message that does not deserialise (damage that no CRC caught) is skipped; once the topic is
+        read through, the skipped ones are a ``Damage`` of kind ``messages`` and a problem line.
+        """
         info = self.info(topic, msgtype=msgtype)
         deserialize = typestore().deserialize_cdr
         if info.msgtype not in typestore().fielddefs:
             raise BagError(f"bag {self.path}: topic {topic} has type {info.msgtype}, "
                            f"which is not in the ROS 2 Jazzy typestore")
+        bad: list[int] = []
+        first_error = ""
+        good = 0
         for t_ns, data in self._source.raw(topic):
             try:
                 msg = deserialize(data, info.msgtype)
             except Exception as exc:  # noqa: BLE001
-                raise BagError(f"bag {self.path}: topic {topic}: a message at t = {t_ns} ns does not "
-                               f"deserialise as {info.msgtype}: {exc}") from None
+                bad.append(t_ns)
+                first_error = first_error or f"{type(exc).__name__}: {exc}"
+                continue
+            good += 1
             yield t_ns, msg
+        if bad:
+            damage = Damage(str(self.path), "messages",
+                            f"topic {topic}: {len(bad)} messages do not deserialise as {info.msgtype} "
+                            f"(first at t = {bad[0]} ns: {first_error})",
+                            start_ns=min(bad), end_ns=max(bad), messages={topic: len(bad)})
+            self.damage.append(damage)
+            self.problems.append(damage.describe())
+            if not good:
+                raise BagError(f"bag {self.path}: topic {topic}: no message deserialises as {info.msgtype} "
+                               f"({first_error})")
 
 
 def read_custom_data(path: str | os.PathLike) -> dict[str, str]:
@@ -286,7 +344,8 @@ def open_bag(path: str | os.PathLike) -> Bag:
 
 
 class BagWriter:
-    """Writes a new rosbag2 MCAP bag directory ``path`` (optionally zstd-compressed chunks).
+    """Writes a new rosbag2 MCAP bag directory ``path`` (optionally zstd-compressed chunks, each with its
+    CRC: ``mcap_files.rosbag2_writer``).
 
     ``add(topic, msgtype, t_ns, msg)`` takes typestore message objects (``typestore().types[msgtype]``);
     each topic's first message fixes its type. ``close`` writes the summary and ``metadata.yaml``.
@@ -296,13 +355,12 @@ class BagWriter:
 
     def __init__(self, path: str | os.PathLike, *, compression: bool = False,
                  custom_data: dict[str, str] | None = None):
-        from rosbags.rosbag2 import Writer
-        from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
+        from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
 
         self.path = Path(path)
         if self.path.exists():
             raise FileExistsError(f"bag {self.path} exists already; BagWriter writes a new bag")
-        self._writer = Writer(self.path, version=Writer.VERSION_LATEST, storage_plugin=StoragePlugin.MCAP)
+        self._writer = rosbag2_writer(self.path)
         if compression:
             self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         for key, value in (custom_data or {}).items():

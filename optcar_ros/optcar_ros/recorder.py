@@ -1,4 +1,5 @@
-"""rosbag2 MCAP recording over DDS, without rosbag2: rclpy raw subscriptions into a rosbags Writer.
+"""rosbag2 MCAP recording over DDS, without rosbag2: rclpy raw subscriptions into a rosbags Writer
+whose chunks carry their CRC (``optcar_core.mcap_files.rosbag2_writer``), so damage is found on reading.
 
 A raw subscription hands over the CDR bytes exactly as they came off the wire, which is what rosbag2
 stores, so messages are written without a deserialise/serialise round trip. Each topic becomes one
@@ -51,9 +52,10 @@ from rosbags.interfaces import (
     QosReliability,
     QosTime,
 )
-from rosbags.rosbag2 import Writer
-from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
+from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
 from rosbags.typesys import Stores, get_typestore
+
+from optcar_core.mcap_files import rosbag2_writer
 
 __all__ = ["BagRecorder", "CHUNK_BYTES", "DEPTH", "FLUSH_PERIOD", "POLL_PERIOD", "main", "split_path"]
 
@@ -196,7 +198,7 @@ class BagRecorder:
         path = split_path(self.path, len(self._paths))
         if path.exists():
             raise FileExistsError(f"bag directory {path} exists already; BagRecorder writes a new bag")
-        writer = Writer(path, version=Writer.VERSION_LATEST, storage_plugin=StoragePlugin.MCAP)
+        writer = rosbag2_writer(path)
         if self._compression:
             writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         writer.open()

@@ -135,6 +135,7 @@ def test_truncated_mcap_reads_the_readable_prefix(tmp_path):
     file.write_bytes(data[: len(data) // 2])
     with open_bag(tmp_path / "bag") as bag:
         assert any("truncated or damaged" in p and str(file) in p for p in bag.problems)
+        assert not bag.intact and [d.kind for d in bag.damage] == ["truncated"]
         odom = read_odometry(bag)
     # The messages before the cut: a prefix of what was written, fewer than all of them.
     k = odom.stamps.size
@@ -195,3 +196,52 @@ def test_sqlite3_bags_read_like_mcap(tmp_path):
         arrays = read_odometry(bag)
     assert_allclose(arrays.stamps, 100.0 + 0.02 * np.arange(n), atol=1e-9)
     assert_allclose(arrays.states[:, :3], states[:, :3])
+
+
+def _chunk_offsets(file):
+    """``[(record offset, offset of its compressed data, Chunk)]`` of the file's chunks."""
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    out, start = [], 0
+    with open(file, "rb") as f:
+        for record in StreamReader(f, emit_chunks=True).records:
+            if isinstance(record, Chunk):
+                out.append((start, start + 9 + 8 + 8 + 8 + 4 + 4 + len(record.compression) + 8, record))
+            start = f.tell()
+    return out
+
+
+@pytest.mark.parametrize("compression", [False, True])
+def test_a_byte_flipped_chunk_is_damage_and_the_other_chunks_are_read(tmp_path, compression):
+    n = 6000
+    stamps, states = _write(tmp_path / "bag", n=n, compression=compression)
+    (file,) = (tmp_path / "bag").glob("*.mcap")
+    found = _chunk_offsets(file)
+    offset, data_at, chunk = found[1]
+    data = bytearray(file.read_bytes())
+    data[data_at + len(chunk.data) // 3] ^= 0xFF
+    file.write_bytes(bytes(data))
+    with open_bag(tmp_path / "bag") as bag:
+        assert not bag.intact
+        (damage,) = bag.damage
+        assert (damage.kind, damage.chunk, damage.offset, damage.file) == ("chunk", 1, offset, str(file))
+        assert any(f"bag file {file}: chunk 1 (at byte {offset}" in p for p in bag.problems)
+        odom = read_odometry(bag)
+        cmds = read_commands(bag)
+    # Log time 1000 + i ns: the lost messages are exactly those of the damaged chunk's span.
+    t = 1_000 + np.arange(n)
+    kept = (t < chunk.message_start_time) | (t > chunk.message_end_time)
+    assert damage.messages["/odom"] == n - kept.sum() > 0
+    assert_allclose(odom.states, states[kept], rtol=0, atol=0)
+    assert_allclose(odom.stamps, stamps[kept], atol=1e-9)
+    assert cmds.stamps.size == n // 4 - damage.messages["/optcar/cmd"]  # (a chunk may end between a pair)
+
+
+def test_an_intact_bag_is_verified_and_read_through_rosbags(tmp_path):
+    _write(tmp_path / "bag", n=3000, compression=True)
+    with open_bag(tmp_path / "bag") as bag:
+        assert bag.intact and bag.damage == [] and bag.problems == []
+        (scan,) = bag.scans
+        assert scan.chunks >= 2 and scan.unchecked == 0 and scan.complete
+        assert type(bag._source).__name__ == "_RosbagsSource"

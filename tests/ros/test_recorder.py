@@ -18,6 +18,7 @@ from rosbags.typesys import Stores, get_typestore
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
+from optcar_core.mcap_files import scan_mcap
 from optcar_ros import convert as cv
 from optcar_ros.recorder import BagRecorder, main
 
@@ -100,6 +101,9 @@ def test_records_all_topics_and_both_readers_agree(ros, tmp_path):
     assert summary.statistics.message_count == sum(recorder.counts.values())
     schemas = {s.name: s.data for s in summary.schemas.values()}
     assert b"geometry_msgs/PoseWithCovariance pose" in schemas["nav_msgs/msg/Odometry"]  # a full msgdef
+    # Every chunk carries its CRC, so damage to the bag is found when it is read.
+    scan = scan_mcap(tmp_path / "bag" / "bag.mcap")
+    assert scan.intact and scan.chunks >= 1 and scan.unchecked == 0
 
 
 def test_records_listed_topics_once_they_appear_with_compression(ros, tmp_path):
@@ -122,6 +126,8 @@ def test_records_listed_topics_once_they_appear_with_compression(ros, tmp_path):
                                                                              [1502.0, 1398.0]]
     summary, mmsgs = _read_mcap(tmp_path / "bag")
     assert {ci.compression for ci in summary.chunk_indexes} == {"zstd"}
+    scan = scan_mcap(tmp_path / "bag" / "bag.mcap")
+    assert scan.intact and scan.unchecked == 0
     assert [m.position[0] for s, _, t, _, m in mmsgs if t == "/optcar/pwm"] == [1500.0, 1501.0, 1502.0]
 
 
@@ -299,3 +305,6 @@ def test_sigkill_leaves_a_streamable_prefix(ros, tmp_path):
             pass  # the file ends without a footer (or inside a record): the end of the readable prefix
     # everything received up to 0.8 s before the kill is in complete chunks
     assert len(got) >= 10 and got == list(np.arange(sent - len(got), sent, dtype=float))
+    # The flushed chunks carry their CRC; the bag reads as truncated, never as whole.
+    scan = scan_mcap(bag / "bag.mcap")
+    assert scan.chunks >= 1 and scan.unchecked == 0 and [d.kind for d in scan.damage] == ["truncated"]
