@@ -35,7 +35,7 @@ import os
 import re
 import shutil
 from pathlib import Path
-from typing import Any, Mapping, NamedTuple
+from typing import Any, Mapping, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -207,6 +207,12 @@ class CorpusWriter:
     what was added so far is still written, and the manifest stays ``"complete": false`` with the
     error recorded; ``open_corpus`` refuses such a corpus unless ``allow_incomplete=True``.
     ``metadata["dt"]``, if given, sets ``dt`` (default 0.02 s).
+
+    ``lost`` (JSON-serialisable records) says what of the writer's source never reached it, e.g.
+    the damaged chunks of a bag that ``optcar bag to-dataset`` read around. The final manifest then
+    has ``"complete": false`` and ``"lost"``: such a corpus was written to its end and is missing
+    only what its source lost, so ``open_corpus`` reads it (``Corpus.complete``, ``Corpus.lost``).
+    Only ``close`` writes ``lost``, so a killed writer's manifest still reads as unfinished.
     """
 
     def __init__(
@@ -216,6 +222,7 @@ class CorpusWriter:
         shard_trajectories: int = 1024,
         metadata: Mapping[str, Any] | None = None,
         overwrite: bool = False,
+        lost: Sequence[Mapping[str, Any]] = (),
     ):
         if int(shard_trajectories) != shard_trajectories or shard_trajectories < 1:
             raise ValueError(f"shard_trajectories must be a positive integer, got {shard_trajectories!r}")
@@ -226,6 +233,11 @@ class CorpusWriter:
             json.dumps(self.metadata, default=_json_default)
         except (TypeError, ValueError) as e:
             raise ValueError(f"metadata must be JSON-serialisable: {e}") from None
+        self.lost = [dict(entry) for entry in lost]
+        try:
+            json.dumps(self.lost, default=_json_default)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"lost must be JSON-serialisable records: {e}") from None
         dt = self.metadata.get("dt", DEFAULT_DT)
         if not isinstance(dt, (int, float, np.floating)) or not math.isfinite(dt) or dt <= 0:
             raise ValueError(f"metadata['dt'] must be a positive number of seconds, got {dt!r}")
@@ -426,15 +438,15 @@ class CorpusWriter:
         if (lengths < self.steps).any():  # absent when all are T: such a shard is byte-identical to before
             files[_LENGTHS] = _save(shard_dir / _LENGTHS, lengths)
         self._shards.append({"name": name, "n": int(states.shape[0]), "files": files})
-        self._write_manifest(complete=False)
+        self._write_manifest(finished=False)
 
-    def _manifest(self, *, complete: bool, error: str | None) -> dict[str, Any]:
+    def _manifest(self, *, finished: bool, error: str | None) -> dict[str, Any]:
         n = sum(s["n"] for s in self._shards)
         manifest = {
             "format": FORMAT,
             "version": VERSION,
             "created": self.created,
-            "complete": complete,
+            "complete": finished and error is None and not self.lost,
             "metadata": self.metadata,
             "steps": self.steps,
             "dt": self.dt,
@@ -447,11 +459,13 @@ class CorpusWriter:
         }
         if error is not None:
             manifest["error"] = error
+        if finished and self.lost:
+            manifest["lost"] = self.lost
         manifest["manifest_hash"] = content_hash(manifest)
         return manifest
 
-    def _write_manifest(self, *, complete: bool, error: str | None = None) -> None:
-        _write_json_atomic(self.path / MANIFEST, self._manifest(complete=complete, error=error))
+    def _write_manifest(self, *, finished: bool, error: str | None = None) -> None:
+        _write_json_atomic(self.path / MANIFEST, self._manifest(finished=finished, error=error))
 
     def close(self, *, error: str | None = None) -> str:
         """Write the buffered remainder and the final manifest; returns the ``manifest_hash``.
@@ -465,10 +479,10 @@ class CorpusWriter:
                 if self._buffered:
                     self._write_shard(self._buffered)
             except BaseException as e:
-                self._write_manifest(complete=False, error=error or f"{type(e).__name__}: {e}")
+                self._write_manifest(finished=True, error=error or f"{type(e).__name__}: {e}")
                 raise
-            self._write_manifest(complete=error is None, error=error)
-            self.manifest_hash = content_hash(self._manifest(complete=error is None, error=error))
+            self._write_manifest(finished=True, error=error)
+            self.manifest_hash = content_hash(self._manifest(finished=True, error=error))
         return self.manifest_hash
 
     @property
@@ -515,6 +529,9 @@ class Corpus:
         self.steps: int = manifest["steps"]
         self.dt: float = float(manifest["dt"])
         self.metadata: dict[str, Any] = manifest.get("metadata", {})
+        # False when the writer did not finish or its source lost data; ``lost`` says what (CorpusWriter).
+        self.complete: bool = bool(manifest.get("complete", False))
+        self.lost: list[dict[str, Any]] = list(manifest.get("lost", []))
         self.n_trajectories: int = sum(s.n for s in shards)
         self._offsets = np.array([s.offset for s in shards] + [self.n_trajectories], dtype=np.int64)
         lengths = np.concatenate([np.full(s.n, self.steps, dtype=np.int64) if s.lengths is None
@@ -686,7 +703,12 @@ def open_corpus(path: str | os.PathLike, *, verify: bool = False, allow_incomple
     if shards_meta and (not isinstance(steps, int) or steps < 2):
         raise CorpusError(f"{where}: manifest field 'steps' must be an integer >= 2, got {steps!r}")
     stored_hash = _need(manifest, "manifest_hash", str, where)
-    if not _need(manifest, "complete", bool, where) and not allow_incomplete:
+    complete = _need(manifest, "complete", bool, where)
+    lost = manifest.get("lost")
+    if lost is not None and not isinstance(lost, list):
+        raise CorpusError(f"{where}: manifest field 'lost' has the wrong type ({type(lost).__name__})")
+    unfinished = not complete and (lost is None or "error" in manifest)
+    if unfinished and not allow_incomplete:
         raise CorpusError(
             f"{where}: manifest field 'complete' is false: the writer did not finish"
             f" ({manifest.get('error', 'it was interrupted')}); pass allow_incomplete=True to read the shards it wrote"
@@ -785,6 +807,9 @@ def concat_corpora(sources: list[str | os.PathLike | Corpus] | tuple[str | os.Pa
     - The metadata records ``generator: "concat_corpora"``, ``dt`` and ``sources``: per source its
       ``path``, ``resolved`` path, ``manifest_hash``, ``n_trajectories``, ``steps`` and metadata.
 
+    - What a source lost (``Corpus.lost``) goes into the output's ``lost``, each record with its
+      ``corpus``; the output is then not ``complete`` either.
+
     Sources of different ``dt`` are an error naming both, and so is ``out`` being a source.
     Returns the written corpus, opened.
     """
@@ -806,7 +831,13 @@ def concat_corpora(sources: list[str | os.PathLike | Corpus] | tuple[str | os.Pa
                 "sources": [{"path": os.fspath(c.path), "resolved": str(c.path.resolve()),
                              "manifest_hash": c.manifest_hash, "n_trajectories": c.n_trajectories,
                              "steps": c.steps, "metadata": c.metadata} for c in corpora]}
-    with CorpusWriter(out, shard_trajectories=shard_trajectories, metadata=metadata, overwrite=overwrite) as w:
+    # What a source lost is lost from the concatenation too (an unfinished source opened with
+    # allow_incomplete=True lost its unwritten rest).
+    lost = [{"corpus": os.fspath(c.path), **entry} for c in corpora for entry in c.lost]
+    lost += [{"corpus": os.fspath(c.path), "kind": "unfinished", "detail": c.manifest.get("error", "interrupted")}
+             for c in corpora if not c.complete and not c.lost]
+    with CorpusWriter(out, shard_trajectories=shard_trajectories, metadata=metadata, overwrite=overwrite,
+                      lost=lost) as w:
         for c in corpora:
             vocab = {name: np.array(c.vocabulary(name), dtype=str) for name in c.label_names
                      if c.manifest["labels"][name]["kind"] == "string"}

@@ -225,6 +225,46 @@ def test_killed_writer_leaves_a_readable_prefix(tmp_path):
     assert c.n_trajectories == 4 and c.manifest["complete"] is False
 
 
+def test_a_source_that_lost_data_gives_a_finished_but_incomplete_corpus(tmp_path):
+    """``lost``: the writer finished, its source did not give everything. The final manifest says
+    ``complete: false`` and what was lost; the corpus reads without allow_incomplete, and the
+    data hash is that of the same arrays written without ``lost``."""
+    rng = np.random.default_rng(8)
+    s, a = batch(rng, 5)
+    lost = [{"bag": "b", "kind": "chunk", "chunk": 3, "start_ns": 1, "end_ns": 2, "messages": {"/odom": 9}}]
+    w = CorpusWriter(tmp_path / "c", shard_trajectories=2, lost=lost)
+    w.add(s, a)
+    # Until close, the manifest is that of an unfinished write, which open_corpus refuses.
+    assert "lost" not in json.loads((tmp_path / "c" / "manifest.json").read_text())
+    with pytest.raises(CorpusError, match="'complete' is false"):
+        open_corpus(tmp_path / "c")
+    w.close()
+    manifest = json.loads((tmp_path / "c" / "manifest.json").read_text())
+    assert manifest["complete"] is False and manifest["lost"] == lost and "error" not in manifest
+    c = open_corpus(tmp_path / "c", verify=True)
+    assert c.complete is False and c.lost == lost and c.n_trajectories == 5
+    with CorpusWriter(tmp_path / "whole", shard_trajectories=2) as whole:
+        whole.add(s, a)
+    assert open_corpus(tmp_path / "whole").complete is True and open_corpus(tmp_path / "whole").lost == []
+    assert whole.manifest_hash == c.manifest_hash
+    # What a source lost is lost from a concatenation too.
+    both = store.concat_corpora([tmp_path / "whole", tmp_path / "c"], tmp_path / "both")
+    assert both.complete is False and both.lost == [{"corpus": str(tmp_path / "c"), **lost[0]}]
+    with pytest.raises(ValueError, match="lost must be JSON"):
+        CorpusWriter(tmp_path / "bad", lost=[{"x": object()}])
+
+
+def test_an_error_with_lost_data_is_still_refused(tmp_path):
+    rng = np.random.default_rng(9)
+    s, a = batch(rng, 3)
+    with pytest.raises(KeyError):
+        with CorpusWriter(tmp_path / "c", lost=[{"kind": "truncated"}]) as w:
+            w.add(s, a)
+            raise KeyError("stop")
+    with pytest.raises(CorpusError, match="did not finish"):
+        open_corpus(tmp_path / "c")
+
+
 def test_add_validates_inputs(tmp_path):
     rng = np.random.default_rng(7)
     w = CorpusWriter(tmp_path / "c")
