@@ -3,8 +3,14 @@
     optcar bag to-dataset BAG... --out DIR [--terrain NAME] [--json]   recorded driving -> a training corpus
     optcar bag info BAG [--json]                                        topics, types, counts and problems
 
-Exit status: 0 when something usable was read (problems are reported on stderr and in the
-summary), 1 when nothing usable remains, 2 for bad arguments.
+Every MCAP chunk's CRC is verified. ``info`` lists each damaged chunk (file, byte offset,
+log-time span, lost messages per topic) and each truncated file; ``to-dataset`` converts what the
+intact chunks hold, names the damaged ones on stderr and records them in the corpus manifest
+(``"complete": false`` and ``"lost"``, docs/data.md).
+
+Exit status: ``info``: 0 for a whole bag, 1 when something of it is lost (damage) or it holds no
+message. ``to-dataset``: 0 when something usable was read (problems, damage included, are reported
+on stderr and in the summary), 1 when nothing usable remains. 2 for bad arguments.
 """
 
 from __future__ import annotations
@@ -38,11 +44,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def info(path: str) -> dict[str, Any]:
-    """``{"bag", "topics": [{"name", "msgtype", "count"}], "messages", "problems"}``; ``BagError`` if unreadable."""
+    """``{"bag", "topics": [{"name", "msgtype", "count"}], "messages", "intact", "files": [{"file", "bytes",
+    "chunks", "unchecked_chunks", "complete"}], "damage": [Damage.as_dict()], "problems"}``; ``BagError``
+    if unreadable. ``intact`` is false when anything was lost (``damage``)."""
     with open_bag(path) as bag:
         topics = [t._asdict() for t in bag.topics.values()]
         return {"bag": str(path), "topics": topics, "messages": sum(t["count"] for t in topics),
-                "problems": list(bag.problems)}
+                "intact": bag.intact,
+                "files": [{"file": s.file, "bytes": s.size, "chunks": s.chunks, "unchecked_chunks": s.unchecked,
+                           "complete": s.complete} for s in bag.scans],
+                "damage": [d.as_dict() for d in bag.damage], "problems": list(bag.problems)}
+
+
+def _info_text(summary: dict[str, Any]) -> str:
+    chunks = sum(f["chunks"] for f in summary["files"])
+    unchecked = sum(f["unchecked_chunks"] for f in summary["files"])
+    if not summary["files"]:
+        state = "not MCAP: no chunk to verify"
+    elif summary["intact"]:
+        state = f"intact: {chunks} chunks" + (f", {unchecked} of them without a CRC (not verifiable)"
+                                              if unchecked else ", CRCs verified")
+    else:
+        n, files = len(summary["damage"]), len(summary["files"])
+        state = (f"DAMAGED: {n} damaged part{'s' * (n != 1)} ({chunks} chunks in {files} "
+                 f"file{'s' * (files != 1)}); the counts below are what is readable")
+    return "\n".join([f"bag {summary['bag']}: {summary['messages']} messages; {state}"] +
+                     [f"  {t['name']:<32} {t['msgtype']:<40} {t['count']}" for t in summary["topics"]] +
+                     [f"  problem: {p}" for p in summary["problems"]])
 
 
 def _to_dataset_text(s: dict[str, Any]) -> str:
@@ -51,7 +79,8 @@ def _to_dataset_text(s: dict[str, Any]) -> str:
              f"bags         {s['usable_bags']} of {s['bags']} usable; {s['segments']} segments, "
              f"{s['kept_seconds']:.1f} s kept, {s['dropped_seconds']:.1f} s dropped",
              f"time         {s['elapsed_s']:.2f} s for {s['odom_messages']:,} odometry messages",
-             f"manifest     {s['manifest_hash']}"]
+             f"manifest     {s['manifest_hash']}" + ("" if s["complete"] else
+                                                        f" (complete: false: {len(s['lost'])} damaged parts of the bags lost)")]
     for r in s["reports"]:
         lines.append(f"  {r['bag']}: kept {len(r['kept'])} segments, dropped {len(r['dropped'])} spans, "
                      f"{len(r['splits'])} splits")
@@ -74,26 +103,26 @@ def _config(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
+    from .cli import print_error
     from .summary import emit
 
     if args.bag == "info":
         try:
             summary = info(args.bag_path)
         except BagError as exc:
-            print(f"optcar bag info: error: {exc}", file=sys.stderr)
+            print_error("optcar bag info", exc, args)
             return 1
-        text = "\n".join([f"bag {summary['bag']}: {summary['messages']} messages"] +
-                         [f"  {t['name']:<32} {t['msgtype']:<40} {t['count']}" for t in summary["topics"]] +
-                         [f"  problem: {p}" for p in summary["problems"]])
-        emit(summary, as_json=args.json, text=text)
-        return 0 if summary["messages"] else 1
+        emit(summary, as_json=args.json, text=_info_text(summary))
+        return 0 if summary["messages"] and summary["intact"] else 1
     from .data.from_bag import bags_to_dataset
 
     try:
         summary = bags_to_dataset(args.bags, args.out, terrain=args.terrain, config=_config(args),
                                   show_progress=not args.no_progress, overwrite=args.overwrite)
     except BagError as exc:
-        print(f"optcar bag to-dataset: error: {exc}", file=sys.stderr)
+        for p in exc.problems:
+            print(f"optcar bag to-dataset: problem: {p}", file=sys.stderr)
+        print_error("optcar bag to-dataset", exc, args)
         return 1
     for r in summary["reports"]:
         for p in r["problems"]:

@@ -24,7 +24,9 @@ its length ``L`` counts states.
 
 Everything dropped is reported with its reason and span (``ConversionReport``); a bag that cannot
 give anything (missing or mistyped topic, empty bag, ...) reports why and yields no segment. A
-truncated MCAP file is read up to the damage (``bags.Bag``).
+damaged bag gives what its intact chunks hold (``bags.Bag``: a chunk that fails its CRC is skipped,
+a truncated MCAP file is read up to the damage); what was lost is in ``ConversionReport.lost``,
+and the corpus manifest then says ``"complete": false`` and lists it under ``"lost"``.
 """
 
 from __future__ import annotations
@@ -140,7 +142,9 @@ class ConversionReport:
     grid spans left out (``short``, ``no_command``); ``splits``: ``(stamp, reason)`` where the
     odometry ingest split (``gap``, ``localisation_jump``, ``clock_jump``); ``counts``: the ingest
     counts (``IngestCounts.as_dict``) plus ``odom_messages``, ``cmd_messages``, ``windows``;
-    ``problems``: survivable and fatal problems of the bag, each naming the bag and the topic.
+    ``problems``: survivable and fatal problems of the bag, each naming the bag and the topic;
+    ``lost``: what of the bag could not be read (``mcap_files.Damage.as_dict``: file, kind, chunk,
+    byte offset, log-time span in ns, lost messages per topic, why).
     """
 
     bag: str
@@ -149,6 +153,7 @@ class ConversionReport:
     splits: list[tuple[float, str]] = field(default_factory=list)
     counts: dict[str, int] = field(default_factory=dict)
     problems: list[str] = field(default_factory=list)
+    lost: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def usable(self) -> bool:
@@ -162,6 +167,7 @@ class ConversionReport:
             "splits": [{"stamp": s, "reason": r} for s, r in self.splits],
             "counts": dict(self.counts),
             "problems": list(self.problems),
+            "lost": [dict(entry) for entry in self.lost],
         }
 
 
@@ -392,8 +398,10 @@ def bag_to_segments(bag_path: str | os.PathLike, config: ToDatasetConfig = ToDat
         except BagError as exc:
             report.problems += bag.problems
             report.problems.append(str(exc))
+            report.lost = [d.as_dict() for d in bag.damage if d.loses_data]
             return [], report
         report.problems += bag.problems
+        report.lost = [d.as_dict() for d in bag.damage if d.loses_data]
     dt = config.dt
     runs, resets, counts = resample_odometry(odom.stamps, odom.states, odom.frame_ids, odom.child_frame_ids,
                                              config.ingest, engine=config.engine)
@@ -447,7 +455,9 @@ def bags_to_dataset(bags: Iterable[str | os.PathLike], out_dir: str | os.PathLik
 
     Labels per trajectory: ``terrain`` (``terrain`` or ``"unknown"``), ``model`` (``"real"``), ``bag``
     (the bag's name), ``segment`` (its number in the whole conversion) and ``start_s`` (the first
-    state's stamp). ``BagError`` if no bag gives a segment; nothing is written then.
+    state's stamp). What the bags lost (``ConversionReport.lost``, each record with its ``bag``) goes
+    into the manifest's ``lost`` and makes it ``"complete": false``; the summary has both too.
+    ``BagError`` if no bag gives a segment; nothing is written then.
     """
     from ..summary import progress
 
@@ -460,13 +470,15 @@ def bags_to_dataset(bags: Iterable[str | os.PathLike], out_dir: str | os.PathLik
         results.append((path, *bag_to_segments(path, config)))
     reports = [r for _, _, r in results]
     if not any(segs for _, segs, _ in results):
-        raise BagError("nothing usable in " + ", ".join(map(str, bags)) + ":\n  " +
-                       "\n  ".join(p for r in reports for p in r.problems))
+        raise BagError("nothing usable in " + ", ".join(map(str, bags)) + " (the problems above say why)",
+                       problems=[p for r in reports for p in r.problems])
+    lost = [{"bag": r.bag, **entry} for r in reports for entry in r.lost]
     span = config.history + config.horizon
     metadata = {"generator": "optcar bag to-dataset", "optcar_version": __version__, "dt": config.dt,
                 "terrain": terrain or "unknown", "vehicle": "real", "bags": [str(b) for b in bags],
                 "config": record_to_mapping(config)}
-    writer = CorpusWriter(out_dir, shard_trajectories=shard_trajectories, metadata=metadata, overwrite=overwrite)
+    writer = CorpusWriter(out_dir, shard_trajectories=shard_trajectories, metadata=metadata, overwrite=overwrite,
+                          lost=lost)
     stored, number = 0, 0
     with writer:
         for path, segments, _ in results:
@@ -502,6 +514,8 @@ def bags_to_dataset(bags: Iterable[str | os.PathLike], out_dir: str | os.PathLik
         "odom_messages": odom_messages,
         "elapsed_s": elapsed,
         "manifest_hash": corpus.manifest_hash,
+        "complete": corpus.complete,
+        "lost": lost,
         "terrain": terrain or "unknown",
         "reports": [r.as_dict() for r in reports],
     }

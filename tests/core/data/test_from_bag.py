@@ -208,6 +208,7 @@ def test_cli_exit_codes_and_json(tmp_path, capsys):
     assert main(["bag", "info", str(good), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert {t["name"]: t["count"] for t in info["topics"]} == {"/odom": 2200, "/optcar/cmd": 580}
+    assert info["intact"] is True and info["damage"] == []
 
 
 @pytest.mark.parametrize("rate", [20.0, 400.0])
@@ -241,3 +242,93 @@ def test_any_rate_and_the_vectorized_engine_equals_the_ingest(rate):
         assert_allclose(ra.states, rb.states, rtol=0, atol=1e-12)
     # 12 s of odometry: most of its 600 grid steps are emitted (the splits cost a few each).
     assert 0.8 * 600 < sum(r.k.size for r in a_runs) <= 600
+
+
+def _write_long_drive(path, seconds=40):
+    """``seconds`` of 200 Hz odometry from 10 s and 50 Hz commands (log time = stamp): seven MCAP
+    chunks of 1 MiB for 40 s."""
+    t = 10.0 + 0.005 * np.arange(int(seconds * 200))
+    records = [(x, "/odom", ODOM, odometry_msg(x, _state(x))) for x in t]
+    records += [(k * 0.02 + 0.007, "/optcar/cmd", CMD, command_msg(k * 0.02 + 0.007, 0.01 * k, -0.001 * k))
+                for k in range(500, 500 + seconds * 50)]
+    return _write_records(path, records)
+
+
+def _flip_chunk(bag, number):
+    """Flip a byte in the middle of chunk ``number``'s compressed data; returns the chunk's header."""
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    (file,) = bag.glob("*.mcap")
+    found, start = [], 0
+    with open(file, "rb") as f:
+        for record in StreamReader(f, emit_chunks=True).records:
+            if isinstance(record, Chunk):
+                found.append((start + 9 + 8 + 8 + 8 + 4 + 4 + len(record.compression) + 8, record))
+            start = f.tell()
+    data_at, chunk = found[number]
+    data = bytearray(file.read_bytes())
+    data[data_at + len(chunk.data) // 2] ^= 0xFF
+    file.write_bytes(bytes(data))
+    return file, chunk
+
+
+def test_a_damaged_chunk_is_salvaged_around_and_the_manifest_says_what_was_lost(tmp_path):
+    bag = _write_long_drive(tmp_path / "bag")
+    file, chunk = _flip_chunk(bag, 3)
+    lo, hi = chunk.message_start_time / 1e9, chunk.message_end_time / 1e9
+    segments, report = bag_to_segments(bag, CONFIG)
+    (lost,) = report.lost
+    assert (lost["kind"], lost["chunk"], lost["file"]) == ("chunk", 3, str(file))
+    assert (lost["start_ns"], lost["end_ns"]) == (chunk.message_start_time, chunk.message_end_time)
+    assert lost["messages"]["/odom"] > 1000
+    assert any(f"bag file {file}: chunk 3" in p for p in report.problems)
+    # The odometry before and after the lost span is kept (a gap split it), and nothing of the span.
+    assert len(segments) == 2 and "gap" in [r for _, r in report.splits]
+    for seg in segments:
+        assert seg.stamps[-1] < lo or seg.stamps[0] > hi
+    assert segments[0].stamps[0] < lo and segments[1].stamps[-1] > hi
+
+    summary = bags_to_dataset([bag], tmp_path / "corpus", config=CONFIG, show_progress=False)
+    assert summary["complete"] is False and summary["lost"] == [{"bag": str(bag), **lost}]
+    manifest = json.loads((tmp_path / "corpus" / "manifest.json").read_text())
+    assert manifest["complete"] is False and manifest["lost"] == summary["lost"]
+    corpus = open_corpus(tmp_path / "corpus")  # written to its end: it reads without allow_incomplete
+    assert corpus.complete is False and corpus.lost == summary["lost"]
+    assert corpus.n_trajectories == summary["trajectories"] > 0
+
+
+def test_a_whole_bag_gives_a_complete_corpus(tmp_path):
+    summary = bags_to_dataset([_write_drive(tmp_path / "bag")], tmp_path / "c", config=CONFIG, show_progress=False)
+    manifest = json.loads((tmp_path / "c" / "manifest.json").read_text())
+    assert summary["complete"] is True and summary["lost"] == [] and manifest["complete"] is True
+    assert "lost" not in manifest
+
+
+def test_a_truncated_bag_gives_an_incomplete_corpus(tmp_path):
+    bag = _write_long_drive(tmp_path / "bag", seconds=20)
+    (file,) = bag.glob("*.mcap")
+    file.write_bytes(file.read_bytes()[: int(file.stat().st_size * 0.6)])
+    summary = bags_to_dataset([bag], tmp_path / "c", config=CONFIG, show_progress=False)
+    (lost,) = summary["lost"]
+    assert lost["kind"] == "truncated" and lost["file"] == str(file) and lost["messages"] is None
+    assert lost["offset"] < file.stat().st_size and lost["start_ns"] > 10 * 10**9
+    manifest = json.loads((tmp_path / "c" / "manifest.json").read_text())
+    assert manifest["complete"] is False and manifest["lost"] == summary["lost"]
+
+
+def test_cli_info_and_to_dataset_on_a_damaged_bag(tmp_path, capsys):
+    bag = _write_long_drive(tmp_path / "bag")
+    file, _ = _flip_chunk(bag, 3)
+    assert main(["bag", "info", str(bag), "--json"]) == 1  # something is lost: not healthy
+    info = json.loads(capsys.readouterr().out)
+    assert info["intact"] is False and [(d["kind"], d["chunk"], d["file"]) for d in info["damage"]] == [
+        ("chunk", 3, str(file))]
+    assert info["files"][0]["chunks"] >= 6 and info["files"][0]["unchecked_chunks"] == 0
+    assert main(["bag", "info", str(bag)]) == 1
+    text = capsys.readouterr().out
+    assert "DAMAGED" in text and f"bag file {file}: chunk 3" in text
+    rc = main(["bag", "to-dataset", str(bag), "--out", str(tmp_path / "c"), "--steps", "350", "--no-progress"])
+    out = capsys.readouterr()
+    assert rc == 0 and f"bag file {file}: chunk 3" in out.err and "complete: false" in out.out
+    assert "Traceback" not in out.err
