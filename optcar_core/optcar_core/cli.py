@@ -11,21 +11,30 @@
     optcar synth --params P --out DIR     targeted synthetic rollouts of identified DBMs
     optcar finetune --init CKPT --data DIR... --recipe R --out CKPT   fine-tuning recipes
     optcar adapt --bags DIR --init CKPT --out DIR   the whole specialisation chain, with a report
+    optcar experiments train --scale S --work DIR   every model of the experiments, resumable
 
 Every long-running subcommand shows a progress bar on stderr and ends with a summary; with
 ``--json`` the summary is one JSON object on stdout. Each subcommand lives in its own module with
 ``add_arguments(parser)`` and ``run(args) -> int``.
+
+Errors: an error is one line on stderr, ``optcar CMD: error: ...``, without a traceback. Bad input
+(``ValueError``: every error naming a file and field derives from it; ``OSError``: a file that
+cannot be read or written) exits 2; anything else exits 1 and says it is unexpected. A subcommand
+may answer for itself with 1 (``optcar bag``: nothing usable). ``optcar --debug CMD ...`` (or
+``OPTCAR_DEBUG=1``) prints the traceback as well, with the same line and exit status.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+import traceback
 
 from . import __version__
 
-__all__ = ["COMMANDS", "main", "build_parser"]
+__all__ = ["COMMANDS", "main", "build_parser", "debugging", "print_error"]
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "generate": ("optcar_core.data.generate", "simulate the pretraining corpus of randomised vehicles"),
@@ -40,28 +49,61 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("optcar_core.synth", "targeted synthetic rollouts of identified DBMs -> a corpus"),
     "finetune": ("optcar_core.finetune", "fine-tune a pretrained model with a named recipe"),
     "adapt": ("optcar_core.adapt", "bags -> sysid -> synthetic data -> fine-tuning -> report, in one command"),
+    "experiments": ("optcar_core.experiments", "the paper's experiments at a named scale: train every model"),
 }
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="optcar", description="OptCar control stack tools")
     parser.add_argument("--version", action="version", version=f"optcar {__version__}")
+    parser.add_argument("--debug", action="store_true",
+                        help="print the traceback of an error as well (also OPTCAR_DEBUG=1)")
     sub = parser.add_subparsers(dest="command", required=True)
     for name, (module, help_text) in COMMANDS.items():
         importlib.import_module(module).add_arguments(sub.add_parser(name, help=help_text))
     return parser
 
 
+def _one_line(exc: BaseException) -> str:
+    """The exception's message on one line (continuation lines joined with '; ')."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    return "; ".join(lines) or type(exc).__name__
+
+
+def debugging(args: argparse.Namespace | None = None) -> bool:
+    """Whether tracebacks are wanted: ``--debug`` or ``OPTCAR_DEBUG`` set (and not ``0``)."""
+    return bool(getattr(args, "debug", False)) or os.environ.get("OPTCAR_DEBUG", "") not in ("", "0")
+
+
+def print_error(name: str, exc: BaseException, args: argparse.Namespace | None = None, *,
+                unexpected: bool = False) -> None:
+    """The one error line ``NAME: error: ...`` on stderr, after the traceback when ``debugging``.
+
+    For the subcommands that answer an error with their own exit status (``optcar bag``)."""
+    debug = debugging(args)
+    if debug:
+        traceback.print_exception(exc)
+    if unexpected:
+        hint = "" if debug else " (optcar --debug ... prints the traceback)"
+        print(f"{name}: error: unexpected {type(exc).__name__}: {_one_line(exc)}{hint}", file=sys.stderr)
+    else:
+        print(f"{name}: error: {_one_line(exc)}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    name = f"optcar {args.command}"
     try:
         return importlib.import_module(COMMANDS[args.command][0]).run(args)
     except KeyboardInterrupt:
         print("optcar: interrupted", file=sys.stderr)
         return 130
-    except (ValueError, FileExistsError) as exc:  # bad input: the message names the file and field
-        print(f"optcar {args.command}: error: {exc}", file=sys.stderr)
+    except (ValueError, OSError) as exc:  # bad input: the message names the file and field
+        print_error(name, exc, args)
         return 2
+    except Exception as exc:  # noqa: BLE001 - a bug or an environment failure: still one line
+        print_error(name, exc, args, unexpected=True)
+        return 1
 
 
 if __name__ == "__main__":

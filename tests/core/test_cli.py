@@ -96,3 +96,51 @@ def test_bench_mppi_scaling_sweeps_both_axes_and_plots(tmp_path):
     assert [(r["sweep"], r["samples"], r["horizon"]) for r in result["rows"]] == [
         ("samples", 8, 50), ("samples", 16, 50), ("horizon", 8, 5), ("horizon", 8, 10)]
     assert (tmp_path / "s.png").stat().st_size > 5000
+
+
+def test_an_error_is_one_line_without_traceback_and_debug_adds_it(tmp_path):
+    """A corrupt bag: exit 1 (the bag command's own status) with one error line; ``--debug`` prints
+    the traceback before the same line."""
+    bag = tmp_path / "x.mcap"
+    bag.write_bytes(b"\x89MCAP0\r\n" + bytes(range(256)) * 8)  # the magic, then garbage
+    args = ("bag", "to-dataset", str(bag), "--out", str(tmp_path / "c"), "--no-progress")
+    out = run_optcar(*args, check=False)
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 1 and "Traceback" not in out.stderr
+    assert [line for line in lines if ": error: " in line] == [lines[-1]]
+    assert lines[-1].startswith("optcar bag to-dataset: error: nothing usable in")
+    assert any(str(bag) in line and "truncated or damaged" in line for line in lines)
+    debug = run_optcar("--debug", *args, check=False)
+    assert debug.returncode == 1 and "Traceback (most recent call last)" in debug.stderr
+    assert debug.stderr.strip().splitlines()[-1] == lines[-1]
+
+
+def test_bad_input_exits_2_with_one_line(tmp_path):
+    out = run_optcar("bag", "to-dataset", str(tmp_path), "--out", str(tmp_path / "c"), "--steps", "5", check=False)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert out.stderr.strip().splitlines() == [
+        "optcar bag: error: ToDatasetConfig.steps must be at least history + horizon + 1 = 301, got 5"]
+
+
+def test_an_unexpected_exception_is_one_line_exit_1(monkeypatch, capsys):
+    import types
+
+    broken = types.ModuleType("optcar_broken")
+    broken.add_arguments = lambda parser: None
+
+    def run(args):
+        raise RuntimeError("something broke\nin two lines")
+
+    broken.run = run
+    monkeypatch.setitem(sys.modules, "optcar_broken", broken)
+    monkeypatch.setitem(cli.COMMANDS, "broken", ("optcar_broken", "always fails"))
+    monkeypatch.delenv("OPTCAR_DEBUG", raising=False)
+    assert cli.main(["broken"]) == 1
+    err = capsys.readouterr().err
+    assert err.splitlines() == ["optcar broken: error: unexpected RuntimeError: something broke; in two lines "
+                                "(optcar --debug ... prints the traceback)"]
+    assert cli.main(["--debug", "broken"]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback (most recent call last)" in err and 'raise RuntimeError("something broke' in err
+    monkeypatch.setenv("OPTCAR_DEBUG", "1")
+    assert cli.main(["broken"]) == 1 and "Traceback" in capsys.readouterr().err
