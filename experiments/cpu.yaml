@@ -1,0 +1,8 @@
+# A reduced scale for a 2-core CPU, run in the background when no GPU comes (a few hours). Models of
+# this scale are labelled "scale: cpu" in their model cards and wherever they are used.
+name: cpu
+description: a few hours of a 2-core CPU (labelled scale cpu)
+corpus: {vehicles: 2000, seconds: 20.0, seed: 0}
+pretrain: {optcar_epochs: 14, anycar_epochs: 6, ikd_epochs: 4, windows_per_epoch: 32768, batch_size: 512}
+collect: {minutes: 5.0, specialist_minutes: 30.0, seed: 1}
+finetune: {epochs: 6, windows_per_epoch: 16384, batch_size: 512, synth_windows: 100000}

@@ -1,0 +1,8 @@
+# What fits in about 40 minutes of one H100, in calls of under 10 minutes (scripts/gpu_experiments.sh):
+# 20 K vehicles of 20 s (about 14 M windows), epochs of 2 M random windows.
+name: gpu
+description: about 40 minutes of one H100
+corpus: {vehicles: 20000, seconds: 20.0, seed: 0}
+pretrain: {optcar_epochs: 40, anycar_epochs: 15, ikd_epochs: 8, windows_per_epoch: 2000000, batch_size: 4096, compile: true}
+collect: {minutes: 5.0, specialist_minutes: 30.0, seed: 1}
+finetune: {epochs: 30, windows_per_epoch: 262144, batch_size: 4096, synth_windows: 400000}

@@ -1,0 +1,315 @@
+r"""``optcar experiments``: the paper's experiments on the terrain plant, at a named scale.
+
+    optcar experiments train --scale gpu --work DIR [--corpus DIR] [--stages ...] [--deadline S] [--json]
+
+The same stages run at every scale; a scale (``experiments/<name>.yaml`` at the repository root, or
+any YAML path) only sets how much: ``paper`` (the paper's numbers), ``gpu`` (about 40 minutes of one
+H100), ``cpu`` (a few hours of a 2-core CPU, labelled as such wherever it is used) and ``ci`` (a
+smoke run of the whole chain in minutes, which checks that every stage runs and writes its outputs,
+not the result).
+
+``train`` runs these stages in order, each skipped when its outputs are complete, so that running it
+again continues where it stopped:
+
+1. ``corpus``: the pretraining corpus (``optcar generate``), regenerated from its seed wherever it is
+   missing: the default pretraining world (procedural terrains, vehicles drawn around the
+   simulators' nominal car), never a test terrain or a cart;
+2. ``pretrain-optcar``, ``pretrain-anycar``, ``pretrain-ikd``: the three pretrained models;
+3. ``collect``: the "real" driving, ``optcar collect`` on the target car's plant: ``collect.minutes``
+   per fine-tuning terrain (road, gravel, grass, mulch) and ``collect.specialist_minutes`` of road for
+   the Specialist (in drives of ``collect.minutes``), each bag from its own seed, in parallel;
+4. ``ft-r``, ``ft-rs``, ``specialist``, ``anycar-ft-r``, ``ikd-ft-r``: the five recipes through
+   ``optcar adapt`` (datasets, sysid per terrain, synthetic rollouts, fine-tuning, report).
+
+``--deadline S`` bounds the whole call: training ends on a whole epoch before it (``--resume``
+continues it), and a stage that cannot start in time is left for the next call. This is how the
+stages fit machines lent for minutes at a time (``scripts/gpu_experiments.sh``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .config import ConfigError, load_record, record_to_mapping
+from .summary import emit, format_table
+
+__all__ = ["SCALES_DIR", "CorpusScale", "PretrainScale", "CollectScale", "FinetuneScale", "Scale", "load_scale",
+           "TRAIN_STAGES", "FT_TERRAINS", "EVAL_TERRAINS", "train_stages", "collect_plan", "add_arguments", "run"]
+
+SCALES_DIR = Path(__file__).resolve().parents[2] / "experiments"
+ARCHS = ("optcar", "anycar", "ikd")
+RECIPE_INIT = {"ft-r": "optcar", "ft-rs": "optcar", "specialist": "optcar", "anycar-ft-r": "anycar",
+               "ikd-ft-r": "ikd"}
+TRAIN_STAGES = ("corpus", *(f"pretrain-{a}" for a in ARCHS), "collect", *RECIPE_INIT)
+FT_TERRAINS = ("road", "gravel", "grass", "mulch")          # the "real" fine-tuning data (paper section 4.3)
+EVAL_TERRAINS = ("road", "wet_grass_slope", "vegetation_dirt", "cart_pulling")  # the test world only
+
+
+def _positive(owner: str, record: Any, *names: str) -> None:
+    for name in names:
+        value = getattr(record, name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+            raise ValueError(f"{owner}.{name} must be positive, got {value!r}")
+
+
+@dataclass(frozen=True)
+class CorpusScale:
+    vehicles: int = 2000
+    seconds: float = 20.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _positive("corpus", self, "vehicles", "seconds")
+
+
+@dataclass(frozen=True)
+class PretrainScale:
+    optcar_epochs: int = 10
+    anycar_epochs: int = 10
+    ikd_epochs: int = 10
+    windows_per_epoch: int = 0        # 0: every training window once per epoch
+    batch_size: int = 4096
+    lr: float = 1e-3
+    compile: bool = False             # torch.compile the model (worth it on CUDA only)
+
+    def __post_init__(self) -> None:
+        _positive("pretrain", self, "optcar_epochs", "anycar_epochs", "ikd_epochs", "batch_size", "lr")
+
+    def epochs(self, arch: str) -> int:
+        return int(getattr(self, f"{arch}_epochs"))
+
+
+@dataclass(frozen=True)
+class CollectScale:
+    minutes: float = 5.0              # per fine-tuning terrain
+    specialist_minutes: float = 30.0  # of road, for the Specialist
+    seed: int = 1
+
+    def __post_init__(self) -> None:
+        _positive("collect", self, "minutes", "specialist_minutes")
+
+
+@dataclass(frozen=True)
+class FinetuneScale:
+    epochs: int = 200
+    windows_per_epoch: int = 0
+    batch_size: int = 4096
+    synth_windows: int = 400_000
+
+    def __post_init__(self) -> None:
+        _positive("finetune", self, "epochs", "batch_size", "synth_windows")
+
+
+@dataclass(frozen=True)
+class Scale:
+    """How much of each stage: one YAML per named scale, the same commands at every scale."""
+
+    name: str
+    description: str = ""
+    corpus: CorpusScale = CorpusScale()
+    pretrain: PretrainScale = PretrainScale()
+    collect: CollectScale = CollectScale()
+    finetune: FinetuneScale = FinetuneScale()
+
+
+def load_scale(name_or_path: str | Path) -> Scale:
+    """A named scale (``experiments/<name>.yaml``) or a YAML path; errors name the file and the field."""
+    path = Path(name_or_path)
+    if path.suffix not in (".yaml", ".yml"):
+        path = SCALES_DIR / f"{name_or_path}.yaml"
+        if not path.is_file():
+            names = sorted(p.stem for p in SCALES_DIR.glob("*.yaml"))
+            raise ConfigError(f"--scale {name_or_path!r}: no {path}; the named scales are {', '.join(names)}")
+    return load_record(Scale, path)
+
+
+# --- the stages ---------------------------------------------------------------------------------------
+
+
+class _Run:
+    """One call of ``train``: the scale, the folders, the deadline and what each stage did."""
+
+    def __init__(self, scale: Scale, work: Path, corpus: Path, deadline: float | None, device: str, quiet: bool):
+        self.scale, self.work, self.corpus, self.device, self.quiet = scale, work, corpus, device, quiet
+        self.started = time.monotonic()
+        self.deadline = deadline
+        self.results: dict[str, Any] = {}
+
+    def left(self) -> float | None:
+        return None if self.deadline is None else self.deadline - (time.monotonic() - self.started)
+
+    def say(self, text: str) -> None:
+        if not self.quiet:
+            print(f"experiments: {text}", flush=True)
+
+
+def _corpus(r: _Run) -> dict[str, Any]:
+    from .data.generate import generate_corpus
+
+    if (r.corpus / "manifest.json").is_file():
+        return {"status": "present", "path": str(r.corpus)}
+    c = r.scale.corpus
+    s = generate_corpus(r.corpus, vehicles=c.vehicles, seconds=c.seconds, seed=c.seed, device=r.device,
+                        progress_bar=not r.quiet)
+    return {"status": "made", "path": str(r.corpus), "trajectories": s["trajectories"],
+            "manifest_hash": s["manifest_hash"]}
+
+
+def _epochs_done(ckpt: Path) -> int:
+    log = Path(f"{ckpt}.log.jsonl")
+    if not (ckpt.is_file() and log.is_file() and Path(f"{ckpt}.train-state.pt").is_file()):
+        return 0
+    lines = log.read_text().splitlines()
+    return int(json.loads(lines[-1])["epoch"]) if lines else 0
+
+
+def _pretrain(r: _Run, arch: str) -> dict[str, Any]:
+    from .train import TrainConfig, train
+
+    p = r.scale.pretrain
+    ckpt = r.work / "pretrain" / f"{arch}.pt"
+    done = _epochs_done(ckpt)
+    if done >= p.epochs(arch):
+        return {"status": "present", "checkpoint": str(ckpt), "epochs": done}
+    ckpt.parent.mkdir(parents=True, exist_ok=True)
+    base = TrainConfig()
+    cfg = dataclasses.replace(base, model=dataclasses.replace(base.model, arch=arch), epochs=p.epochs(arch),
+                              windows_per_epoch=p.windows_per_epoch, batch_size=p.batch_size, lr=p.lr,
+                              compile=p.compile)
+    s = train(cfg, data=r.corpus, out=ckpt, device=r.device, resume=done > 0, quiet=r.quiet,
+              stop_after_seconds=r.left())
+    status = "done" if s["epochs_done"] >= cfg.epochs else "unfinished"
+    return {"status": status, "checkpoint": str(ckpt), "epochs": s["epochs_done"], "of": cfg.epochs,
+            "windows_per_s": s["windows_per_s"], "last": s["last"]}
+
+
+def _collect_one(out: Path, terrain: str, minutes: float, seed: int) -> dict[str, Any]:
+    from .collect import collect
+
+    if out.exists():  # a bag cut short by an earlier call: make it again from its seed
+        import shutil
+        shutil.rmtree(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    s = collect(out, terrain=terrain, minutes=minutes, seed=seed, show_progress=False)
+    return {"terrain": terrain, "minutes": minutes, "seed": seed, "odom_messages": s["odom_messages"]}
+
+
+def collect_plan(scale: CollectScale, work: Path) -> dict[str, tuple[Path, str, float, int]]:
+    """Every bag of the "real" driving: name -> (bag, terrain, minutes, seed). The Specialist's road
+    driving is recorded in drives of at most ``minutes`` each (its own seeds), as a team would."""
+    plan = {t: (work / "bags" / t / "bag", t, scale.minutes, scale.seed + i) for i, t in enumerate(FT_TERRAINS)}
+    drives = max(1, round(scale.specialist_minutes / scale.minutes))
+    for k in range(drives):
+        plan[f"specialist-{k}"] = (work / "bags_specialist" / "road" / f"bag{k}", "road",
+                                   scale.specialist_minutes / drives, scale.seed + 100 + k)
+    return plan
+
+
+def _collect(r: _Run) -> dict[str, Any]:
+    """The bags not yet complete, driven in parallel processes (each bag is one seeded simulation)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    todo = {name: job for name, job in collect_plan(r.scale.collect, r.work).items()
+            if not (job[0] / "metadata.yaml").is_file()}
+    if not todo:
+        return {"status": "present", "made": {}}
+    with ProcessPoolExecutor(max_workers=min(len(todo), os.cpu_count() or 1)) as pool:
+        futures = {name: pool.submit(_collect_one, *job) for name, job in todo.items()}
+        made = {name: f.result() for name, f in futures.items()}
+    return {"status": "made", "made": made}
+
+
+def _recipe(r: _Run, recipe: str) -> dict[str, Any]:
+    from .adapt import AdaptConfig, adapt
+
+    init = r.work / "pretrain" / f"{RECIPE_INIT[recipe]}.pt"
+    if _epochs_done(init) < r.scale.pretrain.epochs(RECIPE_INIT[recipe]):
+        return {"status": "waiting", "for": f"pretrain-{RECIPE_INIT[recipe]}"}
+    out = r.work / "adapt" / recipe
+    if (out / "report.md").is_file():
+        return {"status": "present", "model": str(out / "model.pt")}
+    f = r.scale.finetune
+    bags = r.work / ("bags_specialist" if recipe == "specialist" else "bags")
+    config = AdaptConfig(recipe=recipe, epochs=f.epochs, windows_per_epoch=f.windows_per_epoch,
+                         batch_size=f.batch_size, synth_windows=f.synth_windows)
+    s = adapt(bags=bags, init=init, out=out, config=config, device=r.device, quiet=r.quiet,
+              stop_after_seconds=r.left())
+    return {"status": "done" if s["finished"] else "unfinished", "model": s["model"],
+            "open_loop": s.get("open_loop"), "warnings": s["warnings"]}
+
+
+def train_stages(scale: Scale, *, work: str | Path, corpus: str | Path | None = None,
+                 stages: tuple[str, ...] = TRAIN_STAGES, deadline: float | None = None, device: str = "auto",
+                 quiet: bool = False, min_stage_seconds: float = 60.0) -> dict[str, Any]:
+    """Run (or continue) the training stages of ``scale`` under ``work``; returns what each stage did.
+
+    ``deadline``: seconds for the whole call; a stage is not started with less than
+    ``min_stage_seconds`` left. ``corpus``: where the pretraining corpus lives (default ``work/corpus``;
+    put it outside a folder that travels between machines).
+    """
+    bad = [s for s in stages if s not in TRAIN_STAGES]
+    if bad:
+        raise ValueError(f"--stages: unknown {', '.join(bad)}; the stages are {', '.join(TRAIN_STAGES)}")
+    work = Path(work)
+    r = _Run(scale, work, Path(corpus) if corpus is not None else work / "corpus", deadline, device, quiet)
+    work.mkdir(parents=True, exist_ok=True)
+    for name in (s for s in TRAIN_STAGES if s in stages):
+        left = r.left()
+        if left is not None and left < min_stage_seconds:
+            r.results[name] = {"status": "skipped", "why": f"{left:.0f} s left before the deadline"}
+            continue
+        needs_corpus = name.startswith("pretrain-") and _epochs_done(work / "pretrain" / f"{name[9:]}.pt") < \
+            scale.pretrain.epochs(name[9:])
+        if needs_corpus and not (r.corpus / "manifest.json").is_file():
+            r.results.setdefault("corpus", _corpus(r))
+        r.say(f"{name} ...")
+        t0 = time.monotonic()
+        if name == "corpus":
+            result = _corpus(r)
+        elif name.startswith("pretrain-"):
+            result = _pretrain(r, name[len("pretrain-"):])
+        elif name == "collect":
+            result = _collect(r)
+        else:
+            result = _recipe(r, name)
+        result["seconds"] = time.monotonic() - t0
+        r.results[name] = result
+        r.say(f"{name}: {result['status']} ({result['seconds']:.0f} s)")
+    summary = {"command": "experiments train", "scale": scale.name, "work": str(work), "corpus": str(r.corpus),
+               "stages": r.results, "elapsed_s": time.monotonic() - r.started,
+               "finished": all(v["status"] in ("present", "done", "made") for v in r.results.values())}
+    (work / "experiments.json").write_text(json.dumps({"scale": record_to_mapping(scale), **summary}, indent=1))
+    return summary
+
+
+# --- command line -------------------------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="experiments_command", required=True)
+    t = sub.add_parser("train", help="pretrain, collect and fine-tune every model of the table (resumable)")
+    t.add_argument("--scale", required=True, help="paper, gpu, cpu, ci, or a scale YAML")
+    t.add_argument("--work", required=True, type=Path, help="checkpoints, bags and reports (run again to resume)")
+    t.add_argument("--corpus", type=Path, default=None, help="pretraining corpus folder (default WORK/corpus)")
+    t.add_argument("--stages", nargs="+", default=list(TRAIN_STAGES), help=f"some of: {' '.join(TRAIN_STAGES)}")
+    t.add_argument("--deadline", type=float, default=None, help="seconds for this call; run again to continue")
+    t.add_argument("--device", default="auto")
+    t.add_argument("--quiet", action="store_true")
+    t.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+
+
+def run(args: argparse.Namespace) -> int:
+    scale = load_scale(args.scale)
+    summary = train_stages(scale, work=args.work, corpus=args.corpus, stages=tuple(args.stages),
+                           deadline=args.deadline, device=args.device, quiet=args.quiet or args.json)
+    rows = [{"stage": k, "status": v["status"], "seconds": round(v.get("seconds", 0.0), 1)}
+            for k, v in summary["stages"].items()]
+    emit(summary, as_json=args.json, text=format_table(rows, ["stage", "status", "seconds"]))
+    return 0

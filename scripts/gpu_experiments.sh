@@ -1,0 +1,36 @@
+#!/bin/bash
+# The experiments' training on a GPU machine lent for minutes at a time: one call of
+# `optcar experiments train` under one deadline (default 540 s). The pretraining corpus is regenerated
+# from its seed under /tmp on every machine; the work folder (checkpoints, train state, reports) is
+# carried in from the last call and copied back under OUT, so every call continues the last one.
+#   usage: OUT=DIR WORK=runs/experiments/gpu DEADLINE_S=540 [SCALE=gpu] [STAGES="..."] bash scripts/gpu_experiments.sh
+set -u
+cd "$(dirname "$0")/.."
+OUT=${OUT:-runs/gpu-experiments}
+SCALE=${SCALE:-gpu}
+WORK=${WORK:-runs/experiments/$SCALE}
+DEADLINE_S=${DEADLINE_S:-540}
+mkdir -p "$OUT" "$WORK"
+export PYTHONPATH=$PWD/optcar_core${PYTHONPATH:+:$PYTHONPATH}
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$OUT/gpu.txt"
+python -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda)" | tee -a "$OUT/gpu.txt"
+python -m optcar_core.cli experiments train --scale "$SCALE" --work "$WORK" --corpus "/tmp/optcar-corpus-$SCALE" \
+    --deadline "$DEADLINE_S" --device cuda ${STAGES:+--stages $STAGES} > "$OUT/train.log" 2> "$OUT/train.err"
+echo "experiments train: rc=$?"; tail -n 20 "$OUT/train.log"; tail -c 1500 "$OUT/train.err" | tr '\r' '\n' | tail -n 8
+# What travels back: the pretraining checkpoints with their train state, and each finished recipe's
+# model, report and plots. Bags, datasets and synthetic corpora are made again from their seeds.
+python - "$WORK" "$OUT/work" <<'PY'
+import shutil, sys
+from pathlib import Path
+work, out = Path(sys.argv[1]), Path(sys.argv[2])
+keep = [p for p in (work / "pretrain").glob("*") if p.is_file()] if (work / "pretrain").is_dir() else []
+for recipe in (work / "adapt").glob("*") if (work / "adapt").is_dir() else []:
+    if (recipe / "report.md").is_file():
+        keep += [p for p in recipe.rglob("*") if p.is_file() and p.suffix in (".pt", ".md", ".png", ".yaml", ".json")
+                 and not p.name.endswith("train-state.pt") and "datasets" not in p.parts and "synth" not in p.parts]
+keep += [p for p in (work / "experiments.json",) if p.is_file()]
+for p in keep:
+    (out / p.relative_to(work)).parent.mkdir(parents=True, exist_ok=True)
+    shutil.copy2(p, out / p.relative_to(work))
+print(f"copied {len(keep)} files, {sum(p.stat().st_size for p in keep) / 2**20:.1f} MiB")
+PY

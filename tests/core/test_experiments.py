@@ -1,0 +1,69 @@
+"""The experiments' scales and the resumable training chain, at the ci scale (a smoke run: every
+stage runs and writes its outputs; the result is not checked)."""
+
+import json
+
+import pytest
+
+from optcar_core import cli, experiments
+from optcar_core.config import ConfigError
+from optcar_core.data.store import open_corpus
+from optcar_core.models.checkpoint import load_checkpoint
+
+
+def test_every_named_scale_loads_and_names_itself():
+    for name in ("paper", "gpu", "cpu", "ci"):
+        scale = experiments.load_scale(name)
+        assert scale.name == name
+    paper, gpu = experiments.load_scale("paper"), experiments.load_scale("gpu")
+    assert paper.corpus.vehicles == 2_000_000 and paper.pretrain.optcar_epochs == 500 and paper.finetune.epochs == 200
+    assert gpu.corpus.vehicles < paper.corpus.vehicles
+
+
+def test_bad_scales_are_clear_errors(tmp_path):
+    with pytest.raises(ConfigError, match="named scales are .*ci.*gpu"):
+        experiments.load_scale("huge")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: bad\npretrain: {optcar_epochs: 0}\n")
+    with pytest.raises(ConfigError, match=r"bad\.yaml.*optcar_epochs must be positive"):
+        experiments.load_scale(bad)
+    bad.write_text("name: bad\ncorpus: {vehicle: 3}\n")
+    with pytest.raises(ConfigError, match=r"bad\.yaml.*unknown field.*vehicle"):
+        experiments.load_scale(bad)
+    with pytest.raises(ValueError, match="unknown pretrain-foo"):
+        experiments.train_stages(experiments.load_scale("ci"), work=tmp_path, stages=("pretrain-foo",))
+
+
+def test_the_specialist_drives_as_many_bags_as_its_minutes_need(tmp_path):
+    plan = experiments.collect_plan(experiments.load_scale("gpu").collect, tmp_path)
+    road = [job for name, job in plan.items() if name.startswith("specialist-")]
+    assert len(road) == 6 and sum(job[2] for job in road) == pytest.approx(30.0)
+    assert {job[1] for job in road} == {"road"} and len({job[3] for job in plan.values()}) == len(plan)
+    assert {plan[t][1] for t in experiments.FT_TERRAINS} == set(experiments.FT_TERRAINS)
+    assert not set(experiments.FT_TERRAINS) & (set(experiments.EVAL_TERRAINS) - {"road"})
+
+
+def test_the_ci_chain_makes_every_model_and_a_rerun_does_nothing_again(tmp_path, capsys):
+    work = tmp_path / "work"
+    argv = ["experiments", "train", "--scale", "ci", "--work", str(work), "--device", "cpu", "--json"]
+    assert cli.main(argv) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["finished"] is True
+    assert set(summary["stages"]) == set(experiments.TRAIN_STAGES)
+    corpus = open_corpus(work / "corpus")
+    # The pretraining world holds no test terrain and no cart.
+    assert set(corpus.labels("terrain")) == {"procedural"}
+    for arch in ("optcar", "anycar", "ikd"):
+        model, meta = load_checkpoint(work / "pretrain" / f"{arch}.pt")
+        assert model.config.arch == arch and meta["epochs"] == 1
+    for recipe, arch in experiments.RECIPE_INIT.items():
+        assert (work / "adapt" / recipe / "report.md").is_file(), recipe
+        assert load_checkpoint(work / "adapt" / recipe / "model.pt")[0].config.arch == arch
+    assert (work / "bags_specialist" / "road").is_dir() and (work / "bags" / "mulch" / "bag" / "metadata.yaml").is_file()
+    # Run again: every stage finds its outputs.
+    again = experiments.train_stages(experiments.load_scale("ci"), work=work, device="cpu", quiet=True)
+    assert {v["status"] for v in again["stages"].values()} == {"present"}
+    # No time left: nothing starts.
+    none = experiments.train_stages(experiments.load_scale("ci"), work=tmp_path / "late", device="cpu", quiet=True,
+                                    deadline=0.0)
+    assert {v["status"] for v in none["stages"].values()} == {"skipped"}
