@@ -477,15 +477,21 @@ def test_without_the_plan_rollout_the_trajectory_is_the_nominal_samples():
 
 @CUDA
 def test_best_selection_makes_no_host_sync():
-    """The argmin stays on the device: a whole eager step under the sync debug mode raises on any sync."""
-    mppi, state = figure8_controller("cuda", selection="best")
-    mppi.step(state, None)  # the cost's first, whole-path search may read back; the steps after may not
+    """The argmin stays on the device: the update under the sync debug mode raises on any host sync (the
+    captured-graph test above proves it for the whole step, since a sync cannot be captured)."""
+    from optcar_core.control.mppi import _update
+
+    costs = torch.tensor([2.0, float("nan"), 0.5, 1.0], device="cuda")
+    noise = torch.randn(4, 6, 2, device="cuda")
+    nominal = torch.randn(6, 2, device="cuda")
+    torch.cuda.synchronize()
     torch.cuda.set_sync_debug_mode("error")
     try:
-        result = mppi.step(state, None)
+        _, weights, plan = _update(costs, noise, nominal, torch.ones(2, device="cuda"), 0.0, 0.1, True)
     finally:
         torch.cuda.set_sync_debug_mode("default")
-    assert result.weights.sum().item() == pytest.approx(1.0)
+    assert_allclose(weights.cpu().numpy(), [0.0, 0.0, 1.0, 0.0], atol=0)
+    assert_allclose(plan.cpu().numpy(), (nominal + noise[2]).cpu().numpy(), atol=0)
 
 
 def test_compiled_best_selection_matches_the_eager_one():
