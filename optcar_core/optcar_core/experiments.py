@@ -41,7 +41,7 @@ from .config import ConfigError, load_record, record_to_mapping
 from .summary import emit, format_table
 
 __all__ = ["SCALES_DIR", "CorpusScale", "PretrainScale", "CollectScale", "FinetuneScale", "Scale", "load_scale",
-           "TRAIN_STAGES", "FT_TERRAINS", "EVAL_TERRAINS", "train_stages", "collect_plan", "add_arguments", "run"]
+           "TRAIN_STAGES", "FT_TERRAINS", "EVAL_TERRAINS", "train_stages", "collect_plan", "SHIPPED", "ship", "add_arguments", "run"]
 
 SCALES_DIR = Path(__file__).resolve().parents[2] / "experiments"
 ARCHS = ("optcar", "anycar", "ikd")
@@ -289,6 +289,65 @@ def train_stages(scale: Scale, *, work: str | Path, corpus: str | Path | None = 
     return summary
 
 
+# --- shipping -----------------------------------------------------------------------------------------
+
+# shipped name -> (file under the work folder, what it is, the stage that makes it)
+SHIPPED: dict[str, tuple[str, str, str]] = {
+    "optcar-pretrained": ("pretrain/optcar.pt", "OptCar pretrained generalist (history-conditioned FKD, FiLM)",
+                          "pretrain-optcar"),
+    "anycar-pretrained": ("pretrain/anycar.pt", "AnyCar-style pretrained generalist (history tokens, no FiLM)",
+                          "pretrain-anycar"),
+    "ikd-pretrained": ("pretrain/ikd.pt", "IKD baseline, pretrained", "pretrain-ikd"),
+    "optcar-ft-r": ("adapt/ft-r/model.pt", "OptCar fine-tuned on the real driving only (FT-R)", "ft-r"),
+    "optcar-ft-rs": ("adapt/ft-rs/model.pt", "OptCar fine-tuned on real plus targeted synthetic data (FT-RS); "
+                     "the default controller model", "ft-rs"),
+    "optcar-specialist": ("adapt/specialist/model.pt", "OptCar road specialist (30 min of road only)", "specialist"),
+    "anycar-ft-r": ("adapt/anycar-ft-r/model.pt", "AnyCar-style fine-tuned on the real driving (FT-R)", "anycar-ft-r"),
+    "ikd-ft-r": ("adapt/ikd-ft-r/model.pt", "IKD fine-tuned on the real driving (FT-R)", "ikd-ft-r"),
+}
+
+
+def _last_validation(ckpt: Path) -> dict[str, Any]:
+    log = Path(f"{ckpt}.log.jsonl")
+    lines = log.read_text().splitlines() if log.is_file() else []
+    last = json.loads(lines[-1]) if lines else {}
+    return {k: v for k, v in last.items() if k.startswith(("ade_", "fde_", "val_"))}
+
+
+def ship(work: str | Path, scale: Scale, *, into: str | Path | None = None) -> dict[str, Any]:
+    """Copy every finished model of ``work`` into the package's checkpoints, each with its model card."""
+    import shutil
+
+    from .models import shipped
+
+    work, into = Path(work), Path(into) if into is not None else shipped.SHIPPED_DIR
+    into.mkdir(parents=True, exist_ok=True)
+    done = {}
+    for name, (rel, description, stage) in SHIPPED.items():
+        src = work / rel
+        if not src.is_file() or (stage.startswith("ft") or stage in ("specialist", "anycar-ft-r", "ikd-ft-r")) \
+                and not (src.parent / "report.md").is_file():
+            continue
+        dst = into / f"{name}.pt"
+        shutil.copyfile(src, dst)
+        c = scale.corpus
+        data = (f"pretraining corpus of {c.vehicles:,} randomised vehicles x {c.seconds:g} s (seed {c.seed}; "
+                "procedural terrains, simulator car)")
+        if not stage.startswith("pretrain-"):
+            f = scale.collect
+            data = (f"{f.minutes:g} min of collected driving per terrain ({', '.join(FT_TERRAINS)})"
+                    if stage != "specialist" else f"{f.specialist_minutes:g} min of collected road driving")
+            data += (f" plus {scale.finetune.synth_windows:,} synthetic windows of the identified DBMs"
+                     if stage == "ft-rs" else "") + "; init: the pretrained checkpoint of this scale"
+        card = shipped.model_card(dst, name=name, scale=scale.name, description=description, data=data,
+                                  validation=_last_validation(src),
+                                  command=f"optcar experiments train --scale {scale.name} --work WORK  # stage {stage}\n"
+                                          f"optcar experiments ship --scale {scale.name} --work WORK")
+        dst.with_suffix(".md").write_text(card)
+        done[name] = {"file": str(dst), "sha256": shipped.sha256(dst), "bytes": dst.stat().st_size}
+    return {"command": "experiments ship", "scale": scale.name, "into": str(into), "shipped": done}
+
+
 # --- command line -------------------------------------------------------------------------------------
 
 
@@ -303,10 +362,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     t.add_argument("--device", default="auto")
     t.add_argument("--quiet", action="store_true")
     t.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    s = sub.add_parser("ship", help="copy the finished models into the package, each with its model card")
+    s.add_argument("--scale", required=True, help="the scale the work folder was trained at")
+    s.add_argument("--work", required=True, type=Path)
+    s.add_argument("--into", type=Path, default=None, help="default: the package's checkpoints folder")
+    s.add_argument("--json", action="store_true")
 
 
 def run(args: argparse.Namespace) -> int:
     scale = load_scale(args.scale)
+    if args.experiments_command == "ship":
+        summary = ship(args.work, scale, into=args.into)
+        rows = [{"model": k, "bytes": v["bytes"], "sha256": v["sha256"][:12]} for k, v in summary["shipped"].items()]
+        emit(summary, as_json=args.json, text=format_table(rows, ["model", "bytes", "sha256"]))
+        return 0
     summary = train_stages(scale, work=args.work, corpus=args.corpus, stages=tuple(args.stages),
                            deadline=args.deadline, device=args.device, quiet=args.quiet or args.json)
     rows = [{"stage": k, "status": v["status"], "seconds": round(v.get("seconds", 0.0), 1)}

@@ -8,7 +8,16 @@ import pytest
 from optcar_core import cli, experiments
 from optcar_core.config import ConfigError
 from optcar_core.data.store import open_corpus
+from optcar_core.models import shipped
 from optcar_core.models.checkpoint import load_checkpoint
+
+
+def test_without_shipped_checkpoints_the_default_model_is_the_dbm(tmp_path, monkeypatch):
+    monkeypatch.setattr(shipped, "SHIPPED_DIR", tmp_path)
+    assert shipped.shipped_names() == [] and shipped.default_model() == "dbm"
+    (tmp_path / "optcar-ft-rs.pt").write_bytes(b"x")  # no card: not shipped
+    assert shipped.default_model() == "dbm"
+    assert shipped.resolve("runs/x.pt") == shipped.Path("runs/x.pt")
 
 
 def test_every_named_scale_loads_and_names_itself():
@@ -43,7 +52,7 @@ def test_the_specialist_drives_as_many_bags_as_its_minutes_need(tmp_path):
     assert not set(experiments.FT_TERRAINS) & (set(experiments.EVAL_TERRAINS) - {"road"})
 
 
-def test_the_ci_chain_makes_every_model_and_a_rerun_does_nothing_again(tmp_path, capsys):
+def test_the_ci_chain_makes_every_model_and_a_rerun_does_nothing_again(tmp_path, capsys, monkeypatch):
     work = tmp_path / "work"
     argv = ["experiments", "train", "--scale", "ci", "--work", str(work), "--device", "cpu", "--json"]
     assert cli.main(argv) == 0
@@ -60,6 +69,19 @@ def test_the_ci_chain_makes_every_model_and_a_rerun_does_nothing_again(tmp_path,
         assert (work / "adapt" / recipe / "report.md").is_file(), recipe
         assert load_checkpoint(work / "adapt" / recipe / "model.pt")[0].config.arch == arch
     assert (work / "bags_specialist" / "road").is_dir() and (work / "bags" / "mulch" / "bag" / "metadata.yaml").is_file()
+    # Ship: every model of the chain, each with a card read from the file itself.
+    into = tmp_path / "checkpoints"
+    shipped_summary = experiments.ship(work, experiments.load_scale("ci"), into=into)
+    assert set(shipped_summary["shipped"]) == set(experiments.SHIPPED)
+    card = (into / "optcar-ft-rs.md").read_text()
+    assert "**scale: ci**" in card and shipped.sha256(into / "optcar-ft-rs.pt") in card
+    assert "| ade_pos_50 |" in card and "synthetic windows" in card
+    monkeypatch.setattr(shipped, "SHIPPED_DIR", into)
+    assert shipped.default_model() == "optcar-ft-rs"
+    model, _ = load_checkpoint("optcar-ft-rs")  # a shipped name stands for its file
+    assert model.config.arch == "optcar"
+    with pytest.raises(ValueError, match="no shipped checkpoint 'nope'; shipped: anycar-ft-r"):
+        shipped.shipped_path("nope")
     # Run again: every stage finds its outputs.
     again = experiments.train_stages(experiments.load_scale("ci"), work=work, device="cpu", quiet=True)
     assert {v["status"] for v in again["stages"].values()} == {"present"}

@@ -112,9 +112,12 @@ def load_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu
                     expect_arch: str | None = None) -> tuple[KinodynamicModel, dict[str, Any]]:
     """The model (in eval mode, on ``map_location``) and metadata stored at ``path``.
 
-    With ``expect_arch`` a checkpoint of another arch is refused.
+    With ``expect_arch`` a checkpoint of another arch is refused. ``path`` may be the name of a
+    shipped checkpoint (``models.shipped``: ``optcar-ft-rs``).
     """
-    path = Path(path)
+    from .shipped import resolve
+
+    path = resolve(path)
     if expect_arch is not None and expect_arch not in ARCHS:
         raise ValueError(f"expect_arch must be one of {', '.join(ARCHS)}, got {expect_arch!r}")
     if not path.is_file():
