@@ -107,14 +107,18 @@ def test_odom_ingest_passes_good_samples_drops_bad_ones_and_signals_a_jump(ros):
                                         "resets")} == {"dropped": "2", "dropped_non_finite": "1",
                                                        "dropped_out_of_order": "1", "published": "15", "resets": "0"}
 
-    # a 5 m pose step: a localisation jump; the jumped sample starts a new segment and is published
-    jumped = line_state(15)
-    jumped[0] += 5.0
-    feed(15, jumped)
-    ros.spin_until(lambda: resets and len(states) == 16, what="the reset and the jumped state")
+    # a 5 m pose step: a localisation jump, held until confirm = 3 samples agree; then the reset, and
+    # the new segment from the first jumped sample
+    jumped = [line_state(k, x0=8.0) for k in range(15, 18)]
+    for k, state in zip(range(15, 17), jumped):
+        feed(k, state)
+    ros.spin_for(0.1)
+    assert not resets and len(states) == 15 and ingest.ingest.pending == 2
+    feed(17, jumped[2])
+    ros.spin_until(lambda: resets and len(states) == 18, what="the reset and the jumped states")
     assert [m.data for _, m in resets] == ["localisation_jump"]
     assert ingest.ingest.counts.resets[ResetReason.LOCALISATION_JUMP] == 1
-    np.testing.assert_allclose(cv.odometry_to_sample(states[-1][1]).state, jumped, atol=1e-12)
+    np.testing.assert_allclose([cv.odometry_to_sample(m).state for _, m in states[15:]], jumped, atol=1e-12)
 
 
 # --------------------------------------------------------------------------- history_buffer
@@ -180,9 +184,14 @@ def test_a_localisation_jump_through_odom_ingest_clears_the_history(ros):
     ros.wait_matched(odom_pub, subscription(ingest, "/odom"), histories.sub, publisher(ingest, "/optcar/state"),
                      publisher(ingest, "/optcar/reset"), subscription(buffer, "/optcar/reset"))
 
-    def feed(k, state):
-        n = len(histories)
+    def feed(k, state, *, held=False):
+        n, received = len(histories), ingest.ingest.counts.received
         odom_pub.publish(cv.state_to_odometry(ns_time(T0_NS + k * DT_NS), state))
+        if held:  # a discontinuity awaiting confirmation: nothing reaches the buffer
+            ros.spin_until(lambda: ingest.ingest.counts.received > received, what=f"odometry {k}")
+            ros.spin_for(0.05)
+            assert len(histories) == n
+            return
         ros.spin_until(lambda: len(histories) > n, what=f"the history after odometry {k}")
         ros.spin_for(0.02)  # let a reset published with the state arrive too
 
@@ -190,8 +199,8 @@ def test_a_localisation_jump_through_odom_ingest_clears_the_history(ros):
         feed(k, line_state(k))
     _, packed = cv.message_to_history(histories[-1][1])
     assert packed.shape == (6, 15)
-    for k in range(8, 12):  # the same line, 5 m further along x
-        feed(k, line_state(k, x0=8.0))
+    for k in range(8, 12):  # the same line, 5 m further along x: confirmed by its third sample (k = 10)
+        feed(k, line_state(k, x0=8.0), held=k < 10)
     ros.spin_until(lambda: cv.message_to_history(histories[-1][1])[0] == (T0_NS + 11 * DT_NS) / NS)
     assert ingest.ingest.counts.resets[ResetReason.LOCALISATION_JUMP] == 1 and buffer.resets == 1
     after = [cv.message_to_history(m)[1] for _, m in histories[8:]]

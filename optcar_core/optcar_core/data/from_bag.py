@@ -10,7 +10,10 @@ its length ``L`` counts states.
    grid (position and twist linear, orientation slerp). ``engine="vectorized"`` (default) is a
    numpy transcription of ``OdometryIngest.push`` applied to every sample in bag order (equal to it
    to rounding, which a test checks); ``engine="ingest"`` pushes the samples through
-   ``OdometryIngest`` itself, about 40x slower.
+   ``OdometryIngest`` itself, about 40x slower. Offline, the ingest resets at the first
+   discontinuous sample (``IngestConfig.confirm = 1``, the only value the vectorized engine
+   transcribes): nothing here feeds a controller, and a lone outlier is split off as a segment too
+   short to keep, so it never reaches the corpus.
 2. Actions by zero-order hold: ``a_k`` is the latest ``/optcar/cmd`` whose header stamp (the stamp
    of the state it was planned from) is at or before ``g_k``. A step whose latest command is older
    than ``cmd_timeout`` (the car's watchdog has set neutral by then) or that has none has no known
@@ -87,7 +90,7 @@ class ToDatasetConfig:
     odom_topic: str = "/odom"
     cmd_topic: str = "/optcar/cmd"
     engine: str = "vectorized"        # see ENGINES and the module docstring
-    ingest: IngestConfig = IngestConfig(max_age=0.0)  # validation and jump thresholds
+    ingest: IngestConfig = IngestConfig(max_age=0.0, confirm=1)  # validation and jump thresholds
 
     def __post_init__(self) -> None:
         for name in ("history", "horizon", "steps"):
@@ -101,6 +104,10 @@ class ToDatasetConfig:
             raise ValueError(f"ToDatasetConfig.cmd_timeout must be a positive number of seconds, got {self.cmd_timeout!r}")
         if self.engine not in ENGINES:
             raise ValueError(f"ToDatasetConfig.engine must be one of {ENGINES}, got {self.engine!r}")
+        if self.engine == "vectorized" and self.ingest.confirm != 1:
+            raise ValueError(f"ToDatasetConfig.ingest.confirm must be 1 with engine 'vectorized' (its "
+                             f"transcription of the ingest resets at once), got {self.ingest.confirm}; "
+                             f"use engine 'ingest' to confirm discontinuities")
         # Validates dt and max_gap through IngestConfig's own checks.
         object.__setattr__(self, "ingest", dataclasses.replace(self.ingest, dt=self.dt, max_gap=self.max_gap))
 
@@ -330,14 +337,18 @@ def _runs_vectorized(stamps, states, frames, children, cfg: IngestConfig):
 
 
 def resample_odometry(stamps: np.ndarray, states: np.ndarray, frame_ids: np.ndarray, child_frame_ids: np.ndarray,
-                      config: IngestConfig = IngestConfig(max_age=0.0), *, engine: str = "vectorized",
+                      config: IngestConfig = IngestConfig(max_age=0.0, confirm=1), *, engine: str = "vectorized",
                       ) -> tuple[list[GridRun], list[Reset], IngestCounts]:
     """Raw odometry samples (in arrival order) -> grid runs between resets, the resets, the ingest counts.
 
-    Equivalent to pushing every sample through ``OdometryIngest(config)`` without ``now`` (module docstring).
+    Equivalent to pushing every sample through ``OdometryIngest(config)`` without ``now`` (module
+    docstring); ``engine="vectorized"`` needs ``config.confirm == 1``.
     """
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+    if engine == "vectorized" and config.confirm != 1:
+        raise ValueError(f"resample_odometry: engine 'vectorized' transcribes the ingest with confirm = 1, "
+                         f"got IngestConfig.confirm = {config.confirm}; use engine 'ingest'")
     frames = np.asarray(frame_ids, dtype=str).reshape(-1)
     children = np.asarray(child_frame_ids, dtype=str).reshape(-1)
     stamps = np.asarray(stamps, dtype=np.float64).reshape(-1)

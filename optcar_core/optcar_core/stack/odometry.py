@@ -8,16 +8,32 @@ an ``OdomSample``) goes through these checks, in this order; the first that fail
    within the tolerance the quaternion is normalised;
 3. frames: ``frame_id`` and ``child_frame_id`` equal the configured ones (an empty configured id
    accepts any), else dropped (``WRONG_FRAME``);
-4. stale: with ``now`` given and ``max_age > 0``, a stamp older than ``now - max_age`` is dropped
-   (``STALE``);
+4. with ``now`` given (the receiver's clock): stale, with ``max_age > 0``, a stamp older than
+   ``now - max_age`` is dropped (``STALE``); from the future, with ``max_future > 0``, a stamp
+   later than ``now + max_future`` is dropped (``FUTURE``): no clock can have stamped it yet;
 5. time order, against the last accepted stamp ``t_a``: a stamp ``t_b <= t_a - clock_jump`` is a clock
-   jump (``Reset(CLOCK_JUMP)``, the sample starts a new segment); any other ``t_b <= t_a`` is dropped
-   (``OUT_OF_ORDER``, duplicates included);
-6. gap: ``t_b - t_a > max_gap`` is a ``Reset(GAP)``; the sample starts a new segment;
+   jump (``CLOCK_JUMP``); any other ``t_b <= t_a`` is dropped (``OUT_OF_ORDER``, duplicates included);
+6. gap: ``t_b - t_a > max_gap`` is a ``GAP``;
 7. localisation jump: with ``h = t_b - t_a``, a position step off the constant-velocity prediction
    ``|p_b - p_a - R(q_a) v_a h| > jump_distance``, or a yaw step off the constant-rate prediction
    ``|wrap(yaw(q_b) - yaw(q_a ⊗ exp(w_a h)))| > jump_yaw`` (``v_a``, ``w_a`` the body twist of ``a``,
-   ``exp`` the rotation-vector map), is a ``Reset(LOCALISATION_JUMP)``; the sample starts a new segment.
+   ``exp`` the rotation-vector map), is a ``LOCALISATION_JUMP``.
+
+Confirmation. A sample that steps 5–7 call a discontinuity (a clock jump, a gap or a localisation
+jump) does not reset anything by itself: one bad sample (a stamp 0.2 s ahead, a pose 16 m away) must
+not become the truth. It is held as the first of a *candidate* run. A held sample emits nothing, so
+nothing downstream sees it. The next samples decide:
+
+- a sample that continues the current segment (steps 5–7 pass against ``t_a``) is accepted as usual,
+  and the candidate run is dropped (``UNCONFIRMED``): the segment goes on, and no real sample is
+  lost to the outlier;
+- a sample that continues the candidate run (steps 5–7 pass against the run's last sample) joins
+  it. Once the run holds ``confirm`` samples, the discontinuity is confirmed: ``Reset(reason)``,
+  stamped with the run's first sample, and a new segment is built from the run's samples;
+- any other sample drops the candidate run (``UNCONFIRMED``) and starts a new one.
+
+``confirm = 1`` resets at the first discontinuous sample (no confirmation). Every pushed sample ends
+accepted, dropped or, for now, held: ``received == accepted + dropped + pending``.
 
 Resampling. The grid is ``g_k = k dt``. Between consecutive accepted samples ``a`` and ``b`` of one
 segment every ``g_k`` with ``t_a < g_k <= t_b`` is emitted, interpolated at ``s = (g_k - t_a) / h``:
@@ -75,6 +91,8 @@ class IngestConfig:
     jump_yaw: float = 0.5                # rad: yaw step off the constant-rate prediction
     clock_jump: float = 1.0              # s: at least this far behind the last accepted stamp: clock jump
     max_gap: float = 0.1                 # s: a longer forward gap is not interpolated across (GAP)
+    max_future: float = 0.05             # s: later than now + max_future is FUTURE; <= 0 disables
+    confirm: int = 3                     # consistent samples that confirm a jump, gap or clock jump (1: at once)
 
     def __post_init__(self) -> None:
         def number(name: str) -> float:
@@ -85,8 +103,11 @@ class IngestConfig:
 
         if not (math.isfinite(number("dt")) and self.dt > 0.0):
             raise ValueError(f"IngestConfig.dt must be positive and finite, got {self.dt!r}")
-        if not math.isfinite(number("max_age")):
-            raise ValueError(f"IngestConfig.max_age must be finite (<= 0 disables it), got {self.max_age!r}")
+        for name in ("max_age", "max_future"):
+            if not math.isfinite(number(name)):
+                raise ValueError(f"IngestConfig.{name} must be finite (<= 0 disables it), got {getattr(self, name)!r}")
+        if isinstance(self.confirm, bool) or not isinstance(self.confirm, int) or self.confirm < 1:
+            raise ValueError(f"IngestConfig.confirm must be an integer >= 1, got {self.confirm!r}")
         if not 0.0 <= number("quaternion_tolerance") < 1.0:
             raise ValueError(f"IngestConfig.quaternion_tolerance must be in [0, 1), got {self.quaternion_tolerance!r}")
         for name in ("jump_distance", "jump_yaw", "clock_jump"):
@@ -116,6 +137,8 @@ class DropReason(enum.Enum):
     OUT_OF_ORDER = "out_of_order"
     STALE = "stale"
     WRONG_FRAME = "wrong_frame"
+    FUTURE = "future"              # stamped after now + max_future
+    UNCONFIRMED = "unconfirmed"    # a discontinuity that the following samples did not confirm
 
 
 class ResetReason(enum.Enum):
@@ -149,7 +172,7 @@ class IngestCounts:
     """Cumulative counts since construction (``OdometryIngest.reset`` keeps them)."""
 
     received: int = 0    # samples pushed
-    accepted: int = 0    # samples that passed every check (those causing a reset included)
+    accepted: int = 0    # samples that passed every check (those of a confirmed reset included)
     published: int = 0   # grid states emitted
     dropped: dict[DropReason, int] = field(default_factory=lambda: _zero_counts(DropReason))
     resets: dict[ResetReason, int] = field(default_factory=lambda: _zero_counts(ResetReason))
@@ -175,49 +198,91 @@ class OdometryIngest:
     def __init__(self, config: IngestConfig = IngestConfig()) -> None:
         self.config = config
         self.counts = IngestCounts()
-        self.last_drop: DropReason | None = None  # the reason the latest push was dropped; None if accepted
+        # The reason of what the latest push dropped (the pushed sample, or the candidate run it
+        # disproved); None if it dropped nothing.
+        self.last_drop: DropReason | None = None
         self._last: tuple[float, np.ndarray] | None = None  # last accepted (stamp, normalised state)
         self._next_k = 0  # the next grid index to emit in the current segment
+        self._candidates: list[tuple[float, np.ndarray]] = []  # the held run of a discontinuity
+        self._candidate_reason: ResetReason | None = None
+
+    @property
+    def pending(self) -> int:
+        """Samples held as a candidate discontinuity, awaiting confirmation (module docstring)."""
+        return len(self._candidates)
 
     def reset(self) -> None:
-        """Forget the current segment: the next sample starts a new one (counts are kept)."""
+        """Forget the current segment and any held samples (counted as ``UNCONFIRMED``): the next
+        sample starts a new segment (counts are kept)."""
         self._last = None
+        self._drop_candidates()
 
     def push(self, sample: OdomSample, *, now: float | None = None) -> list[GridState | Reset]:
         """Ingest one sample; returns the grid states and reset events it produces, in time order.
 
-        ``now`` (same clock as the stamps) enables the ``max_age`` check.
+        ``now`` (same clock as the stamps) enables the ``max_age`` and ``max_future`` checks.
         """
         state = np.array(sample.state, dtype=np.float64)  # a copy: the caller may reuse its buffer
         if state.shape != (STATE_DIM,):
             raise ValueError(f"OdomSample.state must have shape ({STATE_DIM},), got {state.shape}")
         self.counts.received += 1
-        stamp = float(sample.stamp)
-        reason = self._check(stamp, state, sample, now)
-        if isinstance(reason, DropReason):
-            self.counts.dropped[reason] += 1
-            self.last_drop = reason
-            return []
         self.last_drop = None
-        self.counts.accepted += 1
-        out: list[GridState | Reset] = []
-        if reason is not None:
-            self.counts.resets[reason] += 1
-            out.append(Reset(stamp, reason))
-            self._last = None
+        stamp = float(sample.stamp)
+        invalid = self._validate(stamp, state, sample, now)
+        if invalid is not None:
+            return self._drop(invalid)
         if self._last is None:
-            out += self._start(stamp, state)
+            return self._accept(stamp, state)
+        step = self._step(stamp, state, self._last)
+        if step is None:  # the segment goes on: a held run was an outlier
+            self._drop_candidates()
+            return self._accept(stamp, state)
+        if step is DropReason.OUT_OF_ORDER:
+            return self._drop(step)
+        if self._candidates and self._step(stamp, state, self._candidates[-1]) is None:
+            self._candidates.append((stamp, state))
         else:
-            out += self._interpolate(stamp, state)
+            self._drop_candidates()
+            self._candidates, self._candidate_reason = [(stamp, state)], step
+        if len(self._candidates) < self.config.confirm:
+            return []
+        return self._confirm()
+
+    # --- decisions ------------------------------------------------------------------------------------
+
+    def _drop(self, reason: DropReason) -> list:
+        self.counts.dropped[reason] += 1
+        self.last_drop = reason
+        return []
+
+    def _drop_candidates(self) -> None:
+        if self._candidates:
+            self.counts.dropped[DropReason.UNCONFIRMED] += len(self._candidates)
+            self.last_drop = DropReason.UNCONFIRMED
+        self._candidates, self._candidate_reason = [], None
+
+    def _accept(self, stamp: float, state: np.ndarray) -> list[GridState]:
+        self.counts.accepted += 1
+        out = self._start(stamp, state) if self._last is None else self._interpolate(stamp, state)
         self._last = (stamp, state)
-        self.counts.published += sum(isinstance(o, GridState) for o in out)
+        self.counts.published += len(out)
+        return out
+
+    def _confirm(self) -> list[GridState | Reset]:
+        """The held run is confirmed: reset, and start the new segment from its samples."""
+        run, reason = self._candidates, self._candidate_reason
+        self._candidates, self._candidate_reason = [], None
+        self.counts.resets[reason] += 1
+        out: list[GridState | Reset] = [Reset(run[0][0], reason)]
+        self._last = None
+        for stamp, state in run:
+            out += self._accept(stamp, state)
         return out
 
     # --- checks -------------------------------------------------------------------------------------
 
-    def _check(self, stamp: float, state: np.ndarray, sample: OdomSample,
-               now: float | None) -> DropReason | ResetReason | None:
-        """Normalises ``state``'s quaternion in place; returns a drop reason, a reset reason or None."""
+    def _validate(self, stamp: float, state: np.ndarray, sample: OdomSample, now: float | None) -> DropReason | None:
+        """Steps 1-4 of the module docstring; normalises ``state``'s quaternion in place."""
         cfg = self.config
         if not (math.isfinite(stamp) and np.isfinite(state).all()):
             return DropReason.NON_FINITE
@@ -230,9 +295,16 @@ class OdometryIngest:
             return DropReason.WRONG_FRAME
         if now is not None and cfg.max_age > 0.0 and stamp < now - cfg.max_age:
             return DropReason.STALE
-        if self._last is None:
-            return None
-        t_a, s_a = self._last
+        if now is not None and cfg.max_future > 0.0 and stamp > now + cfg.max_future:
+            return DropReason.FUTURE
+        return None
+
+    def _step(self, stamp: float, state: np.ndarray,
+              ref: tuple[float, np.ndarray]) -> DropReason | ResetReason | None:
+        """Steps 5-7 of the module docstring against ``ref`` (a previous sample): None if ``(stamp,
+        state)`` continues from it, ``OUT_OF_ORDER``, or the discontinuity."""
+        cfg = self.config
+        t_a, s_a = ref
         if stamp <= t_a - cfg.clock_jump:
             return ResetReason.CLOCK_JUMP
         if stamp <= t_a:
@@ -250,7 +322,6 @@ class OdometryIngest:
         return None
 
     # --- resampling ---------------------------------------------------------------------------------
-
     def _on_grid(self, stamp: float) -> int | None:
         k = grid_index(stamp, self.config.dt)
         return k if abs(stamp - k * self.config.dt) <= GRID_TOLERANCE else None

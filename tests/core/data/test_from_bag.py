@@ -229,7 +229,7 @@ def test_any_rate_and_the_vectorized_engine_equals_the_ingest(rate):
     frames = np.array(["odom"] * n)
     frames[40] = "map"
     children = np.array(["base_link"] * n)
-    cfg = IngestConfig(max_age=0.0)
+    cfg = IngestConfig(max_age=0.0, confirm=1)
     a_runs, a_resets, a_counts = resample_odometry(t, states, frames, children, cfg)
     b_runs, b_resets, b_counts = resample_odometry(t, states, frames, children, cfg, engine="ingest")
     assert a_counts.as_dict() == b_counts.as_dict()
@@ -332,3 +332,18 @@ def test_cli_info_and_to_dataset_on_a_damaged_bag(tmp_path, capsys):
     out = capsys.readouterr()
     assert rc == 0 and f"bag file {file}: chunk 3" in out.err and "complete: false" in out.out
     assert "Traceback" not in out.err
+
+
+def test_the_vectorized_engine_transcribes_the_ingest_without_confirmation():
+    """Offline the ingest resets at the first discontinuous sample (confirm = 1); the vectorized
+    engine knows no other value, and says so."""
+    assert ToDatasetConfig().ingest.confirm == 1
+    with pytest.raises(ValueError, match="ToDatasetConfig.ingest.confirm must be 1"):
+        ToDatasetConfig(ingest=IngestConfig(max_age=0.0))
+    ToDatasetConfig(ingest=IngestConfig(max_age=0.0), engine="ingest")
+    t = 10.0 + 0.02 * np.arange(10)
+    args = (t, np.stack([_state(x) for x in t]), np.array(["odom"] * 10), np.array(["base_link"] * 10))
+    with pytest.raises(ValueError, match="IngestConfig.confirm = 3"):
+        resample_odometry(*args, IngestConfig(max_age=0.0))
+    runs, _, _ = resample_odometry(*args, IngestConfig(max_age=0.0), engine="ingest")
+    assert [r.k.tolist() for r in runs] == [list(range(500, 510))]

@@ -13,6 +13,7 @@ from optcar_core.stack.odometry import (DropReason, GridState, IngestConfig, Odo
 from optcar_core.state import QUAT, from_planar
 
 DT = 0.02
+IMMEDIATE = IngestConfig(confirm=1)  # a discontinuity resets at its first sample (no confirmation)
 T0 = 1000.0  # a start stamp on the grid (k = 50000), away from zero like a real clock
 
 # The analytic trajectory: constant body velocity (V, 0) and constant yaw rate W, i.e. a circle of radius
@@ -205,7 +206,7 @@ def test_invalid_samples_are_dropped_counted_and_do_not_change_the_output(kind, 
 
 
 def test_clock_jump_threshold_separates_a_jump_from_an_out_of_order_sample():
-    ingest = OdometryIngest()
+    ingest = OdometryIngest(IMMEDIATE)
     t_a = T0 + 0.01
     run(ingest, [sample(T0), sample(t_a)])
     assert ingest.push(sample(t_a - 0.99)) == [] and ingest.last_drop is DropReason.OUT_OF_ORDER  # < 1 s behind
@@ -247,11 +248,11 @@ def test_empty_expected_frames_accept_any():
     assert len(ingest.push(sample(T0, frame="map", child="imu"))) == 1
 
 
-# --- resets ------------------------------------------------------------------------------------------
+# --- resets at once (confirm = 1) ----------------------------------------------------------------------
 
 
 def test_localisation_jump_in_position_resets_and_restarts_from_the_sample():
-    ingest = OdometryIngest()
+    ingest = OdometryIngest(IMMEDIATE)
     run(ingest, [sample(T0 + k * DT) for k in range(5)])
     jumped = sample(T0 + 5 * DT)
     jumped.state[1] += 0.6  # 0.6 m off the constant-velocity prediction (> 0.5)
@@ -267,7 +268,7 @@ def test_localisation_jump_in_position_resets_and_restarts_from_the_sample():
 
 
 def test_localisation_jump_in_yaw_resets_but_a_fast_turn_does_not():
-    ingest = OdometryIngest()
+    ingest = OdometryIngest(IMMEDIATE)
     run(ingest, [sample(T0 + k * DT) for k in range(3)])
     turned = sample(T0 + 3 * DT)
     # yaw 0.6 rad off the prediction yaw_a + W dt (> 0.5): the quaternion about z by 0.6 rad more
@@ -275,7 +276,7 @@ def test_localisation_jump_in_yaw_resets_but_a_fast_turn_does_not():
     assert ingest.push(turned)[0].reason is ResetReason.LOCALISATION_JUMP
     # 6 m/s at 3 rad/s at 20 Hz moves 0.3 m and turns 0.15 rad per sample, beyond these thresholds; the
     # constant-twist prediction from a errs by only about v w h^2 / 2 = 0.0225 m and 0 rad.
-    fast = OdometryIngest(IngestConfig(jump_distance=0.2, jump_yaw=0.1))
+    fast = OdometryIngest(IngestConfig(jump_distance=0.2, jump_yaw=0.1, confirm=1))
     for i, t in enumerate(T0 + np.arange(20) / 20):
         yaw = 3.0 * i / 20
         p = 2.0 * np.array([math.sin(yaw), 1 - math.cos(yaw)])  # R = 6 / 3 = 2 m
@@ -287,7 +288,7 @@ def test_localisation_jump_in_yaw_resets_but_a_fast_turn_does_not():
 
 
 def test_clock_jump_resets_and_restarts_from_the_sample():
-    ingest = OdometryIngest()
+    ingest = OdometryIngest(IMMEDIATE)
     run(ingest, [sample(T0 + k * DT) for k in range(10)])
     back = T0 - 5.0  # 5.18 s behind: a clock jump (>= 1 s)
     out = ingest.push(sample(back))
@@ -299,7 +300,7 @@ def test_clock_jump_resets_and_restarts_from_the_sample():
 
 
 def test_gap_resets_and_is_not_interpolated_across():
-    ingest = OdometryIngest()
+    ingest = OdometryIngest(IMMEDIATE)
     out = run(ingest, [sample(T0 + 0.005 + k / 100) for k in range(5)])  # up to T0 + 0.045
     out += ingest.push(sample(T0 + 0.205))  # 0.16 s later (> max_gap = 0.1), off the grid: nothing yet
     out += ingest.push(sample(T0 + 0.215))
@@ -322,13 +323,146 @@ def test_reset_forgets_the_segment_but_keeps_the_counts():
     assert ingest.counts.received == 4 and ingest.counts.published == 1
 
 
+# --- one outlier is not the truth (the default, confirm = 3) -------------------------------------------
+
+
+def far(t, dx=16.0):
+    """The sample of the trajectory at ``t`` moved ``dx`` m along x: a pose no car can reach."""
+    s = sample(t)
+    s.state[0] += dx
+    return s
+
+
+def clean_run(stamps):
+    return run(OdometryIngest(), [sample(t) for t in stamps])
+
+
+def assert_same_grid(out, expected):
+    got = grid_states(out)
+    assert [g.stamp for g in got] == [g.stamp for g in expected]
+    for a, b in zip(got, expected):
+        assert_array_equal(a.state, b.state)
+
+
+def test_a_stamp_from_the_future_is_refused_against_now():
+    ingest = OdometryIngest()
+    assert len(ingest.push(sample(T0), now=T0)) == 1
+    assert ingest.push(sample(T0 + 0.2), now=T0) == [] and ingest.last_drop is DropReason.FUTURE
+    assert len(ingest.push(sample(T0 + 0.02), now=T0 - 0.03)) == 1  # within max_future = 0.05 s
+    assert len(ingest.push(sample(T0 + 0.04))) == 1  # no now: no check
+    assert len(OdometryIngest(IngestConfig(max_future=0.0)).push(sample(T0), now=T0 - 100.0)) == 1
+    assert ingest.counts.dropped[DropReason.FUTURE] == 1 and ingest.counts.resets == {r: 0 for r in ResetReason}
+
+
+@pytest.mark.parametrize("outlier", [
+    pytest.param(lambda t: far(t + 0.2), id="0.2 s ahead, 16 m away"),
+    pytest.param(lambda t: far(t + DT / 4), id="16 m away"),
+    pytest.param(lambda t: sample(t - 5.0), id="5 s in the past"),
+    pytest.param(lambda t: sample(t + 0.5), id="0.5 s ahead, on the trajectory"),
+])
+def test_one_outlier_causes_no_reset_is_never_emitted_and_costs_no_real_sample(outlier):
+    """200 Hz odometry with one outlier after sample 10 (pushed without ``now``, so that only the
+    confirmation stands between it and the history): the output is bit for bit that of the clean
+    run, and the outlier alone is dropped, as unconfirmed."""
+    stamps = [T0 + 0.003 + k * 0.005 for k in range(40)]
+    ingest = OdometryIngest()
+    out = run(ingest, [sample(t) for t in stamps[:10]])
+    out += ingest.push(outlier(stamps[9]))
+    assert ingest.pending == 1 and ingest.counts.published == len(grid_states(out))
+    for t in stamps[10:]:  # the next real samples: every one accepted
+        before = ingest.counts.accepted
+        out += ingest.push(sample(t))
+        assert ingest.counts.accepted == before + 1
+    assert not [o for o in out if isinstance(o, Reset)]
+    assert_same_grid(out, clean_run(stamps))
+    c = ingest.counts
+    assert (c.received, c.accepted, c.dropped[DropReason.UNCONFIRMED], sum(c.dropped.values())) == (41, 40, 1, 1)
+    assert sum(c.resets.values()) == 0 and ingest.pending == 0
+
+
+def test_two_consistent_outliers_are_still_refused_but_three_confirm():
+    stamps = [T0 + k * DT for k in range(20)]
+    ingest = OdometryIngest()
+    out = run(ingest, [sample(t) for t in stamps[:5]])
+    out += run(ingest, [far(t) for t in stamps[5:7]])  # two samples of a jumped track, consistent
+    out += run(ingest, [sample(t) for t in stamps[7:]])
+    assert not [o for o in out if isinstance(o, Reset)]
+    # Steps 5 and 6 are interpolated from the real samples 4 and 7 (0.06 s apart, within max_gap),
+    # so they lie on the chord of the true circle, nowhere near the outliers.
+    grid = grid_states(out)
+    assert [grid_index(g.stamp) - 50000 for g in grid] == list(range(20))
+    px, py, _ = truth(np.array([g.stamp for g in grid]))
+    err = np.hypot(np.array([g.state[0] for g in grid]) - px, np.array([g.state[1] for g in grid]) - py)
+    assert err.max() <= chord_bound(3 * DT)
+    assert ingest.counts.dropped[DropReason.UNCONFIRMED] == 2
+
+
+def test_a_real_localisation_jump_is_confirmed_by_its_third_sample():
+    ingest = OdometryIngest()
+    run(ingest, [sample(T0 + k * DT) for k in range(5)])
+    jumped = [far(T0 + k * DT) for k in range(5, 9)]
+    assert ingest.push(jumped[0]) == [] and ingest.pending == 1
+    assert ingest.push(jumped[1]) == [] and ingest.pending == 2
+    out = ingest.push(jumped[2])  # confirmed: the reset, then the new segment from its first sample
+    assert out[0] == Reset(T0 + 5 * DT, ResetReason.LOCALISATION_JUMP) and ingest.pending == 0
+    assert [grid_index(g.stamp) - 50000 for g in out[1:]] == [5, 6, 7]
+    for g, j in zip(out[1:], jumped):
+        assert_array_equal(g.state, j.state)
+    assert [type(o) for o in ingest.push(jumped[3])] == [GridState]  # the new segment goes on
+    c = ingest.counts
+    assert c.resets[ResetReason.LOCALISATION_JUMP] == 1 and c.accepted == 9 and sum(c.dropped.values()) == 0
+
+
+def test_a_real_gap_and_a_real_clock_jump_are_confirmed():
+    ingest = OdometryIngest()
+    out = run(ingest, [sample(T0 + k * DT) for k in range(5)])
+    resumed = [sample(T0 + 0.5 + k * DT) for k in range(3)]  # 0.42 s of silence, then odometry again
+    out += run(ingest, resumed)
+    assert [o for o in out if isinstance(o, Reset)] == [Reset(T0 + 0.5, ResetReason.GAP)]
+    assert [grid_index(g.stamp) - 50000 for g in grid_states(out)] == [0, 1, 2, 3, 4, 25, 26, 27]
+    back = [sample(T0 - 5.0 + k * DT) for k in range(3)]  # the clock went back 5.5 s, and stays there
+    assert run(ingest, back[:2]) == []
+    out = ingest.push(back[2])
+    assert out[0] == Reset(T0 - 5.0, ResetReason.CLOCK_JUMP) and len(grid_states(out)) == 3
+    assert ingest.counts.resets[ResetReason.GAP] == ingest.counts.resets[ResetReason.CLOCK_JUMP] == 1
+
+
+def test_an_inconsistent_sample_starts_a_new_candidate_run():
+    ingest = OdometryIngest()
+    run(ingest, [sample(T0 + k * DT) for k in range(5)])
+    assert ingest.push(far(T0 + 5 * DT, 16.0)) == []
+    assert ingest.push(far(T0 + 6 * DT, -30.0)) == []  # continues neither: the first is dropped
+    assert ingest.pending == 1 and ingest.counts.dropped[DropReason.UNCONFIRMED] == 1
+    out = run(ingest, [far(T0 + k * DT, -30.0) for k in (7, 8)])
+    assert out[0] == Reset(T0 + 6 * DT, ResetReason.LOCALISATION_JUMP)
+    assert [grid_index(g.stamp) - 50000 for g in grid_states(out)] == [6, 7, 8]
+
+
+def test_held_samples_are_dropped_by_reset_and_the_counts_add_up():
+    rng = np.random.default_rng(3)
+    ingest = OdometryIngest()
+    t = T0
+    for _ in range(400):
+        t += 0.005
+        r = rng.uniform()
+        s = far(t) if r < 0.05 else sample(t - 3.0) if r < 0.08 else sample(t)
+        ingest.push(s)
+        c = ingest.counts
+        assert c.received == c.accepted + sum(c.dropped.values()) + ingest.pending
+    ingest.push(far(t + 0.005))
+    ingest.reset()
+    c = ingest.counts
+    assert ingest.pending == 0 and c.received == c.accepted + sum(c.dropped.values())
+
+
 # --- config, counts, errors --------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("field, value", [
     ("dt", 0.0), ("dt", math.inf), ("max_age", math.nan), ("quaternion_tolerance", -0.1),
     ("quaternion_tolerance", 1.0), ("jump_distance", 0.0), ("jump_yaw", -1.0), ("clock_jump", math.nan),
-    ("max_gap", 0.01), ("max_gap", math.inf), ("frame_id", None),
+    ("max_gap", 0.01), ("max_gap", math.inf), ("frame_id", None), ("max_future", math.inf), ("confirm", 0),
+    ("confirm", 1.5), ("confirm", True),
 ])
 def test_config_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=f"IngestConfig.{field}"):
@@ -336,7 +470,7 @@ def test_config_validation_names_the_field(field, value):
 
 
 def test_counts_as_dict_is_flat_json_with_string_keys():
-    ingest = OdometryIngest()
+    ingest = OdometryIngest(IMMEDIATE)
     run(ingest, [sample(T0), sample(T0 + 0.02), sample(T0 + 0.02), sample(T0 + 0.5)])
     d = json.loads(json.dumps(ingest.counts.as_dict()))
     assert d["received"] == 4 and d["accepted"] == 3 and d["published"] == 3
