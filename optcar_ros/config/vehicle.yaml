@@ -21,8 +21,10 @@ odom_ingest:
     frame_id: odom
     child_frame_id: base_link
     max_age: 0.2
+    max_future: 0.05            # s: a stamp further ahead of the node clock is refused
     jump_distance: 0.5
     max_gap: 0.1
+    confirm: 3                  # samples that must agree on a jump, gap or clock jump before the history resets
 
 history_buffer:
   ros__parameters:

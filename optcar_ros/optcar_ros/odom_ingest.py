@@ -3,7 +3,11 @@
 Subscribes ``/odom`` (nav_msgs/Odometry, sensor-data QoS; topic parameter ``odom_topic``), publishes
 ``/optcar/state`` (nav_msgs/Odometry on the grid, body-frame twist) and ``/optcar/reset``
 (std_msgs/String: the reason), and its counts on ``/diagnostics``. The algorithm is
-``optcar_core.stack.odometry.OdometryIngest``; this node only converts messages.
+``optcar_core.stack.odometry.OdometryIngest``; this node only converts messages. The node's clock
+is the ingest's ``now`` (stale and future stamps), except while it reads 0 (``use_sim_time`` before
+the first ``/clock``), when no stamp can be judged against it. A jump, gap or clock jump resets only
+once ``confirm`` consistent samples agree; until then the sample is held and nothing is published
+for it.
 """
 
 from __future__ import annotations
@@ -21,7 +25,8 @@ from .params import check_unknown, declare_record, declare_values
 __all__ = ["OdomIngestNode", "main"]
 
 RANGES = {"dt": (0.001, 1.0), "max_age": (0.0, 60.0), "quaternion_tolerance": (0.0, 0.5),
-          "jump_distance": (0.0, 1000.0), "jump_yaw": (0.0, 10.0), "clock_jump": (0.0, 1e9), "max_gap": (0.001, 10.0)}
+          "jump_distance": (0.0, 1000.0), "jump_yaw": (0.0, 10.0), "clock_jump": (0.0, 1e9), "max_gap": (0.001, 10.0),
+          "max_future": (0.0, 60.0), "confirm": (1, 100)}
 DESCRIPTIONS = {
     "dt": "output grid period [s]",
     "max_age": "drop samples older than this against the node clock [s]; 0 disables",
@@ -32,6 +37,9 @@ DESCRIPTIONS = {
     "jump_yaw": "a yaw step this far [rad] beyond the yaw rate's prediction is a localisation jump (reset)",
     "clock_jump": "a stamp this far [s] behind the last one is a clock jump (reset)",
     "max_gap": "a forward gap longer than this [s] is not interpolated across (reset)",
+    "max_future": "drop samples stamped more than this [s] ahead of the node clock; 0 disables",
+    "confirm": "consecutive consistent samples that confirm a jump, gap or clock jump before the reset "
+               "(1: reset at once); until then the sample is held, unpublished",
 }
 
 
@@ -55,11 +63,12 @@ class OdomIngestNode(Node):
         self.conversion_errors = 0
 
     def on_odometry(self, msg: Odometry) -> None:
-        now = self.get_clock().now().nanoseconds * 1e-9
+        now_ns = self.get_clock().now().nanoseconds
+        now = now_ns * 1e-9
         dropped = sum(self.ingest.counts.dropped.values())
         try:
             sample = odometry_to_sample(msg)
-            outputs = self.ingest.push(sample, now=now)
+            outputs = self.ingest.push(sample, now=now if now_ns else None)
         except (ConversionError, ValueError) as exc:
             self.conversion_errors += 1
             self.get_logger().warn(f"/odom message refused: {exc}", throttle_duration_sec=1.0)
@@ -72,11 +81,16 @@ class OdomIngestNode(Node):
             elif isinstance(out, GridState):
                 stamp = seconds_to_time(round(out.stamp / self.ingest.config.dt) * self.ingest.config.dt)
                 self.state_pub.publish(state_to_odometry(stamp, out.state, frame_id=frame, child_frame_id=child))
-        if sum(self.ingest.counts.dropped.values()) > dropped:
+        if sum(self.ingest.counts.dropped.values()) > dropped and self.ingest.last_drop is not None:
             self.get_logger().warn(f"odometry dropped: {self.ingest.last_drop.value}", throttle_duration_sec=1.0)
+        if self.ingest.pending:
+            self.get_logger().warn(f"odometry: a discontinuity held until confirmed "
+                                   f"({self.ingest.pending} of {self.ingest.config.confirm} samples)",
+                                   throttle_duration_sec=1.0)
         if self._last_diag is None or now - self._last_diag >= self._diag_period or now < self._last_diag:
             self._last_diag = now
-            counts = self.ingest.counts.as_dict() | {"conversion_errors": self.conversion_errors}
+            counts = self.ingest.counts.as_dict() | {"conversion_errors": self.conversion_errors,
+                                                     "pending": self.ingest.pending}
             dropped = counts.get("dropped", 0) + self.conversion_errors
             self.diagnostics.publish("WARN" if dropped else "OK", f"{dropped} samples dropped", counts)
 
