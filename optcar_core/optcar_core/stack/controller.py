@@ -1,15 +1,20 @@
 """The controller runtime behind the mppi_controller node: one ``step`` per control period.
 
-``ControllerRuntime`` builds MPPI (``control.mppi``) with the paper's tracking cost (``control.cost``)
-against a reference, and one rollout model, as ``eval.closed_loop`` does:
+``ControllerRuntime`` gets its controller from ``stack.builder.build_controller`` (the one builder,
+which ``eval.closed_loop`` and ``bench`` use too): MPPI with the paper's tracking cost against a
+reference, and one rollout model:
 
 - ``model = "dbm"``: the DBM with the parameters named by ``sysid``: a vehicle preset, a YAML path (the
   ``params.yaml`` that ``optcar sysid`` writes: the identified DBM, what the car and the baselines
   should use), or ``"plant:<terrain>"`` for the terrain plant's own linearisation on that terrain (an
-  oracle of the simulation, what ``eval.closed_loop`` gives its DBM controller without ``dbm_params``);
+  oracle of the simulation);
 - a checkpoint path of arch optcar, anycar or nocontext: that FKD model;
 - a checkpoint path of arch ikd: DBM-MPPI (``sysid``) plans, and the IKD model inverts the planned
   states into the command (appendix D). The command is clipped to the MPPI action box.
+
+What is left here is the part of a control period around the controller: checking the history
+arrays, holding neutral, the one host sync, the rollouts and context for visualisation, the loop
+statistics, and the reference (the figure-8, or the points of a path topic).
 
 Names used below: ``n`` history rows given to ``step`` (oldest first, ``actions[k]`` applied in
 ``states[k]``, the current state apart, as ``control.dynamics.History``); ``M`` the rows used
@@ -25,19 +30,11 @@ closest-point hint): the old plan is stale once the car has been held at neutral
 action is passed to MPPI as the previously applied action (its rate limit starts from what the car was
 actually given). The loop time of every step, neutral ones included, goes into ``stats``.
 
-The reset plan. By default (``reset_plan = "cruise"``) a reset plan is ``[v_ref, 0]`` at every step,
-from a standing start (``a_{-1} = 0``), so the nominal sample is a rate-limited ramp up to ``v_ref``.
-MPPI's own zero plan starts unreliably from rest: the tracking cost scores the planar speed
-``hypot(vx, vy)``, and near standstill the paper's DBM slides sideways (its known standstill
-artefact), so with a few dozen to a few hundred samples the best sample was often a reverse or a
-sideways creep. On the terrain plant through the PWM chain, from rest, K = 32 and 64, seeds 0-3: with the
-zero plan the car had not started after 1 s in 11 of 16 runs (N = 25 and 50); with the cruise plan it
-drove off in 8 of 8 runs at N = 50 and 7 of 8 at N = 20. ``"zero"`` keeps MPPI's default.
+The reset plan (``reset_plan``, by default ``"cruise"``) is the builder's: ``stack.builder`` says why.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import enum
 import math
 import os
@@ -50,14 +47,12 @@ import numpy as np
 import torch
 
 from ..config import ConfigError, read_yaml, record_from_mapping
-from ..control.cost import TrackingCost, TrackingCostConfig
-from ..control.dynamics import DBMDynamics, FKDDynamics, History, IKDCommand
+from ..control.cost import TrackingCostConfig
+from ..control.dynamics import History
 from ..control.mppi import MPPI, MPPIConfig
-from ..dynamics import plant
-from ..dynamics.dbm import DBMParams
-from ..models.checkpoint import load_checkpoint
 from ..reference import DEFAULT_SAMPLES, FIGURE8_WIDTH, ROAD_AMPLITUDE, Path
 from ..state import STATE_DIM
+from .builder import RESET_PLANS, Controller, ControllerSpec, build_controller
 from .loop_stats import LoopStats
 
 __all__ = ["ReferenceConfig", "ControllerConfig", "Level", "ControlOutput", "ControllerRuntime",
@@ -65,7 +60,8 @@ __all__ = ["ReferenceConfig", "ControllerConfig", "Level", "ControlOutput", "Con
 
 ACTION_DIM = 2
 REFERENCE_KINDS = ("figure8", "topic")
-RESET_PLANS = ("cruise", "zero")
+# How the builder's errors name the fields: as this config's (the node's parameters).
+_NAMES = {name: f"ControllerConfig.{name}" for name in ("model", "sysid", "device", "history", "delay_steps")}
 
 
 def _number(value: Any) -> bool:
@@ -154,6 +150,12 @@ class ControllerConfig:
             raise ValueError(f"ControllerConfig.period ({self.period!r} s) must equal mppi.dt ({self.mppi.dt!r} s): "
                              "the plan is shifted by one step per control period")
 
+    def spec(self) -> ControllerSpec:
+        """What ``stack.builder.build_controller`` builds for this runtime (the reference apart)."""
+        return ControllerSpec(model=os.fspath(self.model), sysid=os.fspath(self.sysid), device=os.fspath(self.device),
+                              history=self.history, delay_steps=self.delay_steps, reset_plan=self.reset_plan,
+                              compile=self.compile, bf16=self.bf16, mppi=self.mppi, cost=self.cost)
+
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], *, source: str = "controller config") -> "ControllerConfig":
         """From a mapping of fields; nested records as mappings or as dotted keys (``"mppi.samples"``),
@@ -213,54 +215,6 @@ class ControlOutput(NamedTuple):
     loop_ms: float
 
 
-class _NoReference:
-    """The cost before the first reference arrives (``step`` never lets MPPI reach it)."""
-
-    def prepare(self, state: Any) -> Any:
-        raise RuntimeError("no reference yet")
-
-    def __call__(self, trajectory: Any, actions: Any, ref_context: Any) -> Any:
-        raise RuntimeError("no reference yet")
-
-    def reset(self, s_hint: Any = None) -> None:
-        pass
-
-
-class _Tapped:
-    """A dynamics object that keeps the last context it prepared (to report the FKD context)."""
-
-    def __init__(self, inner: Any) -> None:
-        self.inner = inner
-        self.last_context: Any = None
-
-    def prepare(self, history: History | None, state: Any = None) -> Any:
-        self.last_context = None
-        self.last_context = self.inner.prepare(history, state)
-        return self.last_context
-
-    def rollout(self, state: Any, actions: Any, context: Any) -> torch.Tensor:
-        return self.inner.rollout(state, actions, context)
-
-
-def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except (RuntimeError, ValueError) as exc:
-        raise ValueError(f"ControllerConfig.device {name!r} is not a torch device ({exc})") from exc
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"ControllerConfig.device is {name!r} but CUDA is not available here")
-    return device
-
-
-def _dbm_params(sysid: str) -> DBMParams:
-    try:
-        return plant.dbm_params_for(sysid)
-    except ValueError as exc:
-        raise ConfigError(f"ControllerConfig.sysid {sysid!r}: {exc}") from exc
-
-
 class ControllerRuntime:
     """MPPI with its model, cost and reference, stepped once per control period (module docstring)."""
 
@@ -268,39 +222,15 @@ class ControllerRuntime:
         if not isinstance(config, ControllerConfig):
             raise ValueError(f"ControllerRuntime: config must be a ControllerConfig, got {type(config).__name__}")
         self.config = c = config
-        self.device = _device(os.fspath(c.device))
-        self.dtype = torch.float32
-        mppi_cfg = dataclasses.replace(c.mppi, compile=c.mppi.compile or c.compile)
-        self._cost_config = dataclasses.replace(c.cost, horizon=mppi_cfg.horizon, dt=mppi_cfg.dt)
-        self._ikd: IKDCommand | None = None
-        model_history: int | None = None  # the model's M, None for a model without a history
-        compile_for = (mppi_cfg.samples, mppi_cfg.horizon) if c.compile else None
-        model = os.fspath(c.model)
-        if model == "dbm":
-            dynamics: Any = DBMDynamics(_dbm_params(os.fspath(c.sysid)), device=self.device, dtype=self.dtype,
-                                        dt=mppi_cfg.dt, delay_steps=c.delay_steps, compile_for=compile_for)
-            self.model_name = "dbm"
-        else:
-            path = FilePath(model)
-            net, _ = load_checkpoint(path, map_location=self.device)
-            mc = net.config
-            if abs(mc.dt - mppi_cfg.dt) > 1e-9:
-                raise ValueError(f"{path}: the model's dt ({mc.dt} s) differs from mppi.dt ({mppi_cfg.dt} s)")
-            if mc.horizon < mppi_cfg.horizon:
-                raise ValueError(f"{path}: the model predicts {mc.horizon} steps, fewer than mppi.horizon "
-                                 f"({mppi_cfg.horizon})")
-            if net.has_history:
-                model_history = mc.history
-            if mc.arch == "ikd":
-                self._ikd = IKDCommand(net, device=self.device, dtype=self.dtype)
-                mppi_cfg = dataclasses.replace(mppi_cfg, plan_rollout=True)  # the IKD inverts the updated plan
-                dynamics = DBMDynamics(_dbm_params(os.fspath(c.sysid)), device=self.device, dtype=self.dtype,
-                                       dt=mppi_cfg.dt, delay_steps=c.delay_steps, compile_for=compile_for)
-            else:
-                dynamics = FKDDynamics(net, device=self.device, dtype=self.dtype, compile_for=compile_for,
-                                       autocast=torch.bfloat16 if c.bf16 else None)
-            self.model_name = f"{mc.arch}:{path.name}"
-        self.history = c.history if model_history is None else min(c.history, model_history)
+        path = None
+        if c.reference.kind == "figure8":
+            r = c.reference
+            path = Path.figure8(r.amplitude, r.width, r.samples, theta_start=r.theta_start)
+        self.controller: Controller = build_controller(c.spec(), path, names=_NAMES)
+        self.device, self.dtype = self.controller.device, self.controller.dtype
+        self.model_name = self.controller.model_name
+        self.history = self.controller.history
+        model_history = self.controller.model_history
         if c.min_history is not None:
             self.min_history = c.min_history
         else:
@@ -310,33 +240,25 @@ class ControllerRuntime:
                              f"({self.history}, the checkpoint's limit)")
         if model_history is not None and self.min_history < 1:
             raise ValueError(f"ControllerConfig.min_history must be >= 1 for {self.model_name}, which needs a history")
-
-        self._path: Path | None = None
-        cost: Any = _NoReference()
-        if c.reference.kind == "figure8":
-            r = c.reference
-            self._path = Path.figure8(r.amplitude, r.width, r.samples, theta_start=r.theta_start)
-            cost = TrackingCost(self._path, self._cost_config, device=self.device, dtype=self.dtype)
-        self.mppi = MPPI(mppi_cfg, _Tapped(dynamics), cost, device=self.device, dtype=self.dtype)
-        self._action_min = torch.tensor(mppi_cfg.action_min, dtype=self.dtype, device=self.device)
-        self._action_max = torch.tensor(mppi_cfg.action_max, dtype=self.dtype, device=self.device)
-        self._reset_nominal = torch.zeros((mppi_cfg.horizon, ACTION_DIM), dtype=self.dtype, device=self.device)
-        if c.reset_plan == "cruise":
-            self._reset_nominal[:, 0] = self._cost_config.v_ref
-        self.mppi.reset(self._reset_nominal, previous_action=torch.zeros(ACTION_DIM))
-        k = min(c.rollout_markers, mppi_cfg.samples)
-        self._marker_index = torch.as_tensor(np.unique(np.round(np.linspace(0, mppi_cfg.samples - 1, k)).astype(int)),
+        samples = self.mppi.config.samples
+        k = min(c.rollout_markers, samples)
+        self._marker_index = torch.as_tensor(np.unique(np.round(np.linspace(0, samples - 1, k)).astype(int)),
                                              device=self.device) if k else None
         self.stats = LoopStats(deadline_ms=c.period * 1e3)
         self.errors = 0
         self._fresh = True  # MPPI is at its reset plan
+
+    @property
+    def mppi(self) -> MPPI:
+        """The controller's MPPI (its ``dynamics.inner`` is the rollout model)."""
+        return self.controller.mppi
 
     # --- reference ----------------------------------------------------------------------------------
 
     @property
     def path(self) -> Path | None:
         """The reference path in use (None before the first points of kind "topic")."""
-        return self._path
+        return self.controller.path
 
     def set_reference_points(self, points: Any) -> None:
         """Track the path through ``points (n, 2)`` (odom frame) from now on, whatever the reference kind.
@@ -350,19 +272,14 @@ class ControllerRuntime:
         if not np.all(np.isfinite(pts)):
             raise ValueError("reference points must be finite")
         closed = pts.shape[0] >= 3 and float(np.hypot(*(pts[-1] - pts[0]))) <= self.config.reference.closed_tolerance
-        path = Path.from_points(pts, closed=closed)
-        self.mppi.cost = TrackingCost(path, self._cost_config, device=self.device, dtype=self.dtype)
-        self._path = path
+        self.controller.set_path(Path.from_points(pts, closed=closed))
 
     # --- stepping -------------------------------------------------------------------------------------
 
     def reset(self) -> None:
         """A new run, or the history was reset: MPPI back to its reset plan and seed, a standing start
         (``a_{-1} = 0``), and the cost's closest-point hint forgotten."""
-        self.mppi.reset(self._reset_nominal, previous_action=torch.zeros(ACTION_DIM))
-        reset_cost = getattr(self.mppi.cost, "reset", None)
-        if callable(reset_cost):
-            reset_cost()
+        self.controller.reset()
         self._fresh = True
 
     def step(self, *, states: Any, actions: Any, current_state: Any, want_rollouts: bool = False) -> ControlOutput:
@@ -380,23 +297,10 @@ class ControllerRuntime:
     def warm_up(self) -> bool:
         """One MPPI step at rest at the reference's start, then ``reset``: first-call allocations and
         compilation happen here, not in a control period. False (nothing done) without a reference."""
-        if self._path is None:
-            return False
-        start = self._path.start_pose()
-        state = torch.zeros(STATE_DIM, dtype=self.dtype, device=self.device)
-        state[0], state[1], state[5], state[6] = start.x, start.y, math.sin(0.5 * start.yaw), math.cos(0.5 * start.yaw)
-        m = self.history  # the shape of every step once the history is full
-        history = History(state.expand(m, -1).clone(), torch.zeros(m, ACTION_DIM, dtype=self.dtype, device=self.device))
-        try:
-            result = self.mppi.step(state, history)
-            if self._ikd is not None:
-                self._ikd(history, state, result.nominal_trajectory)
-            result.action.cpu()
-            if getattr(self.mppi.config, "cuda_graph", False):
-                self.mppi.capture(state, history)
-        finally:
+        done = self.controller.warm_up()
+        if done:
             self.reset()
-        return True
+        return done
 
     def _neutral(self, level: Level, message: str) -> ControlOutput:
         return ControlOutput(np.zeros(ACTION_DIM), level, message, None, None, None, 0.0)
@@ -424,7 +328,7 @@ class ControllerRuntime:
             raise ValueError(f"history actions must have shape ({states.shape[0]}, {ACTION_DIM}), got {actions.shape}")
         if current.shape != (STATE_DIM,):
             raise ValueError(f"current_state must have shape ({STATE_DIM},), got {current.shape}")
-        if self._path is None:
+        if self.path is None:
             return self._hold("no reference yet")
         rows = min(states.shape[0], self.history)
         if rows < self.min_history:
@@ -434,18 +338,14 @@ class ControllerRuntime:
             if not np.all(np.isfinite(value)):
                 raise ValueError(f"{name} hold non-finite values")
 
-        kw = dict(dtype=self.dtype, device=self.device)
+        kw: dict[str, Any] = dict(dtype=self.dtype, device=self.device)
         history = History(torch.as_tensor(states, **kw), torch.as_tensor(actions, **kw))
         state = torch.as_tensor(current, **kw)
-        previous = history.actions[-1] if rows else None
+        previous = history.actions[-1] if rows else None  # what the car was actually given
         self._fresh = False
-        result = self.mppi.step(state, history, previous_action=previous, return_samples=want_rollouts)
-        command = result.action
-        if self._ikd is not None:
-            command = self._ikd(history, state, result.nominal_trajectory)[0]
-            command = torch.clamp(command, min=self._action_min, max=self._action_max)
+        command, result = self.controller.step(state, history, previous_action=previous, return_samples=want_rollouts)
         parts = [command.reshape(-1), result.nominal_trajectory.reshape(-1)]
-        context = self._context()
+        context = self.controller.context()
         if context is not None:
             parts.append(context)
         host = torch.cat(parts).detach().to("cpu", torch.float64).numpy()  # the one host sync of the step
@@ -458,13 +358,3 @@ class ControllerRuntime:
             rollouts = result.samples.trajectories[self._marker_index].detach().to("cpu", torch.float64).numpy()
         return ControlOutput(action.copy(), Level.OK, "ok", plan.copy(), rollouts,
                              host[ACTION_DIM + n_plan:].copy() if context is not None else None, 0.0)
-
-    def _context(self) -> torch.Tensor | None:
-        """The FKD context ``(d,)`` of this step: optcar's summary token, the mean of anycar's tokens."""
-        if self._ikd is not None:
-            return None
-        ctx = getattr(self.mppi.dynamics, "last_context", None)
-        c = getattr(ctx, "c", None)
-        if not isinstance(c, torch.Tensor):
-            return None
-        return c[0] if c.ndim == 2 else c[0].mean(0)
