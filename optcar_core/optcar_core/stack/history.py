@@ -111,6 +111,21 @@ class HistoryRing:
         self._head = 0
         self._len = 0
 
+    def fill(self, stamp: float, state: np.ndarray, action: np.ndarray, *, dt: float) -> None:
+        """Every row ``(state, action)``, stamped ``stamp - steps dt .. stamp - dt``: a full history, as if the
+        car had held ``state`` and ``action`` for all of it (a simulated run that starts at rest, whose
+        models need ``M`` rows from the first step). Bad input is a ValueError and leaves the ring unchanged."""
+        stamp = _stamp(stamp, "HistoryRing.fill stamp")
+        state = _vector(state, STATE_DIM, "HistoryRing.fill state")
+        action = _vector(action, ACTION_DIM, "HistoryRing.fill action")
+        if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0.0):
+            raise ValueError(f"HistoryRing.fill dt must be positive and finite, got {dt!r}")
+        self._stamps[:] = stamp - dt * np.arange(self._steps, 0, -1)
+        self._states[:] = state
+        self._actions[:] = action
+        self._head = 0
+        self._len = self._steps
+
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Copies ``(stamps (n,), states (n, 13), actions (n, 2))``, oldest first."""
         if not self.full:

@@ -89,6 +89,28 @@ def test_ring_clear():
     assert_array_equal(ring.arrays()[0], [9.0])
 
 
+def test_ring_fill_gives_a_full_history_at_rest_on_the_grid():
+    """fill: the car held one state and action for the whole history (a simulated run starting at rest);
+    later pushes overwrite the oldest rows as usual."""
+    ring = HistoryRing(4)
+    ring.push(0.0, s13(7), [5, 5])
+    ring.fill(10.0, s13(1), [0, 0], dt=DT)
+    assert ring.full and len(ring) == 4
+    stamps, states, actions = ring.arrays()
+    assert_allclose(stamps, 10.0 - DT * np.array([4, 3, 2, 1]))
+    assert_array_equal(states, np.tile(s13(1), (4, 1)))
+    assert_array_equal(actions, np.zeros((4, 2)))
+    ring.push(10.0, s13(2), [1, 2])
+    stamps, states, actions = ring.arrays()
+    assert_array_equal(states[:, 0], [1, 1, 1, 2])
+    assert_array_equal(actions[-1], [1, 2])
+    with pytest.raises(ValueError, match="state"):
+        ring.fill(0.0, s13(0)[:12], [0, 0], dt=DT)
+    with pytest.raises(ValueError, match="dt"):
+        ring.fill(0.0, s13(0), [0, 0], dt=0.0)
+    assert_array_equal(ring.arrays()[1][:, 0], [1, 1, 1, 2])  # unchanged by the refused fills
+
+
 @pytest.mark.parametrize("steps", [0, -3, 2.5, True])
 def test_ring_size_must_be_a_positive_integer(steps):
     with pytest.raises(ValueError, match="steps"):
