@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from .config import ConfigError, load_record, record_to_mapping
+from .eval.table1 import Table1Config
 from .summary import emit, format_table
 
 __all__ = ["SCALES_DIR", "CorpusScale", "PretrainScale", "CollectScale", "FinetuneScale", "Scale", "load_scale",
@@ -117,6 +118,7 @@ class Scale:
     pretrain: PretrainScale = PretrainScale()
     collect: CollectScale = CollectScale()
     finetune: FinetuneScale = FinetuneScale()
+    table1: Table1Config = Table1Config()
 
 
 def load_scale(name_or_path: str | Path) -> Scale:
@@ -345,6 +347,14 @@ def ship(work: str | Path, scale: Scale, *, into: str | Path | None = None) -> d
                                           f"optcar experiments ship --scale {scale.name} --work WORK")
         dst.with_suffix(".md").write_text(card)
         done[name] = {"file": str(dst), "sha256": shipped.sha256(dst), "bytes": dst.stat().st_size}
+    # The identified DBMs of the fine-tuning terrains: what the DBM and IKD baselines drive with.
+    sysid = next((d for d in (work / "adapt" / r / "sysid" for r in ("ft-rs", "ft-r")) if d.is_dir()), None)
+    if sysid is not None:
+        (into / "sysid").mkdir(exist_ok=True)
+        for f in sorted(sysid.glob("*.yaml")):
+            shutil.copyfile(f, into / "sysid" / f.name)
+            done[f"sysid/{f.name}"] = {"file": str(into / "sysid" / f.name), "sha256": shipped.sha256(f),
+                                       "bytes": f.stat().st_size}
     return {"command": "experiments ship", "scale": scale.name, "into": str(into), "shipped": done}
 
 
@@ -362,6 +372,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     t.add_argument("--device", default="auto")
     t.add_argument("--quiet", action="store_true")
     t.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    b = sub.add_parser("table1", help="the paper's Table 1 on the terrain plant (resumable)")
+    b.add_argument("--scale", required=True)
+    b.add_argument("--out", required=True, type=Path, help="results.csv, table1.md and plots (run again to continue)")
+    b.add_argument("--work", type=Path, default=None, help="the experiments work folder (with --models work)")
+    b.add_argument("--models", choices=("work", "shipped"), default="work",
+                   help="the work folder's models, or the package's shipped checkpoints")
+    b.add_argument("--deadline", type=float, default=None, help="seconds for this call; run again to continue")
+    b.add_argument("--device", default="auto")
+    b.add_argument("--json", action="store_true")
     s = sub.add_parser("ship", help="copy the finished models into the package, each with its model card")
     s.add_argument("--scale", required=True, help="the scale the work folder was trained at")
     s.add_argument("--work", required=True, type=Path)
@@ -369,8 +388,54 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     s.add_argument("--json", action="store_true")
 
 
+def table1(scale: Scale, *, work: str | Path | None, out: str | Path, models: str = "work", device: str = "auto",
+           deadline: float | None = None, quiet: bool = False) -> dict[str, Any]:
+    """Table 1 of ``scale`` into ``out``: the six methods from ``work`` (``models="work"``) or the
+    shipped checkpoints (``models="shipped"``); resumable, then ``table1.md`` and the plots."""
+    from .eval import table1 as t1
+    from .models import shipped
+
+    if models == "work":
+        if work is None:
+            raise ValueError("experiments table1: --work is needed with --models work")
+        methods = t1.methods_from_work(work)
+    elif models == "shipped":
+        sysid = {t: str(shipped.SHIPPED_DIR / "sysid" / f"{t}.yaml") for t in set(t1.IDENTIFIED_FOR.values())}
+        names = {"IKD FT-R": "ikd-ft-r", "AnyCar FT-R": "anycar-ft-r", "OptCar Specialist": "optcar-specialist",
+                 "OptCar FT-R": "optcar-ft-r", "OptCar FT-RS": "optcar-ft-rs"}
+        methods = [t1.Method("DBM", "dbm", dbm_params=sysid)] + [
+            t1.Method(m, "ikd" if m.startswith("IKD") else "fkd", names[m], sysid if m.startswith("IKD") else None)
+            for m in t1.METHODS[1:]]
+    else:
+        raise ValueError(f"experiments table1: --models must be work or shipped, got {models!r}")
+    missing = [m.model for m in methods if m.model and not shipped.resolve(m.model).is_file()]
+    missing += sorted({p for m in methods for p in (m.dbm_params or {}).values() if not Path(p).is_file()})
+    if missing:
+        raise ValueError(f"experiments table1: missing {', '.join(map(str, missing))}; run experiments train first")
+    bar = None
+    if not quiet:
+        from .summary import progress
+        c = scale.table1
+        bar = progress(total=len(c.terrains) * len(c.speeds) * c.repeats * len(methods), desc="table1", unit="episode")
+    summary = t1.run_table1(methods, scale.table1, out, device=device, deadline=deadline,
+                            on_episode=(lambda row: bar.update(1)) if bar is not None else None)
+    if bar is not None:
+        bar.close()
+    summary.update(t1.write_outputs(out, scale=scale.name, config=scale.table1))
+    summary.update(command="experiments table1", scale=scale.name, models=models,
+                   finished=summary["episodes_left"] == 0)
+    return summary
+
+
 def run(args: argparse.Namespace) -> int:
     scale = load_scale(args.scale)
+    if args.experiments_command == "table1":
+        summary = table1(scale, work=args.work, out=args.out, models=args.models, device=args.device,
+                         deadline=args.deadline, quiet=args.json)
+        text = (Path(summary["table"]).read_text() + f"\n{summary['episodes_run']} episodes run, "
+                f"{summary['episodes_left']} left; results in {summary['results']}")
+        emit(summary, as_json=args.json, text=text)
+        return 0
     if args.experiments_command == "ship":
         summary = ship(args.work, scale, into=args.into)
         rows = [{"model": k, "bytes": v["bytes"], "sha256": v["sha256"][:12]} for k, v in summary["shipped"].items()]

@@ -72,7 +72,8 @@ def test_the_ci_chain_makes_every_model_and_a_rerun_does_nothing_again(tmp_path,
     # Ship: every model of the chain, each with a card read from the file itself.
     into = tmp_path / "checkpoints"
     shipped_summary = experiments.ship(work, experiments.load_scale("ci"), into=into)
-    assert set(shipped_summary["shipped"]) == set(experiments.SHIPPED)
+    assert set(shipped_summary["shipped"]) == set(experiments.SHIPPED) | {
+        f"sysid/{t}.yaml" for t in experiments.FT_TERRAINS}
     card = (into / "optcar-ft-rs.md").read_text()
     assert "**scale: ci**" in card and shipped.sha256(into / "optcar-ft-rs.pt") in card
     assert "| ade_pos_50 |" in card and "synthetic windows" in card
@@ -82,6 +83,19 @@ def test_the_ci_chain_makes_every_model_and_a_rerun_does_nothing_again(tmp_path,
     assert model.config.arch == "optcar"
     with pytest.raises(ValueError, match="no shipped checkpoint 'nope'; shipped: anycar-ft-r"):
         shipped.shipped_path("nope")
+    # Table 1 at the ci scale: one episode per method, every output written.
+    out = tmp_path / "table1"
+    t = experiments.table1(experiments.load_scale("ci"), work=work, out=out, device="cpu", quiet=True)
+    assert t["episodes_run"] == 6 and t["finished"] is True
+    rows = (out / "results.csv").read_text().splitlines()
+    assert len(rows) == 7 and rows[0].startswith("method,terrain,speed,repeat,tte,vte")
+    table = (out / "table1.md").read_text()
+    assert table.count("| road |") == 6 and "**" in table and "| 0.016 | 0.013 |" in table  # the paper: FT-RS, 2 m/s
+    assert (out / "tte_bars.png").stat().st_size > 5000 and (out / "birdseye_road_2.png").is_file()
+    # The baselines drove the identified road DBM, not the plant's own.
+    assert all("sysid/road.yaml" in r for r in rows[1:3])
+    again = experiments.table1(experiments.load_scale("ci"), work=work, out=out, device="cpu", quiet=True)
+    assert again["episodes_run"] == 0 and len((out / "results.csv").read_text().splitlines()) == 7
     # Run again: every stage finds its outputs.
     again = experiments.train_stages(experiments.load_scale("ci"), work=work, device="cpu", quiet=True)
     assert {v["status"] for v in again["stages"].values()} == {"present"}
