@@ -23,6 +23,12 @@ the road; docs/benchmarks.md). The DBM plant itself has no delay.
 With ``actuation="pwm"`` each command goes through the actuation chain of ``control.pwm`` (PD
 velocity loop, ESC and servo pulse maps, slew limits) and the plant is driven by the inverted
 pulses, as the mock vehicle does; with ``"direct"`` the command reaches the plant as it is.
+
+The controller is the runtime's: ``controller_for`` builds it with ``stack.builder.build_controller``
+(as the ``mppi_controller`` node and ``optcar bench mppi`` do), so it starts from the same reset plan
+(``[v_ref, 0]``, from a standing start), starts each step's rate limit from the command last applied,
+and clips an IKD command to the action box. The history is ``stack.history.HistoryRing``, filled at the
+start with the car at rest in its first state.
 """
 
 from __future__ import annotations
@@ -39,19 +45,19 @@ import numpy as np
 import torch
 
 from .. import metrics
-from ..config import ConfigError, load_record
-from ..control.cost import TrackingCost, TrackingCostConfig
-from ..control.dynamics import DBMDynamics, FKDDynamics, History, IKDCommand
-from ..control.mppi import MPPI, SELECTIONS, MPPIConfig
+from ..control.cost import TrackingCostConfig
+from ..control.dynamics import History
+from ..control.mppi import SELECTIONS, MPPIConfig
 from ..control.pwm import ActuationConfig, PwmController, plant_command
 from ..dynamics import dbm, plant
-from ..models.checkpoint import load_checkpoint
 from ..reference import LOW_TRACTION_AMPLITUDE, ROAD_AMPLITUDE, Path
+from ..stack.builder import Controller, ControllerSpec, build_controller, dbm_params
+from ..stack.history import HistoryRing
 from ..state import PX, PY, VX, VY
 from ..summary import emit, format_table, progress
 
 __all__ = ["ClosedLoopConfig", "ClosedLoopRun", "DBM_SOURCES", "plant_delay_steps", "load_dbm_params",
-           "run_closed_loop", "add_arguments", "run"]
+           "controller_for", "run_closed_loop", "add_arguments", "run"]
 
 DT = 0.02
 CONTROLLERS = ("dbm", "fkd", "ikd")
@@ -117,23 +123,6 @@ class ClosedLoopRun:
     dbm_params_source: str | None = None  # what they are: one of DBM_SOURCES, None for the fkd controller
 
 
-class _HistoryBuffer:
-    """The last M states and actions, oldest first, padded at the start with the first state at rest."""
-
-    def __init__(self, m: int, state: np.ndarray):
-        self.states = np.repeat(state[None], m, 0)
-        self.actions = np.zeros((m, 2))
-
-    def push(self, state: np.ndarray, action: np.ndarray) -> None:
-        self.states = np.concatenate([self.states[1:], state[None]])
-        self.actions = np.concatenate([self.actions[1:], action[None]])
-
-    def tensors(self, device: torch.device, dtype: torch.dtype) -> History:
-        """``s_{t-M} .. s_{t-1}`` and ``a_{t-M} .. a_{t-1}`` (``a_k`` applied in ``s_k``); the current state is apart."""
-        return History(torch.as_tensor(self.states, dtype=dtype, device=device),
-                       torch.as_tensor(self.actions, dtype=dtype, device=device))
-
-
 def _reference(cfg: ClosedLoopConfig, world: plant.TerrainPlant) -> Path:
     amplitude = cfg.amplitude
     if amplitude is None:
@@ -151,78 +140,90 @@ def load_dbm_params(path: str | os.PathLike) -> dbm.DBMParams:
     """DBM parameters from the YAML file at ``path`` (the keys of ``DBMParams``, as ``optcar sysid``
     writes them). A missing, unreadable or malformed file raises ``ConfigError`` naming the file (and
     the field, where one is at fault)."""
-    try:
-        return load_record(dbm.DBMParams, path)
-    except ConfigError as exc:
-        raise ConfigError(f"ClosedLoopConfig.dbm_params (--dbm-params): {exc}") from exc
+    return dbm_params(_as_file(path), label=_DBM_PARAMS)
+
+
+_DBM_PARAMS = "ClosedLoopConfig.dbm_params (--dbm-params)"
+
+
+def _as_file(path: str | os.PathLike) -> str:
+    """``path`` as the builder reads a file (a bare name without a .yaml suffix would name a preset)."""
+    text = os.fspath(path)
+    return text if os.sep in text or FilePath(text).suffix in (".yaml", ".yml") else os.path.join(os.curdir, text)
 
 
 def _plant(cfg: ClosedLoopConfig):
-    """(step(x, u), observe(x) -> 13-D, x0, the plant's own DBM parameters and what names them, its input
-    delay in steps, reference) for the chosen plant."""
+    """(step(x, u), observe(x) -> 13-D, x0, reference) for the chosen plant."""
     world = plant.TerrainPlant(terrain=cfg.terrain, dt=DT)
     path = _reference(cfg, world)
     start = path.start_pose()
     if cfg.plant == "dbm":
         params = dbm.load_params("target")
         x0 = np.array([start.x, start.y, start.yaw, 0.0, 0.0, 0.0, 0.0])
-        own = (params, "target", DBM_SOURCES[2])
-        return (lambda x, u: dbm.step(x, u, params, DT)), dbm.to_state13, x0, own, 0, path
+        return (lambda x, u: dbm.step(x, u, params, DT)), dbm.to_state13, x0, path
     x0 = world.initial_state(px=start.x, py=start.y, yaw=start.yaw)
-    own = (world.dbm_params(), f"{plant.PLANT_SPEC}{world.terrain.name}", DBM_SOURCES[1])
-    return world.step, world.to_state13, x0, own, plant_delay_steps(world.vehicle), path
+    return world.step, world.to_state13, x0, path
+
+
+def controller_for(cfg: ClosedLoopConfig, *, model: str | FilePath | None = None,
+                   device: str = "cpu") -> tuple[Controller, str | None, str | None]:
+    """The controller of a closed-loop run, from ``stack.builder.build_controller``, and its DBM
+    parameters' name and kind (``ClosedLoopRun.dbm_params``, ``dbm_params_source``; None for fkd).
+
+    The dbm and ikd controllers roll out the DBM of ``cfg.dbm_params`` (a file), or by default the
+    plant's own: ``plant:<terrain>`` on the terrain plant, the target DBM on the DBM plant (oracles)."""
+    world = plant.TerrainPlant(terrain=cfg.terrain, dt=DT)
+    if cfg.plant == "dbm":
+        sysid, name, source = "target", "target", DBM_SOURCES[2]
+        delay_steps = 0
+    else:
+        sysid, name, source = f"{plant.PLANT_SPEC}{cfg.terrain}", f"{plant.PLANT_SPEC}{world.terrain.name}", DBM_SOURCES[1]
+        delay_steps = plant_delay_steps(world.vehicle)
+    if cfg.delay_steps is not None:
+        delay_steps = cfg.delay_steps
+    if cfg.dbm_params is not None:
+        sysid, name, source = _as_file(cfg.dbm_params), os.fspath(cfg.dbm_params), DBM_SOURCES[0]
+    if cfg.controller not in DBM_CONTROLLERS:
+        name = source = None
+    if cfg.controller == "dbm":
+        checkpoint, arch = "dbm", None
+    elif model is None:
+        raise ValueError(f"--controller {cfg.controller} needs --model CKPT"
+                         + (" of arch ikd" if cfg.controller == "ikd" else ""))
+    else:
+        checkpoint, arch = os.fspath(model), cfg.controller
+    spec = ControllerSpec(model=checkpoint, arch=arch, sysid=sysid, device=device, history=cfg.history,
+                          delay_steps=delay_steps, mppi=cfg.mppi, cost=dataclasses.replace(cfg.cost, v_ref=cfg.speed))
+    names = {"sysid": _DBM_PARAMS if cfg.dbm_params is not None else "ClosedLoopConfig.terrain", "device": "--device"}
+    return build_controller(spec, _reference(cfg, world), names=names), name, source
 
 
 def run_closed_loop(cfg: ClosedLoopConfig, *, model: str | FilePath | None = None, device: str = "cpu",
                     show_progress: bool = False) -> ClosedLoopRun:
-    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
-                       ("cpu" if device == "auto" else device))
-    dtype = torch.float32
-    step_plant, observe, x, (dbm_params, dbm_name, dbm_source), delay_steps, path = _plant(cfg)
-    if cfg.delay_steps is not None:
-        delay_steps = cfg.delay_steps
-    if cfg.dbm_params is not None:
-        dbm_params, dbm_name, dbm_source = load_dbm_params(cfg.dbm_params), os.fspath(cfg.dbm_params), DBM_SOURCES[0]
-    if cfg.controller not in DBM_CONTROLLERS:
-        dbm_name = dbm_source = None
-    cost = TrackingCost(path, dataclasses.replace(cfg.cost, v_ref=cfg.speed, horizon=cfg.mppi.horizon, dt=DT),
-                        device=dev, dtype=dtype)
-    ikd = None
-    if cfg.controller == "fkd":
-        if model is None:
-            raise ValueError("--controller fkd needs --model CKPT")
-        fkd_model, _ = load_checkpoint(model, map_location=dev)
-        if fkd_model.config.arch == "ikd":
-            raise ValueError(f"{model}: an IKD checkpoint; use --controller ikd")
-        dynamics = FKDDynamics(fkd_model, device=dev, dtype=dtype)
-    else:
-        dynamics = DBMDynamics(dbm_params, device=dev, dtype=dtype, delay_steps=delay_steps)
-        if cfg.controller == "ikd":
-            if model is None:
-                raise ValueError("--controller ikd needs --model CKPT of arch ikd")
-            ikd_model, _ = load_checkpoint(model, map_location=dev, expect_arch="ikd")
-            ikd = IKDCommand(ikd_model, device=dev)
-    controller = MPPI(cfg.mppi, dynamics, cost, device=dev, dtype=dtype)
+    controller, dbm_name, dbm_source = controller_for(cfg, model=model, device=device)
+    dev, dtype = controller.device, controller.dtype
+    step_plant, observe, x, path = _plant(cfg)
     pwm = PwmController(cfg.pwm) if cfg.actuation == "pwm" else None
 
     n = int(round(cfg.seconds / DT))
     state = observe(x)
-    buffer = _HistoryBuffer(cfg.history, state)
+    ring = HistoryRing(cfg.history)
+    ring.fill(0.0, state, np.zeros(2), dt=DT)
     states, actions, solve_ms = [], [], []
-    for _ in progress(range(n), desc=f"closed loop ({cfg.controller})", unit="step", disable=not show_progress,
+    for k in progress(range(n), desc=f"closed loop ({cfg.controller})", unit="step", disable=not show_progress,
                       leave=False):
         state = observe(x)
-        history = buffer.tensors(dev, dtype)
+        _, past_states, past_actions = ring.arrays()
+        history = History(torch.as_tensor(past_states, dtype=dtype, device=dev),
+                          torch.as_tensor(past_actions, dtype=dtype, device=dev))
         started = time.perf_counter()
-        result = controller.step(torch.as_tensor(state, dtype=dtype, device=dev), history, None)
-        command = result.action
-        if ikd is not None:
-            command = ikd(history, torch.as_tensor(state, dtype=dtype, device=dev), result.nominal_trajectory)[0]
+        command, _ = controller.step(torch.as_tensor(state, dtype=dtype, device=dev), history,
+                                     previous_action=history.actions[-1])
         u = command.detach().cpu().double().numpy()  # the one host sync of the step
         solve_ms.append((time.perf_counter() - started) * 1e3)
         states.append(state)
         actions.append(u)
-        buffer.push(state, u)
+        ring.push(k * DT, state, u)
         if pwm is not None:
             pulses = pwm.update(float(u[0]), float(u[1]), float(state[VX]), DT)
             x = step_plant(x, np.array(plant_command(pulses, cfg.pwm)))

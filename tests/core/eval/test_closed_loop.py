@@ -93,17 +93,17 @@ def identified(tmp_path):
 
 
 def spy_on_dbm(monkeypatch):
-    """The parameters every DBMDynamics of the closed loop is built with."""
-    from optcar_core.eval import closed_loop
+    """The parameters every DBMDynamics of the closed loop is built with (by the one controller builder)."""
+    from optcar_core.stack import builder
 
     built = []
 
-    class Spy(closed_loop.DBMDynamics):
+    class Spy(builder.DBMDynamics):
         def __init__(self, params, **kwargs):
             built.append(params)
             super().__init__(params, **kwargs)
 
-    monkeypatch.setattr(closed_loop, "DBMDynamics", Spy)
+    monkeypatch.setattr(builder, "DBMDynamics", Spy)
     return built
 
 
@@ -175,16 +175,16 @@ def test_command_line_dbm_params_and_selection(tmp_path, identified):
 
 
 def test_best_selection_reaches_the_closed_loop_mppi(monkeypatch):
-    from optcar_core.eval import closed_loop
+    from optcar_core.stack import builder
 
     configs = []
 
-    class Spy(closed_loop.MPPI):
+    class Spy(builder.MPPI):
         def __init__(self, config, *args, **kwargs):
             configs.append(config)
             super().__init__(config, *args, **kwargs)
 
-    monkeypatch.setattr(closed_loop, "MPPI", Spy)
+    monkeypatch.setattr(builder, "MPPI", Spy)
     base = ClosedLoopConfig(controller="dbm", **SHORT)
     best = run_closed_loop(dataclasses.replace(base, mppi=dataclasses.replace(base.mppi, selection="best")))
     weighted = run_closed_loop(base)
