@@ -31,6 +31,12 @@ export OPTCAR_PYTHON
 OPTCAR_CONFIG_DIR="$OPTCAR_ROOT/optcar_ros/config"
 export OPTCAR_CONFIG_DIR
 
+# The controller's default model (optcar_core.models.shipped): OptCar FT-RS when the package ships
+# it, else DBM-MPPI. One place for the choice; the launchers and the node config ask here.
+optcar_default_model() {
+  "$OPTCAR_PYTHON" -c 'from optcar_core.models.shipped import default_model; print(default_model())'
+}
+
 # --- process management: every process a launcher starts is stopped when it exits --------------
 # optcar_start NAME CMD...   start CMD in the background, its output in $OPTCAR_LOG_DIR/NAME.log
 # optcar_stop NAME           SIGINT, then SIGTERM, then SIGKILL, a few seconds apart

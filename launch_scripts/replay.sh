@@ -11,7 +11,7 @@
 # timing times R, so every state is commanded however slow the CPU; --realtime: at the original timing
 # times R, whether the controller keeps up or not). Waits for the player to finish, stops everything
 # (also on failure or Ctrl-C) and prints where the would-be commands are. Default DIR: BAG's
-# directory/replay; default model as in sim_closed_loop.sh (checkpoints/optcar.pt if shipped, else dbm).
+# directory/replay; default model as in sim_closed_loop.sh (optcar-ft-rs if shipped, else dbm).
 # FILE: extra parameters (a later file wins).
 set -euo pipefail
 # shellcheck source=common.sh
@@ -41,9 +41,7 @@ bag="$(cd "$(dirname "$bag")" && pwd)/$(basename "$bag")"
 if [ -e "$out/bag" ]; then echo "replay: $out/bag exists; choose a new --out" >&2; exit 2; fi
 mkdir -p "$out"
 out="$(cd "$out" && pwd)"
-if [ -z "$model" ]; then
-  if [ -f "$OPTCAR_ROOT/checkpoints/optcar.pt" ]; then model="$OPTCAR_ROOT/checkpoints/optcar.pt"; else model=dbm; fi
-fi
+[ -n "$model" ] || model="$(optcar_default_model)"
 as_float() { case "$1" in *.*|*[eE]*) echo "$1" ;; *) echo "$1.0" ;; esac; }  # ROS parameters are typed
 rate=$(as_float "$rate")
 

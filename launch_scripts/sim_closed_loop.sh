@@ -7,8 +7,8 @@
 # history_buffer, mppi_controller, pwm_output) and the mock vehicle with optcar_ros/config/sim.yaml,
 # waits for the run to complete, stops everything, and writes DIR/summary.json (tte, vte, steps,
 # loop_p50_ms, loop_p99_ms, deadline_misses, ...) and DIR/birdseye.png from the recorded bag.
-# Exits 0 once the run has completed. Default controller: the shipped checkpoint
-# (checkpoints/optcar.pt) when one exists, otherwise DBM-MPPI.
+# Exits 0 once the run has completed. Default controller: the shipped OptCar FT-RS checkpoint
+# (optcar-ft-rs, optcar_core/checkpoints/) when the package ships it, otherwise DBM-MPPI.
 set -euo pipefail
 # shellcheck source=common.sh
 source "$(dirname "$0")/common.sh"
@@ -32,9 +32,7 @@ done
 if [ -e "$out/bag" ]; then echo "sim_closed_loop: $out/bag exists; choose a new --out" >&2; exit 2; fi
 mkdir -p "$out"
 out="$(cd "$out" && pwd)"
-if [ -z "$model" ]; then
-  if [ -f "$OPTCAR_ROOT/checkpoints/optcar.pt" ]; then model="$OPTCAR_ROOT/checkpoints/optcar.pt"; else model=dbm; fi
-fi
+[ -n "$model" ] || model="$(optcar_default_model)"
 amplitude=$([ "$terrain" = road ] && echo 8.3 || echo 15.0)
 as_float() { case "$1" in *.*|*[eE]*) echo "$1" ;; *) echo "$1.0" ;; esac; }  # ROS parameters are typed
 speed=$(as_float "$speed"); seconds=$(as_float "$seconds")
