@@ -17,6 +17,13 @@ python -c "import torch; print('torch', torch.__version__, 'cuda', torch.version
 python -m optcar_core.cli experiments train --scale "$SCALE" --work "$WORK" --corpus "/tmp/optcar-corpus-$SCALE" \
     --deadline "$DEADLINE_S" --device cuda ${STAGES:+--stages $STAGES} > "$OUT/train.log" 2> "$OUT/train.err"
 echo "experiments train: rc=$?"; tail -n 20 "$OUT/train.log"; tail -c 1500 "$OUT/train.err" | tr '\r' '\n' | tail -n 8
+# Table 1 once every model is trained (TABLE1=0 skips it), with what is left of the deadline.
+left=$(( DEADLINE_S - SECONDS - 30 ))
+if [ "${TABLE1:-1}" = 1 ] && [ "$left" -gt 60 ] && grep -q '"finished": true' "$WORK/experiments.json" 2>/dev/null; then
+    python -m optcar_core.cli experiments table1 --scale "$SCALE" --work "$WORK" --out "$WORK/table1" \
+        --deadline "$left" --device cuda --json > "$OUT/table1.json" 2> "$OUT/table1.err"
+    echo "experiments table1: rc=$?"; tail -c 600 "$OUT/table1.json"; echo
+fi
 # What travels back: the pretraining checkpoints with their train state, and each finished recipe's
 # model, report and plots. Bags, datasets and synthetic corpora are made again from their seeds.
 python - "$WORK" "$OUT/work" <<'PY'
@@ -29,6 +36,7 @@ for recipe in (work / "adapt").glob("*") if (work / "adapt").is_dir() else []:
         keep += [p for p in recipe.rglob("*") if p.is_file() and p.suffix in (".pt", ".md", ".png", ".yaml", ".json")
                  and not p.name.endswith("train-state.pt") and "datasets" not in p.parts and "synth" not in p.parts]
 keep += [p for p in (work / "experiments.json",) if p.is_file()]
+keep += [p for p in (work / "table1").rglob("*") if p.is_file()] if (work / "table1").is_dir() else []
 for p in keep:
     (out / p.relative_to(work)).parent.mkdir(parents=True, exist_ok=True)
     shutil.copy2(p, out / p.relative_to(work))
