@@ -334,17 +334,20 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     ``sample_chunk`` is ``FKDDynamics``' samples per network pass (None: its per-device default), and
     ``attention`` its attention kernel (the eager yardstick keeps torch's choice). ``selection`` is
     ``MPPIConfig.selection`` (the weighted mean of the samples, or the lowest-cost sample).
-    """
-    import dataclasses
 
-    from .control.cost import TrackingCost, TrackingCostConfig
+    The controller comes from ``stack.builder.build_controller``, as the ``mppi_controller`` node's does
+    (the DBM with the target preset's parameters, or the FKD model), so the step timed is the runtime's
+    step: its reset plan, its command stage. ``compile_model`` compiles its cost as well
+    (``ControllerSpec.compile_cost``), which the runtime leaves eager.
+    """
+    from .control.cost import TrackingCostConfig
     from .control.dynamics import DBMDynamics, FKDDynamics, History
-    from .control.mppi import MPPI, MPPIConfig
-    from .models.checkpoint import load_checkpoint
+    from .control.mppi import MPPIConfig
     from .models.fkd import FKDConfig, build_model
     from .reference import Path
+    from .stack.builder import ControllerSpec, build_controller, resolve_device
 
-    dev, dtype = torch.device(device), torch.float32
+    dev, dtype = resolve_device(device, label="optcar bench mppi: --device"), torch.float32
     began = time.perf_counter()
     if cuda_graph and dev.type != "cuda":
         raise ValueError("optcar bench mppi: --cuda-graph needs a CUDA device")
@@ -355,38 +358,37 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     start = path.start_pose()
     state = torch.tensor(dbm.to_state13(np.array([start.x, start.y, start.yaw, 3.0, 0.0, 0.0, 3.0])), dtype=dtype,
                          device=dev)
-    compile_for = (samples, horizon) if compile_model else None
+    net = None
     if model == "dbm":
-        params = dbm.load_params("target")
-        forward_model = DBMDynamics(params, device=dev, dtype=dtype, kernel=kernel)
-        dynamics = (DBMDynamics(params, device=dev, dtype=dtype, compile_for=compile_for, kernel=kernel)
-                    if compile_model else forward_model)
-        m = 250
         source = "target DBM"
+    elif checkpoint:
+        source = checkpoint
     else:
-        if checkpoint:
-            net, _ = load_checkpoint(checkpoint, map_location=dev, expect_arch=model)
-            source = checkpoint
-        else:
-            torch.manual_seed(0)
-            net = build_model(FKDConfig(arch=model, horizon=max(horizon, 50)))
-            source = "randomly initialised"
+        torch.manual_seed(0)
+        net = build_model(FKDConfig(arch=model, horizon=max(horizon, 50)))
+        source = "randomly initialised"
+    # The controller as the mppi_controller node builds it (stack.builder), with the cost compiled too.
+    spec = ControllerSpec(model=checkpoint or model, arch=None if model == "dbm" else model, sysid="target",
+                          device=str(dev), compile=compile_model, compile_cost=compile_model, bf16=bf16, kernel=kernel,
+                          sample_chunk=sample_chunk, attention=attention,
+                          mppi=MPPIConfig(samples=samples, horizon=horizon, compile=compile_model, cuda_graph=cuda_graph,
+                                          plan_rollout=plan_rollout, selection=selection),
+                          cost=TrackingCostConfig(v_ref=4.0))
+    controller = build_controller(spec, path, network=net)
+    dynamics = controller.dynamics
+    if model == "dbm":
+        forward_model = DBMDynamics(controller.dbm, device=dev, dtype=dtype, kernel=kernel)
+        m = controller.history
+    else:
+        net = controller.network
         # the eager fp32 forward in one pass, for the ratio
         forward_model = FKDDynamics(net, device=dev, dtype=dtype, sample_chunk=0)
-        dynamics = FKDDynamics(net, device=dev, dtype=dtype, compile_for=compile_for,
-                               autocast=torch.bfloat16 if bf16 else None, sample_chunk=sample_chunk,
-                               attention=attention)
         m = net.config.history
     history = History(state.expand(m, -1).clone(), torch.tensor([[3.0, 0.0]], dtype=dtype, device=dev).expand(m, -1).clone())
-    cost = TrackingCost(path, dataclasses.replace(TrackingCostConfig(), v_ref=4.0, horizon=horizon), device=dev,
-                        dtype=dtype, compile=compile_model)
-    config = MPPIConfig(samples=samples, horizon=horizon, compile=compile_model, cuda_graph=cuda_graph,
-                        plan_rollout=plan_rollout, selection=selection)
-    controller = MPPI(config, dynamics, cost, device=dev, dtype=dtype)
     built_s = time.perf_counter() - began
     print(f"bench mppi: {model} built (compiled: {compile_model}) in {built_s:.1f} s", file=sys.stderr, flush=True)
     if cuda_graph:
-        controller.capture(state, history)
+        controller.mppi.capture(state, history)
     setup_s = time.perf_counter() - began
     print(f"bench mppi: {model} ready in {setup_s:.1f} s", file=sys.stderr, flush=True)
 
@@ -424,14 +426,14 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
 
     times: dict[str, list[float]] = {name: [] for name in ("step", *yardsticks)}
     for k in range(warmup + steps):
-        lap = {"step": timed(lambda: controller.step(state, history).action.cpu())}
+        lap = {"step": timed(lambda: controller.step(state, history).command.cpu())}
         with torch.no_grad():
             lap |= {name: timed(fn) for name, fn in yardsticks.items()}
         if k >= warmup:
             for name, ms in lap.items():
                 times[name].append(ms)
 
-    profiled = _profile_steps(lambda: controller.step(state, history).action.cpu(), dev, profile) if profile else None
+    profiled = _profile_steps(lambda: controller.step(state, history).command.cpu(), dev, profile) if profile else None
     step_ms, forward_ms, graph_ms, bare_ms = times["step"], times["forward"], times.get("graph"), times.get("bare")
     p50, p99 = _percentiles(step_ms)
     f50, f99 = _percentiles(forward_ms)
