@@ -7,3 +7,4 @@ pretrain: {optcar_epochs: 1, anycar_epochs: 1, ikd_epochs: 1, windows_per_epoch:
 collect: {minutes: 0.5, specialist_minutes: 0.5, seed: 1}
 finetune: {epochs: 1, windows_per_epoch: 256, batch_size: 128, synth_windows: 512}
 table1: {terrains: [road], speeds: [2.0], repeats: 1, seconds: 0.5, samples: 16}
+context: {terrains: [road, mulch], speeds: [2.0], seconds: 5.4, samples: 16, stride: 4, controller: dbm}

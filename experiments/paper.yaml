@@ -11,3 +11,4 @@ pretrain: {optcar_epochs: 500, anycar_epochs: 500, ikd_epochs: 500, windows_per_
 collect: {minutes: 5.0, specialist_minutes: 30.0, seed: 1}
 finetune: {epochs: 200, windows_per_epoch: 0, batch_size: 4096, synth_windows: 400000}
 table1: {terrains: [road, wet_grass_slope, vegetation_dirt, cart_pulling], speeds: [2.0, 4.0, 6.0], repeats: 3, seconds: 15.0, samples: 600}
+context: {terrains: [road, gravel, grass, mulch, wet_grass_slope, vegetation_dirt, cart_pulling], speeds: [2.0, 4.0, 6.0], seconds: 15.0, samples: 600, stride: 5}

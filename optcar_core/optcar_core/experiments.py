@@ -1,6 +1,9 @@
 r"""``optcar experiments``: the paper's experiments on the terrain plant, at a named scale.
 
     optcar experiments train --scale gpu --work DIR [--corpus DIR] [--stages ...] [--deadline S] [--json]
+    optcar experiments table1 --scale gpu --work DIR --out DIR [--models work|shipped] [--deadline S] [--json]
+    optcar experiments context --scale gpu --model CKPT --out DIR [--json]
+    optcar experiments ship --scale gpu --work DIR
 
 The same stages run at every scale; a scale (``experiments/<name>.yaml`` at the repository root, or
 any YAML path) only sets how much: ``paper`` (the paper's numbers), ``gpu`` (about 40 minutes of one
@@ -38,6 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from .config import ConfigError, load_record, record_to_mapping
+from .eval.context import ContextConfig
 from .eval.table1 import Table1Config
 from .summary import emit, format_table
 
@@ -119,6 +123,7 @@ class Scale:
     collect: CollectScale = CollectScale()
     finetune: FinetuneScale = FinetuneScale()
     table1: Table1Config = Table1Config()
+    context: ContextConfig = ContextConfig()
 
 
 def load_scale(name_or_path: str | Path) -> Scale:
@@ -351,10 +356,15 @@ def ship(work: str | Path, scale: Scale, *, into: str | Path | None = None) -> d
     sysid = next((d for d in (work / "adapt" / r / "sysid" for r in ("ft-rs", "ft-r")) if d.is_dir()), None)
     if sysid is not None:
         (into / "sysid").mkdir(exist_ok=True)
-        for f in sorted(sysid.glob("*.yaml")):
-            shutil.copyfile(f, into / "sysid" / f.name)
-            done[f"sysid/{f.name}"] = {"file": str(into / "sysid" / f.name), "sha256": shipped.sha256(f),
-                                       "bytes": f.stat().st_size}
+        from .eval.table1 import deployed_sysid
+
+        for terrain in FT_TERRAINS:  # what a team deploys: the fit, or the prior where the fit was worse
+            f = deployed_sysid(sysid, terrain)
+            if f.is_file():
+                shutil.copyfile(f, into / "sysid" / f"{terrain}.yaml")
+                done[f"sysid/{terrain}.yaml"] = {"file": str(into / "sysid" / f"{terrain}.yaml"),
+                                                 "sha256": shipped.sha256(f), "bytes": f.stat().st_size,
+                                                 "from": f.name}
     return {"command": "experiments ship", "scale": scale.name, "into": str(into), "shipped": done}
 
 
@@ -381,6 +391,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     b.add_argument("--deadline", type=float, default=None, help="seconds for this call; run again to continue")
     b.add_argument("--device", default="auto")
     b.add_argument("--json", action="store_true")
+    c = sub.add_parser("context", help="what the context token encodes: c_t in closed loop, PCA and LDA (appendix E)")
+    c.add_argument("--scale", required=True)
+    c.add_argument("--model", required=True, help="an optcar checkpoint or shipped name (optcar-ft-rs)")
+    c.add_argument("--out", required=True, type=Path)
+    c.add_argument("--device", default="auto")
+    c.add_argument("--json", action="store_true")
     s = sub.add_parser("ship", help="copy the finished models into the package, each with its model card")
     s.add_argument("--scale", required=True, help="the scale the work folder was trained at")
     s.add_argument("--work", required=True, type=Path)
@@ -427,8 +443,43 @@ def table1(scale: Scale, *, work: str | Path | None, out: str | Path, models: st
     return summary
 
 
+def context(scale: Scale, *, model: str | Path, out: str | Path, device: str = "auto",
+            quiet: bool = False) -> dict[str, Any]:
+    """Appendix E: c_t of ``model`` in closed-loop runs of ``scale.context``, PCA and LDA, plots."""
+    import numpy as np
+
+    from .eval import context as ctx
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    c = scale.context
+    bar = None
+    if not quiet:
+        from .summary import progress
+        bar = progress(total=len(c.terrains) * len(c.speeds), desc="context runs", unit="run")
+    data = ctx.collect_contexts(model, c, device=device, on_run=(lambda t, v: bar.update(1)) if bar else None)
+    if bar is not None:
+        bar.close()
+    proj = ctx.project(data)
+    np.savez_compressed(out / "contexts.npz", **data, pca=proj["pca"], lda=proj["lda"])
+    ctx.plot_projections(data, proj, out / "context_projections.png",
+                         title=f"context c_t of {Path(str(model)).name} (scale {scale.name}): LDA terrain accuracy "
+                               f"{proj['terrain_accuracy']:.2f}, chance {proj['chance']:.2f}")
+    summary = {"command": "experiments context", "scale": scale.name, "model": str(model), "out": str(out),
+               **{k: v for k, v in proj.items() if k not in ("pca", "lda")},
+               "plot": str(out / "context_projections.png"), "data": str(out / "contexts.npz")}
+    (out / "context.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
 def run(args: argparse.Namespace) -> int:
     scale = load_scale(args.scale)
+    if args.experiments_command == "context":
+        summary = context(scale, model=args.model, out=args.out, device=args.device, quiet=args.json)
+        emit(summary, as_json=args.json,
+             text=f"{summary['points']} contexts; PCA variance {summary['pca_explained_variance']}; LDA terrain "
+                  f"accuracy {summary['terrain_accuracy']:.3f} (chance {summary['chance']:.3f}); {summary['plot']}")
+        return 0
     if args.experiments_command == "table1":
         summary = table1(scale, work=args.work, out=args.out, models=args.models, device=args.device,
                          deadline=args.deadline, quiet=args.json)

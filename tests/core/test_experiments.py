@@ -96,6 +96,11 @@ def test_the_ci_chain_makes_every_model_and_a_rerun_does_nothing_again(tmp_path,
     assert all("sysid/road.yaml" in r for r in rows[1:3])
     again = experiments.table1(experiments.load_scale("ci"), work=work, out=out, device="cpu", quiet=True)
     assert again["episodes_run"] == 0 and len((out / "results.csv").read_text().splitlines()) == 7
+    # The context analysis of the FT-RS model: PCA and LDA of c_t, by terrain.
+    c = experiments.context(experiments.load_scale("ci"), model=work / "adapt" / "ft-rs" / "model.pt",
+                            out=tmp_path / "context", device="cpu", quiet=True)
+    assert c["classes"] == ["mulch", "road"] and c["points"] == 10 and len(c["pca_explained_variance"]) == 2
+    assert 0.0 <= c["terrain_accuracy"] <= 1.0 and (tmp_path / "context" / "context_projections.png").is_file()
     # Run again: every stage finds its outputs.
     again = experiments.train_stages(experiments.load_scale("ci"), work=work, device="cpu", quiet=True)
     assert {v["status"] for v in again["stages"].values()} == {"present"}

@@ -30,7 +30,8 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["METHODS", "IDENTIFIED_FOR", "PAPER", "Method", "Table1Config", "methods_from_work", "run_table1",
+__all__ = ["METHODS", "IDENTIFIED_FOR", "PAPER", "Method", "Table1Config", "deployed_sysid", "methods_from_work",
+           "run_table1",
            "read_results", "write_outputs"]
 
 TERRAINS = ("road", "wet_grass_slope", "vegetation_dirt", "cart_pulling")
@@ -93,10 +94,17 @@ class Table1Config:
             raise ValueError("table1: repeats, samples and seconds must be positive")
 
 
+def deployed_sysid(sysid_dir: str | FilePath, terrain: str) -> FilePath:
+    """The DBM parameters a team deploys for ``terrain`` from ``optcar adapt``'s sysid folder: the fit,
+    or the prior where ``adapt`` found the fit worse in 1-s open loop (``<terrain>.synth.yaml``)."""
+    d = FilePath(sysid_dir)
+    return d / f"{terrain}.synth.yaml" if (d / f"{terrain}.synth.yaml").is_file() else d / f"{terrain}.yaml"
+
+
 def methods_from_work(work: str | FilePath) -> list[Method]:
     """The six methods from an experiments work folder (``optcar experiments train``)."""
     work = FilePath(work)
-    sysid = {t: str(work / "adapt" / "ft-r" / "sysid" / f"{t}.yaml") for t in set(IDENTIFIED_FOR.values())}
+    sysid = {t: str(deployed_sysid(work / "adapt" / "ft-r" / "sysid", t)) for t in set(IDENTIFIED_FOR.values())}
     model = {recipe: str(work / "adapt" / recipe / "model.pt")
              for recipe in ("ikd-ft-r", "anycar-ft-r", "specialist", "ft-r", "ft-rs")}
     return [Method("DBM", "dbm", dbm_params=sysid), Method("IKD FT-R", "ikd", model["ikd-ft-r"], sysid),
