@@ -2,6 +2,7 @@
 # The whole stack against the mock vehicle, in lockstep simulated time, over DDS on this machine.
 #
 #   launch_scripts/sim_closed_loop.sh --terrain road --speed 4 --seconds 15 --out DIR [--model CKPT|dbm]
+#       [--sysid FILE|PRESET|plant:TERRAIN] [--selection weighted|best] [--samples K] [--timeout S]
 #
 # Starts the bag recorder (every topic, into DIR/bag, MCAP), the composed stack (odom_ingest,
 # history_buffer, mppi_controller, pwm_output) and the mock vehicle with optcar_ros/config/sim.yaml,
@@ -9,12 +10,16 @@
 # loop_p50_ms, loop_p99_ms, deadline_misses, ...) and DIR/birdseye.png from the recorded bag.
 # Exits 0 once the run has completed. Default controller: the shipped OptCar FT-RS checkpoint
 # (optcar-ft-rs, optcar_core/checkpoints/) when the package ships it, otherwise DBM-MPPI.
+# --sysid: the DBM parameters of model dbm and of an IKD checkpoint's planner: optcar sysid's
+# params.yaml (what a real team has), a vehicle preset, or plant:TERRAIN, the plant's own
+# linearisation (an oracle; the default for now: plant:<--terrain>). --selection: MPPI's new plan,
+# the cost-weighted mean of the samples (default) or the lowest-cost sample.
 set -euo pipefail
 # shellcheck source=common.sh
 source "$(dirname "$0")/common.sh"
 
-terrain=road speed=4 seconds=15 out="" model="" samples="" timeout_s=1800
-usage() { sed -n '2,12p' "$0" >&2; exit 2; }
+terrain=road speed=4 seconds=15 out="" model="" samples="" timeout_s=1800 sysid="" selection=weighted
+usage() { sed -n '2,17p' "$0" >&2; exit 2; }
 while [ $# -gt 0 ]; do
   case "$1" in
     --terrain) terrain="$2"; shift 2 ;;
@@ -23,12 +28,29 @@ while [ $# -gt 0 ]; do
     --out) out="$2"; shift 2 ;;
     --model) model="$2"; shift 2 ;;
     --samples) samples="$2"; shift 2 ;;
+    --sysid) sysid="$2"; shift 2 ;;
+    --selection) selection="$2"; shift 2 ;;
     --timeout) timeout_s="$2"; shift 2 ;;
     -h|--help) usage ;;
     *) echo "sim_closed_loop: unknown argument '$1'" >&2; usage ;;
   esac
 done
 [ -n "$out" ] || { echo "sim_closed_loop: --out DIR is required" >&2; exit 2; }
+case "$selection" in
+  weighted|best) ;;
+  *) echo "sim_closed_loop: --selection must be weighted or best, got '$selection'" >&2; exit 2 ;;
+esac
+[ -n "$sysid" ] || sysid="plant:$terrain"
+# What the DBM parameters source is (stack.builder.dbm_source), checked now: a bad file or an unknown
+# preset stops here, not inside the stack. A file is recorded with its absolute path.
+sysid_kind=$("$OPTCAR_PYTHON" -c 'import sys
+from optcar_core.stack.builder import dbm_params, dbm_source
+try:
+    dbm_params(sys.argv[1], label="--sysid")
+except ValueError as exc:
+    sys.exit(f"sim_closed_loop: {exc}")
+print(dbm_source(sys.argv[1]))' "$sysid") || exit 2
+if [ "$sysid_kind" = file ]; then sysid="$(cd "$(dirname "$sysid")" && pwd)/$(basename "$sysid")"; fi
 if [ -e "$out/bag" ]; then echo "sim_closed_loop: $out/bag exists; choose a new --out" >&2; exit 2; fi
 mkdir -p "$out"
 out="$(cd "$out" && pwd)"
@@ -42,10 +64,10 @@ speed=$(as_float "$speed"); seconds=$(as_float "$seconds")
   echo "mppi_controller:"
   echo "  ros__parameters:"
   echo "    model: \"$model\""
-  echo "    sysid: \"plant:$terrain\""
+  echo "    sysid: \"$sysid\""
   echo "    cost: {v_ref: $speed}"
   echo "    reference: {kind: figure8, amplitude: $amplitude}"
-  [ -n "$samples" ] && echo "    mppi: {samples: $samples}"
+  echo "    mppi: {${samples:+samples: $samples, }selection: $selection}"
   echo "mock_vehicle:"
   echo "  ros__parameters:"
   echo "    terrain: \"$terrain\""
@@ -55,7 +77,8 @@ speed=$(as_float "$speed"); seconds=$(as_float "$seconds")
 } >"$out/params.yaml"
 
 ros_args=(--ros-args --params-file "$OPTCAR_CONFIG_DIR/sim.yaml" --params-file "$out/params.yaml")
-echo "sim_closed_loop: terrain $terrain, $speed m/s, $seconds s, model $model; ROS_DOMAIN_ID $ROS_DOMAIN_ID; logs in $OPTCAR_LOG_DIR" >&2
+echo "sim_closed_loop: terrain $terrain, $speed m/s, $seconds s, model $model, MPPI selection $selection; ROS_DOMAIN_ID $ROS_DOMAIN_ID; logs in $OPTCAR_LOG_DIR" >&2
+echo "sim_closed_loop: DBM parameters (sysid) $sysid: $sysid_kind" >&2
 optcar_start recorder "$OPTCAR_PYTHON" -m optcar_ros.recorder --ros-args -p "output_dir:=$out/bag" -p use_sim_time:=true
 optcar_start stack "$OPTCAR_PYTHON" -m optcar_ros.compose "${ros_args[@]}"
 # The mock vehicle starts the clock soon after it sees the stack; by then the recorder must record the

@@ -1,5 +1,5 @@
 """The stack against the mock vehicle in lockstep sim time (full ROS 2 install):
-``ros2 launch optcar_ros sim_launch.py terrain:=road speed:=4.0 seconds:=15.0``.
+``ros2 launch optcar_ros sim_launch.py terrain:=road speed:=4.0 seconds:=15.0 [sysid:=FILE] [selection:=best]``.
 
 The same nodes, ``config/sim.yaml`` and run overrides as ``launch_scripts/sim_closed_loop.sh``, which
 also records the bag and writes the summary; use that script for the contract run.
@@ -19,10 +19,13 @@ def _nodes(context):
     terrain = LaunchConfiguration("terrain").perform(context)
     speed = float(LaunchConfiguration("speed").perform(context))
     seconds = float(LaunchConfiguration("seconds").perform(context))
+    sysid = LaunchConfiguration("sysid").perform(context) or f"plant:{terrain}"  # default: the plant's own, an oracle
+    selection = LaunchConfiguration("selection").perform(context)
     amplitude = 8.3 if terrain == "road" else 15.0
     overrides = tempfile.NamedTemporaryFile("w", suffix=".yaml", prefix="optcar-sim-", delete=False)
     with overrides:  # per-node sections, as the shell launcher writes them
-        overrides.write(f"mppi_controller:\n  ros__parameters:\n    sysid: 'plant:{terrain}'\n"
+        overrides.write(f"mppi_controller:\n  ros__parameters:\n    sysid: '{sysid}'\n"
+                        f"    mppi: {{selection: {selection}}}\n"
                         f"    cost: {{v_ref: {speed}}}\n    reference: {{kind: figure8, amplitude: {amplitude}}}\n"
                         f"mock_vehicle:\n  ros__parameters:\n    terrain: '{terrain}'\n    seconds: {seconds}\n"
                         f"    amplitude: {amplitude}\n")
@@ -36,5 +39,9 @@ def generate_launch_description():
         DeclareLaunchArgument("terrain", default_value="road"),
         DeclareLaunchArgument("speed", default_value="4.0"),
         DeclareLaunchArgument("seconds", default_value="15.0"),
+        DeclareLaunchArgument("sysid", default_value="",
+                              description="DBM parameters: optcar sysid's params.yaml, a vehicle preset or "
+                                          "plant:TERRAIN (default: plant:<terrain>, the plant's own, an oracle)"),
+        DeclareLaunchArgument("selection", default_value="weighted", description="MPPI's new plan: weighted or best"),
         OpaqueFunction(function=_nodes),
     ])
