@@ -61,7 +61,7 @@ __all__ = ["ReferenceConfig", "ControllerConfig", "Level", "ControlOutput", "Con
 ACTION_DIM = 2
 REFERENCE_KINDS = ("figure8", "topic")
 # How the builder's errors name the fields: as this config's (the node's parameters).
-_NAMES = {name: f"ControllerConfig.{name}" for name in ("model", "sysid", "device", "history", "delay_steps")}
+_NAMES = {name: f"ControllerConfig.{name}" for name in ("sysid", "device")}
 
 
 def _number(value: Any) -> bool:
