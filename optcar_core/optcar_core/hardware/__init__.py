@@ -17,7 +17,7 @@ from typing import Any, Protocol, runtime_checkable
 
 from ..control.pwm import PulseRange, Pulses
 
-__all__ = ["PwmBackend", "HardwareError", "BACKEND_KINDS", "open_backend"]
+__all__ = ["PwmBackend", "HardwareError", "BACKEND_KINDS", "open_backend", "open_neutral_writer"]
 
 BACKEND_KINDS = ("sysfs", "pca9685")
 
@@ -67,3 +67,16 @@ def open_backend(kind: str, **options: Any) -> PwmBackend:
         return PCA9685(_config_from_options(PCA9685Config, kind, options), bus=bus)
     hint = " (the 'topic' backend is the /optcar/pwm publisher in optcar_ros)" if kind == "topic" else ""
     raise ValueError(f"unknown PWM backend kind {kind!r}; valid: {', '.join(BACKEND_KINDS)}{hint}")
+
+
+def open_neutral_writer(kind: str, **options: Any) -> Any:
+    """The failsafe's handle on the backend ``kind`` (``SysfsNeutral`` or ``PCA9685Neutral``): the same
+    options as ``open_backend``, and a ``write_neutral(stamp_ns)`` that touches nothing but neutral."""
+    if kind == "sysfs":
+        from .sysfs_pwm import SysfsNeutral, SysfsPwmConfig
+        return SysfsNeutral(_config_from_options(SysfsPwmConfig, kind, options))
+    if kind == "pca9685":
+        from .pca9685 import PCA9685Config, PCA9685Neutral
+        bus = options.pop("bus", None)
+        return PCA9685Neutral(_config_from_options(PCA9685Config, kind, options), bus=bus)
+    raise ValueError(f"unknown PWM backend kind {kind!r}; valid: {', '.join(BACKEND_KINDS)}")

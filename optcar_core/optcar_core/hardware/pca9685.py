@@ -25,7 +25,7 @@ from typing import Any, Callable
 from ..control.pwm import PulseRange, Pulses
 from . import HardwareError
 
-__all__ = ["PCA9685Config", "PCA9685", "MODE1", "MODE2", "PRE_SCALE", "LED0_ON_L",
+__all__ = ["PCA9685Config", "PCA9685", "PCA9685Neutral", "MODE1", "MODE2", "PRE_SCALE", "LED0_ON_L",
            "MODE1_RESTART", "MODE1_AI", "MODE1_SLEEP", "MODE2_OUTDRV", "prescale_for", "led_register"]
 
 MODE1, MODE2, LED0_ON_L, PRE_SCALE = 0x00, 0x01, 0x06, 0xFE
@@ -242,3 +242,39 @@ class PCA9685:
         if errors:
             more = f" (and {len(errors) - 1} more failure(s))" if len(errors) > 1 else ""
             raise HardwareError(f"{errors[0]}{more}") from errors[0]
+
+
+class PCA9685Neutral:
+    """The failsafe's handle on the two channels (``optcar_core.stack.failsafe``): its own bus handle,
+    opened when the failsafe is armed, and one block write of the neutral ticks per channel. No chip
+    initialisation: the output process did that, and re-initialising would glitch both outputs."""
+
+    def __init__(self, config: PCA9685Config = PCA9685Config(), *, bus: Any = None):
+        self.config = config
+        frequency = config.actual_frequency_hz
+        self._neutral = {c: min(MAX_TICKS, max(0, round(p.neutral_us * 1e-6 * frequency * 4096.0)))
+                         for c, p in ((config.esc_channel, config.esc_pulses),
+                                      (config.servo_channel, config.servo_pulses))}
+        self._bus = _open_smbus(config.bus) if bus is None else bus
+
+    def __repr__(self) -> str:
+        return f"PCA9685Neutral(bus={self.config.bus}, address=0x{self.config.address:02x})"
+
+    def write_neutral(self, stamp_ns: int = 0) -> None:
+        """Both channels to their neutral ticks; both are tried, the first failure is raised."""
+        errors: list[HardwareError] = []
+        for channel, ticks in self._neutral.items():
+            try:
+                self._bus.write_i2c_block_data(self.config.address, led_register(channel),
+                                               [0, 0, ticks & 0xFF, ticks >> 8])
+            except OSError as exc:
+                errors.append(HardwareError(f"failsafe: PCA9685 on I2C bus {self.config.bus} address "
+                                            f"0x{self.config.address:02x}, channel {channel}: write failed: {exc}"))
+        if errors:
+            raise errors[0]
+
+    def close(self) -> None:
+        try:
+            self._bus.close()
+        except OSError:
+            pass

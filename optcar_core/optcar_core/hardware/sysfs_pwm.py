@@ -22,7 +22,7 @@ from typing import Callable
 from ..control.pwm import PulseRange, Pulses
 from . import HardwareError
 
-__all__ = ["SysfsPwmConfig", "SysfsPwm"]
+__all__ = ["SysfsPwmConfig", "SysfsPwm", "SysfsNeutral"]
 
 
 def _is_int(value: object) -> bool:
@@ -226,3 +226,37 @@ class SysfsPwm:
         if errors:
             more = f" (and {len(errors) - 1} more failure(s))" if len(errors) > 1 else ""
             raise HardwareError(f"{errors[0]}{more}") from errors[0].__cause__
+
+
+class SysfsNeutral:
+    """The failsafe's handle on the two channels (``optcar_core.stack.failsafe``): it only writes their
+    neutral duty cycle. No export, period or enable: the output process owns the channels, and the
+    failsafe is armed after that process has opened them, so a missing or read-only ``duty_cycle`` is
+    an error now rather than at the moment neutral is needed."""
+
+    def __init__(self, config: SysfsPwmConfig = SysfsPwmConfig()):
+        self.config = config
+        chip_dir = Path(config.root) / f"pwmchip{config.chip}"
+        self._files = {chip_dir / f"pwm{c}" / "duty_cycle": _to_ns(p.neutral_us, config.period_ns)
+                       for c, p in ((config.esc_channel, config.esc_pulses), (config.servo_channel, config.servo_pulses))}
+        for path in self._files:
+            if not os.access(path, os.W_OK):
+                raise HardwareError(f"failsafe: {path} is missing or not writable (is the channel exported and "
+                                    f"enabled by the output process?)")
+
+    def __repr__(self) -> str:
+        return f"SysfsNeutral({', '.join(str(p) for p in self._files)})"
+
+    def write_neutral(self, stamp_ns: int = 0) -> None:
+        """Both duty cycles to neutral; both are tried, the first failure is raised."""
+        errors: list[HardwareError] = []
+        for path, duty in self._files.items():
+            try:
+                _write_file(path, duty)
+            except HardwareError as exc:
+                errors.append(exc)
+        if errors:
+            raise errors[0]
+
+    def close(self) -> None:
+        pass

@@ -187,3 +187,21 @@ def test_open_backend_pca9685():
     assert ("block", 0x06 + 16, [0, 0, 0x1F, 0x01]) in bus.log
     with pytest.raises(ValueError, match="unknown option.*period_ns"):
         open_backend("pca9685", bus=bus, period_ns=20_000_000)
+
+
+def test_the_failsafe_handle_writes_only_the_neutral_ticks_without_touching_the_chip_setup():
+    from optcar_core.hardware import open_neutral_writer
+
+    bus = FakeBus()
+    chip = PCA9685(PCA9685Config(), bus=bus)
+    chip.write(Pulses(1800.0, 1200.0))
+    bus.log.clear()
+    failsafe = open_neutral_writer("pca9685", bus=bus)
+    failsafe.write_neutral(0)
+    assert bus.log == [("block", 0x06, [0x00, 0x00, 0x33, 0x01]), ("block", 0x0A, [0x00, 0x00, 0x33, 0x01])]
+    bus.fail.add(0x06)
+    with pytest.raises(HardwareError, match="failsafe: PCA9685 on I2C bus 1 address 0x40, channel 0"):
+        failsafe.write_neutral(0)
+    assert bus.log[-1] == ("block", 0x0A, [0x00, 0x00, 0x33, 0x01])  # the other channel is still tried
+    failsafe.close()
+    assert bus.closed

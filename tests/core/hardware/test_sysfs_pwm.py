@@ -232,3 +232,19 @@ def test_open_backend_sysfs_and_its_errors(tmp_path, chip):
         open_backend("gpio")
     with pytest.raises(ValueError, match="optcar_ros"):
         open_backend("topic")
+
+
+def test_the_failsafe_handle_writes_only_the_neutral_duty_cycles(tmp_path):
+    from optcar_core.hardware import open_neutral_writer
+
+    for ch in (0, 1):
+        d = tmp_path / "pwmchip0" / f"pwm{ch}"
+        d.mkdir(parents=True)
+        for name, value in (("duty_cycle", "1800000"), ("period", "20000000"), ("enable", "1")):
+            (d / name).write_text(value)
+    failsafe = open_neutral_writer("sysfs", root=str(tmp_path), servo_pulses={"neutral_us": 1520.0})
+    failsafe.write_neutral(0)
+    chan = tmp_path / "pwmchip0"
+    assert (chan / "pwm0" / "duty_cycle").read_text() == "1500000"
+    assert (chan / "pwm1" / "duty_cycle").read_text() == "1520000"
+    assert (chan / "pwm0" / "enable").read_text() == "1" and (chan / "pwm0" / "period").read_text() == "20000000"
