@@ -12,7 +12,6 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
-from .convert import diagnostics_to_message
 from .params import ParameterError
 
 __all__ = ["STACK_QOS", "SENSOR_QOS", "Diagnostics", "run_nodes"]
@@ -31,16 +30,21 @@ class Diagnostics:
         self.level = "OK"
 
     def publish(self, level: str, message: str, values: Mapping[str, object]) -> None:
+        from .convert import diagnostics_to_message  # here: importing this module must not load torch
+
         self.level = level
         stamp = self.node.get_clock().now().to_msg()
         self._pub.publish(diagnostics_to_message(stamp, self.name, level, message, values))
 
 
-def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None) -> int:
+def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None, *,
+              on_spin: Callable[[], int | None] | None = None) -> int:
     """Create the nodes, spin them in one executor until SIGINT/SIGTERM, and clean up.
 
     A node whose parameters are refused (``ParameterError``) or whose configuration fails
     (``ValueError``) ends the process with status 2 and the message on stderr: fail fast.
+    ``on_spin`` is called between callbacks (at least every 0.1 s); a status it returns ends the
+    process with that status (``optcar_compose``: a child process that refused its parameters).
     """
     rclpy.init(args=args)
     nodes: list[Node] = []
@@ -60,6 +64,9 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
             executor.add_node(node)
         while rclpy.ok() and not stop["flag"] and not any(getattr(n, "finished", False) for n in nodes):
             executor.spin_once(timeout_sec=0.1)
+            if on_spin is not None and (code := on_spin()) is not None:
+                status = code
+                break
     except (ParameterError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         status = 2

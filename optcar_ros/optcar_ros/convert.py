@@ -48,6 +48,8 @@ __all__ = [
     "DiagnosticEntry",
     "time_to_seconds",
     "seconds_to_time",
+    "time_to_ns",
+    "ns_to_time",
     "odometry_to_sample",
     "state_to_odometry",
     "command_to_message",
@@ -116,6 +118,21 @@ def seconds_to_time(t: float) -> Time:
     if sec >= _INT32:
         raise ConversionError(f"stamp {t!r} s is not a finite time in the int32 seconds range")
     return Time(sec=sec, nanosec=nanosec)
+
+
+def time_to_ns(stamp) -> int:
+    """Integer nanoseconds of a ``builtin_interfaces/Time`` (exact, for stamps handed between processes)."""
+    if not (hasattr(stamp, "sec") and hasattr(stamp, "nanosec")):
+        raise ConversionError(f"time_to_ns: {type(stamp).__name__} is not a Time (no sec/nanosec)")
+    return int(stamp.sec) * _NS + int(stamp.nanosec)
+
+
+def ns_to_time(ns: int) -> Time:
+    """The ``Time`` of ``ns`` integer nanoseconds (>= 0, within the int32 seconds range)."""
+    ns = int(ns)
+    if not 0 <= ns < _INT32 * _NS:
+        raise ConversionError(f"stamp {ns} ns is not a time in the int32 seconds range")
+    return Time(sec=ns // _NS, nanosec=ns % _NS)
 
 
 def _time(stamp: Stamp) -> Time:

@@ -15,6 +15,16 @@ fresh state for ``watchdog_timeout`` seconds both outputs go to neutral, and sta
 ``neutral_resend`` s) until commands and states flow again. A neutral pulse is stamped with the last
 command's stamp, so a lockstep simulator does not take it for the next step's command.
 
+Its own death is covered by a second path: once the backend is open it starts ``pwm_failsafe``
+(``optcar_ros.failsafe``; ``failsafe: true``, the default), a process that holds the backend's neutral
+and writes it when this process dies (however: SIGKILL included) or its heartbeat (a record through a
+pipe on every 10 ms tick) stops for ``watchdog_timeout``. A tick that comes later than
+``watchdog_timeout`` after the one before (a stalled process) trips the watchdog too, so the failsafe's
+neutral and this node's agree. If the failsafe process itself ends, the node holds neutral with an
+ERROR diagnostic until it is restarted. On ``/optcar/output`` (sensor_msgs/JointState, the pulses it
+outputs) it publishes its own heartbeat every ``heartbeat_period`` of the steady clock: the
+controller reports ERROR when that stops.
+
 ``mode: calibrate`` (``optcar_core.stack.calibration``; docs/deployment.md) ignores ``/optcar/cmd`` and
 plays the calibration plan instead: ESC effort levels with the servo at neutral, then servo levels at a
 low effort, each held ``calibration.hold_s`` with ``calibration.settle_s`` at neutral between them. The
@@ -30,6 +40,8 @@ ERROR, writing the samples so far (no calibration.yaml); it does not resume.
 
 from __future__ import annotations
 
+import dataclasses
+import os
 import time
 
 from nav_msgs.msg import Odometry
@@ -39,10 +51,12 @@ from sensor_msgs.msg import JointState
 
 from optcar_core.control.pwm import ActuationConfig, Pulses, PwmController
 from optcar_core.stack.calibration import CalibrationConfig, CalibrationRun, format_result, straight_distance
+from optcar_core.stack.failsafe import FailsafeConfig, FailsafeLink, failsafe_command
 from optcar_core.stack.watchdog import Watchdog
 
 from .common import STACK_QOS, Diagnostics, run_nodes
-from .convert import ConversionError, message_to_command, odometry_to_sample, pulses_to_message, time_to_seconds
+from .convert import (ConversionError, message_to_command, odometry_to_sample, pulses_to_message, time_to_ns,
+                      time_to_seconds)
 from .params import ParameterError, check_unknown, declare_record, declare_values
 
 __all__ = ["PwmOutputNode", "main", "ACTUATION_RANGES", "CALIBRATION_RANGES"]
@@ -97,8 +111,13 @@ class PwmOutputNode(Node):
             "mode": ("drive", "'drive' (follow /optcar/cmd) or 'calibrate' (play the ESC/servo calibration plan)"),
             "calibration.output": ("calibration", "mode calibrate: directory for calibration.yaml, calibration.png "
                                                   "and samples.csv (created)"),
+            "failsafe": (True, "start the failsafe process: neutral when this process dies or its heartbeat "
+                               "stops for watchdog_timeout"),
+            "failsafe_hold": (1.0, "[s] the failsafe re-sends neutral this long after this process died, then exits"),
+            "heartbeat_period": (0.05, "[s, steady clock] /optcar/output (the pulses output) this often"),
         }, ranges={"watchdog_timeout": (0.001, 10.0), "neutral_resend": (0.001, 10.0), "period": (0.001, 1.0),
-                   "pca9685.address": (0x03, 0x77), "pca9685.frequency_hz": (24.0, 1526.0)},
+                   "pca9685.address": (0x03, 0x77), "pca9685.frequency_hz": (24.0, 1526.0),
+                   "failsafe_hold": (0.0, 60.0), "heartbeat_period": (0.01, 1.0)},
             live=("watchdog_timeout",))
         self.params = declare_record(self, ActuationConfig, prefix="actuation.", ranges=ACTUATION_RANGES)
         self.calibration_params = declare_record(self, CalibrationConfig, prefix="calibration.",
@@ -132,26 +151,53 @@ class PwmOutputNode(Node):
         self.pulses = self.pwm.neutral()
         self.hardware = None
         self.pwm_pub = None
+        if self.backend_name != "topic":
+            self.hardware = self._open_hardware()
+        # armed before this node has a single endpoint: a lockstep simulator starts once /optcar/pwm has a
+        # publisher, and must not wait on a node that is still arming (seconds on a busy CPU)
+        self.failsafe = self._start_failsafe() if self.get_parameter("failsafe").value else None
+        self.failsafe_lost = False
         if self.backend_name == "topic":
             self.pwm_pub = self.create_publisher(JointState, "/optcar/pwm", STACK_QOS)
-        else:
-            self.hardware = self._open_hardware()
         self.diagnostics = Diagnostics(self)
+        self.heartbeat_pub = self.create_publisher(JointState, "/optcar/output", STACK_QOS)
         self.create_subscription(JointState, "/optcar/cmd", self.on_command, STACK_QOS)
         self.create_subscription(Odometry, "/optcar/state", self.on_state, STACK_QOS)
-        self.create_timer(0.01, self.check_watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.v_measured = float("nan")
         self.last_stamp = None
         self.holding_neutral = True
         self.watchdog_trips = 0
         self._last_neutral = -float("inf")
         self.commands = 0
+        self.heartbeat_period = self.get_parameter("heartbeat_period").value
+        self._last_tick = None
+        self._last_heartbeat = -float("inf")
+        self.create_timer(0.01, self.tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
         if self.calibration is not None:
             run = self.calibration
             self.get_logger().info(
                 f"calibrate mode: {len(run.plan)} holds, {run.duration:.1f} s, about "
                 f"{straight_distance(run.plan, self.actuation):.0f} m of straight driving; starts with the first "
                 f"/optcar/state, writes to {self.calibration_output}; /optcar/cmd is ignored")
+
+    def _start_failsafe(self) -> FailsafeLink:
+        """The second path to neutral, armed before the first pulse that is not neutral."""
+        a = self.actuation
+        if self.hardware is not None:
+            prefix = f"{self.backend_name}."
+            options = {name[len(prefix):]: self.get_parameter(name).value
+                       for name in self._parameters if name.startswith(prefix)}
+            options |= {"esc_pulses": dataclasses.asdict(a.esc.pulses), "servo_pulses": dataclasses.asdict(a.servo.pulses)}
+        else:
+            options = {}
+        config = {"backend": self.backend_name, "options": options, "topic": self.resolve_topic_name("/optcar/pwm"),
+                  "neutral": [a.esc.pulses.neutral_us, a.servo.pulses.neutral_us]}
+        failsafe = FailsafeConfig(timeout=self.watchdog.timeout, resend_s=self.resend,
+                                  hold_s=self.get_parameter("failsafe_hold").value)
+        link = FailsafeLink(failsafe_command("optcar_ros.failsafe"), config, failsafe)
+        self.get_logger().info(f"failsafe armed (pid {link.pid}): neutral if this process (pid {os.getpid()}) "
+                               f"dies or stops for {failsafe.timeout} s")
+        return link
 
     def _open_hardware(self):
         from optcar_core.hardware import open_backend
@@ -233,16 +279,38 @@ class PwmOutputNode(Node):
         self.commands += 1
         if not self.watchdog.ok:  # a command without a fresh state: stay neutral
             return
+        if self.failsafe_lost:  # no second path: never drive
+            return
         if self.holding_neutral:
             self.get_logger().info("commands and states are fresh: driving")
             self.holding_neutral = False
         self.pulses = self.pwm.update(float(v_cmd), float(steer), self.v_measured, self.period)
         self._write(msg.header.stamp, self.pulses)
 
-    def check_watchdog(self) -> None:
+    def tick(self) -> None:
+        """Every 10 ms of the steady clock: the failsafe's heartbeat, ours on /optcar/output, the watchdog."""
+        now = self._steady()
+        stalled = self._last_tick is not None and now - self._last_tick > self.watchdog.timeout
+        self._last_tick = now
+        if self.failsafe is not None:
+            self.failsafe.beat(time_to_ns(self.last_stamp) if self.last_stamp is not None else 0)
+            if not self.failsafe_lost and not self.failsafe.alive():
+                self.failsafe_lost = True
+                self.get_logger().error(f"the failsafe process (pid {self.failsafe.pid}) ended with status "
+                                        f"{self.failsafe.status}: neutral until this node is restarted")
+        if now - self._last_heartbeat >= self.heartbeat_period:
+            self._last_heartbeat = now
+            self.heartbeat_pub.publish(pulses_to_message(self.get_clock().now().to_msg(), *self.pulses))
+        reason = "the failsafe process ended" if self.failsafe_lost else \
+            f"this process stalled for more than {self.watchdog.timeout} s" if stalled else ""
+        self.check_watchdog(reason)
+
+    def check_watchdog(self, reason: str = "") -> None:
+        """Neutral when a watched input is stale, or for ``reason`` (the failsafe is gone, this loop stalled)."""
         stale = self.watchdog.stale()
-        if not stale:
+        if not stale and not reason:
             return
+        why = "; ".join(filter(None, [f"no fresh {' or '.join(stale)}" if stale else "", reason]))
         now = self._steady()
         aborting = self.calibration is not None and self.calibration.running
         if not self.holding_neutral or aborting:
@@ -252,7 +320,7 @@ class PwmOutputNode(Node):
                 self.exit_status = 1
                 self.get_logger().error(f"calibration aborted: {self.calibration.reason}: neutral")
             else:
-                self.get_logger().warn(f"watchdog: no fresh {' or '.join(stale)} for {self.watchdog.timeout} s: neutral")
+                self.get_logger().warn(f"watchdog: {why} (timeout {self.watchdog.timeout} s): neutral")
             self.holding_neutral = True
             self.pulses = self.pwm.neutral()
             self._last_neutral = -float("inf")  # written at once, below
@@ -262,8 +330,11 @@ class PwmOutputNode(Node):
             self._write(stamp, self.pulses)
             if self.calibration is not None and self.calibration.state == "aborted":
                 self.diagnostics.publish("ERROR", f"calibration aborted: {self.calibration.reason}", self._values())
+            elif self.failsafe_lost:
+                self.diagnostics.publish("ERROR", f"neutral: the failsafe process ended (status "
+                                         f"{self.failsafe.status}); restart pwm_output", self._values())
             else:
-                self.diagnostics.publish("WARN", f"neutral: no fresh {' or '.join(stale)}", self._values())
+                self.diagnostics.publish("WARN", f"neutral: {why}", self._values())
         if aborting:  # after the neutral pulse: the files are slow
             self._save("calibration aborted, samples so far written")
 
@@ -275,18 +346,36 @@ class PwmOutputNode(Node):
 
     def _values(self) -> dict:
         values = {"esc_us": self.pulses.esc_us, "servo_us": self.pulses.servo_us, "commands": self.commands,
-                  "watchdog_trips": self.watchdog_trips, "backend": self.backend_name, "mode": self.mode}
+                  "watchdog_trips": self.watchdog_trips, "backend": self.backend_name, "mode": self.mode,
+                  "pid": os.getpid(), "failsafe_pid": self.failsafe.pid if self.failsafe is not None else 0}
         if self.calibration is not None:
             values.update(calibration=self.calibration.state, samples=len(self.calibration.samples))
         return values
 
+    def destroy_node(self) -> None:
+        """Destroying the node closes it first if nobody did (an in-process user): neutral, then the
+        failsafe's goodbye, so that no failsafe process outlives the node."""
+        if getattr(self, "failsafe", None) is not None and not self.failsafe.closed:
+            try:
+                self.close()
+            except Exception:
+                self.failsafe.close(bye=False)
+        super().destroy_node()
+
     def close(self) -> None:
-        """Neutral on the way out, and release the hardware."""
+        """Neutral on the way out, release the hardware, then tell the failsafe that neutral is written."""
         neutral = self.pwm.neutral()
-        if self.hardware is not None:
-            self.hardware.close()
-        elif self.pwm_pub is not None and self.last_stamp is not None:
-            self._write(self.last_stamp, neutral)
+        try:
+            if self.hardware is not None:
+                self.hardware.close()
+            elif self.pwm_pub is not None and self.last_stamp is not None:
+                self._write(self.last_stamp, neutral)
+        except BaseException:
+            if self.failsafe is not None:
+                self.failsafe.close(bye=False)  # the failsafe writes neutral: ours may not have got through
+            raise
+        if self.failsafe is not None:
+            self.failsafe.close()
 
 
 def main(args: list[str] | None = None) -> int:

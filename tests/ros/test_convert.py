@@ -315,3 +315,12 @@ def test_reset_message():
     assert cv.reset_to_message("clock_jump").data == "clock_jump"
     with pytest.raises(cv.ConversionError, match="reason"):
         cv.reset_to_message("")
+
+
+def test_the_failsafe_builds_its_neutral_message_in_the_pulses_layout():
+    """optcar_ros.failsafe builds /optcar/pwm itself (convert would load torch into that small process)."""
+    from optcar_ros.failsafe import PWM_JOINTS, neutral_message
+
+    assert PWM_JOINTS == cv.PWM_JOINTS
+    assert cv.message_to_pulses(neutral_message(JointState, 1500, 1510.5)) == (0.0, 1500.0, 1510.5)
+    assert neutral_message(JointState, 1500, 1510.5) == cv.pulses_to_message(0.0, 1500.0, 1510.5)
