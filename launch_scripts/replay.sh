@@ -50,6 +50,7 @@ rate=$(as_float "$rate")
   echo "  ros__parameters:"
   echo "    model: \"$model\""
   echo "    trigger: history            # replay: one command per replayed state"
+  echo "    output_timeout: 0.0         # replay: no output stage to watch"
   [ -n "$samples" ] && echo "    mppi: {samples: $samples}"
   true
 } >"$out/params.yaml"

@@ -1,5 +1,6 @@
 # The stack against the mock vehicle in lockstep simulated time (launch_scripts/sim_closed_loop.sh,
-# optcar_ros/launch/sim_launch.py, make demo). Same nodes as vehicle.yaml; the differences are marked.
+# optcar_ros/launch/sim_launch.py, make demo). Same nodes and the same process layout as on the car
+# (optcar_compose runs pwm_output, with its failsafe, as a process of its own); the differences are marked.
 /**:
   ros__parameters:
     use_sim_time: true          # sim: the mock vehicle publishes /clock
@@ -34,11 +35,13 @@ mppi_controller:
     mppi: {samples: 600, horizon: 50, selection: weighted}   # selection: weighted or best (the lowest-cost sample)
     cost: {v_ref: 4.0}
     reference: {kind: figure8, amplitude: 8.3}
+    output_timeout: 1.0         # sim: pwm_output's heartbeat may wait behind a slow step on a busy CPU
 
 pwm_output:
   ros__parameters:
     backend: topic              # sim: /optcar/pwm to the mock vehicle
-    watchdog_timeout: 1.0       # sim: a margin for slow CPUs (steady clock; lockstep time stands still meanwhile)
+    watchdog_timeout: 1.0       # sim: a margin for slow CPUs (steady clock; lockstep time stands still meanwhile);
+    #                             also the failsafe's heartbeat timeout
 
 mock_vehicle:
   ros__parameters:

@@ -46,11 +46,13 @@ mppi_controller:
     # compile, bf16 and mppi.cuda_graph turn on the GPU's fast paths (docs/deployment.md, "The GPU's fast paths")
     cost: {v_ref: 4.0}
     reference: {kind: figure8, amplitude: 8.3}
+    output_timeout: 0.5         # s without pwm_output's heartbeat (/optcar/output): ERROR, neutral commands
 
 pwm_output:
   ros__parameters:
     backend: sysfs              # topic | sysfs | pca9685
-    watchdog_timeout: 0.1
+    watchdog_timeout: 0.1       # also the failsafe's: this process silent that long, and it writes neutral
+    failsafe: true              # a second process that writes neutral when this one dies (docs/deployment.md)
     sysfs: {root: /sys/class/pwm, chip: 0, esc_channel: 0, servo_channel: 1}
     mode: drive                 # drive (follow /optcar/cmd) | calibrate (sweep the ESC and servo and fit the maps)
     calibration:                # mode calibrate only, with odom_ingest running (docs/deployment.md). The ESC sweep

@@ -10,6 +10,7 @@ history``: one command per replayed state; pwm_output is left out, so nothing re
 """
 
 import os
+import tempfile
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
@@ -22,6 +23,9 @@ from launch_ros.actions import Node
 
 def generate_launch_description():
     params = os.path.join(get_package_share_directory("optcar_ros"), "config", "sim.yaml")
+    overrides = tempfile.NamedTemporaryFile("w", suffix=".yaml", prefix="optcar-replay-", delete=False)
+    with overrides:  # replay: no output stage to watch (a per-node section, as replay.sh writes it)
+        overrides.write("mppi_controller:\n  ros__parameters:\n    output_timeout: 0.0\n")
     bag, rate = LaunchConfiguration("bag"), LaunchConfiguration("rate")
     player = Node(package="optcar_ros", executable="bag_player", name="bag_player", output="screen",
                   parameters=[{"bag": bag, "rate": rate, "topics": ["/odom"], "wait_for": ["/odom"],
@@ -38,7 +42,8 @@ def generate_launch_description():
                           "topics": ["/optcar/cmd", "/diagnostics", "/mppi_controller/plan"]}]),
         # No name here: a node-name remap would rename every node of the composed process.
         Node(package="optcar_ros", executable="optcar_compose", output="screen",
-             arguments=["--nodes", "odom_ingest,history_buffer,mppi_controller"], parameters=[params]),
+             arguments=["--nodes", "odom_ingest,history_buffer,mppi_controller"],
+             parameters=[params, overrides.name]),
         player,
         # the player exits at the end of the bag: stop everything (the recorder closes its bag on SIGINT)
         RegisterEventHandler(OnProcessExit(target_action=player, on_exit=[EmitEvent(event=Shutdown())])),

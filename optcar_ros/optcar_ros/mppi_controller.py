@@ -6,6 +6,13 @@ with the state it was planned from), ``~/plan`` (nav_msgs/Path), ``~/rollouts``
 (visualization_msgs/MarkerArray, only while subscribed), ``~/context`` (std_msgs/Float32MultiArray)
 and ``/diagnostics`` (loop time p50/p99, deadline misses, errors).
 
+It watches the output stage: ``pwm_output``'s heartbeat on ``/optcar/output``
+(``optcar_core.stack.output_monitor``). Until the first one arrives the status is WARN; once heartbeats
+have come and then stop for ``output_timeout`` seconds of the steady clock (the output process died or
+hangs) the node commands neutral with an ERROR diagnostic, published at once from a steady timer,
+until the heartbeat is back. ``output_timeout: 0`` turns the watch off (replay, where there is no
+output stage).
+
 ``trigger: timer`` (the vehicle) runs a step every ``period`` on the node clock in the controller's
 own callback group, from the latest history; a history older than ``max_history_age`` gives
 neutral. ``trigger: history`` (lockstep simulation) runs one step per history message, so each
@@ -20,6 +27,7 @@ import dataclasses
 
 from nav_msgs.msg import Path as PathMsg
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray
@@ -27,6 +35,7 @@ from visualization_msgs.msg import MarkerArray
 
 from optcar_core.stack.controller import ControllerConfig, ControllerRuntime
 from optcar_core.stack.history import unpack
+from optcar_core.stack.output_monitor import OutputMonitor, OutputState
 
 from .common import STACK_QOS, Diagnostics, run_nodes
 from .convert import (ConversionError, command_to_message, message_to_history, message_to_points, path_to_message,
@@ -71,7 +80,9 @@ class MppiControllerNode(Node):
             "max_history_age": (0.1, "[s] older history (node clock) gives neutral in trigger 'timer'"),
             "diagnostics_every": (10, "control steps between diagnostics (and on every level change)"),
             "model_path": ("", "checkpoint to load (.pt); when set it replaces 'model'"),
-        }, ranges={"max_history_age": (0.0, 60.0), "diagnostics_every": (1, 100000)})
+            "output_timeout": (0.5, "[s, steady clock] no heartbeat from the output stage (/optcar/output) for "
+                                    "this long, after one came: ERROR and neutral commands; 0 turns the watch off"),
+        }, ranges={"max_history_age": (0.0, 60.0), "diagnostics_every": (1, 100000), "output_timeout": (0.0, 60.0)})
         self.params = declare_record(self, ControllerConfig, descriptions=DESCRIPTIONS, ranges=RANGES)
         check_unknown(self)
         self.trigger = self.get_parameter("trigger").value
@@ -101,6 +112,12 @@ class MppiControllerNode(Node):
                                      callback_group=self.group)
         if self.trigger == "timer":
             self.create_timer(self.config.period, self.control_step, callback_group=self.group)
+        output_timeout = self.get_parameter("output_timeout").value
+        self.output = OutputMonitor(output_timeout) if output_timeout > 0.0 else None
+        if self.output is not None:
+            self.create_subscription(JointState, "/optcar/output", lambda _: self.output.beat(), STACK_QOS)
+            self.create_timer(0.05, self.check_output, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._output_state = None
         self.latest = None  # (stamp message, packed history)
         self.steps = 0
         self.history_valid = False
@@ -124,7 +141,26 @@ class MppiControllerNode(Node):
         except (ConversionError, ValueError) as exc:
             self.diagnostics.publish("ERROR", f"reference refused: {exc}", self._values())
 
+    def check_output(self) -> None:
+        """Steady timer: report a change of the output stage's state at once, not at the next step
+        (in lockstep there is no next step once the output is gone)."""
+        status = self.output.status()
+        if status.state is self._output_state:
+            return
+        previous, self._output_state = self._output_state, status.state
+        if status.state is OutputState.GONE:
+            self.get_logger().error(f"controller ERROR: {status.message}")
+        elif previous is OutputState.GONE:
+            self.get_logger().info("output stage back: heartbeat on /optcar/output")
+        if status.state is OutputState.GONE or previous is OutputState.GONE:
+            self._level = status.level
+            self.diagnostics.publish(status.level, status.message, self._values())
+
     def control_step(self) -> None:
+        output = self.output.status() if self.output is not None else None
+        if output is not None and output.state is OutputState.GONE:
+            return self._publish_neutral(self.latest[0] if self.latest is not None else None, "ERROR",
+                                         output.message)
         if self.latest is None:
             return self._publish_neutral(None, "WARN", "no history yet")
         stamp, packed = self.latest
@@ -144,7 +180,10 @@ class MppiControllerNode(Node):
             self.rollouts_pub.publish(rollouts_to_markers(stamp, out.rollouts))
         if out.context is not None:
             self.context_pub.publish(vector_to_message(out.context))
-        self._count_and_report(out.level.name, out.message)
+        level, message = out.level.name, out.message
+        if output is not None and output.state is OutputState.WAITING and level == "OK":
+            level, message = output.level, output.message
+        self._count_and_report(level, message)
 
     def _publish_neutral(self, stamp, level: str, message: str) -> None:
         now = self.get_clock().now().to_msg() if stamp is None else stamp
@@ -164,9 +203,12 @@ class MppiControllerNode(Node):
             self.diagnostics.publish(level, message, self._values())
 
     def _values(self) -> dict:
-        return self.runtime.stats.as_dict() | {"steps": self.steps, "errors": self.runtime.errors,
-                                               "history_valid": self.history_valid,
-                                               "model": self.runtime.model_name}
+        values = self.runtime.stats.as_dict() | {"steps": self.steps, "errors": self.runtime.errors,
+                                                 "history_valid": self.history_valid,
+                                                 "model": self.runtime.model_name}
+        if self.output is not None:
+            values |= {"output": self.output.status().state.value, "output_losses": self.output.losses}
+        return values
 
 
 def main(args: list[str] | None = None) -> int:

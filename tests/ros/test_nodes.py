@@ -228,7 +228,8 @@ def test_mppi_controller_neutral_until_min_history_then_drives_and_survives_a_fa
     controller = ros.node(MppiControllerNode, parameter_overrides=[
         Parameter("trigger", value="history"), Parameter("model", value="dbm"), Parameter("sysid", value="target"),
         Parameter("mppi.samples", value=32), Parameter("mppi.horizon", value=20), Parameter("history", value=10),
-        Parameter("min_history", value=3), Parameter("diagnostics_every", value=1)])
+        Parameter("min_history", value=3), Parameter("diagnostics_every", value=1),
+        Parameter("output_timeout", value=0.0)])  # alone here: no output stage to watch
     helper = ros.node("helper")
     history_pub = helper.create_publisher(Float32MultiArray, "/optcar/history", STACK_QOS)
     cmds, diags = collect(helper, JointState, "/optcar/cmd"), collect(helper, DiagnosticArray, "/diagnostics")
@@ -271,6 +272,55 @@ def test_mppi_controller_neutral_until_min_history_then_drives_and_survives_a_fa
 
 # --------------------------------------------------------------------------- pwm_output
 
+
+
+def test_mppi_controller_reports_error_and_commands_neutral_while_the_output_heartbeat_is_gone(ros):
+    """WARN before pwm_output's first heartbeat on /optcar/output, OK while it beats, ERROR (published
+    from the steady timer, with no control step needed) and neutral once it stops for output_timeout,
+    OK again when it is back."""
+    controller = ros.node(MppiControllerNode, parameter_overrides=[
+        Parameter("trigger", value="history"), Parameter("model", value="dbm"), Parameter("sysid", value="target"),
+        Parameter("mppi.samples", value=32), Parameter("mppi.horizon", value=20), Parameter("history", value=10),
+        Parameter("min_history", value=3), Parameter("diagnostics_every", value=1),
+        Parameter("output_timeout", value=0.3)])
+    helper = ros.node("helper")
+    history_pub = helper.create_publisher(Float32MultiArray, "/optcar/history", STACK_QOS)
+    beat_pub = helper.create_publisher(JointState, "/optcar/output", STACK_QOS)
+    cmds, diags = collect(helper, JointState, "/optcar/cmd"), collect(helper, DiagnosticArray, "/diagnostics")
+    ros.wait_matched(history_pub, subscription(controller, "/optcar/history"), beat_pub,
+                     subscription(controller, "/optcar/output"), cmds.sub, diags.sub)
+
+    def step(n=5):
+        c, d = len(cmds), len(diagnostics_of(diags, "optcar/mppi_controller"))
+        history_pub.publish(cv.history_to_message(ns_time(T0_NS + n * DT_NS), packed_history(n)))
+        ros.spin_until(lambda: len(cmds) == c + 1 and len(diagnostics_of(diags, "optcar/mppi_controller")) > d,
+                       what="a command and its diagnostics")
+        return cv.message_to_command(cmds[-1][1])[1], diagnostics_of(diags, "optcar/mppi_controller")[-1]
+
+    last_beat = [0.0]
+
+    def beat_for(seconds):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            beat_pub.publish(cv.pulses_to_message(0.0, 1500.0, 1500.0))
+            last_beat[0] = time.monotonic()
+            ros.spin_for(0.05)
+
+    action, diag = step()
+    assert diag.level == "WARN" and "no output stage yet" in diag.message and action[0] > 0.0  # it still plans
+    beat_for(0.3)
+    action, diag = step()
+    assert diag.level == "OK" and action[0] > 0.0 and diag.values["output"] == "alive"
+    ros.spin_until(lambda: diagnostics_of(diags, "optcar/mppi_controller")[-1].level == "ERROR", timeout=3.0,
+                   what="the ERROR without a control step")
+    took = time.monotonic() - last_beat[0]
+    error = diagnostics_of(diags, "optcar/mppi_controller")[-1]
+    assert 0.29 <= took < 1.0 and "output stage gone" in error.message and error.values["output_losses"] == "1"
+    action, diag = step()
+    assert np.all(action == 0.0) and diag.level == "ERROR"
+    beat_for(0.2)
+    action, diag = step()
+    assert diag.level == "OK" and action[0] > 0.0
 
 def test_pwm_output_clamps_to_the_calibrated_range_and_goes_neutral_when_commands_stop(ros):
     pwm = ros.node(PwmOutputNode, parameter_overrides=[
