@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The stack on the car without `ros2 launch`, with optcar_ros/config/vehicle.yaml: odom_ingest,
 # history_buffer and mppi_controller composed in one process, and pwm_output in a second one, so
-# that its watchdog sets neutral whatever happens to the controller's process.
+# that its watchdog sets neutral whatever happens to the controller's process. pwm_output starts its
+# own failsafe process, which writes neutral if pwm_output itself dies (docs/deployment.md, section 7).
 #
 #   launch_scripts/vehicle.sh [--params FILE] [extra --ros-args ...]
 #
