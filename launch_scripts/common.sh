@@ -37,6 +37,10 @@ optcar_default_model() {
   "$OPTCAR_PYTHON" -c 'from optcar_core.models.shipped import default_model; print(default_model())'
 }
 
+# optcar_check_params FILE...   the parameters files, in --params-file order, before anything starts:
+#   an unknown node section or an override that rcl would drop is an error (exit 2), one line each
+optcar_check_params() { "$OPTCAR_PYTHON" -m optcar_ros.params_files "$@"; }
+
 # --- process management: every process a launcher starts is stopped when it exits --------------
 # optcar_start NAME CMD...   start CMD in the background, its output in $OPTCAR_LOG_DIR/NAME.log
 # optcar_stop NAME           SIGINT, then SIGTERM, then SIGKILL, a few seconds apart

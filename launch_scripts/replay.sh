@@ -56,6 +56,7 @@ rate=$(as_float "$rate")
 } >"$out/params.yaml"
 ros_args=(--ros-args --params-file "$OPTCAR_CONFIG_DIR/sim.yaml" --params-file "$out/params.yaml")
 [ -z "$extra" ] || ros_args+=(--params-file "$extra")
+optcar_check_params "$OPTCAR_CONFIG_DIR/sim.yaml" "$out/params.yaml" ${extra:+"$extra"} || exit 2
 
 echo "replay: $bag at rate $rate${lockstep_topic:+ (lockstep on $lockstep_topic)}, model $model; ROS_DOMAIN_ID $ROS_DOMAIN_ID; logs in $OPTCAR_LOG_DIR" >&2
 optcar_start recorder "$OPTCAR_PYTHON" -m optcar_ros.recorder --ros-args -p "output_dir:=$out/bag" \

@@ -14,6 +14,7 @@ source "$(dirname "$0")/common.sh"
 params="$OPTCAR_CONFIG_DIR/vehicle.yaml"
 if [ "${1:-}" = "--params" ]; then params="$2"; shift 2; fi
 [ -f "$params" ] || { echo "vehicle.sh: no parameters file $params" >&2; exit 2; }
+optcar_check_params "$params" || exit 2
 echo "vehicle.sh: $params; ROS_DOMAIN_ID $ROS_DOMAIN_ID, discovery $ROS_AUTOMATIC_DISCOVERY_RANGE" >&2
 # Output goes to this terminal. If either process ends, the other is stopped too.
 "$OPTCAR_PYTHON" -m optcar_ros.pwm_output --ros-args --params-file "$params" "$@" &

@@ -13,8 +13,9 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
 from .params import ParameterError
+from .params_files import ParamsFileError, check_files, params_files_in
 
-__all__ = ["STACK_QOS", "SENSOR_QOS", "Diagnostics", "run_nodes"]
+__all__ = ["STACK_QOS", "SENSOR_QOS", "Diagnostics", "params_files_ok", "run_nodes"]
 
 STACK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
 SENSOR_QOS = qos_profile_sensor_data
@@ -37,6 +38,18 @@ class Diagnostics:
         self._pub.publish(diagnostics_to_message(stamp, self.name, level, message, values))
 
 
+def params_files_ok(args: Sequence[str] | None = None) -> bool:
+    """Check the ``--params-file`` arguments of ``args`` (default ``sys.argv``) with
+    ``params_files.check_files``; print each problem on stderr and return False if there is one."""
+    try:
+        check_files(params_files_in(list(sys.argv if args is None else args)))
+    except ParamsFileError as exc:
+        for problem in exc.problems:
+            print(f"error: parameters: {problem}", file=sys.stderr)
+        return False
+    return True
+
+
 def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None, *,
               on_spin: Callable[[], int | None] | None = None) -> int:
     """Create the nodes, spin them in one executor until SIGINT/SIGTERM, and clean up.
@@ -45,7 +58,11 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = 
     (``ValueError``) ends the process with status 2 and the message on stderr: fail fast.
     ``on_spin`` is called between callbacks (at least every 0.1 s); a status it returns ends the
     process with that status (``optcar_compose``: a child process that refused its parameters).
+    The ``--params-file`` arguments are checked first (``params_files.check_files``: unknown node
+    sections, layered overrides that rcl would drop); a problem ends the process with status 2.
     """
+    if not params_files_ok(args):
+        return 2
     rclpy.init(args=args)
     nodes: list[Node] = []
     executor = SingleThreadedExecutor()  # compose.py says why not the multi-threaded one

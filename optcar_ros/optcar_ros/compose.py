@@ -26,7 +26,7 @@ import sys
 import time
 from collections.abc import Sequence
 
-from .common import run_nodes
+from .common import params_files_ok, run_nodes
 from .history_buffer import HistoryBufferNode
 from .mppi_controller import MppiControllerNode
 from .odom_ingest import OdomIngestNode
@@ -123,6 +123,8 @@ def main(args: list[str] | None = None) -> int:
     composed = [n for n in names if n not in apart_names]
     if not composed:  # nothing to keep apart from
         composed, apart_names = apart_names, []
+    if not params_files_ok(argv[split:]):  # before any child starts
+        return 2
     apart = Apart(apart_names, argv[split:])
     status = 0
     try:
