@@ -18,7 +18,7 @@ from optcar_core.stack.history import HistoryAssembler, pack
 
 from .common import STACK_QOS, Diagnostics, run_nodes
 from .convert import ConversionError, history_to_message, message_to_command, odometry_to_sample
-from .params import check_unknown, declare_values
+from .params import SIZE_LIMITS, check_unknown, declare_values
 
 __all__ = ["HistoryBufferNode", "main"]
 
@@ -29,7 +29,7 @@ class HistoryBufferNode(Node):
         declare_values(self, {"steps": (250, "M: history length in grid steps"),
                               "dt": (0.02, "grid period [s]"),
                               "diagnostics_period": (1.0, "seconds of node clock between diagnostics")},
-                       ranges={"steps": (1, 100000), "dt": (0.001, 1.0), "diagnostics_period": (0.01, 60.0)})
+                       ranges={"steps": (1, SIZE_LIMITS["history"]), "dt": (0.001, 1.0), "diagnostics_period": (0.01, 60.0)})
         check_unknown(self)
         self.assembler = HistoryAssembler(self.get_parameter("steps").value, dt=self.get_parameter("dt").value)
         self.history_pub = self.create_publisher(Float32MultiArray, "/optcar/history", STACK_QOS)

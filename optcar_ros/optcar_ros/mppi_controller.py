@@ -40,13 +40,14 @@ from optcar_core.stack.output_monitor import OutputMonitor, OutputState
 from .common import STACK_QOS, Diagnostics, run_nodes
 from .convert import (ConversionError, command_to_message, message_to_history, message_to_points, path_to_message,
                       rollouts_to_markers, vector_to_message)
-from .params import ParameterError, check_unknown, declare_record, declare_values
+from .params import SIZE_LIMITS, ParameterError, check_unknown, declare_record, declare_values
 
 __all__ = ["MppiControllerNode", "main"]
 
 RANGES = {
-    "history": (1, 100000), "min_history": (-1, 100000), "period": (0.001, 1.0), "rollout_markers": (0, 1000),
-    "mppi.samples": (2, 1_000_000), "mppi.horizon": (1, 1000), "mppi.dt": (0.001, 1.0), "mppi.lambda_": (1e-9, 1e9),
+    "history": (1, SIZE_LIMITS["history"]), "min_history": (-1, SIZE_LIMITS["history"]), "period": (0.001, 1.0),
+    "rollout_markers": (0, 1000), "mppi.samples": (2, SIZE_LIMITS["samples"]),
+    "mppi.horizon": (1, SIZE_LIMITS["horizon"]), "mppi.dt": (0.001, 1.0), "mppi.lambda_": (1e-9, 1e9),
     "mppi.knot_spacing": (1, 1000), "mppi.control_cost": (0.0, 1e6), "mppi.iterations": (1, 100),
     "mppi.seed": (0, 2**31 - 1), "cost.v_ref": (0.0, 20.0), "cost.gamma": (1e-6, 1.0), "cost.w_p": (0.0, 1e6),
     "cost.w_psi": (0.0, 1e6), "cost.w_v": (0.0, 1e6), "cost.lateral_factor": (0.0, 1e6),
@@ -63,13 +64,26 @@ DESCRIPTIONS = {
     "delay_steps": "actuation delay [control steps] that the DBM rollout compensates",
     "compile": "torch.compile the MPPI math and the FKD rollout at start-up",
     "bf16": "run an FKD network under bf16 autocast (CUDA, or a CPU with bf16 matrix units)",
-    "mppi.samples": "K: sampled action sequences",
+    "mppi.samples": "K: sampled action sequences (K x N at most SIZE_LIMITS' sample_steps: memory)",
     "mppi.horizon": "N: horizon steps",
     "mppi.selection": "the new plan: 'weighted' (cost-weighted mean of the samples) or 'best' (lowest-cost sample)",
     "cost.v_ref": "reference speed [m/s]",
     "reference.kind": "'figure8' or 'topic' (/optcar/reference)",
     "reference.amplitude": "figure-8 amplitude A [m]",
 }
+
+
+def check_sizes(samples: int, horizon: int) -> None:
+    """K x N within ``SIZE_LIMITS['sample_steps']``, each already within its own range: one step's
+    rollouts must fit in memory with room for the model's activations."""
+    limit = SIZE_LIMITS["sample_steps"]
+    if samples * horizon > limit:
+        mib = samples * horizon * 15 * 4 / 2**20
+        raise ParameterError(
+            f"node 'mppi_controller': parameters 'mppi.samples' x 'mppi.horizon' = {samples} x {horizon} = "
+            f"{samples * horizon:,} sample-steps, more than {limit:,}: one step's rollouts alone would hold "
+            f"{mib:,.0f} MiB (13 state and 2 action float32 per sample-step), and a learned model's activations "
+            f"many times that; lower mppi.samples or mppi.horizon")
 
 
 class MppiControllerNode(Node):
@@ -92,6 +106,7 @@ class MppiControllerNode(Node):
         self.max_age = self.get_parameter("max_history_age").value
         self.every = self.get_parameter("diagnostics_every").value
         self.config = self.params.read()
+        check_sizes(self.config.mppi.samples, self.config.mppi.horizon)
         model_path = self.get_parameter("model_path").value
         if model_path:
             self.config = dataclasses.replace(self.config, model=model_path)

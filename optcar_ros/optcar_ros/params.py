@@ -17,6 +17,7 @@ silently.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import types
 import typing
 from typing import Any, Iterable, Mapping
@@ -26,10 +27,16 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-__all__ = ["ParameterError", "RecordParameters", "declare_record", "read_record", "declare_values", "check_unknown"]
+__all__ = ["ParameterError", "SIZE_LIMITS", "RecordParameters", "declare_record", "read_record", "declare_values", "check_unknown"]
 
 _NONE_INT = -1
 _NONE_FLOAT = 0.0
+
+# Upper bounds of the stack's sizes, declared once here for every node's ranges (mppi_controller,
+# history_buffer): each far above what the car runs (K = 600, N = 50, M = 250), and each below what
+# exhausts the memory of a Jetson or of this machine (mppi.samples = 1,000,000 did). ``sample_steps``
+# bounds K x N, the size of one step's rollouts.
+SIZE_LIMITS = {"samples": 65_536, "horizon": 500, "history": 5_000, "sample_steps": 2**21}
 
 
 class ParameterError(ValueError):
@@ -238,5 +245,8 @@ def check_unknown(node: Node, *, shared: tuple[str, ...] = ("actuation.",)) -> N
     unknown = sorted(n for n in overrides if not node.has_parameter(n)
                      and not any(n.startswith(p) and not any(d.startswith(p) for d in declared) for p in shared))
     if unknown:
-        raise ParameterError(f"node '{node.get_name()}': unknown parameter(s) {', '.join(unknown)} "
-                             f"(declared: {', '.join(sorted(declared))})")
+        hints = [f"'{n}': did you mean '{close[0]}'?" for n in unknown
+                 if (close := difflib.get_close_matches(n, declared, n=1, cutoff=0.6))]
+        raise ParameterError(f"node '{node.get_name()}': unknown parameter(s) {', '.join(unknown)}"
+                             + (f" ({'; '.join(hints)})" if hints else "")
+                             + f" (declared: {', '.join(sorted(declared))})")

@@ -241,6 +241,10 @@ def test_faulty_odometry_is_dropped_counted_and_the_stack_keeps_driving(tmp_path
 @pytest.mark.parametrize("text, name", [
     ("mppi_controller:\n  ros__parameters:\n    cost: {v_ref: 50.0}\n", "'cost.v_ref' (given 50.0)"),
     ("pwm_output:\n  ros__parameters:\n    watchdog_timout: 0.2\n", "unknown parameter(s) watchdog_timout"),
+    ("mppi_controler:\n  ros__parameters:\n    mppi: {samples: 64}\n",
+     "section 'mppi_controler' names no OptCar node, so rcl would never apply it; did you mean 'mppi_controller'?"),
+    ("mppi_controller:\n  ros__parameters:\n    mppi: {samples: 1000000}\n",
+     "'mppi.samples' (given 1000000) is invalid"),
 ])
 def test_a_bad_parameters_file_stops_the_composed_stack_with_status_2(tmp_path, text, name):
     bad = tmp_path / "bad.yaml"
@@ -252,3 +256,22 @@ def test_a_bad_parameters_file_stops_the_composed_stack_with_status_2(tmp_path, 
     print(f"\nbad parameters ({name}): exit {proc.returncode} after {wall:.1f} s", file=sys.stderr)
     assert proc.returncode == 2, proc.stderr
     assert name in proc.stderr and wall < 30.0, (wall, proc.stderr)
+
+
+def test_a_layered_override_of_another_type_stops_every_process_before_it_starts(tmp_path):
+    """sim.yaml, then an override that gives a list for a scalar: rcl would keep sim.yaml's value. The
+    composed stack and the mock vehicle both refuse, naming both files and the parameter."""
+    sim = ROOT / "optcar_ros" / "config" / "sim.yaml"
+    override = tmp_path / "run.yaml"
+    override.write_text("mppi_controller:\n  ros__parameters:\n    mppi: {samples: [64]}\n")
+    for module in ("optcar_ros.compose", "optcar_ros.mock_vehicle"):
+        started = time.monotonic()
+        proc = subprocess.run([sys.executable, "-m", module, "--ros-args", "--params-file", str(sim),
+                               "--params-file", str(override)], cwd=ROOT, env=stack_env(tmp_path),
+                              capture_output=True, text=True, timeout=60)
+        wall = time.monotonic() - started
+        print(f"\nlayered override ({module}): exit {proc.returncode} after {wall:.1f} s", file=sys.stderr)
+        assert proc.returncode == 2, proc.stderr
+        assert (f"{override}: section 'mppi_controller', parameter 'mppi.samples': integer list [64] here but "
+                f"integer 600 in {sim}") in proc.stderr, proc.stderr
+        assert wall < 30.0

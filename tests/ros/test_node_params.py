@@ -15,6 +15,7 @@ from optcar_core.control.pwm import ActuationConfig, EscMap, PDVelocityGains, Pu
 from optcar_core.stack.mock_vehicle import MockVehicleConfig
 from optcar_core.stack.odometry import IngestConfig
 from optcar_ros import params as params_module
+from optcar_ros.history_buffer import HistoryBufferNode
 from optcar_ros.mppi_controller import MppiControllerNode
 from optcar_ros.odom_ingest import OdomIngestNode
 from optcar_ros.params import ParameterError, check_unknown, declare_record, read_record
@@ -125,9 +126,20 @@ def test_optional_and_tuple_fields_round_trip_through_their_sentinels():
      "unknown parameter(s) actuation.esc.pulse.max_us", "declared"),
     ("pwm_output:\n  ros__parameters:\n    backend: can\n", PwmOutputNode, "'backend'", "'can'"),
     ("mppi_controller:\n  ros__parameters:\n    mppi: {sampels: 32}\n", MppiControllerNode,
-     "unknown parameter(s) mppi.sampels", "declared"),
+     "unknown parameter(s) mppi.sampels", "'mppi.sampels': did you mean 'mppi.samples'?"),
     ("mppi_controller:\n  ros__parameters:\n    mppi: {samples: 1}\n", MppiControllerNode,
-     "'mppi.samples' (given 1)", "range [2, 1000000]"),
+     "'mppi.samples' (given 1)", "range [2, 65536]"),
+    ("mppi_controller:\n  ros__parameters:\n    mppi: {samples: 1000000}\n", MppiControllerNode,
+     "'mppi.samples' (given 1000000)", "range [2, 65536]"),
+    ("mppi_controller:\n  ros__parameters:\n    mppi: {horizon: 5000}\n", MppiControllerNode,
+     "'mppi.horizon' (given 5000)", "range [1, 500]"),
+    ("mppi_controller:\n  ros__parameters:\n    mppi: {samples: 65536, horizon: 50}\n", MppiControllerNode,
+     "'mppi.samples' x 'mppi.horizon' = 65536 x 50 = 3,276,800 sample-steps, more than 2,097,152",
+     "lower mppi.samples or mppi.horizon"),
+    ("mppi_controller:\n  ros__parameters:\n    history: 100000\n", MppiControllerNode,
+     "'history' (given 100000)", "range [1, 5000]"),
+    ("history_buffer:\n  ros__parameters:\n    steps: 100000\n", HistoryBufferNode,
+     "'steps' (given 100000)", "range [1, 5000]"),
     ("mppi_controller:\n  ros__parameters:\n    trigger: clock\n", MppiControllerNode, "'trigger'", "'clock'"),
     ("mppi_controller:\n  ros__parameters:\n    mppi: {selection: median}\n", MppiControllerNode,
      "MPPIConfig.selection", "must be one of weighted, best, got 'median'"),
