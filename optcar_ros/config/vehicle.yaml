@@ -34,7 +34,7 @@ mppi_controller:
   ros__parameters:
     trigger: timer              # 50 Hz on the node clock
     max_history_age: 0.1
-    model: dbm                  # or the path of a checkpoint (.pt)
+    model: default              # the shipped OptCar FT-RS when there is one, else dbm; or dbm, a shipped name, a .pt path
     sysid: target               # DBM parameters when model is dbm (or ikd): a preset, or optcar sysid's params.yaml
     device: auto
     delay_steps: 4              # transport delay + servo lag, in control steps: measure it on the car

@@ -54,7 +54,7 @@ RANGES = {
     "cost.search_window": (0.01, 1000.0), "reference.amplitude": (0.1, 1000.0), "delay_steps": (0, 50),
 }
 DESCRIPTIONS = {
-    "model": "'dbm', or a checkpoint path (.pt)",
+    "model": "'default' (the shipped OptCar FT-RS, else dbm), 'dbm', a shipped checkpoint name or a .pt path",
     "sysid": "DBM parameters of model 'dbm' and of an IKD checkpoint's planner: vehicle preset, YAML path "
              "(e.g. optcar sysid's output), or 'plant:<terrain>' (the plant's own linearisation, sim only)",
     "device": "torch device: cpu, cuda, cuda:N or auto",

@@ -6,6 +6,8 @@ and ``optcar bench mppi`` (``bench``). So what the car runs, what the closed loo
 the benchmark times is one object, built one way. The ``Controller`` it returns holds:
 
 - the rollout model, from ``ControllerSpec.model``:
+  - ``"default"``: ``models.shipped.default_model()``, the shipped OptCar FT-RS checkpoint when the
+    package ships one, else ``"dbm"``;
   - ``"dbm"``: the DBM (``control.dynamics.DBMDynamics``) with the parameters of ``sysid``;
   - a checkpoint of arch optcar, anycar or nocontext: that FKD model (``FKDDynamics``);
   - a checkpoint of arch ikd: DBM-MPPI (``sysid``) plans, and the IKD model inverts the planned
@@ -70,7 +72,7 @@ FORWARD = "fkd"  # ControllerSpec.arch: any forward model (optcar, anycar, nocon
 class ControllerSpec:
     """What to build; every field has the runtime's default (``stack.controller.ControllerConfig``)."""
 
-    model: str = "dbm"                # "dbm", or a checkpoint path (.pt) of arch optcar/anycar/nocontext/ikd
+    model: str = "dbm"                # "dbm", "default", a shipped name or a checkpoint path (.pt)
     sysid: str = "target"             # DBM parameters: vehicle preset, YAML path (optcar sysid's) or "plant:<terrain>"
     arch: str | None = None           # the checkpoint arch expected: None any, "fkd" a forward model, or one arch
     device: str = "cpu"               # torch device, or "auto" (CUDA when available)
@@ -318,6 +320,9 @@ def build_controller(spec: ControllerSpec, path: Path | None = None, *, network:
     cost_cfg = dataclasses.replace(spec.cost, horizon=mppi_cfg.horizon, dt=mppi_cfg.dt)
     compile_for = (mppi_cfg.samples, mppi_cfg.horizon) if spec.compile else None
     model = os.fspath(spec.model)
+    if model == "default":  # the shipped OptCar FT-RS when the package ships it, else the DBM
+        from ..models.shipped import default_model
+        model = default_model()
     if network is None and model != "dbm":
         expect = spec.arch if spec.arch != FORWARD else None
         network, _ = load_checkpoint(model, map_location=device, expect_arch=expect)

@@ -178,3 +178,18 @@ def test_without_a_path_the_controller_waits_for_one():
     c.set_path(path)
     assert c.path is path and c.warm_up()
     assert c.mppi.cost.config.horizon == N
+
+
+def test_the_default_model_is_the_shipped_ft_rs_when_there_is_one(monkeypatch, checkpoints, tmp_path):
+    import shutil
+
+    from optcar_core.models import shipped
+
+    monkeypatch.setattr(shipped, "SHIPPED_DIR", tmp_path)
+    spec = ControllerSpec(model="default", mppi=SMALL, history=M, device="cpu")
+    assert build_controller(spec).model_name == "dbm"  # nothing shipped: DBM-MPPI
+    shutil.copyfile(checkpoints["optcar"], tmp_path / "optcar-ft-rs.pt")
+    assert build_controller(spec).model_name == "dbm"  # a file without its model card is not shipped
+    (tmp_path / "optcar-ft-rs.md").write_text("# Model card: optcar-ft-rs\n")
+    c = build_controller(spec)
+    assert c.model_name == "optcar:optcar-ft-rs" and c.network is not None
