@@ -14,13 +14,15 @@ mkdir -p "$OUT" "$WORK"
 export PYTHONPATH=$PWD/optcar_core${PYTHONPATH:+:$PYTHONPATH}
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$OUT/gpu.txt"
 python -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda)" | tee -a "$OUT/gpu.txt"
-python -m optcar_core.cli experiments train --scale "$SCALE" --work "$WORK" --corpus "/tmp/optcar-corpus-$SCALE" \
+# A stage that overruns the deadline (sysid and synthetic data are not time-bounded) is stopped 40 s
+# after it, so that the copy below always runs inside the machine's call limit.
+timeout $(( DEADLINE_S + 40 )) python -m optcar_core.cli experiments train --scale "$SCALE" --work "$WORK" --corpus "/tmp/optcar-corpus-$SCALE" \
     --deadline "$DEADLINE_S" --device cuda ${STAGES:+--stages $STAGES} > "$OUT/train.log" 2> "$OUT/train.err"
 echo "experiments train: rc=$?"; tail -n 20 "$OUT/train.log"; tail -c 1500 "$OUT/train.err" | tr '\r' '\n' | tail -n 8
 # Table 1 once every model is trained (TABLE1=0 skips it), with what is left of the deadline.
 left=$(( DEADLINE_S - SECONDS - 30 ))
 if [ "${TABLE1:-1}" = 1 ] && [ "$left" -gt 60 ] && grep -q '"finished": true' "$WORK/experiments.json" 2>/dev/null; then
-    python -m optcar_core.cli experiments table1 --scale "$SCALE" --work "$WORK" --out "$WORK/table1" \
+    timeout $(( left + 20 )) python -m optcar_core.cli experiments table1 --scale "$SCALE" --work "$WORK" --out "$WORK/table1" \
         --deadline "$left" --device cuda --json > "$OUT/table1.json" 2> "$OUT/table1.err"
     echo "experiments table1: rc=$?"; tail -c 600 "$OUT/table1.json"; echo
 fi
