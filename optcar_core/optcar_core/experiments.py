@@ -389,6 +389,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     b.add_argument("--models", choices=("work", "shipped"), default="work",
                    help="the work folder's models, or the package's shipped checkpoints")
     b.add_argument("--deadline", type=float, default=None, help="seconds for this call; run again to continue")
+    b.add_argument("--methods", nargs="+", default=None, help="some of the six methods (default all), e.g. DBM "
+                   "'OptCar FT-RS'")
+    b.add_argument("--terrains", nargs="+", default=None, help="some of the scale's test terrains (default all)")
     b.add_argument("--device", default="auto")
     b.add_argument("--json", action="store_true")
     c = sub.add_parser("context", help="what the context token encodes: c_t in closed loop, PCA and LDA (appendix E)")
@@ -405,35 +408,41 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def table1(scale: Scale, *, work: str | Path | None, out: str | Path, models: str = "work", device: str = "auto",
-           deadline: float | None = None, quiet: bool = False) -> dict[str, Any]:
-    """Table 1 of ``scale`` into ``out``: the six methods from ``work`` (``models="work"``) or the
-    shipped checkpoints (``models="shipped"``); resumable, then ``table1.md`` and the plots."""
+           deadline: float | None = None, quiet: bool = False, methods: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """Table 1 of ``scale`` into ``out``: the six methods (or those named in ``methods``) from ``work``
+    (``models="work"``) or the shipped checkpoints (``models="shipped"``); resumable, then ``table1.md``
+    and the plots."""
     from .eval import table1 as t1
     from .models import shipped
 
     if models == "work":
         if work is None:
             raise ValueError("experiments table1: --work is needed with --models work")
-        methods = t1.methods_from_work(work)
+        all_methods = t1.methods_from_work(work)
     elif models == "shipped":
         sysid = {t: str(shipped.SHIPPED_DIR / "sysid" / f"{t}.yaml") for t in set(t1.IDENTIFIED_FOR.values())}
         names = {"IKD FT-R": "ikd-ft-r", "AnyCar FT-R": "anycar-ft-r", "OptCar Specialist": "optcar-specialist",
                  "OptCar FT-R": "optcar-ft-r", "OptCar FT-RS": "optcar-ft-rs"}
-        methods = [t1.Method("DBM", "dbm", dbm_params=sysid)] + [
+        all_methods = [t1.Method("DBM", "dbm", dbm_params=sysid)] + [
             t1.Method(m, "ikd" if m.startswith("IKD") else "fkd", names[m], sysid if m.startswith("IKD") else None)
             for m in t1.METHODS[1:]]
     else:
         raise ValueError(f"experiments table1: --models must be work or shipped, got {models!r}")
-    missing = [m.model for m in methods if m.model and not shipped.resolve(m.model).is_file()]
-    missing += sorted({p for m in methods for p in (m.dbm_params or {}).values() if not Path(p).is_file()})
+    if methods is not None:
+        unknown = sorted(set(methods) - set(t1.METHODS))
+        if unknown:
+            raise ValueError(f"experiments table1: --methods {unknown}: the methods are {', '.join(t1.METHODS)}")
+    chosen = [m for m in all_methods if methods is None or m.name in methods]
+    missing = [m.model for m in chosen if m.model and not shipped.resolve(m.model).is_file()]
+    missing += sorted({p for m in chosen for p in (m.dbm_params or {}).values() if not Path(p).is_file()})
     if missing:
         raise ValueError(f"experiments table1: missing {', '.join(map(str, missing))}; run experiments train first")
     bar = None
     if not quiet:
         from .summary import progress
         c = scale.table1
-        bar = progress(total=len(c.terrains) * len(c.speeds) * c.repeats * len(methods), desc="table1", unit="episode")
-    summary = t1.run_table1(methods, scale.table1, out, device=device, deadline=deadline,
+        bar = progress(total=len(c.terrains) * len(c.speeds) * c.repeats * len(chosen), desc="table1", unit="episode")
+    summary = t1.run_table1(chosen, scale.table1, out, device=device, deadline=deadline,
                             on_episode=(lambda row: bar.update(1)) if bar is not None else None)
     if bar is not None:
         bar.close()
@@ -474,6 +483,8 @@ def context(scale: Scale, *, model: str | Path, out: str | Path, device: str = "
 
 def run(args: argparse.Namespace) -> int:
     scale = load_scale(args.scale)
+    if getattr(args, "terrains", None):
+        scale = dataclasses.replace(scale, table1=dataclasses.replace(scale.table1, terrains=tuple(args.terrains)))
     if args.experiments_command == "context":
         summary = context(scale, model=args.model, out=args.out, device=args.device, quiet=args.json)
         emit(summary, as_json=args.json,
@@ -482,7 +493,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.experiments_command == "table1":
         summary = table1(scale, work=args.work, out=args.out, models=args.models, device=args.device,
-                         deadline=args.deadline, quiet=args.json)
+                         deadline=args.deadline, quiet=args.json,
+                         methods=tuple(args.methods) if args.methods else None)
         text = (Path(summary["table"]).read_text() + f"\n{summary['episodes_run']} episodes run, "
                 f"{summary['episodes_left']} left; results in {summary['results']}")
         emit(summary, as_json=args.json, text=text)

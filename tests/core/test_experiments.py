@@ -39,6 +39,10 @@ def test_bad_scales_are_clear_errors(tmp_path):
     bad.write_text("name: bad\ncorpus: {vehicle: 3}\n")
     with pytest.raises(ConfigError, match=r"bad\.yaml.*unknown field.*vehicle"):
         experiments.load_scale(bad)
+    with pytest.raises(ValueError, match=r"--methods \['Magic'\]: the methods are DBM, IKD FT-R"):
+        experiments.table1(experiments.load_scale("ci"), work=tmp_path, out=tmp_path / "t", methods=("Magic",))
+    with pytest.raises(ValueError, match="missing .*ft-rs/model.pt; run experiments train first"):
+        experiments.table1(experiments.load_scale("ci"), work=tmp_path, out=tmp_path / "t", methods=("OptCar FT-RS",))
     with pytest.raises(ValueError, match="unknown pretrain-foo"):
         experiments.train_stages(experiments.load_scale("ci"), work=tmp_path, stages=("pretrain-foo",))
 
