@@ -143,7 +143,7 @@ def test_sigkill_of_the_output_process_mid_run_gives_neutral_within_the_1s_watch
     logs, out = tmp_path / "logs", tmp_path / "run"
     logs.mkdir()
     proc = subprocess.Popen(["bash", str(LAUNCHER), "--terrain", "road", "--speed", "4", "--seconds", "60",
-                             "--samples", "64", "--out", str(out)], cwd=ROOT, env=env_for(logs),
+                             "--model", "dbm", "--samples", "64", "--out", str(out)], cwd=ROOT, env=env_for(logs),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     probe = Probe(proc)
     try:

@@ -64,7 +64,9 @@ def stack_env(logs: Path) -> dict[str, str]:
 def start_run(tmp: Path, *args: str) -> tuple[subprocess.Popen, Path, Path]:
     out, logs = tmp / "run", tmp / "logs"
     logs.mkdir(parents=True)
-    proc = subprocess.Popen(["bash", str(LAUNCHER), "--terrain", "road", "--speed", "4", *args, "--out", str(out)],
+    # The stack's contract is tested with DBM-MPPI (fast on any CPU), whatever model the package ships.
+    proc = subprocess.Popen(["bash", str(LAUNCHER), "--terrain", "road", "--speed", "4", "--model", "dbm", *args,
+                             "--out", str(out)],
                             cwd=ROOT, env=stack_env(logs), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     return proc, out, logs
 
