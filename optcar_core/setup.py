@@ -10,7 +10,7 @@ setup(
     python_requires=">=3.11",
     packages=find_packages(include=[package_name, f"{package_name}.*"]),
     package_data={package_name: ["dynamics/terrains/*.yaml", "dynamics/vehicles/*.yaml", "data/*.yaml",
-                                 "checkpoints/*.pt", "checkpoints/*.md"]},
+                                 "checkpoints/*.pt", "checkpoints/*.md", "checkpoints/sysid/*.yaml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{package_name}"]),
         (f"share/{package_name}", ["package.xml"]),
