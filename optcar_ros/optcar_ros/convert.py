@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import array
 import math
+import struct
 from collections.abc import Mapping
 from typing import NamedTuple
 
@@ -51,6 +52,7 @@ __all__ = [
     "time_to_ns",
     "ns_to_time",
     "odometry_to_sample",
+    "odometry_from_cdr",
     "state_to_odometry",
     "command_to_message",
     "message_to_command",
@@ -190,6 +192,44 @@ def odometry_to_sample(msg: Odometry) -> OdomSample:
     v, w = msg.twist.twist.linear, msg.twist.twist.angular
     state = np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w, v.x, v.y, v.z, w.x, w.y, w.z], dtype=np.float64)
     return OdomSample(time_to_seconds(msg.header.stamp), state, msg.header.frame_id, msg.child_frame_id)
+
+
+_CDR_LE = b"\x00\x01"  # the encapsulation of little-endian plain CDR, what Fast DDS sends for ROS 2
+_STAMP = struct.Struct("<iI")
+_LENGTH = struct.Struct("<I")
+_POSE = struct.Struct("<7d")
+_TWIST = struct.Struct("<6d")
+
+
+def _cdr_string(body: memoryview, offset: int, what: str) -> tuple[str, int]:
+    offset = (offset + 3) & ~3
+    (n,) = _LENGTH.unpack_from(body, offset)
+    offset += 4
+    if n == 0 or offset + n > len(body) or body[offset + n - 1] != 0:
+        raise ConversionError(f"/odom serialized message: {what} is not a terminated string")
+    return bytes(body[offset:offset + n - 1]).decode("utf-8", "replace"), offset + n
+
+
+def odometry_from_cdr(raw: bytes) -> OdomSample:
+    """``odometry_to_sample`` of a serialized nav_msgs/Odometry (a raw subscription's bytes), reading
+    only the stamp, the frame ids, the pose and the twist: a few microseconds instead of a full
+    deserialisation, so that a flood of bad messages is cheap to refuse. Any encapsulation other
+    than little-endian plain CDR falls back to the full deserialisation."""
+    if raw[:2] != _CDR_LE:
+        from rclpy.serialization import deserialize_message
+
+        return odometry_to_sample(deserialize_message(raw, Odometry))
+    try:
+        body = memoryview(raw)[4:]
+        sec, nanosec = _STAMP.unpack_from(body, 0)
+        frame_id, offset = _cdr_string(body, 8, "header.frame_id")
+        child_frame_id, offset = _cdr_string(body, offset, "child_frame_id")
+        offset = (offset + 7) & ~7
+        pose = _POSE.unpack_from(body, offset)
+        twist = _TWIST.unpack_from(body, offset + _POSE.size + 36 * 8)  # after the pose covariance
+    except struct.error as exc:
+        raise ConversionError(f"/odom serialized message is truncated ({len(raw)} bytes): {exc}") from None
+    return OdomSample((sec * _NS + nanosec) / _NS, np.array(pose + twist, dtype=np.float64), frame_id, child_frame_id)
 
 
 def state_to_odometry(stamp: Stamp, state, *, frame_id: str = "odom", child_frame_id: str = "base_link") -> Odometry:

@@ -324,3 +324,22 @@ def test_the_failsafe_builds_its_neutral_message_in_the_pulses_layout():
     assert PWM_JOINTS == cv.PWM_JOINTS
     assert cv.message_to_pulses(neutral_message(JointState, 1500, 1510.5)) == (0.0, 1500.0, 1510.5)
     assert neutral_message(JointState, 1500, 1510.5) == cv.pulses_to_message(0.0, 1500.0, 1510.5)
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning:lark.*")  # rosidl's parser, loaded by serialization
+@pytest.mark.parametrize("frame_id, child", [("odom", "base_link"), ("", ""), ("map1", "b"), ("ödom", "base")])
+def test_odometry_from_cdr_reads_what_the_full_deserialisation_reads(frame_id, child):
+    from rclpy.serialization import serialize_message
+
+    rng = np.random.default_rng(len(frame_id) + 7 * len(child))
+    state = rng.normal(size=13)
+    msg = cv.state_to_odometry(1234.5678901, state, frame_id=frame_id, child_frame_id=child)
+    msg.pose.covariance = rng.normal(size=36).tolist()
+    msg.twist.covariance = rng.normal(size=36).tolist()
+    msg.pose.pose.position.x = float("nan")
+    raw = serialize_message(msg)
+    fast, full = cv.odometry_from_cdr(raw), cv.odometry_to_sample(msg)
+    assert fast.stamp == full.stamp and fast.frame_id == full.frame_id and fast.child_frame_id == full.child_frame_id
+    np.testing.assert_array_equal(fast.state, full.state)  # NaN included
+    with pytest.raises(cv.ConversionError, match="truncated"):
+        cv.odometry_from_cdr(raw[:60])
