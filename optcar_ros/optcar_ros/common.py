@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import math
 import signal
 import sys
+import threading
+import time
 from typing import Callable, Mapping, Sequence
 
 import rclpy
@@ -15,10 +18,100 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_
 from .params import ParameterError
 from .params_files import ParamsFileError, check_files, params_files_in
 
-__all__ = ["STACK_QOS", "SENSOR_QOS", "Diagnostics", "params_files_ok", "run_nodes"]
+__all__ = ["STACK_QOS", "SENSOR_QOS", "ODOM_QOS", "ThreadedReader", "Diagnostics", "params_files_ok", "run_nodes"]
 
 STACK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
 SENSOR_QOS = qos_profile_sensor_data
+# /odom: sensor-data QoS (best effort, as odometry sources publish it) with room for bursts: the
+# sensor-data depth of 5 lost real samples to a 1 kHz flood from a second publisher
+ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+
+class ThreadedReader:
+    """One raw subscription read by a thread of its own, off the executor.
+
+    rclpy's executor costs about 0.35 ms of CPU per wake-up, one per message when idle: a 1 kHz flood
+    of bad odometry then took a third of a core in the composed process, and its depth-5 queue lost
+    real samples whenever an MPPI step held the executor. This thread waits on a wait set holding only
+    this subscription and takes every message as it comes (about 0.08 ms each), calling
+    ``handle(raw_bytes)`` in the thread; the executor never wakes for the topic. The subscription
+    belongs to a small node of its own (``<node>_reader``: no parameter services, no command-line
+    arguments, so no /clock subscription that nobody reads), in the node's context and namespace.
+    ``handle`` must be cheap and must only touch what this thread owns (its publishers, its state).
+    When a message comes within ``BURST`` (5 ms: a flood, not a sensor) of the end of the last batch,
+    the thread waits ``gather`` seconds before it takes what has come, so that a flood costs one
+    wake-up and one hand-over of the GIL per batch instead of one per message; a sensor's samples are
+    taken at once.
+    ``close()`` stops and joins the thread.
+    """
+
+    BURST = 0.005
+
+    def __init__(self, node: Node, msg_type: type, topic: str, qos: QoSProfile, handle: Callable[[bytes], None],
+                 *, gather: float = 0.005):
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
+        self._rclpy = _rclpy
+        self.topic = node.resolve_topic_name(topic)
+        self._node = rclpy.create_node(f"{node.get_name()}_reader", namespace=node.get_namespace(),
+                                       context=node.context, start_parameter_services=False,
+                                       use_global_arguments=False, enable_rosout=False)
+        self.subscription = self._node.create_subscription(msg_type, self.topic, lambda _: None, qos, raw=True)
+        self._wake = self._node.create_guard_condition(lambda: None)
+        self._handle = handle
+        self._gather = gather
+        self._stop = False
+        self.taken = 0
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name=f"{node.get_name()}-reader", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        sub, context = self.subscription, self._node.context
+        wait_set = self._rclpy.WaitSet(1, 1, 0, 0, 0, 0, context.handle)
+        done = -math.inf  # when the last batch was handled
+        try:
+            while not self._stop and context.ok():
+                wait_set.clear_entities()
+                wait_set.add_subscription(sub.handle)
+                wait_set.add_guard_condition(self._wake.handle)
+                wait_set.wait(200_000_000)  # ns; the guard condition wakes it for close()
+                if time.monotonic() - done < self.BURST:  # a flood: let it gather, one wake-up (and GIL
+                    time.sleep(self._gather)                 # hand-over) for the whole batch
+                while not self._stop:
+                    with sub.handle:
+                        got = sub.handle.take_message(sub.msg_type, True)
+                    if got is None:
+                        break
+                    self.taken += 1
+                    self._handle(got[0])
+                done = time.monotonic()
+        except BaseException as exc:  # reported by the owner (diagnostics), never silent
+            self.error = exc
+            print(f"error: the {self.topic} reader stopped: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
+
+    def publisher_names(self) -> list[str]:
+        """The nodes that publish the topic now (graph introspection: rclpy gives no publisher per
+        message); empty once closed."""
+        if self._node is None:
+            return []
+        return sorted(f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+                      for i in self._node.get_publishers_info_by_topic(self.topic))
+
+    def stop(self) -> None:
+        """Stop and join the thread (idempotent); the subscription stays until ``close``."""
+        if self._thread is not None:
+            self._stop = True
+            self._wake.trigger()
+            self._thread.join(timeout=5.0)
+            self._thread = None
+
+    def close(self) -> None:
+        """``stop``, then destroy the reader's node (idempotent)."""
+        self.stop()
+        if self._node is not None:
+            self._node.destroy_node()
+            self._node = None
 
 
 class Diagnostics:

@@ -20,7 +20,12 @@ def ns_time(ns: int) -> Time:
 
 
 def subscription(node, topic):
-    (sub,) = [s for s in node.subscriptions if s.topic_name == topic]
+    """The node's subscription of ``topic``, also one read by its own thread (``node.reader``)."""
+    subs = [s for s in node.subscriptions if s.topic_name == topic]
+    reader = getattr(node, "reader", None)
+    if reader is not None and reader.subscription.topic_name == topic:
+        subs.append(reader.subscription)
+    (sub,) = subs
     return sub
 
 
