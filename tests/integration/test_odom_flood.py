@@ -59,7 +59,7 @@ def test_a_1khz_flood_of_bad_odometry_loses_no_real_sample_and_the_loop_keeps_it
                         "OPTCAR_PYTHON": sys.executable}
     started = time.monotonic()
     proc = subprocess.Popen(["bash", str(LAUNCHER), "--terrain", "road", "--speed", "4", "--seconds", "12",
-                             "--samples", "64", "--out", str(out)], cwd=ROOT, env=env,
+                             "--samples", "64", "--model", "dbm", "--out", str(out)], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     context = rclpy.Context()
     rclpy.init(context=context)
