@@ -205,7 +205,10 @@ def test_the_cars_parameters_file_is_accepted_by_every_node_it_configures():
     with ros_context(["--ros-args", "--params-file", str(vehicle)]) as make:
         make(OdomIngestNode)
         make(HistoryBufferNode)
-        controller = make(MppiControllerNode)
+        # The car drives the package's default model; here the DBM stands in, so that the test does not
+        # load a network whatever the package ships.
+        assert "model: default" in vehicle.read_text()
+        controller = make(MppiControllerNode, parameter_overrides=[Parameter("model", value="dbm")])
         assert controller.get_parameter("trigger").value == "timer"
         assert controller.get_parameter("mppi.plan_rollout").value is False
         assert controller.runtime.mppi.config.plan_rollout is False
