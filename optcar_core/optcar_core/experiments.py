@@ -332,15 +332,15 @@ def ship(work: str | Path, scale: Scale, *, into: str | Path | None = None) -> d
     done = {}
     for name, (rel, description, stage) in SHIPPED.items():
         src = work / rel
-        if not src.is_file() or (stage.startswith("ft") or stage in ("specialist", "anycar-ft-r", "ikd-ft-r")) \
-                and not (src.parent / "report.md").is_file():
+        recipe = not stage.startswith("pretrain-")
+        if not src.is_file() or recipe and not (src.parent / "report.md").is_file():  # a recipe ships once adapt reported
             continue
         dst = into / f"{name}.pt"
         shutil.copyfile(src, dst)
         c = scale.corpus
         data = (f"pretraining corpus of {c.vehicles:,} randomised vehicles x {c.seconds:g} s (seed {c.seed}; "
                 "procedural terrains, simulator car)")
-        if not stage.startswith("pretrain-"):
+        if recipe:
             f = scale.collect
             data = (f"{f.minutes:g} min of collected driving per terrain ({', '.join(FT_TERRAINS)})"
                     if stage != "specialist" else f"{f.specialist_minutes:g} min of collected road driving")
