@@ -161,8 +161,12 @@ class PwmOutputNode(Node):
             self.pwm_pub = self.create_publisher(JointState, "/optcar/pwm", STACK_QOS)
         self.diagnostics = Diagnostics(self)
         self.heartbeat_pub = self.create_publisher(JointState, "/optcar/output", STACK_QOS)
-        self.create_subscription(JointState, "/optcar/cmd", self.on_command, STACK_QOS)
+        # The state subscription first: when a state and a command wait together (a busy CPU), the
+        # executor takes them in this order, so the command's PD step sees the newest measurement. (The
+        # other order fed the PD loop a state one step old now and then, and lockstep runs lost their
+        # determinism on a loaded machine.)
         self.create_subscription(Odometry, "/optcar/state", self.on_state, STACK_QOS)
+        self.create_subscription(JointState, "/optcar/cmd", self.on_command, STACK_QOS)
         self.v_measured = float("nan")
         self.last_stamp = None
         self.holding_neutral = True

@@ -366,6 +366,28 @@ def test_pwm_output_clamps_to_the_calibrated_range_and_goes_neutral_when_command
     assert pwm.watchdog_trips == 1 and pwm.holding_neutral
 
 
+def test_pwm_output_takes_a_waiting_state_before_a_waiting_command(ros):
+    """A state and the command planned from it, both queued before pwm_output's executor runs (a busy CPU):
+    the command's PD step must see that state's speed, not the one before it. With the command taken first,
+    a lockstep run's PD loop saw a state one step old now and then, and its TTE grew 30-fold under load."""
+    pwm = ros.node(PwmOutputNode, parameter_overrides=[Parameter("watchdog_timeout", value=5.0)])
+    helper = ros.node("helper")
+    cmd_pub = helper.create_publisher(JointState, "/optcar/cmd", STACK_QOS)
+    state_pub = helper.create_publisher(Odometry, "/optcar/state", STACK_QOS)
+    ros.wait_matched(cmd_pub, state_pub, subscription(pwm, "/optcar/cmd"), subscription(pwm, "/optcar/state"))
+    seen = []
+    on_command = pwm.on_command
+    pwm.on_command = lambda msg: (seen.append(pwm.v_measured), on_command(msg))
+    subscription(pwm, "/optcar/cmd").callback = pwm.on_command
+    for k, v in enumerate((1.0, 2.5, 3.5)):
+        stamp = ns_time(T0_NS + k * DT_NS)
+        state_pub.publish(cv.state_to_odometry(stamp, line_state(k, v=v)))
+        cmd_pub.publish(cv.command_to_message(stamp, (v, 0.0)))
+        time.sleep(0.1)  # both are in pwm_output's queues before it spins
+        ros.spin_until(lambda: len(seen) == k + 1, what=f"command {k}")
+        assert seen[-1] == v, f"command {k} ran its PD step with the speed {seen[-1]} (its state's is {v})"
+
+
 # --------------------------------------------------------------------------- mock_vehicle
 
 
@@ -399,6 +421,9 @@ def test_mock_vehicle_starts_when_connected_and_steps_once_per_current_pulses(ro
     ros.spin_for(0.3)
     assert mock.steps == 3 and len(clock) == 4 and mock.vehicle.time == pytest.approx(0.06)
     assert tuple(mock.vehicle.pulses) == (1500.0, 1500.0)
+    pulse(1.5, esc=2000.0, servo=2000.0)  # after the current step: another run's stack; refused, not held
+    ros.spin_for(0.3)
+    assert mock.steps == 3 and mock.foreign == 1 and tuple(mock.vehicle.pulses) == (1500.0, 1500.0)
     for k in range(3, 5):
         pulse(0.02 * k)
         ros.spin_until(lambda: mock.steps == k + 1 and len(odom) == k + 2, what=f"step {k + 1}")
