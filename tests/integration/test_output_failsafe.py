@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -190,6 +191,10 @@ def test_sigkill_of_a_composed_process_holding_pwm_output_gives_neutral_within_i
     proc = subprocess.Popen([sys.executable, "-m", "optcar_ros.compose", "--nodes", "odom_ingest,pwm_output",
                              "--apart", "", "--ros-args", "--params-file", str(params)], cwd=ROOT,
                             env=env_for(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    # its log (and its failsafe's, which shares the pipe) read as it comes: a full pipe would block a writer
+    log: list[str] = []
+    reader = threading.Thread(target=lambda: log.extend(proc.stdout), daemon=True)
+    reader.start()
     probe = Probe(proc)
     cmd_pub = probe.node.create_publisher(JointState, "/optcar/cmd", STACK_QOS)
     state_pub = probe.node.create_publisher(Odometry, "/optcar/state", STACK_QOS)
@@ -205,9 +210,13 @@ def test_sigkill_of_a_composed_process_holding_pwm_output_gives_neutral_within_i
                 cmd_pub.publish(cv.command_to_message(t, (4.0, 0.2)))
                 probe.spin_for(0.02)
 
-        # pwm_output's and its failsafe's publishers on /optcar/pwm, both matched to the probe
+        # pwm_output's and its failsafe's publishers on /optcar/pwm, both seen by the probe. The probe seeing
+        # the failsafe's writer does not mean that writer has matched the probe's reader yet (discovery runs
+        # both ways, and the failsafe only ever publishes neutral): drive 2 s more before the kill.
         probe.spin_until(lambda: probe.pwm_sub.get_publisher_count() >= 2, 120, "two /optcar/pwm publishers")
-        drive_until(lambda: probe.pwm and probe.pwm[-1][1] >= 1740.0, 60, "throttle on /optcar/pwm")
+        seen_both = time.monotonic()
+        drive_until(lambda: probe.pwm and probe.pwm[-1][1] >= 1740.0 and time.monotonic() - seen_both >= 2.0, 60,
+                    "throttle on /optcar/pwm")
         pid, what = output_process(os.getpid())
         assert pid == proc.pid and what == "optcar_ros.compose"
         throttle = probe.pwm[-1][1]
@@ -223,4 +232,6 @@ def test_sigkill_of_a_composed_process_holding_pwm_output_gives_neutral_within_i
         probe.close()
         if proc.poll() is None:
             proc.kill()
-        proc.communicate(timeout=30)
+        proc.wait(timeout=30)
+        reader.join(timeout=30)  # EOF once the failsafe, the pipe's last writer, has exited
+    assert any("the output process died" in line for line in log), "".join(log[-20:])

@@ -188,17 +188,18 @@ def run_failsafe(fd: int, writer: NeutralWriter, config: FailsafeConfig, *,
             beats = [v for (v,) in HEARTBEAT.iter_unpack(pending[:whole])]
             pending = pending[whole:]
         decision = monitor.update(clock(), beats=beats, eof=eof)
-        if decision.event is not None:
-            if decision.event is Event.BACK:
-                log(f"failsafe: {decision.event.value}; armed again")
-            elif decision.event is not Event.BYE:
-                log(f"failsafe: {decision.event.value}: writing neutral"
-                    + (f", held {config.hold_s} s" if decision.event is Event.DIED else ""))
+        # Neutral first, the log line after: a log that blocks (a full pipe) or fails must never delay it.
         if decision.write_neutral:
             try:
                 writer.write_neutral(monitor.last_stamp_ns)
             except Exception as exc:  # keep trying: the next resend may get through
                 log(f"failsafe: writing neutral failed: {type(exc).__name__}: {exc}")
+        if decision.event is not None:
+            if decision.event is Event.BACK:
+                log(f"failsafe: {decision.event.value}; armed again")
+            elif decision.event is not Event.BYE:
+                log(f"failsafe: {decision.event.value}: neutral written"
+                    + (f", held {config.hold_s} s" if decision.event is Event.DIED else ""))
         if decision.done:
             if decision.event is not Event.BYE:
                 log(f"failsafe: neutral written {monitor.writes} time(s); exiting")
@@ -314,7 +315,11 @@ def open_hardware_writer(config: Mapping[str, Any]) -> NeutralWriter:
 
 
 def _log(line: str) -> None:
-    print(f"[pwm_failsafe {os.getpid()}] {line}", file=sys.stderr, flush=True)
+    """One line on stderr (the output process's log); a stderr that is gone does not stop the failsafe."""
+    try:
+        print(f"[pwm_failsafe {os.getpid()}] {line}", file=sys.stderr, flush=True)
+    except (OSError, ValueError):
+        pass
 
 
 def main(argv: Sequence[str] | None = None,
