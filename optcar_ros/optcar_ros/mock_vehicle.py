@@ -9,7 +9,9 @@ and advances the plant by ``dt`` only once the pulses for the current step have 
 ``/optcar/pwm`` message stamped at or after the current step), so a run is deterministic and does
 not depend on CPU speed. Every other node runs with ``use_sim_time``. Pulses stamped earlier (the
 watchdog's neutral) are held but do not advance time; if nothing arrives for ``lockstep_timeout``
-seconds of wall time the step advances with the held pulses and is counted. It starts once
+seconds of wall time the step advances with the held pulses and is counted. Pulses stamped after the
+current step cannot answer any state yet published: they are refused and counted (``foreign_pulses``),
+so a stray stack on the same domain cannot drive a run. It starts once
 ``/odom`` has ``odom_subscribers`` subscribers and ``/optcar/pwm`` a publisher (plus
 ``start_delay`` for the rest of the graph to connect), and with ``seconds > 0`` it ends after that
 much simulated time.
@@ -78,6 +80,7 @@ class MockVehicleNode(Node):
         self.waiting_since = None
         self.steps = 0
         self.timeouts = 0
+        self.foreign = 0  # pulses refused for a stamp after the current step (lockstep)
         self.finished = False
         self.exit_status = 0
 
@@ -112,10 +115,19 @@ class MockVehicleNode(Node):
         except ConversionError as exc:
             self.get_logger().warn(f"/optcar/pwm refused: {exc}", throttle_duration_sec=1.0)
             return
+        stamp = time_to_seconds(msg.header.stamp)
+        if self.lockstep and self.started and stamp > self.vehicle.time + 0.5 * self.config.dt:
+            # No stack of this run can answer a state that was never published: these pulses come from
+            # another process on this domain (a run that has not stopped), and would drive this one.
+            self.foreign += 1
+            self.get_logger().warn(f"/optcar/pwm stamped {stamp:.3f} s, after the current step "
+                                   f"({self.vehicle.time:.3f} s): refused (another stack on this ROS domain?)",
+                                   throttle_duration_sec=1.0)
+            return
         self.vehicle.apply_pulses(esc_us, servo_us)
         if self.lockstep and self.started and not self.finished:
             # The stack plans from the newest odometry it has: latency seconds behind the plant.
-            if time_to_seconds(msg.header.stamp) >= self.vehicle.time - self.config.latency - 0.25 * self.config.dt:
+            if stamp >= self.vehicle.time - self.config.latency - 0.25 * self.config.dt:
                 self._advance()
 
     def _advance(self) -> None:
@@ -155,7 +167,8 @@ class MockVehicleNode(Node):
 
     def _values(self) -> dict:
         return {"time": round(self.vehicle.time, 6), "steps": self.steps, "lockstep_timeouts": self.timeouts,
-                "esc_us": self.vehicle.pulses.esc_us, "servo_us": self.vehicle.pulses.servo_us}
+                "foreign_pulses": self.foreign, "esc_us": self.vehicle.pulses.esc_us,
+                "servo_us": self.vehicle.pulses.servo_us}
 
 
 PROGRESS_STEPS = 125  # a progress log line every 125 steps (2.5 s simulated at dt = 0.02)

@@ -116,7 +116,9 @@ def test_contract_run_completes_with_a_bag_a_summary_and_a_plot(contract_run):
     summary = run.summary
     print(f"contract summary: {summary}", file=sys.stderr)
     assert SUMMARY_KEYS <= set(summary), sorted(summary)
-    assert last_status(diags, "optcar/mock_vehicle")["steps"] == "750"  # the run itself was complete
+    mock = last_status(diags, "optcar/mock_vehicle")
+    assert mock["steps"] == "750"  # the run itself was complete
+    assert mock["foreign_pulses"] == "0", mock  # no other stack on the domain drove it
     assert summary["steps"] == counts["/optcar/cmd"]
     # steps counts the commands in the bag: fewer than 750 means the recorder subscribed late
     assert summary["steps"] >= 750, f"{summary['steps']} commands in the bag (15 s at 50 Hz is 750)"
