@@ -35,13 +35,17 @@ class HistoryBufferNode(Node):
         self.history_pub = self.create_publisher(Float32MultiArray, "/optcar/history", STACK_QOS)
         self.valid_pub = self.create_publisher(Bool, "/optcar/history_valid", STACK_QOS)
         self.diagnostics = Diagnostics(self)
-        # odom_ingest publishes a reset just before the state that caused it. The executor serves ready
-        # subscriptions in creation order, so with the reset subscription first a reset that arrives
-        # with its state clears the history before that state is appended (and not after, which would
-        # publish one history spanning the jump and then drop the new segment's first state).
+        # The executor serves ready subscriptions in creation order. odom_ingest publishes a reset just
+        # before the state that caused it: with the reset subscription first, a reset that arrives with
+        # its state clears the history before that state is appended (and not after, which would publish
+        # one history spanning the jump and then drop the new segment's first state). A command waiting
+        # beside a state answers an earlier state: with the command subscription before the state's, the
+        # previous state enters the ring with its own command, not the one before (on a busy CPU the
+        # other order put a_{k-2} in a_{k-1}'s place now and then, which the DBM's delay buffer and the
+        # FKD's context read).
         self.create_subscription(String, "/optcar/reset", self.on_reset, STACK_QOS)
-        self.create_subscription(Odometry, "/optcar/state", self.on_state, STACK_QOS)
         self.create_subscription(JointState, "/optcar/cmd", self.on_command, STACK_QOS)
+        self.create_subscription(Odometry, "/optcar/state", self.on_state, STACK_QOS)
         self.refused = 0
         self.resets = 0
         self._diag_period = self.get_parameter("diagnostics_period").value

@@ -175,6 +175,30 @@ def test_history_buffer_grows_holds_commands_becomes_valid_and_clears_on_reset(r
     assert packed.shape == (2, 15) and np.all(packed[0, 13:] == 0.0) and not ok
 
 
+def test_history_buffer_takes_a_waiting_command_before_a_waiting_state(ros):
+    """Command k (planned from state k) and state k + 1 both queued before the buffer's executor runs (a
+    busy CPU): state k must enter the history with command k. Taken the other way round, it held
+    command k - 1 instead (zero-order hold), and a lockstep run's TTE varied from run to run."""
+    buffer = ros.node(HistoryBufferNode, parameter_overrides=[Parameter("steps", value=5)])
+    helper = ros.node("helper")
+    state_pub = helper.create_publisher(Odometry, "/optcar/state", STACK_QOS)
+    cmd_pub = helper.create_publisher(JointState, "/optcar/cmd", STACK_QOS)
+    histories = collect(helper, Float32MultiArray, "/optcar/history")
+    ros.wait_matched(state_pub, cmd_pub, histories.sub, subscription(buffer, "/optcar/state"),
+                     subscription(buffer, "/optcar/cmd"))
+    state_pub.publish(cv.state_to_odometry(ns_time(T0_NS), line_state(0)))
+    ros.spin_until(lambda: len(histories) == 1, what="the history after state 0")
+    for k in range(4):
+        action = (1.0 + k, 0.01 * (k + 1))
+        state_pub.publish(cv.state_to_odometry(ns_time(T0_NS + (k + 1) * DT_NS), line_state(k + 1)))
+        cmd_pub.publish(cv.command_to_message(ns_time(T0_NS + k * DT_NS), action))  # published later, same wait
+        time.sleep(0.1)  # both are in the buffer's queues before it spins
+        ros.spin_until(lambda: len(histories) == k + 2, what=f"the history after state {k + 1}")
+        _, packed = cv.message_to_history(histories[-1][1])
+        # rows 0..k are states 0..k, each with the command planned from it
+        np.testing.assert_allclose(packed[k, 13:], action, rtol=1e-6, err_msg=f"state {k} held the wrong command")
+
+
 def test_a_localisation_jump_through_odom_ingest_clears_the_history(ros):
     ingest = ros.node(OdomIngestNode, parameter_overrides=[Parameter("max_age", value=0.0)])
     buffer = ros.node(HistoryBufferNode, parameter_overrides=[Parameter("steps", value=5)])
