@@ -27,6 +27,7 @@ odometry), and transient-local only if every publisher is (late-joiner latching)
 
 from __future__ import annotations
 
+import fnmatch
 import importlib
 import signal
 import sys
@@ -57,12 +58,15 @@ from rosbags.typesys import Stores, get_typestore
 
 from optcar_core.mcap_files import rosbag2_writer
 
-__all__ = ["BagRecorder", "CHUNK_BYTES", "DEPTH", "FLUSH_PERIOD", "POLL_PERIOD", "main", "split_path"]
+__all__ = ["BagRecorder", "CHUNK_BYTES", "DEFAULT_EXCLUDE", "DEPTH", "FLUSH_PERIOD", "POLL_PERIOD", "main", "split_path"]
 
 DEPTH = 100  # keep-last depth of every recording subscription
 POLL_PERIOD = 1.0  # s, steady (wall) clock: topic discovery runs even while sim time stands still
 CHUNK_BYTES = 64 * 1024  # uncompressed MCAP chunk size at which the pending chunk goes to disk
 FLUSH_PERIOD = 1.0  # s, steady clock: a non-empty pending chunk goes to disk at least this often
+# Left out of an all-topics recording unless asked: MPPI's rollout markers (K polylines every step, built
+# only while subscribed) would make the controller build them and the bag grow by about 2 MB/s.
+DEFAULT_EXCLUDE = ("*/rollouts",)
 _NS = 1_000_000_000
 _ROSOUT = "/rosout"
 
@@ -120,7 +124,9 @@ class BagRecorder:
 
     ``topics=None`` records every topic that has a publisher, except hidden ones and those ``node``
     publishes itself (so also ``/rosout`` and ``/parameter_events``); a list records those topics
-    (resolved against the node's namespace) once each has a publisher. Topics are looked up at
+    (resolved against the node's namespace) once each has a publisher. ``exclude`` (fnmatch patterns)
+    leaves matching topics out of an all-topics recording; by default MPPI's ``~/rollouts`` markers,
+    which the controller only builds while someone subscribes (about 2 MB/s of bag). Topics are looked up at
     construction and then every ``POLL_PERIOD`` s. ``compression=True`` zstd-compresses the MCAP
     chunks. ``split_size_mb`` / ``split_seconds`` (0: never) split the recording into several bags
     (see the module docstring); ``chunk_bytes`` and ``flush_period`` bound what a crash can lose.
@@ -128,7 +134,7 @@ class BagRecorder:
     """
 
     def __init__(self, node: Node, out_dir: Path, *, topics: list[str] | None = None,
-                 compression: bool = False, split_size_mb: float = 0.0, split_seconds: float = 0.0,
+                 exclude: Iterable[str] = DEFAULT_EXCLUDE, compression: bool = False, split_size_mb: float = 0.0, split_seconds: float = 0.0,
                  chunk_bytes: int = CHUNK_BYTES, flush_period: float = FLUSH_PERIOD) -> None:
         self.path = Path(out_dir)
         if self.path.exists():
@@ -139,6 +145,7 @@ class BagRecorder:
                 raise ValueError(f"bag {self.path}: {name} must be >= 0, got {value}")
         self._node = node
         self._wanted = None if topics is None else {node.resolve_topic_name(t) for t in topics}
+        self._exclude = tuple(p for p in exclude if p)
         self._typestore = get_typestore(Stores.ROS2_JAZZY)
         self._compression = compression
         self._split_bytes = int(split_size_mb * 1e6)
@@ -260,7 +267,7 @@ class BagRecorder:
             if self._wanted is not None:
                 if name not in self._wanted:
                     continue
-            elif name in own or _is_hidden(name):
+            elif name in own or _is_hidden(name) or any(fnmatch.fnmatchcase(name, p) for p in self._exclude):
                 continue
             publishers = node.get_publishers_info_by_topic(name)
             if publishers:
@@ -367,7 +374,8 @@ def main(args: list[str] | None = None) -> int:
     """The ``bag_recorder`` node: records until SIGINT or SIGTERM, then closes the bag cleanly.
 
     Parameters: ``output_dir`` (string, required: the new bag directory), ``topics`` (string array;
-    empty or unset records all topics), ``compression`` (bool, zstd chunks), ``split_size_mb``,
+    empty or unset records all topics), ``exclude`` (string array: fnmatch patterns left out of an
+    all-topics recording; default ``['*/rollouts']``, ``['']`` records everything), ``compression`` (bool, zstd chunks), ``split_size_mb``,
     ``split_seconds``, ``chunk_size_kb`` and ``flush_seconds`` (see ``BagRecorder``).
     """
     context = rclpy.Context()
@@ -381,6 +389,8 @@ def main(args: list[str] | None = None) -> int:
         node = rclpy.create_node("bag_recorder", context=context)
         node.declare_parameter("output_dir", Parameter.Type.STRING)
         node.declare_parameter("topics", Parameter.Type.STRING_ARRAY)
+        node.declare_parameter("exclude", list(DEFAULT_EXCLUDE), ParameterDescriptor(
+            description="fnmatch patterns of topics an all-topics recording leaves out ([''] for none)"))
         node.declare_parameter("compression", False)
         for name, (default, text) in _NUMERIC.items():
             node.declare_parameter(name, default, ParameterDescriptor(description=text, dynamic_typing=True))
@@ -392,6 +402,7 @@ def main(args: list[str] | None = None) -> int:
         try:
             numbers = {name: _numeric(node, name) for name in _NUMERIC}
             recorder = BagRecorder(node, Path(output_dir), topics=topics,
+                                   exclude=list(node.get_parameter("exclude").value),
                                    compression=bool(node.get_parameter("compression").value),
                                    split_size_mb=numbers["split_size_mb"], split_seconds=numbers["split_seconds"],
                                    chunk_bytes=int(numbers["chunk_size_kb"] * 1024),

@@ -106,6 +106,33 @@ def test_records_all_topics_and_both_readers_agree(ros, tmp_path):
     assert scan.intact and scan.chunks >= 1 and scan.unchecked == 0
 
 
+def test_rollout_markers_are_left_out_unless_asked(ros, tmp_path):
+    """MPPI's ~/rollouts (a MarkerArray of K polylines every step) stays out of an all-topics recording
+    by default; an empty exclude list records it; listing it by name records it too."""
+    from visualization_msgs.msg import MarkerArray
+
+    talker = ros.node("talker")
+    odom_pub, _ = _publishers(talker)
+    markers_pub = talker.create_publisher(MarkerArray, "/mppi_controller/rollouts", 10)
+    default = BagRecorder(ros.node("rec_default"), tmp_path / "default")
+    everything = BagRecorder(ros.node("rec_all"), tmp_path / "all", exclude=[""])
+    listed = BagRecorder(ros.node("rec_listed"), tmp_path / "listed", topics=["/mppi_controller/rollouts"])
+    # both recorders that want the markers subscribe; the default one never does
+    ros.spin_until(lambda: markers_pub.get_subscription_count() == 2 and odom_pub.get_subscription_count() == 2)
+    for k in range(3):
+        odom_pub.publish(cv.state_to_odometry(100.0 + 0.02 * k, _state(k)))
+        markers_pub.publish(MarkerArray())
+    ros.spin_until(lambda: default.counts.get("/odom") == 3 and everything.counts.get("/odom") == 3
+                   and everything.counts.get("/mppi_controller/rollouts") == 3
+                   and listed.counts.get("/mppi_controller/rollouts") == 3)
+    ros.spin_for(0.2)
+    assert "/mppi_controller/rollouts" not in default.topics and markers_pub.get_subscription_count() == 2
+    for recorder in (default, everything, listed):
+        recorder.close()
+    assert "/mppi_controller/rollouts" not in _read_rosbags(tmp_path / "default")[0]
+    assert _read_rosbags(tmp_path / "all")[0]["/mppi_controller/rollouts"] == "visualization_msgs/msg/MarkerArray"
+
+
 def test_records_listed_topics_once_they_appear_with_compression(ros, tmp_path):
     talker, rec_node = ros.node("talker"), ros.node("recorder")
     odom_pub, _ = _publishers(talker)
