@@ -16,7 +16,8 @@ so a stray stack on the same domain cannot drive a run. It starts once
 ``start_delay`` for the rest of the graph to connect), and with ``seconds > 0`` it ends after that
 much simulated time.
 
-Without lockstep it steps on a wall-clock timer, stamping odometry with wall time.
+Without lockstep it steps on a wall-clock timer and stamps odometry with the wall clock at each step,
+so a stall of this process (SIGSTOP, a hung localiser) shows downstream as a gap in wall-clock stamps.
 """
 
 from __future__ import annotations
@@ -154,6 +155,10 @@ class MockVehicleNode(Node):
         self._advance()
 
     def _publish(self, samples) -> None:
+        if not self.lockstep:
+            # Real time: odometry carries the wall clock, as a localiser's does. After a stall of this process
+            # (the plant waits meanwhile) the stamps jump ahead with the wall clock: a gap, not old stamps.
+            self.t0 = time.time() - self.vehicle.time
         if self.clock_pub is not None:
             self.clock_pub.publish(ClockMsg(clock=seconds_to_time(self.t0 + self.vehicle.time)))
         for sample in samples:
