@@ -3,6 +3,7 @@
 #
 #   launch_scripts/sim_closed_loop.sh --terrain road --speed 4 --seconds 15 --out DIR [--model CKPT|dbm]
 #       [--sysid FILE|PRESET|plant:TERRAIN] [--selection weighted|best] [--samples K] [--timeout S]
+#       [--record TOPIC,TOPIC,...]
 #
 # Starts the bag recorder (every topic, into DIR/bag, MCAP), the composed stack (odom_ingest,
 # history_buffer, mppi_controller, pwm_output) and the mock vehicle with optcar_ros/config/sim.yaml,
@@ -13,13 +14,15 @@
 # --sysid: the DBM parameters of model dbm and of an IKD checkpoint's planner: optcar sysid's
 # params.yaml (what a real team has), a vehicle preset, or plant:TERRAIN, the plant's own
 # linearisation (an oracle; the default for now: plant:<--terrain>). --selection: MPPI's new plan,
-# the cost-weighted mean of the samples (default) or the lowest-cost sample.
+# the cost-weighted mean of the samples (default) or the lowest-cost sample. --seconds 0 drives until
+# the launcher is stopped (SIGINT/SIGTERM; the bag is closed, but no summary is written). --record: only
+# these topics go into the bag (default: every topic but the rollout markers).
 set -euo pipefail
 # shellcheck source=common.sh
 source "$(dirname "$0")/common.sh"
 
-terrain=road speed=4 seconds=15 out="" model="" samples="" timeout_s=1800 sysid="" selection=weighted
-usage() { sed -n '2,17p' "$0" >&2; exit 2; }
+terrain=road speed=4 seconds=15 out="" model="" samples="" timeout_s=1800 sysid="" selection=weighted record=""
+usage() { sed -n '2,21p' "$0" >&2; exit 2; }
 while [ $# -gt 0 ]; do
   case "$1" in
     --terrain) terrain="$2"; shift 2 ;;
@@ -31,6 +34,7 @@ while [ $# -gt 0 ]; do
     --sysid) sysid="$2"; shift 2 ;;
     --selection) selection="$2"; shift 2 ;;
     --timeout) timeout_s="$2"; shift 2 ;;
+    --record) record="$2"; shift 2 ;;
     -h|--help) usage ;;
     *) echo "sim_closed_loop: unknown argument '$1'" >&2; usage ;;
   esac
@@ -79,7 +83,10 @@ speed=$(as_float "$speed"); seconds=$(as_float "$seconds")
 ros_args=(--ros-args --params-file "$OPTCAR_CONFIG_DIR/sim.yaml" --params-file "$out/params.yaml")
 echo "sim_closed_loop: terrain $terrain, $speed m/s, $seconds s, model $model, MPPI selection $selection; ROS_DOMAIN_ID $ROS_DOMAIN_ID; logs in $OPTCAR_LOG_DIR" >&2
 echo "sim_closed_loop: DBM parameters (sysid) $sysid: $sysid_kind" >&2
-optcar_start recorder "$OPTCAR_PYTHON" -m optcar_ros.recorder --ros-args -p "output_dir:=$out/bag" -p use_sim_time:=true
+record_args=()
+if [ -n "$record" ]; then record_args=(-p "topics:=['${record//,/\',\'}']"); fi
+optcar_start recorder "$OPTCAR_PYTHON" -m optcar_ros.recorder --ros-args -p "output_dir:=$out/bag" -p use_sim_time:=true \
+  "${record_args[@]}"
 optcar_start stack "$OPTCAR_PYTHON" -m optcar_ros.compose "${ros_args[@]}"
 # The mock vehicle starts the clock soon after it sees the stack; by then the recorder must record the
 # stack's topics, or the first commands are missing from the bag (its discovery can lag by seconds).

@@ -573,11 +573,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     from . import ddp_scaling  # here, not at the top: ddp_scaling imports hardware() from this module
 
+    from . import soak
+
+    soak.add_arguments(sub.add_parser("soak", help="the ROS stack in lockstep for N minutes: RSS and loop-time "
+                                      "series per process, with a plot"))
     ddp_scaling.add_arguments(sub.add_parser("ddp-scaling", help="data-parallel pretraining: windows/s, "
                                              "efficiency and loss curves vs process count, with a plot"))
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.bench == "soak":
+        from . import soak
+
+        return soak.run(args)
     if args.bench == "ddp-scaling":
         from . import ddp_scaling
 
