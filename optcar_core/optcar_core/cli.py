@@ -53,15 +53,26 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser, with the arguments of ``command`` only (None: of every command).
+
+    Only the chosen command's module is imported: the others (and torch, which most of them load)
+    stay out of ``optcar --help`` and of every other command's start-up."""
     parser = argparse.ArgumentParser(prog="optcar", description="OptCar control stack tools")
     parser.add_argument("--version", action="version", version=f"optcar {__version__}")
     parser.add_argument("--debug", action="store_true",
                         help="print the traceback of an error as well (also OPTCAR_DEBUG=1)")
     sub = parser.add_subparsers(dest="command", required=True)
     for name, (module, help_text) in COMMANDS.items():
-        importlib.import_module(module).add_arguments(sub.add_parser(name, help=help_text))
+        p = sub.add_parser(name, help=help_text)
+        if command is None or name == command:
+            importlib.import_module(module).add_arguments(p)
     return parser
+
+
+def _command_of(argv: list[str]) -> str:
+    """The subcommand named in ``argv`` (its first word that is not an option), or ``""``."""
+    return next((a for a in argv if not a.startswith("-")), "")
 
 
 def _one_line(exc: BaseException) -> str:
@@ -91,7 +102,8 @@ def print_error(name: str, exc: BaseException, args: argparse.Namespace | None =
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser(_command_of(argv)).parse_args(argv)
     name = f"optcar {args.command}"
     try:
         return importlib.import_module(COMMANDS[args.command][0]).run(args)

@@ -38,6 +38,22 @@ def test_parser_lists_the_subcommands():
     assert "bench" in help_text and "demo" in help_text
 
 
+def test_help_lists_every_command_without_importing_torch_or_any_command():
+    probe = ("import sys\nfrom optcar_core import cli\ntry:\n    cli.main(['--help'])\nexcept SystemExit:\n    pass\n"
+             "print(sorted(m for m in sys.modules if m == 'torch' or m in {mod for mod, _ in cli.COMMANDS.values()}))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True, cwd="/")
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout
+    assert all(name in out.stdout for name in cli.COMMANDS)
+
+
+def test_a_command_imports_its_own_module_only():
+    probe = ("import sys\nfrom optcar_core import cli\ntry:\n    cli.main(['sysid', '--help'])\nexcept SystemExit:\n"
+             "    pass\nprint(sorted(m for m in sys.modules if m in {mod for mod, _ in cli.COMMANDS.values()}))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True, cwd="/")
+    assert out.stdout.strip().splitlines()[-1] == "['optcar_core.sysid']", out.stdout[-500:]
+    assert "--data" in out.stdout  # sysid's own arguments are in its help
+
+
 def test_bench_train_reports_bare_and_trainer_throughput(tmp_path):
     corpus = tmp_path / "c"
     run_optcar("generate", "--out", str(corpus), "--vehicles", "4", "--seconds", "8", "--seed", "0", "--json")
