@@ -18,7 +18,16 @@ plain parser for the records inside a chunk) and reports what cannot be read as 
 - ``messages``: messages of a channel whose channel record was lost with a damaged chunk.
 
 A chunk written with CRC 0 (by another tool, or before this module) cannot be verified; the walk
-still checks that its records parse, and counts it in ``McapScan.unchecked``. No ROS import here.
+still checks that its records parse, and counts it in ``McapScan.unchecked``.
+
+Splitting: ``ChecksummedWriter.split()`` closes the bag's current MCAP file (summary and index
+written, so it is complete on its own) and continues the same bag in the next file, as rosbag2's
+``--max-bag-size`` / ``--max-bag-duration`` do: ``<bag>/<bag>.mcap``, ``<bag>/<bag>_1.mcap``, ... .
+The bag's one ``metadata.yaml`` lists every file under ``relative_file_paths`` and ``files`` (each
+with its start, duration and message count, the fields rosbag2 writes), so ``ros2 bag info``,
+``ros2 bag play`` and rosbags' ``AnyReader`` read the split files as one bag. ``metadata.yaml`` is
+rewritten at every split too (listing the files closed so far): after a crash, the closed files
+stay a readable bag and only the open file is lost from it. No ROS import here.
 """
 
 from __future__ import annotations
@@ -33,6 +42,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 __all__ = [
+    "BagFile",
     "DAMAGE_KINDS",
     "Damage",
     "McapScan",
@@ -371,8 +381,11 @@ def scan_mcap(path: str | os.PathLike, *, decode: bool = False,
 
 @functools.lru_cache(maxsize=1)
 def _writer_class():
+    from rosbags.interfaces import ConnectionExtRosbag2
     from rosbags.rosbag2 import Writer
-    from rosbags.rosbag2.enums import StoragePlugin
+    from rosbags.rosbag2.enums import CompressionMode, StoragePlugin
+    from rosbags.rosbag2.errors import WriterError
+    from rosbags.rosbag2.metadata import dump_qos_v8, dump_qos_v9
     from rosbags.rosbag2.storage_mcap import McapWriter
 
     class ChecksummedMcapStorage(McapWriter):
@@ -390,11 +403,160 @@ def _writer_class():
             self.bio.seek(end)
 
     class ChecksummedWriter(Writer):
-        """rosbags' rosbag2 ``Writer`` whose MCAP files carry chunk CRCs."""
+        """rosbags' rosbag2 ``Writer`` whose MCAP files carry chunk CRCs, and which can ``split()`` the
+        bag into several MCAP files (module docstring). Without a split it writes exactly what rosbags'
+        ``Writer`` writes."""
 
         STORAGE_PLUGINS = {**Writer.STORAGE_PLUGINS, StoragePlugin.MCAP: ChecksummedMcapStorage}
 
+        def __init__(self, *args, **kwargs) -> None:
+            super().__init__(*args, **kwargs)
+            self.closed_files: list[BagFile] = []  # the files split off so far, in order
+            self._files: list[Path] = []
+            self._file_stats = _FileStats()
+
+        @property
+        def files(self) -> list[Path]:
+            """Every MCAP file of the bag so far, in order (while open, the one being written last)."""
+            return list(self._files)
+
+        def open(self) -> None:
+            super().open()
+            self._files = [Path(self.storage.path)] if self.storage_plugin == StoragePlugin.MCAP else []
+
+        def write(self, connection, timestamp: int, data) -> None:
+            super().write(connection, timestamp, data)
+            self._file_stats.add(int(timestamp))
+
+        def split(self) -> Path:
+            """Close the current MCAP file and continue the bag in a new one; returns the new file."""
+            if self.storage is None:
+                raise WriterError(f"bag {self.path}: cannot split a bag that is not open")
+            if self.storage_plugin != StoragePlugin.MCAP or self.compression_mode == CompressionMode.FILE:
+                raise WriterError(f"bag {self.path}: only an MCAP bag without file compression can split")
+            storage = self.storage
+            self.closed_files.append(self._file_stats.record(Path(storage.path).name))
+            self._file_stats = _FileStats()
+            storage.close(self.version, self._metadata_text())
+            self.storage = ChecksummedMcapStorage(_FileTarget(self.path, f"{self.path.name}_{len(self.closed_files)}"),
+                                                  self.compression_mode)
+            seen: set[str] = set()
+            dump_qos = dump_qos_v9 if self.version >= 9 else dump_qos_v8
+            for conn in self.connections:  # the same schemas and channel ids in every file
+                if conn.msgtype not in seen:
+                    seen.add(conn.msgtype)
+                    self.storage.add_msgtype(conn)
+                self.storage.add_connection(conn, _qos_text(dump_qos(list(conn.ext.offered_qos_profiles))))
+            self._write_metadata(self._metadata(self.closed_files))  # the closed files: a bag if we crash now
+            self._files.append(Path(self.storage.path))
+            return self._files[-1]
+
+        def close(self) -> None:
+            if not self.closed_files:
+                super().close()
+                return
+            assert self.storage is not None
+            self.closed_files.append(self._file_stats.record(Path(self.storage.path).name))
+            self.storage.close(self.version, self._metadata_text())
+            self.storage = None
+            self._write_metadata(self._metadata(self.closed_files))
+
+        # -- metadata.yaml, as rosbags' Writer.close writes it, with every file listed
+
+        def _metadata(self, files: list[BagFile]) -> dict:
+            dump_qos = dump_qos_v9 if self.version >= 9 else dump_qos_v8
+            written = [f for f in files if f.message_count]
+            start = min((f.start_ns for f in written), default=self.min_timestamp)
+            end = max((f.start_ns + f.duration_ns for f in written), default=start)
+            compression_format = self.compression_format if self.compression_mode == CompressionMode.MESSAGE else ""
+            return {"rosbag2_bagfile_information": {
+                "version": self.version,
+                "storage_identifier": self.storage_plugin.name.lower(),
+                "relative_file_paths": [f.path for f in files],
+                "duration": {"nanoseconds": max(0, end - start)},
+                "starting_time": {"nanoseconds_since_epoch": start},
+                "message_count": sum(f.message_count for f in files),
+                "topics_with_message_count": [
+                    {"topic_metadata": {"name": c.topic, "type": c.msgtype,
+                                        "serialization_format": c.ext.serialization_format,
+                                        "offered_qos_profiles": dump_qos(list(c.ext.offered_qos_profiles)),
+                                        "type_description_hash": c.digest},
+                     "message_count": self.counts[c.id]}
+                    for c in self.connections if isinstance(c.ext, ConnectionExtRosbag2)],
+                "compression_format": compression_format,
+                "compression_mode": "message" if self.compression_mode == CompressionMode.MESSAGE else "",
+                "files": [{"path": f.path, "starting_time": {"nanoseconds_since_epoch": f.start_ns},
+                           "duration": {"nanoseconds": f.duration_ns}, "message_count": f.message_count}
+                          for f in files],
+                "custom_data": self.custom_data or None,
+                "ros_distro": "rosbags",
+            }}
+
+        def _metadata_text(self) -> str:
+            """The metadata as an MCAP file's own ``rosbag2`` metadata record holds it (the files so far)."""
+            return _yaml_text(self._metadata(self.closed_files)["rosbag2_bagfile_information"]).strip()
+
+        def _write_metadata(self, metadata: dict) -> None:
+            tmp = self.metapath.with_suffix(".yaml.tmp")
+            tmp.write_text(_yaml_text(metadata), "utf8")
+            tmp.replace(self.metapath)
+
     return ChecksummedWriter
+
+
+@dataclass(frozen=True)
+class BagFile:
+    """One MCAP file of a bag, as rosbag2's ``metadata.yaml`` lists it under ``files``: the path relative
+    to the bag directory, the first message's log time, the span to the last, and the messages in it."""
+
+    path: str
+    start_ns: int
+    duration_ns: int
+    message_count: int
+
+
+class _FileStats:
+    """Log-time span and message count of the file being written."""
+
+    def __init__(self) -> None:
+        self.first, self.last, self.count = None, None, 0
+
+    def add(self, t_ns: int) -> None:
+        self.first = t_ns if self.first is None else min(self.first, t_ns)
+        self.last = t_ns if self.last is None else max(self.last, t_ns)
+        self.count += 1
+
+    def record(self, name: str) -> BagFile:
+        if self.first is None:
+            return BagFile(name, 0, 0, 0)
+        return BagFile(name, self.first, self.last - self.first, self.count)
+
+
+class _FileTarget:
+    """What rosbags' MCAP storage is given instead of the bag directory so that it writes the file
+    ``<directory>/<stem>.mcap``: it only builds ``path / f"{path.name}.mcap"`` from it."""
+
+    def __init__(self, directory: Path, stem: str) -> None:
+        self.directory, self.name = Path(directory), stem
+
+    def __truediv__(self, other: str) -> Path:
+        return self.directory / other
+
+
+def _qos_text(dumped) -> str:
+    return dumped if isinstance(dumped, str) else _yaml_text(dumped).strip()
+
+
+def _yaml_text(data) -> str:
+    from io import StringIO
+
+    from ruamel.yaml import YAML
+
+    yaml = YAML(typ="safe")
+    yaml.default_flow_style = False
+    out = StringIO()
+    yaml.dump(data, out)
+    return out.getvalue()
 
 
 def rosbag2_writer(path: str | os.PathLike):

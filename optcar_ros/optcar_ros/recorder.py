@@ -7,11 +7,12 @@ bag connection whose message definition and type hash come from the rosbags ROS 
 so ``ros2 bag`` and Foxglove read the bag. A message's bag timestamp is the node clock's ``now()``
 in ns at receipt (simulated time under ``use_sim_time``).
 
-Splitting: with ``split_size_mb`` and/or ``split_seconds`` > 0 the recorder closes the current bag
-cleanly once it holds that many MB (10^6 bytes, file plus pending chunk) or spans that many seconds of
-bag time, and continues in a new bag directory next to it: ``<out_dir>``, ``<out_dir>_1``,
-``<out_dir>_2``, ... (rosbags writes one MCAP file per bag, so each split is a complete bag of its own
-with its own metadata.yaml; ``BagRecorder.paths`` lists them).
+Splitting: with ``split_size_mb`` and/or ``split_seconds`` > 0 the recorder closes the current MCAP
+file cleanly once it holds that many MB (10^6 bytes, file plus pending chunk) or spans that many
+seconds of bag time, and continues the same bag in a new file, as ``ros2 bag record --max-bag-size``
+does: ``<out_dir>/<name>.mcap``, ``<name>_1.mcap``, ... . The bag has one ``metadata.yaml`` that lists
+every file with its message count and time range, so ``ros2 bag info`` and ``ros2 bag play`` read the
+files as one bag (``optcar_core.mcap_files``: splitting). ``BagRecorder.files`` lists them.
 
 Crash safety: rosbags' MCAP writer only closes a chunk at 1 MiB and keeps it in memory until then. The
 recorder closes the pending chunk itself once it holds ``chunk_bytes`` (default 64 KiB) or every
@@ -57,7 +58,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from optcar_core.mcap_files import rosbag2_writer
 
-__all__ = ["BagRecorder", "CHUNK_BYTES", "DEPTH", "FLUSH_PERIOD", "POLL_PERIOD", "main", "split_path"]
+__all__ = ["BagRecorder", "CHUNK_BYTES", "DEPTH", "FLUSH_PERIOD", "POLL_PERIOD", "main"]
 
 DEPTH = 100  # keep-last depth of every recording subscription
 POLL_PERIOD = 1.0  # s, steady (wall) clock: topic discovery runs even while sim time stands still
@@ -71,12 +72,6 @@ def _message_class(msgtype: str):
     """The rclpy message class of ``"pkg/msg/Name"``."""
     pkg, kind, name = msgtype.split("/")
     return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
-
-
-def split_path(out_dir: Path, k: int) -> Path:
-    """The directory of the ``k``-th bag (0-based) of a split recording into ``out_dir``."""
-    out_dir = Path(out_dir)
-    return out_dir if k == 0 else out_dir.with_name(f"{out_dir.name}_{k}")
 
 
 def _is_hidden(topic: str) -> bool:
@@ -122,7 +117,7 @@ class BagRecorder:
     publishes itself (so also ``/rosout`` and ``/parameter_events``); a list records those topics
     (resolved against the node's namespace) once each has a publisher. Topics are looked up at
     construction and then every ``POLL_PERIOD`` s. ``compression=True`` zstd-compresses the MCAP
-    chunks. ``split_size_mb`` / ``split_seconds`` (0: never) split the recording into several bags
+    chunks. ``split_size_mb`` / ``split_seconds`` (0: never) split the bag into several MCAP files
     (see the module docstring); ``chunk_bytes`` and ``flush_period`` bound what a crash can lose.
     Call ``close()`` to finish the bag; callbacks may come from any executor thread.
     """
@@ -140,7 +135,6 @@ class BagRecorder:
         self._node = node
         self._wanted = None if topics is None else {node.resolve_topic_name(t) for t in topics}
         self._typestore = get_typestore(Stores.ROS2_JAZZY)
-        self._compression = compression
         self._split_bytes = int(split_size_mb * 1e6)
         self._split_ns = int(split_seconds * _NS)
         self._chunk_bytes = int(chunk_bytes)
@@ -153,10 +147,11 @@ class BagRecorder:
         self._subscriptions: dict[str, object] = {}
         self._counts: dict[str, int] = {}
         self._skipped: set[str] = set()
-        self._paths: list[Path] = []
-        self._writer = None
-        self._bag_start_ns: int | None = None
-        self._open_next()
+        self._writer = rosbag2_writer(self.path)
+        if compression:
+            self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+        self._writer.open()
+        self._file_start_ns: int | None = None  # bag time of the current file's first message
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._timer = node.create_timer(POLL_PERIOD, self.poll, clock=steady)
         self._flush_timer = node.create_timer(flush_period, self.flush, clock=steady) if flush_period > 0 else None
@@ -187,25 +182,12 @@ class BagRecorder:
         return self._closed
 
     @property
-    def paths(self) -> list[Path]:
-        """Every bag directory of this recording so far, in order (one unless it split)."""
-        return list(self._paths)
+    def files(self) -> list[Path]:
+        """Every MCAP file of the bag so far, in order (one unless it split)."""
+        with self._lock:
+            return self._writer.files
 
     # --------------------------------------------------------- bags, chunks
-
-    def _open_next(self) -> None:
-        """Open the next bag of the recording (lock held or not yet shared) with every known topic."""
-        path = split_path(self.path, len(self._paths))
-        if path.exists():
-            raise FileExistsError(f"bag directory {path} exists already; BagRecorder writes a new bag")
-        writer = rosbag2_writer(path)
-        if self._compression:
-            writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
-        writer.open()
-        self._writer, self._bag_start_ns = writer, None
-        self._paths.append(path)
-        for topic, msgtype in self._types.items():
-            self._connections[topic] = self._add_connection(topic, msgtype)
 
     def _add_connection(self, topic: str, msgtype: str):
         return self._writer.add_connection(topic, msgtype, typestore=self._typestore,
@@ -236,10 +218,10 @@ class BagRecorder:
                 self._flush_chunk(storage)
 
     def _split(self) -> None:
-        """Close the current bag cleanly and continue in the next one (lock held)."""
-        self._writer.close()
-        self._open_next()
-        self._node.get_logger().info(f"bag {self.path}: split, now writing {self._paths[-1]}")
+        """Close the current MCAP file cleanly and continue the bag in the next one (lock held)."""
+        file = self._writer.split()
+        self._file_start_ns = None
+        self._node.get_logger().info(f"bag {self.path}: split, now writing {file.name}")
 
     # -------------------------------------------------------------- discovery
 
@@ -299,13 +281,13 @@ class BagRecorder:
             if self._closed:
                 return
             storage = self._storage()
-            if self._bag_start_ns is not None and (
-                    (self._split_ns and stamp - self._bag_start_ns >= self._split_ns)
+            if self._file_start_ns is not None and (
+                    (self._split_ns and stamp - self._file_start_ns >= self._split_ns)
                     or (self._split_bytes and self._bag_bytes(storage) >= self._split_bytes)):
                 self._split()
                 storage = self._storage()
-            if self._bag_start_ns is None:
-                self._bag_start_ns = stamp
+            if self._file_start_ns is None:
+                self._file_start_ns = stamp
             self._writer.write(self._connections[topic], stamp, data)
             self._counts[topic] += 1
             if storage is not None and storage.chunk.bio.tell() >= self._chunk_bytes:
@@ -409,9 +391,9 @@ def main(args: list[str] | None = None) -> int:
         if recorder is not None:
             recorder.close()
             counts = recorder.counts
-            where = ", ".join(str(p) for p in recorder.paths)
-            print(f"bag_recorder: wrote {sum(counts.values())} messages on {len(counts)} topics to {where}",
-                  file=sys.stderr)
+            files = recorder.files
+            print(f"bag_recorder: wrote {sum(counts.values())} messages on {len(counts)} topics to {recorder.path} "
+                  f"({len(files)} file{'s' if len(files) != 1 else ''})", file=sys.stderr)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown(context=context)

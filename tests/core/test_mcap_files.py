@@ -145,3 +145,76 @@ def test_not_an_mcap_file(tmp_path):
 def test_damage_kind_is_checked():
     with pytest.raises(ValueError, match="Damage.kind"):
         Damage("f.mcap", "scratched", "?")
+
+
+# --- splitting: several MCAP files, one bag ---------------------------------------------------------
+
+
+def _split_bag(path, *, every=100, n=350, crash=False):
+    """``n`` odometry messages (x = i, log time 1 s + 10 ms i) into one bag, a new file every ``every``."""
+    from optcar_core.bags import typestore
+    from optcar_core.mcap_files import rosbag2_writer
+
+    writer = rosbag2_writer(path)
+    writer.open()
+    odom = writer.add_connection("/odom", ODOM, typestore=typestore())
+    cmd = writer.add_connection("/optcar/cmd", CMD, typestore=typestore())
+    state = np.zeros(13)
+    state[6] = 1.0
+    for i in range(n):
+        if i and i % every == 0:
+            writer.split()
+        state[0] = float(i)
+        t = 10**9 + 10_000_000 * i
+        writer.write(odom, t, typestore().serialize_cdr(odometry_msg(t * 1e-9, state), ODOM))
+        if i % 5 == 0:
+            writer.write(cmd, t, typestore().serialize_cdr(command_msg(t * 1e-9, float(i), 0.0), CMD))
+    if not crash:
+        writer.close()
+    else:
+        writer.storage.bio.flush()  # the open file as a crash leaves it: no summary, no footer
+    return writer.files
+
+
+def test_a_split_bag_is_one_bag_to_a_second_reader(tmp_path):
+    import yaml
+    from rosbags.highlevel import AnyReader
+
+    from optcar_core.bags import open_bag, typestore
+
+    bag = tmp_path / "bag"
+    files = _split_bag(bag)
+    assert [f.name for f in files] == ["bag.mcap", "bag_1.mcap", "bag_2.mcap", "bag_3.mcap"]
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["relative_file_paths"] == [f.name for f in files]
+    # per file, what rosbag2 writes: its start, span and message count (100 odometry + 20 commands a file)
+    assert [(f["path"], f["message_count"], f["starting_time"]["nanoseconds_since_epoch"], f["duration"]["nanoseconds"])
+            for f in meta["files"]] == [(files[k].name, 120 if k < 3 else 60, 10**9 + k * 10**9, 990_000_000 if k < 3 else 490_000_000)
+                                        for k in range(4)]
+    assert meta["message_count"] == 420 and meta["duration"]["nanoseconds"] == 3_490_000_000
+    assert {t["topic_metadata"]["name"]: t["message_count"] for t in meta["topics_with_message_count"]} == {
+        "/odom": 350, "/optcar/cmd": 70}
+    with AnyReader([bag], default_typestore=typestore()) as reader:  # rosbags' reader: one bag, every message
+        got = [(c.topic, t, reader.deserialize(raw, c.msgtype)) for c, t, raw in reader.messages()]
+    odom = [m.pose.pose.position.x for topic, _, m in got if topic == "/odom"]
+    assert odom == [float(i) for i in range(350)] and sum(topic == "/optcar/cmd" for topic, _, _ in got) == 70
+    assert [t for _, t, _ in got] == sorted(t for _, t, _ in got)
+    with open_bag(bag) as b:  # the project's reader agrees, and finds nothing wrong
+        assert b.intact and not b.problems
+        assert {t: i.count for t, i in b.topics.items()} == {"/odom": 350, "/optcar/cmd": 70}
+
+
+def test_a_split_bag_cut_off_keeps_its_closed_files(tmp_path):
+    import yaml
+    from rosbags.highlevel import AnyReader
+
+    from optcar_core.bags import open_bag, typestore
+
+    bag = tmp_path / "bag"
+    files = _split_bag(bag, crash=True)
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["relative_file_paths"] == [f.name for f in files[:-1]]  # written at the last split
+    with AnyReader([bag], default_typestore=typestore()) as reader:
+        assert sum(1 for _ in reader.messages()) == 360
+    with open_bag(bag) as b:  # the open file is read around (no footer): what reached the disk is kept
+        assert not b.intact and b.topics["/odom"].count >= 300

@@ -202,39 +202,61 @@ def test_main_in_a_child_process_closes_the_bag_on_a_signal(ros, tmp_path, sig):
 # ------------------------------------------------------------------ splitting, crash safety
 
 
-def _read_all(bags):
-    """(topic, bag ns, message) of every bag in order, and each bag's (first, last) bag time."""
-    msgs, spans = [], []
-    for bag in bags:
-        _, m = _read_rosbags(bag)
-        msgs += m
-        spans.append((m[0][1], m[-1][1]))
-    return msgs, spans
+def _file_spans(files):
+    """Each MCAP file's (first, last) log time, read from the file itself (the mcap reader)."""
+    spans = []
+    for file in files:
+        with open(file, "rb") as f:
+            times = [m.log_time for _, _, m in make_reader(f).iter_messages()]
+        spans.append((min(times), max(times)))
+    return spans
 
 
-def test_split_by_size_gives_several_complete_bags(ros, tmp_path):
+def _metadata(bag):
+    import yaml
+
+    return yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+
+
+def _check_one_bag(bag, files):
+    """A split bag is one rosbag2 bag: one metadata.yaml listing every file with the count and time
+    range that the file holds, and a second reader (rosbags' AnyReader) reads it as one bag."""
+    meta = _metadata(bag)
+    assert [bag / p for p in meta["relative_file_paths"]] == files == [bag / f["path"] for f in meta["files"]]
+    assert sorted(bag.iterdir()) == sorted(files + [bag / "metadata.yaml"])  # no other bag directory, no stray file
+    for entry, (first, last) in zip(meta["files"], _file_spans(files)):
+        with open(bag / entry["path"], "rb") as f:
+            assert make_reader(f).get_summary().statistics.message_count == entry["message_count"] >= 1
+        assert entry["starting_time"]["nanoseconds_since_epoch"] == first
+        assert entry["duration"]["nanoseconds"] == last - first
+    assert meta["message_count"] == sum(f["message_count"] for f in meta["files"])
+    _, msgs = _read_rosbags(bag)
+    assert len(msgs) == meta["message_count"]
+    return msgs
+
+
+def test_split_by_size_gives_one_bag_of_several_files(ros, tmp_path):
     talker, rec_node = ros.node("talker"), ros.node("recorder")
     odom_pub, _ = _publishers(talker)
     # An Odometry is about 0.75 kB of CDR (two 36-double covariances), so 60 of them are about 45 kB.
-    # A bag's fixed part (header, the Odometry schema text, the summary) is about 5-8 kB, and it may
-    # reach the file before the first message, so the limit must be well above it: 20 kB gives 3-6 bags.
-    recorder = BagRecorder(rec_node, tmp_path / "bag", topics=["/odom"], split_size_mb=0.02, chunk_bytes=1024)
+    # A file's fixed part (header, the Odometry schema text, the summary) is about 5-8 kB, and it may
+    # reach the file before the first message, so the limit must be well above it: 20 kB gives 3-6 files.
+    bag = tmp_path / "bag"
+    recorder = BagRecorder(rec_node, bag, topics=["/odom"], split_size_mb=0.02, chunk_bytes=1024)
     ros.spin_until(lambda: odom_pub.get_subscription_count())
     sent = 60
     for k in range(sent):
         odom_pub.publish(cv.state_to_odometry(float(k), _state(k)))
         ros.spin_until(lambda: recorder.counts["/odom"] == k + 1)
     recorder.close()
-    paths = recorder.paths
-    assert paths[0] == tmp_path / "bag" and paths[1:] == [tmp_path / f"bag_{k}" for k in range(1, len(paths))]
-    assert 2 <= len(paths) <= 10
-    msgs, _ = _read_all(paths)  # every split is a complete bag (metadata.yaml, summary) readable by rosbags
+    files = recorder.files
+    assert files == [bag / "bag.mcap"] + [bag / f"bag_{k}.mcap" for k in range(1, len(files))]
+    assert 2 <= len(files) <= 10
+    msgs = _check_one_bag(bag, files)
     assert [m.pose.pose.position.x for _, _, m in msgs] == [0.5 * k for k in range(sent)]
-    for bag in paths:
-        summary, _ = _read_mcap(bag)
-        assert summary.statistics.message_count >= 1
+    for file in files:
         # the limit, plus the message written when it was crossed, plus the summary (schema text, indexes, ~5 kB)
-        assert (bag / f"{bag.name}.mcap").stat().st_size < 0.02e6 + 1000 + 8000
+        assert file.stat().st_size < 0.02e6 + 1000 + 8000
 
 
 def test_split_by_duration_under_sim_time(ros, tmp_path):
@@ -242,21 +264,26 @@ def test_split_by_duration_under_sim_time(ros, tmp_path):
     rec_node = ros.node("recorder", parameter_overrides=[Parameter("use_sim_time", value=True)])
     clock_pub = talker.create_publisher(Clock, "/clock", 10)
     cmd_pub = talker.create_publisher(JointState, "/optcar/cmd", 10)
-    recorder = BagRecorder(rec_node, tmp_path / "bag", topics=["/optcar/cmd"], split_seconds=1.0)
+    bag = tmp_path / "bag"
+    recorder = BagRecorder(rec_node, bag, topics=["/optcar/cmd"], split_seconds=1.0)
     ros.spin_until(lambda: clock_pub.get_subscription_count() and cmd_pub.get_subscription_count())
-    # 25 commands at 0.1 s sim-time steps from t = 0.0 to 2.4 s: bags [0, 1), [1, 2), [2, 2.4]
+    # 25 commands at 0.1 s sim-time steps from t = 0.0 to 2.4 s: files [0, 1), [1, 2), [2, 2.4]
     for k in range(25):
         clock_pub.publish(Clock(clock=cv.seconds_to_time(0.1 * k + 1e-4)))
         ros.spin_until(lambda: rec_node.get_clock().now().nanoseconds == round((0.1 * k + 1e-4) * 1e9))
         cmd_pub.publish(cv.command_to_message(0.1 * k, [float(k), 0.0]))
         ros.spin_until(lambda: recorder.counts["/optcar/cmd"] == k + 1)
     recorder.close()
-    assert len(recorder.paths) == 3
-    msgs, spans = _read_all(recorder.paths)
+    assert len(recorder.files) == 3
+    msgs = _check_one_bag(bag, recorder.files)
     assert [m.velocity[0] for _, _, m in msgs] == [float(k) for k in range(25)]
+    spans = _file_spans(recorder.files)
     starts = [s * 1e-9 for s, _ in spans]
-    np.testing.assert_allclose(starts, [0.0001, 1.0001, 2.0001], atol=1e-6)  # each bag starts at a split
+    np.testing.assert_allclose(starts, [0.0001, 1.0001, 2.0001], atol=1e-6)  # each file starts at a split
     assert all(e - s < 1_000_000_000 for s, e in spans)
+    meta = _metadata(bag)
+    assert meta["starting_time"]["nanoseconds_since_epoch"] == spans[0][0]
+    assert meta["duration"]["nanoseconds"] == spans[-1][1] - spans[0][0]
 
 
 def _child(tmp_path, *params):
