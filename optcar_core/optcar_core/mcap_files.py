@@ -548,20 +548,14 @@ def _qos_text(dumped) -> str:
 
 
 def _yaml_text(data) -> str:
-    from io import StringIO
+    import yaml
 
-    from ruamel.yaml import YAML
-
-    yaml = YAML(typ="safe")
-    yaml.default_flow_style = False
-    out = StringIO()
-    yaml.dump(data, out)
-    return out.getvalue()
+    return yaml.safe_dump(data, default_flow_style=False, sort_keys=True)
 
 
 def rosbag2_writer(path: str | os.PathLike):
     """A rosbags rosbag2 ``Writer`` (latest version, MCAP storage) for the new bag directory ``path``,
-    whose chunks carry their CRC (module docstring); not yet opened."""
+    whose chunks carry their CRC and which can ``split()`` (module docstring); not yet opened."""
     cls = _writer_class()
     return cls(Path(path), version=cls.VERSION_LATEST, storage_plugin=_mcap_plugin())
 
