@@ -1,44 +1,64 @@
 # syntax=docker/dockerfile:1
 # OptCar deployment image. Two targets, chosen with --build-arg TARGET:
-#   jetson  (default) NVIDIA Jetson AGX Orin on a JetPack 6 host: Ubuntu 24.04 arm64 user space, CUDA
-#                     user-space libraries from NVIDIA's L4T r36 apt repository, NVIDIA's Jetson PyTorch wheel.
-#   x86_64            development and CI elsewhere: ros:jazzy-ros-base with the CPU (or a CUDA) PyTorch.
-# Build:  docker buildx build --platform linux/arm64 -t optcar:jetson .
+#   jetson  (default) NVIDIA Jetson AGX Orin on JetPack 6: NVIDIA's L4T r36 JetPack image (Ubuntu 22.04
+#                     arm64, CUDA 12.6, cuDNN), ROS 2 Jazzy built from source on it, NVIDIA's Jetson
+#                     PyTorch wheel. One consistent Ubuntu 22.04 user space; docs/deployment.md says why.
+#   x86_64            development and CI elsewhere: ros:jazzy-ros-base (Ubuntu 24.04) with the CPU (or a
+#                     CUDA) PyTorch.
+# Build:  docker build -t optcar:jetson .            (on the Jetson; building ROS takes about an hour)
 #         docker buildx build --platform linux/amd64 --build-arg TARGET=x86_64 -t optcar:x86_64 .
 # Run:    docker/compose.yaml, or the docker run lines in docs/deployment.md.
 
 ARG TARGET=jetson
 ARG ROS_DISTRO=jazzy
+ARG L4T_IMAGE=nvcr.io/nvidia/l4t-jetpack:r36.4.0
 
-# --- Jetson base: Ubuntu 24.04 arm64 + ROS Jazzy apt + L4T r36 CUDA user space + Jetson torch -------------
-FROM ubuntu:24.04 AS base-jetson
-ARG L4T_RELEASE=r36.4
-ARG CUDA_VERSION=12-6
+# --- Jetson base: L4T r36 (Ubuntu 22.04) + ROS 2 Jazzy from source + NVIDIA's torch -----------------------------
+# hadolint ignore=DL3006
+FROM ${L4T_IMAGE} AS base-jetson
+ARG ROS_DISTRO
 ARG TORCH_INDEX_URL=https://pypi.jetson-ai-lab.io/jp6/cu126
 ARG TORCH_VERSION=2.8.0
-ARG ROS_DISTRO
-ENV DEBIAN_FRONTEND=noninteractive LANG=C.UTF-8 ROS_DISTRO=${ROS_DISTRO}
+# The ROS packages built from source, with their dependencies (rosinstall_generator --deps).
+ARG ROS_PACKAGES="ros_base rosbag2_storage_mcap diagnostic_aggregator diagnostic_updater ackermann_msgs"
+ENV DEBIAN_FRONTEND=noninteractive LANG=C.UTF-8 ROS_DISTRO=${ROS_DISTRO} ROS_PYTHON_VERSION=3 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
 SHELL ["/bin/bash", "-o", "pipefail", "-c"]
+# Build tools from the ROS 2 apt repository for Ubuntu 22.04 (jammy): rosdep, vcstool,
+# rosinstall_generator, colcon. Jazzy itself has no jammy packages, hence the source build below.
 # hadolint ignore=DL3008
-RUN apt-get update && apt-get install -y --no-install-recommends ca-certificates curl gnupg && \
+RUN apt-get update && apt-get install -y --no-install-recommends ca-certificates curl gnupg lsb-release \
+      build-essential cmake git python3-dev python3-pip && \
     curl -fsSL https://raw.githubusercontent.com/ros/rosdistro/master/ros.key -o /usr/share/keyrings/ros-archive-keyring.gpg && \
-    echo "deb [arch=arm64 signed-by=/usr/share/keyrings/ros-archive-keyring.gpg] http://packages.ros.org/ros2/ubuntu noble main" \
+    echo "deb [arch=arm64 signed-by=/usr/share/keyrings/ros-archive-keyring.gpg] http://packages.ros.org/ros2/ubuntu jammy main" \
       > /etc/apt/sources.list.d/ros2.list && \
-    curl -fsSL https://repo.download.nvidia.com/jetson/jetson-ota-public.asc | gpg --dearmor -o /usr/share/keyrings/jetson.gpg && \
-    echo "deb [signed-by=/usr/share/keyrings/jetson.gpg] https://repo.download.nvidia.com/jetson/common ${L4T_RELEASE} main" \
-      > /etc/apt/sources.list.d/nvidia-l4t.list && \
-    echo "deb [signed-by=/usr/share/keyrings/jetson.gpg] https://repo.download.nvidia.com/jetson/t234 ${L4T_RELEASE} main" \
-      >> /etc/apt/sources.list.d/nvidia-l4t.list && \
     apt-get update && apt-get install -y --no-install-recommends \
-      ros-${ROS_DISTRO}-ros-base ros-${ROS_DISTRO}-ackermann-msgs \
-      python3-pip python3-colcon-common-extensions \
-      cuda-cudart-${CUDA_VERSION} libcublas-${CUDA_VERSION} libcusparse-${CUDA_VERSION} libcufft-${CUDA_VERSION} \
-      libcudnn9-cuda-12 libopenblas0 && \
+      python3-rosdep python3-vcstool python3-rosinstall-generator python3-colcon-common-extensions && \
     rm -rf /var/lib/apt/lists/*
-ENV PIP_BREAK_SYSTEM_PACKAGES=1 \
-    LD_LIBRARY_PATH=/usr/local/cuda/lib64:/usr/lib/aarch64-linux-gnu/tegra
-# NVIDIA's Jetson build of torch (the generic aarch64 wheels on PyPI have no Jetson CUDA).
+# numpy first: the ROS message extensions built below compile against its headers (numpy's C ABI
+# changed in 2.0; an extension built against 22.04's numpy 1.21 fails to import under numpy 2). And a
+# newer CMake than 22.04's 3.22, as the Jetson community images build ROS 2 with.
+COPY docker/requirements-jetson.txt /tmp/requirements-jetson.txt
+# hadolint ignore=DL3013
+RUN python3 -m pip install --no-cache-dir "cmake==3.31.6" \
+      "$(grep -E '^numpy==' /tmp/requirements-jetson.txt | cut -d' ' -f1)"
+WORKDIR /opt/ros/src
+# hadolint ignore=DL3008
+RUN rosinstall_generator --deps --rosdistro "${ROS_DISTRO}" ${ROS_PACKAGES} > ros2.repos && \
+    mkdir -p src && vcs import --input ros2.repos src && \
+    rosdep init && rosdep update --rosdistro "${ROS_DISTRO}" && \
+    apt-get update && \
+    rosdep install --from-paths src --ignore-src --rosdistro "${ROS_DISTRO}" -y \
+      --skip-keys "rti-connext-dds-6.0.1 python3-numpy" && \
+    colcon build --merge-install --install-base "/opt/ros/${ROS_DISTRO}" --event-handlers console_direct- \
+      --cmake-args -DCMAKE_BUILD_TYPE=Release -DBUILD_TESTING=OFF && \
+    cp ros2.repos "/opt/ros/${ROS_DISTRO}/" && \
+    rm -rf /opt/ros/src /var/lib/apt/lists/*
+WORKDIR /
+# NVIDIA's Jetson build of torch for JetPack 6 (Python 3.10): the generic aarch64 wheels on PyPI have
+# no Jetson CUDA.
 RUN python3 -m pip install --no-cache-dir --index-url "${TORCH_INDEX_URL}" "torch==${TORCH_VERSION}"
+ENV OPTCAR_REQUIREMENTS=requirements-jetson.txt
 
 # --- x86_64 base: the official ROS image with PyTorch from the chosen index -------------------------------
 FROM ros:jazzy-ros-base AS base-x86_64
@@ -49,18 +69,21 @@ ENV DEBIAN_FRONTEND=noninteractive LANG=C.UTF-8 ROS_DISTRO=${ROS_DISTRO}
 SHELL ["/bin/bash", "-o", "pipefail", "-c"]
 # hadolint ignore=DL3008
 RUN apt-get update && apt-get install -y --no-install-recommends \
-      ros-${ROS_DISTRO}-ackermann-msgs python3-pip python3-colcon-common-extensions && \
+      ros-${ROS_DISTRO}-ackermann-msgs ros-${ROS_DISTRO}-rosbag2-storage-mcap \
+      ros-${ROS_DISTRO}-diagnostic-aggregator ros-${ROS_DISTRO}-diagnostic-updater \
+      python3-pip python3-colcon-common-extensions && \
     rm -rf /var/lib/apt/lists/*
 ENV PIP_BREAK_SYSTEM_PACKAGES=1
 RUN python3 -m pip install --no-cache-dir --index-url "${TORCH_INDEX_URL}" "torch==${TORCH_VERSION}"
+ENV OPTCAR_REQUIREMENTS=requirements.txt
 
 # --- common: Python dependencies on the chosen base -----------------------------------------------------------
 # hadolint ignore=DL3006
 FROM base-${TARGET} AS deps
-COPY docker/requirements.txt /tmp/requirements.txt
+COPY docker/requirements.txt docker/requirements-jetson.txt /tmp/
 # setuptools is pinned: releases from 80 on removed the develop command that colcon --symlink-install uses.
 RUN python3 -m pip install --no-cache-dir --ignore-installed "setuptools==79.0.1" && \
-    python3 -m pip install --no-cache-dir -r /tmp/requirements.txt
+    python3 -m pip install --no-cache-dir -r "/tmp/${OPTCAR_REQUIREMENTS}"
 
 # --- build: the colcon workspace -----------------------------------------------------------------------------------
 FROM deps AS build
@@ -75,6 +98,7 @@ RUN . /opt/ros/${ROS_DISTRO}/setup.sh && \
 # --- runtime: non-root, entrypoint, health check ---------------------------------------------------------------------
 FROM deps AS runtime
 ARG ROS_DISTRO
+ARG TARGET
 ARG UID=1000
 # The user joins the groups that own /dev/i2c-* (i2c) and the sysfs PWM files (gpio) on the host;
 # their numeric ids must match the host's, hence build arguments.
@@ -86,7 +110,11 @@ RUN (getent group i2c || groupadd -g "${I2C_GID}" i2c) && (getent group gpio || 
     mkdir -p /data && chown optcar:optcar /data
 COPY --from=build /opt/optcar/ws/install /opt/optcar/ws/install
 COPY docker/entrypoint.sh /usr/local/bin/optcar-entrypoint
+COPY docker/check_image.py /opt/optcar/check_image.py
 ENV ROS_DISTRO=${ROS_DISTRO} OPTCAR_DATA=/data PYTHONUNBUFFERED=1
+# What can be asserted before the image runs: torch (a CUDA build on the Jetson) with numpy, rclpy with
+# its type support, and every node module imports (docker/check_image.py). No GPU is visible here.
+RUN ROS_DOMAIN_ID=0 /usr/local/bin/optcar-entrypoint python3 /opt/optcar/check_image.py --target "${TARGET}"
 USER ${UID}
 WORKDIR /data
 # Healthy while mppi_controller publishes an OK diagnostics status (optcar_healthcheck, optcar_ros).

@@ -7,7 +7,7 @@ setup(
     version="0.1.0",
     description="OptCar core library (pure Python, no ROS imports)",
     license="Apache-2.0",
-    python_requires=">=3.11",
+    python_requires=">=3.10",  # 3.10: the Jetson image (Ubuntu 22.04, L4T r36); development uses 3.11
     packages=find_packages(include=[package_name, f"{package_name}.*"]),
     package_data={package_name: ["dynamics/terrains/*.yaml", "dynamics/vehicles/*.yaml", "data/*.yaml",
                                  "checkpoints/*.pt", "checkpoints/*.md", "checkpoints/sysid/*.yaml"]},

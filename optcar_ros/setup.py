@@ -9,7 +9,7 @@ setup(
     version="0.1.0",
     description="OptCar ROS 2 nodes (thin rclpy wrappers around optcar_core)",
     license="Apache-2.0",
-    python_requires=">=3.11",
+    python_requires=">=3.10",  # 3.10: the Jetson image (Ubuntu 22.04, L4T r36); development uses 3.11
     packages=find_packages(include=[package_name, f"{package_name}.*"]),
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{package_name}"]),
