@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+import os
 import signal
+import socket
 import sys
 import threading
 import time
@@ -18,7 +20,8 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_
 from .params import ParameterError
 from .params_files import ParamsFileError, check_files, params_files_in
 
-__all__ = ["STACK_QOS", "SENSOR_QOS", "ODOM_QOS", "ThreadedReader", "Diagnostics", "params_files_ok", "run_nodes"]
+__all__ = ["STACK_QOS", "SENSOR_QOS", "ODOM_QOS", "STATUS_PREFIX", "HARDWARE_ID_ENV", "ThreadedReader", "Diagnostics",
+           "default_hardware_id", "params_files_ok", "run_nodes", "status_name"]
 
 STACK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
 SENSOR_QOS = qos_profile_sensor_data
@@ -114,12 +117,34 @@ class ThreadedReader:
             self._node = None
 
 
-class Diagnostics:
-    """Publishes one node's DiagnosticStatus (name ``optcar/<node>``) on ``/diagnostics``."""
+STATUS_PREFIX = "optcar/"
+HARDWARE_ID_ENV = "OPTCAR_HARDWARE_ID"
 
-    def __init__(self, node: Node):
+
+def status_name(node_name: str) -> str:
+    """The DiagnosticStatus name of an OptCar node: ``optcar/<node>`` (the one place it is made).
+
+    diagnostic_updater would name it ``<node>: <task>``. The names are kept as they are because the
+    health check, the simulation report and the tests read them; config/diagnostic_aggregator.yaml
+    groups them by this prefix, and docs/deployment.md gives the mapping to the ``node: task`` form."""
+    return f"{STATUS_PREFIX}{node_name}"
+
+
+def default_hardware_id() -> str:
+    """The ``hardware_id`` of every OptCar status: ``$OPTCAR_HARDWARE_ID`` (set one per car, e.g. the
+    car's name) or else the host name, the computer the node runs on. diagnostic_updater's convention
+    is one id per device, so that the aggregator and rqt_robot_monitor tell two cars apart."""
+    return os.environ.get(HARDWARE_ID_ENV) or socket.gethostname()
+
+
+class Diagnostics:
+    """Publishes one node's DiagnosticStatus on ``/diagnostics``: named ``status_name(node)``, with the
+    car's ``default_hardware_id()`` (or the ``hardware_id`` given, for a node whose status is about one device)."""
+
+    def __init__(self, node: Node, *, hardware_id: str | None = None):
         self.node = node
-        self.name = f"optcar/{node.get_name()}"
+        self.name = status_name(node.get_name())
+        self.hardware_id = hardware_id if hardware_id is not None else default_hardware_id()
         self._pub = node.create_publisher(DiagnosticArray, "/diagnostics", STACK_QOS)
         self.level = "OK"
 
@@ -128,7 +153,10 @@ class Diagnostics:
 
         self.level = level
         stamp = self.node.get_clock().now().to_msg()
-        self._pub.publish(diagnostics_to_message(stamp, self.name, level, message, values))
+        msg = diagnostics_to_message(stamp, self.name, level, message, values)
+        for status in msg.status:
+            status.hardware_id = self.hardware_id
+        self._pub.publish(msg)
 
 
 def params_files_ok(args: Sequence[str] | None = None) -> bool:

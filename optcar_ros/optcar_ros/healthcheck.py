@@ -2,7 +2,7 @@
 
     optcar_healthcheck [--node mppi_controller] [--timeout 5]
 
-Listens on ``/diagnostics`` for the status named ``optcar/<node>`` (``common.Diagnostics``) for at most
+Listens on ``/diagnostics`` for the status named ``optcar/<node>`` (``common.status_name``) for at most
 ``--timeout`` seconds. OK gives status 0 at once. WARN, ERROR, or nothing heard within the timeout
 gives 1, with the reason on stderr. The container's HEALTHCHECK and the deployment guide's pre-drive
 check run it.
@@ -18,7 +18,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.executors import SingleThreadedExecutor
 
-from .common import STACK_QOS
+from .common import STACK_QOS, status_name
 from .convert import ConversionError, DiagnosticEntry, message_to_diagnostics
 
 __all__ = ["check_health", "main"]
@@ -26,7 +26,7 @@ __all__ = ["check_health", "main"]
 
 def check_health(node_name: str, timeout: float, *, context=None) -> tuple[bool, str]:
     """``(healthy, reason)`` from the first status of ``optcar/<node_name>`` heard within ``timeout`` s."""
-    target = f"optcar/{node_name}"
+    target = status_name(node_name)
     node = rclpy.create_node("optcar_healthcheck", context=context, start_parameter_services=False)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
