@@ -21,6 +21,9 @@ ARG TORCH_INDEX_URL=https://pypi.jetson-ai-lab.io/jp6/cu126
 ARG TORCH_VERSION=2.8.0
 # The ROS packages built from source, with their dependencies (rosinstall_generator --deps).
 ARG ROS_PACKAGES="ros_base rosbag2_storage_mcap diagnostic_aggregator diagnostic_updater ackermann_msgs"
+# rosdep keys not to install on 22.04: the Connext DDS vendor (not used) and numpy (pip's, installed
+# below). A key that does not resolve on jammy goes here too.
+ARG ROSDEP_SKIP_KEYS="rti-connext-dds-6.0.1 python3-numpy"
 ENV DEBIAN_FRONTEND=noninteractive LANG=C.UTF-8 ROS_DISTRO=${ROS_DISTRO} ROS_PYTHON_VERSION=3 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 SHELL ["/bin/bash", "-o", "pipefail", "-c"]
@@ -49,7 +52,7 @@ RUN rosinstall_generator --deps --rosdistro "${ROS_DISTRO}" ${ROS_PACKAGES} > ro
     rosdep init && rosdep update --rosdistro "${ROS_DISTRO}" && \
     apt-get update && \
     rosdep install --from-paths src --ignore-src --rosdistro "${ROS_DISTRO}" -y \
-      --skip-keys "rti-connext-dds-6.0.1 python3-numpy" && \
+      --skip-keys "${ROSDEP_SKIP_KEYS}" && \
     colcon build --merge-install --install-base "/opt/ros/${ROS_DISTRO}" --event-handlers console_direct- \
       --cmake-args -DCMAKE_BUILD_TYPE=Release -DBUILD_TESTING=OFF && \
     cp ros2.repos "/opt/ros/${ROS_DISTRO}/" && \
