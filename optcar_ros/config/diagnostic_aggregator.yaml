@@ -3,10 +3,11 @@
 #     --params-file $(ros2 pkg prefix optcar_ros)/share/optcar_ros/config/diagnostic_aggregator.yaml
 # It reads /diagnostics and publishes the tree on /diagnostics_agg (rqt_robot_monitor, Foxglove):
 #   /OptCar/State estimation/odom_ingest, .../history_buffer, /OptCar/Control/mppi_controller,
-#   /OptCar/Actuation/pwm_output, /OptCar/Simulation/mock_vehicle.
+#   /OptCar/Actuation/pwm_output, /OptCar/Teleoperation/teleop, /OptCar/Simulation/mock_vehicle.
 # Each node publishes one status named "optcar/<node>" (optcar_ros.common.status_name) with the car's
 # hardware_id. A node listed under "expected" that stops publishing for "timeout" seconds shows as
-# stale; the mock vehicle is matched but not expected, so the car's tree does not go stale without it.
+# stale; teleop and the mock vehicle are matched but not expected, so the car's tree does not go stale
+# without them.
 # This is not an OptCar parameters file: keep it out of the --params-file list of OptCar processes.
 analyzers:
   ros__parameters:
@@ -31,6 +32,12 @@ analyzers:
       path: Actuation
       startswith: ["optcar/pwm_output"]
       expected: ["optcar/pwm_output"]
+      remove_prefix: ["optcar/"]
+      timeout: 5.0
+    teleoperation:
+      type: diagnostic_aggregator/GenericAnalyzer
+      path: Teleoperation
+      startswith: ["optcar/teleop"]
       remove_prefix: ["optcar/"]
       timeout: 5.0
     simulation:

@@ -3,8 +3,8 @@ list that the visualisation configs and the diagnostics aggregator configuration
 
 For every class of ``optcar_ros/optcar_ros/*.py`` that calls ``super().__init__("<node>", ...)``:
 - each ``create_publisher(Type, topic, ...)``: the topic resolved as rclpy resolves it for that node
-  (``~/x`` -> ``/<node>/x``, ``x`` -> ``/x``), or, when the topic is ``self.get_parameter("p").value``,
-  the default that the class declares for ``p``; the type as ``pkg/msg/Name`` from the module's
+  (``~/x`` -> ``/<node>/x``, ``x`` -> ``/x``); a module-level string constant is followed, and for
+  ``self.get_parameter("p").value`` the default that the class declares for ``p`` is taken; the type as ``pkg/msg/Name`` from the module's
   imports. Topics that cannot be read this way (the player's, which are a bag's) are left out.
 - whether it publishes diagnostics (``Diagnostics(self, ...)``): its status name is then
   ``optcar_ros.common.status_name(<node>)``.
@@ -67,9 +67,18 @@ def _parameter_default(cls: ast.ClassDef, name: str) -> str | None:
     return None
 
 
-def _topic(cls: ast.ClassDef, expr: ast.expr) -> str | None:
+def _constants(tree: ast.Module) -> dict[str, str]:
+    """Module-level ``NAME = "string"`` assignments (a topic kept in a constant)."""
+    return {t.id: n.value.value for n in tree.body if isinstance(n, ast.Assign)
+            and isinstance(n.value, ast.Constant) and isinstance(n.value.value, str)
+            for t in n.targets if isinstance(t, ast.Name)}
+
+
+def _topic(cls: ast.ClassDef, expr: ast.expr, constants: dict[str, str]) -> str | None:
     if isinstance(expr, ast.Constant) and isinstance(expr.value, str):
         return expr.value
+    if isinstance(expr, ast.Name) and expr.id in constants:
+        return constants[expr.id]
     # self.get_parameter("p").value
     if (isinstance(expr, ast.Attribute) and expr.attr == "value" and isinstance(expr.value, ast.Call)
             and isinstance(expr.value.func, ast.Attribute) and expr.value.func.attr == "get_parameter"
@@ -89,7 +98,7 @@ def _scan() -> tuple[tuple[Publication, ...], tuple[str, ...]]:
     pubs, diag = [], []
     for file in sorted(NODES_DIR.glob("*.py")):
         tree = ast.parse(file.read_text(), filename=str(file))
-        types = _imports(tree)
+        types, constants = _imports(tree), _constants(tree)
         for cls in (n for n in tree.body if isinstance(n, ast.ClassDef)):
             node = _node_name(cls)
             if node is None:
@@ -97,7 +106,7 @@ def _scan() -> tuple[tuple[Publication, ...], tuple[str, ...]]:
             for call in (n for n in ast.walk(cls) if isinstance(n, ast.Call)):
                 f = call.func
                 if isinstance(f, ast.Attribute) and f.attr == "create_publisher" and len(call.args) >= 2:
-                    topic = _topic(cls, call.args[1])
+                    topic = _topic(cls, call.args[1], constants)
                     t = call.args[0]
                     msgtype = types.get(t.id) if isinstance(t, ast.Name) else None
                     if topic is not None and msgtype is not None:
