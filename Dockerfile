@@ -116,7 +116,7 @@ COPY docker/entrypoint.sh /usr/local/bin/optcar-entrypoint
 COPY docker/check_image.py /opt/optcar/check_image.py
 ENV ROS_DISTRO=${ROS_DISTRO} OPTCAR_DATA=/data PYTHONUNBUFFERED=1
 # What can be asserted before the image runs: torch (a CUDA build on the Jetson) with numpy, rclpy with
-# its type support, and every node module imports (docker/check_image.py). No GPU is visible here.
+# its type support, and every node module imports (docker/check_image.py). CUDA availability is checked on the car.
 RUN ROS_DOMAIN_ID=0 /usr/local/bin/optcar-entrypoint python3 /opt/optcar/check_image.py --target "${TARGET}"
 USER ${UID}
 WORKDIR /data

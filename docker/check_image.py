@@ -6,8 +6,8 @@ Run by the Dockerfile's runtime stage with ROS and the workspace sourced. It fai
 one line per problem) unless:
 - torch imports, works with numpy (``torch.from_numpy``: an extension built against another numpy
   ABI fails here, not on the car), and on the Jetson is a CUDA build (``torch.backends.cuda.is_built``).
-  Whether CUDA is *available* cannot be asserted: no GPU is visible while an image builds;
-  ``--runtime nvidia`` provides it at run time.
+  Whether CUDA is *available* is not asserted: a build sees no GPU unless the Docker daemon's default
+  runtime is nvidia; ``--runtime nvidia`` provides it at run time, where docs/deployment.md checks it.
 - rclpy imports with its C extension and the RMW library, and a message round-trips through
   serialisation (``rclpy.serialization``), which needs the type support libraries;
 - every module that a console script of optcar_ros points at (every node, the recorder, the player,

@@ -131,6 +131,16 @@ def test_every_foxglove_topic_and_message_path_is_published():
             "/mppi_controller/context", "/diagnostics"} <= topics
 
 
+def test_plots_take_header_stamps_only_from_messages_with_a_header():
+    known = _known()
+    for panel, config in json.loads(FOXGLOVE.read_text())["configById"].items():
+        for p in config.get("paths", []):
+            if p.get("timestampMethod") == "headerStamp":
+                topic = re.match(r"^(/[^.{\[]+)", p["value"]).group(1)
+                fields = _message_class(known[topic]).get_fields_and_field_types()
+                assert "header" in fields, f"{panel}: {p['value']}: {known[topic]} has no header stamp"
+
+
 def test_the_layout_places_every_panel_once():
     layout = json.loads(FOXGLOVE.read_text())
 
