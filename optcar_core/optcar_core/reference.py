@@ -44,6 +44,7 @@ __all__ = [
     "Closest",
     "TangentErrors",
     "Path",
+    "figure8_amplitude",
     "figure8_point",
     "start_pose",
     "tangent_errors",
@@ -54,6 +55,15 @@ ROAD_AMPLITUDE = 8.3  # m; about a 17 m horizontal span
 LOW_TRACTION_AMPLITUDE = 15.0  # m; a 30 m span (wet grass, vegetation + dirt)
 FIGURE8_WIDTH = 1.5
 DEFAULT_SAMPLES = 2000  # figure-8 road: ~2.6 cm segments, chord-to-curve gap below 0.1 mm
+
+
+def figure8_amplitude(terrain: str) -> float:
+    """The figure-8 amplitude ``A`` for a terrain: ``ROAD_AMPLITUDE`` on the road, else the
+    low-traction one (the paper's test protocol). The one place for this rule: Python calls it, and
+    the shell launchers ask ``python -m optcar_core.reference amplitude TERRAIN``."""
+    if not isinstance(terrain, str) or not terrain:
+        raise ValueError(f"figure8_amplitude: terrain must be a non-empty name, got {terrain!r}")
+    return ROAD_AMPLITUDE if terrain == "road" else LOW_TRACTION_AMPLITUDE
 
 
 def _chunk_elements(ref: Array) -> int:
@@ -176,6 +186,7 @@ class _Arrays(NamedTuple):
     s: Array  # vertex arc lengths, (n,)
     heading: Array  # vertex headings, (n,)
     dheading: Array  # wrapped heading change over each segment, (n_seg,)
+    speed: Array  # vertex speeds, (n,) (zeros for a path without speeds)
 
 
 
@@ -216,7 +227,8 @@ class Path:
     ``xy`` is ``(n, 2)``; for a closed path its last vertex repeats the first, so segment ``i``
     always runs from vertex ``i`` to ``i + 1`` and ``s[-1]`` is the total length ``L``.
     Headings come from the analytic tangent where the constructor knows it (figure-8, circle,
-    straight), else from finite differences.
+    straight), else from finite differences. ``speed`` is an optional reference speed per vertex
+    (m/s, ``(n,)``; None: the cost's own ``v_ref`` everywhere), interpolated linearly in ``s``.
     """
 
     xy: np.ndarray
@@ -224,6 +236,7 @@ class Path:
     heading: np.ndarray
     curvature: np.ndarray
     closed: bool
+    speed: np.ndarray | None = None
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -237,6 +250,15 @@ class Path:
             if v.shape != (n,):
                 raise ValueError(f"Path.{name} must have shape ({n},), got {v.shape}")
             arrays[name] = v
+        if self.speed is not None:
+            v = np.asarray(self.speed, dtype=np.float64)
+            if v.shape != (n,):
+                raise ValueError(f"Path.speed must have shape ({n},), got {v.shape}")
+            if not np.all(np.isfinite(v)) or np.any(v < 0.0):
+                raise ValueError("Path.speed must hold finite speeds >= 0")
+            if self.closed and v[0] != v[-1]:
+                raise ValueError("Path.speed of a closed path must end with a repeat of its first vertex's")
+            arrays["speed"] = v
         if not np.all(np.diff(arrays["s"]) > 0.0):
             raise ValueError("Path.s must be strictly increasing (no zero-length segments)")
         if self.closed and not np.allclose(xy[0], xy[-1], rtol=0.0, atol=1e-9):
@@ -313,7 +335,7 @@ class Path:
 
     @classmethod
     def from_points(
-        cls, xy: Array, *, closed: bool = False, headings: Array | None = None
+        cls, xy: Array, *, closed: bool = False, headings: Array | None = None, speed: Array | None = None
     ) -> Path:
         """A path through the points ``xy`` ``(n, 2)``.
 
@@ -321,7 +343,8 @@ class Path:
         vehicle stands still). For ``closed=True`` the closing segment back to the first point is
         added (a trailing repeat of the first point is accepted). Headings are the given
         ``headings`` or else central finite differences of the positions over arc length;
-        curvature is the finite-difference ``dψ/ds``.
+        curvature is the finite-difference ``dψ/ds``. ``speed`` ``(n,)`` is a reference speed per
+        point (m/s), kept with the points.
         """
         pts = np.asarray(xy.detach().cpu().numpy() if is_torch(xy) else xy, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 2:
@@ -333,13 +356,20 @@ class Path:
             )
             if given.shape != (pts.shape[0],):
                 raise ValueError(f"from_points headings must have shape ({pts.shape[0]},), got {given.shape}")
+        speeds = None
+        if speed is not None:
+            speeds = np.asarray(speed.detach().cpu().numpy() if is_torch(speed) else speed, dtype=np.float64)
+            if speeds.shape != (pts.shape[0],):
+                raise ValueError(f"from_points speed must have shape ({pts.shape[0]},), got {speeds.shape}")
         keep = np.ones(pts.shape[0], dtype=bool)
         keep[1:] = np.any(np.abs(np.diff(pts, axis=0)) > 1e-9, axis=1)
         pts = pts[keep]
         given = None if given is None else given[keep]
+        speeds = None if speeds is None else speeds[keep]
         if closed and pts.shape[0] > 1 and np.all(np.abs(pts[-1] - pts[0]) <= 1e-9):
             pts = pts[:-1]
             given = None if given is None else given[:-1]
+            speeds = None if speeds is None else speeds[:-1]
         if pts.shape[0] < (3 if closed else 2):
             raise ValueError(
                 f"from_points xy needs at least {3 if closed else 2} distinct points, got {pts.shape[0]}"
@@ -347,6 +377,7 @@ class Path:
         if closed:
             pts = np.concatenate([pts, pts[:1]])
             given = None if given is None else np.concatenate([given, given[:1]])
+            speeds = None if speeds is None else np.concatenate([speeds, speeds[:1]])
         s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
         if given is None:
             tangent = _central_gradient(pts, s, closed)
@@ -354,13 +385,27 @@ class Path:
         else:
             heading = wrap_angle(given)
         curvature = _central_gradient(heading, s, closed, angle=True)
-        return cls(pts, s, heading, curvature, closed)
+        return cls(pts, s, heading, curvature, closed, speeds)
 
     @classmethod
     def _closed_from_vertices(cls, xy: np.ndarray, heading: np.ndarray, curvature: np.ndarray) -> Path:
         xy = np.concatenate([xy, xy[:1]])
         s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
         return cls(xy, s, np.append(heading, heading[0]), np.append(curvature, curvature[0]), True)
+
+    def transformed(self, origin: tuple[float, float] = (0.0, 0.0), yaw: float = 0.0) -> Path:
+        """This path rotated by ``yaw`` (rad, counter-clockwise) about the frame's origin, then moved by
+        ``origin`` (m): ``p' = origin + R(yaw) p``, headings ``+ yaw``; arc length, curvature and speed
+        unchanged. Lays a figure-8 centred where the field's centre is in the localiser's frame."""
+        ox, oy = (float(v) for v in origin)
+        if not all(math.isfinite(v) for v in (ox, oy, float(yaw))):
+            raise ValueError(f"Path.transformed origin and yaw must be finite, got {origin!r}, {yaw!r}")
+        c, s = math.cos(yaw), math.sin(yaw)
+        xy = np.stack([ox + c * self.xy[:, 0] - s * self.xy[:, 1], oy + s * self.xy[:, 0] + c * self.xy[:, 1]], -1)
+        if self.closed:
+            xy[-1] = xy[0]  # bit-exact repeat of the first vertex
+        return Path(xy, self.s.copy(), wrap_angle(self.heading + yaw), self.curvature.copy(), self.closed,
+                    None if self.speed is None else self.speed.copy())
 
     # ------------------------------------------------------------------- properties
 
@@ -385,6 +430,7 @@ class Path:
             host = (
                 self.xy[:-1, 0], self.xy[:-1, 1], d[:, 0], d[:, 1], 1.0 / np.sum(d * d, axis=1),
                 seg_len, self.s, self.heading, wrap_angle(np.diff(self.heading)),
+                np.zeros_like(self.s) if self.speed is None else self.speed,
             )
             cached = _Arrays(*(like(np.array(v), ref) for v in host))
             self._cache[key] = cached
@@ -415,6 +461,19 @@ class Path:
         point = xp.stack([arr.ax[i] + t * arr.dx[i], arr.ay[i] + t * arr.dy[i]], -1)
         heading = wrap_angle(arr.heading[i] + t * arr.dheading[i])
         return PathPoint(s, point.reshape(tuple(s.shape) + (2,)), heading.reshape(s.shape))
+
+    def speed_at(self, s: Array) -> Array | None:
+        """The reference speed at arc length ``s`` (any shape; wrapped or clamped as in
+        ``at_arclength``), linear between vertices; None for a path without speeds."""
+        if self.speed is None:
+            return None
+        s = as_floating(s)
+        xp = namespace(s)
+        arr = self._arrays(s)
+        flat = self._wrap_s(s).reshape(-1)
+        i = xp.clip(_searchsorted_right(arr.s, flat) - 1, 0, self.n_segments - 1)
+        t = xp.clip((flat - arr.s[i]) / arr.seg_len[i], 0.0, 1.0)
+        return (arr.speed[i] + t * (arr.speed[i + 1] - arr.speed[i])).reshape(s.shape)
 
     def at_time(self, t: Array, v_ref: Array, s0: Array = 0.0) -> PathPoint:
         """The point reached after time ``t`` at constant speed ``v_ref`` from arc length ``s0``."""
@@ -496,3 +555,24 @@ class Path:
             heading=wrap_angle(arr.heading[i] + t * arr.dheading[i]).reshape(batch),
             index=i.reshape(batch),
         )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m optcar_core.reference amplitude TERRAIN``: print the figure-8 amplitude for a terrain
+    (``figure8_amplitude``), so that the shell launchers ask this module instead of copying the rule."""
+    import sys
+
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) != 2 or args[0] != "amplitude":
+        print("usage: python -m optcar_core.reference amplitude TERRAIN", file=sys.stderr)
+        return 2
+    try:
+        print(figure8_amplitude(args[1]))
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -480,3 +480,61 @@ def test_tangent_errors_torch_and_closest(fig8):
     for u, v in zip(e, et):
         assert isinstance(v, torch.Tensor)
         assert_allclose(v.numpy(), u, atol=1e-12)
+
+
+# --------------------------------------------------------------------------- laying the figure-8, speeds
+
+
+def test_the_amplitude_rule_is_one_function_and_the_launchers_ask_it():
+    """8.3 m on the road, 15 m on every other terrain (the paper's protocol); the shell launchers and the
+    ROS launch file call this rule instead of copying its numbers."""
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path as FilePath
+
+    from optcar_core.reference import LOW_TRACTION_AMPLITUDE, ROAD_AMPLITUDE, figure8_amplitude, main
+
+    assert figure8_amplitude("road") == ROAD_AMPLITUDE == 8.3
+    assert figure8_amplitude("wet_grass_slope") == figure8_amplitude("cart_pulling") == LOW_TRACTION_AMPLITUDE == 15.0
+    with pytest.raises(ValueError, match="terrain must be a non-empty name"):
+        figure8_amplitude("")
+    assert main(["nonsense"]) == 2
+    out = subprocess.run([sys.executable, "-m", "optcar_core.reference", "amplitude", "grass"],
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "15.0"
+    root = FilePath(__file__).resolve().parents[2]
+    for launcher in ("launch_scripts/sim_closed_loop.sh", "optcar_ros/launch/sim_launch.py"):
+        text = (root / launcher).read_text()
+        assert not re.search(r"8\.3|(else|echo)\s+15\.0", text) and "figure8_amplitude" in text, launcher
+
+
+def test_a_transformed_figure8_is_moved_and_turned_with_its_headings():
+    # the start (A, 0) heading +pi/2, turned by +pi/2 about the centre: (0, A) heading pi; then moved
+    # by (10, -5): (10, A - 5). Arc length and curvature do not change.
+    a = 8.3
+    base = Path.figure8(amplitude=a)
+    moved = base.transformed((10.0, -5.0), math.pi / 2)
+    start = moved.start_pose()
+    assert start.x == pytest.approx(10.0) and start.y == pytest.approx(a - 5.0)
+    assert abs(wrap_angle(start.yaw - math.pi)) < 1e-12
+    assert_allclose(moved.s, base.s) and np.array_equal(moved.curvature, base.curvature)
+    assert moved.closed and np.array_equal(moved.xy[0], moved.xy[-1])
+    # the centre crossing (0, 0) lands on the origin given: the closest point to (10, -5) is 0 m away
+    assert float(moved.closest(np.array([10.0, -5.0])).distance) < 1e-3
+    with pytest.raises(ValueError, match="finite"):
+        base.transformed((math.nan, 0.0), 0.0)
+
+
+def test_path_speeds_interpolate_wrap_and_are_validated():
+    # a square of side 2 (L = 8) with speeds 1, 2, 3, 4 at its corners, closed back to 1
+    square = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]])
+    ref = Path.from_points(square, closed=True, speed=np.array([1.0, 2.0, 3.0, 4.0]))
+    assert_allclose(ref.speed, [1, 2, 3, 4, 1])
+    # s = 1: halfway 1 -> 2; s = 7: halfway 4 -> 1; s = 9 wraps to 1
+    assert_allclose(ref.speed_at(np.array([1.0, 7.0, 9.0])), [1.5, 2.5, 1.5])
+    assert_allclose(ref.speed_at(torch.tensor([1.0, 7.0], dtype=torch.float64)).numpy(), [1.5, 2.5])
+    with pytest.raises(ValueError, match="speed must have shape"):
+        Path.from_points(square, speed=np.ones(3))
+    with pytest.raises(ValueError, match="finite speeds >= 0"):
+        Path.from_points(square, speed=np.array([1.0, -1.0, 1.0, 1.0]))

@@ -15,7 +15,9 @@ The cost of one predicted trajectory ``s_1..s_N`` is::
 
     C = sum_{t=1..N} gamma^t [ w_p (e_long,t^2 + lateral_factor e_lat,t^2) + w_psi dpsi_t^2 + w_v (v_t - v_ref)^2 ]
 
-with ``gamma = 0.97`` and ``lateral_factor = 15`` as in the paper. The paper gives no values for
+with ``gamma = 0.97`` and ``lateral_factor = 15`` as in the paper. A path with a speed per vertex
+(``Path.speed``, e.g. a reference file's) replaces the constant ``v_ref``: the reference advances at the
+path's speed at ``s0`` (``s_t = s0 + v(s0) t dt``) and step ``t``'s speed error is against ``v(s_t)``. The paper gives no values for
 ``w_p``, ``w_psi`` and ``w_v``; the defaults are unit weights, meant to be set in the controller YAML.
 
 ``TrackingCost.prepare`` runs once per control step: it projects the current position onto the path
@@ -23,6 +25,11 @@ with ``gamma = 0.97`` and ``lateral_factor = 15`` as in the paper. The paper giv
 branch where the figure-8 crosses itself) and precomputes the ``N`` reference points and headings on
 the cost's device. ``TrackingCost.__call__`` then scores ``K`` rollouts with batched tensor operations
 only: no host synchronisation.
+
+Live tuning. ``v_ref``, ``w_p``, ``w_psi``, ``w_v``, ``lateral_factor`` and ``gamma`` (``LIVE_FIELDS``)
+live in device tensors that the scoring and ``prepare`` read, so ``set_live`` changes them in place
+(``copy_``/``fill_``, no host sync) and a compiled function or a captured CUDA graph sees the new values
+at its next call or replay, without recompiling or recapturing. ``config`` is kept in step.
 
 CUDA graphs. The search hint lives in a persistent tensor that ``prepare`` updates in place, so once a
 first (whole-path) search has set it, ``prepare`` is a fixed sequence of kernels that MPPI can capture
@@ -32,6 +39,7 @@ steps). With ``compile=True`` the scoring and the windowed search are wrapped in
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol, runtime_checkable
@@ -43,7 +51,13 @@ from ..backend import Array
 from ..reference import Path, tangent_errors
 from ..state import PX, PY, VX, VY, yaw_of
 
-__all__ = ["Cost", "TrackingCostConfig", "RefContext", "CostTerms", "TrackingCost"]
+__all__ = ["Cost", "TrackingCostConfig", "RefContext", "CostTerms", "TrackingCost", "LIVE_FIELDS", "V_REF_MAX"]
+
+# The fields of TrackingCostConfig that change at run time (TrackingCost.set_live).
+LIVE_FIELDS = ("v_ref", "w_p", "w_psi", "w_v", "lateral_factor", "gamma")
+# The highest reference speed the stack accepts [m/s] (cost.v_ref, a reference file's speeds): far above
+# the car's 8 m/s command limit, low enough to catch a typo.
+V_REF_MAX = 20.0
 
 
 @runtime_checkable
@@ -95,6 +109,7 @@ class RefContext(NamedTuple):
     distance: Tensor  # () distance from the current position to the path
     points: Tensor  # (N, 2) reference positions for steps 1..N
     headings: Tensor  # (N,) reference headings for steps 1..N
+    speeds: Tensor  # (N,) reference speeds for steps 1..N (v_ref, or the path's own)
 
 
 class CostTerms(NamedTuple):
@@ -121,9 +136,15 @@ class TrackingCost:
         self.config = config
         self.device = torch.device(device)
         self.dtype = dtype
-        steps = torch.arange(1, config.horizon + 1, device=self.device, dtype=dtype)
-        self._offsets = (config.v_ref * config.dt) * steps  # s_t - s0
-        self._weights = config.gamma ** steps  # gamma^t
+        kw = dict(device=self.device, dtype=dtype)
+        self._steps = torch.arange(1, config.horizon + 1, **kw)
+        # The live values, read by the compiled scoring and the captured graph (set_live writes in place):
+        self._v_ref = torch.empty((), **kw)
+        self._offsets = torch.empty(config.horizon, **kw)  # s_t - s0 = v_ref dt t
+        self._weights = torch.empty(config.horizon, **kw)  # gamma^t
+        self._w = torch.empty(4, **kw)  # [w_p, w_p * lateral_factor, w_psi, w_v]
+        self._speed_steps = (config.dt * self._steps)  # t dt, for a path's own speed
+        self._fill(config)
         self._hint = torch.zeros((), device=self.device, dtype=dtype)
         self._has_hint = False
         self._score = torch.compile(self._score_eager, dynamic=False) if compile else self._score_eager
@@ -133,6 +154,25 @@ class TrackingCost:
             start = torch.tensor(path.xy[0], device=self.device, dtype=dtype)  # a copy: path.xy is read-only
             self._reference_eager(start, None)  # the path's device arrays first: their cache is guarded
             self._reference(start, self._hint)
+
+    def _fill(self, c: TrackingCostConfig) -> None:
+        """Write ``c``'s live values into the device tensors (in place: the graph keeps its buffers)."""
+        self._v_ref.fill_(c.v_ref)
+        self._offsets.copy_(self._steps * (c.v_ref * c.dt))
+        self._weights.copy_(torch.pow(torch.full_like(self._steps, c.gamma), self._steps))
+        self._w.copy_(torch.tensor([c.w_p, c.w_p * c.lateral_factor, c.w_psi, c.w_v], dtype=self.dtype))
+
+    def set_live(self, **changes: float) -> TrackingCostConfig:
+        """Change the live fields (``LIVE_FIELDS``) from the next step on; returns the new config. Another
+        field, or a value the config refuses, is a ``ValueError`` and changes nothing."""
+        other = sorted(set(changes) - set(LIVE_FIELDS))
+        if other:
+            raise ValueError(f"TrackingCost.set_live: {', '.join(other)} cannot change at run time "
+                             f"(live: {', '.join(LIVE_FIELDS)})")
+        config = dataclasses.replace(self.config, **changes)  # the config's own checks
+        self._fill(config)
+        self.config = config
+        return config
 
     def reset(self, s_hint: float | Tensor | None = None) -> None:
         """Forget the previous step; the next ``prepare`` searches around ``s_hint`` or the whole path."""
@@ -171,8 +211,13 @@ class TrackingCost:
             near = self.path.closest(xy)
         else:
             near = self.path.closest(xy, hint_s=hint, window=self.config.search_window)
-        ref = self.path.at_arclength(near.s + self._offsets)
-        return RefContext(near.s, near.distance, ref.point, ref.heading)
+        if self.path.speed is None:
+            ref = self.path.at_arclength(near.s + self._offsets)
+            speeds = self._v_ref.expand(self._offsets.shape)
+        else:  # the path's own speed: advance at v(s0), compare step t with v(s_t)
+            ref = self.path.at_arclength(near.s + self.path.speed_at(near.s) * self._speed_steps)
+            speeds = self.path.speed_at(ref.s)
+        return RefContext(near.s, near.distance, ref.point, ref.heading, speeds)
 
     def terms(self, trajectory: Tensor, ref_context: RefContext) -> CostTerms:
         """Errors of ``trajectory (..., N', 13)``, ``N' <= N``, against the first ``N'`` reference steps."""
@@ -185,14 +230,14 @@ class TrackingCost:
         err = tangent_errors(trajectory[..., PX:PY + 1], yaw_of(trajectory),
                              ref_context.points[:steps], ref_context.headings[:steps])
         speed = torch.hypot(trajectory[..., VX], trajectory[..., VY])
-        return CostTerms(err.e_long, err.e_lat, err.e_heading, speed - self.config.v_ref)
+        return CostTerms(err.e_long, err.e_lat, err.e_heading, speed - ref_context.speeds[:steps])
 
     def stage_costs(self, trajectory: Tensor, ref_context: RefContext) -> Tensor:
         """Undiscounted per-step costs ``(..., N')`` (the bracket of Eq. mppi_cost)."""
-        c = self.config
+        w = self._w.to(trajectory.dtype)  # [w_p, w_p * lateral_factor, w_psi, w_v], live
         e = self.terms(trajectory, ref_context)
-        return (c.w_p * (e.e_long * e.e_long + c.lateral_factor * e.e_lat * e.e_lat)
-                + c.w_psi * e.e_heading * e.e_heading + c.w_v * e.e_speed * e.e_speed)
+        return (w[0] * e.e_long * e.e_long + w[1] * e.e_lat * e.e_lat
+                + w[2] * e.e_heading * e.e_heading + w[3] * e.e_speed * e.e_speed)
 
     def __call__(self, trajectory: Tensor, actions: Tensor, ref_context: RefContext) -> Tensor:
         """Costs ``(K,)`` of ``trajectory (K, N', 13)`` (states 1..N'); ``actions`` are not used here

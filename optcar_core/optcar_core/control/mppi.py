@@ -74,11 +74,17 @@ is ``graph_ready`` (``TrackingCost`` after its first whole-path search), or at o
 ``capture(state, history)``. The warm-up runs that capture needs are undone (plan, ``a_{-1}``, the
 random stream and the cost's ``snapshot``), so capturing does not change the controller's behaviour.
 A step with an explicit ``reference_context`` runs eagerly.
+
+Live tuning. The temperature ``lambda`` is a device tensor that the update reads, so
+``set_temperature`` changes it in place for the next step: no recompilation, no recapture. ``set_cost``
+replaces the cost object; it drops the captured graphs (they hold the old cost's kernels and buffers),
+which are captured again at the next step that may be captured.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Callable, NamedTuple
@@ -276,12 +282,13 @@ def _conclude(plan: torch.Tensor, previous: torch.Tensor, action_min: torch.Tens
 
 
 def _update(state_costs: torch.Tensor, noise: torch.Tensor, nominal: torch.Tensor, sigma_inv2: torch.Tensor,
-            control_weight: float, lambda_: float,
+            control_weight: float, lambda_: torch.Tensor,
             best: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Total costs ``S (K,)``, weights ``w (K,)`` and the updated plan ``u + sum_k w_k eps_k``.
 
     ``best``: the weights are the one-hot vector of ``argmin_k S_k`` and the plan is that sample,
-    ``u + eps_b``, picked on the device (an ``index_select``, no host sync)."""
+    ``u + eps_b``, picked on the device (an ``index_select``, no host sync). ``lambda_`` is a 0-d tensor
+    (live: ``MPPI.set_temperature``)."""
     control = (noise * (nominal * sigma_inv2)).sum(dim=(1, 2))
     costs = state_costs + (control_weight * lambda_) * control
     big = torch.finfo(costs.dtype).max
@@ -316,6 +323,7 @@ class MPPI:
         c, kw = config, dict(device=self.device, dtype=dtype)
         self._sigma = torch.tensor(c.noise_sigma, **kw)
         self._sigma_inv2 = self._sigma.reciprocal().square()
+        self._lambda = torch.full((), c.lambda_, **kw)  # live (set_temperature): the graph reads it at replay
         self._min = torch.tensor(c.action_min, **kw)
         self._max = torch.tensor(c.action_max, **kw)
         self._rate = torch.tensor(c.rate_max, **kw)
@@ -349,7 +357,7 @@ class MPPI:
         nominal, _, noise = self._perturb(knots, self._basis, self._sigma, self._plan, self._previous, self._min,
                                           self._max, self._rate, torch.empty_like(self._actions))
         costs, weights, _ = self._update(torch.zeros(c.samples, device=self.device, dtype=self.dtype), noise, nominal,
-                                         self._sigma_inv2, c.control_cost, c.lambda_, c.selection == "best")
+                                         self._sigma_inv2, c.control_cost, self._lambda, c.selection == "best")
         self._project(self._plan, self._previous, self._min, self._max, self._rate)
         # With the step's own buffers, aliased as in the step (a_{-1} is read and written): a call with
         # other aliasing would recompile at the first step. The buffers are put back afterwards.
@@ -358,6 +366,21 @@ class MPPI:
                        self._plan, self._previous)
         self._plan.copy_(saved[0])
         self._previous.copy_(saved[1])
+
+    def set_temperature(self, lambda_: float) -> None:
+        """The temperature ``lambda`` from the next step on (in place: compiled code and captured graphs
+        read the same tensor). A value ``MPPIConfig`` refuses is a ``ValueError`` and changes nothing."""
+        config = dataclasses.replace(self.config, lambda_=lambda_)
+        self._lambda.fill_(config.lambda_)
+        self.config = config
+
+    def set_cost(self, cost: Cost) -> None:
+        """Score with ``cost`` from the next step on; the captured CUDA graphs, which hold the old cost,
+        are dropped (captured again when the new cost is ``graph_ready``)."""
+        if not callable(getattr(cost, "prepare", None)) or not callable(cost):
+            raise ValueError("MPPI.set_cost: cost lacks prepare or __call__ (see the protocol in control/cost.py)")
+        self.cost = cost
+        self._graphs.clear()
 
     @property
     def plan(self) -> torch.Tensor:
@@ -484,7 +507,7 @@ class MPPI:
             if tuple(state_costs.shape) != (c.samples,):
                 raise ValueError(f"MPPI.step: cost returned shape {tuple(state_costs.shape)}, expected ({c.samples},)")
             costs, weights, plan = self._update(state_costs, noise, nominal, self._sigma_inv2, c.control_cost,
-                                                c.lambda_, c.selection == "best")
+                                                self._lambda, c.selection == "best")
             if iteration < c.iterations - 1:
                 self._plan.copy_(self._project(plan, self._previous, self._min, self._max, self._rate))
         # the projected plan, and in the controller's buffers the warm start of the next step: a_{-1} its

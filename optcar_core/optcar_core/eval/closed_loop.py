@@ -50,7 +50,7 @@ from ..control.dynamics import History
 from ..control.mppi import SELECTIONS, MPPIConfig
 from ..control.pwm import ActuationConfig, PwmController, plant_command
 from ..dynamics import dbm, plant
-from ..reference import LOW_TRACTION_AMPLITUDE, ROAD_AMPLITUDE, Path
+from ..reference import Path, figure8_amplitude
 from ..stack.builder import Controller, ControllerSpec, build_controller, dbm_params
 from ..stack.history import HistoryRing
 from ..state import PX, PY, VX, VY
@@ -126,7 +126,7 @@ class ClosedLoopRun:
 def _reference(cfg: ClosedLoopConfig, world: plant.TerrainPlant) -> Path:
     amplitude = cfg.amplitude
     if amplitude is None:
-        amplitude = ROAD_AMPLITUDE if world.terrain.name == "road" else LOW_TRACTION_AMPLITUDE
+        amplitude = figure8_amplitude(world.terrain.name)
     return Path.figure8(amplitude=amplitude)
 
 

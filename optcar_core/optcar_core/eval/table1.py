@@ -237,9 +237,9 @@ def _birdseye(runs: Mapping[tuple[str, str, float], np.ndarray], terrain: str, s
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..reference import LOW_TRACTION_AMPLITUDE, ROAD_AMPLITUDE, Path
+    from ..reference import Path, figure8_amplitude
 
-    ref = Path.figure8(amplitude=ROAD_AMPLITUDE if terrain == "road" else LOW_TRACTION_AMPLITUDE)
+    ref = Path.figure8(amplitude=figure8_amplitude(terrain))
     fig, ax = plt.subplots(figsize=(7, 4.5))
     ax.plot(ref.xy[:, 0], ref.xy[:, 1], "k--", lw=1, label="reference")
     for m in methods:

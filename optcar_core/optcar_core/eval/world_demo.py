@@ -19,7 +19,7 @@ import numpy as np
 from .. import metrics
 from ..control.pure_pursuit import PurePursuitConfig, pure_pursuit
 from ..dynamics import dbm, plant
-from ..reference import LOW_TRACTION_AMPLITUDE, ROAD_AMPLITUDE, Path
+from ..reference import Path, figure8_amplitude
 from ..state import PX, PY, VX, VY, yaw_of
 from ..summary import emit, format_table, progress
 
@@ -70,7 +70,7 @@ def drive(name: str, step: Callable[[np.ndarray, np.ndarray], np.ndarray], x0: n
 def run_demo(*, terrain: str, v_ref: float, seconds: float, amplitude: float | None = None) -> tuple[Path, list[DemoRun]]:
     world = plant.TerrainPlant(terrain=terrain, dt=DT)
     if amplitude is None:
-        amplitude = ROAD_AMPLITUDE if world.terrain.name == "road" else LOW_TRACTION_AMPLITUDE
+        amplitude = figure8_amplitude(world.terrain.name)
     path = Path.figure8(amplitude=amplitude)
     start = path.start_pose()
     params = world.dbm_params()

@@ -48,7 +48,7 @@ from typing import Any, Mapping, NamedTuple
 import torch
 
 from ..config import ConfigError, load_record
-from ..control.cost import TrackingCost, TrackingCostConfig
+from ..control.cost import LIVE_FIELDS, TrackingCost, TrackingCostConfig
 from ..control.dynamics import ATTENTION, DBMDynamics, FKDDynamics, History, IKDCommand
 from ..control.mppi import MPPI, MPPIConfig, MPPIResult
 from ..dynamics import dbm, plant
@@ -233,10 +233,36 @@ class Controller:
         return self._path
 
     def set_path(self, path: Path) -> None:
-        """Track ``path`` from now on: a new cost with the same settings. The MPPI plan is kept (a warm
-        start); the closest-point search starts afresh."""
-        self.mppi.cost = _tracking_cost(path, self.cost_config, self.spec, self.device, self.dtype)
+        """Track ``path`` from now on: a new cost with the current settings (live ones included). The MPPI
+        plan is kept (a warm start); the closest-point search starts afresh; captured graphs are dropped
+        (``MPPI.set_cost``)."""
+        self.mppi.set_cost(_tracking_cost(path, self.cost_config, self.spec, self.device, self.dtype))
         self._path = path
+
+    # --- live tuning ----------------------------------------------------------------------------------
+
+    def tune(self, *, lambda_: float | None = None, **cost: float) -> None:
+        """Change MPPI's temperature ``lambda_`` and the cost's live fields (``control.cost.LIVE_FIELDS``:
+        ``v_ref``, the weights, ``gamma``) from the next step on, in the device tensors that the compiled
+        code and the captured graph read: no rebuild, no recompilation, no recapture. The reset plan
+        ("cruise") follows ``v_ref``. Every value is checked before any is applied: a bad one is a
+        ``ValueError`` that changes nothing."""
+        other = sorted(set(cost) - set(LIVE_FIELDS))
+        if other:
+            raise ValueError(f"Controller.tune: cost field(s) {', '.join(other)} cannot change at run time "
+                             f"(live: {', '.join(LIVE_FIELDS)}, and lambda_)")
+        cost_config = dataclasses.replace(self.cost_config, **cost)  # the records' own checks, before
+        if lambda_ is not None:                                      # anything changes
+            dataclasses.replace(self.mppi.config, lambda_=lambda_)
+        if cost:
+            live = getattr(self.mppi.cost, "set_live", None)
+            if callable(live):  # a TrackingCost (before the first reference there is none)
+                live(**cost)
+            self.cost_config = cost_config
+            if self.spec.reset_plan == "cruise":
+                self._reset_nominal[:, 0].fill_(cost_config.v_ref)
+        if lambda_ is not None:
+            self.mppi.set_temperature(lambda_)
 
     # --- stepping -------------------------------------------------------------------------------------
 

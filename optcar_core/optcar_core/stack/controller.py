@@ -14,7 +14,12 @@ reference, and one rollout model:
 
 What is left here is the part of a control period around the controller: checking the history
 arrays, holding neutral, the one host sync, the rollouts and context for visualisation, the loop
-statistics, and the reference (the figure-8, or the points of a path topic).
+statistics, and the reference (the figure-8, laid at ``reference.origin`` and ``reference.yaw``; a
+CSV or YAML file, ``reference_file``; or the points of a path topic, in the odom frame ``frame_id``).
+
+Live tuning: ``tune`` changes ``LIVE_PARAMETERS`` (``cost.v_ref``, the cost weights, ``cost.gamma`` and
+``mppi.lambda_``) between steps, in the device tensors the captured step reads (``Controller.tune``); the
+runtime's ``config`` follows. Everything else needs a new runtime.
 
 Names used below: ``n`` history rows given to ``step`` (oldest first, ``actions[k]`` applied in
 ``states[k]``, the current state apart, as ``control.dynamics.History``); ``M`` the rows used
@@ -35,6 +40,7 @@ The reset plan (``reset_plan``, by default ``"cruise"``) is the builder's: ``sta
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 import os
@@ -47,19 +53,23 @@ import numpy as np
 import torch
 
 from ..config import ConfigError, read_yaml, record_from_mapping
-from ..control.cost import TrackingCostConfig
+from ..control.cost import LIVE_FIELDS, TrackingCostConfig
 from ..control.dynamics import History
 from ..control.mppi import MPPI, MPPIConfig
+from ..frames import ODOM_FRAME, check_frame
 from ..reference import DEFAULT_SAMPLES, FIGURE8_WIDTH, ROAD_AMPLITUDE, Path
+from ..reference_file import load_reference_file
 from ..state import STATE_DIM
 from .builder import RESET_PLANS, Controller, ControllerSpec, build_controller
 from .loop_stats import LoopStats
 
 __all__ = ["ReferenceConfig", "ControllerConfig", "Level", "ControlOutput", "ControllerRuntime",
-           "load_controller_config"]
+           "load_controller_config", "LIVE_PARAMETERS", "REFERENCE_KINDS"]
 
 ACTION_DIM = 2
-REFERENCE_KINDS = ("figure8", "topic")
+REFERENCE_KINDS = ("figure8", "topic", "file")
+# What changes at run time (ControllerRuntime.tune), by its dotted name (the node's parameter names).
+LIVE_PARAMETERS = tuple(f"cost.{name}" for name in LIVE_FIELDS) + ("mppi.lambda_",)
 # How the builder's errors name the fields: as this config's (the node's parameters).
 _NAMES = {name: f"ControllerConfig.{name}" for name in ("sysid", "device")}
 
@@ -74,14 +84,18 @@ def _integer(value: Any, low: int) -> bool:
 
 @dataclass(frozen=True)
 class ReferenceConfig:
-    """Where the reference comes from: the figure-8 (``Path.figure8``) or a path topic."""
+    """Where the reference comes from: the figure-8 (``Path.figure8``, moved to ``origin`` and turned by
+    ``yaw``), a CSV or YAML file (``reference_file``), or a path topic."""
 
-    kind: str = "figure8"             # "figure8", or "topic" (points arrive through set_reference_points)
-    amplitude: float = ROAD_AMPLITUDE  # figure-8 A (m); 15 on low-traction terrains
+    kind: str = "figure8"             # "figure8", "file" (``file``), or "topic" (points arrive through set_reference_points)
+    amplitude: float = ROAD_AMPLITUDE  # figure-8 A (m); reference.figure8_amplitude(terrain) gives the paper's per terrain
     width: float = FIGURE8_WIDTH      # figure-8 width factor w
     samples: int = DEFAULT_SAMPLES    # figure-8 vertices
     theta_start: float = 0.0          # figure-8 theta at s = 0
-    closed_tolerance: float = 0.5     # m: a topic path whose ends are this close is closed
+    origin: tuple[float, float] = (0.0, 0.0)  # m: the figure-8's centre in the odom frame
+    yaw: float = 0.0                  # rad: the figure-8's rotation about its centre (its long axis along x at 0)
+    file: str = ""                    # kind "file": a .csv or .yaml of x, y[, speed] (reference_file)
+    closed_tolerance: float = 0.5     # m: a topic or file path whose ends are this close is closed
 
     def __post_init__(self) -> None:
         if self.kind not in REFERENCE_KINDS:
@@ -95,6 +109,29 @@ class ReferenceConfig:
             raise ValueError(f"ReferenceConfig.theta_start must be a finite number, got {self.theta_start!r}")
         if not (_number(self.closed_tolerance) and self.closed_tolerance >= 0.0):
             raise ValueError(f"ReferenceConfig.closed_tolerance must be a number >= 0, got {self.closed_tolerance!r}")
+        if (not isinstance(self.origin, (tuple, list)) or len(self.origin) != 2
+                or not all(_number(v) for v in self.origin)):
+            raise ValueError(f"ReferenceConfig.origin must be two finite numbers [x, y] (m), got {self.origin!r}")
+        if not _number(self.yaw):
+            raise ValueError(f"ReferenceConfig.yaw must be a finite number (rad), got {self.yaw!r}")
+        if not isinstance(self.file, (str, os.PathLike)):
+            raise ValueError(f"ReferenceConfig.file must be a path, got {self.file!r}")
+        if (self.kind == "file") != bool(os.fspath(self.file)):
+            raise ValueError(f"ReferenceConfig.file must be set with kind 'file' and only then, got kind "
+                             f"{self.kind!r} and file {os.fspath(self.file)!r}")
+
+    def path(self, frame_id: str = "") -> Path | None:
+        """The reference path of kind "figure8" or "file" (in the odom frame ``frame_id``, which a file's
+        own ``frame_id`` must match); None for "topic". A bad file is a ``ValueError`` naming it."""
+        if self.kind == "figure8":
+            fig8 = Path.figure8(self.amplitude, self.width, self.samples, theta_start=self.theta_start)
+            if tuple(self.origin) == (0.0, 0.0) and self.yaw == 0.0:
+                return fig8
+            return fig8.transformed(tuple(self.origin), self.yaw)
+        if self.kind == "file":
+            return load_reference_file(os.fspath(self.file), closed_tolerance=self.closed_tolerance,
+                                       frame_id=frame_id)
+        return None
 
 
 @dataclass(frozen=True)
@@ -113,6 +150,7 @@ class ControllerConfig:
     bf16: bool = False                # run an FKD network under bf16 autocast (CUDA, or a CPU with bf16 units)
     reset_plan: str = "cruise"        # the plan after a reset: "cruise" ([v_ref, 0] throughout) or "zero"
     delay_steps: int = 0              # actuation transport delay (control steps) that DBM rollouts compensate
+    frame_id: str = ODOM_FRAME        # the odom frame: the reference, the plan and the rollouts are in it
     mppi: MPPIConfig = field(default_factory=MPPIConfig)
     cost: TrackingCostConfig = field(default_factory=TrackingCostConfig)  # horizon and dt follow mppi
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
@@ -140,6 +178,8 @@ class ControllerConfig:
         for name in ("compile", "bf16"):
             if not isinstance(getattr(self, name), bool):
                 fail(name, "must be true or false")
+        if not isinstance(self.frame_id, str) or not self.frame_id:
+            fail("frame_id", "must be a non-empty frame name")
         if self.reset_plan not in RESET_PLANS:
             fail("reset_plan", f"must be one of {', '.join(RESET_PLANS)}")
         for name, cls in (("mppi", MPPIConfig), ("cost", TrackingCostConfig), ("reference", ReferenceConfig)):
@@ -222,10 +262,7 @@ class ControllerRuntime:
         if not isinstance(config, ControllerConfig):
             raise ValueError(f"ControllerRuntime: config must be a ControllerConfig, got {type(config).__name__}")
         self.config = c = config
-        path = None
-        if c.reference.kind == "figure8":
-            r = c.reference
-            path = Path.figure8(r.amplitude, r.width, r.samples, theta_start=r.theta_start)
+        path = c.reference.path(c.frame_id)
         self.controller: Controller = build_controller(c.spec(), path, names=_NAMES)
         self.device, self.dtype = self.controller.device, self.controller.dtype
         self.model_name = self.controller.model_name
@@ -260,12 +297,15 @@ class ControllerRuntime:
         """The reference path in use (None before the first points of kind "topic")."""
         return self.controller.path
 
-    def set_reference_points(self, points: Any) -> None:
+    def set_reference_points(self, points: Any, *, frame_id: str | None = None) -> None:
         """Track the path through ``points (n, 2)`` (odom frame) from now on, whatever the reference kind.
 
         The path is closed when its ends meet within ``reference.closed_tolerance``. The MPPI plan is kept
-        (a warm start); the closest-point search starts afresh. Bad points raise ``ValueError``.
+        (a warm start); the closest-point search starts afresh. Bad points raise ``ValueError``; points in
+        a ``frame_id`` other than ``config.frame_id`` raise ``frames.FrameError`` naming both (no tf2).
         """
+        if frame_id is not None:
+            check_frame(frame_id, self.config.frame_id, "the reference path")
         pts = np.asarray(points, dtype=float)
         if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 2:
             raise ValueError(f"reference points must have shape (n >= 2, 2), got {pts.shape}")
@@ -273,6 +313,25 @@ class ControllerRuntime:
             raise ValueError("reference points must be finite")
         closed = pts.shape[0] >= 3 and float(np.hypot(*(pts[-1] - pts[0]))) <= self.config.reference.closed_tolerance
         self.controller.set_path(Path.from_points(pts, closed=closed))
+
+    # --- live tuning ----------------------------------------------------------------------------------
+
+    def tune(self, changes: Mapping[str, Any]) -> ControllerConfig:
+        """Apply ``changes`` (dotted name -> value, names in ``LIVE_PARAMETERS``) from the next step on,
+        without rebuilding the controller; returns the new config. A name that is not live, or a value the
+        records refuse, is a ``ValueError`` and changes nothing."""
+        frozen = sorted(set(changes) - set(LIVE_PARAMETERS))
+        if frozen:
+            raise ValueError(f"{', '.join(frozen)}: cannot change at run time (live: {', '.join(LIVE_PARAMETERS)})")
+        cost = {name[len("cost."):]: value for name, value in changes.items() if name.startswith("cost.")}
+        lambda_ = changes.get("mppi.lambda_")
+        c = self.config
+        config = dataclasses.replace(c, cost=dataclasses.replace(c.cost, **cost),
+                                     mppi=dataclasses.replace(c.mppi, lambda_=c.mppi.lambda_ if lambda_ is None
+                                                              else lambda_))
+        self.controller.tune(lambda_=lambda_, **cost)
+        self.config = config
+        return config
 
     # --- stepping -------------------------------------------------------------------------------------
 

@@ -36,7 +36,7 @@ from ..config import load_record, record_from_mapping
 from ..control.pwm import ActuationConfig, Pulses, plant_command
 from ..dynamics import dbm, plant
 from ..dynamics.terrain import load_terrain
-from ..reference import LOW_TRACTION_AMPLITUDE, ROAD_AMPLITUDE, Path, Pose2D
+from ..reference import Path, Pose2D, figure8_amplitude
 
 __all__ = ["MockVehicleConfig", "OdomOut", "MockVehicle", "load_mock_vehicle_config"]
 
@@ -125,8 +125,7 @@ class MockVehicle:
         self._rate = float(c.odom_rate_hz)
         h = 1.0 / self._rate
         terrain = load_terrain(c.terrain)
-        self.amplitude = c.amplitude if c.amplitude is not None else (
-            ROAD_AMPLITUDE if terrain.name == "road" else LOW_TRACTION_AMPLITUDE)
+        self.amplitude = c.amplitude if c.amplitude is not None else figure8_amplitude(terrain.name)
         self.start_pose: Pose2D = Path.figure8(amplitude=self.amplitude).start_pose()
         p = self.start_pose
         if c.plant == "dbm":

@@ -55,6 +55,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..frames import BASE_FRAME, ODOM_FRAME
 from ..geometry import quat_from_rotvec, quat_mul, quat_rotate, quat_slerp, yaw_from_quat
 from ..state import ANG_VEL, LIN_VEL, POS, QUAT, STATE_DIM
 
@@ -85,8 +86,8 @@ class IngestConfig:
     dt: float = 0.02                     # s: output grid period; grid times are integer multiples of dt
     max_age: float = 0.5                 # s: older than now - max_age is STALE; <= 0 disables
     quaternion_tolerance: float = 0.01   # | |q| - 1 | above this: dropped; within: normalised
-    frame_id: str = "odom"               # expected header.frame_id; "" accepts any
-    child_frame_id: str = "base_link"    # expected child_frame_id; "" accepts any
+    frame_id: str = ODOM_FRAME           # expected header.frame_id; "" accepts any
+    child_frame_id: str = BASE_FRAME     # expected child_frame_id; "" accepts any
     jump_distance: float = 0.5           # m: position step off the constant-velocity prediction
     jump_yaw: float = 0.5                # rad: yaw step off the constant-rate prediction
     clock_jump: float = 1.0              # s: at least this far behind the last accepted stamp: clock jump

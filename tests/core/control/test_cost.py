@@ -219,3 +219,45 @@ def test_compiled_search_compiles_at_construction_not_in_a_control_step():
         pose = (start.x + 0.1 * k, start.y, start.yaw, 3.0, 0.0, 0.0)
         cost.prepare(from_planar(*(torch.tensor(v) for v in pose)).float())
     assert counters["stats"]["unique_graphs"] == compiled
+
+
+# --------------------------------------------------------------------------- live tuning, path speeds
+
+
+def test_set_live_changes_the_cost_in_place_as_a_cost_built_with_the_new_values():
+    """v_ref, the weights and gamma change in the same device tensors (a compiled scorer or a captured
+    graph keeps reading them) and score as a cost built with them; another field is refused."""
+    traj = trajectory(dx=0.1, dy=0.2, yaw=0.05, vx=3.0)
+    cost = TrackingCost(LINE, config(), dtype=torch.float64)
+    buffers = (cost._v_ref, cost._offsets, cost._weights, cost._w)
+    new = dict(v_ref=3.0, w_p=0.5, w_psi=2.0, w_v=4.0, lateral_factor=10.0, gamma=0.9)
+    assert cost.set_live(**new) == config(**new) == cost.config
+    assert all(a is b for a, b in zip(buffers, (cost._v_ref, cost._offsets, cost._weights, cost._w)))
+    fresh = TrackingCost(LINE, config(**new), dtype=torch.float64)
+    zeros = torch.zeros(traj.shape[:-1] + (2,), dtype=torch.float64)
+    got = cost(traj, zeros, cost.prepare(state_at(0.0, 0.0)))
+    assert_allclose(got.numpy(), fresh(traj, zeros, fresh.prepare(state_at(0.0, 0.0))).numpy(), rtol=1e-12)
+    # by hand, on the reference at 3 m/s: the trajectory at 2 m/s spacing lags 0.02 m per step behind the
+    # 3 m/s reference... so compare only the speed term: vx = v_ref costs no speed error
+    assert_allclose(cost.terms(traj, cost.prepare(state_at(0.0, 0.0))).e_speed.numpy(), 0.0, atol=1e-12)
+    with pytest.raises(ValueError, match="horizon cannot change at run time"):
+        cost.set_live(horizon=10)
+    with pytest.raises(ValueError, match="v_ref must be a finite number >= 0"):
+        cost.set_live(v_ref=-1.0)
+    assert cost.config == config(**new)
+
+
+def test_a_path_with_speeds_sets_the_reference_speed_and_its_advance():
+    # a 100 m line whose speed rises linearly from 2 m/s at s = 0 to 12 m/s at s = 100: v(s) = 2 + 0.1 s.
+    # From s0 = 0 the reference advances at v(s0) = 2 m/s: s_t = 0.04 t, and step t compares with
+    # v(s_t) = 2 + 0.004 t (v_ref = 5 of the config is not used).
+    line = Path.from_points(np.array([[0.0, 0.0], [100.0, 0.0]]), speed=np.array([2.0, 12.0]))
+    cost = TrackingCost(line, config(v_ref=5.0), dtype=torch.float64)
+    ctx = cost.prepare(state_at(0.0, 0.0))
+    t = np.arange(1, N + 1)
+    assert_allclose(ctx.points[:, 0].numpy(), 0.04 * t, rtol=1e-12)
+    assert_allclose(ctx.speeds.numpy(), 2.0 + 0.004 * t, rtol=1e-12)
+    # on the reference points at exactly those speeds: no cost at all
+    traj = trajectory()
+    traj[0, :, 7] = torch.tensor(2.0 + 0.004 * t)
+    assert_allclose(cost(traj, torch.zeros(1, N, 2, dtype=torch.float64), ctx).numpy(), [0.0], atol=1e-12)

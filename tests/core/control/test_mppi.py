@@ -516,3 +516,56 @@ def test_compiled_steps_trace_nothing_after_construction():
     for _ in range(3):
         mppi.step(torch.zeros(13))
     assert counters["stats"]["unique_graphs"] == compiled
+
+
+# --------------------------------------------------------------------------- live tuning
+
+
+def test_set_temperature_is_live_and_equals_a_controller_built_with_it():
+    """After set_temperature(0.05) the step is the step of a controller built with lambda = 0.05 (same
+    seed, same samples), and the config follows; a bad value changes nothing."""
+    tuned, fresh = controller(free_config(samples=64, lambda_=1.0)), controller(free_config(samples=64, lambda_=0.05))
+    buffer = tuned._lambda
+    tuned.set_temperature(0.05)
+    assert tuned._lambda is buffer and tuned._lambda.item() == 0.05 and tuned.config.lambda_ == 0.05
+    a, b = tuned.step(ZERO), fresh.step(ZERO)
+    assert_allclose(a.weights.numpy(), b.weights.numpy(), rtol=1e-12, atol=1e-300)
+    assert_allclose(a.plan.numpy(), b.plan.numpy(), rtol=1e-12)
+    with pytest.raises(ValueError, match="lambda_ must be a positive finite number"):
+        tuned.set_temperature(-1.0)
+    assert tuned._lambda.item() == 0.05 and tuned.config.lambda_ == 0.05
+
+
+def test_compiled_steps_trace_nothing_after_a_temperature_change():
+    """lambda is a tensor input of the compiled update, not a constant: changing it recompiles nothing."""
+    from torch._dynamo.utils import counters
+
+    mppi = MPPI(MPPIConfig(samples=16, horizon=8, compile=True), Integrator(0.1), ToTarget((1.0, 0.5)))
+    mppi.step(torch.zeros(13))
+    compiled = counters["stats"]["unique_graphs"]
+    for lam in (0.5, 0.01, 2.0):
+        mppi.set_temperature(lam)
+        mppi.step(torch.zeros(13))
+    assert counters["stats"]["unique_graphs"] == compiled
+
+
+@CUDA
+def test_a_captured_graph_reads_the_live_temperature_and_cost_weights():
+    """The replayed graph sees set_temperature and TrackingCost.set_live without a recapture: it matches
+    an eager controller built with the new values. set_cost drops the graphs (they hold the old cost)."""
+    graphed, state = figure8_controller("cuda", cuda_graph=True)
+    history = (state.expand(40, -1).clone(), torch.tensor([[3.0, 0.0]], device="cuda").expand(40, -1).clone())
+    graphed.capture(state, history)
+    graph = graphed._graphs[(40, 13)]
+    graphed.set_temperature(0.02)
+    graphed.cost.set_live(v_ref=5.0, w_v=2.0, lateral_factor=10.0)
+    eager, _ = figure8_controller("cuda", lambda_=0.02)
+    eager.cost.set_live(v_ref=5.0, w_v=2.0, lateral_factor=10.0)
+    for _ in range(3):
+        a, b = eager.step(state, history), graphed.step(state, history)
+        assert_allclose(b.action.cpu(), a.action.cpu(), atol=1e-5)
+        assert_allclose(b.plan.cpu(), a.plan.cpu(), atol=1e-5)
+        state = a.nominal_trajectory[0].clone()
+    assert graphed._graphs[(40, 13)] is graph  # replayed, not recaptured
+    graphed.set_cost(graphed.cost)
+    assert graphed._graphs == {}

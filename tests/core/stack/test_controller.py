@@ -316,3 +316,79 @@ def test_closed_loop_with_the_mock_vehicle_through_the_pwm_chain():
     assert rt.stats.count == 40 and rt.errors == 0
     # 0.8 s after the start the car rolls forward up the start heading and stays near the curve
     assert state[VX] > 0.3 and state[PY] > 0.05 and abs(state[PX] - START.x) < 0.2
+
+
+# --- frames, references from a file, the laid figure-8 ------------------------------------------------
+
+
+def test_a_reference_path_in_another_frame_is_refused_naming_both_frames():
+    from optcar_core.frames import FrameError
+
+    rt = ControllerRuntime(config(reference=ReferenceConfig(kind="topic"), frame_id="world"))
+    line = np.stack([np.zeros(5), np.linspace(0.0, 4.0, 5)], -1)
+    with pytest.raises(FrameError, match=r"frame 'odom', but the stack's odom frame is 'world'"):
+        rt.set_reference_points(line, frame_id="odom")
+    assert rt.path is None
+    rt.set_reference_points(line, frame_id="world")
+    assert rt.path is not None
+
+
+def test_kind_file_drives_along_the_file_and_a_bad_file_is_named(tmp_path):
+    # a straight 20 m line up the start heading from the car, at 3 m/s
+    ref = tmp_path / "line.csv"
+    ref.write_text("x,y,speed\n" + "".join(f"{START.x},{y},3.0\n" for y in range(0, 21, 2)))
+    rt = ControllerRuntime(config(reference=ReferenceConfig(kind="file", file=str(ref))))
+    assert not rt.path.closed and rt.path.length == pytest.approx(20.0) and np.all(rt.path.speed == 3.0)
+    out = rt.step(**history(250))
+    assert out.level is Level.OK and out.action[0] > 0.0 and out.plan[-1, PY] > 0.0
+    with pytest.raises(ValueError, match=r"ReferenceConfig.file must be set with kind 'file'"):
+        ReferenceConfig(kind="file")
+    with pytest.raises(ValueError, match=r"nosuch\.csv: cannot read the reference file"):
+        ControllerRuntime(config(reference=ReferenceConfig(kind="file", file=str(tmp_path / "nosuch.csv"))))
+
+
+def test_the_figure8_is_laid_at_its_origin_and_yaw():
+    # turned by pi and moved to (20, 10): the start (A, 0) heading +pi/2 becomes (20 - A, 10) heading -pi/2
+    rt = ControllerRuntime(config(reference=ReferenceConfig(origin=(20.0, 10.0), yaw=math.pi)))
+    start = rt.path.start_pose()
+    assert (start.x, start.y) == (pytest.approx(20.0 - 8.3), pytest.approx(10.0))
+    assert start.yaw == pytest.approx(-math.pi / 2)
+    car = at_rest(start.x, start.y, start.yaw)
+    out = rt.step(**history(250, car))
+    assert out.level is Level.OK and out.action[0] > 0.0 and out.plan[-1, PY] < 10.0  # heading -y
+    with pytest.raises(ValueError, match="ReferenceConfig.origin must be two finite numbers"):
+        ReferenceConfig(origin=(0.0, math.inf))
+
+
+# --- live tuning ------------------------------------------------------------------------------------
+
+
+def test_a_tuned_v_ref_changes_the_plan_without_rebuilding_the_controller():
+    """tune() writes the device tensors of the running MPPI and cost: the same objects plan faster after
+    cost.v_ref 2 -> 6, and match a runtime built with v_ref = 6 (same seed and samples); the reset plan
+    follows v_ref."""
+    rt, fresh = ControllerRuntime(config()), ControllerRuntime(config(cost=TrackingCostConfig(v_ref=6.0)))
+    mppi, cost = rt.mppi, rt.mppi.cost
+    before = rt.step(**history(250))
+    assert rt.tune({"cost.v_ref": 6.0, "mppi.lambda_": 0.1}).cost.v_ref == 6.0
+    rt.reset()
+    assert rt.mppi is mppi and rt.mppi.cost is cost and cost.config.v_ref == 6.0
+    assert_allclose(rt.mppi.plan[:, 0].numpy(), 6.0)  # the cruise reset plan follows v_ref
+    after, expected = rt.step(**history(250)), fresh.step(**history(250))
+    assert_allclose(after.action, expected.action, rtol=1e-6)
+    assert_allclose(after.plan, expected.plan, rtol=1e-5, atol=1e-6)
+    assert not np.allclose(after.plan, before.plan)  # the change reached the plan
+    # along the plan the speed target is 6 m/s, not 2: the plan ends faster
+    assert np.hypot(after.plan[-1, 7], after.plan[-1, 8]) > np.hypot(before.plan[-1, 7], before.plan[-1, 8])
+
+
+def test_tune_refuses_what_is_not_live_and_bad_values_without_changing_anything():
+    rt = ControllerRuntime(config())
+    with pytest.raises(ValueError, match=r"mppi.samples: cannot change at run time \(live: cost.v_ref"):
+        rt.tune({"mppi.samples": 64})
+    with pytest.raises(ValueError, match="TrackingCostConfig.gamma must be in"):
+        rt.tune({"cost.v_ref": 3.0, "cost.gamma": 1.5})
+    with pytest.raises(ValueError, match="MPPIConfig.lambda_ must be a positive finite number"):
+        rt.tune({"cost.v_ref": 3.0, "mppi.lambda_": 0.0})
+    assert rt.config.cost.v_ref == 2.0 and rt.mppi.cost.config.v_ref == 2.0 and rt.mppi.config.lambda_ == 0.1
+    assert rt.mppi.cost._v_ref.item() == 2.0
