@@ -3,6 +3,8 @@
 # Every key is a declared parameter; an unknown key or a value out of range stops the node at start-up.
 /**:
   ros__parameters:
+    frame_id: odom              # the localiser's odom frame: ingest expects it, the reference, ~/plan and
+    child_frame_id: base_link   # ~/rollouts are in it; the car's body frame. No tf2 here: data in another frame is refused
     actuation:                  # calibrate with docs/deployment.md; both maps are hard-clamped to [min_us, max_us]
       esc:
         pulses: {neutral_us: 1500.0, min_us: 1000.0, max_us: 2000.0}
@@ -18,8 +20,6 @@
 odom_ingest:
   ros__parameters:
     odom_topic: /odom           # SuperOdometry's output
-    frame_id: odom
-    child_frame_id: base_link
     max_age: 0.2
     max_future: 0.05            # s: a stamp further ahead of the node clock is refused
     jump_distance: 0.5
@@ -44,8 +44,10 @@ mppi_controller:
       plan_rollout: false       # ~/plan shows the nominal sample: one rollout a step fewer
       selection: weighted       # the new plan: the cost-weighted mean of the samples, or best (the lowest-cost one)
     # compile, bf16 and mppi.cuda_graph turn on the GPU's fast paths (docs/deployment.md, "The GPU's fast paths")
-    cost: {v_ref: 4.0}
-    reference: {kind: figure8, amplitude: 8.3}
+    cost: {v_ref: 4.0}          # live: cost.v_ref, the weights and mppi.lambda_ take `ros2 param set` while driving
+    # figure8 centred at origin [m] and turned by yaw [rad] in the odom frame (the localiser's origin is
+    # rarely the field's centre); or kind: file with file: PATH (.csv x,y[,speed] or .yaml); or kind: topic
+    reference: {kind: figure8, amplitude: 8.3, origin: [0.0, 0.0], yaw: 0.0}
     output_timeout: 0.5         # s without pwm_output's heartbeat (/optcar/output): ERROR, neutral commands
 
 pwm_output:

@@ -13,14 +13,19 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
 from .params import ParameterError
 from .params_files import ParamsFileError, check_files, params_files_in
 
-__all__ = ["STACK_QOS", "SENSOR_QOS", "ODOM_QOS", "ThreadedReader", "Diagnostics", "params_files_ok", "run_nodes"]
+__all__ = ["STACK_QOS", "REFERENCE_QOS", "SENSOR_QOS", "ODOM_QOS", "ThreadedReader", "Diagnostics", "params_files_ok", "run_nodes"]
 
 STACK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+# References (/optcar/reference, mppi_controller's ~/reference): latched, so that a path published once,
+# before its subscriber started, still arrives. A transient-local reader matches only transient-local
+# writers; a transient-local writer serves volatile readers too (the recorder's, a plain echo).
+REFERENCE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
 SENSOR_QOS = qos_profile_sensor_data
 # /odom: sensor-data QoS (best effort, as odometry sources publish it) with room for bursts: the
 # sensor-data depth of 5 lost real samples to a 1 kHz flood from a second publisher

@@ -1,10 +1,25 @@
 """mppi_controller: MPPI at 50 Hz over the history, publishing the command and what it predicted.
 
 Subscribes ``/optcar/history`` (std_msgs/Float32MultiArray) and, with ``reference.kind: topic``,
-``/optcar/reference`` (nav_msgs/Path). Publishes ``/optcar/cmd`` (sensor_msgs/JointState, stamped
+``/optcar/reference`` (nav_msgs/Path, transient-local: a path published once, before the controller
+started, still arrives). Publishes ``/optcar/cmd`` (sensor_msgs/JointState, stamped
 with the state it was planned from), ``~/plan`` (nav_msgs/Path), ``~/rollouts``
-(visualization_msgs/MarkerArray, only while subscribed), ``~/context`` (std_msgs/Float32MultiArray)
-and ``/diagnostics`` (loop time p50/p99, deadline misses, errors).
+(visualization_msgs/MarkerArray, only while subscribed), ``~/reference`` (nav_msgs/Path, latched:
+transient-local, the reference in use, again whenever it changes), ``~/context``
+(std_msgs/Float32MultiArray) and ``/diagnostics`` (loop time p50/p99, deadline misses, errors).
+
+Frames: the reference, ``~/plan`` and ``~/rollouts`` are in the odom frame ``frame_id``. A path on
+``/optcar/reference`` in another frame is refused (ERROR diagnostic and log, naming both frames): there
+is no tf2 in this project's pip install to transform it (docs/deployment.md).
+
+The reference: ``reference.kind`` ``figure8`` (at ``reference.origin``, turned by ``reference.yaw``),
+``file`` (``reference.file``, a CSV or YAML of x, y and optional speed) or ``topic``.
+
+Live tuning: ``cost.v_ref``, the cost weights (``cost.w_p``, ``cost.w_psi``, ``cost.w_v``,
+``cost.lateral_factor``, ``cost.gamma``) and ``mppi.lambda_`` change at run time (``ros2 param set``):
+the on-set callback checks the range and the record, and the post-set callback applies them to the
+running controller (``ControllerRuntime.tune``: device tensors that the compiled or graph-captured step
+reads, so nothing is rebuilt). Every other parameter is read-only: it shapes what was built at start-up.
 
 It watches the output stage: ``pwm_output``'s heartbeat on ``/optcar/output``
 (``optcar_core.stack.output_monitor``). Until the first one arrives the status is WARN; once heartbeats
@@ -24,6 +39,7 @@ neutral with an error diagnostic (never a crash) when the model throws or return
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from nav_msgs.msg import Path as PathMsg
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
@@ -33,11 +49,12 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray
 from visualization_msgs.msg import MarkerArray
 
-from optcar_core.stack.controller import ControllerConfig, ControllerRuntime
+from optcar_core.control.cost import V_REF_MAX
+from optcar_core.stack.controller import LIVE_PARAMETERS, REFERENCE_KINDS, ControllerConfig, ControllerRuntime
 from optcar_core.stack.history import unpack
 from optcar_core.stack.output_monitor import OutputMonitor, OutputState
 
-from .common import STACK_QOS, Diagnostics, run_nodes
+from .common import REFERENCE_QOS, STACK_QOS, Diagnostics, run_nodes
 from .convert import (ConversionError, command_to_message, message_to_history, message_to_points, path_to_message,
                       rollouts_to_markers, vector_to_message)
 from .params import SIZE_LIMITS, ParameterError, check_unknown, declare_record, declare_values
@@ -49,9 +66,10 @@ RANGES = {
     "rollout_markers": (0, 1000), "mppi.samples": (2, SIZE_LIMITS["samples"]),
     "mppi.horizon": (1, SIZE_LIMITS["horizon"]), "mppi.dt": (0.001, 1.0), "mppi.lambda_": (1e-9, 1e9),
     "mppi.knot_spacing": (1, 1000), "mppi.control_cost": (0.0, 1e6), "mppi.iterations": (1, 100),
-    "mppi.seed": (0, 2**31 - 1), "cost.v_ref": (0.0, 20.0), "cost.gamma": (1e-6, 1.0), "cost.w_p": (0.0, 1e6),
+    "mppi.seed": (0, 2**31 - 1), "cost.v_ref": (0.0, V_REF_MAX), "cost.gamma": (1e-6, 1.0), "cost.w_p": (0.0, 1e6),
     "cost.w_psi": (0.0, 1e6), "cost.w_v": (0.0, 1e6), "cost.lateral_factor": (0.0, 1e6),
     "cost.search_window": (0.01, 1000.0), "reference.amplitude": (0.1, 1000.0), "delay_steps": (0, 50),
+    "reference.yaw": (-2.0 * math.pi, 2.0 * math.pi),
 }
 DESCRIPTIONS = {
     "model": "'default' (the shipped OptCar FT-RS, else dbm), 'dbm', a shipped checkpoint name or a .pt path",
@@ -67,9 +85,21 @@ DESCRIPTIONS = {
     "mppi.samples": "K: sampled action sequences (K x N at most SIZE_LIMITS' sample_steps: memory)",
     "mppi.horizon": "N: horizon steps",
     "mppi.selection": "the new plan: 'weighted' (cost-weighted mean of the samples) or 'best' (lowest-cost sample)",
-    "cost.v_ref": "reference speed [m/s]",
-    "reference.kind": "'figure8' or 'topic' (/optcar/reference)",
-    "reference.amplitude": "figure-8 amplitude A [m]",
+    "cost.v_ref": "reference speed [m/s] (live; a reference file's own speeds take its place)",
+    "cost.w_p": "position error weight (live)",
+    "cost.w_psi": "heading error weight [1/rad^2] (live)",
+    "cost.w_v": "speed error weight [s^2/m^2] (live)",
+    "cost.lateral_factor": "lateral error weight, times w_p (live)",
+    "cost.gamma": "per-step discount (live)",
+    "mppi.lambda_": "MPPI temperature, in units of the cost (live)",
+    "frame_id": "the odom frame: the reference, ~/plan and ~/rollouts are in it; a /optcar/reference path in "
+                "another frame is refused (no tf2)",
+    "reference.kind": f"{', '.join(repr(k) for k in REFERENCE_KINDS)}: the figure-8, reference.file, or "
+                      "/optcar/reference (nav_msgs/Path)",
+    "reference.amplitude": "figure-8 amplitude A [m] (optcar_core.reference.figure8_amplitude gives the paper's)",
+    "reference.origin": "figure-8 centre [x, y] in the odom frame [m]",
+    "reference.yaw": "figure-8 rotation about its centre [rad]",
+    "reference.file": "kind 'file': a .csv (header x,y[,speed]) or .yaml (points: [{x, y, speed}]) path",
 }
 
 
@@ -97,7 +127,8 @@ class MppiControllerNode(Node):
             "output_timeout": (0.5, "[s, steady clock] no heartbeat from the output stage (/optcar/output) for "
                                     "this long, after one came: ERROR and neutral commands; 0 turns the watch off"),
         }, ranges={"max_history_age": (0.0, 60.0), "diagnostics_every": (1, 100000), "output_timeout": (0.0, 60.0)})
-        self.params = declare_record(self, ControllerConfig, descriptions=DESCRIPTIONS, ranges=RANGES)
+        self.params = declare_record(self, ControllerConfig, descriptions=DESCRIPTIONS, ranges=RANGES,
+                                     live=LIVE_PARAMETERS)
         check_unknown(self)
         self.trigger = self.get_parameter("trigger").value
         if self.trigger not in ("timer", "history"):
@@ -113,17 +144,19 @@ class MppiControllerNode(Node):
         self.runtime = ControllerRuntime(self.config)
         self.runtime.warm_up()
         self.add_on_set_parameters_callback(self.params.validate)
+        self.add_post_set_parameters_callback(self.on_parameters_set)
 
         self.group = MutuallyExclusiveCallbackGroup()
         self.cmd_pub = self.create_publisher(JointState, "/optcar/cmd", STACK_QOS)
         self.plan_pub = self.create_publisher(PathMsg, "~/plan", STACK_QOS)
         self.rollouts_pub = self.create_publisher(MarkerArray, "~/rollouts", STACK_QOS)
         self.context_pub = self.create_publisher(Float32MultiArray, "~/context", STACK_QOS)
+        self.reference_pub = self.create_publisher(PathMsg, "~/reference", REFERENCE_QOS)
         self.diagnostics = Diagnostics(self)
         self.create_subscription(Float32MultiArray, "/optcar/history", self.on_history, STACK_QOS,
                                  callback_group=self.group)
         if self.config.reference.kind == "topic":
-            self.create_subscription(PathMsg, "/optcar/reference", self.on_reference, STACK_QOS,
+            self.create_subscription(PathMsg, "/optcar/reference", self.on_reference, REFERENCE_QOS,
                                      callback_group=self.group)
         if self.trigger == "timer":
             self.create_timer(self.config.period, self.control_step, callback_group=self.group)
@@ -137,6 +170,7 @@ class MppiControllerNode(Node):
         self.steps = 0
         self.history_valid = False
         self._level = None
+        self.publish_reference()
         self.get_logger().info(f"controller ready: {self.runtime.model_name}, K = {self.config.mppi.samples}, "
                                f"N = {self.config.mppi.horizon}, trigger {self.trigger}")
 
@@ -152,9 +186,27 @@ class MppiControllerNode(Node):
 
     def on_reference(self, msg: PathMsg) -> None:
         try:
-            self.runtime.set_reference_points(message_to_points(msg))
-        except (ConversionError, ValueError) as exc:
+            self.runtime.set_reference_points(message_to_points(msg), frame_id=msg.header.frame_id)
+        except (ConversionError, ValueError) as exc:  # frames.FrameError included
+            self.get_logger().error(f"/optcar/reference refused: {exc}", throttle_duration_sec=1.0)
             self.diagnostics.publish("ERROR", f"reference refused: {exc}", self._values())
+            return
+        self.publish_reference()
+
+    def publish_reference(self) -> None:
+        """The reference in use on ``~/reference`` (latched), in the odom frame; nothing before the first
+        path of kind "topic"."""
+        path = self.runtime.path
+        if path is not None:
+            self.reference_pub.publish(path_to_message(self.get_clock().now().to_msg(), path.xy,
+                                                       frame_id=self.config.frame_id))
+
+    def on_parameters_set(self, params) -> None:
+        """Post-set: apply the live parameters that the on-set callback accepted to the running controller."""
+        changes = {p.name: p.value for p in params if p.name in LIVE_PARAMETERS}
+        if changes:
+            self.config = self.runtime.tune(changes)
+            self.get_logger().info("live: " + ", ".join(f"{k} = {v}" for k, v in sorted(changes.items())))
 
     def check_output(self) -> None:
         """Steady timer: report a change of the output stage's state at once, not at the next step
@@ -190,9 +242,9 @@ class MppiControllerNode(Node):
                                 want_rollouts=want_rollouts)
         self.cmd_pub.publish(command_to_message(stamp, out.action))
         if out.plan is not None:
-            self.plan_pub.publish(path_to_message(stamp, out.plan))
+            self.plan_pub.publish(path_to_message(stamp, out.plan, frame_id=self.config.frame_id))
         if out.rollouts is not None:
-            self.rollouts_pub.publish(rollouts_to_markers(stamp, out.rollouts))
+            self.rollouts_pub.publish(rollouts_to_markers(stamp, out.rollouts, frame_id=self.config.frame_id))
         if out.context is not None:
             self.context_pub.publish(vector_to_message(out.context))
         level, message = out.level.name, out.message

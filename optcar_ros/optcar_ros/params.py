@@ -11,7 +11,13 @@ with a message that names the parameter (``ParameterError``); at run time the no
 ROS parameters have no null, so an optional field is declared with a sentinel: ``-1`` for an optional
 integer and ``0.0`` for an optional positive float both mean "None" (the description says so).
 A parameter in the parameters file that no node declares is an error too: a typo must not pass
-silently.
+silently; the error names the closest declared parameter ("did you mean").
+
+A float parameter also takes an integer (``v_ref: 4``, ``origin: [0, 2]``): YAML and the command line
+type ``4`` as an integer, and ROS would refuse it for a double. The integer override is converted to a
+double before the parameter is declared, and a run-time set (``ros2 param set ... cost.v_ref 4``) is
+converted by a pre-set callback; only exactly representable integers (``|n| <= 2**53``) are converted,
+and never a bool. Integer parameters stay integers: ``4.0`` for ``mppi.samples`` is refused.
 """
 
 from __future__ import annotations
@@ -27,7 +33,8 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-__all__ = ["ParameterError", "SIZE_LIMITS", "RecordParameters", "declare_record", "read_record", "declare_values", "check_unknown"]
+__all__ = ["ParameterError", "SIZE_LIMITS", "SHARED", "RecordParameters", "declare_record", "read_record",
+           "declare_values", "check_unknown", "did_you_mean", "as_double"]
 
 _NONE_INT = -1
 _NONE_FLOAT = 0.0
@@ -37,6 +44,12 @@ _NONE_FLOAT = 0.0
 # exhausts the memory of a Jetson or of this machine (mppi.samples = 1,000,000 did). ``sample_steps``
 # bounds K x N, the size of one step's rollouts.
 SIZE_LIMITS = {"samples": 65_536, "horizon": 500, "history": 5_000, "sample_steps": 2**21}
+
+# Parameters that a parameters file may give every node (``/**``): checked only by the nodes that declare
+# parameters under the prefix. The actuation maps, and the frames (odom_ingest, mppi_controller and
+# mock_vehicle declare frame_id; odom_ingest and mock_vehicle child_frame_id).
+SHARED = ("actuation.", "frame_id", "child_frame_id")
+_EXACT_INT = 2**53  # integers a double holds exactly
 
 
 class ParameterError(ValueError):
@@ -142,7 +155,36 @@ def _nest(flat: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+def as_double(parameter: Parameter) -> Parameter:
+    """``parameter`` as a double (array) when it is an integer (array) that a double holds exactly;
+    otherwise unchanged (the type check then refuses what is wrong)."""
+    t = parameter.type_
+    if t == Parameter.Type.INTEGER and abs(parameter.value) <= _EXACT_INT:
+        return Parameter(parameter.name, Parameter.Type.DOUBLE, float(parameter.value))
+    if t == Parameter.Type.INTEGER_ARRAY and all(abs(v) <= _EXACT_INT for v in parameter.value):
+        return Parameter(parameter.name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in parameter.value])
+    return parameter
+
+
+def _accept_integers(node: Node, name: str, descriptor: ParameterDescriptor) -> None:
+    """Let the float parameter ``name`` take an integer: convert its override now, and install (once per
+    node) the pre-set callback that converts run-time sets."""
+    if descriptor.type not in (ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_DOUBLE_ARRAY):
+        return
+    overrides = getattr(node, "_parameter_overrides", None)
+    if overrides is not None and name in overrides:
+        overrides[name] = as_double(overrides[name])
+    floats = getattr(node, "_optcar_float_parameters", None)
+    if floats is None:
+        floats = set()
+        node._optcar_float_parameters = floats
+        node.add_pre_set_parameters_callback(
+            lambda params: [as_double(p) if p.name in floats else p for p in params])
+    floats.add(name)
+
+
 def _declare(node: Node, name: str, value: Any, descriptor: ParameterDescriptor) -> None:
+    _accept_integers(node, name, descriptor)
     try:
         node.declare_parameter(name, value, descriptor)
     except (InvalidParameterValueException, InvalidParameterTypeException, ParameterException) as exc:
@@ -234,8 +276,9 @@ def declare_values(node: Node, values: Mapping[str, tuple[Any, str]], *,
         _declare(node, name, _ros_value(field), _descriptor(field, text, ranges, name not in live))
 
 
-def check_unknown(node: Node, *, shared: tuple[str, ...] = ("actuation.",)) -> None:
-    """Refuse parameters given to the node (parameters file, command line) that it does not declare.
+def check_unknown(node: Node, *, shared: tuple[str, ...] = SHARED) -> None:
+    """Refuse parameters given to the node (parameters file, command line) that it does not declare,
+    each with the closest declared name ("did you mean"), not the list of every name.
 
     Parameters under a ``shared`` prefix (given to every node with ``/**`` in a parameters file) are
     only checked by the nodes that declare parameters under that prefix.
@@ -245,8 +288,20 @@ def check_unknown(node: Node, *, shared: tuple[str, ...] = ("actuation.",)) -> N
     unknown = sorted(n for n in overrides if not node.has_parameter(n)
                      and not any(n.startswith(p) and not any(d.startswith(p) for d in declared) for p in shared))
     if unknown:
-        hints = [f"'{n}': did you mean '{close[0]}'?" for n in unknown
-                 if (close := difflib.get_close_matches(n, declared, n=1, cutoff=0.6))]
-        raise ParameterError(f"node '{node.get_name()}': unknown parameter(s) {', '.join(unknown)}"
-                             + (f" ({'; '.join(hints)})" if hints else "")
-                             + f" (declared: {', '.join(sorted(declared))})")
+        raise ParameterError(f"node '{node.get_name()}': unknown parameter(s) {', '.join(unknown)} ("
+                             + "; ".join(f"'{n}'{did_you_mean(n, declared)}" for n in unknown) + ")")
+
+
+def did_you_mean(name: str, names: Iterable[str]) -> str:
+    """``": did you mean 'x'?"`` for the closest of ``names`` (difflib), else a pointer to where the
+    parameters are listed. The last dotted part is matched too, so that a misspelled leaf in the right
+    record (``cost.vref``) and a right leaf in the wrong record (``mppi.v_ref``) both find theirs."""
+    names = list(names)
+    close = difflib.get_close_matches(name, names, n=1, cutoff=0.6)
+    if not close:
+        leaf = name.rsplit(".", 1)[-1]
+        leaves = {n.rsplit(".", 1)[-1]: n for n in names}
+        close = [leaves[m] for m in difflib.get_close_matches(leaf, list(leaves), n=1, cutoff=0.75)]
+    if close:
+        return f": did you mean '{close[0]}'?"
+    return ": no declared parameter is close (the node's parameters and their descriptions: optcar_ros/config/*.yaml)"

@@ -76,6 +76,14 @@ def _kind(value: Any) -> str:
     return "string"
 
 
+def _as_written(first: Any, value: Any) -> str:
+    """`` (4.0, not 4)`` where an integer overrides a double: a node takes an integer for a float parameter,
+    but rcl drops a layered override that changes the type before any node sees it."""
+    if _kind(first) == "double" and _kind(value) == "integer":
+        return f" ({float(value)!r}, not {value!r})"
+    return ""
+
+
 def _flatten(block: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, value in block.items():
@@ -157,7 +165,7 @@ def check_files(paths: Sequence[str | Path]) -> None:
                             str(path), f"section '{section}', parameter '{name}': {_kind(value)} {value!r} here but "
                                        f"{_kind(first)} {first!r} in {first_file}; ROS keeps the earlier file's "
                                        f"value when a later one changes the type, so this override would be lost: "
-                                       f"give it as {_kind(first)}"))
+                                       f"give it as {_kind(first)}{_as_written(first, value)}"))
                         continue
                 else:
                     # a scalar in one file and a block of the same name in another: one of them is lost

@@ -45,7 +45,7 @@ from .common import run_nodes
 from .params import ParameterError, check_unknown, declare_values
 from .recorder import _message_class
 
-__all__ = ["BagPlayerNode", "LINGER", "NEVER_REPLAYED", "TICK", "main"]
+__all__ = ["BagPlayerNode", "LATCHED_TOPICS", "LINGER", "NEVER_REPLAYED", "TICK", "main"]
 
 NEVER_REPLAYED = ("/clock", "/rosout", "/parameter_events")
 TICK = 0.002  # s, steady timer period: the timing resolution of playback
@@ -53,6 +53,26 @@ LINGER = 0.5  # s, wall: after the last message, before the node reports finishe
 _NS = 1_000_000_000
 _QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
                   durability=DurabilityPolicy.VOLATILE)
+# A topic whose recorded publishers were all latched (transient-local: /optcar/reference, the controller's
+# ~/reference) is played latched too: a transient-local subscriber would not match a volatile player.
+# Depth 1, as its publishers: a late subscriber gets the newest message, not the history.
+_LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Played latched even from a bag that recorded no QoS (the controller subscribes it transient-local).
+LATCHED_TOPICS = ("/optcar/reference",)
+
+
+def _latched(connections, topic: str) -> bool:
+    """True when ``topic`` was recorded from transient-local publishers only (or is in ``LATCHED_TOPICS``)."""
+    if topic in LATCHED_TOPICS:
+        return True
+    offered = [q for c in connections if c.topic == topic
+               for q in (getattr(getattr(c, "ext", None), "offered_qos_profiles", None) or [])]
+    def durability(q) -> int:  # a rosbags QosDurability (an Enum) or a plain number
+        d = getattr(q, "durability", 0)
+        return int(getattr(d, "value", d))
+
+    return bool(offered) and all(durability(q) == int(DurabilityPolicy.TRANSIENT_LOCAL) for q in offered)
 
 
 def _stamp_ns(stamp) -> int:
@@ -117,7 +137,8 @@ class BagPlayerNode(Node):
                 self.get_logger().warning(f"bag {self.bag}: not playing {topic}: no message class for "
                                           f"{in_bag[topic]} ({exc})")
                 continue
-            self.publishers_by_topic[topic] = self.create_publisher(cls, topic, _QOS)
+            qos = _LATCHED_QOS if _latched(self.reader.connections, topic) else _QOS
+            self.publishers_by_topic[topic] = self.create_publisher(cls, topic, qos)
         self.connections = [c for c in self.connections if c.topic in self.publishers_by_topic]
         self.clock_pub = self.create_publisher(ClockMsg, "/clock", _QOS) if get("clock") else None
         self.lockstep_timeout = get("lockstep_timeout")

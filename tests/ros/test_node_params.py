@@ -118,12 +118,13 @@ def test_optional_and_tuple_fields_round_trip_through_their_sentinels():
     ("odom_ingest:\n  ros__parameters:\n    max_gapp: 0.2\n", OdomIngestNode, "unknown parameter(s) max_gapp",
      "unknown"),
     ("odom_ingest:\n  ros__parameters:\n    max_gap: fast\n", OdomIngestNode, "'max_gap' (given 'fast')", "STRING"),
-    ("odom_ingest:\n  ros__parameters:\n    max_gap: 1\n", OdomIngestNode, "'max_gap' (given 1)", "INTEGER"),
+    ("odom_ingest:\n  ros__parameters:\n    max_gap: 20\n", OdomIngestNode, "'max_gap' (given 20.0)", "range"),
+    ("odom_ingest:\n  ros__parameters:\n    confirm: 2.0\n", OdomIngestNode, "'confirm' (given 2.0)", "DOUBLE"),
     ("odom_ingest:\n  ros__parameters:\n    max_gap: 0.01\n", OdomIngestNode, "max_gap", "at least dt"),
     ("/**:\n  ros__parameters:\n    actuation: {esc: {pulses: {max_us: 3000.0}}}\n", PwmOutputNode,
      "'actuation.esc.pulses.max_us' (given 3000.0)", "range [500.0, 2500.0]"),
     ("/**:\n  ros__parameters:\n    actuation: {esc: {pulse: {max_us: 1900.0}}}\n", PwmOutputNode,
-     "unknown parameter(s) actuation.esc.pulse.max_us", "declared"),
+     "unknown parameter(s) actuation.esc.pulse.max_us", "did you mean 'actuation.esc.pulses.max_us'?"),
     ("pwm_output:\n  ros__parameters:\n    backend: can\n", PwmOutputNode, "'backend'", "'can'"),
     ("mppi_controller:\n  ros__parameters:\n    mppi: {sampels: 32}\n", MppiControllerNode,
      "unknown parameter(s) mppi.sampels", "'mppi.sampels': did you mean 'mppi.samples'?"),
@@ -188,7 +189,7 @@ def test_live_watchdog_timeout_is_accepted_and_invalid_values_refused():
         (result,) = pwm.set_parameters([Parameter("watchdog_timeout", value=0.5)])
         assert result.successful, result.reason
         assert pwm.watchdog.timeout == 0.5 and pwm.get_parameter("watchdog_timeout").value == 0.5
-        for bad, why in ((-0.5, "out of range"), (20.0, "out of range"), (1, "Wrong parameter type")):
+        for bad, why in ((-0.5, "out of range"), (20.0, "out of range"), ("1", "Wrong parameter type")):
             (result,) = pwm.set_parameters([Parameter("watchdog_timeout", value=bad)])
             assert not result.successful and why in result.reason, (bad, result.reason)
         assert pwm.watchdog.timeout == 0.5 and pwm.get_parameter("watchdog_timeout").value == 0.5

@@ -63,6 +63,8 @@ def test_a_layered_override_of_another_type_is_an_error_naming_both_files_and_th
                                f"here but integer 600 in {first}")
     assert "this override would be lost: give it as integer" in found[0]
     assert "parameter 'cost.v_ref': integer 5 here but double 4.0" in found[1]
+    # one file alone may say 5 (the node takes it as 5.0); layered over a double, write it as one
+    assert found[1].endswith("give it as double (5.0, not 5)")
     check_files([first, write("third.yaml", "mppi_controller:\n  ros__parameters:\n    mppi: {samples: 64}\n")])
 
 

@@ -213,3 +213,42 @@ def test_lockstep_needs_a_message_type_with_a_header(ros, tmp_path):
         start_player(ros, bag=str(bag), lockstep_topic="/answers", lockstep_type="std_msgs/msg/String")
     with pytest.raises(ParameterError, match="lockstep_type.*'nope/msg/Nothing'"):
         start_player(ros, bag=str(bag), lockstep_topic="/answers", lockstep_type="nope/msg/Nothing")
+
+
+def test_a_latched_topic_is_played_latched_so_a_transient_local_subscriber_gets_it(ros, tmp_path):
+    """/optcar/reference (the controller subscribes it transient-local) is played transient-local, and so
+    is a topic whose recorded publishers were all transient-local; /odom stays volatile. A subscriber that
+    joins after the message went out still gets it."""
+    from nav_msgs.msg import Path as PathMsg
+    from rclpy.qos import DurabilityPolicy
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+    from optcar_ros.common import REFERENCE_QOS
+
+    never = QosTime(sec=0, nsec=0)
+    latched = Qos(history=QosHistory.KEEP_LAST, depth=1, reliability=QosReliability.RELIABLE,
+                  durability=QosDurability.TRANSIENT_LOCAL, deadline=never, lifespan=never,
+                  liveliness=QosLiveliness.AUTOMATIC, liveliness_lease_duration=never,
+                  avoid_ros_namespace_conventions=False)
+    path = tmp_path / "bag"
+    with Writer(path, version=Writer.VERSION_LATEST, storage_plugin=StoragePlugin.MCAP) as writer:
+        ref = writer.add_connection("/optcar/reference", "nav_msgs/msg/Path", typestore=TYPESTORE)
+        ctrl = writer.add_connection("/mppi_controller/reference", "nav_msgs/msg/Path", typestore=TYPESTORE,
+                                     offered_qos_profiles=[latched])
+        odom = writer.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=TYPESTORE)
+        line = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
+        writer.write(ref, T0, serialize_message(cv.path_to_message(10.0, line)))
+        writer.write(ctrl, T0, serialize_message(cv.path_to_message(10.0, line)))
+        state = np.zeros(13)
+        state[6] = 1.0
+        writer.write(odom, T0 + 10_000_000, serialize_message(cv.state_to_odometry(10.0, state)))
+    player = start_player(ros, bag=str(path), clock=False, start_delay=0.0)
+    durability = {t: p.qos_profile.durability for t, p in player.publishers_by_topic.items()}
+    assert durability == {"/optcar/reference": DurabilityPolicy.TRANSIENT_LOCAL,
+                          "/mppi_controller/reference": DurabilityPolicy.TRANSIENT_LOCAL,
+                          "/odom": DurabilityPolicy.VOLATILE}
+    ros.spin_until(lambda: player.finished)
+    got = []
+    ros.node("late").create_subscription(PathMsg, "/optcar/reference", got.append, REFERENCE_QOS)
+    ros.spin_until(lambda: len(got) == 1, timeout=5.0, what="the latched /optcar/reference")
+    assert len(got[0].poses) == 3

@@ -1,0 +1,121 @@
+"""mppi_controller's frames, references and live tuning, in process over loopback DDS: the latched
+``~/reference``, a transient-local ``/optcar/reference`` published before the controller started, a path
+in another frame refused with both frames named, ``~/plan`` in the frame parameter, and ``cost.v_ref`` /
+``mppi.lambda_`` changed at run time without rebuilding the controller."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Path as PathMsg
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSCompatibility, qos_check_compatible
+from std_msgs.msg import Float32MultiArray
+
+from optcar_core.geometry import quat_from_yaw
+from optcar_core.reference import Path
+from optcar_core.stack.history import HistorySnapshot, pack, unpack
+from optcar_ros import convert as cv
+from optcar_ros.common import REFERENCE_QOS, STACK_QOS
+from optcar_ros.mppi_controller import MppiControllerNode
+
+from ros_graph import collect, diagnostics_of, ns_time, subscription
+
+pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:lark.*")]
+
+SMALL = [Parameter("trigger", value="history"), Parameter("model", value="dbm"), Parameter("sysid", value="target"),
+         Parameter("mppi.samples", value=32), Parameter("mppi.horizon", value=20), Parameter("history", value=10),
+         Parameter("min_history", value=3), Parameter("diagnostics_every", value=1),
+         Parameter("output_timeout", value=0.0)]
+
+
+def history_at(path: Path, n: int = 10, v: float = 0.0) -> np.ndarray:
+    """A packed history of ``n`` rows at rest (or at ``v``) on the path's start pose."""
+    start = path.start_pose()
+    s = np.zeros(13)
+    s[0], s[1] = start.x, start.y
+    s[3:7] = quat_from_yaw(np.array(start.yaw))
+    s[7] = v
+    return pack(HistorySnapshot(np.arange(n) * 0.02, np.tile(s, (n, 1)), np.zeros((n, 2)), n * 0.02, s, False))
+
+
+def test_the_reference_qos_matches_latched_and_volatile_readers_but_a_volatile_writer_does_not():
+    """A transient-local writer serves both kinds of reader (the controller's, the recorder's or a plain
+    echo); a transient-local reader refuses a volatile writer: why the player plays the topic latched."""
+    # (rclpy WARNs that system-default liveliness cannot be checked: not an incompatibility)
+    assert qos_check_compatible(REFERENCE_QOS, REFERENCE_QOS)[0] != QoSCompatibility.ERROR
+    assert qos_check_compatible(REFERENCE_QOS, STACK_QOS)[0] != QoSCompatibility.ERROR
+    compatibility, reason = qos_check_compatible(STACK_QOS, REFERENCE_QOS)
+    assert compatibility == QoSCompatibility.ERROR and "Volatile publisher and transient local subscription" in reason
+
+
+def test_a_reference_published_once_before_start_arrives_and_the_active_one_is_latched(ros):
+    """/optcar/reference is published once, before the controller exists; the controller (kind topic) still
+    gets it, and a subscriber that joins later still gets ~/reference. A path in another frame is refused
+    with an ERROR naming both frames, and the reference in use stays."""
+    helper = ros.node("helper")
+    ref_pub = helper.create_publisher(PathMsg, "/optcar/reference", REFERENCE_QOS)
+    line = np.stack([np.zeros(21), np.linspace(0.0, 20.0, 21)], -1)  # 20 m up the y axis, 1 m apart
+    ref_pub.publish(cv.path_to_message(ns_time(0), line, frame_id="odom"))
+    ros.spin_for(0.2)
+    controller = ros.node(MppiControllerNode, parameter_overrides=SMALL + [Parameter("reference.kind", value="topic")])
+    ros.spin_until(lambda: controller.runtime.path is not None, what="the reference published before start")
+    assert controller.runtime.path.length == pytest.approx(20.0)
+    late = collect(helper, PathMsg, "/mppi_controller/reference", REFERENCE_QOS)
+    ros.spin_until(lambda: len(late) >= 1, what="the latched ~/reference")
+    msg = late[-1][1]
+    assert msg.header.frame_id == "odom" and len(msg.poses) == 21 and msg.poses[-1].pose.position.y == 20.0
+
+    diags = collect(helper, DiagnosticArray, "/diagnostics")
+    ros.wait_matched(diags.sub)
+    ref_pub.publish(cv.path_to_message(ns_time(0), line + [5.0, 0.0], frame_id="map"))
+    ros.spin_until(lambda: any(d.level == "ERROR" for d in diagnostics_of(diags, "optcar/mppi_controller")),
+                   what="the ERROR for a path in another frame")
+    (error,) = [d for d in diagnostics_of(diags, "optcar/mppi_controller") if d.level == "ERROR"]
+    assert "frame 'map'" in error.message and "odom frame is 'odom'" in error.message, error.message
+    assert np.allclose(controller.runtime.path.xy[:, 0], 0.0)  # still the first line
+
+
+def test_plan_and_reference_are_in_the_frame_parameter(ros):
+    controller = ros.node(MppiControllerNode, parameter_overrides=SMALL + [Parameter("frame_id", value="world")])
+    helper = ros.node("helper")
+    reference = collect(helper, PathMsg, "/mppi_controller/reference", REFERENCE_QOS)
+    plans = collect(helper, PathMsg, "/mppi_controller/plan")
+    history_pub = helper.create_publisher(Float32MultiArray, "/optcar/history", STACK_QOS)
+    ros.wait_matched(history_pub, subscription(controller, "/optcar/history"), plans.sub)
+    ros.spin_until(lambda: len(reference) == 1, what="the latched figure-8")
+    assert reference[0][1].header.frame_id == "world"
+    assert len(reference[0][1].poses) == controller.runtime.path.xy.shape[0]  # the 2000-vertex figure-8, closed
+    history_pub.publish(cv.history_to_message(ns_time(10**11), history_at(controller.runtime.path)))
+    ros.spin_until(lambda: len(plans) == 1, what="a plan")
+    assert plans[0][1].header.frame_id == "world" and len(plans[0][1].poses) == 20
+
+
+def test_v_ref_and_lambda_change_at_run_time_without_rebuilding_the_controller(ros):
+    """``ros2 param set`` of cost.v_ref (2 -> 6) and mppi.lambda_ reaches the running controller: the same
+    runtime and MPPI objects, their device tensors changed, and the plan from the same history is faster.
+    Out-of-range values and non-live parameters are refused with the reason; nothing changes then."""
+    controller = ros.node(MppiControllerNode, parameter_overrides=SMALL)
+    runtime, mppi, cost = controller.runtime, controller.runtime.mppi, controller.runtime.mppi.cost
+    h = unpack(history_at(runtime.path))
+
+    def plan():
+        runtime.reset()
+        return runtime.step(states=h.states, actions=h.actions, current_state=h.current_state).plan
+
+    before = plan()
+    results = controller.set_parameters([Parameter("cost.v_ref", value=6.0), Parameter("mppi.lambda_", value=0.05)])
+    assert all(r.successful for r in results), [r.reason for r in results]
+    assert controller.runtime is runtime and runtime.mppi is mppi and mppi.cost is cost
+    assert cost._v_ref.item() == 6.0 and mppi._lambda.item() == pytest.approx(0.05)
+    assert runtime.config.cost.v_ref == 6.0 and controller.config.mppi.lambda_ == 0.05
+    after = plan()
+    # from rest on the start pose: the plan's final speed rises towards the new 6 m/s target
+    assert np.hypot(*after[-1, 7:9]) > np.hypot(*before[-1, 7:9]) + 0.5
+
+    for name, value, why in (("cost.v_ref", 25.0, "out of range"), ("cost.gamma", 1.5, "out of range"),
+                             ("mppi.samples", 64, "read-only"), ("reference.amplitude", 15.0, "read-only")):
+        (result,) = controller.set_parameters([Parameter(name, value=value)])
+        assert not result.successful and why in result.reason and name in result.reason, (name, result.reason)
+    assert runtime.config.cost.v_ref == 6.0 and runtime.config.mppi.samples == 32
