@@ -1,15 +1,28 @@
 # Common prelude of every OptCar launch script: source it, don't run it.
 #
-# - keeps DDS discovery on this machine (LOCALHOST) and gives the run a domain ID of its own
-#   (0-101) unless the caller chose one, so that parallel runs do not cross;
+# - DDS discovery: OPTCAR_DISCOVERY_RANGE if set, else an exported ROS_AUTOMATIC_DISCOVERY_RANGE,
+#   else LOCALHOST (nothing leaves the machine unless someone chose it). The domain ID: an exported
+#   ROS_DOMAIN_ID (0-101), else one picked for this run, so that parallel runs do not cross.
+#   Both are printed on stderr with the line that puts a second shell (`ros2 topic echo`) on the
+#   same graph. `make` and the tests export LOCALHOST and a domain of their own.
 # - finds the repository, its virtual environment and the colcon install of ros_ws.
-# On the vehicle, where the car may need to talk to a base station, set the deliberate opt-out
-# OPTCAR_DISCOVERY_RANGE=SUBNET (or SYSTEM_DEFAULT); an inherited ROS_AUTOMATIC_DISCOVERY_RANGE is
-# overridden so that nothing leaves the machine by accident.
 
-export ROS_AUTOMATIC_DISCOVERY_RANGE="${OPTCAR_DISCOVERY_RANGE:-LOCALHOST}"
+if [ -n "${OPTCAR_DISCOVERY_RANGE:-}" ]; then
+  ROS_AUTOMATIC_DISCOVERY_RANGE="$OPTCAR_DISCOVERY_RANGE"; optcar_range_from="OPTCAR_DISCOVERY_RANGE"
+elif [ -n "${ROS_AUTOMATIC_DISCOVERY_RANGE:-}" ]; then
+  optcar_range_from="exported"
+else
+  ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST; optcar_range_from="default"
+fi
+case "$ROS_AUTOMATIC_DISCOVERY_RANGE" in
+  LOCALHOST|SUBNET|SYSTEM_DEFAULT|OFF) ;;
+  *) echo "optcar: ROS_AUTOMATIC_DISCOVERY_RANGE ($optcar_range_from) must be LOCALHOST, SUBNET, SYSTEM_DEFAULT or OFF, got '$ROS_AUTOMATIC_DISCOVERY_RANGE'" >&2; return 2 ;;
+esac
+export ROS_AUTOMATIC_DISCOVERY_RANGE
 if [ -z "${ROS_DOMAIN_ID:-}" ]; then
-  ROS_DOMAIN_ID=$(( ($$ % 100) + 1 ))
+  ROS_DOMAIN_ID=$(( ($$ % 100) + 1 )); optcar_domain_from="picked for this run"
+else
+  optcar_domain_from="exported"
 fi
 export ROS_DOMAIN_ID
 case "$ROS_DOMAIN_ID" in
@@ -19,6 +32,8 @@ if [ "$ROS_DOMAIN_ID" -gt 101 ]; then
   echo "optcar: ROS_DOMAIN_ID must be in 0-101, got $ROS_DOMAIN_ID" >&2
   return 2
 fi
+echo "optcar: ROS_DOMAIN_ID=$ROS_DOMAIN_ID ($optcar_domain_from), ROS_AUTOMATIC_DISCOVERY_RANGE=$ROS_AUTOMATIC_DISCOVERY_RANGE ($optcar_range_from); a second shell joins with: export ROS_DOMAIN_ID=$ROS_DOMAIN_ID ROS_AUTOMATIC_DISCOVERY_RANGE=$ROS_AUTOMATIC_DISCOVERY_RANGE" >&2
+unset optcar_range_from optcar_domain_from
 
 OPTCAR_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 export OPTCAR_ROOT
@@ -36,6 +51,9 @@ export OPTCAR_CONFIG_DIR
 optcar_default_model() {
   "$OPTCAR_PYTHON" -c 'from optcar_core.models.shipped import default_model; print(default_model())'
 }
+
+# The figure-8 amplitude for a terrain (optcar_core.reference.figure8_amplitude): one place for the rule.
+optcar_figure8_amplitude() { "$OPTCAR_PYTHON" -m optcar_core.reference amplitude "$1"; }
 
 # optcar_check_params FILE...   the parameters files, in --params-file order, before anything starts:
 #   an unknown node section or an override that rcl would drop is an error (exit 2), one line each

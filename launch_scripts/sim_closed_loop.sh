@@ -55,7 +55,7 @@ if [ -e "$out/bag" ]; then echo "sim_closed_loop: $out/bag exists; choose a new 
 mkdir -p "$out"
 out="$(cd "$out" && pwd)"
 [ -n "$model" ] || model="$(optcar_default_model)"
-amplitude=$([ "$terrain" = road ] && echo 8.3 || echo 15.0)
+amplitude=$(optcar_figure8_amplitude "$terrain") || exit 2
 as_float() { case "$1" in *.*|*[eE]*) echo "$1" ;; *) echo "$1.0" ;; esac; }  # ROS parameters are typed
 speed=$(as_float "$speed"); seconds=$(as_float "$seconds")
 

@@ -7,7 +7,8 @@
 #   launch_scripts/vehicle.sh [--params FILE] [extra --ros-args ...]
 #
 # Ctrl-C (or SIGTERM) stops it; pwm_output writes neutral on the way out. The car may need DDS beyond
-# loopback (a base station): set OPTCAR_DISCOVERY_RANGE=SUBNET deliberately for that.
+# loopback (a base station): export ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET (or OPTCAR_DISCOVERY_RANGE) for
+# that; the prelude prints the domain and range a second shell needs (`ros2 topic echo`).
 set -euo pipefail
 # shellcheck source=common.sh
 source "$(dirname "$0")/common.sh"
