@@ -237,9 +237,12 @@ def test_set_live_changes_the_cost_in_place_as_a_cost_built_with_the_new_values(
     zeros = torch.zeros(traj.shape[:-1] + (2,), dtype=torch.float64)
     got = cost(traj, zeros, cost.prepare(state_at(0.0, 0.0)))
     assert_allclose(got.numpy(), fresh(traj, zeros, fresh.prepare(state_at(0.0, 0.0))).numpy(), rtol=1e-12)
-    # by hand, on the reference at 3 m/s: the trajectory at 2 m/s spacing lags 0.02 m per step behind the
-    # 3 m/s reference... so compare only the speed term: vx = v_ref costs no speed error
-    assert_allclose(cost.terms(traj, cost.prepare(state_at(0.0, 0.0))).e_speed.numpy(), 0.0, atol=1e-12)
+    # by hand: the trajectory sits at 0.04 t + 0.1 along the line (2 m/s spacing, dx = 0.1), the reference at
+    # v_ref = 3 m/s is at 0.06 t, so e_long = 0.1 - 0.02 t; e_lat = 0.2, dpsi = 0.05, e_speed = 3 - 3 = 0;
+    # C = sum_t 0.9^t [0.5 (e_long^2 + 10 * 0.2^2) + 2 * 0.05^2]
+    t = np.arange(1, N + 1)
+    by_hand = np.sum(0.9**t * (0.5 * ((0.1 - 0.02 * t) ** 2 + 10.0 * 0.04) + 2.0 * 0.0025))
+    assert_allclose(got.numpy(), [by_hand], rtol=1e-9)
     with pytest.raises(ValueError, match="horizon cannot change at run time"):
         cost.set_live(horizon=10)
     with pytest.raises(ValueError, match="v_ref must be a finite number >= 0"):
@@ -261,3 +264,24 @@ def test_a_path_with_speeds_sets_the_reference_speed_and_its_advance():
     traj = trajectory()
     traj[0, :, 7] = torch.tensor(2.0 + 0.004 * t)
     assert_allclose(cost(traj, torch.zeros(1, N, 2, dtype=torch.float64), ctx).numpy(), [0.0], atol=1e-12)
+
+
+def test_the_compiled_scorer_reads_the_live_values_without_recompiling():
+    """compile=True: the live values are tensor inputs of the compiled scorer and search, not constants;
+    after set_live the compiled cost scores as an eager one built with the new values, and nothing is
+    traced again."""
+    from torch._dynamo.utils import counters
+
+    traj = trajectory(dx=0.1, dy=0.2, yaw=0.05, vx=3.0, dtype=torch.float32)
+    zeros = torch.zeros(traj.shape[:-1] + (2,))
+    cost = TrackingCost(LINE, config(), compile=True)
+    cost.prepare(state_at(0.0, 0.0, dtype=torch.float32))  # the whole-path search (eager)
+    cost(traj, zeros, cost.prepare(state_at(0.0, 0.0, dtype=torch.float32)))
+    compiled = counters["stats"]["unique_graphs"]
+    for new in (dict(v_ref=3.0, w_p=0.5), dict(lateral_factor=4.0, gamma=0.8, w_v=3.0)):
+        cost.set_live(**new)
+        fresh = TrackingCost(LINE, cost.config)
+        got = cost(traj, zeros, cost.prepare(state_at(0.0, 0.0, dtype=torch.float32)))
+        want = fresh(traj, zeros, fresh.prepare(state_at(0.0, 0.0, dtype=torch.float32)))
+        assert_allclose(got.numpy(), want.numpy(), rtol=1e-5)
+    assert counters["stats"]["unique_graphs"] == compiled
