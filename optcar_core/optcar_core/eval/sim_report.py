@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from .. import metrics
-from ..reference import Path
+from ..reference import ROAD_AMPLITUDE, Path
 
 __all__ = [
     "ODOM_TOPIC",
@@ -152,7 +152,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="optcar_core.eval.sim_report", description=__doc__.splitlines()[0])
     parser.add_argument("--bag", required=True, help="rosbag2 directory of the run")
     parser.add_argument("--v-ref", type=float, required=True, help="reference speed of the run (m/s)")
-    parser.add_argument("--amplitude", type=float, default=8.3, help="figure-8 amplitude A (m)")
+    parser.add_argument("--amplitude", type=float, default=ROAD_AMPLITUDE,
+                        help=f"figure-8 amplitude A (m; default {ROAD_AMPLITUDE}, the road's)")
     parser.add_argument("--out", default=None, help="write birdseye.png here")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     args = parser.parse_args(argv)
