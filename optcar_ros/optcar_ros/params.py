@@ -293,14 +293,18 @@ def check_unknown(node: Node, *, shared: tuple[str, ...] = SHARED) -> None:
 
 
 def did_you_mean(name: str, names: Iterable[str]) -> str:
-    """``": did you mean 'x'?"`` for the closest of ``names`` (difflib), else a pointer to where the
-    parameters are listed. The last dotted part is matched too, so that a misspelled leaf in the right
-    record (``cost.vref``) and a right leaf in the wrong record (``mppi.v_ref``) both find theirs."""
+    """``": did you mean 'x'?"`` for the closest of ``names``, else a pointer to where the parameters are
+    listed. First a right leaf in the wrong record (``mppi.v_ref``: 'cost.v_ref'), then the whole name
+    (difflib: ``cost.vref``), then the leaf alone (``lamda``: 'mppi.lambda_')."""
     names = list(names)
-    close = difflib.get_close_matches(name, names, n=1, cutoff=0.6)
+    leaf = name.rsplit(".", 1)[-1]
+    leaves: dict[str, str] = {}
+    for n in names:
+        leaves.setdefault(n.rsplit(".", 1)[-1], n)
+    close = [leaves[leaf]] if leaf in leaves and leaves[leaf] != name else []
     if not close:
-        leaf = name.rsplit(".", 1)[-1]
-        leaves = {n.rsplit(".", 1)[-1]: n for n in names}
+        close = difflib.get_close_matches(name, names, n=1, cutoff=0.6)
+    if not close:
         close = [leaves[m] for m in difflib.get_close_matches(leaf, list(leaves), n=1, cutoff=0.75)]
     if close:
         return f": did you mean '{close[0]}'?"

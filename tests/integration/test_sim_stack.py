@@ -52,7 +52,7 @@ class Run(NamedTuple):
 
 
 def stack_env(logs: Path) -> dict[str, str]:
-    """The test's own domain and LOCALHOST discovery (the launcher forces LOCALHOST anyway)."""
+    """The test's own domain and LOCALHOST discovery (the launcher honours what is exported)."""
     env = os.environ.copy()
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["ROS_DOMAIN_ID"] = os.environ["ROS_DOMAIN_ID"]

@@ -85,8 +85,13 @@ def test_an_unknown_key_gets_the_closest_name_not_the_list_of_all(tmp_path):
     message = str(info.value)
     assert "unknown parameter(s) cost.vref ('cost.vref': did you mean 'cost.v_ref'?)" in message, message
     assert "mppi.samples" not in message and "declared" not in message  # no list of the 50-odd names
-    names = ["cost.v_ref", "cost.w_p", "mppi.samples"]
-    assert did_you_mean("mppi.v_ref", names) == ": did you mean 'cost.v_ref'?"  # the leaf, in another record
+    # a right name in the wrong record, among the controller's 50-odd (whole-name difflib alone says 'mppi.seed')
+    text = "mppi_controller:\n  ros__parameters:\n    " + SMALL + "    mppi.v_ref: 4.0\n"
+    with pytest.raises(ParameterError, match=r"'mppi.v_ref': did you mean 'cost.v_ref'\?"):
+        with node_with(lambda c: MppiControllerNode(context=c), tmp_path, text):
+            pass
+    names = ["cost.v_ref", "cost.w_p", "mppi.samples", "mppi.lambda_"]
+    assert did_you_mean("lamda", names) == ": did you mean 'mppi.lambda_'?"  # the leaf alone
     assert "no declared parameter is close" in did_you_mean("zzzz", names)
 
 
