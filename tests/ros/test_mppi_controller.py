@@ -119,3 +119,19 @@ def test_v_ref_and_lambda_change_at_run_time_without_rebuilding_the_controller(r
         (result,) = controller.set_parameters([Parameter(name, value=value)])
         assert not result.successful and why in result.reason and name in result.reason, (name, result.reason)
     assert runtime.config.cost.v_ref == 6.0 and runtime.config.mppi.samples == 32
+
+
+def test_a_reference_file_is_latched_and_a_bad_one_stops_the_node_naming_file_row_and_field(ros, tmp_path):
+    good = tmp_path / "track.yaml"
+    good.write_text("frame_id: odom\npoints:\n" + "".join(f"  - {{x: {x}.0, y: 0.0, speed: 3}}\n" for x in range(6)))
+    controller = ros.node(MppiControllerNode, parameter_overrides=SMALL + [
+        Parameter("reference.kind", value="file"), Parameter("reference.file", value=str(good))])
+    assert controller.runtime.path.length == pytest.approx(5.0) and np.all(controller.runtime.path.speed == 3.0)
+    late = collect(ros.node("helper"), PathMsg, "/mppi_controller/reference", REFERENCE_QOS)
+    ros.spin_until(lambda: len(late) == 1, what="the latched file reference")
+    assert [p.pose.position.x for p in late[0][1].poses] == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
+    bad = tmp_path / "bad.csv"
+    bad.write_text("x,y\n0,0\n1,north\n")
+    with pytest.raises(ValueError, match=r"bad\.csv: line 3: field 'y' must be a number, got 'north'"):
+        ros.node(MppiControllerNode, parameter_overrides=SMALL + [
+            Parameter("reference.kind", value="file"), Parameter("reference.file", value=str(bad))])
