@@ -484,10 +484,11 @@ def test_best_selection_makes_no_host_sync():
     costs = torch.tensor([2.0, float("nan"), 0.5, 1.0], device="cuda")
     noise = torch.randn(4, 6, 2, device="cuda")
     nominal = torch.randn(6, 2, device="cuda")
+    lambda_ = torch.tensor(0.1, device="cuda")  # the live temperature is a device tensor
     torch.cuda.synchronize()
     torch.cuda.set_sync_debug_mode("error")
     try:
-        _, weights, plan = _update(costs, noise, nominal, torch.ones(2, device="cuda"), 0.0, 0.1, True)
+        _, weights, plan = _update(costs, noise, nominal, torch.ones(2, device="cuda"), 0.0, lambda_, True)
     finally:
         torch.cuda.set_sync_debug_mode("default")
     assert_allclose(weights.cpu().numpy(), [0.0, 0.0, 1.0, 0.0], atol=0)
