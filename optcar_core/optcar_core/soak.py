@@ -213,11 +213,11 @@ def run_soak(*, minutes: float, out: Path, model: str = "dbm", samples: int | No
                                                                       np.array([s.rss_mib for s in mine]),
                                                                       since=since).items()}}
     from .eval.sim_report import ReportError, report_from_bag
-    from .reference import LOW_TRACTION_AMPLITUDE, ROAD_AMPLITUDE, Path as Reference
+    from .reference import Path as Reference, figure8_amplitude
 
-    amplitude = ROAD_AMPLITUDE if terrain == "road" else LOW_TRACTION_AMPLITUDE
     try:
-        report = report_from_bag(run_dir / "bag", path=Reference.figure8(amplitude=amplitude), v_ref=speed)
+        report = report_from_bag(run_dir / "bag", path=Reference.figure8(amplitude=figure8_amplitude(terrain)),
+                                 v_ref=speed)
         tracking = {"tte_m": report["tte"], "vte_mps": report["vte"]}
     except ReportError as exc:
         tracking = {"tte_m": None, "why": str(exc)}
