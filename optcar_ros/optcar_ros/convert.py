@@ -401,11 +401,14 @@ def rollouts_to_markers(
     max_count: int = 32,
     width: float = 0.02,
     color: tuple[float, float, float, float] = (0.1, 0.6, 1.0, 0.35),
+    costs=None,
 ) -> MarkerArray:
     """A DELETEALL marker, then one thin LINE_STRIP per rollout, for the first ``max_count``.
 
     ``trajectories`` is ``(K, N, 13)`` states (or ``(K, N, 2|3)`` positions); pass them best
     first when ``K > max_count``. ``width`` is the line width (m), ``color`` RGBA in [0, 1].
+    With ``costs`` (K,) the rollouts go best first, and each is coloured by its cost's rank among
+    them, from green (the lowest) to red (the highest), at ``color``'s alpha.
     """
     if max_count < 0:
         raise ConversionError(f"rollouts max_count must be >= 0, got {max_count}")
@@ -415,12 +418,22 @@ def rollouts_to_markers(
     header = _header(stamp, frame_id)
     markers = [Marker(header=header, ns=namespace, id=0, action=Marker.DELETEALL)]
     r, g, b, a = (float(c) for c in color)
+    colours = [(r, g, b)] * traj.shape[0]
+    if costs is not None:
+        c = np.asarray(costs, dtype=np.float64)
+        if c.shape != (traj.shape[0],):
+            raise ConversionError(f"rollouts costs must have shape ({traj.shape[0]},), got {c.shape}")
+        order = np.argsort(np.where(np.isfinite(c), c, np.inf), kind="stable")
+        traj = traj[order]
+        rank = np.linspace(0.0, 1.0, len(order)) if len(order) > 1 else np.zeros(len(order))
+        colours = [(0.1 + 0.8 * q, 0.8 - 0.6 * q, 0.2 - 0.1 * q) for q in rank]
     for k in range(min(traj.shape[0], max_count)):
         xyz = _positions(traj[k], what=f"rollouts trajectory {k}", widths=(2, 3, STATE_DIM))
         m = Marker(header=header, ns=namespace, id=k, type=Marker.LINE_STRIP, action=Marker.ADD)
         m.pose.orientation.w = 1.0
         m.scale.x = float(width)
-        m.color.r, m.color.g, m.color.b, m.color.a = r, g, b, a
+        m.color.r, m.color.g, m.color.b = colours[k]
+        m.color.a = a
         m.points = [Point(x=x, y=y, z=z) for x, y, z in xyz.tolist()]
         markers.append(m)
     return MarkerArray(markers=markers)

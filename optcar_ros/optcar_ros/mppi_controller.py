@@ -4,9 +4,11 @@ Subscribes ``/optcar/history`` (std_msgs/Float32MultiArray) and, with ``referenc
 ``/optcar/reference`` (nav_msgs/Path, transient-local: a path published once, before the controller
 started, still arrives). Publishes ``/optcar/cmd`` (sensor_msgs/JointState, stamped
 with the state it was planned from), ``~/plan`` (nav_msgs/Path), ``~/rollouts``
-(visualization_msgs/MarkerArray, only while subscribed), ``~/reference`` (nav_msgs/Path, latched:
-transient-local, the reference in use, again whenever it changes), ``~/context``
-(std_msgs/Float32MultiArray) and ``/diagnostics`` (loop time p50/p99, deadline misses, errors).
+(visualization_msgs/MarkerArray, only while subscribed; best first, coloured green to red by cost),
+``~/reference`` (nav_msgs/Path, latched: transient-local, the reference in use, again whenever it
+changes), ``~/context`` (std_msgs/Float32MultiArray) and its norm ``~/context_norm``
+(std_msgs/Float32), ``~/loop_ms`` (std_msgs/Float32: each step's loop time, for plots) and
+``/diagnostics`` (loop time p50/p99, deadline misses, errors).
 
 Frames: the reference, ``~/plan`` and ``~/rollouts`` are in the odom frame ``frame_id``. A path on
 ``/optcar/reference`` in another frame is refused (ERROR diagnostic and log, naming both frames): there
@@ -41,12 +43,13 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numpy as np
 from nav_msgs.msg import Path as PathMsg
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float32MultiArray
+from std_msgs.msg import Float32, Float32MultiArray
 from visualization_msgs.msg import MarkerArray
 
 from optcar_core.control.cost import V_REF_MAX
@@ -151,6 +154,8 @@ class MppiControllerNode(Node):
         self.plan_pub = self.create_publisher(PathMsg, "~/plan", STACK_QOS)
         self.rollouts_pub = self.create_publisher(MarkerArray, "~/rollouts", STACK_QOS)
         self.context_pub = self.create_publisher(Float32MultiArray, "~/context", STACK_QOS)
+        self.context_norm_pub = self.create_publisher(Float32, "~/context_norm", STACK_QOS)
+        self.loop_pub = self.create_publisher(Float32, "~/loop_ms", STACK_QOS)
         self.reference_pub = self.create_publisher(PathMsg, "~/reference", REFERENCE_QOS)
         self.diagnostics = Diagnostics(self)
         self.create_subscription(Float32MultiArray, "/optcar/history", self.on_history, STACK_QOS,
@@ -244,9 +249,12 @@ class MppiControllerNode(Node):
         if out.plan is not None:
             self.plan_pub.publish(path_to_message(stamp, out.plan, frame_id=self.config.frame_id))
         if out.rollouts is not None:
-            self.rollouts_pub.publish(rollouts_to_markers(stamp, out.rollouts, frame_id=self.config.frame_id))
+            self.rollouts_pub.publish(rollouts_to_markers(stamp, out.rollouts, frame_id=self.config.frame_id,
+                                                          costs=out.rollout_costs))
         if out.context is not None:
             self.context_pub.publish(vector_to_message(out.context))
+            self.context_norm_pub.publish(Float32(data=float(np.linalg.norm(out.context))))
+        self.loop_pub.publish(Float32(data=float(out.loop_ms)))
         level, message = out.level.name, out.message
         if output is not None and output.state is OutputState.WAITING and level == "OK":
             level, message = output.level, output.message

@@ -276,6 +276,20 @@ def test_rollout_markers_are_limited_and_start_with_deleteall(k, max_count, expe
         assert len(m.points) == n and m.points[3].x == i and m.points[3].y == 3.0
 
 
+def test_rollout_markers_with_costs_go_best_first_from_green_to_red():
+    traj = np.zeros((3, 4, 13))
+    traj[..., 0] = np.array([10.0, 20.0, 30.0])[:, None]  # rollout k runs along x = 10 (k + 1)
+    markers = cv.rollouts_to_markers(0.0, traj, costs=[5.0, 1.0, float("nan")]).markers[1:]
+    # order by cost: rollout 1 (1.0), rollout 0 (5.0), then the NaN one last
+    assert [m.points[0].x for m in markers] == [20.0, 10.0, 30.0]
+    # rank 0, 1/2, 1: (0.1 + 0.8 q, 0.8 - 0.6 q, 0.2 - 0.1 q)
+    np.testing.assert_allclose([(m.color.r, m.color.g, m.color.b) for m in markers],
+                               [(0.1, 0.8, 0.2), (0.5, 0.5, 0.15), (0.9, 0.2, 0.1)], atol=1e-6)
+    assert [m.color.a for m in markers] == pytest.approx([0.35] * 3)
+    with pytest.raises(cv.ConversionError, match=r"costs must have shape \(3,\)"):
+        cv.rollouts_to_markers(0.0, traj, costs=[1.0])
+
+
 def test_rollout_markers_reject_bad_shapes():
     with pytest.raises(cv.ConversionError, match=r"\(K, N, 13\|3\|2\)"):
         cv.rollouts_to_markers(0.0, np.zeros((2, 5)))

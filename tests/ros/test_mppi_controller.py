@@ -92,6 +92,26 @@ def test_plan_and_reference_are_in_the_frame_parameter(ros):
     assert plans[0][1].header.frame_id == "world" and len(plans[0][1].poses) == 20
 
 
+def test_rollouts_come_best_first_coloured_by_cost_and_every_step_publishes_its_loop_time(ros):
+    from std_msgs.msg import Float32
+    from visualization_msgs.msg import MarkerArray
+
+    controller = ros.node(MppiControllerNode, parameter_overrides=SMALL)
+    helper = ros.node("helper")
+    rollouts = collect(helper, MarkerArray, "/mppi_controller/rollouts")
+    loops = collect(helper, Float32, "/mppi_controller/loop_ms")
+    history_pub = helper.create_publisher(Float32MultiArray, "/optcar/history", STACK_QOS)
+    ros.wait_matched(history_pub, subscription(controller, "/optcar/history"), rollouts.sub, loops.sub)
+    history_pub.publish(cv.history_to_message(ns_time(10**11), history_at(controller.runtime.path)))
+    ros.spin_until(lambda: rollouts and loops, what="the rollouts and the loop time")
+    lines = rollouts[-1][1].markers[1:]
+    assert len(lines) == 16  # ControllerConfig.rollout_markers
+    # best first: the first line is the greenest, the last the reddest (rank colouring, convert.py)
+    assert lines[0].color.g > lines[0].color.r and lines[-1].color.r > lines[-1].color.g
+    assert 0.0 < loops[-1][1].data < 60_000.0
+    assert controller.runtime.stats.p50 == pytest.approx(loops[-1][1].data, rel=1e-6)  # one step so far
+
+
 def test_v_ref_and_lambda_change_at_run_time_without_rebuilding_the_controller(ros):
     """``ros2 param set`` of cost.v_ref (2 -> 6) and mppi.lambda_ reaches the running controller: the same
     runtime and MPPI objects, their device tensors changed, and the plan from the same history is faster.

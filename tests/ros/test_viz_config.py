@@ -27,7 +27,7 @@ RVIZ, FOXGLOVE = CONFIG / "optcar.rviz", CONFIG / "optcar_foxglove.json"
 
 # topic -> (type, who publishes it): the reference in use, latched, from the references work on
 # mppi_controller. Remove an entry once stack_graph finds the publisher.
-AWAITED = {"/mppi_controller/reference": ("nav_msgs/msg/Path", "mppi_controller ~/reference (latched)")}
+AWAITED: dict[str, tuple[str, str]] = {}  # everything the views name is published now
 # RViz display class -> the message type it shows (RViz's own fact)
 RVIZ_TYPES = {
     "rviz_default_plugins/Path": "nav_msgs/msg/Path",

@@ -253,6 +253,7 @@ class ControlOutput(NamedTuple):
     rollouts: np.ndarray | None       # (k, N, 13) a subset of the samples (only with want_rollouts)
     context: np.ndarray | None        # (d,) the FKD context c_t (None for the DBM and IKD)
     loop_ms: float
+    rollout_costs: np.ndarray | None = None  # (k,) S_k of those rollouts (with them), for colouring
 
 
 class ControllerRuntime:
@@ -412,8 +413,11 @@ class ControllerRuntime:
         action, plan = host[:ACTION_DIM], host[ACTION_DIM:ACTION_DIM + n_plan].reshape(-1, STATE_DIM)
         if not (np.all(np.isfinite(action)) and np.all(np.isfinite(plan))):
             raise FloatingPointError(f"MPPI gave a non-finite {'action' if not np.all(np.isfinite(action)) else 'plan'}")
-        rollouts = None
+        rollouts = costs = None
         if want_rollouts and self._marker_index is not None and result.samples is not None:
-            rollouts = result.samples.trajectories[self._marker_index].detach().to("cpu", torch.float64).numpy()
+            shown = torch.cat([result.samples.trajectories[self._marker_index].reshape(len(self._marker_index), -1),
+                               result.samples.costs[self._marker_index].reshape(-1, 1)], dim=1)
+            shown = shown.detach().to("cpu", torch.float64).numpy()  # a second sync, only while someone looks
+            rollouts, costs = shown[:, :-1].reshape(len(self._marker_index), -1, STATE_DIM), shown[:, -1].copy()
         return ControlOutput(action.copy(), Level.OK, "ok", plan.copy(), rollouts,
-                             host[ACTION_DIM + n_plan:].copy() if context is not None else None, 0.0)
+                             host[ACTION_DIM + n_plan:].copy() if context is not None else None, 0.0, costs)

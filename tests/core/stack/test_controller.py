@@ -65,6 +65,9 @@ def test_dbm_mppi_drives_forward_from_rest_on_the_figure8_start(horizon):
     # the predicted car rolls forward up the start heading (+y)
     assert out.plan[-1, VX] > 0.2 and out.plan[-1, PY] > START.y + 0.02 and abs(out.plan[-1, PX] - START.x) < 0.5
     assert out.rollouts.shape == (16, horizon, 13) and out.context is None
+    # the shown rollouts' costs S_k, for colouring them: the marker subset of the samples' costs
+    assert out.rollout_costs.shape == (16,) and np.all(np.isfinite(out.rollout_costs))
+    assert rt.step(**history(250)).rollout_costs is None
 
 
 def test_an_exception_in_the_dynamics_is_an_error_and_the_next_step_recovers(monkeypatch):
