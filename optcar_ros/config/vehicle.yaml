@@ -9,10 +9,12 @@
         v_full: 8.0             # m/s at full forward effort (feedforward scale)
         v_reverse: 2.0          # m/s at full reverse effort
         slew_us_per_s: 4000.0
+        reversed: false         # true: forward effort gives pulses below neutral (an ESC wired the other way)
       servo:
         pulses: {neutral_us: 1500.0, min_us: 1100.0, max_us: 1900.0}
         steer_max: 0.41         # rad at max_us
         slew_us_per_s: 6000.0
+        reversed: false         # true: a left (positive) angle gives pulses below neutral; calibration suggests it
       gains: {kp: 0.0, kd: 0.0}   # feedforward only, as the DBM assumes; a small kp absorbs ESC calibration error
 
 odom_ingest:

@@ -9,6 +9,10 @@ MPPI commands ``[v_cmd, steer]``. On the car these become two RC pulse widths:
   ``v_full`` is the speed that full forward effort gives in steady state: the feedforward. ``e`` is
   clamped to [-1, 1].
 - **Servo.** The steering angle maps linearly onto [min_us, max_us] with ``steer_max`` at the ends.
+- **Reversal.** ``reversed: true`` on either map mirrors it about neutral (effort ``e`` or angle
+  ``a`` gives the pulse of ``-e`` or ``-a``), for an ESC or a servo mounted or wired the other way
+  round, which is common. The inverses (``esc_effort``, ``servo_angle``) mirror back, so the mock
+  vehicle and ``optcar bag to-dataset`` read reversed pulses right.
 - **Slew limits.** Both pulse widths are limited in microseconds per second, and then hard-clamped
   to the calibrated range whatever the input (a non-finite input gives neutral).
 
@@ -67,14 +71,21 @@ class EscMap:
     v_full: float = 8.0        # m/s at full forward effort, steady state (the feedforward scale)
     v_reverse: float = 2.0     # m/s at full reverse effort
     slew_us_per_s: float = 4000.0
+    reversed: bool = False     # forward effort gives pulses below neutral (an ESC wired the other way)
 
     def __post_init__(self) -> None:
         for name in ("v_full", "v_reverse", "slew_us_per_s"):
             if not (_finite(getattr(self, name)) and getattr(self, name) > 0.0):
                 raise ValueError(f"EscMap.{name} must be positive, got {getattr(self, name)!r}")
+        if not isinstance(self.reversed, bool):
+            raise ValueError(f"EscMap.reversed must be true or false, got {self.reversed!r}")
+
+    @property
+    def sign(self) -> float:
+        return -1.0 if self.reversed else 1.0
 
     def to_us(self, effort: float) -> float:
-        return self.pulses.from_unit(effort)
+        return self.pulses.from_unit(self.sign * effort)
 
 
 @dataclass(frozen=True)
@@ -82,14 +93,21 @@ class ServoMap:
     pulses: PulseRange = field(default_factory=PulseRange)
     steer_max: float = 0.41    # rad at max_us (and -steer_max at min_us)
     slew_us_per_s: float = 6000.0
+    reversed: bool = False     # a left (positive) angle gives pulses below neutral: a reversed servo
 
     def __post_init__(self) -> None:
         for name in ("steer_max", "slew_us_per_s"):
             if not (_finite(getattr(self, name)) and getattr(self, name) > 0.0):
                 raise ValueError(f"ServoMap.{name} must be positive, got {getattr(self, name)!r}")
+        if not isinstance(self.reversed, bool):
+            raise ValueError(f"ServoMap.reversed must be true or false, got {self.reversed!r}")
+
+    @property
+    def sign(self) -> float:
+        return -1.0 if self.reversed else 1.0
 
     def to_us(self, angle: float) -> float:
-        return self.pulses.from_unit(angle / self.steer_max)
+        return self.pulses.from_unit(self.sign * angle / self.steer_max)
 
 
 @dataclass(frozen=True)
@@ -156,12 +174,12 @@ def slew_toward(previous: Pulses, target: Pulses, dt: float, config: ActuationCo
 
 def esc_effort(us: float, esc: EscMap) -> float:
     """The effort in [-1, 1] that a pulse width stands for (inverse of ``EscMap.to_us``)."""
-    return esc.pulses.to_unit(us)
+    return esc.sign * esc.pulses.to_unit(us)
 
 
 def servo_angle(us: float, servo: ServoMap) -> float:
     """The steering angle that a pulse width stands for (inverse of ``ServoMap.to_us``)."""
-    return servo.steer_max * servo.pulses.to_unit(us)
+    return servo.sign * servo.steer_max * servo.pulses.to_unit(us)
 
 
 def plant_command(pulses: Pulses, config: ActuationConfig) -> tuple[float, float]:

@@ -284,6 +284,7 @@ class ServoFit(NamedTuple):
     r2: float
     rms: float              # residual RMS, rad
     levels: int
+    reversed: bool = False  # the angle falls with the pulse width: a reversed servo (suggests servo.reversed)
 
 
 class CalibrationResult(NamedTuple):
@@ -349,6 +350,9 @@ def _fit_esc(stats: list[HoldStats], actuation: ActuationConfig, config: Calibra
                             f"{config.min_speed:g} m/s (inside the deadband): left out of the {name} fit")
         else:
             moving.append(s)
+    if all(sign * s.v_long <= -config.min_speed for s in holds):
+        warnings.append(f"esc {name}: the car moved the other way at every {name} level: a reversed ESC? "
+                        f"(actuation.esc.reversed: {str(not actuation.esc.reversed).lower()})")
     # inside the deadband equal (zero) speeds are expected; above it each level must be faster
     speeds, moved = [s.v_long for s in holds], [s.v_long for s in moving]
     if any(b < a for a, b in zip(speeds, speeds[1:])) or any(b <= a for a, b in zip(moved, moved[1:])):
@@ -399,11 +403,18 @@ def _fit_servo(stats: list[HoldStats], actuation: ActuationConfig, config: Calib
                             f"{config.min_speed:g} m/s: no curvature (raise servo_effort)")
         else:
             valid.append(s)
-    angles = [s.angle for s in valid]
+    # A reversed servo (the angle falls with the pulse width) is common and no fault: the fit runs on the
+    # mirrored angles, and the result suggests servo.reversed. The levels are pulses of the servo's range
+    # (from_unit), whatever the assumed map's reversal.
+    us_all = np.array([s.servo_us for s in valid], dtype=float)
+    a_all = np.array([s.angle for s in valid], dtype=float)
+    reversed_ = len(valid) >= 2 and float(((us_all - us_all.mean()) * a_all).sum()) < 0.0
+    flip = -1.0 if reversed_ else 1.0
+    angles = [flip * s.angle for s in valid]
     if any(b - a <= 0.0 for a, b in zip(angles, angles[1:])):
         warnings.append("servo: the steering angle does not grow with the level ("
                         + ", ".join(f"{s.level:+.2f}: {s.angle:.4f} rad" for s in valid)
-                        + "): non-monotonic response (a reversed servo, or slip)")
+                        + "): non-monotonic response (slip, or a loose linkage)")
     if len(valid) < 2 or len({s.servo_us for s in valid}) < 2:
         warnings.append(f"servo: {len(valid)} level(s) with a curvature, 2 needed: no fit, the servo map "
                         "keeps its assumed values")
@@ -411,7 +422,7 @@ def _fit_servo(stats: list[HoldStats], actuation: ActuationConfig, config: Calib
     pulses = actuation.servo.pulses
     lo, hi = pulses.min_us, pulses.max_us
     us = np.array([s.servo_us for s in valid])
-    a = np.array([s.angle for s in valid])
+    a = flip * np.array([s.angle for s in valid])
     if not ((us > lo) & (us < hi)).any():
         # unit(min_us) = -1 and unit(max_us) = +1 whatever the neutral: the end levels alone cannot see a trim
         warnings.append("servo: only the end levels (min_us, max_us) were measured: the trim is not observable, "
@@ -437,8 +448,7 @@ def _fit_servo(stats: list[HoldStats], actuation: ActuationConfig, config: Calib
             x = _servo_sse(us, a, np.array([neutral]), lo, hi, sides=False)[1][0]
     steer_max = float((x * a).sum() / (x * x).sum())
     if not steer_max > 0.0:
-        warnings.append(f"servo: the fitted steer_max is {steer_max:.4f} rad: the angle falls with the pulse "
-                        "width (a reversed servo?): no fit")
+        warnings.append(f"servo: the fitted steer_max is {steer_max:.4f} rad: no fit")
         return None
 
     def side(mask: np.ndarray) -> float:
@@ -455,7 +465,7 @@ def _fit_servo(stats: list[HoldStats], actuation: ActuationConfig, config: Calib
     if r2 < _MIN_R2:
         warnings.append(f"servo: poor fit of the servo map (R^2 = {r2:.3f})")
     return ServoFit(steer_max, neutral, float(pulses.to_unit(neutral)), neutral - pulses.neutral_us, left, right,
-                    r2, rms, len(valid))
+                    r2, rms, len(valid), bool(reversed_))
 
 
 def fit_calibration(samples: Iterable[CalibrationSample], plan: Sequence[Hold], actuation: ActuationConfig,
@@ -498,7 +508,8 @@ def suggested_actuation(result: CalibrationResult, actuation: ActuationConfig) -
         esc = dataclasses.replace(esc, v_reverse=round(result.reverse.scale, 3))
     if result.servo is not None:
         pulses = dataclasses.replace(servo.pulses, neutral_us=round(result.servo.neutral_us, 1))
-        servo = dataclasses.replace(servo, pulses=pulses, steer_max=round(result.servo.steer_max, 4))
+        servo = dataclasses.replace(servo, pulses=pulses, steer_max=round(result.servo.steer_max, 4),
+                                    reversed=result.servo.reversed)
     return dataclasses.replace(actuation, esc=esc, servo=servo)
 
 
@@ -539,7 +550,8 @@ def format_result(result: CalibrationResult, actuation: ActuationConfig) -> str:
         f = result.servo
         lines.append(f"servo steer_max = {f.steer_max:.4f} rad (assumed {servo.steer_max:g}; left {f.steer_max_left:.4f},"
                      f" right {f.steer_max_right:.4f}), neutral_us = {f.neutral_us:.1f} (trim {f.trim_us:+.1f} us, "
-                     f"u0 = {f.u0:+.4f}), R^2 = {f.r2:.4f}, RMS {f.rms:.4f} rad over {f.levels} levels")
+                     f"u0 = {f.u0:+.4f}), R^2 = {f.r2:.4f}, RMS {f.rms:.4f} rad over {f.levels} levels"
+                     + ("; reversed (the angle falls with the pulse width): servo.reversed: true" if f.reversed else ""))
     if not lines:
         lines.append("no fit")
     lines += [f"warning: {w}" for w in result.warnings]
@@ -610,13 +622,13 @@ def plot_calibration(result: CalibrationResult, samples: Sequence[CalibrationSam
         ax_servo.plot([s.level for s in servo_stats], [s.angle for s in servo_stats], "o", color="k",
                       label="atan(L yaw_rate / v_long)")
     uu = np.linspace(-1.0, 1.0, 201)
-    ax_servo.plot(uu, servo.steer_max * uu, "--", color="0.6", label="assumed")
+    ax_servo.plot(uu, servo.sign * servo.steer_max * uu, "--", color="0.6", label="assumed")
     if result.servo is not None:
         f = result.servo
         us = np.array([servo.pulses.from_unit(u) for u in uu])
         x = np.where(us >= f.neutral_us, (us - f.neutral_us) / (servo.pulses.max_us - f.neutral_us),
                      (us - f.neutral_us) / (f.neutral_us - servo.pulses.min_us))
-        ax_servo.plot(uu, f.steer_max * x, "-", color="tab:blue",
+        ax_servo.plot(uu, (-1.0 if f.reversed else 1.0) * f.steer_max * x, "-", color="tab:blue",
                       label=f"steer_max {f.steer_max:.4f}, trim {f.trim_us:+.1f} us, R^2 {f.r2:.3f}")
     ax_servo.set_xlabel("servo level u (assumed map)")
     ax_servo.set_ylabel("steering angle [rad]")

@@ -64,3 +64,19 @@ def test_calibration_validation():
         PulseRange(1500.0, 1600.0, 2000.0)
     with pytest.raises(ValueError, match="v_full"):
         EscMap(v_full=0.0)
+
+
+def test_reversed_maps_mirror_about_neutral_and_invert_back():
+    from optcar_core.control.pwm import (ActuationConfig, EscMap, PulseRange, Pulses, ServoMap, esc_effort, plant_command,
+                                         servo_angle)
+
+    esc = EscMap(pulses=PulseRange(1500.0, 1000.0, 2000.0), reversed=True)
+    servo = ServoMap(pulses=PulseRange(1500.0, 1100.0, 1900.0), steer_max=0.4, reversed=True)
+    # effort +0.5 reversed: the pulse of -0.5 = 1500 - 0.5 * 500 = 1250 us; angle +0.2 rad = +0.5 unit,
+    # reversed: 1500 - 0.5 * 400 = 1300 us
+    assert esc.to_us(0.5) == 1250.0 and servo.to_us(0.2) == 1300.0
+    assert esc_effort(1250.0, esc) == 0.5 and abs(servo_angle(1300.0, servo) - 0.2) < 1e-12
+    d_w, steer = plant_command(Pulses(1250.0, 1300.0), ActuationConfig(esc=esc, servo=servo))
+    assert abs(d_w - 0.5 * 8.0) < 1e-12 and abs(steer - 0.2) < 1e-12
+    with pytest.raises(ValueError, match="ServoMap.reversed must be true or false, got 'yes'"):
+        ServoMap(reversed="yes")

@@ -325,3 +325,29 @@ def test_calibration_pulses_keep_the_slew_limits_and_reach_each_level():
     ramp = esc[25:29]  # the ESC hold starts at t = 0.5 s
     assert_allclose(ramp, [1580.0, 1660.0, 1700.0, 1700.0])
     assert esc.max() == 1700.0 and servo.max() == 1900.0  # each level is reached and held
+
+
+def test_a_reversed_servo_is_fitted_and_suggests_reversed_not_an_error():
+    plan = calibration_plan(CLEAN, NOMINAL)
+    ideal = synthetic_samples(plan, CLEAN)
+    # the same servo mounted the other way round: every angle (yaw rate) mirrored
+    samples = [s._replace(yaw_rate=-s.yaw_rate) if plan[s.hold].kind == "servo" else s for s in ideal]
+    result = fit_calibration(samples, plan, NOMINAL, CLEAN)
+    assert result.warnings == ()
+    s = result.servo
+    # mirrored about the same straight-ahead pulse (1520 us) with the same |steer_max| 0.38 rad
+    assert s.reversed and abs(s.neutral_us - 1520.0) <= 0.01
+    assert_allclose(s.steer_max, 0.38, rtol=1e-4)
+    suggested = suggested_actuation(result, NOMINAL)
+    assert suggested.servo.reversed and suggested.servo.steer_max == 0.38
+    # the suggested map gives back the measured angle: angle -0.38 rad (full right mirrored) at 1900 us
+    assert_allclose(suggested.servo.to_us(-0.38), 1900.0)
+
+
+def test_a_reversed_esc_is_named_in_the_warning():
+    plan = calibration_plan(CLEAN, NOMINAL)
+    samples = [s._replace(v_long=-s.v_long) if plan[s.hold].kind == "esc" else s
+               for s in synthetic_samples(plan, CLEAN)]
+    text = "\n".join(fit_calibration(samples, plan, NOMINAL, CLEAN).warnings)
+    assert "esc forward: the car moved the other way at every forward level: a reversed ESC? " \
+           "(actuation.esc.reversed: true)" in text
