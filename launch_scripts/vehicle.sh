@@ -3,6 +3,8 @@
 # history_buffer and mppi_controller composed in one process, and pwm_output in a second one, so
 # that its watchdog sets neutral whatever happens to the controller's process. pwm_output starts its
 # own failsafe process, which writes neutral if pwm_output itself dies (docs/deployment.md, section 7).
+# The teleop node (/joy -> /optcar/teleop/cmd) runs as a third process. The car starts disengaged
+# (neutral pulses) until pwm_output's ~/engage service is called with the deadman held.
 #
 #   launch_scripts/vehicle.sh [--params FILE] [extra --ros-args ...]
 #
@@ -22,6 +24,8 @@ OPTCAR_PIDS[pwm]=$!
 "$OPTCAR_PYTHON" -m optcar_ros.compose --nodes odom_ingest,history_buffer,mppi_controller \
   --ros-args --params-file "$params" "$@" &
 OPTCAR_PIDS[stack]=$!
+"$OPTCAR_PYTHON" -m optcar_ros.teleop --ros-args --params-file "$params" "$@" &
+OPTCAR_PIDS[teleop]=$!
 status=0
-wait -n "${OPTCAR_PIDS[pwm]}" "${OPTCAR_PIDS[stack]}" || status=$?
+wait -n "${OPTCAR_PIDS[pwm]}" "${OPTCAR_PIDS[stack]}" "${OPTCAR_PIDS[teleop]}" || status=$?
 exit "$status"

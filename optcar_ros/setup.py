@@ -24,6 +24,7 @@ setup(
         "history_buffer = optcar_ros.history_buffer:main",
         "mppi_controller = optcar_ros.mppi_controller:main",
         "pwm_output = optcar_ros.pwm_output:main",
+        "teleop = optcar_ros.teleop:main",
         "mock_vehicle = optcar_ros.mock_vehicle:main",
         "optcar_compose = optcar_ros.compose:main",
         "bag_recorder = optcar_ros.recorder:main",

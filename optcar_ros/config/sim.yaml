@@ -42,6 +42,9 @@ pwm_output:
     backend: topic              # sim: /optcar/pwm to the mock vehicle
     watchdog_timeout: 1.0       # sim: a margin for slow CPUs (steady clock; lockstep time stands still meanwhile);
     #                             also the failsafe's heartbeat timeout
+    engage:                     # sim: engaged with no operator (the car starts disengaged and needs ~/engage
+      auto: true                #   and a held deadman); refused on a hardware backend
+      deadman: none
 
 mock_vehicle:
   ros__parameters:

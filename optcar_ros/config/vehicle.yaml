@@ -1,4 +1,4 @@
-# The stack on the car: odom_ingest, history_buffer, mppi_controller, pwm_output.
+# The stack on the car: odom_ingest, history_buffer, mppi_controller, pwm_output, teleop.
 # Used by optcar_ros/launch/vehicle_launch.py and launch_scripts/vehicle.sh (--ros-args --params-file).
 # Every key is a declared parameter; an unknown key or a value out of range stops the node at start-up.
 /**:
@@ -56,6 +56,16 @@ pwm_output:
     watchdog_timeout: 0.1       # also the failsafe's: this process silent that long, and it writes neutral
     failsafe: true              # a second process that writes neutral when this one dies (docs/deployment.md)
     sysfs: {root: /sys/class/pwm, chip: 0, esc_channel: 0, servo_channel: 1}
+    engage:                     # starts disengaged (neutral), also after a restart, until ~/engage (std_srvs/SetBool)
+      deadman: joy              # joy: a held button on joy_topic | heartbeat: std_msgs/Bool true on heartbeat_topic
+      joy_topic: /joy
+      deadman_button: 4         # LB on a common gamepad; teleop's own deadman is another button (teleop.yaml)
+      heartbeat_topic: /optcar/heartbeat
+      deadman_timeout: 0.2      # s without a deadman message: disengaged (run joy_node at autorepeat_rate >= 20 Hz)
+      controller_status: optcar/mppi_controller   # its ERROR on /diagnostics disengages
+      auto: false               # never true on the car (refused on a hardware backend)
+    mux:
+      teleop_timeout: 0.1       # s: teleop (/optcar/teleop/cmd) wins over /optcar/cmd while this recent
     mode: drive                 # drive (follow /optcar/cmd) | calibrate (sweep the ESC and servo and fit the maps)
     calibration:                # mode calibrate only, with odom_ingest running (docs/deployment.md). The ESC sweep
       # drives ~50 m straight (hold_s at each level, neutral settle_s between), the servo sweep circles of
@@ -76,3 +86,21 @@ pwm_output:
       min_speed: 0.2            # m/s; slower counts as "did not move" (deadband)
       steady_tolerance: 0.05    # drift over the steady window before a "not settled" warning
       asymmetry_tolerance: 0.03 # left/right steer_max difference before a warning
+
+teleop:                         # /joy -> /optcar/teleop/cmd while deadman_button is held (pwm_output's mux: teleop wins)
+  ros__parameters:
+    joy_topic: /joy
+    deadman_button: 5           # RB on a common gamepad; the same index as pwm_output's engage.deadman_button
+    #                             makes one button the deadman of both
+    speed_axis: 1               # left stick up: forward
+    steer_axis: 3               # right stick left: left
+    invert_speed: false
+    invert_steer: false
+    speed_max: 2.0              # m/s at full stick: hand driving for data, not racing
+    reverse_max: 1.0
+    steer_max: 0.41             # rad
+    speed_slew: 2.0             # m/s per s
+    steer_slew: 2.0             # rad per s
+    deadzone: 0.05
+    rate_hz: 50.0
+    joy_timeout: 0.25           # s without /joy: stop publishing

@@ -2,7 +2,9 @@
 
 ``composed:=true`` (the default) runs odom_ingest, history_buffer and mppi_controller in one process
 (``optcar_compose``), lowest latency, and pwm_output in its own, so that its watchdog is independent
-of the controller's process; ``composed:=false`` runs every node as a separate process. ``params:=FILE`` replaces
+of the controller's process; ``composed:=false`` runs every node as a separate process. The teleop node
+(``/joy`` -> ``/optcar/teleop/cmd``) runs as a process of its own either way (``teleop:=false`` leaves it
+out). The car starts disengaged until pwm_output's ``~/engage`` service is called with the deadman held. ``params:=FILE`` replaces
 ``config/vehicle.yaml``. Without ``ros2 launch``, ``launch_scripts/vehicle.sh`` does the same.
 """
 
@@ -25,11 +27,14 @@ def generate_launch_description():
     actions = [
         DeclareLaunchArgument("params", default_value=default, description="parameters file"),
         DeclareLaunchArgument("composed", default_value="true", description="all nodes in one process"),
+        DeclareLaunchArgument("teleop", default_value="true", description="start the teleop node (/joy)"),
         # No name here: a node-name remap would rename every node of the composed process.
         Node(package="optcar_ros", executable="optcar_compose", parameters=[params], output="screen",
              arguments=["--nodes", ",".join(NODES[:3])], condition=IfCondition(composed)),
         Node(package="optcar_ros", executable="pwm_output", name="pwm_output", parameters=[params],
              output="screen"),
+        Node(package="optcar_ros", executable="teleop", name="teleop", parameters=[params], output="screen",
+             condition=IfCondition(LaunchConfiguration("teleop"))),
     ]
     actions += [Node(package="optcar_ros", executable=n, name=n, parameters=[params], output="screen",
                      condition=UnlessCondition(composed)) for n in NODES[:3]]

@@ -8,7 +8,8 @@ process's own death. This process supervises the child: its end is logged with i
 failsafe has written neutral by then, and the controller reports ERROR once the heartbeat on
 ``/optcar/output`` stops), and it makes this process's exit status 1. A child is asked to stop (SIGINT,
 then SIGTERM, then SIGKILL) when this process stops, and gets SIGTERM from the kernel if this process
-is killed. ``--apart ''`` composes every node in one process; a node runs apart only when others are
+is killed. ``teleop`` (the joystick node) is in the table but not in the default ``--nodes``: the car's
+launchers start it on their own, and the simulation runs without it. ``--apart ''`` composes every node in one process; a node runs apart only when others are
 composed beside it. ``launch_scripts/vehicle.sh`` and ``vehicle_launch.py`` start pwm_output as a
 separate process themselves.
 
@@ -31,11 +32,14 @@ from .history_buffer import HistoryBufferNode
 from .mppi_controller import MppiControllerNode
 from .odom_ingest import OdomIngestNode
 from .pwm_output import PwmOutputNode
+from .teleop import TeleopNode
 
-__all__ = ["NODES", "APART", "Apart", "main"]
+__all__ = ["NODES", "DEFAULT_NODES", "APART", "Apart", "main"]
 
 NODES = {"odom_ingest": OdomIngestNode, "history_buffer": HistoryBufferNode,
-         "mppi_controller": MppiControllerNode, "pwm_output": PwmOutputNode}
+         "mppi_controller": MppiControllerNode, "pwm_output": PwmOutputNode, "teleop": TeleopNode}
+# what runs without --nodes: the autonomous stack (the simulation's too); teleop joins with --nodes
+DEFAULT_NODES = ("odom_ingest", "history_buffer", "mppi_controller", "pwm_output")
 APART = ("pwm_output",)  # the default: the process that holds the hardware is a process of its own
 
 
@@ -106,8 +110,8 @@ def main(args: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if args is None else args)
     split = argv.index("--ros-args") if "--ros-args" in argv else len(argv)
     parser = argparse.ArgumentParser(prog="optcar_compose", description=__doc__.splitlines()[0])
-    parser.add_argument("--nodes", default=",".join(NODES),
-                        help=f"comma-separated, from {', '.join(NODES)} (default: all)")
+    parser.add_argument("--nodes", default=",".join(DEFAULT_NODES),
+                        help=f"comma-separated, from {', '.join(NODES)} (default: {', '.join(DEFAULT_NODES)})")
     parser.add_argument("--apart", default=",".join(APART),
                         help="of those, the ones that run as child processes (default: pwm_output; '' for none)")
     own = parser.parse_args(argv[:split])

@@ -29,7 +29,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, Pose, PoseStamped
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
-from sensor_msgs.msg import JointState
+from sensor_msgs.msg import JointState, Joy
 from std_msgs.msg import Float32MultiArray, Header, MultiArrayDimension, MultiArrayLayout, String
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -68,6 +68,7 @@ __all__ = [
     "diagnostics_to_message",
     "message_to_diagnostics",
     "reset_to_message",
+    "message_to_joy",
 ]
 
 Stamp = float | Time
@@ -481,3 +482,13 @@ def reset_to_message(reason: str) -> String:
     if not reason:
         raise ConversionError("/optcar/reset reason must be a non-empty string")
     return String(data=reason)
+
+
+# ------------------------------------------------------------------------ joystick
+
+
+def message_to_joy(msg: Joy) -> tuple[list[float], list[int]]:
+    """``(axes, buttons)`` of a ``sensor_msgs/Joy`` as plain lists (axes in [-1, 1] by the driver's
+    convention; a non-finite axis reads as 0, which the teleop mapping treats as centred)."""
+    axes = [float(a) if math.isfinite(a) else 0.0 for a in msg.axes]
+    return axes, [int(b) for b in msg.buttons]

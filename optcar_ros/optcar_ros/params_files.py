@@ -33,7 +33,7 @@ import yaml
 __all__ = ["NODE_NAMES", "ParamsFileError", "Problem", "check_files", "params_files_in", "main"]
 
 NODE_NAMES = ("odom_ingest", "history_buffer", "mppi_controller", "pwm_output", "mock_vehicle", "bag_recorder",
-              "bag_player", "optcar_healthcheck", "pwm_failsafe")
+              "bag_player", "optcar_healthcheck", "pwm_failsafe", "teleop")
 SECTION_KEY = "ros__parameters"
 
 

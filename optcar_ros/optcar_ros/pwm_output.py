@@ -25,8 +25,27 @@ ERROR diagnostic until it is restarted. On ``/optcar/output`` (sensor_msgs/Joint
 outputs) it publishes its own heartbeat every ``heartbeat_period`` of the steady clock: the
 controller reports ERROR when that stops.
 
-``mode: calibrate`` (``optcar_core.stack.calibration``; docs/deployment.md) ignores ``/optcar/cmd`` and
-plays the calibration plan instead: ESC effort levels with the servo at neutral, then servo levels at a
+**Engaged or not** (``optcar_core.stack.engage``). The node starts disengaged, and so after every
+restart: it writes neutral pulses (one per command, stamped with it, so a lockstep simulator still
+advances) until ``~/engage`` (std_srvs/SetBool, ``data: true``) engages it, which it refuses, with the
+reason, unless the deadman is held, ``/optcar/state`` is fresh and the controller's diagnostics
+(``engage.controller_status``) are not ERROR. The deadman is a held button on ``engage.joy_topic``
+(sensor_msgs/Joy, button ``engage.deadman_button``; ``engage.deadman: joy``) or a heartbeat on
+``engage.heartbeat_topic`` (std_msgs/Bool, ``true`` = held; ``engage.deadman: heartbeat``), each lost
+when released or silent for ``engage.deadman_timeout`` of the steady clock. Any loss (deadman,
+odometry stale for ``watchdog_timeout``, a controller ERROR) disengages within a 10 ms tick, writes
+neutral at once, and it stays disengaged until engaged again. The state is latched (transient-local)
+on ``~/engaged`` (std_msgs/Bool) and is in the diagnostics (``engaged``, ``engage_reason``, ...).
+``engage.auto: true`` (simulation only: refused on a hardware backend, like ``engage.deadman: none``)
+engages whenever nothing blocks it.
+
+**Teleop over autonomy** (``stack.engage.CommandMux``): commands come on ``/optcar/cmd`` (autonomy)
+and ``/optcar/teleop/cmd`` (the teleop node, which publishes only while its own deadman is held).
+Teleop wins while its last command is at most ``mux.teleop_timeout`` old; the other source's commands
+are refused (counted). The engaged gate applies to both.
+
+``mode: calibrate`` (``optcar_core.stack.calibration``; docs/deployment.md) ignores ``/optcar/cmd`` and,
+once engaged, plays the calibration plan instead (disengaging aborts it): ESC effort levels with the servo at neutral, then servo levels at a
 low effort, each held ``calibration.hold_s`` with ``calibration.settle_s`` at neutral between them. The
 plan runs on the odometry clock: the first ``/optcar/state`` is ``t = 0`` and each state (at most one per
 ``period``) gets the pulses of the hold active at its stamp (reached within the actuation's slew limits,
@@ -44,22 +63,28 @@ import dataclasses
 import os
 import time
 
+from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from sensor_msgs.msg import JointState
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState, Joy
+from std_msgs.msg import Bool
+from std_srvs.srv import SetBool
 
 from optcar_core.control.pwm import ActuationConfig, Pulses, PwmController
 from optcar_core.stack.calibration import CalibrationConfig, CalibrationRun, format_result, straight_distance
+from optcar_core.stack.engage import CommandMux, EngageConditions, EngageConfig, EngageGate
 from optcar_core.stack.failsafe import FailsafeConfig, FailsafeLink, failsafe_command
 from optcar_core.stack.watchdog import Watchdog
 
 from .common import STACK_QOS, Diagnostics, run_nodes
-from .convert import (ConversionError, message_to_command, odometry_to_sample, pulses_to_message, time_to_ns,
-                      time_to_seconds)
+from .convert import (ConversionError, message_to_command, message_to_diagnostics, message_to_joy,
+                      odometry_to_sample, pulses_to_message, time_to_ns, time_to_seconds)
 from .params import ParameterError, check_unknown, declare_record, declare_values
 
-__all__ = ["PwmOutputNode", "main", "ACTUATION_RANGES", "CALIBRATION_RANGES"]
+__all__ = ["PwmOutputNode", "main", "ACTUATION_RANGES", "CALIBRATION_RANGES", "ENGAGE_RANGES", "LATCHED_QOS",
+           "TELEOP_TOPIC"]
 
 BACKENDS = ("topic", "sysfs", "pca9685")
 MODES = ("drive", "calibrate")
@@ -76,6 +101,17 @@ CALIBRATION_RANGES = {
     "calibration.min_speed": (0.001, 10.0), "calibration.steady_tolerance": (0.001, 1.0),
     "calibration.asymmetry_tolerance": (0.001, 1.0),
 }
+ENGAGE_RANGES = {"engage.deadman_timeout": (0.005, 10.0)}
+ENGAGE_DESCRIPTIONS = {
+    "engage.deadman": "'joy' (a held button on engage.joy_topic), 'heartbeat' (std_msgs/Bool true on "
+                      "engage.heartbeat_topic) or 'none' (the service alone; simulation only, backend 'topic')",
+    "engage.deadman_timeout": "[s, steady clock] the deadman lost when its messages stop this long",
+    "engage.auto": "simulation only (backend 'topic'): engaged whenever nothing blocks it, with no service call",
+}
+# the engaged state: the last value for a late subscriber (a dashboard, ros2 topic echo)
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+TELEOP_TOPIC = "/optcar/teleop/cmd"
 CALIBRATION_DESCRIPTIONS = {
     "calibration.esc_levels": "forward ESC efforts in (0, max_effort], each held hold_s with the servo at neutral",
     "calibration.reverse": "also sweep reverse_levels",
@@ -115,10 +151,21 @@ class PwmOutputNode(Node):
                                "stops for watchdog_timeout"),
             "failsafe_hold": (1.0, "[s] the failsafe re-sends neutral this long after this process died, then exits"),
             "heartbeat_period": (0.05, "[s, steady clock] /optcar/output (the pulses output) this often"),
+            "engage.joy_topic": ("/joy", "sensor_msgs/Joy of the deadman (engage.deadman: joy)"),
+            "engage.deadman_button": (4, "index in Joy.buttons held as the deadman (LB on a common gamepad)"),
+            "engage.heartbeat_topic": ("/optcar/heartbeat", "std_msgs/Bool of the deadman (engage.deadman: "
+                                                            "heartbeat): true = held"),
+            "engage.controller_status": ("optcar/mppi_controller", "the /diagnostics status whose ERROR "
+                                                                    "disengages ('' for none)"),
+            "mux.teleop_timeout": (0.1, f"[s, steady clock] teleop ({TELEOP_TOPIC}) wins over /optcar/cmd while "
+                                        "its last command is this recent"),
         }, ranges={"watchdog_timeout": (0.001, 10.0), "neutral_resend": (0.001, 10.0), "period": (0.001, 1.0),
                    "pca9685.address": (0x03, 0x77), "pca9685.frequency_hz": (24.0, 1526.0),
-                   "failsafe_hold": (0.0, 60.0), "heartbeat_period": (0.01, 1.0)},
+                   "failsafe_hold": (0.0, 60.0), "heartbeat_period": (0.01, 1.0),
+                   "engage.deadman_button": (0, 255), "mux.teleop_timeout": (0.005, 10.0)},
             live=("watchdog_timeout",))
+        self.engage_params = declare_record(self, EngageConfig, prefix="engage.", descriptions=ENGAGE_DESCRIPTIONS,
+                                            ranges=ENGAGE_RANGES)
         self.params = declare_record(self, ActuationConfig, prefix="actuation.", ranges=ACTUATION_RANGES)
         self.calibration_params = declare_record(self, CalibrationConfig, prefix="calibration.",
                                                  descriptions=CALIBRATION_DESCRIPTIONS, ranges=CALIBRATION_RANGES)
@@ -132,6 +179,15 @@ class PwmOutputNode(Node):
         if self.mode not in MODES:
             raise ParameterError(f"node 'pwm_output': parameter 'mode' must be one of {', '.join(MODES)}, "
                                  f"got {self.mode!r}")
+        self.engage_config = self.engage_params.read()
+        if self.backend_name != "topic":  # the car: a person engages, with a deadman
+            if self.engage_config.auto:
+                raise ParameterError(f"node 'pwm_output': parameter 'engage.auto' true is for the simulation only "
+                                     f"(backend 'topic'), got backend {self.backend_name!r}")
+            if self.engage_config.deadman == "none":
+                raise ParameterError(f"node 'pwm_output': parameter 'engage.deadman' 'none' is for the simulation "
+                                     f"only (backend 'topic'), got backend {self.backend_name!r}; use 'joy' or "
+                                     f"'heartbeat'")
         self.period = self.get_parameter("period").value
         self.resend = self.get_parameter("neutral_resend").value
         self._steady = clock
@@ -167,6 +223,24 @@ class PwmOutputNode(Node):
         # determinism on a loaded machine.)
         self.create_subscription(Odometry, "/optcar/state", self.on_state, STACK_QOS)
         self.create_subscription(JointState, "/optcar/cmd", self.on_command, STACK_QOS)
+        self.create_subscription(JointState, TELEOP_TOPIC, self.on_teleop, STACK_QOS)
+        self.gate = EngageGate(self.engage_config, clock=clock)
+        self.mux = CommandMux(self.get_parameter("mux.teleop_timeout").value, clock=clock)
+        self.refused = {"autonomy": 0, "teleop": 0}
+        self.deadman_button = self.get_parameter("engage.deadman_button").value
+        self.controller_status = self.get_parameter("engage.controller_status").value
+        self.controller_level = ""
+        if self.engage_config.deadman == "joy":
+            self.create_subscription(Joy, self.get_parameter("engage.joy_topic").value, self.on_joy, STACK_QOS)
+        elif self.engage_config.deadman == "heartbeat":
+            self.create_subscription(Bool, self.get_parameter("engage.heartbeat_topic").value, self.on_heartbeat,
+                                     STACK_QOS)
+        if self.controller_status:
+            self.create_subscription(DiagnosticArray, "/diagnostics", self.on_diagnostics, STACK_QOS)
+        self.engaged_pub = self.create_publisher(Bool, "~/engaged", LATCHED_QOS)
+        self.engaged_pub.publish(Bool(data=False))
+        self.create_service(SetBool, "~/engage", self.on_engage)
+        self._last_engage_diag = -float("inf")
         self.v_measured = float("nan")
         self.last_stamp = None
         self.holding_neutral = True
@@ -231,7 +305,8 @@ class PwmOutputNode(Node):
             return
         self.v_measured = float(state[7])  # body-frame vx
         self.watchdog.feed("state")
-        if self.calibration is not None:
+        self._update_gate()
+        if self.calibration is not None and (self.gate.engaged or self.calibration.running):
             self._calibration_step(msg.header.stamp, float(state[7]), float(state[12]))
 
     def _calibration_step(self, stamp, v_long: float, yaw_rate: float) -> None:
@@ -269,21 +344,109 @@ class PwmOutputNode(Node):
         for warning in run.result.warnings:
             log.warn(f"calibration: {warning}")
 
+    # ------------------------------------------------------------------ engaged or not
+
+    def _conditions(self) -> EngageConditions:
+        return EngageConditions(state_fresh="state" not in self.watchdog.stale(),
+                                controller_error=self.controller_level == "ERROR")
+
+    def on_joy(self, msg: Joy) -> None:
+        _, buttons = message_to_joy(msg)
+        self.gate.deadman(self.deadman_button < len(buttons) and buttons[self.deadman_button] == 1)
+        self._update_gate()
+
+    def on_heartbeat(self, msg: Bool) -> None:
+        self.gate.deadman(bool(msg.data))
+        self._update_gate()
+
+    def on_diagnostics(self, msg: DiagnosticArray) -> None:
+        try:
+            entries = message_to_diagnostics(msg)
+        except ConversionError:
+            return
+        for e in entries:
+            if e.name == self.controller_status:
+                self.controller_level = e.level
+        self._update_gate()
+
+    def on_engage(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
+        was = self.gate.engaged
+        result = self.gate.request(bool(request.data), self._conditions())
+        response.success, response.message = result.success, result.message
+        (self.get_logger().info if result.success else self.get_logger().warn)(f"~/engage {request.data}: "
+                                                                                f"{result.message}")
+        self._engage_changed(was)
+        return response
+
+    def _update_gate(self) -> None:
+        was = self.gate.engaged
+        self.gate.update(self._conditions())
+        self._engage_changed(was)
+
+    def _engage_changed(self, was: bool) -> None:
+        """On a change: the latched topic, the log, the diagnostics; disengaged: neutral at once."""
+        state = self.gate.state
+        if state.engaged == was:
+            return
+        self.engaged_pub.publish(Bool(data=state.engaged))
+        if state.engaged:
+            self.get_logger().info(f"ENGAGED: {state.reason}")
+        else:
+            self.get_logger().warn(f"DISENGAGED: {state.reason}: neutral")
+            if self.calibration is not None and self.calibration.running:
+                self.calibration.abort(state.reason)
+                self.exit_status = 1
+                self.get_logger().error(f"calibration aborted: {state.reason}: neutral")
+                self._save("calibration aborted, samples so far written")
+            self.holding_neutral = True
+            self.pulses = self.pwm.neutral()
+            stamp = self.last_stamp if self.last_stamp is not None else self.get_clock().now().to_msg()
+            self._write(stamp, self.pulses)
+            self._last_neutral = self._steady()
+        self._publish_engage()
+
+    def _publish_engage(self) -> None:
+        self._last_engage_diag = self._steady()
+        state = self.gate.state
+        if self.calibration is not None and self.calibration.state == "aborted":
+            self.diagnostics.publish("ERROR", f"calibration aborted: {self.calibration.reason}", self._values())
+        elif state.engaged:
+            self.diagnostics.publish("OK", f"engaged ({self.mux.active} drives)", self._values())
+        else:
+            self.diagnostics.publish("WARN", f"disengaged: {state.reason}", self._values())
+
+    # ------------------------------------------------------------------ commands
+
     def on_command(self, msg: JointState) -> None:
+        self._command(msg, "autonomy")
+
+    def on_teleop(self, msg: JointState) -> None:
+        self._command(msg, "teleop")
+
+    def _command(self, msg: JointState, source: str) -> None:
+        topic = TELEOP_TOPIC if source == "teleop" else "/optcar/cmd"
         if self.calibration is not None:
-            self.get_logger().warn("calibrate mode: /optcar/cmd ignored", throttle_duration_sec=5.0)
+            self.get_logger().warn(f"calibrate mode: {topic} ignored", throttle_duration_sec=5.0)
             return
         try:
-            stamp, (v_cmd, steer) = message_to_command(msg)
+            stamp, (v_cmd, steer) = message_to_command(msg, topic=topic)
         except ConversionError as exc:
-            self.get_logger().warn(f"/optcar/cmd refused: {exc}", throttle_duration_sec=1.0)
+            self.get_logger().warn(f"{topic} refused: {exc}", throttle_duration_sec=1.0)
+            return
+        if not self.mux.offer(source):  # teleop holds the car
+            self.refused[source] += 1
             return
         self.watchdog.feed("command")
         self.last_stamp = msg.header.stamp
         self.commands += 1
+        self._update_gate()
         if not self.watchdog.ok:  # a command without a fresh state: stay neutral
             return
         if self.failsafe_lost:  # no second path: never drive
+            return
+        if not self.gate.engaged:  # neutral, stamped with this command: a lockstep simulator advances on it
+            self.pulses = self.pwm.neutral()
+            self._write(msg.header.stamp, self.pulses)
             return
         if self.holding_neutral:
             self.get_logger().info("commands and states are fresh: driving")
@@ -308,6 +471,9 @@ class PwmOutputNode(Node):
         reason = "the failsafe process ended" if self.failsafe_lost else \
             f"this process stalled for more than {self.watchdog.timeout} s" if stalled else ""
         self.check_watchdog(reason)
+        self._update_gate()  # after the watchdog: a stale state aborts a calibration with the watchdog's reason
+        if now - self._last_engage_diag >= 1.0:
+            self._publish_engage()
 
     def check_watchdog(self, reason: str = "") -> None:
         """Neutral when a watched input is stale, or for ``reason`` (the failsafe is gone, this loop stalled)."""
@@ -352,6 +518,14 @@ class PwmOutputNode(Node):
         values = {"esc_us": self.pulses.esc_us, "servo_us": self.pulses.servo_us, "commands": self.commands,
                   "watchdog_trips": self.watchdog_trips, "backend": self.backend_name, "mode": self.mode,
                   "pid": os.getpid(), "failsafe_pid": self.failsafe.pid if self.failsafe is not None else 0}
+        gate = getattr(self, "gate", None)
+        if gate is not None:
+            state = gate.state
+            values.update(engaged=state.engaged, engage_reason=state.reason, engagements=state.engagements,
+                          disengagements=state.disengagements, deadman=gate.config.deadman,
+                          deadman_held=gate.deadman_ok(), source=self.mux.active,
+                          refused_autonomy=self.refused["autonomy"], refused_teleop=self.refused["teleop"],
+                          controller=self.controller_level or "unknown")
         if self.calibration is not None:
             values.update(calibration=self.calibration.state, samples=len(self.calibration.samples))
         return values

@@ -43,6 +43,7 @@ TRUE_CAR = [Parameter("actuation.esc.v_full", value=9.2), Parameter("actuation.s
 
 def calibrate(output, **calibration):
     return [Parameter("mode", value="calibrate"), Parameter("backend", value="topic"),
+            Parameter("engage.auto", value=True), Parameter("engage.deadman", value="none"),
             Parameter("calibration.output", value=str(output)), *SERVO_RANGE,
             *[Parameter(f"calibration.{k}", value=v) for k, v in calibration.items()]]
 

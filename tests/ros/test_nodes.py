@@ -34,6 +34,8 @@ from ros_graph import DT_NS, NS, collect, diagnostics_of, ns_time, publisher, st
 pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:lark.*")]  # rosidl's parser
 
 T0_NS = 100 * NS    # the first grid stamp of the fed odometry: 100 s = grid index 5000
+# pwm_output engaged as in the simulation (sim.yaml): no operator, no deadman
+SIM_ENGAGED = [Parameter("engage.auto", value=True), Parameter("engage.deadman", value="none")]
 
 
 def set_sim_time(ros, clock_pub, t_ns, nodes):
@@ -323,7 +325,7 @@ def test_mppi_controller_reports_error_and_commands_neutral_while_the_output_hea
     assert diag.level == "OK" and action[0] > 0.0
 
 def test_pwm_output_clamps_to_the_calibrated_range_and_goes_neutral_when_commands_stop(ros):
-    pwm = ros.node(PwmOutputNode, parameter_overrides=[
+    pwm = ros.node(PwmOutputNode, parameter_overrides=[*SIM_ENGAGED,
         Parameter("watchdog_timeout", value=0.1),
         Parameter("actuation.servo.pulses.min_us", value=1100.0),
         Parameter("actuation.servo.pulses.max_us", value=1900.0)])
@@ -370,7 +372,7 @@ def test_pwm_output_takes_a_waiting_state_before_a_waiting_command(ros):
     """A state and the command planned from it, both queued before pwm_output's executor runs (a busy CPU):
     the command's PD step must see that state's speed, not the one before it. With the command taken first,
     a lockstep run's PD loop saw a state one step old now and then, and its TTE grew 30-fold under load."""
-    pwm = ros.node(PwmOutputNode, parameter_overrides=[Parameter("watchdog_timeout", value=5.0)])
+    pwm = ros.node(PwmOutputNode, parameter_overrides=[*SIM_ENGAGED, Parameter("watchdog_timeout", value=5.0)])
     helper = ros.node("helper")
     cmd_pub = helper.create_publisher(JointState, "/optcar/cmd", STACK_QOS)
     state_pub = helper.create_publisher(Odometry, "/optcar/state", STACK_QOS)
