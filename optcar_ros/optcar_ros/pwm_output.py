@@ -373,8 +373,10 @@ class PwmOutputNode(Node):
         was = self.gate.engaged
         result = self.gate.request(bool(request.data), self._conditions())
         response.success, response.message = result.success, result.message
-        (self.get_logger().info if result.success else self.get_logger().warn)(f"~/engage {request.data}: "
-                                                                                f"{result.message}")
+        if result.success:  # one call site per severity: rclpy's logger refuses a change at one site
+            self.get_logger().info(f"~/engage {request.data}: {result.message}")
+        else:
+            self.get_logger().warn(f"~/engage {request.data}: {result.message}")
         self._engage_changed(was)
         return response
 
