@@ -21,7 +21,7 @@ from typing import Any
 
 from .bags import BagError, open_bag
 
-__all__ = ["add_arguments", "run", "info"]
+__all__ = ["add_arguments", "run", "info", "load_actuation"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,6 +35,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     to.add_argument("--horizon", type=int, default=None, help="N (default 50)")
     to.add_argument("--odom-topic", default=None, help="odometry topic (default /odom)")
     to.add_argument("--cmd-topic", default=None, help="command topic (default /optcar/cmd)")
+    to.add_argument("--teleop-topic", default=None,
+                    help="hand-driving command topic, winning over --cmd-topic as in pwm_output's mux "
+                         "(default /optcar/teleop/cmd; '' for none)")
+    to.add_argument("--pwm-topic", default=None, help="pulse-width topic (default /optcar/pwm), read when the "
+                                                      "bag has no command topic, or with --commands pwm")
+    to.add_argument("--commands", choices=("auto", "cmd", "pwm"), default=None,
+                    help="auto (default): the command topics, else the pulse widths; cmd; pwm")
+    to.add_argument("--actuation", default=None, metavar="FILE",
+                    help="the calibrated maps to invert the pulse widths with: a parameters file with an "
+                         "actuation: block (config/vehicle.yaml, calibration.yaml) (default: the defaults)")
     to.add_argument("--overwrite", action="store_true", help="replace an existing corpus in --out")
     to.add_argument("--no-progress", action="store_true", help="no progress bar")
     to.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -98,8 +108,41 @@ def _config(args: argparse.Namespace):
     from .data.from_bag import ToDatasetConfig
 
     overrides = {k: v for k, v in (("steps", args.steps), ("history", args.history), ("horizon", args.horizon),
-                                   ("odom_topic", args.odom_topic), ("cmd_topic", args.cmd_topic)) if v is not None}
+                                   ("odom_topic", args.odom_topic), ("cmd_topic", args.cmd_topic),
+                                   ("teleop_topic", args.teleop_topic), ("pwm_topic", args.pwm_topic),
+                                   ("commands", args.commands)) if v is not None}
+    if args.actuation is not None:
+        overrides["actuation"] = load_actuation(args.actuation)
     return ToDatasetConfig(**overrides)
+
+
+def load_actuation(path):
+    """The ``ActuationConfig`` of a parameters file: its ``actuation:`` block under ``/**`` or
+    ``pwm_output`` (``ros__parameters``), or at the top level; ``ConfigError`` naming the file otherwise."""
+    from .config import ConfigError, read_yaml, record_from_mapping
+    from .control.pwm import ActuationConfig
+
+    data = read_yaml(path, "parameters")
+    blocks = []
+    if isinstance(data, dict):
+        blocks.append(data.get("actuation"))
+        for section in ("/**", "pwm_output", "/pwm_output"):
+            params = (data.get(section) or {}).get("ros__parameters") if isinstance(data.get(section), dict) else None
+            blocks.append((params or {}).get("actuation") if isinstance(params, dict) else None)
+    found = [b for b in blocks if b is not None]
+    if not found:
+        raise ConfigError(f"{path}: no actuation: block (at the top, or under /** or pwm_output: ros__parameters:)")
+    merged: dict = {}
+    for block in found[::-1]:  # the top level wins over a section, as the more explicit one
+        merged = _deep_merge(merged, block)
+    return record_from_mapping(ActuationConfig, merged, source=f"{path}: actuation")
+
+
+def _deep_merge(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -116,8 +159,9 @@ def run(args: argparse.Namespace) -> int:
         return 0 if summary["messages"] and summary["intact"] else 1
     from .data.from_bag import bags_to_dataset
 
+    config = _config(args)  # a bad value (or --actuation file) is a ValueError: the CLI's one line, status 2
     try:
-        summary = bags_to_dataset(args.bags, args.out, terrain=args.terrain, config=_config(args),
+        summary = bags_to_dataset(args.bags, args.out, terrain=args.terrain, config=config,
                                   show_progress=not args.no_progress, overwrite=args.overwrite)
     except BagError as exc:
         for p in exc.problems:

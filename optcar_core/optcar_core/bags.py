@@ -44,6 +44,9 @@ __all__ = [
     "read_odometry",
     "CommandArrays",
     "read_commands",
+    "read_pulses",
+    "merge_commands",
+    "pulses_msg",
     "stamp_seconds",
     "time_msg",
     "odometry_msg",
@@ -60,6 +63,9 @@ STACK_TOPICS: dict[str, str] = {
     "/optcar/history_valid": "std_msgs/msg/Bool",
     "/optcar/cmd": "sensor_msgs/msg/JointState",
     "/optcar/pwm": "sensor_msgs/msg/JointState",
+    "/optcar/teleop/cmd": "sensor_msgs/msg/JointState",
+    "/pwm_output/engaged": "std_msgs/msg/Bool",
+    "/joy": "sensor_msgs/msg/Joy",
     "/optcar/reference": "nav_msgs/msg/Path",
     "/mppi_controller/plan": "nav_msgs/msg/Path",
     "/mppi_controller/rollouts": "visualization_msgs/msg/MarkerArray",
@@ -480,6 +486,49 @@ def read_commands(bag: Bag, topic: str = "/optcar/cmd") -> CommandArrays:
     return out
 
 
+def read_pulses(bag: Bag, topic: str = "/optcar/pwm") -> tuple[np.ndarray, np.ndarray]:
+    """``(stamps (n,), pulses (n, 2) [esc_us, servo_us])`` of a pulse JointState topic (joints ``esc`` and
+    ``servo``, ``position`` in microseconds), in bag order; malformed messages are skipped and counted in
+    ``bag.problems``; ``BagError`` if none is usable."""
+    stamps, pulses, bad = [], [], 0
+    for _, m in bag.messages(topic, msgtype="sensor_msgs/msg/JointState"):
+        names = list(m.name)
+        try:
+            i, j = names.index("esc"), names.index("servo")
+            p = (float(m.position[i]), float(m.position[j]))
+        except (ValueError, IndexError):
+            bad += 1
+            continue
+        stamps.append((m.header.stamp.sec * _NS + m.header.stamp.nanosec) / _NS)
+        pulses.append(p)
+    if bad:
+        bag.problems.append(f"bag {bag.path}: topic {topic}: skipped {bad} JointState messages without joints "
+                            f"'esc' and 'servo' (position, us)")
+    if not stamps:
+        raise BagError(f"bag {bag.path}: topic {topic}: no usable pulses (JointState 'esc'/'servo')")
+    out_stamps = np.array(stamps)
+    _count_reordered(bag, topic, out_stamps)
+    return out_stamps, np.array(pulses, dtype=np.float64).reshape(-1, 2)
+
+
+def merge_commands(autonomy: CommandArrays | None, teleop: CommandArrays | None, *, timeout: float) -> CommandArrays:
+    """The commands the output stage's mux let through: teleop wins while its latest command (by stamp)
+    is at most ``timeout`` s old, so an autonomy command stamped within ``timeout`` after a teleop one is
+    dropped; the rest, merged in stamp order (a stable sort: at equal stamps teleop first)."""
+    parts = [c for c in (teleop, autonomy) if c is not None]
+    if not parts:
+        raise ValueError("merge_commands needs at least one command stream")
+    if teleop is not None and autonomy is not None:
+        order = np.sort(teleop.stamps)
+        i = np.searchsorted(order, autonomy.stamps, side="right") - 1
+        covered = (i >= 0) & (autonomy.stamps - order[np.maximum(i, 0)] <= timeout)
+        parts = [teleop, CommandArrays(autonomy.stamps[~covered], autonomy.actions[~covered])]
+    stamps = np.concatenate([p.stamps for p in parts])
+    actions = np.concatenate([p.actions for p in parts])
+    keep = np.argsort(stamps, kind="stable")
+    return CommandArrays(stamps[keep], actions[keep])
+
+
 # --- message builders (typestore objects for BagWriter.add) --------------------------------------------
 
 
@@ -512,3 +561,11 @@ def command_msg(stamp: float, v_cmd: float, steer: float):
     return T["sensor_msgs/msg/JointState"](
         header=T["std_msgs/msg/Header"](stamp=time_msg(stamp), frame_id=""), name=["drive", "steering"],
         position=np.array([0.0, float(steer)]), velocity=np.array([float(v_cmd), 0.0]), effort=np.zeros(0))
+
+
+def pulses_msg(stamp: float, esc_us: float, servo_us: float):
+    """The ``/optcar/pwm`` JointState: joints ``esc`` and ``servo``, ``position`` in microseconds."""
+    T = typestore().types
+    return T["sensor_msgs/msg/JointState"](
+        header=T["std_msgs/msg/Header"](stamp=time_msg(stamp), frame_id=""), name=["esc", "servo"],
+        position=np.array([float(esc_us), float(servo_us)]), velocity=np.zeros(0), effort=np.zeros(0))

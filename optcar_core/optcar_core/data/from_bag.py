@@ -14,8 +14,14 @@ its length ``L`` counts states.
    discontinuous sample (``IngestConfig.confirm = 1``, the only value the vectorized engine
    transcribes): nothing here feeds a controller, and a lone outlier is split off as a segment too
    short to keep, so it never reaches the corpus.
-2. Actions by zero-order hold: ``a_k`` is the latest ``/optcar/cmd`` whose header stamp (the stamp
-   of the state it was planned from) is at or before ``g_k``. A step whose latest command is older
+2. Actions by zero-order hold: ``a_k`` is the latest command whose header stamp (the stamp
+   of the state it was planned from) is at or before ``g_k``. The commands (``commands``):
+   ``auto`` (the default) takes ``cmd_topic`` (autonomy) and ``teleop_topic`` (hand driving), merged as
+   pwm_output's mux does (``bags.merge_commands``: teleop wins for ``teleop_timeout`` after each of its
+   commands), and, in a bag with neither, the pulse widths on ``pwm_topic`` through the inverted
+   calibrated maps of ``actuation`` (``control.pwm.plant_command``: ``v_cmd = e v_full`` (``e v_reverse``
+   below neutral), ``steer = servo_angle``, reversal included; exact for the feedforward, ``kp = kd =
+   0``, between slew limits); ``cmd`` only the command topics; ``pwm`` only the pulses. A step whose latest command is older
    than ``cmd_timeout`` (the car's watchdog has set neutral by then) or that has none has no known
    action: the segment is split there (``no_command``).
 3. A segment with ``L < M + N + 1`` is dropped (``short``): ``M + N + 1`` states hold one window.
@@ -45,8 +51,9 @@ from typing import Any, Iterable, NamedTuple
 import numpy as np
 
 from .. import __version__
-from ..bags import BagError, open_bag, read_commands, read_odometry
+from ..bags import BagError, CommandArrays, merge_commands, open_bag, read_commands, read_odometry, read_pulses
 from ..config import record_to_mapping
+from ..control.pwm import ActuationConfig, Pulses, plant_command
 from ..geometry import quat_from_rotvec, quat_mul, quat_rotate, quat_slerp, yaw_from_quat
 from ..stack.odometry import (
     GRID_TOLERANCE,
@@ -64,6 +71,8 @@ from .store import CorpusWriter, open_corpus
 
 __all__ = [
     "ENGINES",
+    "COMMAND_SOURCES",
+    "read_bag_commands",
     "ToDatasetConfig",
     "Segment",
     "Dropped",
@@ -77,6 +86,7 @@ __all__ = [
 ]
 
 ENGINES = ("vectorized", "ingest")
+COMMAND_SOURCES = ("auto", "cmd", "pwm")
 
 
 @dataclass(frozen=True)
@@ -89,6 +99,11 @@ class ToDatasetConfig:
     cmd_timeout: float = 0.1          # s: a step whose latest command is older has no known action
     odom_topic: str = "/odom"
     cmd_topic: str = "/optcar/cmd"
+    teleop_topic: str = "/optcar/teleop/cmd"   # hand driving ("" for none); wins over cmd_topic as in the mux
+    teleop_timeout: float = 0.1       # s: pwm_output's mux.teleop_timeout
+    pwm_topic: str = "/optcar/pwm"    # pulse widths, read when the bag has no command topic (or commands: pwm)
+    commands: str = "auto"            # see COMMAND_SOURCES and the module docstring
+    actuation: ActuationConfig = ActuationConfig()   # the calibrated maps the pulses are inverted with
     engine: str = "vectorized"        # see ENGINES and the module docstring
     ingest: IngestConfig = IngestConfig(max_age=0.0, confirm=1)  # validation and jump thresholds
 
@@ -102,6 +117,12 @@ class ToDatasetConfig:
                              f"{self.history + self.horizon + 1}, got {self.steps}")
         if not (isinstance(self.cmd_timeout, (int, float)) and self.cmd_timeout > 0):
             raise ValueError(f"ToDatasetConfig.cmd_timeout must be a positive number of seconds, got {self.cmd_timeout!r}")
+        if self.commands not in COMMAND_SOURCES:
+            raise ValueError(f"ToDatasetConfig.commands must be one of {', '.join(COMMAND_SOURCES)}, "
+                             f"got {self.commands!r}")
+        if not (isinstance(self.teleop_timeout, (int, float)) and self.teleop_timeout > 0):
+            raise ValueError(f"ToDatasetConfig.teleop_timeout must be a positive number of seconds, "
+                             f"got {self.teleop_timeout!r}")
         if self.engine not in ENGINES:
             raise ValueError(f"ToDatasetConfig.engine must be one of {ENGINES}, got {self.engine!r}")
         if self.engine == "vectorized" and self.ingest.confirm != 1:
@@ -148,7 +169,8 @@ class ConversionReport:
     ``kept``: ``(start, end, steps)`` per kept segment (stamps in s, ``steps`` states); ``dropped``:
     grid spans left out (``short``, ``no_command``); ``splits``: ``(stamp, reason)`` where the
     odometry ingest split (``gap``, ``localisation_jump``, ``clock_jump``); ``counts``: the ingest
-    counts (``IngestCounts.as_dict``) plus ``odom_messages``, ``cmd_messages``, ``windows``;
+    counts (``IngestCounts.as_dict``) plus ``odom_messages``, ``cmd_messages`` / ``teleop_messages`` /
+    ``pwm_messages``, ``windows``; ``commands``: where the actions came from (``read_bag_commands``);
     ``problems``: survivable and fatal problems of the bag, each naming the bag and the topic;
     ``lost``: what of the bag could not be read (``mcap_files.Damage.as_dict``: file, kind, chunk,
     byte offset, log-time span in ns, lost messages per topic, why).
@@ -161,6 +183,7 @@ class ConversionReport:
     counts: dict[str, int] = field(default_factory=dict)
     problems: list[str] = field(default_factory=list)
     lost: list[dict[str, Any]] = field(default_factory=list)
+    commands: str = ""
 
     @property
     def usable(self) -> bool:
@@ -175,6 +198,7 @@ class ConversionReport:
             "counts": dict(self.counts),
             "problems": list(self.problems),
             "lost": [dict(entry) for entry in self.lost],
+            "commands": self.commands,
         }
 
 
@@ -387,6 +411,35 @@ def _spans(mask: np.ndarray) -> list[tuple[int, int]]:
 # --- one bag -------------------------------------------------------------------------------------------
 
 
+def read_bag_commands(bag, config: ToDatasetConfig) -> tuple[CommandArrays, str, dict[str, int]]:
+    """The bag's applied commands (module docstring, step 2): ``(commands, source, message counts)``,
+    ``source`` one of ``cmd``, ``teleop``, ``cmd+teleop`` or ``pwm``. ``BagError`` names every topic tried."""
+    def present(topic: str) -> bool:
+        return bool(topic) and topic in bag.topics and bag.topics[topic].count > 0
+
+    counts: dict[str, int] = {}
+    if config.commands in ("auto", "cmd"):
+        auto = read_commands(bag, config.cmd_topic) if present(config.cmd_topic) else None
+        teleop = read_commands(bag, config.teleop_topic) if present(config.teleop_topic) else None
+        if auto is not None or teleop is not None:
+            if auto is not None:
+                counts["cmd_messages"] = int(auto.stamps.size)
+            if teleop is not None:
+                counts["teleop_messages"] = int(teleop.stamps.size)
+            source = "+".join(n for n, c in (("cmd", auto), ("teleop", teleop)) if c is not None)
+            return merge_commands(auto, teleop, timeout=config.teleop_timeout), source, counts
+        if config.commands == "cmd" or not present(config.pwm_topic):
+            tried = ", ".join(t for t in (config.cmd_topic, config.teleop_topic) if t)
+            more = f", nor pulse widths on {config.pwm_topic}" if config.commands == "auto" else ""
+            have = ", ".join(bag.topics) or "none"
+            raise BagError(f"bag {bag.path}: commands missing: none on {tried}{more} (topics: {have})")
+    stamps, pulses = read_pulses(bag, config.pwm_topic)
+    counts["pwm_messages"] = int(stamps.size)
+    actions = np.array([plant_command(Pulses(float(e), float(s)), config.actuation) for e, s in pulses],
+                       dtype=np.float64).reshape(-1, 2)
+    return CommandArrays(stamps, actions), "pwm", counts
+
+
 def bag_to_segments(bag_path: str | os.PathLike, config: ToDatasetConfig = ToDatasetConfig(),
                     ) -> tuple[list[Segment], ConversionReport]:
     """The kept segments of one bag and the report of what was kept and dropped (module docstring).
@@ -404,8 +457,9 @@ def bag_to_segments(bag_path: str | os.PathLike, config: ToDatasetConfig = ToDat
         try:
             odom = read_odometry(bag, config.odom_topic)
             report.counts["odom_messages"] = int(odom.stamps.size)
-            cmds = read_commands(bag, config.cmd_topic)
-            report.counts["cmd_messages"] = int(cmds.stamps.size)
+            cmds, source, counts = read_bag_commands(bag, config)
+            report.counts.update(counts)
+            report.commands = source
         except BagError as exc:
             report.problems += bag.problems
             report.problems.append(str(exc))
@@ -440,7 +494,7 @@ def bag_to_segments(bag_path: str | os.PathLike, config: ToDatasetConfig = ToDat
     report.counts["windows"] = sum(s.stamps.size - span for s in segments)
     if not segments:
         report.problems.append(f"bag {bag_path}: nothing usable: no segment of at least {config.min_steps} grid "
-                               f"states with odometry on {config.odom_topic} and commands on {config.cmd_topic}")
+                               f"states with odometry on {config.odom_topic} and commands ({report.commands})")
     report.dropped.sort(key=lambda d: d.start)
     return segments, report
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -347,3 +348,72 @@ def test_the_vectorized_engine_transcribes_the_ingest_without_confirmation():
         resample_odometry(*args, IngestConfig(max_age=0.0))
     runs, _, _ = resample_odometry(*args, IngestConfig(max_age=0.0), engine="ingest")
     assert [r.k.tolist() for r in runs] == [list(range(500, 510))]
+
+
+# --------------------------------------------------------------------------- hand driving: teleop and pulses
+
+TELEOP = "/optcar/teleop/cmd"
+
+
+def test_a_teleop_bag_gives_its_commands(tmp_path):
+    """Hand driving: the commands are on the teleop topic only (no controller ran); the same windows as
+    the autonomy bag of the first test, from the same commands."""
+    records = [(t, "/odom", ODOM, odometry_msg(t, _state(t))) for t in _odom_stamps()]
+    records += [(t, TELEOP, CMD, msg) for t, _, _, msg in _commands()]
+    segments, report = bag_to_segments(_write_records(tmp_path / "bag", records), CONFIG)
+    assert report.commands == "teleop" and report.counts["teleop_messages"] == 580
+    assert report.kept == [(pytest.approx(10.02), pytest.approx(17.98), 399)] and report.counts["windows"] == 99
+    k = np.arange(501, 900) - 1
+    assert_allclose(segments[0].actions, np.stack([0.01 * k, -0.001 * k], 1))
+
+
+def test_teleop_wins_over_autonomy_as_in_the_mux():
+    from optcar_core.bags import CommandArrays, merge_commands
+
+    auto = CommandArrays(np.array([1.00, 1.02, 1.04, 1.06, 1.20]), np.array([[1.0, 0.0]] * 5))
+    teleop = CommandArrays(np.array([1.01, 1.03]), np.array([[-1.0, 0.1]] * 2))
+    merged = merge_commands(auto, teleop, timeout=0.1)
+    # autonomy at 1.02, 1.04, 1.06 lies within 0.1 s after a teleop command (1.01 or 1.03): dropped;
+    # 1.00 comes before any teleop and 1.20 is 0.17 s after the last one: kept
+    assert_allclose(merged.stamps, [1.00, 1.01, 1.03, 1.20])
+    assert_allclose(merged.actions[:, 0], [1.0, -1.0, -1.0, 1.0])
+
+
+def test_a_bag_of_pulse_widths_only_inverts_the_calibrated_maps(tmp_path):
+    from optcar_core.bags import pulses_msg
+    from optcar_core.control.pwm import ActuationConfig, EscMap, PulseRange, ServoMap
+
+    actuation = ActuationConfig(esc=EscMap(v_full=8.0, v_reverse=2.0),
+                                servo=ServoMap(pulses=PulseRange(1500.0, 1100.0, 1900.0), steer_max=0.4,
+                                               reversed=True))
+    records = [(t, "/odom", ODOM, odometry_msg(t, _state(t))) for t in _odom_stamps()]
+    # esc 1750 us = effort +0.5 -> 4 m/s; servo 1300 us = unit -0.5, reversed -> +0.2 rad
+    records += [(t, "/optcar/pwm", CMD, pulses_msg(t, 1750.0, 1300.0)) for t, _, _, _ in _commands()]
+    bag = _write_records(tmp_path / "bag", records)
+    segments, report = bag_to_segments(bag, dataclasses.replace(CONFIG, actuation=actuation))
+    assert report.commands == "pwm" and report.counts["pwm_messages"] == 580 and report.counts["windows"] == 99
+    assert_allclose(segments[0].actions, [[4.0, 0.2]] * 399)
+    # the same bag with commands: cmd finds none and says which topics it tried
+    _, report = bag_to_segments(bag, dataclasses.replace(CONFIG, commands="cmd"))
+    assert any("commands missing: none on /optcar/cmd, /optcar/teleop/cmd (topics:" in p for p in report.problems)
+
+
+def test_cli_reads_the_actuation_from_a_parameters_file(tmp_path, capsys):
+    from optcar_core.bags import pulses_msg
+
+    params = tmp_path / "car.yaml"
+    params.write_text("/**:\n  ros__parameters:\n    actuation:\n      esc: {v_full: 6.0}\n")
+    records = [(t, "/odom", ODOM, odometry_msg(t, _state(t))) for t in _odom_stamps()]
+    records += [(t, "/optcar/pwm", CMD, pulses_msg(t, 1750.0, 1500.0)) for t, _, _, _ in _commands()]
+    bag = _write_records(tmp_path / "bag", records)
+    out = tmp_path / "corpus"
+    assert main(["bag", "to-dataset", str(bag), "--out", str(out), "--steps", "350", "--actuation", str(params),
+                 "--no-progress", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["reports"][0]["commands"] == "pwm"
+    _, actions = open_corpus(out).trajectory(0)
+    assert_allclose(actions[0], [0.5 * 6.0, 0.0], rtol=1e-6)  # effort 0.5 x v_full 6 m/s
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("pwm_output:\n  ros__parameters:\n    backend: topic\n")
+    assert main(["bag", "to-dataset", str(bag), "--out", str(tmp_path / "c2"), "--actuation", str(bad)]) == 2
+    assert "no actuation: block" in capsys.readouterr().err
