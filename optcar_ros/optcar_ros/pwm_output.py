@@ -414,8 +414,10 @@ class PwmOutputNode(Node):
             self.diagnostics.publish("ERROR", f"calibration aborted: {self.calibration.reason}", self._values())
         elif state.engaged:
             self.diagnostics.publish("OK", f"engaged ({self.mux.active} drives)", self._values())
-        else:
-            self.diagnostics.publish("WARN", f"disengaged: {state.reason}", self._values())
+        else:  # disengaged is no fault at start-up or on request (a health check stays green); a loss is a WARN
+            lost = state.reason.startswith("disengaged: ")
+            self.diagnostics.publish("WARN" if lost else "OK", state.reason if lost else f"disengaged: {state.reason}",
+                                     self._values())
 
     # ------------------------------------------------------------------ commands
 

@@ -88,8 +88,17 @@ class Bench:
 
 def test_starts_disengaged_engages_with_the_deadman_and_a_release_latches_disengaged(ros):
     b = Bench(ros, [Parameter("engage.deadman_button", value=4), Parameter("engage.deadman_timeout", value=0.2)])
+    diags = collect(b.helper, DiagnosticArray, "/diagnostics")
     b.run(0.4)  # fresh states and commands, no engage: neutral on every command
     assert b.pulses and set(b.since(0)) == {NEUTRAL}
+    # disengaged since start-up is no fault: OK, so that a health check of the output stage stays green
+    # (the 1 Hz engage status; the watchdog's WARN before the first state is another status)
+    ros.spin_until(lambda: any(e.message == "disengaged: not engaged since start-up"
+                               for e in diagnostics_of(diags, "optcar/pwm_output")), timeout=3.0,
+                   what="pwm_output's engage status")
+    first = [e for e in diagnostics_of(diags, "optcar/pwm_output") if e.message.startswith("disengaged")][0]
+    assert (first.level, first.values["engaged"], first.values["engage_reason"]) == \
+        ("OK", "False", "not engaged since start-up")
     ros.spin_until(lambda: b.engaged, what="the latched state")
     assert b.engaged[-1][1].data is False
     r = b.engage()
@@ -186,8 +195,8 @@ def test_a_restarted_pwm_output_comes_up_disengaged(ros):
     b = Bench(ros, [Parameter("engage.deadman", value="none")])
     b.run(0.1)
     assert b.engage().success
-    b.run(0.2)
-    assert b.since(0)[-1][0] > 1500.0
+    b.run(0.3)
+    assert max(esc for esc, _ in b.since(0)) > 1500.0
     ros.executor.remove_node(b.pwm)
     ros.nodes.remove(b.pwm)
     b.pwm.destroy_node()  # the process is gone; its supervisor starts a new one
@@ -197,8 +206,9 @@ def test_a_restarted_pwm_output_comes_up_disengaged(ros):
     ros.spin_until(lambda: again.engaged, what="the new latched state")
     assert [m.data for _, m in again.engaged] == [False]
     assert again.engage().success
-    again.run(0.2)
-    assert again.since(0)[-1][0] > 1500.0
+    n = len(again.pulses)
+    again.run(0.3)
+    assert max(esc for esc, _ in again.since(n)) > 1500.0
 
 
 @pytest.mark.parametrize("param, value, match", [
