@@ -187,7 +187,9 @@ def test_sigkill_of_the_output_process_mid_run_gives_neutral_within_the_1s_watch
 def test_sigkill_of_a_composed_process_holding_pwm_output_gives_neutral_within_its_watchdog_time(tmp_path):
     """``--apart ''``: pwm_output composed with another node, as the simulation ran it before."""
     params = tmp_path / "params.yaml"
-    params.write_text("pwm_output:\n  ros__parameters:\n    backend: topic\n    watchdog_timeout: 0.5\n")
+    # engaged as in the simulation (sim.yaml): pwm_output starts disengaged otherwise
+    params.write_text("pwm_output:\n  ros__parameters:\n    backend: topic\n    watchdog_timeout: 0.5\n"
+                      "    engage: {auto: true, deadman: none}\n")
     proc = subprocess.Popen([sys.executable, "-m", "optcar_ros.compose", "--nodes", "odom_ingest,pwm_output",
                              "--apart", "", "--ros-args", "--params-file", str(params)], cwd=ROOT,
                             env=env_for(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
