@@ -216,6 +216,12 @@ def test_the_cars_parameters_file_is_accepted_by_every_node_it_configures():
         assert controller.runtime.mppi.config.selection == "weighted"
         pwm = make(PwmOutputNode, parameter_overrides=[Parameter("backend", value="topic")])
         assert pwm.mode == "drive"
+        # the car starts disengaged, with the joystick deadman, and never engages by itself
+        assert (pwm.engage_config.deadman, pwm.engage_config.auto, pwm.gate.engaged) == ("joy", False, False)
+        from optcar_ros.teleop import TeleopNode
+
+        teleop = make(TeleopNode)
+        assert teleop.mapper.config.deadman_button == 5 and teleop.mapper.config.speed_max == 2.0
 
 
 def test_the_controller_takes_a_sysid_params_file_and_the_best_selection(params_file, tmp_path):
