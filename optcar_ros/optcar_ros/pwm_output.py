@@ -78,7 +78,7 @@ from optcar_core.stack.engage import CommandMux, EngageConditions, EngageConfig,
 from optcar_core.stack.failsafe import FailsafeConfig, FailsafeLink, failsafe_command
 from optcar_core.stack.watchdog import Watchdog
 
-from .common import STACK_QOS, Diagnostics, run_nodes
+from .common import SENSOR_QOS, STACK_QOS, Diagnostics, run_nodes
 from .convert import (ConversionError, message_to_command, message_to_diagnostics, message_to_joy,
                       odometry_to_sample, pulses_to_message, time_to_ns, time_to_seconds)
 from .params import ParameterError, check_unknown, declare_record, declare_values
@@ -230,11 +230,13 @@ class PwmOutputNode(Node):
         self.deadman_button = self.get_parameter("engage.deadman_button").value
         self.controller_status = self.get_parameter("engage.controller_status").value
         self.controller_level = ""
+        # best effort: matches a reliable publisher (joy_node) and a best-effort one (a radio link) alike; a
+        # message lost is a deadman that goes silent, which disengages after deadman_timeout
         if self.engage_config.deadman == "joy":
-            self.create_subscription(Joy, self.get_parameter("engage.joy_topic").value, self.on_joy, STACK_QOS)
+            self.create_subscription(Joy, self.get_parameter("engage.joy_topic").value, self.on_joy, SENSOR_QOS)
         elif self.engage_config.deadman == "heartbeat":
             self.create_subscription(Bool, self.get_parameter("engage.heartbeat_topic").value, self.on_heartbeat,
-                                     STACK_QOS)
+                                     SENSOR_QOS)
         if self.controller_status:
             self.create_subscription(DiagnosticArray, "/diagnostics", self.on_diagnostics, STACK_QOS)
         self.engaged_pub = self.create_publisher(Bool, "~/engaged", LATCHED_QOS)

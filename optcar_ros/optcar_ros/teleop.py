@@ -25,7 +25,7 @@ from sensor_msgs.msg import JointState, Joy
 
 from optcar_core.stack.teleop import TeleopConfig, TeleopMapper
 
-from .common import STACK_QOS, Diagnostics, run_nodes
+from .common import SENSOR_QOS, STACK_QOS, Diagnostics, run_nodes
 from .convert import command_to_message, message_to_joy
 from .params import check_unknown, declare_record, declare_values
 from .pwm_output import TELEOP_TOPIC
@@ -66,7 +66,8 @@ class TeleopNode(Node):
         self.published = 0
         self.pub = self.create_publisher(JointState, TELEOP_TOPIC, STACK_QOS)
         self.diagnostics = Diagnostics(self)
-        self.create_subscription(Joy, self.get_parameter("joy_topic").value, self.on_joy, STACK_QOS)
+        # best effort: matches joy_node (reliable) and best-effort joystick drivers alike
+        self.create_subscription(Joy, self.get_parameter("joy_topic").value, self.on_joy, SENSOR_QOS)
         self.create_timer(self.period, self.tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def on_joy(self, msg: Joy) -> None:

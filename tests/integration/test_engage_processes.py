@@ -32,7 +32,6 @@ ROOT = Path(__file__).resolve().parents[2]
 VEHICLE = ROOT / "optcar_ros" / "config" / "vehicle.yaml"
 NEUTRAL = (1500.0, 1500.0)
 DEADMAN = 4          # vehicle.yaml's engage.deadman_button
-DEADMAN_S = 0.2      # vehicle.yaml's engage.deadman_timeout
 
 
 def start_output(logs: Path, name: str) -> subprocess.Popen:
@@ -40,9 +39,11 @@ def start_output(logs: Path, name: str) -> subprocess.Popen:
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["ROS_DOMAIN_ID"] = os.environ["ROS_DOMAIN_ID"]
     log = open(logs / f"{name}.log", "w")
-    # the car's file, then the topic backend (no PWM hardware here) and a steady-clock margin for 2 cores
+    # the car's file, then the topic backend (no PWM hardware here) and steady-clock margins for a loaded
+    # 2-core machine (the car's 0.2 s deadman timeout tripped there with the joystick messages delayed)
     overlay = logs / "overlay.yaml"
-    overlay.write_text("pwm_output:\n  ros__parameters:\n    backend: topic\n    watchdog_timeout: 0.5\n")
+    overlay.write_text("pwm_output:\n  ros__parameters:\n    backend: topic\n    watchdog_timeout: 0.5\n"
+                       "    engage: {deadman_timeout: 0.5}\n")
     return subprocess.Popen([sys.executable, "-m", "optcar_ros.pwm_output", "--ros-args", "--params-file", str(VEHICLE),
                              "--params-file", str(overlay)],
                             env=env, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
@@ -143,7 +144,8 @@ def test_the_car_config_starts_disengaged_and_a_restart_comes_up_disengaged(tmp_
         car.drive(0.6, held=False, proc=first)
         after = car.pulses[[s >= released for s, _ in car.pulses].index(True):]
         t_neutral = next(s for s, p in after if p == NEUTRAL)
-        assert t_neutral - released <= DEADMAN_S + 0.15, f"neutral {t_neutral - released:.3f} s after the release"
+        # a released button disengages on its first message, not after the timeout
+        assert t_neutral - released <= 0.3, f"neutral {t_neutral - released:.3f} s after the release"
         assert all(p == NEUTRAL for s, p in after if s > t_neutral)
         assert car.engaged[-1][1] is False
         held_again = time.monotonic()
