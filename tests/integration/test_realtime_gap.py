@@ -37,7 +37,9 @@ WATCHDOG_S = 0.3
 PAUSE_S = 2.0
 NEUTRAL = (1500.0, 1500.0)
 OVERRIDES = {
-    "pwm_output": {"ros__parameters": {"backend": "topic", "watchdog_timeout": WATCHDOG_S}},
+    # engaged from the start, as the simulation does (vehicle.yaml starts disengaged, behind a deadman)
+    "pwm_output": {"ros__parameters": {"backend": "topic", "watchdog_timeout": WATCHDOG_S,
+                                       "engage": {"auto": True, "deadman": "none"}}},
     "mppi_controller": {"ros__parameters": {"model": "dbm", "device": "cpu", "mppi": {"samples": 64},
                                             "output_timeout": 1.0, "max_history_age": WATCHDOG_S}},
     "mock_vehicle": {"ros__parameters": {"lockstep": False, "terrain": "road"}},
