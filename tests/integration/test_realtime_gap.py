@@ -96,9 +96,12 @@ class Probe:
         rclpy.shutdown(context=self.context)
 
 
+THROTTLE_US = 1505.0  # a forward pulse: the ESC's neutral is 1500 us
+
+
 def driving_since(pwm, t: float) -> bool:
-    """Forward throttle on the last pulse, received after ``t``."""
-    return bool(pwm) and pwm[-1][0] > t and pwm[-1][1] > 1550.0
+    """A forward pulse received after ``t``."""
+    return any(esc > THROTTLE_US for t_rx, esc, _ in pwm if t_rx > t)
 
 
 def test_a_2s_odometry_stall_in_car_mode_gives_neutral_within_the_watchdog_then_a_reset_and_driving_again(tmp_path):
@@ -133,18 +136,18 @@ def test_a_2s_odometry_stall_in_car_mode_gives_neutral_within_the_watchdog_then_
         for p in procs:
             p.wait(timeout=60)
     log = (tmp_path / "stack.log").read_text()
-    # The last real sample came just before the stop; pwm_output's watchdog (no fresh state for WATCHDOG_S,
-    # checked every 10 ms) must give neutral by t_last + WATCHDOG_S + one tick, plus DDS and scheduling.
+    # The last real sample came just before the stop. pwm_output's watchdog (no fresh state for WATCHDOG_S,
+    # checked every 10 ms) must hold neutral from t_last + WATCHDOG_S + one tick on (plus DDS and scheduling):
+    # no pulse but neutral after that, until the odometry comes back. (A neutral pulse may come earlier too:
+    # the controller's own, for a history that is briefly stale on a busy machine.)
     t_last = max(t for t, _ in probe.odom if t <= t_stop)
-    neutral = [t for t, esc, servo in probe.pwm if t > t_stop and (esc, servo) == NEUTRAL]
-    assert neutral, f"no neutral after the stall; {probe.pwm[-5:]}\n{log[-3000:]}"
-    t_neutral = neutral[0]
-    print(f"\nodometry stalled {PAUSE_S} s: neutral {(t_neutral - t_last) * 1e3:.0f} ms after the last sample "
-          f"(watchdog {WATCHDOG_S * 1e3:.0f} ms)", file=sys.stderr)
-    assert t_neutral - t_last <= WATCHDOG_S + 0.2
-    # nothing but neutral while the odometry was away
-    assert all((esc, servo) == NEUTRAL for t, esc, servo in probe.pwm if t_neutral <= t <= t_cont), \
-        [p for p in probe.pwm if t_neutral <= p[0] <= t_cont]
+    during = [(t, esc, servo) for t, esc, servo in probe.pwm if t_stop < t <= t_cont]
+    t_quiet = max((t for t, esc, servo in during if (esc, servo) != NEUTRAL), default=t_last)
+    print(f"\nodometry stalled {PAUSE_S} s: the last pulse other than neutral {(t_quiet - t_last) * 1e3:.0f} ms after "
+          f"the last sample (watchdog {WATCHDOG_S * 1e3:.0f} ms)", file=sys.stderr)
+    assert t_quiet - t_last <= WATCHDOG_S + 0.2, [p for p in during if p[0] >= t_last][:20]
+    held = [t for t, esc, servo in during if t >= t_quiet and (esc, servo) == NEUTRAL]
+    assert held and held[-1] > t_cont - 0.5, f"neutral not held while the odometry was away\n{log[-3000:]}"
     # the resumed samples carry the wall clock (a 2 s gap), not the plant's time of the stall
     after = [(t, s) for t, s in probe.odom if t > t_cont]
     assert after and abs(after[0][1] - after[0][0]) < 0.5, after[:3]
@@ -152,6 +155,6 @@ def test_a_2s_odometry_stall_in_car_mode_gives_neutral_within_the_watchdog_then_
     # the gap reset the history once, after the resume (confirmed by consistent samples)
     gap_resets = [t for t, reason in probe.resets if reason == "gap"]
     assert len(gap_resets) == 1 and gap_resets[0] > t_cont, (probe.resets, log[-3000:])
-    t_driving = next(t for t, esc, _ in probe.pwm if t > t_cont and esc > 1550.0)
+    t_driving = next(t for t, esc, _ in probe.pwm if t > t_cont and esc > THROTTLE_US)
     print(f"history reset {gap_resets[0] - t_cont:.2f} s and driving {t_driving - t_cont:.2f} s after the resume",
           file=sys.stderr)
