@@ -20,7 +20,7 @@ PYTEST_ARGS ?=
 ROS_SOURCES := $(shell find optcar_ros -type f \( -name '*.py' -o -name '*.yaml' -o -name '*.xml' -o -name '*.cfg' \) -not -path '*/__pycache__/*' -not -path '*.egg-info*') \
                optcar_core/setup.py optcar_core/package.xml
 
-.PHONY: setup test demo bench clean
+.PHONY: setup test test-fast demo bench clean
 
 setup: $(SETUP_STAMP) $(COLCON_STAMP)
 
@@ -36,6 +36,10 @@ $(COLCON_STAMP): $(SETUP_STAMP) $(ROS_SOURCES)
 
 test: setup
 	$(VPY) -m pytest $(PYTEST_ARGS)
+
+# The edit loop: everything but the tests marked slow (the stack over DDS, long pipelines).
+test-fast: setup
+	$(VPY) -m pytest -m "not slow" $(PYTEST_ARGS)
 
 DEMO_OUT ?= runs/demo
 
