@@ -170,11 +170,24 @@ def _corpus(r: _Run) -> dict[str, Any]:
 
 
 def _epochs_done(ckpt: Path) -> int:
+    """Epochs that ``ckpt`` has: from its training log, or, for a checkpoint placed there without one
+    (a shipped model put back in a fresh work folder), from its metadata. Only the first can resume."""
     log = Path(f"{ckpt}.log.jsonl")
-    if not (ckpt.is_file() and log.is_file() and Path(f"{ckpt}.train-state.pt").is_file()):
+    if not ckpt.is_file():
         return 0
-    lines = log.read_text().splitlines()
-    return int(json.loads(lines[-1])["epoch"]) if lines else 0
+    if log.is_file() and Path(f"{ckpt}.train-state.pt").is_file():
+        lines = log.read_text().splitlines()
+        return int(json.loads(lines[-1])["epoch"]) if lines else 0
+    from .models.checkpoint import CheckpointError, load_checkpoint
+
+    try:
+        return int(load_checkpoint(ckpt)[1].get("epochs", 0))
+    except (CheckpointError, TypeError, ValueError):
+        return 0
+
+
+def _resumable(ckpt: Path) -> bool:
+    return Path(f"{ckpt}.log.jsonl").is_file() and Path(f"{ckpt}.train-state.pt").is_file()
 
 
 def _pretrain(r: _Run, arch: str) -> dict[str, Any]:
@@ -190,7 +203,7 @@ def _pretrain(r: _Run, arch: str) -> dict[str, Any]:
     cfg = dataclasses.replace(base, model=dataclasses.replace(base.model, arch=arch), epochs=p.epochs(arch),
                               windows_per_epoch=p.windows_per_epoch, batch_size=p.batch_size, lr=p.lr,
                               compile=p.compile)
-    s = train(cfg, data=r.corpus, out=ckpt, device=r.device, resume=done > 0, quiet=r.quiet,
+    s = train(cfg, data=r.corpus, out=ckpt, device=r.device, resume=done > 0 and _resumable(ckpt), quiet=r.quiet,
               stop_after_seconds=r.left())
     status = "done" if s["epochs_done"] >= cfg.epochs else "unfinished"
     return {"status": status, "checkpoint": str(ckpt), "epochs": s["epochs_done"], "of": cfg.epochs,
@@ -336,6 +349,10 @@ def ship(work: str | Path, scale: Scale, *, into: str | Path | None = None) -> d
         if not src.is_file() or recipe and not (src.parent / "report.md").is_file():  # a recipe ships once adapt reported
             continue
         dst = into / f"{name}.pt"
+        if dst.is_file() and dst.with_suffix(".md").is_file() and shipped.sha256(dst) == shipped.sha256(src):
+            done[name] = {"file": str(dst), "sha256": shipped.sha256(dst), "bytes": dst.stat().st_size,
+                          "status": "unchanged"}  # its card was written by the run that trained it
+            continue
         shutil.copyfile(src, dst)
         c = scale.corpus
         data = (f"pretraining corpus of {c.vehicles:,} randomised vehicles x {c.seconds:g} s (seed {c.seed}; "

@@ -81,6 +81,17 @@ def test_the_ci_chain_makes_every_model_and_a_rerun_does_nothing_again(tmp_path,
     card = (into / "optcar-ft-rs.md").read_text()
     assert "**scale: ci**" in card and shipped.sha256(into / "optcar-ft-rs.pt") in card
     assert "| ade_pos_50 |" in card and "synthetic windows" in card
+    # Ship again: nothing changed, so each card stays as the run that trained the model wrote it.
+    (into / "optcar-ft-rs.md").write_text(card + "kept\n")
+    again_shipped = experiments.ship(work, experiments.load_scale("ci"), into=into)["shipped"]
+    assert again_shipped["optcar-ft-rs"]["status"] == "unchanged" and (into / "optcar-ft-rs.md").read_text().endswith("kept\n")
+    # A shipped model put back into a fresh work folder counts as pretrained, from its metadata.
+    (tmp_path / "fresh" / "pretrain").mkdir(parents=True)
+    (tmp_path / "fresh" / "pretrain" / "optcar.pt").write_bytes((into / "optcar-pretrained.pt").read_bytes())
+    fresh = experiments.train_stages(experiments.load_scale("ci"), work=tmp_path / "fresh", device="cpu",
+                                     quiet=True, stages=("pretrain-optcar",))
+    assert fresh["stages"]["pretrain-optcar"] == {"status": "present", "checkpoint": str(
+        tmp_path / "fresh" / "pretrain" / "optcar.pt"), "epochs": 1, "seconds": pytest.approx(0, abs=5)}
     monkeypatch.setattr(shipped, "SHIPPED_DIR", into)
     assert shipped.default_model() == "optcar-ft-rs"
     model, _ = load_checkpoint("optcar-ft-rs")  # a shipped name stands for its file
