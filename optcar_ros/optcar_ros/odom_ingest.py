@@ -20,11 +20,18 @@ rclpy gives no publisher per message (no publisher GID in its message info), so 
 graph: when more than ``odom_publishers`` nodes publish ``/odom`` and messages are refused, a warning
 names the publishers (those that came after the first accepted sample first), and the diagnostics
 hold ``publishers`` and the refusals of the last period.
+
+The diagnostics also judge the localiser (``optcar_core.stack.odom_health``): the rate of accepted
+samples over ``health.window`` seconds of node clock (below ``health.min_rate`` is a WARN) and their
+latency, node clock minus header stamp (above ``health.max_latency`` is a WARN). With no sample for a
+whole window the status is an ERROR: a timer on the node clock publishes it, since no sample comes
+to trigger it.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 import time
 
 from nav_msgs.msg import Odometry
@@ -32,6 +39,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from std_msgs.msg import String
 
+from optcar_core.stack.odom_health import OdomHealth, OdomHealthConfig
 from optcar_core.stack.odometry import GridState, IngestConfig, OdomSample, OdometryIngest, Reset
 
 from .common import ODOM_QOS, STACK_QOS, Diagnostics, ThreadedReader, run_nodes
@@ -60,6 +68,14 @@ DESCRIPTIONS = {
 }
 
 
+HEALTH_DESCRIPTIONS = {
+    "health.min_rate": "accepted odometry below this rate [Hz] over health.window is a WARN; 0 disables",
+    "health.max_latency": "odometry arriving this long [s] after its stamp is a WARN; 0 disables",
+    "health.window": "seconds of node clock over which rate and latency are measured",
+}
+HEALTH_RANGES = {"health.min_rate": (0.0, 1000.0), "health.max_latency": (0.0, 10.0), "health.window": (0.05, 60.0)}
+
+
 class OdomIngestNode(Node):
     def __init__(self, **kwargs):
         super().__init__("odom_ingest", **kwargs)
@@ -71,8 +87,12 @@ class OdomIngestNode(Node):
                        ranges={"diagnostics_period": (0.01, 60.0), "odom_depth": (1, 10000),
                                "odom_publishers": (1, 100)})
         self.params = declare_record(self, IngestConfig, descriptions=DESCRIPTIONS, ranges=RANGES)
+        health = declare_record(self, OdomHealthConfig, prefix="health.", descriptions=HEALTH_DESCRIPTIONS,
+                                ranges=HEALTH_RANGES)
         check_unknown(self)
         self.ingest = OdometryIngest(self.params.read())
+        self.health = OdomHealth(health.read())
+        self._health_lock = threading.Lock()  # the reader thread records, the executor's timer reports
         self.state_pub = self.create_publisher(Odometry, "/optcar/state", STACK_QOS)
         self.reset_pub = self.create_publisher(String, "/optcar/reset", STACK_QOS)
         self.diagnostics = Diagnostics(self)
@@ -80,6 +100,7 @@ class OdomIngestNode(Node):
         self._diag_period = self.get_parameter("diagnostics_period").value
         self._expected_publishers = self.get_parameter("odom_publishers").value
         self._last_diag = None
+        self._last_sample: float | None = None  # node clock of the last /odom sample
         self._window = (time.monotonic(), 0, 0)  # (start, received, refused) of the accounting second
         self.window_counts = (0, 0)                # (received, refused) in the last whole second
         self.odom_publisher_names: list[str] = []
@@ -89,6 +110,18 @@ class OdomIngestNode(Node):
         qos = QoSProfile(history=ODOM_QOS.history, depth=self.get_parameter("odom_depth").value,
                          reliability=ODOM_QOS.reliability)
         self.reader = ThreadedReader(self, Odometry, self.get_parameter("odom_topic").value, qos, self.on_raw)
+        self.create_timer(self._diag_period, self.on_diagnostics_timer)
+
+    def on_diagnostics_timer(self) -> None:
+        """The diagnostics while no sample has come for a whole ``health.window`` (the localiser
+        stopped), once a period; while samples come, they bring the diagnostics themselves."""
+        now = self.get_clock().now().nanoseconds * 1e-9
+        last_sample, last_diag = self._last_sample, self._last_diag
+        if last_sample is None or last_diag is None or now < last_sample:
+            return
+        if now - last_sample >= self.health.config.window and now - last_diag >= self._diag_period:
+            self._last_diag = now
+            self.publish_diagnostics()
 
     def _warn(self, key: str, text, every: float = 1.0) -> None:
         """A warning at most once per ``every`` seconds per ``key``, decided before anything is
@@ -116,13 +149,17 @@ class OdomIngestNode(Node):
     def on_sample(self, sample: OdomSample) -> None:
         now_ns = self.get_clock().now().nanoseconds
         now = now_ns * 1e-9
-        dropped = sum(self.ingest.counts.dropped.values())
+        self._last_sample = now
+        dropped, accepted = sum(self.ingest.counts.dropped.values()), self.ingest.counts.accepted
         try:
             outputs = self.ingest.push(sample, now=now if now_ns else None)
         except (ConversionError, ValueError) as exc:
             self.conversion_errors += 1
             self._warn("refused", lambda: f"/odom message refused: {exc}")
             return
+        if now_ns and self.ingest.counts.accepted > accepted:
+            with self._health_lock:
+                self.health.record(sample.stamp, now)
         frame, child = self.ingest.config.frame_id or "odom", self.ingest.config.child_frame_id or "base_link"
         for out in outputs:
             if isinstance(out, Reset):
@@ -174,7 +211,12 @@ class OdomIngestNode(Node):
         dropped = counts.get("dropped", 0) + self.conversion_errors
         counts |= {"publishers": ",".join(self.odom_publisher_names), "last_second_received": self.window_counts[0],
                    "last_second_refused": self.window_counts[1]}
-        self.diagnostics.publish("WARN" if dropped else "OK", f"{dropped} samples dropped", counts)
+        now_ns = self.get_clock().now().nanoseconds
+        with self._health_lock:
+            health = self.health.status(now_ns * 1e-9)
+        counts |= {"rate_hz": f"{health.rate_hz:.1f}", "latency_max_ms": f"{health.latency_max_s * 1e3:.1f}"}
+        level = health.level if health.level != "OK" else "WARN" if dropped else "OK"
+        self.diagnostics.publish(level, "; ".join((*health.problems, f"{dropped} samples dropped")), counts)
 
     def close(self) -> None:
         """Stop the reader thread; the last counts go out on the way."""

@@ -126,6 +126,51 @@ def test_odom_ingest_passes_good_samples_drops_bad_ones_and_signals_a_jump(ros):
 # --------------------------------------------------------------------------- history_buffer
 
 
+
+def test_odom_ingest_judges_the_localisers_rate_and_reports_when_it_stops(ros):
+    """10 Hz odometry against health.min_rate = 20 Hz is a WARN once a whole window (1 s) has passed;
+    with no sample for a window the node's timer reports an ERROR (no sample comes to bring it)."""
+    ingest = ros.node(OdomIngestNode, parameter_overrides=[
+        Parameter("use_sim_time", value=True), Parameter("diagnostics_period", value=0.05),
+        Parameter("max_gap", value=1.0), Parameter("health.min_rate", value=20.0)])
+    helper = ros.node("helper")
+    odom_pub = helper.create_publisher(Odometry, "/odom", qos_profile_sensor_data)
+    clock_pub = helper.create_publisher(Clock, "/clock", 10)
+    diags = collect(helper, DiagnosticArray, "/diagnostics")
+    ros.wait_matched(odom_pub, subscription(ingest, "/odom"), clock_pub, diags.sub)
+    for k in range(0, 16, 5):  # grid steps 0, 5, 10, 15: 0.1 s apart, 0 .. 1.5 s
+        set_sim_time(ros, clock_pub, T0_NS + k * DT_NS, [ingest])
+        received = ingest.ingest.counts.received
+        odom_pub.publish(cv.state_to_odometry(ns_time(T0_NS + k * DT_NS), line_state(k)))
+        ros.spin_until(lambda: ingest.ingest.counts.received == received + 1, what=f"/odom sample {k}")
+    ros.spin_until(lambda: any(e.values["received"] == "4" for e in diagnostics_of(diags, "optcar/odom_ingest")),
+                   what="the diagnostics after the last sample")
+    assert ingest.ingest.counts.accepted == 4
+    # Only 0.3 s since the first sample: the rate is not judged yet.
+    last = diagnostics_of(diags, "optcar/odom_ingest")[-1]
+    assert last.level == "OK" and last.values["rate_hz"] == "nan", last
+    for k in range(20, 61, 5):  # on to 1.2 s
+        set_sim_time(ros, clock_pub, T0_NS + k * DT_NS, [ingest])
+        received = ingest.ingest.counts.received
+        odom_pub.publish(cv.state_to_odometry(ns_time(T0_NS + k * DT_NS), line_state(k)))
+        ros.spin_until(lambda: ingest.ingest.counts.received == received + 1, what=f"/odom sample {k}")
+    ros.spin_until(lambda: diagnostics_of(diags, "optcar/odom_ingest")[-1].values["received"] == "13",
+                   what="the diagnostics after the last sample")
+    last = diagnostics_of(diags, "optcar/odom_ingest")[-1]
+    # (0.2, 1.2] s holds the samples at 0.3 ... 1.2 s: 10 of them in 1 s, 10 Hz.
+    assert last.level == "WARN" and last.values["rate_hz"] == "10.0", last
+    assert last.message == "odometry at 10.0 Hz (min_rate 20); 0 samples dropped"
+    # The localiser stops; the clock goes on to 1.2 + 1.1 s.
+    before = len(diagnostics_of(diags, "optcar/odom_ingest"))
+    for k in range(65, 116, 5):
+        set_sim_time(ros, clock_pub, T0_NS + k * DT_NS, [ingest])
+    ros.spin_until(lambda: diagnostics_of(diags, "optcar/odom_ingest")[-1].level == "ERROR",
+                   what="the ERROR of a stopped localiser")
+    last = diagnostics_of(diags, "optcar/odom_ingest")[-1]
+    assert len(diagnostics_of(diags, "optcar/odom_ingest")) > before
+    assert last.message == "no odometry for over 1 s; 0 samples dropped" and last.values["rate_hz"] == "0.0"
+
+
 def test_history_buffer_grows_holds_commands_becomes_valid_and_clears_on_reset(ros):
     buffer = ros.node(HistoryBufferNode, parameter_overrides=[Parameter("steps", value=5)])
     helper = ros.node("helper")
