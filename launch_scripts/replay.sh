@@ -52,6 +52,9 @@ rate=$(as_float "$rate")
   echo "    trigger: history            # replay: one command per replayed state"
   echo "    output_timeout: 0.0         # replay: no output stage to watch"
   [ -n "$samples" ] && echo "    mppi: {samples: $samples}"
+  echo "history_buffer:"
+  echo "  ros__parameters:"
+  echo "    command_topic: /optcar/cmd  # replay: no output stage, so the controller's own commands"
   true
 } >"$out/params.yaml"
 ros_args=(--ros-args --params-file "$OPTCAR_CONFIG_DIR/sim.yaml" --params-file "$out/params.yaml")

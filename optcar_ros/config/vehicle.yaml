@@ -31,6 +31,7 @@ odom_ingest:
 history_buffer:
   ros__parameters:
     steps: 250
+    command_topic: /optcar/cmd_applied   # what pwm_output acted on: teleop's commands, neutral while disengaged
 
 mppi_controller:
   ros__parameters:

@@ -24,8 +24,9 @@ from launch_ros.actions import Node
 def generate_launch_description():
     params = os.path.join(get_package_share_directory("optcar_ros"), "config", "sim.yaml")
     overrides = tempfile.NamedTemporaryFile("w", suffix=".yaml", prefix="optcar-replay-", delete=False)
-    with overrides:  # replay: no output stage to watch (a per-node section, as replay.sh writes it)
-        overrides.write("mppi_controller:\n  ros__parameters:\n    output_timeout: 0.0\n")
+    with overrides:  # replay: no output stage to watch or to take the commands from (as replay.sh writes it)
+        overrides.write("mppi_controller:\n  ros__parameters:\n    output_timeout: 0.0\n"
+                        "history_buffer:\n  ros__parameters:\n    command_topic: /optcar/cmd\n")
     bag, rate = LaunchConfiguration("bag"), LaunchConfiguration("rate")
     player = Node(package="optcar_ros", executable="bag_player", name="bag_player", output="screen",
                   parameters=[{"bag": bag, "rate": rate, "topics": ["/odom"], "wait_for": ["/odom"],

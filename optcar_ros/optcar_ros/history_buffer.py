@@ -1,6 +1,9 @@
 """history_buffer: the last M grid states and the commands applied in them, for the controller.
 
-Subscribes ``/optcar/state`` (nav_msgs/Odometry), ``/optcar/cmd`` (sensor_msgs/JointState) and
+Subscribes ``/optcar/state`` (nav_msgs/Odometry), the commands (sensor_msgs/JointState on
+``command_topic``: ``/optcar/cmd_applied`` from pwm_output on the car and in the simulation, so that
+teleop's commands and the neutral of a disengaged car are what the history holds; ``/optcar/cmd``
+where no pwm_output runs, as in replay) and
 ``/optcar/reset`` (std_msgs/String); publishes ``/optcar/history`` (std_msgs/Float32MultiArray,
 ``(n+1) x 15``: the layout is in ``optcar_core.stack.history``) after every state, and
 ``/optcar/history_valid`` (std_msgs/Bool: full and consecutive). A reset clears it. The pairing is
@@ -26,7 +29,10 @@ __all__ = ["HistoryBufferNode", "main"]
 class HistoryBufferNode(Node):
     def __init__(self, **kwargs):
         super().__init__("history_buffer", **kwargs)
-        declare_values(self, {"steps": (250, "M: history length in grid steps"),
+        declare_values(self, {"command_topic": ("/optcar/cmd", "the commands to record: /optcar/cmd_applied (what "
+                                                               "pwm_output acted on) where pwm_output runs, else "
+                                                               "/optcar/cmd (the controller's, as in replay)"),
+                              "steps": (250, "M: history length in grid steps"),
                               "dt": (0.02, "grid period [s]"),
                               "diagnostics_period": (1.0, "seconds of node clock between diagnostics")},
                        ranges={"steps": (1, SIZE_LIMITS["history"]), "dt": (0.001, 1.0), "diagnostics_period": (0.01, 60.0)})
@@ -44,7 +50,8 @@ class HistoryBufferNode(Node):
         # other order put a_{k-2} in a_{k-1}'s place now and then, which the DBM's delay buffer and the
         # FKD's context read).
         self.create_subscription(String, "/optcar/reset", self.on_reset, STACK_QOS)
-        self.create_subscription(JointState, "/optcar/cmd", self.on_command, STACK_QOS)
+        self.command_topic = self.get_parameter("command_topic").value
+        self.create_subscription(JointState, self.command_topic, self.on_command, STACK_QOS)
         self.create_subscription(Odometry, "/optcar/state", self.on_state, STACK_QOS)
         self.refused = 0
         self.resets = 0
@@ -53,11 +60,11 @@ class HistoryBufferNode(Node):
 
     def on_command(self, msg: JointState) -> None:
         try:
-            stamp, action = message_to_command(msg)
+            stamp, action = message_to_command(msg, topic=self.command_topic)
             self.assembler.on_command(stamp, action)
         except (ConversionError, ValueError) as exc:
             self.refused += 1
-            self.get_logger().warn(f"/optcar/cmd refused: {exc}", throttle_duration_sec=1.0)
+            self.get_logger().warn(f"{self.command_topic} refused: {exc}", throttle_duration_sec=1.0)
 
     def on_reset(self, msg: String) -> None:
         self.resets += 1

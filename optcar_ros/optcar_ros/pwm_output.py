@@ -42,7 +42,10 @@ engages whenever nothing blocks it.
 **Teleop over autonomy** (``stack.engage.CommandMux``): commands come on ``/optcar/cmd`` (autonomy)
 and ``/optcar/teleop/cmd`` (the teleop node, which publishes only while its own deadman is held).
 Teleop wins while its last command is at most ``mux.teleop_timeout`` old; the other source's commands
-are refused (counted). The engaged gate applies to both.
+are refused (counted). The engaged gate applies to both. What the stage acts on goes out on
+``/optcar/cmd_applied`` (the ``/optcar/cmd`` layout, stamped with the command): the chosen source's
+command while driving, ``(0, 0)`` while it writes neutral. history_buffer records that on the car and
+in the simulation, so that the history holds the commands the car got, teleop's included.
 
 ``mode: calibrate`` (``optcar_core.stack.calibration``; docs/deployment.md) ignores ``/optcar/cmd`` and,
 once engaged, plays the calibration plan instead (disengaging aborts it): ESC effort levels with the servo at neutral, then servo levels at a
@@ -79,11 +82,11 @@ from optcar_core.stack.failsafe import FailsafeConfig, FailsafeLink, failsafe_co
 from optcar_core.stack.watchdog import Watchdog
 
 from .common import SENSOR_QOS, STACK_QOS, Diagnostics, run_nodes
-from .convert import (ConversionError, message_to_command, message_to_diagnostics, message_to_joy,
+from .convert import (ConversionError, command_to_message, message_to_command, message_to_diagnostics, message_to_joy,
                       odometry_to_sample, pulses_to_message, time_to_ns, time_to_seconds)
 from .params import ParameterError, check_unknown, declare_record, declare_values
 
-__all__ = ["PwmOutputNode", "main", "ACTUATION_RANGES", "CALIBRATION_RANGES", "ENGAGE_RANGES", "LATCHED_QOS",
+__all__ = ["PwmOutputNode", "main", "APPLIED_TOPIC", "ACTUATION_RANGES", "CALIBRATION_RANGES", "ENGAGE_RANGES", "LATCHED_QOS",
            "TELEOP_TOPIC"]
 
 BACKENDS = ("topic", "sysfs", "pca9685")
@@ -112,6 +115,7 @@ ENGAGE_DESCRIPTIONS = {
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 TELEOP_TOPIC = "/optcar/teleop/cmd"
+APPLIED_TOPIC = "/optcar/cmd_applied"  # what this stage acted on: the history's commands on the car
 CALIBRATION_DESCRIPTIONS = {
     "calibration.esc_levels": "forward ESC efforts in (0, max_effort], each held hold_s with the servo at neutral",
     "calibration.reverse": "also sweep reverse_levels",
@@ -217,6 +221,7 @@ class PwmOutputNode(Node):
             self.pwm_pub = self.create_publisher(JointState, "/optcar/pwm", STACK_QOS)
         self.diagnostics = Diagnostics(self)
         self.heartbeat_pub = self.create_publisher(JointState, "/optcar/output", STACK_QOS)
+        self.applied_pub = self.create_publisher(JointState, APPLIED_TOPIC, STACK_QOS)
         # The state subscription first: when a state and a command wait together (a busy CPU), the
         # executor takes them in this order, so the command's PD step sees the newest measurement. (The
         # other order fed the PD loop a state one step old now and then, and lockstep runs lost their
@@ -447,18 +452,28 @@ class PwmOutputNode(Node):
         self.commands += 1
         self._update_gate()
         if not self.watchdog.ok:  # a command without a fresh state: stay neutral
+            self._applied(msg.header.stamp, None)
             return
         if self.failsafe_lost:  # no second path: never drive
+            self._applied(msg.header.stamp, None)
             return
         if not self.gate.engaged:  # neutral, stamped with this command: a lockstep simulator advances on it
+            self._applied(msg.header.stamp, None)
             self.pulses = self.pwm.neutral()
             self._write(msg.header.stamp, self.pulses)
             return
         if self.holding_neutral:
             self.get_logger().info("commands and states are fresh: driving")
             self.holding_neutral = False
+        self._applied(msg.header.stamp, (float(v_cmd), float(steer)))
         self.pulses = self.pwm.update(float(v_cmd), float(steer), self.v_measured, self.period)
         self._write(msg.header.stamp, self.pulses)
+
+    def _applied(self, stamp, action: tuple[float, float] | None) -> None:
+        """The command this stage acts on, for the history: the chosen source's, or (0, 0) for neutral
+        (the zero effort that ``bag to-dataset --actuation`` reads from a neutral pulse). Published
+        before the pulses, so that it is on its way before the state that those pulses lead to."""
+        self.applied_pub.publish(command_to_message(stamp, action if action is not None else (0.0, 0.0)))
 
     def tick(self) -> None:
         """Every 10 ms of the steady clock: the failsafe's heartbeat, ours on /optcar/output, the watchdog."""

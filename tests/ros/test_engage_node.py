@@ -18,7 +18,7 @@ from std_srvs.srv import SetBool
 from optcar_ros import convert as cv
 from optcar_ros.common import STACK_QOS
 from optcar_ros.params import ParameterError
-from optcar_ros.pwm_output import LATCHED_QOS, TELEOP_TOPIC, PwmOutputNode
+from optcar_ros.pwm_output import APPLIED_TOPIC, LATCHED_QOS, TELEOP_TOPIC, PwmOutputNode
 from optcar_ros.teleop import TeleopNode
 
 from ros_graph import DT_NS, NS, collect, diagnostics_of, ns_time, subscription
@@ -52,9 +52,10 @@ class Bench:
         self.beat_pub = h.create_publisher(Bool, "/optcar/heartbeat", STACK_QOS)
         self.diag_pub = h.create_publisher(DiagnosticArray, "/diagnostics", STACK_QOS)
         self.pulses = collect(h, JointState, "/optcar/pwm")
+        self.applied = collect(h, JointState, APPLIED_TOPIC)
         self.engaged = collect(h, Bool, "/pwm_output/engaged", LATCHED_QOS)
         self.client = h.create_client(SetBool, "/pwm_output/engage")
-        ros.wait_matched(self.state_pub, self.cmd_pub, self.teleop_pub, self.pulses.sub,
+        ros.wait_matched(self.state_pub, self.cmd_pub, self.teleop_pub, self.pulses.sub, self.applied.sub,
                          subscription(self.pwm, "/optcar/state"), subscription(self.pwm, "/optcar/cmd"))
         ros.spin_until(lambda: self.client.service_is_ready(), what="the ~/engage service")
         self.k = 0
@@ -84,6 +85,10 @@ class Bench:
 
     def since(self, n):
         return [tuple(m.position) for _, m in self.pulses[n:]]
+
+    def applied_since(self, n):
+        """The commands pwm_output acted on, (v_cmd, steer), from the n-th."""
+        return [tuple(cv.message_to_command(m)[1]) for _, m in self.applied[n:]]
 
 
 def test_starts_disengaged_engages_with_the_deadman_and_a_release_latches_disengaged(ros):
@@ -167,15 +172,22 @@ def test_stale_odometry_and_a_controller_error_disengage_and_stay_so(ros):
 def test_teleop_wins_the_mux_while_fresh_and_autonomy_returns_after_the_timeout(ros):
     b = Bench(ros, [Parameter("engage.deadman", value="none"), Parameter("mux.teleop_timeout", value=0.1)])
     b.run(0.1)
+    # Disengaged: neutral pulses, and (0, 0) as the command acted on, whatever autonomy asked for.
+    b.ros.spin_until(lambda: len(b.applied) > 0, what="the applied commands")
+    assert set(b.applied_since(0)) == {(0.0, 0.0)}
     assert b.engage().success
+    m = len(b.applied)
     b.run(0.3, command=(1.0, 0.2))
     assert b.since(0)[-1][1] > 1500.0  # autonomy steers left: servo above neutral
-    n = len(b.pulses)
+    assert b.applied_since(m)[-1] == pytest.approx((1.0, 0.2))
+    n, m = len(b.pulses), len(b.applied)
     b.run(0.4, command=(1.0, 0.2), teleop=(0.5, -0.2))
     # teleop steers right: -0.2 / 0.41 of the default 500 us half-range below neutral = 1256.1 us once
     # slewed (6000 us/s: 120 us per 20 ms step)
     assert b.since(n)[-1][1] == pytest.approx(1500.0 - 0.2 / 0.41 * 500.0)
     assert b.pwm.refused["autonomy"] > 10 and b.pwm.mux.active == "teleop"
+    # What the history records is teleop's command, not autonomy's refused one.
+    assert b.applied_since(m)[-1] == pytest.approx((0.5, -0.2)) and (1.0, 0.2) not in b.applied_since(m)[3:]
     n = len(b.pulses)
     b.run(0.4, command=(1.0, 0.2))  # teleop released: autonomy again after 0.1 s
     assert b.since(n)[-1][1] == pytest.approx(1500.0 + 0.2 / 0.41 * 500.0)

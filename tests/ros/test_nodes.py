@@ -222,17 +222,21 @@ def test_history_buffer_grows_holds_commands_becomes_valid_and_clears_on_reset(r
     assert packed.shape == (2, 15) and np.all(packed[0, 13:] == 0.0) and not ok
 
 
-def test_history_buffer_takes_a_waiting_command_before_a_waiting_state(ros):
+@pytest.mark.parametrize("topic", ["/optcar/cmd", "/optcar/cmd_applied"])
+def test_history_buffer_takes_a_waiting_command_before_a_waiting_state(ros, topic):
     """Command k (planned from state k) and state k + 1 both queued before the buffer's executor runs (a
     busy CPU): state k must enter the history with command k. Taken the other way round, it held
-    command k - 1 instead (zero-order hold), and a lockstep run's TTE varied from run to run."""
-    buffer = ros.node(HistoryBufferNode, parameter_overrides=[Parameter("steps", value=5)])
+    command k - 1 instead (zero-order hold), and a lockstep run's TTE varied from run to run. The same
+    holds for the commands that pwm_output acted on (``command_topic``, what the car and the
+    simulation record)."""
+    buffer = ros.node(HistoryBufferNode, parameter_overrides=[Parameter("steps", value=5),
+                                                              Parameter("command_topic", value=topic)])
     helper = ros.node("helper")
     state_pub = helper.create_publisher(Odometry, "/optcar/state", STACK_QOS)
-    cmd_pub = helper.create_publisher(JointState, "/optcar/cmd", STACK_QOS)
+    cmd_pub = helper.create_publisher(JointState, topic, STACK_QOS)
     histories = collect(helper, Float32MultiArray, "/optcar/history")
     ros.wait_matched(state_pub, cmd_pub, histories.sub, subscription(buffer, "/optcar/state"),
-                     subscription(buffer, "/optcar/cmd"))
+                     subscription(buffer, topic))
     state_pub.publish(cv.state_to_odometry(ns_time(T0_NS), line_state(0)))
     ros.spin_until(lambda: len(histories) == 1, what="the history after state 0")
     for k in range(4):
