@@ -52,8 +52,8 @@ optcar_default_model() {
   "$OPTCAR_PYTHON" -c 'from optcar_core.models.shipped import default_model; print(default_model())'
 }
 
-# The figure-8 amplitude for a terrain (optcar_core.reference.figure8_amplitude): one place for the rule.
-optcar_figure8_amplitude() { "$OPTCAR_PYTHON" -m optcar_core.reference amplitude "$1"; }
+# The figure-8 amplitude for a terrain (optcar_core.defaults.figure8_amplitude): one place for the rule.
+optcar_figure8_amplitude() { "$OPTCAR_PYTHON" -m optcar_core.defaults amplitude "$1"; }
 
 # optcar_check_params FILE...   the parameters files, in --params-file order, before anything starts:
 #   an unknown node section or an override that rcl would drop is an error (exit 2), one line each

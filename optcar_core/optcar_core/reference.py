@@ -32,6 +32,8 @@ import numpy as np
 import torch
 
 from .backend import Array, as_floating, is_torch, like, namespace
+from .defaults import LOW_TRACTION_AMPLITUDE, ROAD_AMPLITUDE, figure8_amplitude  # re-exported: they live in defaults
+from .defaults import main as _defaults_main
 
 __all__ = [
     "ROAD_AMPLITUDE",
@@ -51,19 +53,8 @@ __all__ = [
     "wrap_angle",
 ]
 
-ROAD_AMPLITUDE = 8.3  # m; about a 17 m horizontal span
-LOW_TRACTION_AMPLITUDE = 15.0  # m; a 30 m span (wet grass, vegetation + dirt)
 FIGURE8_WIDTH = 1.5
 DEFAULT_SAMPLES = 2000  # figure-8 road: ~2.6 cm segments, chord-to-curve gap below 0.1 mm
-
-
-def figure8_amplitude(terrain: str) -> float:
-    """The figure-8 amplitude ``A`` for a terrain: ``ROAD_AMPLITUDE`` on the road, else the
-    low-traction one (the paper's test protocol). The one place for this rule: Python calls it, and
-    the shell launchers ask ``python -m optcar_core.reference amplitude TERRAIN``."""
-    if not isinstance(terrain, str) or not terrain:
-        raise ValueError(f"figure8_amplitude: terrain must be a non-empty name, got {terrain!r}")
-    return ROAD_AMPLITUDE if terrain == "road" else LOW_TRACTION_AMPLITUDE
 
 
 def _chunk_elements(ref: Array) -> int:
@@ -558,20 +549,9 @@ class Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m optcar_core.reference amplitude TERRAIN``: print the figure-8 amplitude for a terrain
-    (``figure8_amplitude``), so that the shell launchers ask this module instead of copying the rule."""
-    import sys
-
-    args = sys.argv[1:] if argv is None else argv
-    if len(args) != 2 or args[0] != "amplitude":
-        print("usage: python -m optcar_core.reference amplitude TERRAIN", file=sys.stderr)
-        return 2
-    try:
-        print(figure8_amplitude(args[1]))
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    """``python -m optcar_core.reference amplitude TERRAIN``: kept for old callers; the entry is
+    ``python -m optcar_core.defaults amplitude TERRAIN`` (``defaults.main``), where the rule lives."""
+    return _defaults_main(argv, prog="optcar_core.reference")
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
-from optcar_core.reference import figure8_amplitude
+from optcar_core.defaults import figure8_amplitude
 
 
 def _nodes(context):
@@ -22,7 +22,7 @@ def _nodes(context):
     seconds = float(LaunchConfiguration("seconds").perform(context))
     sysid = LaunchConfiguration("sysid").perform(context) or f"plant:{terrain}"  # default: the plant's own, an oracle
     selection = LaunchConfiguration("selection").perform(context)
-    amplitude = figure8_amplitude(terrain)  # the one rule, in optcar_core.reference
+    amplitude = figure8_amplitude(terrain)  # the one rule, in optcar_core.defaults
     overrides = tempfile.NamedTemporaryFile("w", suffix=".yaml", prefix="optcar-sim-", delete=False)
     with overrides:  # per-node sections, as the shell launcher writes them
         overrides.write(f"mppi_controller:\n  ros__parameters:\n    sysid: '{sysid}'\n"

@@ -99,7 +99,7 @@ DESCRIPTIONS = {
                 "another frame is refused (no tf2)",
     "reference.kind": f"{', '.join(repr(k) for k in REFERENCE_KINDS)}: the figure-8, reference.file, or "
                       "/optcar/reference (nav_msgs/Path)",
-    "reference.amplitude": "figure-8 amplitude A [m] (optcar_core.reference.figure8_amplitude gives the paper's)",
+    "reference.amplitude": "figure-8 amplitude A [m] (optcar_core.defaults.figure8_amplitude gives the paper's)",
     "reference.origin": "figure-8 centre [x, y] in the odom frame [m]",
     "reference.yaw": "figure-8 rotation about its centre [rad]",
     "reference.file": "kind 'file': a .csv (header x,y[,speed]) or .yaml (points: [{x, y, speed}]) path",

@@ -51,6 +51,7 @@ from ..config import ConfigError, load_record
 from ..control.cost import LIVE_FIELDS, TrackingCost, TrackingCostConfig
 from ..control.dynamics import ATTENTION, DBMDynamics, FKDDynamics, History, IKDCommand
 from ..control.mppi import MPPI, MPPIConfig, MPPIResult
+from ..defaults import HISTORY, resolve_device  # resolve_device: re-exported, it lives in defaults
 from ..dynamics import dbm, plant
 from ..dynamics.dbm import DBMParams
 from ..models.checkpoint import load_checkpoint
@@ -77,7 +78,7 @@ class ControllerSpec:
     arch: str | None = None           # the checkpoint arch expected: None any, "fkd" a forward model, or one arch
     device: str = "cpu"               # torch device, or "auto" (CUDA when available)
     dtype: str = "float32"            # of the whole controller: "float32" or "float64"
-    history: int = 250                # M given to the models (capped at the checkpoint's history)
+    history: int = HISTORY            # M given to the models (capped at the checkpoint's history)
     delay_steps: int = 0              # actuation delay (control steps) that the DBM rollouts compensate
     reset_plan: str = "cruise"        # the plan after a reset: "cruise" ([v_ref, 0] throughout) or "zero"
     compile: bool = False             # torch.compile MPPI's math and the rollout model (at construction)
@@ -122,20 +123,6 @@ class ControllerSpec:
             fail("sample_chunk", "must be None or an integer >= 0")
         if self.attention not in ATTENTION:
             fail("attention", f"must be one of {', '.join(ATTENTION)}")
-
-
-def resolve_device(name: str, *, label: str = "device") -> torch.device:
-    """The torch device ``name`` ("auto": CUDA when available, else the CPU); a bad name or an absent
-    CUDA is a ``ValueError`` that starts with ``label``."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except (RuntimeError, ValueError) as exc:
-        raise ValueError(f"{label} {name!r} is not a torch device ({exc})") from exc
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"{label} is {name!r} but CUDA is not available here")
-    return device
 
 
 def dbm_source(sysid: str) -> str:

@@ -88,7 +88,7 @@ class ReferenceConfig:
     ``yaw``), a CSV or YAML file (``reference_file``), or a path topic."""
 
     kind: str = "figure8"             # "figure8", "file" (``file``), or "topic" (points arrive through set_reference_points)
-    amplitude: float = ROAD_AMPLITUDE  # figure-8 A (m); reference.figure8_amplitude(terrain) gives the paper's per terrain
+    amplitude: float = ROAD_AMPLITUDE  # figure-8 A (m); defaults.figure8_amplitude(terrain) gives the paper's per terrain
     width: float = FIGURE8_WIDTH      # figure-8 width factor w
     samples: int = DEFAULT_SAMPLES    # figure-8 vertices
     theta_start: float = 0.0          # figure-8 theta at s = 0

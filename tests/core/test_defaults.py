@@ -1,0 +1,77 @@
+"""optcar_core.defaults: the shared defaults (dt, M, N, the figure-8 amplitude rule, the device from a
+name), cheap to import, and the one copy that every other module uses."""
+
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from optcar_core import defaults
+from optcar_core.defaults import (
+    DT,
+    HISTORY,
+    HORIZON,
+    LOW_TRACTION_AMPLITUDE,
+    ROAD_AMPLITUDE,
+    figure8_amplitude,
+    main,
+    resolve_device,
+)
+
+
+def test_the_values():
+    assert DT == 0.02 and isinstance(DT, float)
+    assert HISTORY == 250 and isinstance(HISTORY, int)  # M: 5 s of history
+    assert HORIZON == 50 and isinstance(HORIZON, int)  # N: 1 s ahead
+    assert HISTORY * DT == pytest.approx(5.0) and HORIZON * DT == pytest.approx(1.0)
+    assert set(defaults.__all__) >= {"DT", "HISTORY", "HORIZON", "ROAD_AMPLITUDE", "LOW_TRACTION_AMPLITUDE",
+                                     "figure8_amplitude", "resolve_device"}
+    assert all(hasattr(defaults, name) for name in defaults.__all__)
+
+
+def test_the_amplitude_rule():
+    assert figure8_amplitude("road") == ROAD_AMPLITUDE == 8.3
+    for terrain in ("wet_grass_slope", "cart_pulling", "grass", "roadside"):
+        assert figure8_amplitude(terrain) == LOW_TRACTION_AMPLITUDE == 15.0
+    for bad in ("", None, 3):
+        with pytest.raises(ValueError, match="terrain must be a non-empty name"):
+            figure8_amplitude(bad)
+
+
+def test_the_amplitude_entry_point(capsys):
+    assert main(["amplitude", "road"]) == 0 and capsys.readouterr().out.strip() == "8.3"
+    assert main(["amplitude"]) == 2 and "usage: python -m optcar_core.defaults amplitude" in capsys.readouterr().err
+    assert main(["amplitude", ""]) == 2 and "non-empty name" in capsys.readouterr().err
+    for module in ("optcar_core.defaults", "optcar_core.reference"):  # the old entry delegates
+        out = subprocess.run([sys.executable, "-m", module, "amplitude", "grass"], capture_output=True, text=True,
+                             check=True)
+        assert out.stdout.strip() == "15.0", module
+    bad = subprocess.run([sys.executable, "-m", "optcar_core.reference", "nonsense"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "usage: python -m optcar_core.reference amplitude" in bad.stderr
+
+
+def test_resolve_device():
+    assert resolve_device("cpu") == torch.device("cpu")
+    assert resolve_device(torch.device("cpu")) == torch.device("cpu")
+    assert resolve_device("auto") == torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    for bad in ("tpu", "cpu:x", "", None):
+        with pytest.raises(ValueError, match=r"^--device .* is not a torch device"):
+            resolve_device(bad, label="--device")
+    with pytest.raises(ValueError, match=r"^device 'nonsense' is not a torch device"):  # the default label
+        resolve_device("nonsense")
+
+
+def test_resolve_device_refuses_cuda_without_cuda(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert resolve_device("auto") == torch.device("cpu")
+    for name in ("cuda", "cuda:1"):
+        with pytest.raises(ValueError, match=rf"^my flag is '{name}' but CUDA is not available here"):
+            resolve_device(name, label="my flag")
+
+
+def test_importing_defaults_does_not_import_torch():
+    code = ("import sys\nimport optcar_core.defaults as d\nd.figure8_amplitude('road')\n"
+            "heavy = sorted(m for m in ('torch', 'numpy') if m in sys.modules)\nprint(','.join(heavy) or 'none')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "none"
