@@ -38,6 +38,7 @@ import torch.distributed as dist
 from .config import ConfigError, load_record, record_to_mapping
 from .data.store import open_corpus
 from .data.windows import ResidentCorpus, ResidentWindowSampler, Window, WindowIndex, WindowSampler, make_windows
+from .defaults import resolve_device
 from .geometry import integrate, yaw_from_quat
 from .models.checkpoint import load_checkpoint, save_checkpoint
 from .models.fkd import ARCHS, FKDConfig, KinodynamicModel, build_model, compute_normalisation, parameter_count
@@ -126,15 +127,15 @@ def _init_distributed(device: str) -> _Dist:
 
 
 def _resolve_device(device: str, ctx: _Dist) -> torch.device:
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    if device == "cuda" and ctx.world > 1:
-        device = f"cuda:{ctx.local_rank}"
-    if device.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise ValueError("--device cuda: no CUDA device is available")
-        torch.cuda.set_device(torch.device(device))
-    return torch.device(device)
+    """The training device: ``defaults.resolve_device`` checks the name (a bad one or an absent CUDA is a
+    ``ValueError``); under DDP a bare ``cuda`` (or ``auto`` on CUDA) is this process's GPU,
+    ``cuda:LOCAL_RANK``; a CUDA device becomes the current one."""
+    dev = resolve_device(device, label="--device")
+    if dev.type == "cuda" and dev.index is None and ctx.world > 1:
+        dev = torch.device("cuda", ctx.local_rank)
+    if dev.type == "cuda":
+        torch.cuda.set_device(dev)
+    return dev
 
 
 def _all_mean(values: torch.Tensor, ctx: _Dist) -> torch.Tensor:

@@ -75,3 +75,41 @@ def test_importing_defaults_does_not_import_torch():
             "heavy = sorted(m for m in ('torch', 'numpy') if m in sys.modules)\nprint(','.join(heavy) or 'none')")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "none"
+
+
+# --------------------------------------------------------------------------- the modules that had copies
+
+
+def test_the_device_copies_delegate_to_resolve_device(monkeypatch):
+    from optcar_core import train
+    from optcar_core.data import generate
+    from optcar_core.eval import open_loop
+    from optcar_core.stack import builder
+
+    assert builder.resolve_device is resolve_device  # moved from the builder, re-exported there
+    assert open_loop.resolve_device is resolve_device and train.resolve_device is resolve_device
+    # generate: the same check, restricted to the simulation's CPU and CUDA
+    assert generate.resolve_device("cpu") == torch.device("cpu")
+    with pytest.raises(ValueError, match=r"^device 'tpu' is not a torch device"):
+        generate.resolve_device("tpu")
+    with pytest.raises(ValueError, match="device must be auto, cpu, cuda or cuda:N, got 'meta'"):
+        generate.resolve_device("meta")
+    # train: the name check is resolve_device's; the DDP local rank stays train's
+    with pytest.raises(ValueError, match=r"^--device 'tpu' is not a torch device"):
+        train._resolve_device("tpu", train._Dist())
+    assert train._resolve_device("cpu", train._Dist(rank=1, world=2, local_rank=1)) == torch.device("cpu")
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    for call in (generate.resolve_device, lambda name: train._resolve_device(name, train._Dist()),
+                 lambda name: open_loop.evaluate_models({"m": None}, None, device=name)):
+        with pytest.raises(ValueError, match="'cuda' but CUDA is not available here"):
+            call("cuda")
+
+    current = []  # as if on a CUDA host: which GPU each process makes current
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "set_device", current.append)
+    assert train._resolve_device("cuda", train._Dist(rank=3, world=4, local_rank=1)) == torch.device("cuda", 1)
+    assert train._resolve_device("auto", train._Dist(rank=2, world=4, local_rank=2)) == torch.device("cuda", 2)
+    assert train._resolve_device("cuda:0", train._Dist(rank=2, world=4, local_rank=2)) == torch.device("cuda", 0)
+    assert train._resolve_device("cuda", train._Dist()) == torch.device("cuda")
+    assert current == [torch.device("cuda", 1), torch.device("cuda", 2), torch.device("cuda", 0), torch.device("cuda")]

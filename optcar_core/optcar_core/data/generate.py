@@ -84,7 +84,7 @@ from typing import Any, Callable, NamedTuple
 import numpy as np
 import torch
 
-from .. import __version__
+from .. import __version__, defaults
 from ..backend import Array, clip, like, namespace
 from ..config import load_record, record_to_mapping
 from ..control.pure_pursuit import PurePursuitConfig
@@ -390,17 +390,11 @@ def _dbm_params(vehicles: dict[str, np.ndarray], variant_of: np.ndarray, terrain
 
 
 def resolve_device(device: str) -> torch.device:
-    """``auto`` (CUDA when available, else CPU), ``cpu``, ``cuda`` or ``cuda:N``."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError):
-        raise ValueError(f"device must be auto, cpu, cuda or cuda:N, got {device!r}") from None
+    """``auto`` (CUDA when available, else CPU), ``cpu``, ``cuda`` or ``cuda:N``: ``defaults.resolve_device``
+    (a bad name or an absent CUDA is a ``ValueError``), restricted to the simulation's CPU and CUDA."""
+    dev = defaults.resolve_device(device, label="device")
     if dev.type not in ("cpu", "cuda"):
         raise ValueError(f"device must be auto, cpu, cuda or cuda:N, got {device!r}")
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {device!r} asked for, but CUDA is not available here (use --device cpu or auto)")
     return dev
 
 

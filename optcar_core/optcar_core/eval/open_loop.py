@@ -40,6 +40,7 @@ import torch
 
 from ..data.store import Corpus, open_corpus
 from ..data.windows import Window, WindowIndex, make_windows
+from ..defaults import resolve_device
 from ..models.checkpoint import load_checkpoint
 from ..models.fkd import KinodynamicModel, parameter_count
 from ..state import VX, VY
@@ -63,15 +64,6 @@ DEFAULT_HORIZONS = (10, 25, 50)
 DEFAULT_SPEED_BINS = (0.0, 2.0, 4.0, 6.0, math.inf)
 MAX_LABEL_VALUES = 64  # --by-label is for categorical labels (model, terrain), not a float per trajectory
 _UNITS = {"pos": "m", "yaw": "rad", "v": "m/s", "steer": "rad"}
-
-
-def _resolve_device(device: str | torch.device) -> torch.device:
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    device = torch.device(device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {str(device)!r}: no CUDA device is available")
-    return device
 
 
 def _check_options(horizons: Sequence[int], speed_bins: Sequence[float], *, batch_size: int,
@@ -155,7 +147,7 @@ def evaluate_models(
     if not models:
         raise ValueError("evaluate_models: no models to evaluate")
     horizons, edges = _check_options(horizons, speed_bins, batch_size=batch_size, max_windows=max_windows)
-    dev = _resolve_device(device)
+    dev = resolve_device(device, label="device")
     started = time.perf_counter()
     m_max = max(model.config.history for model in models.values())
     n_max = max(model.config.horizon for model in models.values())
@@ -293,7 +285,7 @@ def evaluate_open_loop(
     if not paths:
         raise ValueError("evaluate_open_loop: no checkpoints given")
     _check_options(horizons, speed_bins, batch_size=batch_size, max_windows=max_windows)
-    dev = _resolve_device(device)
+    dev = resolve_device(device, label="device")
     loaded = [load_checkpoint(p, map_location=dev) for p in paths]
     corpus = open_corpus(data)
     trajectories = None
