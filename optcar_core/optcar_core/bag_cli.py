@@ -20,6 +20,7 @@ import sys
 from typing import Any
 
 from .bags import BagError, open_bag
+from .defaults import HISTORY, HORIZON
 
 __all__ = ["add_arguments", "run", "info", "load_actuation"]
 
@@ -31,8 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     to.add_argument("--out", required=True, help="output corpus directory")
     to.add_argument("--terrain", default=None, help="terrain label of the trajectories (default 'unknown')")
     to.add_argument("--steps", type=int, default=None, help="states per corpus trajectory T (default 500)")
-    to.add_argument("--history", type=int, default=None, help="M (default 250)")
-    to.add_argument("--horizon", type=int, default=None, help="N (default 50)")
+    to.add_argument("--history", type=int, default=None, help=f"M (default {HISTORY})")
+    to.add_argument("--horizon", type=int, default=None, help=f"N (default {HORIZON})")
     to.add_argument("--odom-topic", default=None, help="odometry topic (default /odom)")
     to.add_argument("--cmd-topic", default=None, help="command topic (default /optcar/cmd)")
     to.add_argument("--teleop-topic", default=None,

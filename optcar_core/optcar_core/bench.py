@@ -22,6 +22,7 @@ import torch
 
 from .control.dynamics import ATTENTION
 from .control.mppi import SELECTIONS
+from .defaults import DT, HORIZON
 from .dynamics import dbm, plant
 from .dynamics.terrain import load_terrain
 from .summary import emit, format_table, progress
@@ -29,8 +30,6 @@ from .train import COMPILE_MODES
 
 __all__ = ["DynamicsResult", "hardware", "time_step", "bench_dynamics", "bench_train", "bench_mppi", "bench_bag", "add_arguments",
            "run"]
-
-DT = 0.02
 
 
 @dataclass(frozen=True)
@@ -238,7 +237,7 @@ def bench_bag(*, seconds: float, rate_hz: float, workdir: str) -> dict[str, obje
     n = int(seconds * rate_hz)
     rng = np.random.default_rng(0)
     stamps = 1000.0 + np.arange(n) / rate_hz + rng.uniform(-5e-4, 5e-4, n)
-    every = max(1, int(round(rate_hz / 50.0)))
+    every = max(1, int(round(rate_hz * DT)))  # commands at the control rate
     start = time.perf_counter()
     with BagWriter(root / "bag") as writer:
         for i in progress(range(n), desc="write bag", unit="msg"):
@@ -365,7 +364,7 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
         source = checkpoint
     else:
         torch.manual_seed(0)
-        net = build_model(FKDConfig(arch=model, horizon=max(horizon, 50)))
+        net = build_model(FKDConfig(arch=model, horizon=max(horizon, HORIZON)))
         source = "randomly initialised"
     # The controller as the mppi_controller node builds it (stack.builder), with the cost compiled too.
     spec = ControllerSpec(model=checkpoint or model, arch=None if model == "dbm" else model, sysid="target",
@@ -522,7 +521,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sc.add_argument("--samples", nargs="+", type=int, default=[128, 512, 2048, 8192])
     sc.add_argument("--horizons", nargs="+", type=int, default=[25, 50, 100])
     sc.add_argument("--base-samples", type=int, default=512, help="samples of the horizon sweep")
-    sc.add_argument("--base-horizon", type=int, default=50, help="horizon of the samples sweep")
+    sc.add_argument("--base-horizon", type=int, default=HORIZON, help="horizon of the samples sweep")
     sc.add_argument("--steps", type=int, default=20, help="timed steps per configuration")
     sc.add_argument("--plot", default=None, help="write the scaling plot (PNG) here")
     _add_speed_flags(sc)
@@ -532,7 +531,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mp.add_argument("--checkpoint", default=None, help="FKD checkpoint (default: a randomly initialised model)")
     mp.add_argument("--device", default="cpu")
     mp.add_argument("--samples", type=int, default=600)
-    mp.add_argument("--horizon", type=int, default=50)
+    mp.add_argument("--horizon", type=int, default=HORIZON)
     mp.add_argument("--steps", type=int, default=200, help="timed steps after warm-up (at least 200)")
     mp.add_argument("--profile", default=None, metavar="TXT",
                     help="profile 20 more steps with torch.profiler; write the op table here")

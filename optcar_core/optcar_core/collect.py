@@ -82,6 +82,7 @@ from .bags import BagWriter, command_msg, odometry_msg, typestore
 from .config import load_record, record_to_mapping
 from .control.pure_pursuit import PurePursuitConfig, pure_pursuit
 from .data.drivers import bezier_profile, random_closed_path
+from .defaults import DT
 from .dynamics.plant import GRAVITY, OdometryNoise, PlantParams, TerrainPlant
 from .dynamics.terrain import Terrain, load_terrain
 from .reference import Path, Pose2D, wrap_angle
@@ -108,10 +109,9 @@ __all__ = [
     "run",
 ]
 
-DT = 0.02
 SOURCE = "optcar collect"
 _NS = 1_000_000_000
-_DT_NS = 20_000_000
+_DT_NS = round(DT * _NS)  # 20 ms
 _ODOM, _CMD = "nav_msgs/msg/Odometry", "sensor_msgs/msg/JointState"
 _RAMP_TURN = math.pi / 3.0  # rad: the most a ramp's line turns away from the car's heading
 

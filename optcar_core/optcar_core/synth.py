@@ -38,6 +38,7 @@ from . import __version__
 from .config import ConfigError, load_record, record_to_mapping
 from .data.drivers import Commands, SpeedProfileConfig, SteeringWalkConfig, random_commands
 from .data.store import CorpusWriter, open_corpus
+from .defaults import DT, HISTORY, HORIZON
 from .dynamics import dbm
 from .summary import emit, format_table, progress
 
@@ -53,9 +54,9 @@ class SynthConfig:
 
     windows: int = 400_000         # over all terrains; sets the trajectory count (module docstring)
     seconds: float = 10.0          # per trajectory
-    dt: float = 0.02
-    history: int = 250             # M, for the window count only
-    horizon: int = 50              # N
+    dt: float = DT
+    history: int = HISTORY         # M, for the window count only
+    horizon: int = HORIZON         # N
     speed: SpeedProfileConfig = field(default_factory=SpeedProfileConfig)       # [-2, 8] m/s, sigma 0.2
     steering: SteeringWalkConfig = field(default_factory=SteeringWalkConfig)   # ±0.41 rad
     chunk: int = 256               # rollouts integrated at a time
@@ -228,8 +229,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, default=None, help="SynthConfig YAML; flags below override it")
     parser.add_argument("--windows", type=int, default=None, help="windows over all terrains (default 400000)")
     parser.add_argument("--seconds", type=float, default=None, help="length of each rollout (default 10 s)")
-    parser.add_argument("--history", type=int, default=None, help="M for the window count (default 250)")
-    parser.add_argument("--horizon", type=int, default=None, help="N for the window count (default 50)")
+    parser.add_argument("--history", type=int, default=None, help=f"M for the window count (default {HISTORY})")
+    parser.add_argument("--horizon", type=int, default=None, help=f"N for the window count (default {HORIZON})")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--overwrite", action="store_true", help="replace an existing corpus in --out")
     parser.add_argument("--plot", type=Path, default=None, help="write the coverage histograms (PNG) here")

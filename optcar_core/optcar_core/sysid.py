@@ -92,6 +92,7 @@ import numpy as np
 from . import __version__
 from .bags import is_bag
 from .config import record_to_mapping
+from .defaults import DT, HORIZON
 from .dynamics import dbm
 from .dynamics.dbm import DBMParams
 
@@ -189,7 +190,7 @@ class ResidualWeights:
 class SysIdConfig:
     """Settings of ``identify`` and ``load_segments`` (YAML: ``config.load_record(SysIdConfig, path)``)."""
 
-    dt: float = 0.02                 # s: the grid period of the data and of F_psi
+    dt: float = DT                   # s: the grid period of the data and of F_psi
     burn_in_s: float = 1.0           # s: no fit transition this early in a segment (v_w starts at v_long)
     min_speed: float = 0.3           # m/s: transitions slower than this are left out
     loss: str = "linear"             # see LOSSES
@@ -200,7 +201,7 @@ class SysIdConfig:
     weights: ResidualWeights = ResidualWeights()
     holdout_every: int = 5           # every n-th block is held out of the fit; 0: none
     holdout_block_s: float = 5.0     # s
-    horizon: int = 50                # steps of the open-loop evaluation (1 s)
+    horizon: int = HORIZON           # steps of the open-loop evaluation (1 s)
     open_loop_stride: int = 10       # steps between open-loop start points
     min_transitions: int = 250       # fewer fit transitions: ValueError
     warn_transitions: int = 3000     # fewer fit transitions: a warning (one minute at 50 Hz)

@@ -48,6 +48,7 @@ import torch
 from torch import Tensor
 
 from ..backend import Array
+from ..defaults import DT, HORIZON
 from ..reference import Path, tangent_errors
 from ..state import PX, PY, VX, VY, yaw_of
 
@@ -83,8 +84,8 @@ class TrackingCostConfig:
     lateral_factor: float = 15.0  # e_lat^2 weighs this many times e_long^2 (paper: 15)
     gamma: float = 0.97  # per-step discount (paper: 0.97)
     v_ref: float = 2.0  # reference speed [m/s]: the paper's runs use 2, 4 and 6
-    dt: float = 0.02  # step length [s]
-    horizon: int = 50  # N: reference points precomputed per step
+    dt: float = DT  # step length [s]
+    horizon: int = HORIZON  # N: reference points precomputed per step
     search_window: float = 4.0  # [m] of arc length around the previous s0 for the closest-point search
 
     def __post_init__(self) -> None:

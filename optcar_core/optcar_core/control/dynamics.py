@@ -56,6 +56,7 @@ from torch import Tensor
 from torch.nn.attention import SDPBackend, sdpa_kernel
 
 from ..backend import Array, clip
+from ..defaults import DT
 from ..dynamics import dbm
 from ..dynamics.dbm import DBMParams
 from ..geometry import quat_conj, quat_rotate, quat_to_rotvec
@@ -146,7 +147,7 @@ class DBMDynamics:
     """
 
     def __init__(self, params: DBMParams, *, device: str | torch.device = "cpu",
-                 dtype: torch.dtype = torch.float32, dt: float = 0.02,
+                 dtype: torch.dtype = torch.float32, dt: float = DT,
                  compile_for: tuple[int, int] | None = None, delay_steps: int = 0, kernel: bool | None = None):
         if not dt > 0.0:
             raise ValueError(f"DBMDynamics dt must be positive, got {dt!r}")

@@ -92,6 +92,8 @@ from typing import TYPE_CHECKING, Any, Callable, NamedTuple
 import numpy as np
 import torch
 
+from ..defaults import DT, HORIZON
+
 if TYPE_CHECKING:  # the protocols live beside this module; MPPI only calls their methods
     from .cost import Cost
     from .dynamics import Dynamics
@@ -115,8 +117,8 @@ class MPPIConfig:
     """MPPI settings; every field is a YAML key (see ``config.load_record``)."""
 
     samples: int = 600  # K, the nominal sample included
-    horizon: int = 50  # N steps
-    dt: float = 0.02  # s per step; the limits below are per step
+    horizon: int = HORIZON  # N steps
+    dt: float = DT  # s per step; the limits below are per step
     lambda_: float = 0.1  # temperature, in units of the cost (tuned on the figure-8 at 2 m/s with TrackingCost's unit weights)
     noise_sigma: tuple[float, float] = (0.8, 0.06)  # per-step std of [v_cmd (m/s), steer (rad)]; 0.06 tracked
     # the road figure-8 at 4 m/s 25-30 % better than 0.12 (smoother steering), see docs/benchmarks.md

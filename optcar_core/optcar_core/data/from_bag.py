@@ -54,6 +54,7 @@ from .. import __version__
 from ..bags import BagError, CommandArrays, merge_commands, open_bag, read_commands, read_odometry, read_pulses
 from ..config import record_to_mapping
 from ..control.pwm import ActuationConfig, Pulses, plant_command
+from ..defaults import DT, HISTORY, HORIZON
 from ..geometry import quat_from_rotvec, quat_mul, quat_rotate, quat_slerp, yaw_from_quat
 from ..stack.odometry import (
     GRID_TOLERANCE,
@@ -91,9 +92,9 @@ COMMAND_SOURCES = ("auto", "cmd", "pwm")
 
 @dataclass(frozen=True)
 class ToDatasetConfig:
-    dt: float = 0.02                  # s: grid period (overrides ingest.dt)
-    history: int = 250                # M
-    horizon: int = 50                 # N
+    dt: float = DT                    # s: grid period (overrides ingest.dt)
+    history: int = HISTORY            # M
+    horizon: int = HORIZON            # N
     steps: int = 500                  # T: states per corpus trajectory (>= M + N + 1); shorter pieces are padded
     max_gap: float = 0.1              # s: a longer odometry gap splits (overrides ingest.max_gap)
     cmd_timeout: float = 0.1          # s: a step whose latest command is older has no known action

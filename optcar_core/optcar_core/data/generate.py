@@ -126,7 +126,7 @@ __all__ = [
     "run",
 ]
 
-DT = 0.02
+DT = defaults.DT  # the control step (s), kept under this name for importers
 _MAX_CHUNK = 1 << 20
 _CHUNK_DEVICE_BYTES = 16 << 30
 # Peak device bytes per vehicle-step of a chunk: the command draws (Bezier profiles, noise), the

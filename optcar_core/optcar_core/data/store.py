@@ -40,6 +40,7 @@ from typing import Any, Mapping, NamedTuple, Sequence
 import numpy as np
 import torch
 
+from ..defaults import DT
 from ..state import FIELDS, STATE_DIM
 
 __all__ = [
@@ -62,7 +63,7 @@ __all__ = [
 FORMAT = "optcar-trajectory-corpus"
 VERSION = 1
 MANIFEST = "manifest.json"
-DEFAULT_DT = 0.02
+DEFAULT_DT = DT  # a corpus's step period unless its metadata says otherwise
 ACTION_FIELDS: tuple[str, ...] = ("v_cmd", "steer")
 ACTION_DIM = len(ACTION_FIELDS)
 

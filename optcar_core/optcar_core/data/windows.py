@@ -33,6 +33,7 @@ from typing import Iterator, NamedTuple
 import numpy as np
 import torch
 
+from ..defaults import HISTORY, HORIZON  # M and N, kept under these names for importers
 from ..geometry import increments
 from ..state import POS, QUAT
 from .store import Corpus
@@ -48,9 +49,6 @@ __all__ = [
     "make_windows",
     "window_targets",
 ]
-
-HISTORY = 250
-HORIZON = 50
 
 
 class Window(NamedTuple):

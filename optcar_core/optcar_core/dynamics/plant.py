@@ -40,6 +40,7 @@ import torch
 
 from ..backend import Array, clip, like, namespace
 from ..config import load_record, save_record
+from ..defaults import DT
 from ..geometry import quat_from_rotvec, quat_mul
 from ..state import from_planar, to_planar
 from . import dbm
@@ -778,7 +779,7 @@ class TerrainPlant:
     """
 
     def __init__(self, vehicle: PlantParams | None = None, terrain: Terrain | str = "road", *,
-                 dt: float = 0.02, process_noise: Sequence[float] | None = None,
+                 dt: float = DT, process_noise: Sequence[float] | None = None,
                  odometry_noise: OdometryNoise | None = None, generator: Any = None) -> None:
         self.vehicle = vehicle if vehicle is not None else PlantParams()
         self.terrain = _as_terrain(terrain)

@@ -49,6 +49,7 @@ from ..control.cost import TrackingCostConfig
 from ..control.dynamics import History
 from ..control.mppi import SELECTIONS, MPPIConfig
 from ..control.pwm import ActuationConfig, PwmController, plant_command
+from ..defaults import DT, HISTORY
 from ..dynamics import dbm, plant
 from ..reference import Path, figure8_amplitude
 from ..stack.builder import Controller, ControllerSpec, build_controller, dbm_params
@@ -59,7 +60,6 @@ from ..summary import emit, format_table, progress
 __all__ = ["ClosedLoopConfig", "ClosedLoopRun", "DBM_SOURCES", "plant_delay_steps", "load_dbm_params",
            "controller_for", "run_closed_loop", "add_arguments", "run"]
 
-DT = 0.02
 CONTROLLERS = ("dbm", "fkd", "ikd")
 DBM_CONTROLLERS = ("dbm", "ikd")  # the controllers that roll out a DBM
 DBM_SOURCES = ("file", "plant linearisation (oracle)", "true DBM (oracle)")  # where their parameters came from
@@ -73,7 +73,7 @@ class ClosedLoopConfig:
     speed: float = 4.0            # v_ref, m/s
     seconds: float = 15.0
     amplitude: float | None = None  # figure-8 A; default 8.3 on road, 15 elsewhere
-    history: int = 250            # M, the history the controller sees
+    history: int = HISTORY        # M, the history the controller sees
     actuation: str = "direct"     # "direct", or "pwm" through the PD loop and pulse maps
     delay_steps: int | None = None  # DBM rollout input delay; None: the plant's (module docstring)
     dbm_params: str | None = None  # YAML of the DBM controller's parameters (optcar sysid's output); None: the

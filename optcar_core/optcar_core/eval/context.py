@@ -18,6 +18,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ..defaults import DT
+
 __all__ = ["ContextConfig", "collect_contexts", "project", "plot_projections"]
 
 
@@ -73,7 +75,7 @@ def collect_contexts(model: str | FilePath, config: ContextConfig, *, device: st
             if on_run is not None:
                 on_run(terrain, float(speed))
     if not out["contexts"]:
-        raise ValueError(f"context: no step has a full history of {m} steps; run longer than {m * 0.02:g} s")
+        raise ValueError(f"context: no step has a full history of {m} steps; run longer than {m * DT:g} s")
     return {"contexts": np.concatenate(out["contexts"]), "terrain": np.array(out["terrain"]),
             "speed": np.array(out["speed"]), "tte": np.array(out["tte"])}
 

@@ -40,7 +40,7 @@ import torch
 
 from ..data.store import Corpus, open_corpus
 from ..data.windows import Window, WindowIndex, make_windows
-from ..defaults import resolve_device
+from ..defaults import DT, resolve_device
 from ..models.checkpoint import load_checkpoint
 from ..models.fkd import KinodynamicModel, parameter_count
 from ..state import VX, VY
@@ -338,7 +338,7 @@ def format_report(summary: Mapping[str, Any]) -> str:
     rows = [{"checkpoint": r["name"], "metric": _label(f),
              **{f"h={h}": r["overall"].get(f"{f}_{h}", "") for h in horizons}}
             for r in results for f in _families(r)]
-    lines += ["", "by horizon (steps of 0.02 s)", format_table(rows, ["checkpoint", "metric", *(f"h={h}" for h in horizons)])]
+    lines += ["", f"by horizon (steps of {DT:g} s)", format_table(rows, ["checkpoint", "metric", *(f"h={h}" for h in horizons)])]
 
     bins = [_bin_name(b["low"], b["high"]) for b in results[0]["speed_bins"]]
     rows = [{"checkpoint": "", "metric": "windows", **{n: b["count"] for n, b in zip(bins, results[0]["speed_bins"])}}]
@@ -375,7 +375,7 @@ def plot_open_loop(summary: Mapping[str, Any], path: str | Path) -> Path:
             hs = [h for h in r["horizons"] if f"{family}_{h}" in r["overall"]]
             if hs:
                 ax.plot(hs, [r["overall"][f"{family}_{h}"] for h in hs], "o-", label=r["name"])
-        ax.set_xlabel("horizon (steps of 0.02 s)")
+        ax.set_xlabel(f"horizon (steps of {DT:g} s)")
         ax.set_ylabel(_label(family))
         ax.set_title(family)
         ax.grid(alpha=0.3)
@@ -397,7 +397,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", nargs="+", required=True, type=Path, metavar="CKPT",
                         help="checkpoint files (.pt), evaluated side by side on the same windows")
     parser.add_argument("--data", required=True, type=Path, help="corpus directory (optcar generate)")
-    parser.add_argument("--horizons", nargs="+", type=int, default=list(DEFAULT_HORIZONS), help="steps of 0.02 s")
+    parser.add_argument("--horizons", nargs="+", type=int, default=list(DEFAULT_HORIZONS), help=f"steps of {DT:g} s")
     parser.add_argument("--speed-bins", nargs="+", type=float, default=list(DEFAULT_SPEED_BINS[:-1]),
                         help="bin edges in m/s of the current speed; a last bin up to infinity is added")
     parser.add_argument("--split", choices=("all", "val"), default="all",

@@ -47,6 +47,7 @@ import numpy as np
 import torch
 
 from ..control.dynamics import DBMDynamics, History
+from ..defaults import DT, HISTORY, HORIZON
 from ..dynamics import dbm, plant
 from ..dynamics.dbm import DBMParams
 from ..geometry import yaw_from_quat
@@ -90,8 +91,8 @@ class ReplayError(ValueError):
 class ReplayConfig:
     """What ``replay_segments`` evaluates (module docstring for the names)."""
 
-    history: int = 250                 # M, raised to the largest checkpoint history
-    horizon: int = 50                  # N
+    history: int = HISTORY             # M, raised to the largest checkpoint history
+    horizon: int = HORIZON             # N
     horizons: tuple[int, ...] = DEFAULT_HORIZONS
     stride: int = 10                   # steps between instants
     speed_bins: tuple[float, ...] = DEFAULT_SPEED_BINS
@@ -103,7 +104,7 @@ class ReplayConfig:
     warm_steps: int = 3                # controller steps (reset first) ending at each controller instant
     rollout_instants: int = 4          # instants drawn in the bird's-eye plot
     device: str = "cpu"
-    dt: float = 0.02
+    dt: float = DT
 
     def __post_init__(self) -> None:
         for name in ("history", "horizon", "stride", "batch_size", "samples", "command_stride", "warm_steps"):
@@ -148,7 +149,7 @@ def dbm_params(spec: str) -> DBMParams:
         raise ValueError(f"--dbm {spec!r}: {exc}") from exc
 
 
-def dbm_predictor(spec: str | DBMParams, *, dt: float = 0.02, name: str = "dbm") -> Predictor:
+def dbm_predictor(spec: str | DBMParams, *, dt: float = DT, name: str = "dbm") -> Predictor:
     """The DBM in float64 (``DBMDynamics``: wheel speed from the history, then RK4 under the actions)."""
     params = dbm_params(spec) if isinstance(spec, str) else spec
     dyn = DBMDynamics(params, dtype=torch.float64, dt=dt)
@@ -477,7 +478,7 @@ def plot_errors(summary: dict[str, Any], path: str | Path) -> Path:
         axes[0].plot(steps, r["curve_pos"], lw=1.5, label=r["name"])
         axes[1].plot(steps, r["curve_yaw"], lw=1.5, label=r["name"])
     for ax, unit in zip(axes, ("position error [m]", "yaw error [rad]")):
-        ax.set_xlabel("step of the horizon (0.02 s)")
+        ax.set_xlabel(f"step of the horizon ({DT:g} s)")
         ax.set_ylabel(unit)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
@@ -532,7 +533,7 @@ def format_markdown(summary: dict[str, Any]) -> str:
     lines = [f"# Replay of {summary.get('bag', 'recorded segments')}", "",
              f"{summary['instants']:,} instants (every {summary['stride']} steps with a full history of "
              f"{summary['history']} steps) in {summary['segments']} segments; horizon {summary['horizon']} steps "
-             f"of 0.02 s; DBM parameters `{summary['dbm']}`.", ""]
+             f"of {DT:g} s; DBM parameters `{summary['dbm']}`.", ""]
     conv = summary.get("conversion") or {}
     if conv.get("dropped") or conv.get("problems"):
         lines += ["Conversion: " + f"{len(conv.get('kept', []))} segments kept, {len(conv.get('dropped', []))} "
@@ -601,7 +602,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default: plant:<terrain> with --terrain, else target)")
     parser.add_argument("--terrain", default=None, help="terrain of the drive (sets the default --dbm)")
     parser.add_argument("--stride", type=int, default=10, help="steps between open-loop instants")
-    parser.add_argument("--horizons", nargs="+", type=int, default=list(DEFAULT_HORIZONS), help="steps of 0.02 s")
+    parser.add_argument("--horizons", nargs="+", type=int, default=list(DEFAULT_HORIZONS), help=f"steps of {DT:g} s")
     parser.add_argument("--speed-bins", nargs="+", type=float, default=list(DEFAULT_SPEED_BINS[:-1]),
                         help="bin edges in m/s; a last bin up to infinity is added")
     parser.add_argument("--block-seconds", type=float, default=5.0, help="time-block length of the breakdown")

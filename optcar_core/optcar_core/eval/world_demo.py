@@ -18,14 +18,13 @@ import numpy as np
 
 from .. import metrics
 from ..control.pure_pursuit import PurePursuitConfig, pure_pursuit
+from ..defaults import DT
 from ..dynamics import dbm, plant
 from ..reference import Path, figure8_amplitude
 from ..state import PX, PY, VX, VY, yaw_of
 from ..summary import emit, format_table, progress
 
 __all__ = ["DemoRun", "drive", "run_demo", "add_arguments", "run"]
-
-DT = 0.02
 
 
 @dataclass(frozen=True)

@@ -55,6 +55,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..defaults import DT, HISTORY, HORIZON
 from ..geometry import compose, integrate, quat_normalize, quat_to_matrix, state_relative_to
 from ..state import ANG_VEL, LIN_VEL, POS, QUAT, STATE_DIM
 
@@ -93,14 +94,14 @@ class FKDConfig:
 
     arch: str = "optcar"
     d_model: int = 64
-    history: int = 250  # M: the most history steps the model takes
-    horizon: int = 50  # N: the most future steps the model predicts
+    history: int = HISTORY  # M: the most history steps the model takes
+    horizon: int = HORIZON  # N: the most future steps the model predicts
     encoder_layers: int = 2
     decoder_layers: int = 2
     heads: int = 4
     ff: int = 256
     dropout: float = 0.0
-    dt: float = 0.02
+    dt: float = DT
 
     def __post_init__(self) -> None:
         if self.arch not in ARCHS:

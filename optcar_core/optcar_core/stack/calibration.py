@@ -69,6 +69,7 @@ import numpy as np
 import yaml
 
 from ..control.pwm import ActuationConfig, Pulses, esc_effort, slew_toward
+from ..defaults import DT
 
 __all__ = ["CalibrationConfig", "Hold", "HOLD_KINDS", "calibration_plan", "plan_duration", "pulses_at",
            "hold_index", "steady_window", "straight_distance", "CalibrationSample", "CalibrationRecorder",
@@ -704,7 +705,7 @@ class CalibrationRun:
     tens of ms, well before its steady window); once done or aborted they are neutral at once, like
     the watchdog's. ``state``: waiting -> running -> done, or aborted."""
 
-    def __init__(self, config: CalibrationConfig, actuation: ActuationConfig, *, period: float = 0.02):
+    def __init__(self, config: CalibrationConfig, actuation: ActuationConfig, *, period: float = DT):
         self.config, self.actuation, self.period = config, actuation, float(period)
         self.plan = calibration_plan(config, actuation)
         self.duration = plan_duration(self.plan)

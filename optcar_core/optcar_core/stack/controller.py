@@ -56,6 +56,7 @@ from ..config import ConfigError, read_yaml, record_from_mapping
 from ..control.cost import LIVE_FIELDS, TrackingCostConfig
 from ..control.dynamics import History
 from ..control.mppi import MPPI, MPPIConfig
+from ..defaults import DT, HISTORY
 from ..frames import ODOM_FRAME, check_frame
 from ..reference import DEFAULT_SAMPLES, FIGURE8_WIDTH, ROAD_AMPLITUDE, Path
 from ..reference_file import load_reference_file
@@ -142,9 +143,9 @@ class ControllerConfig:
     model: str = "dbm"                # "dbm", or a checkpoint path (.pt) of arch optcar/anycar/nocontext/ikd
     sysid: str = "target"             # DBM parameters: vehicle preset, YAML path (optcar sysid's) or "plant:<terrain>"
     device: str = "cpu"               # torch device, or "auto" (CUDA when available)
-    history: int = 250                # M given to FKD models (capped at the checkpoint's history)
+    history: int = HISTORY            # M given to FKD models (capped at the checkpoint's history)
     min_history: int | None = None    # rows needed before driving; None: M for a model with a history, else 1
-    period: float = 0.02              # s, the control period and deadline; must equal mppi.dt
+    period: float = DT                # s, the control period and deadline; must equal mppi.dt
     rollout_markers: int = 16         # sampled rollouts returned for visualisation when asked
     compile: bool = False             # torch.compile the MPPI math and the FKD rollout
     bf16: bool = False                # run an FKD network under bf16 autocast (CUDA, or a CPU with bf16 units)

@@ -28,6 +28,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..defaults import DT, HISTORY
 from ..state import FIELDS as STATE_FIELDS
 from ..state import STATE_DIM
 
@@ -47,7 +48,7 @@ __all__ = [
 
 FIELDS: tuple[str, ...] = STATE_FIELDS + ("v_cmd", "steer")
 ACTION_DIM = 2
-HISTORY_STEPS = 250  # M: 5 s at dt = 0.02 s
+HISTORY_STEPS = HISTORY  # M: 5 s at dt = 0.02 s (defaults.HISTORY, kept under this name for importers)
 
 # Commands kept for the zero-order hold; older ones (by stamp) are forgotten first.
 _MAX_PENDING_COMMANDS = 256
@@ -155,7 +156,7 @@ class HistoryAssembler:
     ``t <= p`` is ignored (counted).
     """
 
-    def __init__(self, steps: int = HISTORY_STEPS, *, dt: float = 0.02) -> None:
+    def __init__(self, steps: int = HISTORY_STEPS, *, dt: float = DT) -> None:
         if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"HistoryAssembler dt must be positive and finite, got {dt!r}")
         self.dt = float(dt)

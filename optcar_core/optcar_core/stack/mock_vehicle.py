@@ -34,6 +34,7 @@ import numpy as np
 
 from ..config import load_record, record_from_mapping
 from ..control.pwm import ActuationConfig, Pulses, plant_command
+from ..defaults import DT
 from ..dynamics import dbm, plant
 from ..dynamics.terrain import load_terrain
 from ..reference import Path, Pose2D, figure8_amplitude
@@ -51,7 +52,7 @@ class MockVehicleConfig:
     plant: str = "plant"          # "plant" (terrain plant) or "dbm"
     terrain: str = "road"         # preset name or YAML path (terrains include the cart)
     vehicle: str = "target"       # DBM parameters (preset name or YAML path) for plant "dbm"
-    dt: float = 0.02              # control step, s
+    dt: float = DT                # control step, s
     odom_rate_hz: float = 50.0    # odometry samples per second; dt * odom_rate_hz must be an integer
     latency: float = 0.0          # s, odometry delivered this late; a multiple of 1 / odom_rate_hz
     noise: bool = False           # corrupt the odometry with white noise of noise_std (plant.OdometryNoise)

@@ -55,6 +55,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..defaults import DT
 from ..frames import BASE_FRAME, ODOM_FRAME
 from ..geometry import quat_from_rotvec, quat_mul, quat_rotate, quat_slerp, yaw_from_quat
 from ..state import ANG_VEL, LIN_VEL, POS, QUAT, STATE_DIM
@@ -75,7 +76,7 @@ __all__ = [
 GRID_TOLERANCE = 1e-6  # s: a stamp this close to k dt counts as on the grid
 
 
-def grid_index(stamp: float, dt: float = 0.02) -> int:
+def grid_index(stamp: float, dt: float = DT) -> int:
     """The grid index ``k`` nearest to ``stamp`` (for a grid stamp: exactly its ``k``, so ``k * dt`` in
     integer nanoseconds gives an exact ROS time)."""
     return int(round(stamp / dt))
@@ -83,7 +84,7 @@ def grid_index(stamp: float, dt: float = 0.02) -> int:
 
 @dataclass(frozen=True)
 class IngestConfig:
-    dt: float = 0.02                     # s: output grid period; grid times are integer multiples of dt
+    dt: float = DT                       # s: output grid period; grid times are integer multiples of dt
     max_age: float = 0.5                 # s: older than now - max_age is STALE; <= 0 disables
     quaternion_tolerance: float = 0.01   # | |q| - 1 | above this: dropped; within: normalised
     frame_id: str = ODOM_FRAME           # expected header.frame_id; "" accepts any
