@@ -14,6 +14,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float32MultiArray, String
 
+from optcar_core.defaults import DT, HISTORY
 from optcar_core.stack.history import HistoryAssembler, pack
 
 from .common import STACK_QOS, Diagnostics, run_nodes
@@ -26,8 +27,8 @@ __all__ = ["HistoryBufferNode", "main"]
 class HistoryBufferNode(Node):
     def __init__(self, **kwargs):
         super().__init__("history_buffer", **kwargs)
-        declare_values(self, {"steps": (250, "M: history length in grid steps"),
-                              "dt": (0.02, "grid period [s]"),
+        declare_values(self, {"steps": (HISTORY, "M: history length in grid steps"),
+                              "dt": (DT, "grid period [s]"),
                               "diagnostics_period": (1.0, "seconds of node clock between diagnostics")},
                        ranges={"steps": (1, SIZE_LIMITS["history"]), "dt": (0.001, 1.0), "diagnostics_period": (0.01, 60.0)})
         check_unknown(self)

@@ -73,6 +73,7 @@ from std_msgs.msg import Bool
 from std_srvs.srv import SetBool
 
 from optcar_core.control.pwm import ActuationConfig, Pulses, PwmController
+from optcar_core.defaults import DT
 from optcar_core.stack.calibration import CalibrationConfig, CalibrationRun, format_result, straight_distance
 from optcar_core.stack.engage import CommandMux, EngageConditions, EngageConfig, EngageGate
 from optcar_core.stack.failsafe import FailsafeConfig, FailsafeLink, failsafe_command
@@ -137,7 +138,7 @@ class PwmOutputNode(Node):
             "backend": ("topic", "'topic' (/optcar/pwm), 'sysfs' or 'pca9685'"),
             "watchdog_timeout": (0.1, "[s, steady clock] no fresh command or state for this long: neutral"),
             "neutral_resend": (0.1, "[s, steady clock] while the watchdog holds neutral, re-send it this often"),
-            "period": (0.02, "[s] control period, the PD loop's dt"),
+            "period": (DT, "[s] control period, the PD loop's dt"),
             "sysfs.root": ("/sys/class/pwm", "sysfs PWM root"), "sysfs.chip": (0, "pwmchip number"),
             "sysfs.esc_channel": (0, "ESC channel"), "sysfs.servo_channel": (1, "servo channel"),
             "sysfs.period_ns": (20_000_000, "PWM period [ns]"),

@@ -113,3 +113,107 @@ def test_the_device_copies_delegate_to_resolve_device(monkeypatch):
     assert train._resolve_device("cuda:0", train._Dist(rank=2, world=4, local_rank=2)) == torch.device("cuda", 0)
     assert train._resolve_device("cuda", train._Dist()) == torch.device("cuda")
     assert current == [torch.device("cuda", 1), torch.device("cuda", 2), torch.device("cuda", 0), torch.device("cuda")]
+
+
+# Run in a fresh interpreter with defaults changed to other values before anything else is imported: every
+# module that had a copy must follow (a literal copy of 250 or 0.02 would not), under its old name too.
+_FOLLOW = r"""
+import argparse, contextlib, dataclasses, inspect, io, json, sys
+import optcar_core.defaults as d
+d.DT, d.HISTORY, d.HORIZON = 0.04, 200, 40  # valid together: 0.04 s keeps the mock vehicle's 50 Hz odometry whole, 10 s of synth fits M + N
+
+from optcar_core import bag_cli, bench, collect, data, synth, sysid
+from optcar_core.control import cost, dynamics, mppi
+from optcar_core.data import from_bag, generate, store, windows
+from optcar_core.dynamics import plant
+from optcar_core.eval import closed_loop, replay, world_demo
+from optcar_core.models import fkd
+from optcar_core.stack import builder, calibration, controller, history, mock_vehicle, odometry
+
+def default(obj, name):
+    if dataclasses.is_dataclass(obj):
+        return {f.name: f.default for f in dataclasses.fields(obj)}[name]
+    return inspect.signature(obj).parameters[name].default
+
+def parse(add, argv):
+    parser = argparse.ArgumentParser()
+    add(parser)
+    text = io.StringIO()
+    with contextlib.redirect_stdout(text):
+        try:
+            return parser.parse_args(argv)
+        except SystemExit:  # -h
+            return text.getvalue()
+
+out = {"DT": {}, "HISTORY": {}, "HORIZON": {}}
+for m in (bench, collect, generate, closed_loop, world_demo):
+    out["DT"][m.__name__ + ".DT"] = m.DT
+out["DT"]["store.DEFAULT_DT"] = store.DEFAULT_DT
+out["DT"]["collect._DT_NS / 1e9"] = collect._DT_NS / 1e9
+out["HISTORY"]["windows.HISTORY"], out["HORIZON"]["windows.HORIZON"] = windows.HISTORY, windows.HORIZON
+out["HISTORY"]["data.HISTORY"], out["HORIZON"]["data.HORIZON"] = data.HISTORY, data.HORIZON
+out["HISTORY"]["history.HISTORY_STEPS"] = history.HISTORY_STEPS
+for fact, obj, name in [
+    ("DT", mppi.MPPIConfig, "dt"), ("HORIZON", mppi.MPPIConfig, "horizon"),
+    ("DT", cost.TrackingCostConfig, "dt"), ("HORIZON", cost.TrackingCostConfig, "horizon"),
+    ("DT", fkd.FKDConfig, "dt"), ("HISTORY", fkd.FKDConfig, "history"), ("HORIZON", fkd.FKDConfig, "horizon"),
+    ("DT", controller.ControllerConfig, "period"), ("HISTORY", controller.ControllerConfig, "history"),
+    ("HISTORY", builder.ControllerSpec, "history"),
+    ("HISTORY", closed_loop.ClosedLoopConfig, "history"),
+    ("DT", replay.ReplayConfig, "dt"), ("HISTORY", replay.ReplayConfig, "history"),
+    ("HORIZON", replay.ReplayConfig, "horizon"), ("DT", replay.dbm_predictor, "dt"),
+    ("DT", from_bag.ToDatasetConfig, "dt"), ("HISTORY", from_bag.ToDatasetConfig, "history"),
+    ("HORIZON", from_bag.ToDatasetConfig, "horizon"),
+    ("DT", synth.SynthConfig, "dt"), ("HISTORY", synth.SynthConfig, "history"), ("HORIZON", synth.SynthConfig, "horizon"),
+    ("DT", sysid.SysIdConfig, "dt"), ("HORIZON", sysid.SysIdConfig, "horizon"),
+    ("DT", odometry.IngestConfig, "dt"), ("DT", odometry.grid_index, "dt"),
+    ("DT", mock_vehicle.MockVehicleConfig, "dt"),
+    ("DT", history.HistoryAssembler, "dt"), ("HISTORY", history.HistoryAssembler, "steps"),
+    ("HISTORY", history.HistoryRing, "steps"),
+    ("DT", calibration.CalibrationRun, "period"),
+    ("DT", dynamics.DBMDynamics, "dt"), ("DT", plant.TerrainPlant, "dt"),
+]:
+    out[fact][f"{obj.__qualname__}.{name}"] = default(obj, name)
+out["HORIZON"]["bench mppi --horizon"] = parse(bench.add_arguments, ["mppi"]).horizon
+out["HORIZON"]["bench mppi-scaling --base-horizon"] = parse(bench.add_arguments, ["mppi-scaling"]).base_horizon
+out["help"] = {"bag to-dataset": parse(bag_cli.add_arguments, ["to-dataset", "b", "--out", "x", "-h"]),
+               "synth": parse(synth.add_arguments, ["--params", "p.yaml", "--out", "x", "-h"])}
+print(json.dumps(out))
+"""
+
+
+def test_the_modules_that_had_copies_follow_the_defaults():
+    import json
+
+    run = subprocess.run([sys.executable, "-c", _FOLLOW], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    out = json.loads(run.stdout)
+    changed = {"DT": 0.04, "HISTORY": 200, "HORIZON": 40}
+    for fact, value in changed.items():
+        assert out[fact], fact
+        assert {k: v for k, v in out[fact].items() if v != pytest.approx(value, abs=1e-15)} == {}, fact
+    for command, text in out["help"].items():  # --history and --horizon state their defaults
+        text = " ".join(text.split())
+        assert "(default 200)" in text and "(default 40)" in text, command
+
+
+def test_the_modules_that_had_copies_hold_the_same_values():
+    from optcar_core.data import generate, store, windows
+    from optcar_core.stack import history
+
+    assert generate.DT is DT and store.DEFAULT_DT is DT
+    assert windows.HISTORY == history.HISTORY_STEPS == HISTORY and windows.HORIZON == HORIZON
+
+
+def test_the_ros_nodes_declare_the_defaults():
+    """history_buffer and pwm_output declare their M, grid period and control period from defaults
+    (checked in the source: this test runs without ROS)."""
+    import re
+    from pathlib import Path
+
+    nodes = Path(__file__).resolve().parents[2] / "optcar_ros" / "optcar_ros"
+    buffer = (nodes / "history_buffer.py").read_text()
+    assert "from optcar_core.defaults import DT, HISTORY" in buffer
+    assert re.search(r'"steps": \(HISTORY,', buffer) and re.search(r'"dt": \(DT,', buffer)
+    output = (nodes / "pwm_output.py").read_text()
+    assert "from optcar_core.defaults import DT" in output and re.search(r'"period": \(DT,', output)
