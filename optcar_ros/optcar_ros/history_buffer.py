@@ -17,6 +17,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float32MultiArray, String
 
+from optcar_core.defaults import DT, HISTORY
 from optcar_core.stack.history import HistoryAssembler, pack
 
 from .common import STACK_QOS, Diagnostics, run_nodes
@@ -32,8 +33,8 @@ class HistoryBufferNode(Node):
         declare_values(self, {"command_topic": ("/optcar/cmd", "the commands to record: /optcar/cmd_applied (what "
                                                                "pwm_output acted on) where pwm_output runs, else "
                                                                "/optcar/cmd (the controller's, as in replay)"),
-                              "steps": (250, "M: history length in grid steps"),
-                              "dt": (0.02, "grid period [s]"),
+                              "steps": (HISTORY, "M: history length in grid steps"),
+                              "dt": (DT, "grid period [s]"),
                               "diagnostics_period": (1.0, "seconds of node clock between diagnostics")},
                        ranges={"steps": (1, SIZE_LIMITS["history"]), "dt": (0.001, 1.0), "diagnostics_period": (0.01, 60.0)})
         check_unknown(self)
