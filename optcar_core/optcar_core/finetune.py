@@ -33,7 +33,7 @@ windows: a resumed run reuses it when the sources' manifest hashes still match, 
 
 Before training, the init model is validated on the trainer's held-out windows (the same split,
 ``WindowIndex.split(val_fraction, seed)``, and the same ``max_val_windows`` cut, with the trainer's
-``_validate``), so the summary shows the held-out errors before and after fine-tuning; with several
+``validate``), so the summary shows the held-out errors before and after fine-tuning; with several
 directories also per source (``eval.open_loop.evaluate_models`` by the ``source`` label).
 """
 
@@ -57,7 +57,7 @@ from .data.windows import WindowIndex, WindowSampler
 from .models.checkpoint import load_checkpoint
 from .models.fkd import FKDConfig, KinodynamicModel
 from .summary import emit, format_table
-from .train import VAL_HORIZONS, TrainConfig, _Dist, _resolve_device, _side, _validate, train, validation_split
+from .train import VAL_HORIZONS, TrainConfig, _Dist, _resolve_device, _side, train, validate, validation_split
 
 __all__ = ["FinetuneError", "Recipe", "RECIPES", "KINDS", "GENERATORS", "data_kind", "recipe_config", "finetune",
            "add_arguments", "run"]
@@ -352,13 +352,13 @@ def _val_index(corpus: Corpus, cfg: TrainConfig) -> WindowIndex:
 
 def _held_out(model: KinodynamicModel, corpus: Corpus, val: WindowIndex, cfg: TrainConfig,
               dev: torch.device) -> dict[str, float]:
-    """``train._validate`` of ``model`` on the windows ``val`` (validation loss and errors)."""
+    """``train.validate`` of ``model`` on the windows ``val`` (validation loss and errors)."""
     if len(val) == 0:
         return {}
     sampler = WindowSampler(corpus, val, batch_size=cfg.batch_size, shuffle=False, device=dev, prefetch=0,
                             rank=0, world_size=1)
     autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=cfg.bf16 and dev.type == "cuda")
-    return _validate(model.to(dev), sampler, cfg, _Dist(), autocast)
+    return validate(model.to(dev), sampler, cfg, _Dist(), autocast)
 
 
 def _by_source(before: KinodynamicModel, after: KinodynamicModel, corpus: Corpus, val: WindowIndex,

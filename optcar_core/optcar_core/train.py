@@ -35,6 +35,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from . import metrics
 from .config import ConfigError, load_record, record_to_mapping
 from .data.store import open_corpus
 from .data.windows import ResidentCorpus, ResidentWindowSampler, Window, WindowIndex, WindowSampler, make_windows
@@ -42,10 +43,10 @@ from .geometry import integrate, yaw_from_quat
 from .models.checkpoint import load_checkpoint, save_checkpoint
 from .models.fkd import ARCHS, FKDConfig, KinodynamicModel, build_model, compute_normalisation, parameter_count
 from .models.loss import fkd_loss, ikd_loss
-from .reference import wrap_angle
 from .summary import emit, format_table, progress
 
-__all__ = ["COMPILE_MODES", "TrainConfig", "train", "evaluate", "validation_split", "lr_factor", "add_arguments", "run"]
+__all__ = ["COMPILE_MODES", "TrainConfig", "train", "evaluate", "validate", "validation_split", "lr_factor",
+           "add_arguments", "run"]
 
 VAL_HORIZONS = (10, 25, 50)
 
@@ -161,53 +162,43 @@ def evaluate(model: KinodynamicModel, w: Window, *, horizons: tuple[int, ...] = 
     """Per-window errors at each horizon, as tensors of shape ``(B,)`` (no host sync).
 
     Forward models: ``ade_pos_h``/``fde_pos_h`` (m) over the first ``h`` steps of the trajectory in
-    the current body frame, ``ade_yaw_h``/``fde_yaw_h`` (rad). IKD: ``mae_v_h`` and ``mae_steer_h``.
+    the current body frame, ``ade_yaw_h``/``fde_yaw_h`` (rad), by ``metrics.horizon_errors``. IKD:
+    ``mae_v_h`` and ``mae_steer_h``. The horizons are ``metrics.fitting_horizons`` of the windows.
     """
     arch = model.config.arch
-    horizons = tuple(h for h in horizons if h <= w.future_actions.shape[1]) or (w.future_actions.shape[1],)
-    out: dict[str, torch.Tensor] = {}
+    horizons = metrics.fitting_horizons(horizons, w.future_actions.shape[1])
     if arch == "ikd":
         err = (model(w.history_states, w.history_actions, w.current_state, w.future_states).float()
                - w.future_actions).abs()
-        for h in horizons:
-            out[f"mae_v_{h}"] = err[:, :h, 0].mean(1)
-            out[f"mae_steer_{h}"] = err[:, :h, 1].mean(1)
-        return out
+        return {**metrics.horizon_means(err[..., 0], horizons, name="mae_v"),
+                **metrics.horizon_means(err[..., 1], horizons, name="mae_steer")}
     pred = model(w.history_states, w.history_actions, w.current_state, w.future_actions)
     true_p, true_q = integrate(w.target_dp, w.target_dq)
-    pos_err = torch.linalg.norm(pred.positions.float() - true_p[:, 1:], dim=-1)
-    yaw_err = wrap_angle(yaw_from_quat(pred.quaternions.float()) - yaw_from_quat(true_q[:, 1:])).abs()
-    for h in horizons:
-        out[f"ade_pos_{h}"] = pos_err[:, :h].mean(1)
-        out[f"fde_pos_{h}"] = pos_err[:, h - 1]
-        out[f"ade_yaw_{h}"] = yaw_err[:, :h].mean(1)
-        out[f"fde_yaw_{h}"] = yaw_err[:, h - 1]
-    return out
+    pos_err = metrics.position_errors(pred.positions.float(), true_p[:, 1:])
+    yaw_err = metrics.yaw_errors(yaw_from_quat(pred.quaternions.float()), yaw_from_quat(true_q[:, 1:]))
+    return metrics.horizon_errors(pos_err, yaw_err, horizons)
 
 
-def _validate(model: KinodynamicModel, sampler: WindowSampler, cfg: TrainConfig, ctx: _Dist,
-              autocast: torch.autocast) -> dict[str, float]:
-    """Mean validation loss and ``evaluate`` errors over this rank's windows, averaged over ranks."""
+def validate(model: KinodynamicModel, sampler: WindowSampler, cfg: TrainConfig, ctx: _Dist,
+             autocast: torch.autocast) -> dict[str, float]:
+    """Mean validation loss and ``evaluate`` errors over this rank's windows, averaged over ranks.
+
+    The sums stay on the sampler's device (``metrics.RunningMeans``) until the one all-reduce.
+    """
     model.eval()
-    sums: dict[str, torch.Tensor] = {}
-    count = torch.zeros((), dtype=torch.float64, device=sampler.device)
+    running = metrics.RunningMeans()
     with torch.no_grad():
         for w in sampler:
-            b = w.current_state.shape[0]
             with autocast:
                 loss = _loss(model, cfg.model.arch, w, cfg)
-            sums["val_loss"] = sums.get("val_loss", torch.zeros_like(count)) + loss.double() * b
-            for name, err in evaluate(model, w).items():
-                sums[name] = sums.get(name, torch.zeros_like(count)) + err.double().sum()
-            count += b
+            running.add(w.current_state.shape[0], evaluate(model, w), batch_means={"val_loss": loss})
     model.train()
-    if not sums:
+    if not running.windows:
         return {}
-    names = sorted(sums)
-    totals = torch.stack([sums[n] for n in names] + [count])
+    names, totals = running.totals()
     if ctx.world > 1:
         dist.all_reduce(totals)
-    return {n: float(v) for n, v in zip(names, (totals[:-1] / totals[-1]).tolist())}
+    return metrics.RunningMeans.means_of(names, totals)
 
 
 # --- files --------------------------------------------------------------------------------------------
@@ -397,7 +388,7 @@ def train(cfg: TrainConfig, *, data: str | Path, out: str | Path, device: str = 
                                   "windows_per_s": n_windows * ctx.world / max(epoch_seconds, 1e-9),
                                   "seconds": epoch_seconds}
         if val_sampler is not None:
-            record.update(_validate(model, val_sampler, cfg, ctx, autocast))
+            record.update(validate(model, val_sampler, cfg, ctx, autocast))
         log.append(record)
         if ctx.main:
             metadata = {"data_manifest_hash": corpus.manifest_hash, "data": str(Path(data).resolve()),

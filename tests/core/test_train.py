@@ -10,9 +10,12 @@ import pytest
 import torch
 from numpy.testing import assert_allclose
 
+from optcar_core.data.windows import Window
+from optcar_core.geometry import integrate, yaw_from_quat
 from optcar_core.models.checkpoint import load_checkpoint
-from optcar_core.models.fkd import FKDConfig
-from optcar_core.train import TrainConfig, lr_factor, train
+from optcar_core.models.fkd import FKDConfig, build_model
+from optcar_core.reference import wrap_angle
+from optcar_core.train import TrainConfig, _Dist, _loss, evaluate, lr_factor, train, validate
 
 SMALL = FKDConfig(history=20, horizon=10, d_model=32, ff=64)
 
@@ -134,3 +137,87 @@ def test_compile_mode_reaches_the_config_and_a_bad_one_is_refused():
     with pytest.raises(ValueError, match="compile_mode must be one of"):
         TrainConfig(compile_mode="fastest")
     assert "reduce-overhead" in COMPILE_MODES
+
+
+# ------------------------------------------------- validation metrics against the former trainer code
+
+
+def _random_windows(batches: int, b: int, m: int, n: int) -> list[Window]:
+    """Windows of random states and actions with small unit rotation increments (real part last, >= 0)."""
+    g = torch.Generator().manual_seed(1)
+    out = []
+    for _ in range(batches):
+        dq = 0.1 * torch.randn(b, n, 4, generator=g)
+        dq[..., 3] = 1.0
+        dq = dq / dq.norm(dim=-1, keepdim=True)
+        hs, cur = torch.randn(b, m, 13, generator=g), torch.randn(b, 13, generator=g)
+        hs[..., 3:7], cur[:, 3:7] = torch.tensor([0.0, 0, 0, 1]), torch.tensor([0.0, 0, 0, 1])
+        out.append(Window(hs, torch.randn(b, m, 2, generator=g), cur, torch.randn(b, n, 2, generator=g),
+                          torch.randn(b, n, 13, generator=g), 0.05 * torch.randn(b, n, 3, generator=g), dq,
+                          torch.zeros(b, dtype=torch.int64), torch.zeros(b, dtype=torch.int64)))
+    return out
+
+
+def _old_evaluate(model, w, horizons):
+    """``train.evaluate`` as written before it called ``metrics``."""
+    horizons = tuple(h for h in horizons if h <= w.future_actions.shape[1]) or (w.future_actions.shape[1],)
+    out = {}
+    if model.config.arch == "ikd":
+        err = (model(w.history_states, w.history_actions, w.current_state, w.future_states).float()
+               - w.future_actions).abs()
+        for h in horizons:
+            out[f"mae_v_{h}"] = err[:, :h, 0].mean(1)
+            out[f"mae_steer_{h}"] = err[:, :h, 1].mean(1)
+        return out
+    pred = model(w.history_states, w.history_actions, w.current_state, w.future_actions)
+    true_p, true_q = integrate(w.target_dp, w.target_dq)
+    pos_err = torch.linalg.norm(pred.positions.float() - true_p[:, 1:], dim=-1)
+    yaw_err = wrap_angle(yaw_from_quat(pred.quaternions.float()) - yaw_from_quat(true_q[:, 1:])).abs()
+    for h in horizons:
+        out[f"ade_pos_{h}"] = pos_err[:, :h].mean(1)
+        out[f"fde_pos_{h}"] = pos_err[:, h - 1]
+        out[f"ade_yaw_{h}"] = yaw_err[:, :h].mean(1)
+        out[f"fde_yaw_{h}"] = yaw_err[:, h - 1]
+    return out
+
+
+def _old_validate(model, windows, cfg):
+    """``train._validate``'s sums and means (one process) as written before ``metrics.RunningMeans``."""
+    sums, count = {}, torch.zeros((), dtype=torch.float64)
+    with torch.no_grad():
+        for w in windows:
+            b = w.current_state.shape[0]
+            loss = _loss(model, cfg.model.arch, w, cfg)
+            sums["val_loss"] = sums.get("val_loss", torch.zeros_like(count)) + loss.double() * b
+            for name, err in _old_evaluate(model, w, (10, 25, 50)).items():
+                sums[name] = sums.get(name, torch.zeros_like(count)) + err.double().sum()
+            count += b
+    names = sorted(sums)
+    totals = torch.stack([sums[n] for n in names] + [count])
+    return {n: float(v) for n, v in zip(names, (totals[:-1] / totals[-1]).tolist())}
+
+
+class _Batches(list):
+    device = torch.device("cpu")
+
+
+@pytest.mark.parametrize("arch", ["optcar", "ikd"])
+def test_validation_names_and_values_are_the_former_trainers(arch):
+    # Three batches of 37 windows, horizon 50: the logged names (ade_pos_10 ... fde_yaw_50, val_loss,
+    # or IKD's mae_*) and their values equal, bit for bit, what the trainer computed before it used
+    # metrics.horizon_errors and metrics.RunningMeans.
+    cfg = TrainConfig(model=FKDConfig(arch=arch, history=20, horizon=50, d_model=16, ff=32, heads=2,
+                                      encoder_layers=1, decoder_layers=1), batch_size=37)
+    torch.manual_seed(0)
+    model = build_model(cfg.model).eval()
+    windows = _random_windows(3, 37, 20, 50)
+    for horizons in ((10, 25, 50), (5, 50, 70), (60,)):
+        new, old = evaluate(model, windows[0], horizons=horizons), _old_evaluate(model, windows[0], horizons)
+        assert set(new) == set(old)
+        for k in old:
+            assert new[k].dtype == old[k].dtype and torch.equal(new[k], old[k]), (horizons, k)
+    logged = validate(model, _Batches(windows), cfg, _Dist(), torch.autocast("cpu", enabled=False))
+    families = ("ade_pos", "fde_pos", "ade_yaw", "fde_yaw") if arch != "ikd" else ("mae_v", "mae_steer")
+    assert set(logged) == {"val_loss"} | {f"{f}_{h}" for f in families for h in (10, 25, 50)}
+    assert logged == _old_validate(model, windows, cfg)
+    assert validate(model, _Batches(), cfg, _Dist(), torch.autocast("cpu", enabled=False)) == {}
