@@ -13,8 +13,8 @@ zero-order-held actions ``a_k``, applied from ``s_k`` to ``s_{k+1}``). Names use
   recorded future ``s_{t+1..t+N}``.
 - Every model predicts ``s^_{t+1..t+N}`` from the same instant. The per-instant errors at step ``k``
   are ``e_pos,k = ||p^_k - p_k||`` (3-D world position) and ``e_yaw,k = |wrap(yaw^_k - yaw_k)|``; at
-  horizon ``h``: ``ade_*_h = mean_{k<=h} e_*,k`` and ``fde_*_h = e_*,h`` (``metrics.ade``'s and
-  ``train.evaluate``'s definitions). A group's value is the mean over its instants.
+  horizon ``h``: ``ade_*_h = mean_{k<=h} e_*,k`` and ``fde_*_h = e_*,h`` (``metrics.horizon_errors``, as in
+  ``train.evaluate``). A group's value is the mean over its instants.
 - Groups: all instants; speed bins of ``v = hypot(vx, vy)`` of ``s_t`` (``edges[j] <= v < edges[j+1]``,
   as ``eval.open_loop``); time blocks of ``block_seconds`` from the first segment's first stamp.
 - The DBM (``--dbm PARAMS``: a vehicle preset, a YAML path or ``plant:<terrain>``, as the controller's
@@ -46,13 +46,13 @@ from typing import Any, Callable, NamedTuple, Sequence
 import numpy as np
 import torch
 
+from .. import metrics
 from ..control.dynamics import DBMDynamics, History
 from ..dynamics import dbm, plant
 from ..dynamics.dbm import DBMParams
 from ..geometry import yaw_from_quat
 from ..models.checkpoint import load_checkpoint
 from ..models.fkd import FKD, KinodynamicModel, parameter_count, to_world
-from ..reference import wrap_angle
 from ..state import PX, PY, QUAT, VX, VY
 from ..summary import emit, format_table, markdown_table, progress
 from .open_loop import DEFAULT_HORIZONS, DEFAULT_SPEED_BINS, _bin_name, format_report
@@ -205,20 +205,10 @@ def _gather(segments: Sequence[Any], instants: Sequence[Instant], m: int, n: int
 
 
 def _errors(pred: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(e_pos (B, N), e_yaw (B, N))`` of predicted against recorded world poses."""
-    e_pos = np.linalg.norm(pred[..., :3] - true[..., :3], axis=-1)
-    e_yaw = np.abs(wrap_angle(yaw_from_quat(pred[..., 3:7]) - yaw_from_quat(true[..., QUAT])))
+    """``(e_pos (B, N), e_yaw (B, N))`` of predicted against recorded world poses (``metrics``' per-step errors)."""
+    e_pos = metrics.position_errors(pred[..., :3], true[..., :3])
+    e_yaw = metrics.yaw_errors(yaw_from_quat(pred[..., 3:7]), yaw_from_quat(true[..., QUAT]))
     return e_pos, e_yaw
-
-
-def _metrics(e_pos: np.ndarray, e_yaw: np.ndarray, horizons: Sequence[int]) -> dict[str, np.ndarray]:
-    """Per-instant ``ade_pos_h, fde_pos_h, ade_yaw_h, fde_yaw_h`` (``(B,)`` each), in open_loop's key order."""
-    out: dict[str, np.ndarray] = {}
-    for family, e in (("pos", e_pos), ("yaw", e_yaw)):
-        for kind in ("ade", "fde"):
-            for h in horizons:
-                out[f"{kind}_{family}_{h}"] = e[:, :h].mean(1) if kind == "ade" else e[:, h - 1]
-    return out
 
 
 def _group(per: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, Any]:
@@ -238,7 +228,7 @@ def evaluate_predictions(segments: Sequence[Any], predictors: Sequence[Predictor
     if not predictors:
         raise ValueError("replay: no models to evaluate")
     m, n = config.history, config.horizon
-    horizons = tuple(sorted({int(h) for h in config.horizons if h <= n})) or (n,)
+    horizons = metrics.fitting_horizons(config.horizons, n)
     instants = sample_instants(segments, history=m, horizon=n, stride=config.stride)
     if not instants:
         longest = max((len(s.states) for s in segments), default=0)
@@ -275,7 +265,7 @@ def evaluate_predictions(segments: Sequence[Any], predictors: Sequence[Predictor
     results = []
     for p in predictors:
         e_pos, e_yaw = np.concatenate(pos_err[p.name]), np.concatenate(yaw_err[p.name])
-        per = _metrics(e_pos, e_yaw, horizons)
+        per = metrics.horizon_errors(e_pos, e_yaw, horizons)
         everything = np.ones(len(speed), dtype=bool)
         results.append({
             "name": p.name, "arch": p.kind, "source": p.source, "parameters": p.parameters,
