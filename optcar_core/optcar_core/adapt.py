@@ -48,6 +48,7 @@ import numpy as np
 
 from . import __version__
 from .bags import BagError, is_bag, read_custom_data
+from .data.drivers import SpeedProfileConfig
 from .data.from_bag import ToDatasetConfig, bags_to_dataset
 from .data.store import CorpusWriter, concat_corpora, open_corpus
 from .dynamics import dbm
@@ -72,6 +73,10 @@ class AdaptConfig:
     holdout: float = 0.2             # share of each terrain's real trajectories held out for the report
     warn_minutes: float = 4.0        # less usable driving than this per terrain gets a warning
     synth_windows: int = 400_000     # over all terrains (the paper's 400K)
+    # None: the synthetic speed profiles span the paper's [-2, 8] m/s. A speed v: they span [v, 8] m/s,
+    # forward only, so that the synthetic data targets the fast regime that the real driving lacks and
+    # leaves the slow one, where the real data is enough and the identified DBMs are least right, to it.
+    synth_min_speed: float | None = None
     epochs: int | None = None        # None: the recipe's (200)
     windows_per_epoch: int | None = None
     batch_size: int | None = None
@@ -83,6 +88,17 @@ class AdaptConfig:
             raise ValueError(f"AdaptConfig.holdout must be in (0, 0.9), got {self.holdout!r}")
         if self.synth_windows < 1:
             raise ValueError(f"AdaptConfig.synth_windows must be positive, got {self.synth_windows!r}")
+        top = SpeedProfileConfig().v_max
+        if self.synth_min_speed is not None and not (isinstance(self.synth_min_speed, (int, float))
+                                                      and 0.0 <= self.synth_min_speed < top):
+            raise ValueError(f"AdaptConfig.synth_min_speed must be None or in [0, {top:g}) m/s, "
+                             f"got {self.synth_min_speed!r}")
+
+    def synth_speed(self) -> SpeedProfileConfig:
+        """The speed profiles of the synthetic rollouts (see ``synth_min_speed``)."""
+        if self.synth_min_speed is None:
+            return SpeedProfileConfig()
+        return SpeedProfileConfig(v_min=float(self.synth_min_speed), reverse_prob=0.0)
 
 
 # --- inputs -------------------------------------------------------------------------------------------
@@ -279,7 +295,7 @@ def _stage_synth(sysid_out: dict[str, Any], out: Path, cfg: AdaptConfig, history
         return {"corpus": None}, ["no terrain was identified: fine-tuning goes on without synthetic data"]
     items = [f"{t}={r['used_for_synth']}" for t, r in sysid_out["terrains"].items()]
     _say(f"synth: {len(items)} terrain(s), {cfg.synth_windows:,} windows", quiet)
-    config = synth.SynthConfig(windows=cfg.synth_windows, history=history, horizon=horizon)
+    config = synth.SynthConfig(windows=cfg.synth_windows, history=history, horizon=horizon, speed=cfg.synth_speed())
     summary = synth.synthesise(out / "synth", synth.parse_params(items), config=config, seed=cfg.seed, overwrite=True,
                                show_progress=not quiet)
     return {"corpus": str(out / "synth"), "windows": summary["windows"], "coverage": summary["coverage"]}, []
@@ -385,7 +401,10 @@ def _markdown(datasets, sysid_out, synth_out, ft, init, evaluation, cfg: AdaptCo
         parts += [markdown_table(rows, list(rows[0])), ""]
         parts += [f"![sysid {t}](sysid/{rel(r['plot'])})" for t, r in sysid_out["terrains"].items()] + [""]
     if synth_out and synth_out.get("corpus"):
-        parts += ["## Synthetic data", "", f"{synth_out['windows']:,} windows in `{synth_out['corpus']}`.", "",
+        sp = cfg.synth_speed()
+        parts += ["## Synthetic data", "", f"{synth_out['windows']:,} windows in `{synth_out['corpus']}`, speed "
+                  f"profiles in [{sp.v_min:g}, {sp.v_max:g}] m/s" + (", forward only" if sp.reverse_prob == 0 else "")
+                  + ".", "",
                   markdown_table([{"terrain": t, **c} for t, c in synth_out["coverage"].items()],
                                  ["terrain", "trajectories", "speed_p50", "speed_max", "above_6_m_s", "slip_p95_rad"]),
                   ""]
@@ -482,6 +501,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vehicle", default="target", help="DBM vehicle YAML: fixed parameters and sysid prior")
     parser.add_argument("--holdout", type=float, default=0.2, help="share of real trajectories held out (0.2)")
     parser.add_argument("--synth-windows", type=int, default=400_000, help="synthetic windows over all terrains")
+    parser.add_argument("--synth-min-speed", type=float, default=None, metavar="V",
+                        help="synthetic speed profiles from V to 8 m/s, forward only (default: the paper's -2 to 8)")
     parser.add_argument("--epochs", type=int, default=None, help="fine-tuning epochs (default: the recipe's 200)")
     parser.add_argument("--windows-per-epoch", type=int, default=None, help="fine-tuning windows per epoch (0: all)")
     parser.add_argument("--batch-size", type=int, default=None)
@@ -495,7 +516,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     config = AdaptConfig(recipe=args.recipe, vehicle=args.vehicle, holdout=args.holdout,
-                         synth_windows=args.synth_windows, epochs=args.epochs,
+                         synth_windows=args.synth_windows, synth_min_speed=args.synth_min_speed, epochs=args.epochs,
                          windows_per_epoch=args.windows_per_epoch, batch_size=args.batch_size, seed=args.seed)
     summary = adapt(bags=args.bags, init=args.init, out=args.out, config=config, device=args.device,
                     quiet=args.quiet or args.json, stop_after_seconds=args.stop_after_seconds)

@@ -107,6 +107,7 @@ class FinetuneScale:
     windows_per_epoch: int = 0
     batch_size: int = 4096
     synth_windows: int = 400_000
+    synth_min_speed: float | None = None  # None: the paper's synthetic speeds (adapt.AdaptConfig)
 
     def __post_init__(self) -> None:
         _positive("finetune", self, "epochs", "batch_size", "synth_windows")
@@ -258,7 +259,7 @@ def _recipe(r: _Run, recipe: str) -> dict[str, Any]:
     f = r.scale.finetune
     bags = r.work / ("bags_specialist" if recipe == "specialist" else "bags")
     config = AdaptConfig(recipe=recipe, epochs=f.epochs, windows_per_epoch=f.windows_per_epoch,
-                         batch_size=f.batch_size, synth_windows=f.synth_windows)
+                         batch_size=f.batch_size, synth_windows=f.synth_windows, synth_min_speed=f.synth_min_speed)
     s = adapt(bags=bags, init=init, out=out, config=config, device=r.device, quiet=r.quiet,
               stop_after_seconds=r.left())
     return {"status": "done" if s["finished"] else "unfinished", "model": s["model"],
@@ -361,8 +362,9 @@ def ship(work: str | Path, scale: Scale, *, into: str | Path | None = None) -> d
             f = scale.collect
             data = (f"{f.minutes:g} min of collected driving per terrain ({', '.join(FT_TERRAINS)})"
                     if stage != "specialist" else f"{f.specialist_minutes:g} min of collected road driving")
+            at = scale.finetune.synth_min_speed
             data += (f" plus {scale.finetune.synth_windows:,} synthetic windows of the identified DBMs"
-                     if stage == "ft-rs" else "") + "; init: the pretrained checkpoint of this scale"
+                     + (f" at {at:g} to 8 m/s" if at is not None else "") if stage == "ft-rs" else "") + "; init: the pretrained checkpoint of this scale"
         card = shipped.model_card(dst, name=name, scale=scale.name, description=description, data=data,
                                   validation=_last_validation(src),
                                   command=f"optcar experiments train --scale {scale.name} --work WORK  # stage {stage}\n"

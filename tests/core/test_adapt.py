@@ -90,6 +90,7 @@ def test_adapt_end_to_end_resumes_and_reports(toy, tmp_path, capsys):
     for needle in ("## System identification", "## Synthetic data", "## Fine-tuning",
                    "## Open-loop error on held-out real trajectories", "open_loop.png", "| adapted | all |"):
         assert needle in report
+    assert "speed profiles in [-2, 8] m/s." in report  # the paper's range, reverse included
     assert (out / "open_loop.png").stat().st_size > 0
     errors = summary["open_loop"]
     assert set(errors) == {"initial", "adapted"}
@@ -175,3 +176,20 @@ def test_a_time_budget_ends_the_fine_tune_unfinished_and_a_rerun_completes_it(to
     summary = adapt.adapt(bags=bags, init=init, out=out, config=config, device="cpu", quiet=True)
     assert summary["finished"] is True and load_checkpoint(out / "model.pt")[1]["epochs"] == 2
     assert (out / "report.md").is_file()
+
+
+def test_synthetic_data_can_target_the_fast_regime():
+    """``synth_min_speed``: profiles from that speed up, forward only. The commanded speed is the
+    profile plus noise clipped to the profile's limits, so no command may fall below the floor."""
+    cfg = adapt.AdaptConfig(synth_min_speed=3.0)
+    speed = cfg.synth_speed()
+    assert (speed.v_min, speed.v_max, speed.reverse_prob) == (3.0, 8.0, 0.0)
+    assert adapt.AdaptConfig().synth_speed().v_min == -2.0
+    from optcar_core.synth import synth_commands
+    commands = synth_commands(16, SynthConfig(windows=100, seconds=2.0, history=20, horizon=10, speed=speed),
+                              np.random.default_rng(0))
+    v = np.asarray(commands[0])[..., 0]
+    assert v.min() >= 3.0 - 1e-9 and v.max() <= 8.0 + 1e-9 and v.max() > 4.0
+    for bad in (-1.0, 8.0, "fast"):
+        with pytest.raises(ValueError, match="synth_min_speed must be None or in"):
+            adapt.AdaptConfig(synth_min_speed=bad)
