@@ -92,7 +92,7 @@ import numpy as np
 from . import __version__
 from .bags import is_bag
 from .config import record_to_mapping
-from .defaults import DT, HORIZON
+from .defaults import DT
 from .dynamics import dbm
 from .dynamics.dbm import DBMParams
 
@@ -201,7 +201,7 @@ class SysIdConfig:
     weights: ResidualWeights = ResidualWeights()
     holdout_every: int = 5           # every n-th block is held out of the fit; 0: none
     holdout_block_s: float = 5.0     # s
-    horizon: int = HORIZON           # steps of the open-loop evaluation (1 s)
+    horizon: int = round(1.0 / DT)   # steps of the open-loop evaluation: 1 s, whatever the MPPI horizon
     open_loop_stride: int = 10       # steps between open-loop start points
     min_transitions: int = 250       # fewer fit transitions: ValueError
     warn_transitions: int = 3000     # fewer fit transitions: a warning (one minute at 50 Hz)

@@ -165,7 +165,7 @@ for fact, obj, name in [
     ("DT", from_bag.ToDatasetConfig, "dt"), ("HISTORY", from_bag.ToDatasetConfig, "history"),
     ("HORIZON", from_bag.ToDatasetConfig, "horizon"),
     ("DT", synth.SynthConfig, "dt"), ("HISTORY", synth.SynthConfig, "history"), ("HORIZON", synth.SynthConfig, "horizon"),
-    ("DT", sysid.SysIdConfig, "dt"), ("HORIZON", sysid.SysIdConfig, "horizon"),
+    ("DT", sysid.SysIdConfig, "dt"),  # its horizon is 1 s of DT, not N
     ("DT", odometry.IngestConfig, "dt"), ("DT", odometry.grid_index, "dt"),
     ("DT", mock_vehicle.MockVehicleConfig, "dt"),
     ("DT", history.HistoryAssembler, "dt"), ("HISTORY", history.HistoryAssembler, "steps"),
