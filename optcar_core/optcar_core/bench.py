@@ -570,9 +570,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--min-seconds", type=float, default=0.5, help="length of one timing repeat")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
-    from . import ddp_scaling  # here, not at the top: ddp_scaling imports hardware() from this module
-
-    from . import soak
+    from . import (
+        ddp_scaling,  # here, not at the top: ddp_scaling imports hardware() from this module
+        soak,
+    )
 
     soak.add_arguments(sub.add_parser("soak", help="the ROS stack in lockstep for N minutes: RSS and loop-time "
                                       "series per process, with a plot"))

@@ -26,14 +26,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
 from .backend import Array, as_floating, is_torch, like, namespace
-from .defaults import LOW_TRACTION_AMPLITUDE, ROAD_AMPLITUDE, figure8_amplitude  # re-exported: they live in defaults
-from .defaults import main as _defaults_main
+from .defaults import (  # re-exported: they live in defaults
+    LOW_TRACTION_AMPLITUDE,
+    ROAD_AMPLITUDE,
+    figure8_amplitude,
+    main as _defaults_main,
+)
 
 __all__ = [
     "ROAD_AMPLITUDE",

@@ -744,7 +744,7 @@ def params_header(result: SysIdResult, *, data: Sequence[str | os.PathLike] | st
         f"fit: loss {result.config.loss}, {'converged' if result.converged else 'NOT converged'} after "
         f"{result.nfev} evaluations ({result.message})",
         "one-step RMSE (prior -> fit): " + _rmse_line(result.one_step_rmse_before, result.one_step_rmse_after),
-        f"1-s open-loop RMSE (prior -> fit): " + _rmse_line(result.open_loop_rmse_before, result.open_loop_rmse_after),
+        "1-s open-loop RMSE (prior -> fit): " + _rmse_line(result.open_loop_rmse_before, result.open_loop_rmse_after),
     ]
     lines += [f"warning: {w}" for w in result.warnings] or ["warnings: none"]
     return "\n".join(lines)

@@ -27,14 +27,12 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, Pose, PoseStamped
-from nav_msgs.msg import Odometry
-from nav_msgs.msg import Path as PathMsg
+from nav_msgs.msg import Odometry, Path as PathMsg
 from sensor_msgs.msg import JointState, Joy
 from std_msgs.msg import Float32MultiArray, Header, MultiArrayDimension, MultiArrayLayout, String
 from visualization_msgs.msg import Marker, MarkerArray
 
-from optcar_core.stack.history import FIELDS as HISTORY_FIELDS
-from optcar_core.stack.history import parse_step_label, step_label
+from optcar_core.stack.history import FIELDS as HISTORY_FIELDS, parse_step_label, step_label
 from optcar_core.stack.odometry import OdomSample
 from optcar_core.state import FIELDS, QUAT, STATE_DIM
 

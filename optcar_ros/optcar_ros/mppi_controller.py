@@ -58,8 +58,15 @@ from optcar_core.stack.history import unpack
 from optcar_core.stack.output_monitor import OutputMonitor, OutputState
 
 from .common import REFERENCE_QOS, STACK_QOS, Diagnostics, run_nodes
-from .convert import (ConversionError, command_to_message, message_to_history, message_to_points, path_to_message,
-                      rollouts_to_markers, vector_to_message)
+from .convert import (
+    ConversionError,
+    command_to_message,
+    message_to_history,
+    message_to_points,
+    path_to_message,
+    rollouts_to_markers,
+    vector_to_message,
+)
 from .params import SIZE_LIMITS, ParameterError, check_unknown, declare_record, declare_values
 
 __all__ = ["MppiControllerNode", "main"]

@@ -40,11 +40,17 @@ from rclpy.qos import QoSProfile
 from std_msgs.msg import String
 
 from optcar_core.stack.odom_health import OdomHealth, OdomHealthConfig
-from optcar_core.stack.odometry import GridState, IngestConfig, OdomSample, OdometryIngest, Reset
+from optcar_core.stack.odometry import GridState, IngestConfig, OdometryIngest, OdomSample, Reset
 
 from .common import ODOM_QOS, STACK_QOS, Diagnostics, ThreadedReader, run_nodes
-from .convert import (ConversionError, odometry_from_cdr, odometry_to_sample, reset_to_message, seconds_to_time,
-                      state_to_odometry)
+from .convert import (
+    ConversionError,
+    odometry_from_cdr,
+    odometry_to_sample,
+    reset_to_message,
+    seconds_to_time,
+    state_to_odometry,
+)
 from .params import check_unknown, declare_record, declare_values
 
 __all__ = ["OdomIngestNode", "main"]
@@ -138,7 +144,8 @@ class OdomIngestNode(Node):
             sample = odometry_from_cdr(raw)
         except ConversionError as exc:
             self.conversion_errors += 1
-            self._warn("refused", lambda: f"/odom message refused: {exc}")
+            # the exception is bound as a default: ``exc`` itself is unbound once the except block ends
+            self._warn("refused", lambda e=exc: f"/odom message refused: {e}")
             return
         self.on_sample(sample)
 
@@ -155,7 +162,7 @@ class OdomIngestNode(Node):
             outputs = self.ingest.push(sample, now=now if now_ns else None)
         except (ConversionError, ValueError) as exc:
             self.conversion_errors += 1
-            self._warn("refused", lambda: f"/odom message refused: {exc}")
+            self._warn("refused", lambda e=exc: f"/odom message refused: {e}")
             return
         if now_ns and self.ingest.counts.accepted > accepted:
             with self._health_lock:

@@ -83,8 +83,17 @@ from optcar_core.stack.failsafe import FailsafeConfig, FailsafeLink, failsafe_co
 from optcar_core.stack.watchdog import Watchdog
 
 from .common import SENSOR_QOS, STACK_QOS, Diagnostics, run_nodes
-from .convert import (ConversionError, command_to_message, message_to_command, message_to_diagnostics, message_to_joy,
-                      odometry_to_sample, pulses_to_message, time_to_ns, time_to_seconds)
+from .convert import (
+    ConversionError,
+    command_to_message,
+    message_to_command,
+    message_to_diagnostics,
+    message_to_joy,
+    odometry_to_sample,
+    pulses_to_message,
+    time_to_ns,
+    time_to_seconds,
+)
 from .params import ParameterError, check_unknown, declare_record, declare_values
 
 __all__ = ["PwmOutputNode", "main", "APPLIED_TOPIC", "ACTUATION_RANGES", "CALIBRATION_RANGES", "ENGAGE_RANGES", "LATCHED_QOS",

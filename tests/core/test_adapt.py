@@ -9,9 +9,9 @@ import pytest
 
 from optcar_core import adapt
 from optcar_core.collect import collect
+from optcar_core.dynamics import dbm
 from optcar_core.models.checkpoint import load_checkpoint
 from optcar_core.models.fkd import FKDConfig
-from optcar_core.dynamics import dbm
 from optcar_core.synth import SynthConfig, parse_params, synthesise
 from optcar_core.train import TrainConfig, train
 

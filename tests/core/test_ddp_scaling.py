@@ -4,15 +4,23 @@ import os
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 import torch
 from numpy.testing import assert_allclose
 
 from optcar_core.config import save_record
-from optcar_core.ddp_scaling import (DDPScalingError, ScalingRun, bench_ddp_scaling, check_process_counts,
-                                     child_environment, curve_agreement, pretrain_command, scaling_rows,
-                                     steady_windows_per_s, time_to_target)
+from optcar_core.ddp_scaling import (
+    DDPScalingError,
+    ScalingRun,
+    bench_ddp_scaling,
+    check_process_counts,
+    child_environment,
+    curve_agreement,
+    pretrain_command,
+    scaling_rows,
+    steady_windows_per_s,
+    time_to_target,
+)
 from optcar_core.models.checkpoint import load_checkpoint
 from optcar_core.models.fkd import FKDConfig
 from optcar_core.train import TrainConfig

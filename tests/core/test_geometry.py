@@ -7,12 +7,10 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 from numpy.testing import assert_allclose
 
-from optcar_core import geometry as g
-from optcar_core import state as S
+from optcar_core import geometry as g, state as S
 
 PROPS = settings(max_examples=40, deadline=None)
 seeds = st.integers(0, 2**32 - 1)

@@ -10,8 +10,21 @@ import torch
 from numpy.testing import assert_allclose
 
 from optcar_core import metrics
-from optcar_core.metrics import (RunningMeans, ade, ade_yaw, fde, fde_yaw, fitting_horizons, horizon_errors,
-                                 horizon_finals, horizon_means, position_errors, tte, vte, yaw_errors)
+from optcar_core.metrics import (
+    RunningMeans,
+    ade,
+    ade_yaw,
+    fde,
+    fde_yaw,
+    fitting_horizons,
+    horizon_errors,
+    horizon_finals,
+    horizon_means,
+    position_errors,
+    tte,
+    vte,
+    yaw_errors,
+)
 from optcar_core.reference import Path, figure8_point, wrap_angle
 
 # --------------------------------------------------------------------------------------- TTE

@@ -7,8 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 from numpy.testing import assert_allclose
 from scipy.integrate import quad
 
@@ -147,7 +146,7 @@ def test_figure8_length_converges():
     # w = 1.5: ∫ |r'(θ)| dθ against the polyline. Chords undershoot by O(h²), so quadrupling the
     # sample count should divide the gap by about 16.
     def speed(th: float) -> float:
-        s, c = math.sin(th), math.cos(th)
+        s = math.sin(th)
         d = 1 + s * s
         return math.hypot(-A * s * (3 - s * s) / d**2, W * A * (1 - 3 * s * s) / d**2)
 

@@ -13,6 +13,7 @@ import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rclpy.parameter import Parameter
+from ros_graph import DT_NS, NS, collect, diagnostics_of, ns_time, publisher, subscription
 from sensor_msgs.msg import JointState
 
 from optcar_core.config import record_from_mapping
@@ -21,8 +22,6 @@ from optcar_ros import convert as cv
 from optcar_ros.common import STACK_QOS
 from optcar_ros.mock_vehicle import MockVehicleNode
 from optcar_ros.pwm_output import PwmOutputNode
-
-from ros_graph import DT_NS, NS, collect, diagnostics_of, ns_time, publisher, subscription
 
 pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:lark.*")]  # rosidl's parser
 

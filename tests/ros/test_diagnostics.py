@@ -10,11 +10,10 @@ from pathlib import Path
 import pytest
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray
-
-from optcar_ros.common import HARDWARE_ID_ENV, STACK_QOS, Diagnostics, default_hardware_id, status_name
-
 from ros_graph import collect
 from stack_graph import diagnostic_nodes
+
+from optcar_ros.common import HARDWARE_ID_ENV, STACK_QOS, Diagnostics, default_hardware_id, status_name
 
 pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:lark.*")]  # rosidl's parser
 

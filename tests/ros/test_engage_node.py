@@ -11,6 +11,7 @@ import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rclpy.parameter import Parameter
+from ros_graph import DT_NS, NS, collect, diagnostics_of, ns_time, subscription
 from sensor_msgs.msg import JointState, Joy
 from std_msgs.msg import Bool
 from std_srvs.srv import SetBool
@@ -20,8 +21,6 @@ from optcar_ros.common import STACK_QOS
 from optcar_ros.params import ParameterError
 from optcar_ros.pwm_output import APPLIED_TOPIC, LATCHED_QOS, TELEOP_TOPIC, PwmOutputNode
 from optcar_ros.teleop import TeleopNode
-
-from ros_graph import DT_NS, NS, collect, diagnostics_of, ns_time, subscription
 
 pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:lark.*")]
 

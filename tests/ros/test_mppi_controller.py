@@ -11,6 +11,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Path as PathMsg
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSCompatibility, qos_check_compatible
+from ros_graph import collect, diagnostics_of, ns_time, subscription
 from std_msgs.msg import Float32MultiArray
 
 from optcar_core.geometry import quat_from_yaw
@@ -19,8 +20,6 @@ from optcar_core.stack.history import HistorySnapshot, pack, unpack
 from optcar_ros import convert as cv
 from optcar_ros.common import REFERENCE_QOS, STACK_QOS
 from optcar_ros.mppi_controller import MppiControllerNode
-
-from ros_graph import collect, diagnostics_of, ns_time, subscription
 
 pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:lark.*")]
 

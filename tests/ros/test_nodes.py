@@ -13,6 +13,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
+from ros_graph import DT_NS, NS, collect, diagnostics_of, ns_time, publisher, stamp_ns, subscription
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float32MultiArray, String
@@ -28,8 +29,6 @@ from optcar_ros.mock_vehicle import MockVehicleNode
 from optcar_ros.mppi_controller import MppiControllerNode
 from optcar_ros.odom_ingest import OdomIngestNode
 from optcar_ros.pwm_output import PwmOutputNode
-
-from ros_graph import DT_NS, NS, collect, diagnostics_of, ns_time, publisher, stamp_ns, subscription
 
 pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:lark.*")]  # rosidl's parser
 

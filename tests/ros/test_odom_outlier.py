@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from nav_msgs.msg import Odometry
-from nav_msgs.msg import Path as PathMsg
+from nav_msgs.msg import Odometry, Path as PathMsg
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
+from ros_graph import DT_NS, NS, collect, ns_time, publisher, stamp_ns, subscription
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, String
@@ -22,8 +22,6 @@ from optcar_ros import convert as cv
 from optcar_ros.history_buffer import HistoryBufferNode
 from optcar_ros.mppi_controller import MppiControllerNode
 from optcar_ros.odom_ingest import OdomIngestNode
-
-from ros_graph import DT_NS, NS, collect, ns_time, publisher, stamp_ns, subscription
 
 pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:lark.*")]  # rosidl's parser
 

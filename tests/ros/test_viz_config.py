@@ -16,7 +16,6 @@ from pathlib import Path
 
 import pytest
 import yaml
-
 from stack_graph import publications
 
 pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:lark.*")]  # rosidl's parser

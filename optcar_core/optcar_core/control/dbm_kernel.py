@@ -36,7 +36,6 @@ import os
 import torch
 from torch import Tensor
 
-from ..dynamics import dbm
 from ..dynamics.dbm import DBMParams
 
 __all__ = ["available", "supports", "rollout", "wheel_speed"]

@@ -59,7 +59,6 @@ from ..geometry import quat_from_rotvec, quat_mul, quat_rotate, quat_slerp, yaw_
 from ..stack.odometry import (
     GRID_TOLERANCE,
     DropReason,
-    GridState,
     IngestConfig,
     IngestCounts,
     OdometryIngest,

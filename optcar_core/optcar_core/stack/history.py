@@ -29,8 +29,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..defaults import DT, HISTORY
-from ..state import FIELDS as STATE_FIELDS
-from ..state import STATE_DIM
+from ..state import FIELDS as STATE_FIELDS, STATE_DIM
 
 __all__ = [
     "FIELDS",

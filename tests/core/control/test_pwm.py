@@ -2,12 +2,20 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 from numpy.testing import assert_allclose
 
-from optcar_core.control.pwm import (ActuationConfig, EscMap, PDVelocityGains, PulseRange, PwmController, ServoMap,
-                                     esc_effort, plant_command, servo_angle)
+from optcar_core.control.pwm import (
+    ActuationConfig,
+    EscMap,
+    PDVelocityGains,
+    PulseRange,
+    PwmController,
+    ServoMap,
+    esc_effort,
+    plant_command,
+    servo_angle,
+)
 
 # An asymmetric ESC calibration: neutral 1520 us, full forward 1900 us, full reverse 1200 us.
 ESC = EscMap(pulses=PulseRange(1520.0, 1200.0, 1900.0), v_full=8.0, v_reverse=2.0, slew_us_per_s=1e9)
@@ -67,8 +75,16 @@ def test_calibration_validation():
 
 
 def test_reversed_maps_mirror_about_neutral_and_invert_back():
-    from optcar_core.control.pwm import (ActuationConfig, EscMap, PulseRange, Pulses, ServoMap, esc_effort, plant_command,
-                                         servo_angle)
+    from optcar_core.control.pwm import (
+        ActuationConfig,
+        EscMap,
+        PulseRange,
+        Pulses,
+        ServoMap,
+        esc_effort,
+        plant_command,
+        servo_angle,
+    )
 
     esc = EscMap(pulses=PulseRange(1500.0, 1000.0, 2000.0), reversed=True)
     servo = ServoMap(pulses=PulseRange(1500.0, 1100.0, 1900.0), steer_max=0.4, reversed=True)

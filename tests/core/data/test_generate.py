@@ -1,6 +1,7 @@
 import collections
 import dataclasses
 import json
+
 import numpy as np
 import pytest
 import torch
@@ -29,7 +30,7 @@ from optcar_core.data.generate import (
 )
 from optcar_core.data.store import open_corpus
 from optcar_core.dynamics import dbm, plant
-from optcar_core.dynamics.terrain import FrictionPatch, Terrain, load_terrain, surface_at, terrain_presets
+from optcar_core.dynamics.terrain import FrictionPatch, Terrain, load_terrain, surface_at
 
 
 @pytest.fixture(scope="module")

@@ -9,8 +9,7 @@ import pytest
 import torch
 from numpy.testing import assert_allclose, assert_array_equal
 
-from optcar_core import geometry as g
-from optcar_core import state as S
+from optcar_core import geometry as g, state as S
 from optcar_core.data import CorpusWriter, Window, WindowIndex, WindowSampler, make_windows, open_corpus
 
 

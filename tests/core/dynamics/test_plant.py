@@ -4,15 +4,20 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 from numpy.testing import assert_allclose
 from scipy.optimize import brentq
 
-from optcar_core.dynamics import dbm
-from optcar_core.dynamics import plant as P
-from optcar_core.dynamics.terrain import (FrictionPatch, Slope, Terrain, load_terrain, save_terrain,
-                                          surface_at, terrain_presets)
+from optcar_core.dynamics import dbm, plant as P
+from optcar_core.dynamics.terrain import (
+    FrictionPatch,
+    Slope,
+    Terrain,
+    load_terrain,
+    save_terrain,
+    surface_at,
+    terrain_presets,
+)
 from optcar_core.state import STATE_DIM, yaw_of
 
 G = P.GRAVITY

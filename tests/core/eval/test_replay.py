@@ -9,8 +9,14 @@ from numpy.testing import assert_allclose
 
 from optcar_core import cli
 from optcar_core.dynamics import dbm
-from optcar_core.eval.replay import (ReplayConfig, ReplayError, dbm_predictor, evaluate_predictions, replay_segments,
-                                     sample_instants)
+from optcar_core.eval.replay import (
+    ReplayConfig,
+    ReplayError,
+    dbm_predictor,
+    evaluate_predictions,
+    replay_segments,
+    sample_instants,
+)
 from optcar_core.models.checkpoint import save_checkpoint
 from optcar_core.models.fkd import FKDConfig, build_model
 

@@ -7,8 +7,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 from optcar_core.control.pwm import PulseRange, Pulses
-from optcar_core.hardware import HardwareError, PwmBackend, open_backend
-from optcar_core.hardware import sysfs_pwm
+from optcar_core.hardware import HardwareError, PwmBackend, open_backend, sysfs_pwm
 from optcar_core.hardware.sysfs_pwm import SysfsPwm, SysfsPwmConfig
 
 FILES = ("period", "duty_cycle", "enable")

@@ -29,9 +29,12 @@ def trained_looking(arch: str, seed: int = 0):
 
 def inputs(arch: str, batch: int = 3):
     gen = torch.Generator().manual_seed(1)
-    states = lambda *shape: torch.cat([torch.randn(*shape, 3, generator=gen),
-                                       torch.nn.functional.normalize(torch.randn(*shape, 4, generator=gen), dim=-1),
-                                       torch.randn(*shape, 6, generator=gen)], -1)
+
+    def states(*shape):
+        return torch.cat([torch.randn(*shape, 3, generator=gen),
+                          torch.nn.functional.normalize(torch.randn(*shape, 4, generator=gen), dim=-1),
+                          torch.randn(*shape, 6, generator=gen)], -1)
+
     future = states(batch, N) if arch == "ikd" else torch.randn(batch, N, 2, generator=gen)
     return states(batch, M), torch.randn(batch, M, 2, generator=gen), states(batch), future
 

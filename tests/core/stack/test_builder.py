@@ -17,8 +17,7 @@ from optcar_core.eval import closed_loop
 from optcar_core.models.checkpoint import save_checkpoint
 from optcar_core.models.fkd import FKDConfig, build_model
 from optcar_core.reference import Path
-from optcar_core.stack import builder
-from optcar_core.stack import controller as runtime_module
+from optcar_core.stack import builder, controller as runtime_module
 from optcar_core.stack.builder import ControllerSpec, build_controller, dbm_params, dbm_source
 from optcar_core.stack.controller import ControllerConfig, ControllerRuntime, ReferenceConfig
 

@@ -6,11 +6,25 @@ import yaml
 from numpy.testing import assert_allclose
 
 from optcar_core.config import record_from_mapping
-from optcar_core.control.pwm import ActuationConfig, EscMap, Pulses, PulseRange, ServoMap
-from optcar_core.stack.calibration import (CALIBRATION_PNG, CALIBRATION_YAML, SAMPLES_CSV, CalibrationConfig,
-                                           CalibrationRecorder, CalibrationRun, CalibrationSample, actuation_yaml,
-                                           calibration_plan, fit_calibration, hold_index, plan_duration,
-                                           pulses_at, steady_window, straight_distance, suggested_actuation)
+from optcar_core.control.pwm import ActuationConfig, EscMap, PulseRange, Pulses, ServoMap
+from optcar_core.stack.calibration import (
+    CALIBRATION_PNG,
+    CALIBRATION_YAML,
+    SAMPLES_CSV,
+    CalibrationConfig,
+    CalibrationRecorder,
+    CalibrationRun,
+    CalibrationSample,
+    actuation_yaml,
+    calibration_plan,
+    fit_calibration,
+    hold_index,
+    plan_duration,
+    pulses_at,
+    steady_window,
+    straight_distance,
+    suggested_actuation,
+)
 from optcar_core.stack.mock_vehicle import MockVehicle, MockVehicleConfig
 
 # What the calibrating side assumes: the vehicle.yaml maps (servo range 1100..1900 us).

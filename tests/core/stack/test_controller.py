@@ -13,8 +13,13 @@ from optcar_core.control.pwm import ActuationConfig, PwmController
 from optcar_core.models.checkpoint import CheckpointError, save_checkpoint
 from optcar_core.models.fkd import FKDConfig, build_model
 from optcar_core.reference import Path
-from optcar_core.stack.controller import (ControllerConfig, ControllerRuntime, Level, ReferenceConfig,
-                                          load_controller_config)
+from optcar_core.stack.controller import (
+    ControllerConfig,
+    ControllerRuntime,
+    Level,
+    ReferenceConfig,
+    load_controller_config,
+)
 from optcar_core.stack.mock_vehicle import MockVehicle, MockVehicleConfig
 from optcar_core.state import PX, PY, VX
 

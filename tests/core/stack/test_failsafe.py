@@ -1,7 +1,6 @@
 """The output stage's failsafe: the decision logic on a fake clock, and the real process over a pipe
 writing neutral into sysfs-like files when its output process is killed (SIGKILL) or stopped (SIGSTOP)."""
 
-import math
 import os
 import signal
 import subprocess

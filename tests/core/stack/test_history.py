@@ -2,14 +2,21 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 from hypothesis.extra.numpy import arrays
 from numpy.testing import assert_allclose, assert_array_equal
 
 from optcar_core import state as state13
-from optcar_core.stack.history import (FIELDS, HistoryAssembler, HistoryRing, HistorySnapshot, pack, parse_step_label,
-                                       step_label, unpack)
+from optcar_core.stack.history import (
+    FIELDS,
+    HistoryAssembler,
+    HistoryRing,
+    HistorySnapshot,
+    pack,
+    parse_step_label,
+    step_label,
+    unpack,
+)
 
 DT = 0.02
 

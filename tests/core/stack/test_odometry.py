@@ -3,13 +3,20 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from hypothesis import given, settings, strategies as st
 from numpy.testing import assert_allclose, assert_array_equal
 
 from optcar_core.geometry import quat_from_axis_angle, quat_mul, yaw_from_quat
-from optcar_core.stack.odometry import (DropReason, GridState, IngestConfig, OdometryIngest, OdomSample, Reset,
-                                        ResetReason, grid_index)
+from optcar_core.stack.odometry import (
+    DropReason,
+    GridState,
+    IngestConfig,
+    OdometryIngest,
+    OdomSample,
+    Reset,
+    ResetReason,
+    grid_index,
+)
 from optcar_core.state import QUAT, from_planar
 
 DT = 0.02
