@@ -37,7 +37,8 @@ def problems(target: str) -> list[str]:
         print(f"check_image: Python {sys.version.split()[0]}, torch {torch.__version__} (CUDA build: {cuda}), "
               f"numpy {np.__version__}, ROS {os.environ.get('ROS_DISTRO', '?')}")
         if target == "jetson" and not torch.backends.cuda.is_built():
-            out.append(f"torch {torch.__version__} is not a CUDA build: the Jetson needs NVIDIA's wheel (TORCH_INDEX_URL)")
+            out.append(f"torch {torch.__version__} is not a CUDA build: "
+                       "the Jetson needs NVIDIA's wheel (TORCH_INDEX_URL)")
     except Exception as exc:  # noqa: BLE001 - every failure is reported, none stops the others
         out.append(f"torch: {type(exc).__name__}: {exc}")
     try:

@@ -249,7 +249,8 @@ def _stage_datasets(bags_root: Path, out: Path, cfg: AdaptConfig, history: int, 
     return {"terrains": terrains}, warnings
 
 
-def _stage_sysid(datasets: dict[str, Any], out: Path, cfg: AdaptConfig, quiet: bool) -> tuple[dict[str, Any], list[str]]:
+def _stage_sysid(datasets: dict[str, Any], out: Path, cfg: AdaptConfig,
+                 quiet: bool) -> tuple[dict[str, Any], list[str]]:
     from . import sysid
 
     warnings: list[str] = []
@@ -393,7 +394,8 @@ def _markdown(datasets, sysid_out, synth_out, ft, init, evaluation, cfg: AdaptCo
     rows = []
     for t, r in sysid_out["terrains"].items():
         rows.append({"terrain": t, "converged": r["converged"],
-                     "1-step v_lat": f"{r['one_step_rmse_before']['v_lat']:.4f} → {r['one_step_rmse_after']['v_lat']:.4f}",
+                     "1-step v_lat": f"{r['one_step_rmse_before']['v_lat']:.4f} → "
+                                     f"{r['one_step_rmse_after']['v_lat']:.4f}",
                      "1-s position [m]": f"{r['open_loop_rmse_before']['position']:.3f} → "
                                          f"{r['open_loop_rmse_after']['position']:.3f}",
                      **{k: f"{v:.4g}" for k, v in r["identified"].items()}})
@@ -530,6 +532,7 @@ def run(args: argparse.Namespace) -> int:
     text = (f"adapted with recipe {summary['recipe']} on {', '.join(summary['terrains'])}: {summary['model']}\n"
             + (format_table(rows, ["model", "ade_pos_10", "ade_pos_50", "fde_pos_50"]) + "\n" if rows else "")
             + f"report: {summary['report']}\n"
-            + (f"{len(summary['warnings'])} warning(s):\n  " + "\n  ".join(summary["warnings"]) if summary["warnings"] else ""))
+            + (f"{len(summary['warnings'])} warning(s):\n  " + "\n  ".join(summary["warnings"])
+               if summary["warnings"] else ""))
     emit(summary, as_json=args.json, text=text)
     return 0

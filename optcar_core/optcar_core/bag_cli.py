@@ -90,8 +90,8 @@ def _to_dataset_text(s: dict[str, Any]) -> str:
              f"bags         {s['usable_bags']} of {s['bags']} usable; {s['segments']} segments, "
              f"{s['kept_seconds']:.1f} s kept, {s['dropped_seconds']:.1f} s dropped",
              f"time         {s['elapsed_s']:.2f} s for {s['odom_messages']:,} odometry messages",
-             f"manifest     {s['manifest_hash']}" + ("" if s["complete"] else
-                                                        f" (complete: false: {len(s['lost'])} damaged parts of the bags lost)")]
+             f"manifest     {s['manifest_hash']}"
+             + ("" if s["complete"] else f" (complete: false: {len(s['lost'])} damaged parts of the bags lost)")]
     for r in s["reports"]:
         lines.append(f"  {r['bag']}: kept {len(r['kept'])} segments, dropped {len(r['dropped'])} spans, "
                      f"{len(r['splits'])} splits")

@@ -547,11 +547,13 @@ def odometry_msg(stamp: float, state, *, frame_id: str = "odom", child_frame_id:
         header=T["std_msgs/msg/Header"](stamp=time_msg(stamp), frame_id=frame_id),
         child_frame_id=child_frame_id,
         pose=T["geometry_msgs/msg/PoseWithCovariance"](
-            pose=T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=s[0], y=s[1], z=s[2]),
-                                             orientation=T["geometry_msgs/msg/Quaternion"](x=s[3], y=s[4], z=s[5], w=s[6])),
+            pose=T["geometry_msgs/msg/Pose"](
+                position=T["geometry_msgs/msg/Point"](x=s[0], y=s[1], z=s[2]),
+                orientation=T["geometry_msgs/msg/Quaternion"](x=s[3], y=s[4], z=s[5], w=s[6])),
             covariance=np.zeros(36)),
         twist=T["geometry_msgs/msg/TwistWithCovariance"](
-            twist=T["geometry_msgs/msg/Twist"](linear=vec(x=s[7], y=s[8], z=s[9]), angular=vec(x=s[10], y=s[11], z=s[12])),
+            twist=T["geometry_msgs/msg/Twist"](linear=vec(x=s[7], y=s[8], z=s[9]),
+                                               angular=vec(x=s[10], y=s[11], z=s[12])),
             covariance=np.zeros(36)))
 
 

@@ -28,8 +28,8 @@ from .dynamics.terrain import load_terrain
 from .summary import emit, format_table, progress
 from .train import COMPILE_MODES
 
-__all__ = ["DynamicsResult", "hardware", "time_step", "bench_dynamics", "bench_train", "bench_mppi", "bench_bag", "add_arguments",
-           "run"]
+__all__ = ["DynamicsResult", "hardware", "time_step", "bench_dynamics", "bench_train", "bench_mppi", "bench_bag",
+           "add_arguments", "run"]
 
 
 @dataclass(frozen=True)
@@ -60,7 +60,8 @@ def hardware() -> dict[str, object]:
     return info
 
 
-def time_step(fn: Callable[[], object], *, min_seconds: float, repeats: int, sync: Callable[[], None]) -> tuple[int, float]:
+def time_step(fn: Callable[[], object], *, min_seconds: float, repeats: int,
+              sync: Callable[[], None]) -> tuple[int, float]:
     """Best seconds per call of ``fn`` over ``repeats`` repeats of at least ``min_seconds`` each."""
     for _ in range(3):
         fn()
@@ -198,7 +199,8 @@ def bench_train(*, arch: str, batch: int, steps: int, device: str, data: str | N
 
     synthetic = _synthetic_windows(batch, cfg.model.history, cfg.model.horizon, dev)
     result: dict[str, object] = {"benchmark": "train", "arch": arch, "batch": batch, "steps": steps,
-                                 "device": str(dev), "compile": compile_mode if compile_model else False, "bf16": bf16 and dev.type == "cuda",
+                                 "device": str(dev), "compile": compile_mode if compile_model else False,
+                                 "bf16": bf16 and dev.type == "cuda",
                                  "parameters": parameter_count(model), "hardware": hardware()}
     result["bare_windows_per_s"] = timed(iter(lambda: synthetic, None))
     if profile is not None:
@@ -302,8 +304,8 @@ def _profile_steps(step: Callable[[], object], device: torch.device, path: str) 
         ordered = sorted(kernels, key=lambda e: e.time_range.start)
         last = ordered[len(ordered) - round(per_step):]
         with open(f"{path}.kernels.txt", "w") as f:  # the last step's kernels in order, to see what to fuse
-            f.writelines(f"{e.time_range.start - last[0].time_range.start:9.1f} us  {e.time_range.elapsed_us():7.1f} us  "
-                         f"{e.name}\n" for e in last)
+            f.writelines(f"{e.time_range.start - last[0].time_range.start:9.1f} us  "
+                         f"{e.time_range.elapsed_us():7.1f} us  {e.name}\n" for e in last)
     else:
         per_step = sum(e.count for e in events) / PROFILE_STEPS
     top = sorted(events, key=lambda e: getattr(e, key), reverse=True)[:10]
@@ -370,8 +372,8 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     spec = ControllerSpec(model=checkpoint or model, arch=None if model == "dbm" else model, sysid="target",
                           device=str(dev), compile=compile_model, compile_cost=compile_model, bf16=bf16, kernel=kernel,
                           sample_chunk=sample_chunk, attention=attention,
-                          mppi=MPPIConfig(samples=samples, horizon=horizon, compile=compile_model, cuda_graph=cuda_graph,
-                                          plan_rollout=plan_rollout, selection=selection),
+                          mppi=MPPIConfig(samples=samples, horizon=horizon, compile=compile_model,
+                                          cuda_graph=cuda_graph, plan_rollout=plan_rollout, selection=selection),
                           cost=TrackingCostConfig(v_ref=4.0))
     controller = build_controller(spec, path, network=net)
     dynamics = controller.dynamics
@@ -383,7 +385,8 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
         # the eager fp32 forward in one pass, for the ratio
         forward_model = FKDDynamics(net, device=dev, dtype=dtype, sample_chunk=0)
         m = net.config.history
-    history = History(state.expand(m, -1).clone(), torch.tensor([[3.0, 0.0]], dtype=dtype, device=dev).expand(m, -1).clone())
+    history = History(state.expand(m, -1).clone(),
+                      torch.tensor([[3.0, 0.0]], dtype=dtype, device=dev).expand(m, -1).clone())
     built_s = time.perf_counter() - began
     print(f"bench mppi: {model} built (compiled: {compile_model}) in {built_s:.1f} s", file=sys.stderr, flush=True)
     if cuda_graph:
@@ -603,7 +606,8 @@ def run(args: argparse.Namespace) -> int:
             plot_mppi_scaling(rows, args.plot, title=f"MPPI step latency on {hw.get('gpu', hw['cpu'])} ({args.device})")
         emit({"benchmark": "mppi-scaling", "device": args.device, "rows": rows, "plot": args.plot, "hardware": hw},
              as_json=args.json,
-             text=format_table(rows, ["model", "sweep", "samples", "horizon", "p50_ms", "p99_ms", "model_forward_p50_ms"]))
+             text=format_table(rows, ["model", "sweep", "samples", "horizon", "p50_ms", "p99_ms",
+                                      "model_forward_p50_ms"]))
         return 0
     if args.bench == "mppi":
         if args.steps < 200:

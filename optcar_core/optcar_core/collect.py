@@ -42,8 +42,8 @@ round (so a run of one round's length sees them all); each starts from the car's
 
 - ``speed_ramp``: pure pursuit on a straight line from the car: along its heading (± 0.3 rad) or, once
   it is more than a quarter of ``arena_radius`` from the arena centre, towards the centre (± 0.5 rad)
-  but at most ``pi / 3`` off its heading; with a trapezoidal speed profile: up at ``ramp_accel`` to ``ramp_peak * v_top``, a hold of ``ramp_hold``,
-  down to ``ramp_end * v_top``;
+  but at most ``pi / 3`` off its heading; with a trapezoidal speed profile: up at ``ramp_accel`` to
+  ``ramp_peak * v_top``, a hold of ``ramp_hold``, down to ``ramp_end * v_top``;
 - ``steering_sweep``: ``sweep_levels`` constant speeds in ``sweep_speeds * v_top``, each for
   ``sweep_level_seconds`` with a linear chirp ``steer_limit(v) sin(2 pi (f0 t + (f1 - f0) t^2 / 2T))``
   between ``sweep_frequency`` (up or down), plus a homing bias of up to ``homing_steer`` towards the
@@ -203,7 +203,8 @@ class CollectConfig:
         if self.ramp_end[1] > self.ramp_peak[0]:
             fail("ramp_end", f"must end below ramp_peak's low end {self.ramp_peak[0]!r}")
         lv = self.sweep_levels
-        if len(lv) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) for v in lv) or not 1 <= lv[0] <= lv[1]:
+        if (len(lv) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) for v in lv)
+                or not 1 <= lv[0] <= lv[1]):
             fail("sweep_levels", "must be integers (lo, hi) with 1 <= lo <= hi")
         if len(self.odometry_noise) != 4 or not all(number(v) and v >= 0.0 for v in self.odometry_noise):
             fail("odometry_noise", "must hold 4 numbers >= 0 (position m, orientation rad, linear m/s, angular rad/s)")
@@ -455,7 +456,8 @@ def simulate(terrain: Terrain | str, *, seconds: float, seed: int = 0, config: C
     vehicle = vehicle if vehicle is not None else PlantParams()
     terrain = _terrain(terrain)
     seed = _check_seed(seed)
-    if isinstance(seconds, bool) or not isinstance(seconds, (int, float)) or not (math.isfinite(seconds) and seconds > 0):
+    if (isinstance(seconds, bool) or not isinstance(seconds, (int, float))
+            or not (math.isfinite(seconds) and seconds > 0)):
         raise CollectError(f"collect: seconds (minutes x 60) must be positive, got {seconds!r}")
     n = int(round(seconds / DT))
     if n < 1:
@@ -632,7 +634,8 @@ def collect(out: str | FilePath, *, terrain: str | FilePath | Terrain, minutes: 
     out = FilePath(out)
     if out.exists():
         raise CollectError(f"collect: out {out} exists already; give a new bag path")
-    if isinstance(minutes, bool) or not isinstance(minutes, (int, float)) or not (math.isfinite(minutes) and minutes > 0):
+    if (isinstance(minutes, bool) or not isinstance(minutes, (int, float))
+            or not (math.isfinite(minutes) and minutes > 0)):
         raise CollectError(f"collect: minutes must be a positive number, got {minutes!r}")
     seed = _check_seed(seed)
     world = _terrain(terrain)

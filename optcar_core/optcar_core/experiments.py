@@ -46,7 +46,8 @@ from .eval.table1 import Table1Config
 from .summary import emit, format_table
 
 __all__ = ["SCALES_DIR", "CorpusScale", "PretrainScale", "CollectScale", "FinetuneScale", "Scale", "load_scale",
-           "TRAIN_STAGES", "FT_TERRAINS", "EVAL_TERRAINS", "train_stages", "collect_plan", "SHIPPED", "ship", "add_arguments", "run"]
+           "TRAIN_STAGES", "FT_TERRAINS", "EVAL_TERRAINS", "train_stages", "collect_plan", "SHIPPED", "ship",
+           "add_arguments", "run"]
 
 SCALES_DIR = Path(__file__).resolve().parents[2] / "experiments"
 ARCHS = ("optcar", "anycar", "ikd")
@@ -347,7 +348,8 @@ def ship(work: str | Path, scale: Scale, *, into: str | Path | None = None) -> d
     for name, (rel, description, stage) in SHIPPED.items():
         src = work / rel
         recipe = not stage.startswith("pretrain-")
-        if not src.is_file() or recipe and not (src.parent / "report.md").is_file():  # a recipe ships once adapt reported
+        # a recipe ships once adapt reported
+        if not src.is_file() or recipe and not (src.parent / "report.md").is_file():
             continue
         dst = into / f"{name}.pt"
         if dst.is_file() and dst.with_suffix(".md").is_file() and shipped.sha256(dst) == shipped.sha256(src):
@@ -364,10 +366,12 @@ def ship(work: str | Path, scale: Scale, *, into: str | Path | None = None) -> d
                     if stage != "specialist" else f"{f.specialist_minutes:g} min of collected road driving")
             at = scale.finetune.synth_min_speed
             data += (f" plus {scale.finetune.synth_windows:,} synthetic windows of the identified DBMs"
-                     + (f" at {at:g} to 8 m/s" if at is not None else "") if stage == "ft-rs" else "") + "; init: the pretrained checkpoint of this scale"
+                     + (f" at {at:g} to 8 m/s" if at is not None else "") if stage == "ft-rs" else "")
+            data += "; init: the pretrained checkpoint of this scale"
         card = shipped.model_card(dst, name=name, scale=scale.name, description=description, data=data,
                                   validation=_last_validation(src),
-                                  command=f"optcar experiments train --scale {scale.name} --work WORK  # stage {stage}\n"
+                                  command=f"optcar experiments train --scale {scale.name} --work WORK"
+                                          f"  # stage {stage}\n"
                                           f"optcar experiments ship --scale {scale.name} --work WORK")
         dst.with_suffix(".md").write_text(card)
         done[name] = {"file": str(dst), "sha256": shipped.sha256(dst), "bytes": dst.stat().st_size}
@@ -427,7 +431,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def table1(scale: Scale, *, work: str | Path | None, out: str | Path, models: str = "work", device: str = "auto",
-           deadline: float | None = None, quiet: bool = False, methods: tuple[str, ...] | None = None) -> dict[str, Any]:
+           deadline: float | None = None, quiet: bool = False,
+           methods: tuple[str, ...] | None = None) -> dict[str, Any]:
     """Table 1 of ``scale`` into ``out``: the six methods (or those named in ``methods``) from ``work``
     (``models="work"``) or the shipped checkpoints (``models="shipped"``); resumable, then ``table1.md``
     and the plots."""

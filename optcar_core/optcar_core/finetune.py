@@ -336,7 +336,8 @@ def _training_corpus(corpora: list[Corpus], out: Path, *, resume: bool) -> tuple
                   f"was concatenated from sources of manifest hashes {[str(h)[:12] for h in have]}, not "
                   f"{[h[:12] for h in want]} (the --data given now)")
         raise FinetuneError(f"--resume: the kept training data {path} {reason}; a resumed run must train on the same "
-                            "data: give the same --data directories in the same order, or start afresh without --resume")
+                            "data: give the same --data directories in the same order, "
+                            "or start afresh without --resume")
     return concat_corpora(corpora, path, overwrite=True), True
 
 
@@ -499,7 +500,8 @@ def _text(summary: Mapping[str, Any]) -> str:
     for source, g in v.get("by_source", {}).items():
         rows = [{"metric": k, "before": b, "after": g["after"].get(k, "")} for k, b in g["before"].items()
                 if k.startswith(("ade_pos", "fde_pos", "mae_"))]
-        lines += ["", f"held-out {source} ({g['windows']:,} windows)", format_table(rows, ["metric", "before", "after"])]
+        lines += ["", f"held-out {source} ({g['windows']:,} windows)",
+                  format_table(rows, ["metric", "before", "after"])]
     lines += ["", f"checkpoint: {summary['out']}", f"log: {t['log']}", f"plot: {t['plot']}"]
     lines += [f"warning: {w}" for w in summary["warnings"]]
     return "\n".join(lines)

@@ -61,7 +61,8 @@ def _number(text: Any, where: str, field: str) -> float:
 
 
 def _rows_csv(path: FilePath, text: str) -> list[tuple[str, Mapping[str, Any]]]:
-    lines = [(i + 1, line) for i, line in enumerate(text.splitlines()) if line.strip() and not line.lstrip().startswith("#")]
+    lines = [(i + 1, line) for i, line in enumerate(text.splitlines())
+             if line.strip() and not line.lstrip().startswith("#")]
     if not lines:
         raise ReferenceFileError(f"{path}: no header row (expected columns x,y[,speed])")
     header_line, header = lines[0]

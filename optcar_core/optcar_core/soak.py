@@ -223,7 +223,8 @@ def run_soak(*, minutes: float, out: Path, model: str = "dbm", samples: int | No
         tracking = {"tte_m": None, "why": str(exc)}
     summary = {"benchmark": "soak", "minutes": minutes, "wall_s": round(wall_s, 1), "model": model,
                "samples": samples, "terrain": terrain, "speed": speed, "interval_s": interval, "warmup": warmup,
-               "steady_from_s": round(since, 1), "simulated_s": loop[-1].sim_s if loop else None, "steps": loop[-1].steps if loop else None,
+               "steady_from_s": round(since, 1), "simulated_s": loop[-1].sim_s if loop else None,
+               "steps": loop[-1].steps if loop else None,
                "processes": processes, **_quarters(loop), **tracking,
                "files": {"rss": str(out / "soak.csv"), "loop": str(out / "loop.csv"), "plot": str(out / "soak.png"),
                          "bag": str(run_dir / "bag")}}

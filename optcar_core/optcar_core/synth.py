@@ -240,7 +240,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     cfg = load_record(SynthConfig, args.config) if args.config else SynthConfig()
-    changes = {k: getattr(args, k) for k in ("windows", "seconds", "history", "horizon") if getattr(args, k) is not None}
+    changes = {k: getattr(args, k) for k in ("windows", "seconds", "history", "horizon")
+               if getattr(args, k) is not None}
     try:
         cfg = dataclasses.replace(cfg, **changes)
     except (TypeError, ValueError) as exc:

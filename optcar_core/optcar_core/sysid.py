@@ -212,7 +212,8 @@ class SysIdConfig:
     def __post_init__(self) -> None:
         def positive(name: str) -> None:
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0 or not math.isfinite(value):
+            if (isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0
+                    or not math.isfinite(value)):
                 raise ValueError(f"SysIdConfig.{name} must be a positive number, got {value!r}")
 
         def count(name: str, low: int) -> None:
@@ -292,7 +293,8 @@ class SysIdResult(NamedTuple):
     open_loop_starts: int          # start points behind the open-loop RMSE
     evaluated_on: str              # "held-out" or "fit"
     segments: int
-    cost_before: float             # least_squares' cost (half the sum of rho) at the prior (clipped into the box), the fit
+    # least_squares' cost (half the sum of rho) at the prior (clipped into the box), the fit
+    cost_before: float
     cost_after: float
     residual_scale: dict[str, float]
     config: SysIdConfig
@@ -383,7 +385,8 @@ def _corpus_segments(path: Path, config: SysIdConfig, terrain: str | None) -> li
 
     corpus = open_corpus(path)
     if not math.isclose(corpus.dt, config.dt, rel_tol=1e-9):
-        raise ValueError(f"--data {path}: the corpus has dt = {corpus.dt} s, sysid runs at SysIdConfig.dt = {config.dt} s")
+        raise ValueError(f"--data {path}: the corpus has dt = {corpus.dt} s, "
+                         f"sysid runs at SysIdConfig.dt = {config.dt} s")
     lengths = corpus.lengths()
     keep = np.arange(corpus.n_trajectories)
     if terrain is not None:
@@ -736,7 +739,8 @@ def params_header(result: SysIdResult, *, data: Sequence[str | os.PathLike] | st
     lines = [
         f"DBM parameters identified by optcar sysid (optcar_core {__version__}) on {when}",
         f"data: {data_text}",
-        f"  {result.segments} segments, {result.transitions} fit transitions ({result.transitions * result.config.dt:.1f} s); "
+        f"  {result.segments} segments, {result.transitions} fit transitions "
+        f"({result.transitions * result.config.dt:.1f} s); "
         f"errors on {result.evaluated_on} data ({result.evaluation_transitions} transitions, "
         f"{result.open_loop_starts} open-loop starts)",
         f"prior: {os.fspath(vehicle) if vehicle is not None else 'given DBMParams'}; identified: "

@@ -75,7 +75,8 @@ class TrainConfig:
     seed: int = 0
     bf16: bool = True              # autocast to bfloat16 on CUDA (ignored on CPU)
     compile: bool = False
-    compile_mode: str = "default"  # torch.compile's mode with compile: default, reduce-overhead, max-autotune(-no-cudagraphs)
+    # torch.compile's mode with compile: default, reduce-overhead, max-autotune(-no-cudagraphs)
+    compile_mode: str = "default"
     prefetch: int = 2
     resident: bool | None = None   # copy the corpus into device memory; None: when it fits on a GPU
 
@@ -159,7 +160,8 @@ def _loss(model: torch.nn.Module, arch: str, w: Window, cfg: TrainConfig) -> tor
 
 
 @torch.no_grad()
-def evaluate(model: KinodynamicModel, w: Window, *, horizons: tuple[int, ...] = VAL_HORIZONS) -> dict[str, torch.Tensor]:
+def evaluate(model: KinodynamicModel, w: Window, *,
+             horizons: tuple[int, ...] = VAL_HORIZONS) -> dict[str, torch.Tensor]:
     """Per-window errors at each horizon, as tensors of shape ``(B,)`` (no host sync).
 
     Forward models: ``ade_pos_h``/``fde_pos_h`` (m) over the first ``h`` steps of the trajectory in
@@ -245,7 +247,8 @@ def _plot_losses(log: list[dict[str, Any]], path: Path) -> None:
     a.set_ylabel("loss")
     a.legend()
     a.set_title("loss")
-    keys = sorted({k for r in log for k in r if k.startswith(("ade_pos_", "mae_v_"))}, key=lambda k: int(k.rsplit("_", 1)[1]))
+    keys = sorted({k for r in log for k in r if k.startswith(("ade_pos_", "mae_v_"))},
+                  key=lambda k: int(k.rsplit("_", 1)[1]))
     for k in keys:
         b.plot(epochs, [r.get(k, float("nan")) for r in log], "o-", label=k)
     b.set_xlabel("epoch")
@@ -351,7 +354,8 @@ def train(cfg: TrainConfig, *, data: str | Path, out: str | Path, device: str = 
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         start_epoch = int(state["epoch"])
-        log = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()] if log_path.is_file() else []
+        log = ([json.loads(line) for line in log_path.read_text().splitlines() if line.strip()]
+               if log_path.is_file() else [])
         log = [r for r in log if r["epoch"] <= start_epoch]
 
     autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=cfg.bf16 and dev.type == "cuda")
@@ -379,7 +383,8 @@ def train(cfg: TrainConfig, *, data: str | Path, out: str | Path, device: str = 
             n_windows += w.current_state.shape[0]
             if show and (step % 10 == 0 or step == steps_per_epoch - 1):
                 elapsed = time.perf_counter() - t0
-                bar.set_postfix(loss=f"{loss.item():.4g}", windows_per_s=f"{n_windows * ctx.world / max(elapsed, 1e-9):,.0f}")
+                bar.set_postfix(loss=f"{loss.item():.4g}",
+                                windows_per_s=f"{n_windows * ctx.world / max(elapsed, 1e-9):,.0f}")
             bar.update(1)
         bar.close()
         epoch_seconds = time.perf_counter() - t0

@@ -4,8 +4,9 @@
 (``optcar_compose``), lowest latency, and pwm_output in its own, so that its watchdog is independent
 of the controller's process; ``composed:=false`` runs every node as a separate process. The teleop node
 (``/joy`` -> ``/optcar/teleop/cmd``) runs as a process of its own either way (``teleop:=false`` leaves it
-out). The car starts disengaged until pwm_output's ``~/engage`` service is called with the deadman held. ``params:=FILE`` replaces
-``config/vehicle.yaml``. Without ``ros2 launch``, ``launch_scripts/vehicle.sh`` does the same.
+out). The car starts disengaged until pwm_output's ``~/engage`` service is called with the deadman
+held. ``params:=FILE`` replaces ``config/vehicle.yaml``. Without ``ros2 launch``,
+``launch_scripts/vehicle.sh`` does the same.
 """
 
 import os

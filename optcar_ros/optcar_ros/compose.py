@@ -9,14 +9,14 @@ failsafe has written neutral by then, and the controller reports ERROR once the 
 ``/optcar/output`` stops), and it makes this process's exit status 1. A child is asked to stop (SIGINT,
 then SIGTERM, then SIGKILL) when this process stops, and gets SIGTERM from the kernel if this process
 is killed. ``teleop`` (the joystick node) is in the table but not in the default ``--nodes``: the car's
-launchers start it on their own, and the simulation runs without it. ``--apart ''`` composes every node in one process; a node runs apart only when others are
-composed beside it. ``launch_scripts/vehicle.sh`` and ``vehicle_launch.py`` start pwm_output as a
+launchers start it on their own, and the simulation runs without it. ``--apart ''`` composes every
+node in one process; a node runs apart only when others are composed beside it. ``launch_scripts/vehicle.sh`` and ``vehicle_launch.py`` start pwm_output as a
 separate process themselves.
 
 The executor is single-threaded. rclpy's multi-threaded executor keeps its waiting thread busy while
 a callback runs, and under the GIL that slowed each MPPI step several times over (measured: about
 450 ms per lockstep step instead of about 50 ms).
-"""
+"""  # noqa: E501 - the docstring's first line is the --help description, kept on one line
 
 from __future__ import annotations
 

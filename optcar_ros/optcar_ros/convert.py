@@ -329,7 +329,8 @@ def message_to_history(msg: Float32MultiArray, *, topic: str = "/optcar/history"
         raise ConversionError(f"{topic} layout.dim[1].label must be 'field', got {fld.label!r}")
     if fld.size != HISTORY_WIDTH or fld.stride != HISTORY_WIDTH:
         raise ConversionError(
-            f"{topic} layout.dim[1] must have size = stride = {HISTORY_WIDTH}, got size {fld.size}, stride {fld.stride}")
+            f"{topic} layout.dim[1] must have size = stride = {HISTORY_WIDTH}, "
+            f"got size {fld.size}, stride {fld.stride}")
     rows = step.size
     if rows < 1 or step.stride != rows * HISTORY_WIDTH:
         raise ConversionError(
@@ -452,7 +453,8 @@ def vector_to_message(values, label: str = "context") -> Float32MultiArray:
     return Float32MultiArray(layout=layout, data=array.array("f", v.astype(np.float32).tobytes()))
 
 
-def message_to_vector(msg: Float32MultiArray, *, label: str = "context", topic: str = "/mppi_controller/context") -> np.ndarray:
+def message_to_vector(msg: Float32MultiArray, *, label: str = "context",
+                      topic: str = "/mppi_controller/context") -> np.ndarray:
     """The float64 vector of a 1-D Float32MultiArray made by ``vector_to_message``."""
     dims = msg.layout.dim
     if len(dims) != 1 or dims[0].label != label:
@@ -464,7 +466,8 @@ def message_to_vector(msg: Float32MultiArray, *, label: str = "context", topic: 
     return data
 
 
-def diagnostics_to_message(stamp: Stamp, name: str, level: str, message: str, values: Mapping[str, object]) -> DiagnosticArray:
+def diagnostics_to_message(stamp: Stamp, name: str, level: str, message: str,
+                           values: Mapping[str, object]) -> DiagnosticArray:
     """A DiagnosticArray with one status; ``level`` in ``DIAGNOSTIC_LEVELS``, values via ``str``."""
     if level not in DIAGNOSTIC_LEVELS:
         raise ConversionError(f"diagnostics level must be one of {DIAGNOSTIC_LEVELS}, got {level!r}")

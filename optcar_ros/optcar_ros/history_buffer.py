@@ -36,7 +36,8 @@ class HistoryBufferNode(Node):
                               "steps": (HISTORY, "M: history length in grid steps"),
                               "dt": (DT, "grid period [s]"),
                               "diagnostics_period": (1.0, "seconds of node clock between diagnostics")},
-                       ranges={"steps": (1, SIZE_LIMITS["history"]), "dt": (0.001, 1.0), "diagnostics_period": (0.01, 60.0)})
+                       ranges={"steps": (1, SIZE_LIMITS["history"]), "dt": (0.001, 1.0),
+                               "diagnostics_period": (0.01, 60.0)})
         check_unknown(self)
         self.assembler = HistoryAssembler(self.get_parameter("steps").value, dt=self.get_parameter("dt").value)
         self.history_pub = self.create_publisher(Float32MultiArray, "/optcar/history", STACK_QOS)

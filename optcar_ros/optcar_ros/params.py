@@ -121,7 +121,8 @@ def _ros_value(field: _Field) -> Any:
 
 def _record_value(field: _Field, value: Any) -> Any:
     if field.optional and ((field.kind == "int" and value == _NONE_INT)
-                           or (field.kind == "float" and value == _NONE_FLOAT) or (field.kind == "str" and value == "")):
+                           or (field.kind == "float" and value == _NONE_FLOAT)
+                           or (field.kind == "str" and value == "")):
         return None
     if field.kind == "floats":
         return tuple(float(v) for v in value)

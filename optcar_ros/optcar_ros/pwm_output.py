@@ -48,16 +48,17 @@ command while driving, ``(0, 0)`` while it writes neutral. history_buffer record
 in the simulation, so that the history holds the commands the car got, teleop's included.
 
 ``mode: calibrate`` (``optcar_core.stack.calibration``; docs/deployment.md) ignores ``/optcar/cmd`` and,
-once engaged, plays the calibration plan instead (disengaging aborts it): ESC effort levels with the servo at neutral, then servo levels at a
-low effort, each held ``calibration.hold_s`` with ``calibration.settle_s`` at neutral between them. The
-plan runs on the odometry clock: the first ``/optcar/state`` is ``t = 0`` and each state (at most one per
-``period``) gets the pulses of the hold active at its stamp (reached within the actuation's slew limits,
-as in drive mode), stamped with it, so the lockstep mock
-vehicle under ``use_sim_time`` gets one set of pulses per step, as in drive mode. At the end it sends
-neutral, fits the maps and writes ``calibration.yaml`` (the suggested ``actuation:`` block),
-``calibration.png`` and ``samples.csv`` into ``calibration.output``, then keeps sending neutral. If the
-state goes stale for ``watchdog_timeout`` (steady clock) mid-plan, it goes neutral and aborts with an
-ERROR, writing the samples so far (no calibration.yaml); it does not resume.
+once engaged, plays the calibration plan instead (disengaging aborts it): ESC effort levels with the
+servo at neutral, then servo levels at a low effort, each held ``calibration.hold_s`` with
+``calibration.settle_s`` at neutral between them. The plan runs on the odometry clock: the first
+``/optcar/state`` is ``t = 0`` and each state (at most one per ``period``) gets the pulses of the
+hold active at its stamp (reached within the actuation's slew limits, as in drive mode), stamped
+with it, so the lockstep mock vehicle under ``use_sim_time`` gets one set of pulses per step, as in
+drive mode. At the end it sends neutral, fits the maps and writes ``calibration.yaml`` (the
+suggested ``actuation:`` block), ``calibration.png`` and ``samples.csv`` into
+``calibration.output``, then keeps sending neutral. If the state goes stale for ``watchdog_timeout``
+(steady clock) mid-plan, it goes neutral and aborts with an ERROR, writing the samples so far (no
+calibration.yaml); it does not resume.
 """
 
 from __future__ import annotations
@@ -96,13 +97,14 @@ from .convert import (
 )
 from .params import ParameterError, check_unknown, declare_record, declare_values
 
-__all__ = ["PwmOutputNode", "main", "APPLIED_TOPIC", "ACTUATION_RANGES", "CALIBRATION_RANGES", "ENGAGE_RANGES", "LATCHED_QOS",
-           "TELEOP_TOPIC"]
+__all__ = ["PwmOutputNode", "main", "APPLIED_TOPIC", "ACTUATION_RANGES", "CALIBRATION_RANGES", "ENGAGE_RANGES",
+           "LATCHED_QOS", "TELEOP_TOPIC"]
 
 BACKENDS = ("topic", "sysfs", "pca9685")
 MODES = ("drive", "calibrate")
 ACTUATION_RANGES = {
-    **{f"actuation.{m}.pulses.{f}": (500.0, 2500.0) for m in ("esc", "servo") for f in ("neutral_us", "min_us", "max_us")},
+    **{f"actuation.{m}.pulses.{f}": (500.0, 2500.0)
+       for m in ("esc", "servo") for f in ("neutral_us", "min_us", "max_us")},
     "actuation.esc.v_full": (0.1, 100.0), "actuation.esc.v_reverse": (0.1, 100.0),
     "actuation.esc.slew_us_per_s": (1.0, 1e6), "actuation.servo.steer_max": (0.01, 1.5),
     "actuation.servo.slew_us_per_s": (1.0, 1e6), "actuation.gains.kp": (0.0, 100.0), "actuation.gains.kd": (0.0, 100.0),
@@ -282,7 +284,8 @@ class PwmOutputNode(Node):
             prefix = f"{self.backend_name}."
             options = {name[len(prefix):]: self.get_parameter(name).value
                        for name in self._parameters if name.startswith(prefix)}
-            options |= {"esc_pulses": dataclasses.asdict(a.esc.pulses), "servo_pulses": dataclasses.asdict(a.servo.pulses)}
+            options |= {"esc_pulses": dataclasses.asdict(a.esc.pulses),
+                        "servo_pulses": dataclasses.asdict(a.servo.pulses)}
         else:
             options = {}
         config = {"backend": self.backend_name, "options": options, "topic": self.resolve_topic_name("/optcar/pwm"),

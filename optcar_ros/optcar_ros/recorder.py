@@ -358,8 +358,9 @@ def main(args: list[str] | None = None) -> int:
 
     Parameters: ``output_dir`` (string, required: the new bag directory), ``topics`` (string array;
     empty or unset records all topics), ``exclude`` (string array: fnmatch patterns left out of an
-    all-topics recording; default ``['*/rollouts']``, ``['']`` records everything), ``compression`` (bool, zstd chunks), ``split_size_mb``,
-    ``split_seconds``, ``chunk_size_kb`` and ``flush_seconds`` (see ``BagRecorder``).
+    all-topics recording; default ``['*/rollouts']``, ``['']`` records everything), ``compression``
+    (bool, zstd chunks), ``split_size_mb``, ``split_seconds``, ``chunk_size_kb`` and
+    ``flush_seconds`` (see ``BagRecorder``).
     """
     context = rclpy.Context()
     # Own handlers rather than rclpy's: either signal only ends the spin loop, so the bag is

@@ -37,7 +37,8 @@ TELEOP_RANGES = {"deadman_button": (0, 255), "speed_axis": (0, 255), "steer_axis
                  "speed_slew": (0.01, 100.0), "steer_slew": (0.01, 100.0), "deadzone": (0.0, 0.9)}
 TELEOP_DESCRIPTIONS = {
     "deadman_button": "index in Joy.buttons held to drive by hand (RB on a common gamepad)",
-    "speed_axis": "index in Joy.axes of the speed: +1 forward", "steer_axis": "index in Joy.axes of the steering: +1 left",
+    "speed_axis": "index in Joy.axes of the speed: +1 forward",
+    "steer_axis": "index in Joy.axes of the steering: +1 left",
     "invert_speed": "flip the speed axis", "invert_steer": "flip the steering axis",
     "speed_max": "[m/s] at full forward axis", "reverse_max": "[m/s] at full backward axis",
     "steer_max": "[rad] at full steering axis", "speed_slew": "[m/s per s] speed rate limit",

@@ -47,7 +47,8 @@ def test_round_trip_rosbags_and_mcap_ros2_agree(tmp_path, compression):
     stamps, states = _write(tmp_path / "bag", compression=compression)
     with open_bag(tmp_path / "bag") as bag:
         assert bag.problems == []
-        assert {t: (i.msgtype, i.count) for t, i in bag.topics.items()} == {"/odom": (ODOM, 300), "/optcar/cmd": (CMD, 75)}
+        assert ({t: (i.msgtype, i.count) for t, i in bag.topics.items()}
+                == {"/odom": (ODOM, 300), "/optcar/cmd": (CMD, 75)})
         odom = read_odometry(bag)
         cmds = read_commands(bag)
     # Stamps round to the ns in the message, states are float64 on the wire: exact up to that rounding.

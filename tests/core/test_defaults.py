@@ -120,7 +120,8 @@ def test_the_device_copies_delegate_to_resolve_device(monkeypatch):
 _FOLLOW = r"""
 import argparse, contextlib, dataclasses, inspect, io, json, sys
 import optcar_core.defaults as d
-d.DT, d.HISTORY, d.HORIZON = 0.04, 200, 40  # valid together: 0.04 s keeps the mock vehicle's 50 Hz odometry whole, 10 s of synth fits M + N
+# valid together: 0.04 s keeps the mock vehicle's 50 Hz odometry whole, 10 s of synth fits M + N
+d.DT, d.HISTORY, d.HORIZON = 0.04, 200, 40
 
 from optcar_core import bag_cli, bench, collect, data, synth, sysid
 from optcar_core.control import cost, dynamics, mppi
@@ -164,7 +165,8 @@ for fact, obj, name in [
     ("HORIZON", replay.ReplayConfig, "horizon"), ("DT", replay.dbm_predictor, "dt"),
     ("DT", from_bag.ToDatasetConfig, "dt"), ("HISTORY", from_bag.ToDatasetConfig, "history"),
     ("HORIZON", from_bag.ToDatasetConfig, "horizon"),
-    ("DT", synth.SynthConfig, "dt"), ("HISTORY", synth.SynthConfig, "history"), ("HORIZON", synth.SynthConfig, "horizon"),
+    ("DT", synth.SynthConfig, "dt"), ("HISTORY", synth.SynthConfig, "history"),
+    ("HORIZON", synth.SynthConfig, "horizon"),
     ("DT", sysid.SysIdConfig, "dt"),  # its horizon is 1 s of DT, not N
     ("DT", odometry.IngestConfig, "dt"), ("DT", odometry.grid_index, "dt"),
     ("DT", mock_vehicle.MockVehicleConfig, "dt"),

@@ -90,7 +90,8 @@ def test_the_jetson_pins_differ_only_where_python_3_10_needs_it():
     assert x86.keys() == jetson.keys()
     for name, (version, why) in jetson.items():
         if version != x86[name][0]:
-            assert "3.11" in why, f"requirements-jetson.txt: {name}=={version} differs from {x86[name][0]} without a reason"
+            assert "3.11" in why, (f"requirements-jetson.txt: {name}=={version} differs from {x86[name][0]} "
+                                   "without a reason")
 
 
 def test_the_packages_run_on_the_jetson_python():
@@ -109,7 +110,8 @@ def test_compose_passes_the_devices_and_the_domain():
     assert stack["runtime"] == "nvidia" and stack["network_mode"] == "host" and stack["shm_size"]
     assert "ROS_DOMAIN_ID" in stack["environment"]
     assert any("/sys/class/pwm" in v for v in stack["volumes"]) and any("i2c" in d for d in stack["devices"])
-    assert stack["build"]["dockerfile"] == "Dockerfile" and (ROOT / "docker" / stack["build"]["context"]).resolve() == ROOT
+    assert stack["build"]["dockerfile"] == "Dockerfile"
+    assert (ROOT / "docker" / stack["build"]["context"]).resolve() == ROOT
 
 
 def test_image_pins_agree_with_the_projects():

@@ -72,7 +72,8 @@ def test_the_ci_chain_makes_every_model_and_a_rerun_does_nothing_again(tmp_path,
     for recipe, arch in experiments.RECIPE_INIT.items():
         assert (work / "adapt" / recipe / "report.md").is_file(), recipe
         assert load_checkpoint(work / "adapt" / recipe / "model.pt")[0].config.arch == arch
-    assert (work / "bags_specialist" / "road").is_dir() and (work / "bags" / "mulch" / "bag" / "metadata.yaml").is_file()
+    assert (work / "bags_specialist" / "road").is_dir()
+    assert (work / "bags" / "mulch" / "bag" / "metadata.yaml").is_file()
     # Ship: every model of the chain, each with a card read from the file itself.
     into = tmp_path / "checkpoints"
     shipped_summary = experiments.ship(work, experiments.load_scale("ci"), into=into)
@@ -84,7 +85,8 @@ def test_the_ci_chain_makes_every_model_and_a_rerun_does_nothing_again(tmp_path,
     # Ship again: nothing changed, so each card stays as the run that trained the model wrote it.
     (into / "optcar-ft-rs.md").write_text(card + "kept\n")
     again_shipped = experiments.ship(work, experiments.load_scale("ci"), into=into)["shipped"]
-    assert again_shipped["optcar-ft-rs"]["status"] == "unchanged" and (into / "optcar-ft-rs.md").read_text().endswith("kept\n")
+    assert again_shipped["optcar-ft-rs"]["status"] == "unchanged"
+    assert (into / "optcar-ft-rs.md").read_text().endswith("kept\n")
     # A shipped model put back into a fresh work folder counts as pretrained, from its metadata.
     (tmp_path / "fresh" / "pretrain").mkdir(parents=True)
     (tmp_path / "fresh" / "pretrain" / "optcar.pt").write_bytes((into / "optcar-pretrained.pt").read_bytes())

@@ -189,8 +189,8 @@ def test_a_split_bag_is_one_bag_to_a_second_reader(tmp_path):
     assert meta["relative_file_paths"] == [f.name for f in files]
     # per file, what rosbag2 writes: its start, span and message count (100 odometry + 20 commands a file)
     assert [(f["path"], f["message_count"], f["starting_time"]["nanoseconds_since_epoch"], f["duration"]["nanoseconds"])
-            for f in meta["files"]] == [(files[k].name, 120 if k < 3 else 60, 10**9 + k * 10**9, 990_000_000 if k < 3 else 490_000_000)
-                                        for k in range(4)]
+            for f in meta["files"]] == [(files[k].name, 120 if k < 3 else 60, 10**9 + k * 10**9,
+                                         990_000_000 if k < 3 else 490_000_000) for k in range(4)]
     assert meta["message_count"] == 420 and meta["duration"]["nanoseconds"] == 3_490_000_000
     assert {t["topic_metadata"]["name"]: t["message_count"] for t in meta["topics_with_message_count"]} == {
         "/odom": 350, "/optcar/cmd": 70}

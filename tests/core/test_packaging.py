@@ -127,7 +127,8 @@ def test_every_import_is_declared_in_package_xml(package):
 def test_nothing_declared_that_nothing_needs(package):
     used = {IMPORT_KEYS[i.name] for i in third_party(package) if i.name in IMPORT_KEYS}
     extra = set(declared(package)) - used - TOOLS.get(package, set()) - AHEAD.get(package, set()) - NOT_IMPORTED
-    assert not extra, f"{package}/package.xml declares keys that no import needs (or list them in TOOLS): {sorted(extra)}"
+    assert not extra, (f"{package}/package.xml declares keys that no import needs (or list them in TOOLS): "
+                       f"{sorted(extra)}")
 
 
 def test_optional_imports_are_guarded_and_explained():
@@ -136,7 +137,8 @@ def test_optional_imports_are_guarded_and_explained():
         for i in (i for p in PACKAGES for i in third_party(p) if i.name == name):
             source = (ROOT / i.file).read_text().splitlines()
             # a guarded import sits inside a try block or a function, never at module level unguarded
-            assert source[i.line - 1].startswith((" ", "\t")), f"{i.file}:{i.line}: optional {name} imported at module level"
+            assert source[i.line - 1].startswith((" ", "\t")), \
+                f"{i.file}:{i.line}: optional {name} imported at module level"
 
 
 def test_the_core_declares_no_ros_package():

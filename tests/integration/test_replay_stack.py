@@ -48,8 +48,8 @@ def test_replay_of_a_recorded_sim_run_commands_every_state(tmp_path):
     rep = _run(["bash", "launch_scripts/replay.sh", str(tmp_path / "sim" / "bag"), "--out", str(tmp_path / "replay"),
                 "--model", "dbm", "--samples", "64", "--rate", RATE], tmp_path / "replay_logs", timeout=120)
     assert rep.returncode == 0, rep.stderr[-3000:]
-    assert f"would-be commands (/optcar/cmd, /diagnostics, /mppi_controller/plan) are in {tmp_path / 'replay' / 'bag'}" \
-        in rep.stdout
+    assert ("would-be commands (/optcar/cmd, /diagnostics, /mppi_controller/plan) are in "
+            f"{tmp_path / 'replay' / 'bag'}") in rep.stdout
     odom = _stamps(tmp_path / "sim" / "bag", "/odom")
     cmds = _stamps(tmp_path / "replay" / "bag", "/optcar/cmd")
     assert len(odom) >= 190  # 4 s at 50 Hz: 200 steps (+ the initial state)

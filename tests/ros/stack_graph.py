@@ -4,8 +4,9 @@ list that the visualisation configs and the diagnostics aggregator configuration
 For every class of ``optcar_ros/optcar_ros/*.py`` that calls ``super().__init__("<node>", ...)``:
 - each ``create_publisher(Type, topic, ...)``: the topic resolved as rclpy resolves it for that node
   (``~/x`` -> ``/<node>/x``, ``x`` -> ``/x``); a module-level string constant is followed, and for
-  ``self.get_parameter("p").value`` the default that the class declares for ``p`` is taken; the type as ``pkg/msg/Name`` from the module's
-  imports. Topics that cannot be read this way (the player's, which are a bag's) are left out.
+  ``self.get_parameter("p").value`` the default that the class declares for ``p`` is taken; the type
+  as ``pkg/msg/Name`` from the module's imports. Topics that cannot be read this way (the player's,
+  which are a bag's) are left out.
 - whether it publishes diagnostics (``Diagnostics(self, ...)``): its status name is then
   ``optcar_ros.common.status_name(<node>)``.
 """
@@ -60,7 +61,8 @@ def _parameter_default(cls: ast.ClassDef, name: str) -> str | None:
                 if (isinstance(k, ast.Constant) and k.value == name and isinstance(v, ast.Tuple) and v.elts
                         and isinstance(v.elts[0], ast.Constant) and isinstance(v.elts[0].value, str)):
                     return v.elts[0].value
-        if (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "declare_parameter"
+        if (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
+                and node.func.attr == "declare_parameter"
                 and len(node.args) >= 2 and isinstance(node.args[0], ast.Constant) and node.args[0].value == name
                 and isinstance(node.args[1], ast.Constant) and isinstance(node.args[1].value, str)):
             return node.args[1].value

@@ -20,5 +20,6 @@ def test_the_build_time_check_imports_every_node():
     spec.loader.exec_module(check)
     found = check.problems("x86_64")
     assert [p for p in found if "smbus2" not in p] == []
-    assert any("not a CUDA build" in p for p in check.problems("jetson")) == (not __import__("torch").backends.cuda.is_built())
+    assert (any("not a CUDA build" in p for p in check.problems("jetson"))
+            == (not __import__("torch").backends.cuda.is_built()))
 

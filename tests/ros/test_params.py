@@ -40,7 +40,8 @@ def node_with(make_node, tmp_path, text: str | None = None):
 
 
 def test_as_double_converts_exact_integers_and_arrays_only():
-    assert as_double(Parameter("a", value=4)).value == 4.0 and as_double(Parameter("a", value=4)).type_ == Parameter.Type.DOUBLE
+    assert as_double(Parameter("a", value=4)).value == 4.0
+    assert as_double(Parameter("a", value=4)).type_ == Parameter.Type.DOUBLE
     assert as_double(Parameter("a", value=[1, 2])).value == [1.0, 2.0]
     assert as_double(Parameter("a", value=True)).type_ == Parameter.Type.BOOL  # a bool is not an integer here
     assert as_double(Parameter("a", value=2**60)).type_ == Parameter.Type.INTEGER  # not exact as a double
@@ -99,7 +100,8 @@ def test_frames_under_the_wildcard_section_reach_the_nodes_that_declare_them(tmp
     """``/**: frame_id, child_frame_id`` (one place in vehicle.yaml) is read by the nodes that declare
     them and ignored, not refused, by the others."""
     text = "/**:\n  ros__parameters:\n    frame_id: world\n    child_frame_id: chassis\n"
-    with node_with(lambda c: rclpy.create_node("probe", context=c, automatically_declare_parameters_from_overrides=False),
+    with node_with(lambda c: rclpy.create_node("probe", context=c,
+                                               automatically_declare_parameters_from_overrides=False),
                    tmp_path, text) as node:
         check_unknown(node)  # declares neither: nothing to refuse
     text += "mppi_controller:\n  ros__parameters:\n    " + SMALL

@@ -194,7 +194,8 @@ def test_main_without_output_dir_fails():
 def test_main_in_a_child_process_closes_the_bag_on_a_signal(ros, tmp_path, sig):
     bag, log = tmp_path / "bag", tmp_path / "child.log"
     code = ("import sys; from optcar_ros.recorder import main; "
-            f"sys.exit(main(['bag_recorder', '--ros-args', '-p', 'output_dir:={bag}', '-p', \"topics:=['/optcar/cmd']\"]))")
+            f"sys.exit(main(['bag_recorder', '--ros-args', '-p', 'output_dir:={bag}', "
+            "'-p', \"topics:=['/optcar/cmd']\"]))")
     talker = ros.node("talker")
     cmd_pub = talker.create_publisher(JointState, "/optcar/cmd", 10)
     with open(log, "w") as err:

@@ -17,8 +17,9 @@ The cost of one predicted trajectory ``s_1..s_N`` is::
 
 with ``gamma = 0.97`` and ``lateral_factor = 15`` as in the paper. A path with a speed per vertex
 (``Path.speed``, e.g. a reference file's) replaces the constant ``v_ref``: the reference advances at the
-path's speed at ``s0`` (``s_t = s0 + v(s0) t dt``) and step ``t``'s speed error is against ``v(s_t)``. The paper gives no values for
-``w_p``, ``w_psi`` and ``w_v``; the defaults are unit weights, meant to be set in the controller YAML.
+path's speed at ``s0`` (``s_t = s0 + v(s0) t dt``) and step ``t``'s speed error is against ``v(s_t)``.
+The paper gives no values for ``w_p``, ``w_psi`` and ``w_v``; the defaults are unit weights, meant to
+be set in the controller YAML.
 
 ``TrackingCost.prepare`` runs once per control step: it projects the current position onto the path
 (searching only within ``search_window`` of the previous step's ``s0``, so the tracker stays on its

@@ -67,13 +67,13 @@ CUDA graphs. With ``config.cuda_graph`` (CUDA only) the whole step -- ``dynamics
 ``cost.prepare``, sampling, rollouts, cost, update, plan rollout and warm-start shift -- is captured
 once into a ``torch.cuda.CUDAGraph`` per history length and then replayed: one launch per control
 step instead of hundreds. In the graph ``dynamics.prepare`` is a branch of its own, run beside
-``cost.prepare`` and the sampling, and joined before the first rollout. Inputs are copied into the graph's static buffers; the returned
-``MPPIResult`` then holds the graph's output buffers, which the next step overwrites (read what you
-need, e.g. ``result.action``, before stepping again). Capture happens on the first step whose cost
-is ``graph_ready`` (``TrackingCost`` after its first whole-path search), or at once with
-``capture(state, history)``. The warm-up runs that capture needs are undone (plan, ``a_{-1}``, the
-random stream and the cost's ``snapshot``), so capturing does not change the controller's behaviour.
-A step with an explicit ``reference_context`` runs eagerly.
+``cost.prepare`` and the sampling, and joined before the first rollout. Inputs are copied into the
+graph's static buffers; the returned ``MPPIResult`` then holds the graph's output buffers, which the
+next step overwrites (read what you need, e.g. ``result.action``, before stepping again). Capture
+happens on the first step whose cost is ``graph_ready`` (``TrackingCost`` after its first whole-path
+search), or at once with ``capture(state, history)``. The warm-up runs that capture needs are undone
+(plan, ``a_{-1}``, the random stream and the cost's ``snapshot``), so capturing does not change the
+controller's behaviour. A step with an explicit ``reference_context`` runs eagerly.
 
 Live tuning. The temperature ``lambda`` is a device tensor that the update reads, so
 ``set_temperature`` changes it in place for the next step: no recompilation, no recapture. ``set_cost``
@@ -119,7 +119,8 @@ class MPPIConfig:
     samples: int = 600  # K, the nominal sample included
     horizon: int = HORIZON  # N steps
     dt: float = DT  # s per step; the limits below are per step
-    lambda_: float = 0.1  # temperature, in units of the cost (tuned on the figure-8 at 2 m/s with TrackingCost's unit weights)
+    # temperature, in units of the cost (tuned on the figure-8 at 2 m/s with TrackingCost's unit weights)
+    lambda_: float = 0.1
     noise_sigma: tuple[float, float] = (0.8, 0.06)  # per-step std of [v_cmd (m/s), steer (rad)]; 0.06 tracked
     # the road figure-8 at 4 m/s 25-30 % better than 0.12 (smoother steering), see docs/benchmarks.md
     knot_spacing: int = 5  # steps between noise knots; 1 gives white noise
@@ -188,7 +189,8 @@ class MPPISamples(NamedTuple):
 class MPPIResult(NamedTuple):
     action: torch.Tensor  # (A,) the first action of the updated plan: apply this one
     plan: torch.Tensor  # (N, A) the updated plan (before the warm-start shift)
-    nominal_trajectory: torch.Tensor  # (N, 13) the rollout of the updated plan (plan_rollout=False: of the nominal sample)
+    # (N, 13) the rollout of the updated plan (plan_rollout=False: of the nominal sample)
+    nominal_trajectory: torch.Tensor
     cost_plan: torch.Tensor  # () the injected cost of that trajectory
     cost_min: torch.Tensor  # () least state cost among the last iteration's samples
     cost_mean: torch.Tensor  # () mean state cost of the last iteration's samples
@@ -228,7 +230,8 @@ def interpolation_basis(horizon: int, knot_spacing: int, kind: str = "cubic", *,
         second[1:-1] = 6.0 * (np.eye(n_knots)[:-2] - 2.0 * np.eye(n_knots)[1:-1] + np.eye(n_knots)[2:])
         moments = np.zeros((n_knots, n_knots))  # M as a linear map of the knot values
         moments[1:-1] = np.linalg.solve(tri, second[1:-1])
-        basis -= (f * (1.0 - f))[:, None] * ((2.0 - f)[:, None] * moments[i] + (1.0 + f)[:, None] * moments[i + 1]) / 6.0
+        basis -= ((f * (1.0 - f))[:, None]
+                  * ((2.0 - f)[:, None] * moments[i] + (1.0 + f)[:, None] * moments[i + 1]) / 6.0)
     return basis / np.linalg.norm(basis, axis=1, keepdims=True) if normalize else basis
 
 
@@ -314,7 +317,8 @@ class MPPI:
                  device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32) -> None:
         if not isinstance(config, MPPIConfig):
             raise ValueError(f"MPPI: config must be an MPPIConfig, got {type(config).__name__}")
-        for name, obj, methods in (("dynamics", dynamics, ("prepare", "rollout")), ("cost", cost, ("prepare", "__call__"))):
+        for name, obj, methods in (("dynamics", dynamics, ("prepare", "rollout")),
+                                   ("cost", cost, ("prepare", "__call__"))):
             missing = [m for m in methods if not callable(getattr(obj, m, None))]
             if missing:
                 raise ValueError(f"MPPI: {name} lacks {', '.join(missing)} (see the protocol in control/{name}.py)")
@@ -403,7 +407,8 @@ class MPPI:
         else:
             nominal = torch.as_tensor(nominal, dtype=self.dtype, device=self.device)
             if nominal.shape != (c.horizon, ACTION_DIM):
-                raise ValueError(f"MPPI.reset: nominal must have shape ({c.horizon}, {ACTION_DIM}), got {tuple(nominal.shape)}")
+                raise ValueError(f"MPPI.reset: nominal must have shape ({c.horizon}, {ACTION_DIM}), "
+                                 f"got {tuple(nominal.shape)}")
             self._plan.copy_(nominal)
         self._plan.copy_(torch.clamp(self._plan, min=self._min, max=self._max))
         self._set_previous(self._plan[0] if previous_action is None else previous_action, "reset")
@@ -531,7 +536,8 @@ class MPPI:
     def _set_previous(self, action: Any, where: str) -> None:
         action = torch.as_tensor(action, dtype=self.dtype, device=self.device)
         if action.shape != (ACTION_DIM,):
-            raise ValueError(f"MPPI.{where}: previous_action must have shape ({ACTION_DIM},), got {tuple(action.shape)}")
+            raise ValueError(f"MPPI.{where}: previous_action must have shape ({ACTION_DIM},), "
+                             f"got {tuple(action.shape)}")
         self._previous.copy_(torch.clamp(action, min=self._min, max=self._max))
 
 

@@ -21,9 +21,9 @@ its length ``L`` counts states.
    commands), and, in a bag with neither, the pulse widths on ``pwm_topic`` through the inverted
    calibrated maps of ``actuation`` (``control.pwm.plant_command``: ``v_cmd = e v_full`` (``e v_reverse``
    below neutral), ``steer = servo_angle``, reversal included; exact for the feedforward, ``kp = kd =
-   0``, between slew limits); ``cmd`` only the command topics; ``pwm`` only the pulses. A step whose latest command is older
-   than ``cmd_timeout`` (the car's watchdog has set neutral by then) or that has none has no known
-   action: the segment is split there (``no_command``).
+   0``, between slew limits); ``cmd`` only the command topics; ``pwm`` only the pulses. A step whose
+   latest command is older than ``cmd_timeout`` (the car's watchdog has set neutral by then) or that
+   has none has no known action: the segment is split there (``no_command``).
 3. A segment with ``L < M + N + 1`` is dropped (``short``): ``M + N + 1`` states hold one window.
    A kept segment is cut into pieces starting at ``0, P, 2P, ...`` with ``P = T - (M + N)``: each
    holds ``min(T, L - start)`` states and the pieces go on until one reaches the segment's end. A
@@ -116,7 +116,8 @@ class ToDatasetConfig:
             raise ValueError(f"ToDatasetConfig.steps must be at least history + horizon + 1 = "
                              f"{self.history + self.horizon + 1}, got {self.steps}")
         if not (isinstance(self.cmd_timeout, (int, float)) and self.cmd_timeout > 0):
-            raise ValueError(f"ToDatasetConfig.cmd_timeout must be a positive number of seconds, got {self.cmd_timeout!r}")
+            raise ValueError("ToDatasetConfig.cmd_timeout must be a positive number of seconds, "
+                             f"got {self.cmd_timeout!r}")
         if self.commands not in COMMAND_SOURCES:
             raise ValueError(f"ToDatasetConfig.commands must be one of {', '.join(COMMAND_SOURCES)}, "
                              f"got {self.commands!r}")

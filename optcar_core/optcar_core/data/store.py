@@ -334,7 +334,8 @@ class CorpusWriter:
         for name, arr in (("states", states), ("actions", actions)):
             bad = ~np.isfinite(arr).reshape(n, -1).all(axis=1)
             if bad.any():
-                raise ValueError(f"{name} of {int(bad.sum())} of {n} trajectories are not finite (first: {int(np.argmax(bad))})")
+                raise ValueError(f"{name} of {int(bad.sum())} of {n} trajectories are not finite "
+                                 f"(first: {int(np.argmax(bad))})")
         columns = self._check_labels(dict(labels or {}), n)
         if n == 0:
             return
@@ -694,7 +695,8 @@ def open_corpus(path: str | os.PathLike, *, verify: bool = False, allow_incomple
     if manifest.get("format") != FORMAT:
         raise CorpusError(f"{where}: manifest field 'format' is {manifest.get('format')!r}, expected {FORMAT!r}")
     if manifest.get("version") != VERSION:
-        raise CorpusError(f"{where}: manifest field 'version' is {manifest.get('version')!r}; this reader reads version {VERSION}")
+        raise CorpusError(f"{where}: manifest field 'version' is {manifest.get('version')!r}; "
+                          f"this reader reads version {VERSION}")
     shards_meta = _need(manifest, "shards", list, where)
     labels_meta = _need(manifest, "labels", dict, where)
     dt = _need(manifest, "dt", (int, float), where)
@@ -729,15 +731,18 @@ def open_corpus(path: str | os.PathLike, *, verify: bool = False, allow_incomple
     shards, offset = [], 0
     for i, meta in enumerate(shards_meta):
         name, n, files = meta.get("name"), meta.get("n"), meta.get("files")
-        if not isinstance(name, str) or not _SHARD_DIR.match(name) or not isinstance(n, int) or not isinstance(files, dict):
-            raise CorpusError(f"{where}: manifest field 'shards[{i}]' needs a name 'shard_NNNNN', an integer n and files")
+        if (not isinstance(name, str) or not _SHARD_DIR.match(name) or not isinstance(n, int)
+                or not isinstance(files, dict)):
+            raise CorpusError(f"{where}: manifest field 'shards[{i}]' needs a name 'shard_NNNNN', "
+                              "an integer n and files")
         d = path / name
         expected = {"states.npy": [n, steps, STATE_DIM], "actions.npy": [n, steps, ACTION_DIM]}
         expected.update({f"labels/{col}.npy": [n] for col in labels_meta})
         if _LENGTHS in files:
             expected[_LENGTHS] = [n]
         if set(files) != set(expected):
-            raise CorpusError(f"{where}: manifest field 'shards[{i}].files' lists {sorted(files)}, expected {sorted(expected)}")
+            raise CorpusError(f"{where}: manifest field 'shards[{i}].files' lists {sorted(files)}, "
+                              f"expected {sorted(expected)}")
         arrays = {}
         for fname, shape in expected.items():
             if list(files[fname].get("shape", [])) != shape:
@@ -757,7 +762,8 @@ def open_corpus(path: str | os.PathLike, *, verify: bool = False, allow_incomple
                             {col: arrays[f"labels/{col}.npy"] for col in labels_meta}, lengths))
         offset += n
     if manifest.get("n_trajectories", offset) != offset:
-        raise CorpusError(f"{where}: manifest field 'n_trajectories' is {manifest['n_trajectories']}, the shards hold {offset}")
+        raise CorpusError(f"{where}: manifest field 'n_trajectories' is {manifest['n_trajectories']}, "
+                          f"the shards hold {offset}")
     return Corpus(path, manifest, tuple(shards))
 
 

@@ -370,7 +370,8 @@ class ResidentWindowSampler(WindowSampler):
         kwargs.setdefault("device", resident.device)
         super().__init__(resident.corpus, index, prefetch=0, pin_memory=False, **kwargs)
         if self.device != resident.device:
-            raise ValueError(f"ResidentWindowSampler: device {self.device} differs from the corpus copy's {resident.device}")
+            raise ValueError(f"ResidentWindowSampler: device {self.device} differs from the corpus copy's "
+                             f"{resident.device}")
         self.resident = resident
         self._trajectories = torch.as_tensor(index.trajectories, device=self.device)
         self._cumulative = torch.as_tensor(index.cumulative, device=self.device)

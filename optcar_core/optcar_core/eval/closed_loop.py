@@ -177,7 +177,8 @@ def controller_for(cfg: ClosedLoopConfig, *, model: str | FilePath | None = None
         sysid, name, source = "target", "target", DBM_SOURCES[2]
         delay_steps = 0
     else:
-        sysid, name, source = f"{plant.PLANT_SPEC}{cfg.terrain}", f"{plant.PLANT_SPEC}{world.terrain.name}", DBM_SOURCES[1]
+        sysid, name = f"{plant.PLANT_SPEC}{cfg.terrain}", f"{plant.PLANT_SPEC}{world.terrain.name}"
+        source = DBM_SOURCES[1]
         delay_steps = plant_delay_steps(world.vehicle)
     if cfg.delay_steps is not None:
         delay_steps = cfg.delay_steps
@@ -306,7 +307,8 @@ def run(args: argparse.Namespace) -> int:
     summary = {"command": "eval closed-loop", "controller": args.controller, "plant": args.plant,
                "terrain": args.terrain, "speed": args.speed, "seconds": args.seconds, "selection": args.selection,
                "dbm_params": runs[0].dbm_params, "dbm_params_source": runs[0].dbm_params_source, "runs": rows,
-               "tte_mean_m": float(np.mean([r.tte for r in runs])), "vte_mean_mps": float(np.mean([r.vte for r in runs])),
+               "tte_mean_m": float(np.mean([r.tte for r in runs])),
+               "vte_mean_mps": float(np.mean([r.vte for r in runs])),
                "plot": str(args.plot) if args.plot else None}
     text = format_table(rows, ["run", "seed", "tte_m", "vte_mps", "solve_ms_p50"]) + \
         f"\n\nmean TTE {summary['tte_mean_m']:.4f} m, mean VTE {summary['vte_mean_mps']:.4f} m/s"

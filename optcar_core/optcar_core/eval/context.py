@@ -1,12 +1,13 @@
 r"""What the context token encodes (the paper's appendix E): c_t in closed-loop runs, PCA and LDA.
 
 ``collect_contexts`` drives the figure-8 in closed loop on each terrain at each speed (the
-controller is the model itself, FKD-MPPI, or DBM-MPPI where compute is short), then encodes every ``stride``-th state whose history is
-full: c_t = encode(s_{t-M..t-1}, a_{t-M..t-1}, s_t), the same token that conditioned MPPI's rollouts
-at that step. ``project`` fits PCA (unsupervised: the directions of largest variance) and LDA
-(supervised by terrain: the directions that best separate the terrains) with scikit-learn, and
-reports how well a linear classifier on c_t tells the terrains apart (5-fold cross-validated
-accuracy against chance). ``plot_projections`` colours both projections by terrain and by speed.
+controller is the model itself, FKD-MPPI, or DBM-MPPI where compute is short), then encodes every
+``stride``-th state whose history is full: c_t = encode(s_{t-M..t-1}, a_{t-M..t-1}, s_t), the same
+token that conditioned MPPI's rollouts at that step. ``project`` fits PCA (unsupervised: the
+directions of largest variance) and LDA (supervised by terrain: the directions that best separate
+the terrains) with scikit-learn, and reports how well a linear classifier on c_t tells the terrains
+apart (5-fold cross-validated accuracy against chance). ``plot_projections`` colours both
+projections by terrain and by speed.
 """
 
 from __future__ import annotations
@@ -58,7 +59,8 @@ def collect_contexts(model: str | FilePath, config: ContextConfig, *, device: st
     out: dict[str, list] = {"contexts": [], "terrain": [], "speed": [], "tte": []}
     for terrain in config.terrains:
         for speed in config.speeds:
-            cfg = ClosedLoopConfig(controller=config.controller, terrain=terrain, speed=float(speed), seconds=config.seconds,
+            cfg = ClosedLoopConfig(controller=config.controller, terrain=terrain, speed=float(speed),
+                                   seconds=config.seconds,
                                    mppi=dataclasses.replace(MPPIConfig(), samples=config.samples))
             run = run_closed_loop(cfg, model=model if config.controller == "fkd" else None, device=device)
             steps = np.arange(m, len(run.t), config.stride)
@@ -100,7 +102,8 @@ def project(data: dict[str, np.ndarray], *, seed: int = 0) -> dict[str, Any]:
             "points": int(len(y)), "classes": classes.tolist()}
 
 
-def plot_projections(data: dict[str, np.ndarray], proj: dict[str, Any], out: str | FilePath, *, title: str = "") -> None:
+def plot_projections(data: dict[str, np.ndarray], proj: dict[str, Any], out: str | FilePath, *,
+                     title: str = "") -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

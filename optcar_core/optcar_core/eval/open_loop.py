@@ -330,7 +330,8 @@ def format_report(summary: Mapping[str, Any]) -> str:
     results = summary["checkpoints"]
     horizons = sorted({h for r in results for h in r["horizons"]})
     lines = [f"{summary['windows']:,} windows of {summary['trajectories']:,} trajectories "
-             f"({summary.get('split', 'all')}) of {summary.get('data', 'the corpus')}, history {summary['history']}, horizon {summary['horizon']}, stride "
+             f"({summary.get('split', 'all')}) of {summary.get('data', 'the corpus')}, "
+             f"history {summary['history']}, horizon {summary['horizon']}, stride "
              f"{summary['stride']}, on {summary['device']}"]
     for r in results:
         if r.get("data_match") is False:
@@ -338,7 +339,8 @@ def format_report(summary: Mapping[str, Any]) -> str:
     rows = [{"checkpoint": r["name"], "metric": _label(f),
              **{f"h={h}": r["overall"].get(f"{f}_{h}", "") for h in horizons}}
             for r in results for f in _families(r)]
-    lines += ["", f"by horizon (steps of {DT:g} s)", format_table(rows, ["checkpoint", "metric", *(f"h={h}" for h in horizons)])]
+    lines += ["", f"by horizon (steps of {DT:g} s)",
+              format_table(rows, ["checkpoint", "metric", *(f"h={h}" for h in horizons)])]
 
     bins = [_bin_name(b["low"], b["high"]) for b in results[0]["speed_bins"]]
     rows = [{"checkpoint": "", "metric": "windows", **{n: b["count"] for n, b in zip(bins, results[0]["speed_bins"])}}]

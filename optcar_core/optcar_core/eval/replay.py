@@ -217,8 +217,9 @@ def _group(per: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, Any]:
     return {"count": count, **{k: (float(v[mask].mean()) if count else math.nan) for k, v in per.items()}}
 
 
-def evaluate_predictions(segments: Sequence[Any], predictors: Sequence[Predictor], config: ReplayConfig = ReplayConfig(),
-                         *, show_progress: bool = False) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+def evaluate_predictions(segments: Sequence[Any], predictors: Sequence[Predictor],
+                         config: ReplayConfig = ReplayConfig(), *,
+                         show_progress: bool = False) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """Open-loop errors of each predictor on the same instants (module docstring).
 
     Returns ``(summary, predictions)``: the summary has the instant selection and ``checkpoints`` (one
@@ -536,7 +537,8 @@ def format_markdown(summary: dict[str, Any]) -> str:
     names = [_bin_name(b["low"], b["high"]) for b in bins]
     lines += [f"## By speed of the current state (h={last})", ""]
     rows = [{"model": "", "metric": "instants", **{n: b["count"] for n, b in zip(names, bins)}}]
-    rows += [{"model": r["name"], "metric": f"{f}_{last}", **{n: b[f"{f}_{last}"] for n, b in zip(names, r["speed_bins"])}}
+    rows += [{"model": r["name"], "metric": f"{f}_{last}",
+              **{n: b[f"{f}_{last}"] for n, b in zip(names, r["speed_bins"])}}
              for r in results for f in ("ade_pos", "ade_yaw")]
     lines += [markdown_table(rows, ["model", "metric", *names]), ""]
     blocks = list(results[0]["labels"][_TIME_LABEL])

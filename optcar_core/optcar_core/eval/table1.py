@@ -211,7 +211,8 @@ def table_markdown(rows: Sequence[Mapping[str, Any]], *, title: str = "") -> str
     terrains = [t for t in TERRAINS if any(k[1] == t for k in means)]
     head = "| terrain | method | " + " | ".join(f"TTE {v:g} | VTE {v:g}" for v in speeds) + " | paper: " + \
         " | ".join(f"TTE {v:g} | VTE {v:g}" for v in speeds) + " |"
-    lines = [title, "", head, "|" + "---|" * (2 + 4 * len(speeds))] if title else [head, "|" + "---|" * (2 + 4 * len(speeds))]
+    rule = "|" + "---|" * (2 + 4 * len(speeds))
+    lines = [title, "", head, rule] if title else [head, rule]
     for t in terrains:
         present = [m for m in METHODS if any(k[0] == m and k[1] == t for k in means)]
         best = {(v, i): min(means[(m, t, v)][i] for m in present if (m, t, v) in means) for v in speeds for i in (0, 1)

@@ -66,7 +66,8 @@ def drive(name: str, step: Callable[[np.ndarray, np.ndarray], np.ndarray], x0: n
     return DemoRun(name, np.arange(n) * DT, np.array(states), np.array(commands), np.array(cross))
 
 
-def run_demo(*, terrain: str, v_ref: float, seconds: float, amplitude: float | None = None) -> tuple[Path, list[DemoRun]]:
+def run_demo(*, terrain: str, v_ref: float, seconds: float,
+             amplitude: float | None = None) -> tuple[Path, list[DemoRun]]:
     world = plant.TerrainPlant(terrain=terrain, dt=DT)
     if amplitude is None:
         amplitude = figure8_amplitude(world.terrain.name)

@@ -237,8 +237,8 @@ class SysfsNeutral:
     def __init__(self, config: SysfsPwmConfig = SysfsPwmConfig()):
         self.config = config
         chip_dir = Path(config.root) / f"pwmchip{config.chip}"
-        self._files = {chip_dir / f"pwm{c}" / "duty_cycle": _to_ns(p.neutral_us, config.period_ns)
-                       for c, p in ((config.esc_channel, config.esc_pulses), (config.servo_channel, config.servo_pulses))}
+        channels = ((config.esc_channel, config.esc_pulses), (config.servo_channel, config.servo_pulses))
+        self._files = {chip_dir / f"pwm{c}" / "duty_cycle": _to_ns(p.neutral_us, config.period_ns) for c, p in channels}
         for path in self._files:
             if not os.access(path, os.W_OK):
                 raise HardwareError(f"failsafe: {path} is missing or not writable (is the channel exported and "

@@ -445,7 +445,8 @@ class KinodynamicModel(nn.Module):
             for kind, value in (("mean", mean), ("std", std)):
                 value = torch.as_tensor(value)
                 if value.shape != (width,):
-                    raise ValueError(f"normalisation {name}.{kind} must have shape ({width},), got {tuple(value.shape)}")
+                    raise ValueError(f"normalisation {name}.{kind} must have shape ({width},), "
+                                     f"got {tuple(value.shape)}")
                 if kind == "std" and not bool((value > 0).all()):
                     raise ValueError(f"normalisation {name}.std must be positive")
                 getattr(self, f"norm_{name}_{kind}").copy_(value)
@@ -576,7 +577,8 @@ class IKD(KinodynamicModel):
 
 
 def to_world(prediction: Prediction, current_state: Tensor) -> tuple[Tensor, Tensor]:
-    """World-frame ``(positions (B, N, 3), quaternions (B, N, 4))`` of a prediction made at ``current_state (B, 13)``."""
+    """World-frame ``(positions (B, N, 3), quaternions (B, N, 4))`` of a prediction made at
+    ``current_state (B, 13)``."""
     return compose(prediction.positions, prediction.quaternions,
                    current_state[..., None, POS], quat_normalize(current_state[..., None, QUAT]))
 

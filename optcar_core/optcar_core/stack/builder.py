@@ -118,8 +118,8 @@ class ControllerSpec:
                 fail(name, "must be true or false")
         if self.kernel is not None and not isinstance(self.kernel, bool):
             fail("kernel", "must be None, true or false")
-        if self.sample_chunk is not None and (isinstance(self.sample_chunk, bool) or not isinstance(self.sample_chunk, int)
-                                              or self.sample_chunk < 0):
+        if self.sample_chunk is not None and (isinstance(self.sample_chunk, bool)
+                                              or not isinstance(self.sample_chunk, int) or self.sample_chunk < 0):
             fail("sample_chunk", "must be None or an integer >= 0")
         if self.attention not in ATTENTION:
             fail("attention", f"must be one of {', '.join(ATTENTION)}")

@@ -549,10 +549,12 @@ def format_result(result: CalibrationResult, actuation: ActuationConfig) -> str:
                          f"RMS {fit.rms:.3f} m/s over {fit.levels} levels")
     if result.servo is not None:
         f = result.servo
-        lines.append(f"servo steer_max = {f.steer_max:.4f} rad (assumed {servo.steer_max:g}; left {f.steer_max_left:.4f},"
-                     f" right {f.steer_max_right:.4f}), neutral_us = {f.neutral_us:.1f} (trim {f.trim_us:+.1f} us, "
+        lines.append(f"servo steer_max = {f.steer_max:.4f} rad (assumed {servo.steer_max:g}; "
+                     f"left {f.steer_max_left:.4f}, right {f.steer_max_right:.4f}), "
+                     f"neutral_us = {f.neutral_us:.1f} (trim {f.trim_us:+.1f} us, "
                      f"u0 = {f.u0:+.4f}), R^2 = {f.r2:.4f}, RMS {f.rms:.4f} rad over {f.levels} levels"
-                     + ("; reversed (the angle falls with the pulse width): servo.reversed: true" if f.reversed else ""))
+                     + ("; reversed (the angle falls with the pulse width): servo.reversed: true"
+                        if f.reversed else ""))
     if not lines:
         lines.append("no fit")
     lines += [f"warning: {w}" for w in result.warnings]

@@ -88,8 +88,10 @@ class ReferenceConfig:
     """Where the reference comes from: the figure-8 (``Path.figure8``, moved to ``origin`` and turned by
     ``yaw``), a CSV or YAML file (``reference_file``), or a path topic."""
 
-    kind: str = "figure8"             # "figure8", "file" (``file``), or "topic" (points arrive through set_reference_points)
-    amplitude: float = ROAD_AMPLITUDE  # figure-8 A (m); defaults.figure8_amplitude(terrain) gives the paper's per terrain
+    # "figure8", "file" (``file``), or "topic" (points arrive through set_reference_points)
+    kind: str = "figure8"
+    # figure-8 A (m); defaults.figure8_amplitude(terrain) gives the paper's per terrain
+    amplitude: float = ROAD_AMPLITUDE
     width: float = FIGURE8_WIDTH      # figure-8 width factor w
     samples: int = DEFAULT_SAMPLES    # figure-8 vertices
     theta_start: float = 0.0          # figure-8 theta at s = 0
@@ -413,7 +415,8 @@ class ControllerRuntime:
         n_plan = result.nominal_trajectory.numel()
         action, plan = host[:ACTION_DIM], host[ACTION_DIM:ACTION_DIM + n_plan].reshape(-1, STATE_DIM)
         if not (np.all(np.isfinite(action)) and np.all(np.isfinite(plan))):
-            raise FloatingPointError(f"MPPI gave a non-finite {'action' if not np.all(np.isfinite(action)) else 'plan'}")
+            bad = "action" if not np.all(np.isfinite(action)) else "plan"
+            raise FloatingPointError(f"MPPI gave a non-finite {bad}")
         rollouts = costs = None
         if want_rollouts and self._marker_index is not None and result.samples is not None:
             shown = torch.cat([result.samples.trajectories[self._marker_index].reshape(len(self._marker_index), -1),

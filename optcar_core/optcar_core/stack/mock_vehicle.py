@@ -56,7 +56,8 @@ class MockVehicleConfig:
     odom_rate_hz: float = 50.0    # odometry samples per second; dt * odom_rate_hz must be an integer
     latency: float = 0.0          # s, odometry delivered this late; a multiple of 1 / odom_rate_hz
     noise: bool = False           # corrupt the odometry with white noise of noise_std (plant.OdometryNoise)
-    noise_std: tuple[float, float, float, float] = (0.01, 0.005, 0.05, 0.02)  # position m, orientation rad, linear m/s, angular rad/s
+    # position m, orientation rad, linear m/s, angular rad/s
+    noise_std: tuple[float, float, float, float] = (0.01, 0.005, 0.05, 0.02)
     seed: int = 0                 # of the odometry noise
     amplitude: float | None = None  # figure-8 A for the start pose; None: 8.3 on road, 15 elsewhere
     actuation: ActuationConfig = field(default_factory=ActuationConfig)  # the maps the pulses are inverted with
@@ -72,7 +73,8 @@ class MockVehicleConfig:
                 fail(name, "must be a preset name or a YAML path")
         for name in ("dt", "odom_rate_hz"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
+            if (isinstance(value, bool) or not isinstance(value, (int, float))
+                    or not (math.isfinite(value) and value > 0)):
                 fail(name, "must be a positive number")
         ratio = self.dt * self.odom_rate_hz
         if round(ratio) < 1 or abs(ratio - round(ratio)) > _GRID_TOL:

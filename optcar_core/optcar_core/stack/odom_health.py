@@ -35,7 +35,8 @@ class OdomHealthConfig:
     def __post_init__(self) -> None:
         for name in ("min_rate", "max_latency"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value >= 0):
+            if (isinstance(value, bool) or not isinstance(value, (int, float))
+                    or not (math.isfinite(value) and value >= 0)):
                 raise ValueError(f"OdomHealthConfig.{name} must be a number >= 0 (0: off), got {value!r}")
         if isinstance(self.window, bool) or not isinstance(self.window, (int, float)) or not (
                 math.isfinite(self.window) and self.window > 0):

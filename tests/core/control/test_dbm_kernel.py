@@ -54,7 +54,8 @@ for name, x0, actions, steps in (("forward", [1.0, -2.0, 0.7, 3.0, 0.2, 0.5, 3.4
 # no wheel-speed estimate: v_w = v_long (dbm.from_state13's default)
 x0 = torch.tensor([1.0, -2.0, 0.7, 3.0, 0.2, 0.5, 3.0])
 exact = DBMDynamics(params, kernel=False, dtype=torch.float64)._states(x0.double(), drive.double(), None)
-errors["no v_w"] = [float((dbm_kernel.rollout(dbm.to_state13(x0), None, drive, None, params, 0.02).double() - exact).abs().max()),
+fused = dbm_kernel.rollout(dbm.to_state13(x0), None, drive, None, params, 0.02)
+errors["no v_w"] = [float((fused.double() - exact).abs().max()),
                     float((DBMDynamics(params, kernel=False)._states(x0, drive, None).double() - exact).abs().max())]
 # the glue: DBMDynamics(kernel=True) from a 13-D state, a history's wheel-speed estimate and pending actions
 from optcar_core.control.dynamics import History
@@ -68,7 +69,8 @@ from optcar_core.state import from_planar
 for m in (1, 250, 300):
     states = from_planar(*(torch.randn(m, generator=g) for _ in range(6)))
     commands = torch.stack([-4.0 + 14.0 * torch.rand(m, generator=g), torch.randn(m, generator=g)], -1)
-    exact = DBMDynamics(params, kernel=False, dtype=torch.float64).wheel_speed(History(states.double(), commands.double()))
+    exact = DBMDynamics(params, kernel=False, dtype=torch.float64).wheel_speed(
+        History(states.double(), commands.double()))
     got = DBMDynamics(params, kernel=True).wheel_speed(History(states, commands))
     torch32 = DBMDynamics(params, kernel=False).wheel_speed(History(states, commands))
     errors[f"wheel speed M={m}"] = [abs(float(got) - float(exact)), abs(float(torch32) - float(exact))]
@@ -80,7 +82,8 @@ print(json.dumps({"interpreted": dbm_kernel.INTERPRETED,
 def test_kernel_matches_the_torch_rollout_under_the_interpreter():
     pytest.importorskip("triton")
     core = Path(dbm_kernel.__file__).resolve().parents[2]
-    env = dict(os.environ, TRITON_INTERPRET="1", PYTHONPATH=os.pathsep.join([str(core), os.environ.get("PYTHONPATH", "")]))
+    env = dict(os.environ, TRITON_INTERPRET="1",
+               PYTHONPATH=os.pathsep.join([str(core), os.environ.get("PYTHONPATH", "")]))
     done = subprocess.run([sys.executable, "-c", INTERPRETED], env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     report = json.loads(done.stdout.strip().splitlines()[-1])
@@ -127,10 +130,12 @@ def test_graph_captured_mppi_with_the_kernel_acts_like_the_torch_path():
     """Same seed, same samples: the captured step with the fused rollout picks the torch path's action."""
     path = RefPath.figure8(amplitude=8.3)
     start = path.start_pose()
-    state = from_planar(*(torch.tensor(v, dtype=torch.float32) for v in (start.x, start.y, start.yaw, 3.0, 0.0, 0.0))).cuda()
+    state = from_planar(*(torch.tensor(v, dtype=torch.float32)
+                          for v in (start.x, start.y, start.yaw, 3.0, 0.0, 0.0))).cuda()
     actions = []
     for kernel, graph in ((False, False), (True, True)):
         cost = TrackingCost(path, TrackingCostConfig(v_ref=4.0), device="cuda")
-        mppi = MPPI(MPPIConfig(cuda_graph=graph), DBMDynamics(PARAMS, device="cuda", kernel=kernel), cost, device="cuda")
+        mppi = MPPI(MPPIConfig(cuda_graph=graph), DBMDynamics(PARAMS, device="cuda", kernel=kernel), cost,
+                    device="cuda")
         actions.append(torch.stack([mppi.step(state).action.clone() for _ in range(5)]).cpu().numpy())
     assert_allclose(actions[1], actions[0], atol=1e-4)

@@ -125,7 +125,8 @@ def moving_model(arch="optcar", seed=0):
     torch.manual_seed(seed)
     model = build_model(FKDConfig(arch=arch, **SMALL))
     stats = Normalisation.identity()._asdict()
-    stats["increment"] = Stats(torch.tensor([0.05, 0.0, 0.0, 0.0, 0.0, 0.01, 0.0]), torch.tensor([0.02, 0.02, 0.005, 0.005, 0.005, 0.005, 0.005]))
+    stats["increment"] = Stats(torch.tensor([0.05, 0.0, 0.0, 0.0, 0.0, 0.01, 0.0]),
+                               torch.tensor([0.02, 0.02, 0.005, 0.005, 0.005, 0.005, 0.005]))
     model.set_normalisation(Normalisation(**stats))
     with torch.no_grad():
         model.head.weight.mul_(20.0)  # the GPT init is tiny; make the outputs depend on the inputs

@@ -150,7 +150,8 @@ def test_segment_shorter_than_t_is_kept_padded(tmp_path):
     (report,) = summary["reports"]
     assert [k["steps"] for k in report["kept"]] == [350]
     assert [d["reason"] for d in report["dropped"]] == ["no_command"]
-    assert (summary["trajectories"], summary["steps"], summary["windows"], summary["stored_windows"]) == (1, 500, 50, 50)
+    assert (summary["trajectories"], summary["steps"], summary["windows"],
+            summary["stored_windows"]) == (1, 500, 50, 50)
     corpus = open_corpus(tmp_path / "corpus")
     assert_array_equal(corpus.lengths(), [350])
     index = WindowIndex(corpus, history=250, horizon=50)

@@ -126,7 +126,8 @@ def test_targets_are_frame_free():
 
     rng = np.random.default_rng(3)
     states = torch.from_numpy(driving(rng, 4, N + 1)).double()
-    rot = g.quat_from_axis_angle(torch.tensor([0.3, -0.2, 1.0], dtype=torch.float64), torch.tensor(2.1, dtype=torch.float64))
+    rot = g.quat_from_axis_angle(torch.tensor([0.3, -0.2, 1.0], dtype=torch.float64),
+                                 torch.tensor(2.1, dtype=torch.float64))
     moved = states.clone()
     moved[..., S.POS] = g.quat_rotate(rot, states[..., S.POS]) + torch.tensor([5.0, -3.0, 1.0], dtype=torch.float64)
     moved[..., S.QUAT] = g.quat_mul(rot, states[..., S.QUAT])
@@ -189,7 +190,8 @@ def test_batches_deterministic_for_a_seed(small):
     assert epoch_pairs(a) != epoch_pairs(b)
     b.set_epoch(1)
     assert epoch_pairs(a) == epoch_pairs(b)
-    assert epoch_pairs(WindowSampler(c, idx, batch_size=32, seed=6)) != epoch_pairs(WindowSampler(c, idx, batch_size=32, seed=5))
+    assert (epoch_pairs(WindowSampler(c, idx, batch_size=32, seed=6))
+            != epoch_pairs(WindowSampler(c, idx, batch_size=32, seed=5)))
     ordered = WindowSampler(c, idx, batch_size=32, shuffle=False)
     assert_array_equal(ordered.epoch_indices().numpy(), np.arange(120))
 

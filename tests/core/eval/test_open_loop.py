@@ -193,7 +193,8 @@ def test_cli_json_text_and_plot(corpus_path, checkpoints, tmp_path, capsys):
     assert summary["plot"] == str(plot) and plot.stat().st_size > 5000
     assert cli.main(argv) == 0
     text = capsys.readouterr().out
-    for needle in ("a_optcar", "b_anycar", "ade_pos [m]", "fde_yaw_5 [rad]", "h=10", "0-3 m/s", ">=3 m/s", "grass", "another corpus"):
+    for needle in ("a_optcar", "b_anycar", "ade_pos [m]", "fde_yaw_5 [rad]", "h=10", "0-3 m/s", ">=3 m/s", "grass",
+                   "another corpus"):
         assert needle in text
 
 

@@ -117,7 +117,8 @@ def test_true_dbm_reproduces_the_recorded_drive(drive):
     for key in ("ade_pos_10", "ade_pos_50", "fde_pos_50", "ade_yaw_50", "fde_yaw_50"):
         assert_allclose(r["overall"][key], 0.0, atol=1e-7, err_msg=key)
     assert_allclose(preds["dbm"], preds["_true"], atol=1e-6)
-    # Time blocks of 5 s from t0 = 100 s: instants at 105.0 .. 109.8 s -> "5-10 s" (25), 110.0 .. 110.8 -> "10-15 s" (5).
+    # Time blocks of 5 s from t0 = 100 s: instants at 105.0 .. 109.8 s -> "5-10 s" (25),
+    # 110.0 .. 110.8 -> "10-15 s" (5).
     blocks = r["labels"]["time"]
     assert {k: v["count"] for k, v in blocks.items()} == {"5-10 s": 25, "10-15 s": 5}
     # Speed about 3 m/s throughout: every instant in the 2-4 m/s bin.

@@ -337,7 +337,8 @@ def test_compute_normalisation_matches_the_feature_statistics():
     stats = fkd.compute_normalisation(hs, ha, cs, fa, dp, dq)
     features = fkd.pose_features(hs, cs).reshape(-1, 15).double()
     assert_allclose(stats.history_state.mean.numpy(), features.mean(0).numpy(), atol=1e-6)
-    assert_allclose(stats.history_action.std.numpy(), ha.reshape(-1, 2).double().std(0, correction=0).numpy(), rtol=1e-5)
+    assert_allclose(stats.history_action.std.numpy(), ha.reshape(-1, 2).double().std(0, correction=0).numpy(),
+                    rtol=1e-5)
     # Increments in the head's space [dp, dq_xyz, dq_w - 1] with dq_w >= 0.
     target = fkd.increment_targets(dp, dq)
     assert (target[..., 6] <= 0).all() and (target[..., 6] > -0.01).all()

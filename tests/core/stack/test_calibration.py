@@ -77,7 +77,8 @@ def test_pulses_at_follows_the_holds_and_is_neutral_outside_the_plan():
     plan = calibration_plan(SMALL, NOMINAL)
     neutral = Pulses(1500.0, 1500.0)
     expected = {-5.0: neutral, 0.0: neutral, 0.999: neutral, 1.0: (1600.0, 1500.0), 2.999: (1600.0, 1500.0),
-                3.0: neutral, 10.5: (1575.0, 1100.0), 17.0: (1575.0, 1900.0), 18.5: neutral, 19.0: neutral, 1e6: neutral}
+                3.0: neutral, 10.5: (1575.0, 1100.0), 17.0: (1575.0, 1900.0), 18.5: neutral, 19.0: neutral,
+                1e6: neutral}
     assert {t: pulses_at(plan, t) for t in expected} == expected
     assert [hold_index(plan, t) for t in (-0.1, 0.0, 1.0, 18.99, 19.0)] == [-1, 0, 1, 12, -1]
     assert steady_window(plan[1], 0.5) == (2.0, 3.0)
@@ -122,9 +123,9 @@ def test_config_loads_from_a_yaml_mapping():
 
 def synthetic_samples(plan, config, *, v_full=7.0, e0=0.05, servo_neutral=1520.0, left=0.38, right=0.38,
                       rate=50.0, servo_speed=1.0):
-    """Ideal steady responses: v = v_full (e - e0) on the ESC holds (0 inside the deadband |e| < e0); on the servo holds a servo that is
-    linear on each side of ``servo_neutral``, reaching -left at 1100 us and +right at 1900 us, seen
-    through a kinematic bicycle: yaw_rate = v tan(delta) / L."""
+    """Ideal steady responses: v = v_full (e - e0) on the ESC holds (0 inside the deadband |e| < e0);
+    on the servo holds a servo that is linear on each side of ``servo_neutral``, reaching -left at
+    1100 us and +right at 1900 us, seen through a kinematic bicycle: yaw_rate = v tan(delta) / L."""
     samples = []
     for t in np.arange(0.0, plan_duration(plan), 1.0 / rate):
         h = plan[hold_index(plan, t)]
