@@ -10,17 +10,24 @@ parameters broadcast against a batch without host round trips.
 from __future__ import annotations
 
 from types import ModuleType
-from typing import Any
+from typing import Any, TypedDict, TypeGuard
 
 import numpy as np
 import torch
 
-__all__ = ["Array", "namespace", "like", "is_torch", "as_floating", "clip"]
+__all__ = ["Array", "TensorOptions", "namespace", "like", "is_torch", "as_floating", "clip"]
 
 Array = Any  # np.ndarray | torch.Tensor
 
 
-def is_torch(x: object) -> bool:
+class TensorOptions(TypedDict):
+    """The ``device`` and ``dtype`` keywords of torch's factory functions, passed on as ``**options``."""
+
+    device: torch.device
+    dtype: torch.dtype
+
+
+def is_torch(x: object) -> TypeGuard[torch.Tensor]:
     return isinstance(x, torch.Tensor)
 
 
@@ -49,7 +56,7 @@ def as_floating(x: object) -> Array:
     return x if np.issubdtype(x.dtype, np.floating) else x.astype(np.float64)
 
 
-def clip(x: Array, lo: object, hi: object) -> Array:
+def clip(x: Array, lo: float | Array | None, hi: float | Array | None) -> Array:
     """``clip`` whose bounds may each be a float, an array or ``None`` (torch's own takes two numbers
     or two tensors, not one of each)."""
     if isinstance(x, torch.Tensor):

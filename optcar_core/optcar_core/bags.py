@@ -90,7 +90,7 @@ class BagError(ValueError):
 class TopicInfo(NamedTuple):
     name: str
     msgtype: str
-    count: int
+    count: int  # type: ignore[assignment]  # a field named like tuple.count
 
 
 @functools.lru_cache(maxsize=1)
@@ -429,9 +429,9 @@ def _count_reordered(bag: Bag, topic: str, stamps: np.ndarray) -> None:
 def read_odometry(bag: Bag, topic: str = "/odom") -> OdomArrays:
     """Every ``nav_msgs/Odometry`` of ``topic`` as arrays (``BagError`` if missing, empty or mistyped)."""
     n = bag.info(topic, msgtype="nav_msgs/msg/Odometry").count
-    stamps = np.empty(n)
-    states = np.empty((n, STATE_DIM))
-    log_ns = np.empty(n, dtype=np.int64)
+    stamps: np.ndarray = np.empty(n)
+    states: np.ndarray = np.empty((n, STATE_DIM))
+    log_ns: np.ndarray = np.empty(n, dtype=np.int64)
     frames, children = [], []
     i = 0
     for t_ns, m in bag.messages(topic, msgtype="nav_msgs/msg/Odometry"):

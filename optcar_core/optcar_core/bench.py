@@ -186,7 +186,7 @@ def bench_train(*, arch: str, batch: int, steps: int, device: str, data: str | N
 
     def timed(batches) -> float:
         warm = 3 if not compile_model else 5
-        start = None
+        start: float | None = None
         for k, w in enumerate(batches):
             if k == warm:
                 sync()
@@ -195,10 +195,11 @@ def bench_train(*, arch: str, batch: int, steps: int, device: str, data: str | N
             if k == warm + steps - 1:
                 break
         sync()
+        assert start is not None  # batches held more than the warm-up
         return steps * batch / (time.perf_counter() - start)
 
     synthetic = _synthetic_windows(batch, cfg.model.history, cfg.model.horizon, dev)
-    result: dict[str, object] = {"benchmark": "train", "arch": arch, "batch": batch, "steps": steps,
+    result: dict[str, Any] = {"benchmark": "train", "arch": arch, "batch": batch, "steps": steps,
                                  "device": str(dev), "compile": compile_mode if compile_model else False,
                                  "bf16": bf16 and dev.type == "cuda",
                                  "parameters": parameter_count(model), "hardware": hardware()}
@@ -209,6 +210,7 @@ def bench_train(*, arch: str, batch: int, steps: int, device: str, data: str | N
         corpus = open_corpus(data)
         index = WindowIndex(corpus, history=cfg.model.history, horizon=cfg.model.horizon)
         resident = ResidentCorpus.fits(corpus, dev) if dev.type == "cuda" else False
+        sampler: WindowSampler
         if resident:
             sampler = ResidentWindowSampler(ResidentCorpus(corpus, dev), index, batch_size=batch, drop_last=True)
         else:
@@ -342,7 +344,7 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     (``ControllerSpec.compile_cost``), which the runtime leaves eager.
     """
     from .control.cost import TrackingCostConfig
-    from .control.dynamics import DBMDynamics, FKDDynamics, History
+    from .control.dynamics import DBMDynamics, Dynamics, FKDDynamics, History
     from .control.mppi import MPPIConfig
     from .models.fkd import FKDConfig, build_model
     from .reference import ROAD_AMPLITUDE, Path
@@ -377,11 +379,14 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
                           cost=TrackingCostConfig(v_ref=4.0))
     controller = build_controller(spec, path, network=net)
     dynamics = controller.dynamics
+    forward_model: Dynamics
     if model == "dbm":
+        assert controller.dbm is not None  # a DBM controller has its parameters
         forward_model = DBMDynamics(controller.dbm, device=dev, dtype=dtype, kernel=kernel)
         m = controller.history
     else:
         net = controller.network
+        assert net is not None  # a model controller has its network
         # the eager fp32 forward in one pass, for the ratio
         forward_model = FKDDynamics(net, device=dev, dtype=dtype, sample_chunk=0)
         m = net.config.history
@@ -394,7 +399,7 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     setup_s = time.perf_counter() - began
     print(f"bench mppi: {model} ready in {setup_s:.1f} s", file=sys.stderr, flush=True)
 
-    context = forward_model.prepare(history, state)
+    context: Any = forward_model.prepare(history, state)  # the model's own context kind (Dynamics.prepare)
     actions = torch.zeros((samples, horizon, 2), dtype=dtype, device=dev) + torch.tensor([3.0, 0.05], dtype=dtype,
                                                                                            device=dev)
     # The yardsticks: the eager fp32 rollout forward, that forward replayed from a CUDA graph, and the
@@ -415,6 +420,7 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
                 forward_model.rollout(state, actions, context)
             yardsticks["graph"] = graph.replay
         if model != "dbm":
+            assert net is not None  # as above
             bare = _bare_transformer(net.config, dev, dtype)
             tokens = torch.randn(samples, horizon, net.config.d_model, device=dev, dtype=dtype)
             yardsticks["bare"] = lambda: bare(tokens)
@@ -462,11 +468,11 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
 
 
 def bench_mppi_scaling(*, models: list[str], device: str, samples: list[int], horizons: list[int],
-                       base_samples: int, base_horizon: int, steps: int, **options: bool) -> list[dict[str, object]]:
+                       base_samples: int, base_horizon: int, steps: int, **options: Any) -> list[dict[str, Any]]:
     """MPPI step latency over a samples sweep (at ``base_horizon``) and a horizon sweep (at ``base_samples``)."""
     grid = [(m, k, base_horizon, "samples") for m in models for k in samples] + \
            [(m, base_samples, n, "horizon") for m in models for n in horizons]
-    rows = []
+    rows: list[dict[str, Any]] = []
     for model, k, n, sweep in progress(grid, desc="mppi scaling", unit="config"):
         r = bench_mppi(model=model, device=device, samples=k, horizon=n, steps=steps, warmup=3, **options)
         rows.append({"model": model, "sweep": sweep, "samples": k, "horizon": n, "p50_ms": r["p50_ms"],
@@ -474,7 +480,7 @@ def bench_mppi_scaling(*, models: list[str], device: str, samples: list[int], ho
     return rows
 
 
-def plot_mppi_scaling(rows: list[dict[str, object]], path: str, *, title: str) -> None:
+def plot_mppi_scaling(rows: list[dict[str, Any]], path: str, *, title: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")

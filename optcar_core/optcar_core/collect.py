@@ -72,6 +72,7 @@ import enum
 import json
 import math
 import time
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path as FilePath
 from typing import Any, NamedTuple
@@ -408,7 +409,8 @@ def _figure8(ctx: _Context, pose: Pose2D, speed: float) -> _Plan:
 
 
 def _random_path(ctx: _Context, pose: Pose2D, speed: float) -> _Plan:
-    base = random_closed_path(ctx.rng, radius=tuple(ctx.config.path_radius))
+    radius = typing.cast("tuple[float, float]", tuple(ctx.config.path_radius))  # (lo, hi), checked by the config
+    base = random_closed_path(ctx.rng, radius=radius)
     return _closed_path(ctx, Maneuver.RANDOM_PATH, base, pose, speed)
 
 
@@ -593,7 +595,7 @@ def plot_drive(run: CollectRun, out: str | FilePath, *, title: str = "") -> None
     t = (run.stamps_ns - run.stamps_ns[0]) / _NS
     speed = np.hypot(run.planar[:, 3], run.planar[:, 4])
     fig, (ax, av) = plt.subplots(1, 2, figsize=(15, 6), gridspec_kw={"width_ratios": [1, 1.4]})
-    colours = plt.get_cmap("tab10").colors
+    colours = plt.get_cmap("tab10").colors  # type: ignore[attr-defined]  # tab10 is a ListedColormap
     for j, m in enumerate(MANEUVERS):
         mask = run.maneuver == j
         if not mask.any():

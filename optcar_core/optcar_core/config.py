@@ -9,17 +9,21 @@ fails loudly at load time instead of silently using a default.
 from __future__ import annotations
 
 import dataclasses
+import os
 import types
 import typing
 from pathlib import Path
-from typing import Any, Mapping, TypeVar
+from typing import TYPE_CHECKING, Any, Mapping, TypeVar
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
 
 import yaml
 
 __all__ = ["ConfigError", "record_from_mapping", "load_record", "read_yaml", "save_record", "record_to_mapping",
            "preset_names", "load_preset"]
 
-T = TypeVar("T")
+T = TypeVar("T", bound="DataclassInstance")
 
 
 class ConfigError(ValueError):
@@ -46,7 +50,7 @@ def _convert(value: Any, annotation: Any, where: str) -> Any:
     if dataclasses.is_dataclass(annotation):
         if not isinstance(value, Mapping):
             raise ConfigError(f"{where}: expected a mapping, got {type(value).__name__}")
-        return record_from_mapping(annotation, value, source=where)
+        return record_from_mapping(typing.cast("type[DataclassInstance]", annotation), value, source=where)
     if origin in (tuple, list):
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where}: expected a list, got {value!r}")
@@ -101,7 +105,7 @@ def record_from_mapping(cls: type[T], data: Mapping[str, Any], *, source: str = 
         raise ConfigError(f"{source}: {exc}") from exc
 
 
-def read_yaml(path: str | Path, what: str) -> Any:
+def read_yaml(path: str | os.PathLike[str], what: str) -> Any:
     """The YAML document at ``path`` (``{}`` for an empty file); errors name the file and ``what`` it holds."""
     path = Path(path)
     try:

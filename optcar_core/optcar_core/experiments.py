@@ -382,12 +382,12 @@ def ship(work: str | Path, scale: Scale, *, into: str | Path | None = None) -> d
         from .eval.table1 import deployed_sysid
 
         for terrain in FT_TERRAINS:  # what a team deploys: the fit, or the prior where the fit was worse
-            f = deployed_sysid(sysid, terrain)
-            if f.is_file():
-                shutil.copyfile(f, into / "sysid" / f"{terrain}.yaml")
+            deployed = deployed_sysid(sysid, terrain)
+            if deployed.is_file():
+                shutil.copyfile(deployed, into / "sysid" / f"{terrain}.yaml")
                 done[f"sysid/{terrain}.yaml"] = {"file": str(into / "sysid" / f"{terrain}.yaml"),
-                                                 "sha256": shipped.sha256(f), "bytes": f.stat().st_size,
-                                                 "from": f.name}
+                                                 "sha256": shipped.sha256(deployed),
+                                                 "bytes": deployed.stat().st_size, "from": deployed.name}
     return {"command": "experiments ship", "scale": scale.name, "into": str(into), "shipped": done}
 
 
@@ -494,7 +494,8 @@ def context(scale: Scale, *, model: str | Path, out: str | Path, device: str = "
     if bar is not None:
         bar.close()
     proj = ctx.project(data)
-    np.savez_compressed(out / "contexts.npz", **data, pca=proj["pca"], lda=proj["lda"])
+    # the arrays by name (none named allow_pickle)
+    np.savez_compressed(out / "contexts.npz", **data, pca=proj["pca"], lda=proj["lda"])  # type: ignore[arg-type]
     ctx.plot_projections(data, proj, out / "context_projections.png",
                          title=f"context c_t of {Path(str(model)).name} (scale {scale.name}): LDA terrain accuracy "
                                f"{proj['terrain_accuracy']:.2f}, chance {proj['chance']:.2f}")

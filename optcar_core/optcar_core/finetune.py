@@ -318,6 +318,7 @@ def _training_corpus(corpora: list[Corpus], out: Path, *, resume: bool) -> tuple
         except CorpusError:
             existing = None
         if have == want:
+            assert existing is not None  # have is set only once it opened
             return existing, True
     if _world() > 1 and int(os.environ.get("RANK", 0)) != 0:
         # under torchrun rank 0 writes the concatenation; the others wait for it to appear, complete
@@ -417,7 +418,8 @@ def finetune(*, init: str | os.PathLike, data: str | os.PathLike | Sequence[str 
     sources = []
     for d, c, k in zip(dirs, corpora, kinds):
         windows = len(WindowIndex(c, history=cfg.model.history, horizon=cfg.model.horizon, stride=cfg.stride))
-        entry = {"path": str(d), "kind": "+".join(sorted(k)), "trajectories": c.n_trajectories, "windows": windows,
+        entry: dict[str, Any] = {"path": str(d), "kind": "+".join(sorted(k)), "trajectories": c.n_trajectories,
+                                 "windows": windows,
                  "manifest_hash": c.manifest_hash}
         if set(k) == {"real"}:
             entry["real_minutes"] = _real_seconds(c) / 60.0

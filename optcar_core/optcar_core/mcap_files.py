@@ -107,7 +107,8 @@ class Damage:
             lost = ", ".join(f"{n} {topic}" for topic, n in sorted(self.messages.items())) or "no message"
             lost += " messages" if self.messages else ""
         if self.kind == "chunk":
-            span = f", log time {s(self.start_ns)} .. {s(self.end_ns)}" if self.start_ns is not None else ""
+            span = (f", log time {s(self.start_ns)} .. {s(self.end_ns)}"  # type: ignore[arg-type]  # set together
+                    if self.start_ns is not None else "")
             return (f"bag file {self.file}: chunk {self.chunk} (at byte {self.offset}{span}) is damaged "
                     f"({self.detail}); lost {lost}")
         if self.kind == "truncated":
@@ -224,7 +225,7 @@ class _Walk:
 
     def _parse_chunk(self, data: bytes) -> list[tuple]:
         """The chunk's schema, channel and message records, all parsed before any is used."""
-        out = []
+        out: list[tuple] = []
         for op, body, end in _records(data):
             if op == _OP_MESSAGE:
                 if end - body < 22:
@@ -422,6 +423,7 @@ def _writer_class():
 
         def open(self) -> None:
             super().open()
+            assert self.storage is not None  # open() made it
             self._files = [Path(self.storage.path)] if self.storage_plugin == StoragePlugin.MCAP else []
 
         def write(self, connection, timestamp: int, data) -> None:
@@ -438,15 +440,18 @@ def _writer_class():
             self.closed_files.append(self._file_stats.record(Path(storage.path).name))
             self._file_stats = _FileStats()
             storage.close(self.version, self._metadata_text())
-            self.storage = ChecksummedMcapStorage(_FileTarget(self.path, f"{self.path.name}_{len(self.closed_files)}"),
-                                                  self.compression_mode)
+            # a _FileTarget for the Path: the storage only joins its file name onto it
+            target = _FileTarget(self.path, f"{self.path.name}_{len(self.closed_files)}")
+            self.storage = ChecksummedMcapStorage(target, self.compression_mode)  # type: ignore[arg-type]
             seen: set[str] = set()
             dump_qos = dump_qos_v9 if self.version >= 9 else dump_qos_v8
             for conn in self.connections:  # the same schemas and channel ids in every file
                 if conn.msgtype not in seen:
                     seen.add(conn.msgtype)
                     self.storage.add_msgtype(conn)
-                self.storage.add_connection(conn, _qos_text(dump_qos(list(conn.ext.offered_qos_profiles))))
+                # a rosbag2 writer's connections have rosbag2 extensions
+                qos = conn.ext.offered_qos_profiles  # type: ignore[union-attr]
+                self.storage.add_connection(conn, _qos_text(dump_qos(list(qos))))
             self._write_metadata(self._metadata(self.closed_files))  # the closed files: a bag if we crash now
             self._files.append(Path(self.storage.path))
             return self._files[-1]
@@ -519,7 +524,9 @@ class _FileStats:
     """Log-time span and message count of the file being written."""
 
     def __init__(self) -> None:
-        self.first, self.last, self.count = None, None, 0
+        self.first: int | None = None
+        self.last: int | None = None
+        self.count = 0
 
     def add(self, t_ns: int) -> None:
         self.first = t_ns if self.first is None else min(self.first, t_ns)
@@ -527,7 +534,7 @@ class _FileStats:
         self.count += 1
 
     def record(self, name: str) -> BagFile:
-        if self.first is None:
+        if self.first is None or self.last is None:  # both set by the first add
             return BagFile(name, 0, 0, 0)
         return BagFile(name, self.first, self.last - self.first, self.count)
 

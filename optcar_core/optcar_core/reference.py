@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -388,7 +388,7 @@ class Path:
         s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
         return cls(xy, s, np.append(heading, heading[0]), np.append(curvature, curvature[0]), True)
 
-    def transformed(self, origin: tuple[float, float] = (0.0, 0.0), yaw: float = 0.0) -> Path:
+    def transformed(self, origin: Sequence[float] = (0.0, 0.0), yaw: float = 0.0) -> Path:
         """This path rotated by ``yaw`` (rad, counter-clockwise) about the frame's origin, then moved by
         ``origin`` (m): ``p' = origin + R(yaw) p``, headings ``+ yaw``; arc length, curvature and speed
         unchanged. Lays a figure-8 centred where the field's centre is in the localiser's frame."""
@@ -406,7 +406,7 @@ class Path:
 
     @property
     def length(self) -> float:
-        return self._length
+        return self._length  # type: ignore[attr-defined]  # set in __post_init__ (frozen: object.__setattr__)
 
     @property
     def n_segments(self) -> int:
@@ -510,9 +510,10 @@ class Path:
         if (hint_s is None) != (window is None):
             raise ValueError("closest needs both hint_s and window for a local search, or neither")
         if hint_s is not None:
+            assert window is not None  # checked just above: both or neither
             if not window > 0.0:
                 raise ValueError(f"closest window must be > 0, got {window}")
-            half = int(math.ceil(window / self._min_segment)) + 1
+            half = int(math.ceil(window / self._min_segment)) + 1  # type: ignore[attr-defined]  # see length
             if 2 * half + 1 < n_seg:
                 hint = self._wrap_s(xp.broadcast_to(like(hint_s, px), batch).reshape(-1))
                 centre = xp.clip(_searchsorted_right(arr.s, hint) - 1, 0, n_seg - 1)

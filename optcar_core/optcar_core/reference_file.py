@@ -71,7 +71,7 @@ def _rows_csv(path: FilePath, text: str) -> list[tuple[str, Mapping[str, Any]]]:
     if unknown or "x" not in columns or "y" not in columns or len(set(columns)) != len(columns):
         raise ReferenceFileError(f"{path}: line {header_line}: the header must name the columns x, y and "
                                  f"optionally speed, each once; got {','.join(columns)}")
-    rows = []
+    rows: list[tuple[str, Mapping[str, Any]]] = []
     for number, line in lines[1:]:
         cells = [c.strip() for c in next(csv.reader([line]))]
         where = f"{path}: line {number}"

@@ -96,8 +96,8 @@ def parse_params(items: list[str] | tuple[str, ...]) -> list[TerrainParams]:
     """``TERRAIN=PATH`` or ``PATH`` (the terrain is the file stem) -> loaded DBM parameters."""
     out: list[TerrainParams] = []
     for item in items:
-        name, sep, path = item.partition("=")
-        path = Path(path if sep else name)
+        name, sep, given = item.partition("=")
+        path = Path(given if sep else name)
         terrain = name if sep else path.stem
         if not terrain:
             raise ValueError(f"--params {item!r}: empty terrain name (give TERRAIN=PATH)")

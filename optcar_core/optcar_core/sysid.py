@@ -270,7 +270,7 @@ class Transitions(NamedTuple):
     evaluation: np.ndarray
     evaluated_on: str
     scale: np.ndarray
-    starts: tuple[np.ndarray, np.ndarray]
+    starts: tuple[np.ndarray, ...]  # np.nonzero of (segments, steps): two arrays
 
 
 class SysIdResult(NamedTuple):

@@ -29,7 +29,7 @@ import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -151,7 +151,7 @@ def _all_mean(values: torch.Tensor, ctx: _Dist) -> torch.Tensor:
 # --- one batch ----------------------------------------------------------------------------------------
 
 
-def _loss(model: torch.nn.Module, arch: str, w: Window, cfg: TrainConfig) -> torch.Tensor:
+def _loss(model: Callable[..., Any], arch: str, w: Window, cfg: TrainConfig) -> torch.Tensor:
     if arch == "ikd":
         pred = model(w.history_states, w.history_actions, w.current_state, w.future_states)
         return ikd_loss(pred, w.future_actions)
@@ -313,7 +313,7 @@ def train(cfg: TrainConfig, *, data: str | Path, out: str | Path, device: str = 
                                           w.target_dp, w.target_dq)
         model.set_normalisation(stats)
     model = model.to(dev).train()
-    net: torch.nn.Module = model
+    net: Callable[..., Any] = model  # the model, or its DDP wrapper, or torch.compile's function
     if ctx.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
     if cfg.compile:
@@ -341,7 +341,8 @@ def train(cfg: TrainConfig, *, data: str | Path, out: str | Path, device: str = 
         steps_per_epoch = min(steps_per_epoch, max(1, cfg.windows_per_epoch // (cfg.batch_size * ctx.world)))
     total_steps = steps_per_epoch * cfg.epochs
     warmup = max(1, int(cfg.warmup_fraction * total_steps))
-    decay, no_decay = [], []
+    decay: list[torch.nn.Parameter] = []
+    no_decay: list[torch.nn.Parameter] = []
     for name, p in model.named_parameters():
         (no_decay if p.ndim < 2 else decay).append(p)
     optimizer = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},

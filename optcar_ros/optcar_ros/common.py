@@ -61,7 +61,7 @@ class ThreadedReader:
 
         self._rclpy = _rclpy
         self.topic = node.resolve_topic_name(topic)
-        self._node = rclpy.create_node(f"{node.get_name()}_reader", namespace=node.get_namespace(),
+        self._node: Node | None = rclpy.create_node(f"{node.get_name()}_reader", namespace=node.get_namespace(),
                                        context=node.context, start_parameter_services=False,
                                        use_global_arguments=False, enable_rosout=False)
         self.subscription = self._node.create_subscription(msg_type, self.topic, lambda _: None, qos, raw=True)
@@ -71,11 +71,12 @@ class ThreadedReader:
         self._stop = False
         self.taken = 0
         self.error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, name=f"{node.get_name()}-reader", daemon=True)
+        self._thread: threading.Thread | None = threading.Thread(target=self._run, name=f"{node.get_name()}-reader",
+                                                                 daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
-        sub, context = self.subscription, self._node.context
+        sub, context = self.subscription, self._node.context  # type: ignore[union-attr]  # set until close()
         wait_set = self._rclpy.WaitSet(1, 1, 0, 0, 0, 0, context.handle)
         done = -math.inf  # when the last batch was handled
         try:

@@ -21,7 +21,7 @@ import array
 import math
 import struct
 from collections.abc import Mapping
-from typing import NamedTuple
+from typing import NamedTuple, TypeAlias
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -69,7 +69,7 @@ __all__ = [
     "message_to_joy",
 ]
 
-Stamp = float | Time
+Stamp: TypeAlias = float | Time
 
 CMD_JOINTS = ("drive", "steering")
 PWM_JOINTS = ("esc", "servo")

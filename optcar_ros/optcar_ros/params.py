@@ -178,7 +178,7 @@ def _accept_integers(node: Node, name: str, descriptor: ParameterDescriptor) -> 
     floats = getattr(node, "_optcar_float_parameters", None)
     if floats is None:
         floats = set()
-        node._optcar_float_parameters = floats
+        setattr(node, "_optcar_float_parameters", floats)  # the node's own record, read back by getattr above
         node.add_pre_set_parameters_callback(
             lambda params: [as_double(p) if p.name in floats else p for p in params])
     floats.add(name)

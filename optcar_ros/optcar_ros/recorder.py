@@ -46,6 +46,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
+from rclpy.subscription import Subscription
 from rosbags.interfaces import (
     Qos,
     QosDurability,
@@ -152,7 +153,7 @@ class BagRecorder:
         self._types: dict[str, str] = {}
         self._offered: dict[str, list] = {}
         self._connections: dict[str, object] = {}
-        self._subscriptions: dict[str, object] = {}
+        self._subscriptions: dict[str, Subscription] = {}
         self._counts: dict[str, int] = {}
         self._skipped: set[str] = set()
         self._writer = rosbag2_writer(self.path)
@@ -315,7 +316,7 @@ class BagRecorder:
         for entity, destroy in [(t, node.destroy_timer) for t in timers] + [
                 (s, node.destroy_subscription) for s in self._subscriptions.values()]:
             try:
-                destroy(entity)
+                destroy(entity)  # type: ignore[arg-type]  # each entity with its own destroy
             except Exception:  # noqa: BLE001
                 pass
         with self._lock:

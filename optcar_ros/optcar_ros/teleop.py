@@ -80,7 +80,8 @@ class TeleopNode(Node):
         dt = self.period if self._last_tick is None else min(max(now - self._last_tick, 0.0), 5 * self.period)
         self._last_tick = now
         fresh = self._joy is not None and now - self._joy_at <= self.joy_timeout
-        axes, buttons = self._joy if fresh else (None, None)
+        joy = self._joy if fresh else None
+        axes, buttons = joy if joy is not None else (None, None)
         command = self.mapper.update(axes, buttons, dt)
         if command is not None:
             self.pub.publish(command_to_message(self.get_clock().now().to_msg(), command))

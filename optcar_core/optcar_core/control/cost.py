@@ -48,7 +48,7 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 import torch
 from torch import Tensor
 
-from ..backend import Array
+from ..backend import Array, TensorOptions
 from ..defaults import DT, HORIZON
 from ..reference import Path, tangent_errors
 from ..state import PX, PY, VX, VY, yaw_of
@@ -138,7 +138,7 @@ class TrackingCost:
         self.config = config
         self.device = torch.device(device)
         self.dtype = dtype
-        kw = dict(device=self.device, dtype=dtype)
+        kw: TensorOptions = dict(device=self.device, dtype=dtype)
         self._steps = torch.arange(1, config.horizon + 1, **kw)
         # The live values, read by the compiled scoring and the captured graph (set_live writes in place):
         self._v_ref = torch.empty((), **kw)
@@ -171,7 +171,8 @@ class TrackingCost:
         if other:
             raise ValueError(f"TrackingCost.set_live: {', '.join(other)} cannot change at run time "
                              f"(live: {', '.join(LIVE_FIELDS)})")
-        config = dataclasses.replace(self.config, **changes)  # the config's own checks
+        # the config's own checks; only LIVE_FIELDS, all floats, get here
+        config = dataclasses.replace(self.config, **changes)  # type: ignore[arg-type]
         self._fill(config)
         self.config = config
         return config
@@ -217,8 +218,9 @@ class TrackingCost:
             ref = self.path.at_arclength(near.s + self._offsets)
             speeds = self._v_ref.expand(self._offsets.shape)
         else:  # the path's own speed: advance at v(s0), compare step t with v(s_t)
-            ref = self.path.at_arclength(near.s + self.path.speed_at(near.s) * self._speed_steps)
-            speeds = self.path.speed_at(ref.s)
+            # speed_at is None only for a path without speeds
+            ref = self.path.at_arclength(near.s + self.path.speed_at(near.s) * self._speed_steps)  # type: ignore[operator]
+            speeds = self.path.speed_at(ref.s)  # type: ignore[assignment]
         return RefContext(near.s, near.distance, ref.point, ref.heading, speeds)
 
     def terms(self, trajectory: Tensor, ref_context: RefContext) -> CostTerms:

@@ -60,7 +60,7 @@ from ..defaults import DT
 from ..dynamics import dbm
 from ..dynamics.dbm import DBMParams
 from ..geometry import quat_conj, quat_rotate, quat_to_rotvec
-from ..models.fkd import FKD, IKD, Context, to_world
+from ..models.fkd import FKD, IKD, Context, KinodynamicModel, to_world
 from ..state import STATE_DIM, VX
 from . import dbm_kernel
 
@@ -289,8 +289,9 @@ class FKDDynamics:
     which docs/benchmarks.md lists as the next thing to time); the others force one fused kernel.
     """
 
-    def __init__(self, model: FKD, *, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32,
-                 compile_for: tuple[int, int] | None = None, autocast: torch.dtype | None = None,
+    def __init__(self, model: KinodynamicModel, *, device: str | torch.device = "cpu",
+                 dtype: torch.dtype = torch.float32, compile_for: tuple[int, int] | None = None,
+                 autocast: torch.dtype | None = None,
                  sample_chunk: int | None = None, attention: str = "auto"):
         if not isinstance(model, FKD):
             raise ValueError(f"FKDDynamics needs an FKD model (arch optcar, anycar or nocontext), "
@@ -443,7 +444,8 @@ class IKDCommand:
     ``device`` and ``dtype`` and put in eval mode (in place).
     """
 
-    def __init__(self, ikd_model: IKD, *, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32):
+    def __init__(self, ikd_model: KinodynamicModel, *, device: str | torch.device = "cpu",
+                 dtype: torch.dtype = torch.float32):
         if not isinstance(ikd_model, IKD):
             raise ValueError(f"IKDCommand needs an IKD model (arch 'ikd'), got {type(ikd_model).__name__}")
         self.device = torch.device(device)

@@ -92,6 +92,7 @@ from typing import TYPE_CHECKING, Any, Callable, NamedTuple
 import numpy as np
 import torch
 
+from ..backend import TensorOptions
 from ..defaults import DT, HORIZON
 
 if TYPE_CHECKING:  # the protocols live beside this module; MPPI only calls their methods
@@ -326,7 +327,8 @@ class MPPI:
             raise ValueError(f"MPPI: dtype must be floating, got {dtype}")
         self.config, self.dynamics, self.cost = config, dynamics, cost
         self.device, self.dtype = torch.device(device), dtype
-        c, kw = config, dict(device=self.device, dtype=dtype)
+        c = config
+        kw: TensorOptions = dict(device=self.device, dtype=dtype)
         self._sigma = torch.tensor(c.noise_sigma, **kw)
         self._sigma_inv2 = self._sigma.reciprocal().square()
         self._lambda = torch.full((), c.lambda_, **kw)  # live (set_temperature): the graph reads it at replay
@@ -463,6 +465,7 @@ class MPPI:
             for _ in range(3):
                 self._step(inputs[0], inputs[1], None, True)
         # and the forked stream's own lazy state (library workspaces are per stream), before it is captured
+        assert self._fork is not None  # made with config.cuda_graph, the only way here
         self._fork.wait_stream(side)
         with torch.cuda.stream(self._fork):
             self.dynamics.prepare(inputs[1], inputs[0])
@@ -487,7 +490,7 @@ class MPPI:
 
     def _cost_restore(self, saved: Any) -> None:
         if saved is not None:
-            self.cost.restore(saved)
+            self.cost.restore(saved)  # type: ignore[attr-defined]  # optional in Cost: there with snapshot
 
     def _step(self, state: torch.Tensor, history: Any, reference_context: Any, return_samples: bool) -> MPPIResult:
         c = self.config

@@ -199,6 +199,7 @@ def bezier_profile(knot_steps: Array, knot_speeds: Array, steps: int, *, v_min: 
     room = xp.clip(xp.minimum(v_max - v, v - v_min), 0.0, None) * 3.0 / h_max
     m = xp.minimum(xp.maximum(m, -room), room)
 
+    t: Array
     if isinstance(k, torch.Tensor):
         t = torch.arange(steps, device=k.device, dtype=k.dtype).expand(k.shape[0], steps)
     else:
@@ -482,7 +483,7 @@ def path_batch(paths: Sequence[Path], path_index: Sequence[int] | np.ndarray, *,
     keys = rounded + like(np.arange(len(paths))[:, None] * stride, rounded)
     closed = np.array([p.closed for p in paths])
     flat = [like(table[r].reshape(-1), like_array) for r in range(7)]
-    return PathBatch(
+    return PathBatch(  # type: ignore[misc]  # flat: the seven fields before keys
         *flat, keys=keys.reshape(-1), segments=s_max, width=w,
         seg_base=_int_like(index * row + w, like_array), key_base=_int_like(index * (s_max + 1), like_array),
         key_offset=like(index * stride, rounded), length=like(lengths[index], like_array),

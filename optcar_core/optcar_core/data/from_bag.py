@@ -208,7 +208,9 @@ class ConversionReport:
 
 def _runs_by_ingest(stamps, states, frames, children, cfg: IngestConfig):
     ingest = OdometryIngest(cfg)
-    runs, resets, ks, xs = [], [], [], []
+    runs, resets = [], []
+    ks: list[int] = []
+    xs: list[np.ndarray] = []
 
     def flush():
         if ks:
@@ -458,8 +460,8 @@ def bag_to_segments(bag_path: str | os.PathLike, config: ToDatasetConfig = ToDat
         try:
             odom = read_odometry(bag, config.odom_topic)
             report.counts["odom_messages"] = int(odom.stamps.size)
-            cmds, source, counts = read_bag_commands(bag, config)
-            report.counts.update(counts)
+            cmds, source, message_counts = read_bag_commands(bag, config)
+            report.counts.update(message_counts)
             report.commands = source
         except BagError as exc:
             report.problems += bag.problems

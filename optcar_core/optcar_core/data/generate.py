@@ -472,7 +472,7 @@ def _plant_batch(vehicles: dict[str, np.ndarray], rows: np.ndarray, variant_of: 
                 columns.setdefault(name, np.zeros(n))[sel] = value
     fields = {name: float(col[0]) if name in _BASE_COEFFS and np.all(col == col[0]) else like(col, ref)
               for name, col in columns.items()}
-    c = plant._Coeffs(**fields, has_patches=False, terrain=None)
+    c = plant._Coeffs(**fields, has_patches=False, terrain=None)  # type: ignore[arg-type]  # read only with patches
     substeps = plant.PlantParams().substeps
     h = DT / substeps
     decay = (plant._decay(torch, 0.5 * h, c.t_esc, ref), plant._decay(torch, h, c.t_esc, ref),
@@ -493,6 +493,7 @@ def _plant_batch(vehicles: dict[str, np.ndarray], rows: np.ndarray, variant_of: 
                 g["cx"][j], g["cy"][j], r = p.circle
                 g["r2"][j] = r * r
             else:
+                assert p.rect is not None  # a patch is a circle or a rect
                 g["x0"][j], g["y0"][j], g["x1"][j], g["y1"][j] = p.rect
             g["mu"][j] = p.mu
             if p.rolling_resistance is not None:
@@ -675,8 +676,9 @@ def _export(rec: torch.Tensor, cmd: torch.Tensor, inv: np.ndarray, sloped: list[
     states = np.empty((n, steps, 13), dtype=np.float32)
     actions = np.empty((n, steps, 2), dtype=np.float32)
     on_cpu = rec.device.type == "cpu"
-    if on_cpu:
-        rec, cmd, order = rec.numpy(), cmd.numpy(), inv
+    order: Array
+    if on_cpu:  # numpy views: what follows is array-generic
+        rec, cmd, order = rec.numpy(), cmd.numpy(), inv  # type: ignore[assignment]
     else:
         order = torch.as_tensor(inv, device=rec.device)
     xp = namespace(rec)

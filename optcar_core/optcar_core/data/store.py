@@ -162,7 +162,7 @@ def _as_float32(x: object, name: str) -> np.ndarray:
         raise ValueError(f"{name} must be a numeric array, got {type(x).__name__}: {e}") from None
 
 
-def _label_column(name: str, value: object, n: int) -> np.ndarray:
+def _label_column(name: str, value: Any, n: int) -> np.ndarray:
     if isinstance(value, torch.Tensor):
         value = value.detach().cpu().numpy()
     if isinstance(value, (str, bytes)) or np.ndim(value) == 0:
@@ -249,7 +249,7 @@ class CorpusWriter:
         self._shards: list[dict[str, Any]] = []
         self._schema: dict[str, dict[str, Any]] | None = None
         self._codes: dict[str, dict[str, int]] = {}
-        self._buffer: list[tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]] = []
+        self._buffer: list[tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray]] = []
         self._buffered = 0
         self._closed = False
         self.manifest_hash: str | None = None
@@ -396,6 +396,7 @@ class CorpusWriter:
         return out
 
     def _encode(self, name: str, values: np.ndarray) -> np.ndarray:
+        assert self._schema is not None  # set by the first write
         codes, vocab = self._codes[name], self._schema[name]["vocabulary"]
         uniq, first, inverse = np.unique(values, return_index=True, return_inverse=True)
         for j in np.argsort(first, kind="stable"):  # new strings get codes in order of appearance
@@ -434,6 +435,7 @@ class CorpusWriter:
         if labels:
             (shard_dir / "labels").mkdir()
         for col, values in sorted(labels.items()):
+            assert self._schema is not None  # set by the first write
             if self._schema[col]["kind"] == "string":
                 values = self._encode(col, values)
             files[f"labels/{col}.npy"] = _save(shard_dir / "labels" / f"{col}.npy", values)
@@ -469,7 +471,7 @@ class CorpusWriter:
     def _write_manifest(self, *, finished: bool, error: str | None = None) -> None:
         _write_json_atomic(self.path / MANIFEST, self._manifest(finished=finished, error=error))
 
-    def close(self, *, error: str | None = None) -> str:
+    def close(self, *, error: str | None = None) -> str | None:
         """Write the buffered remainder and the final manifest; returns the ``manifest_hash``.
 
         ``error`` (set by ``__exit__`` when an exception escapes the with-block) leaves the
@@ -800,7 +802,7 @@ def _concat_schema(corpora: list[Corpus]) -> dict[str, str]:
     return schema
 
 
-def concat_corpora(sources: list[str | os.PathLike | Corpus] | tuple[str | os.PathLike | Corpus, ...],
+def concat_corpora(sources: Sequence[str | os.PathLike | Corpus],
                    out: str | os.PathLike, *,
                    overwrite: bool = False, shard_trajectories: int = 1024) -> Corpus:
     """Write one corpus at ``out`` holding every trajectory of ``sources``, source by source, in order.
@@ -852,6 +854,7 @@ def concat_corpora(sources: list[str | os.PathLike | Corpus] | tuple[str | os.Pa
                 for lo in range(0, shard.n, shard_trajectories):  # bounded memory for large shards
                     hi = min(shard.n, lo + shard_trajectories)
                     n = hi - lo
+                    assert steps is not None  # a corpus with trajectories has steps
                     states = np.zeros((n, steps, STATE_DIM), dtype=np.float32)
                     actions = np.zeros((n, steps, ACTION_DIM), dtype=np.float32)
                     states[:, :c.steps] = shard.states[lo:hi]

@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 import queue
 import threading
-from typing import Iterator, NamedTuple
+from typing import Any, Iterator, NamedTuple
 
 import numpy as np
 import torch
@@ -364,7 +364,7 @@ class ResidentCorpus:
 class ResidentWindowSampler(WindowSampler):
     """``WindowSampler`` over a ``ResidentCorpus``: the same windows in the same order, built on the device."""
 
-    def __init__(self, resident: ResidentCorpus, index: WindowIndex, **kwargs: object):
+    def __init__(self, resident: ResidentCorpus, index: WindowIndex, **kwargs: Any):
         kwargs.pop("prefetch", None)
         kwargs.pop("pin_memory", None)
         kwargs.setdefault("device", resident.device)

@@ -245,7 +245,7 @@ def derivatives(x: Array, u: Array, params: DBMParams) -> Array:
     return _derivatives(x, _clamped_inputs(u, p), p)
 
 
-def step(x: Array, u: Array, params: DBMParams, dt: float) -> Array:
+def step(x: Array, u: Array, params: DBMParams | _Coeffs, dt: float) -> Array:
     """One RK4 step of length ``dt`` with ``u`` held over the step."""
     p = _coefficients(params, x)
     inp = _clamped_inputs(u, p)

@@ -186,6 +186,7 @@ def surface_at(terrain: Terrain, px: Array, py: Array) -> Surface:
             cx, cy, radius = patch.circle
             inside = (px - cx) ** 2 + (py - cy) ** 2 <= radius * radius
         else:
+            assert patch.rect is not None  # a patch is a circle or a rect
             x0, y0, x1, y1 = patch.rect
             inside = (px >= x0) & (px <= x1) & (py >= y0) & (py <= y1)
         mu = xp.where(inside, like(patch.mu, mu), mu)

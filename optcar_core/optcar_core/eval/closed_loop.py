@@ -173,6 +173,8 @@ def controller_for(cfg: ClosedLoopConfig, *, model: str | FilePath | None = None
     The dbm and ikd controllers roll out the DBM of ``cfg.dbm_params`` (a file), or by default the
     plant's own: ``plant:<terrain>`` on the terrain plant, the target DBM on the DBM plant (oracles)."""
     world = plant.TerrainPlant(terrain=cfg.terrain, dt=DT)
+    name: str | None
+    source: str | None
     if cfg.plant == "dbm":
         sysid, name, source = "target", "target", DBM_SOURCES[2]
         delay_steps = 0

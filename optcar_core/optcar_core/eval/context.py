@@ -70,6 +70,7 @@ def collect_contexts(model: str | FilePath, config: ContextConfig, *, device: st
                     c = net.encode(torch.as_tensor(run.states[idx], dtype=torch.float32),
                                    torch.as_tensor(run.actions[idx], dtype=torch.float32),
                                    torch.as_tensor(run.states[steps], dtype=torch.float32))
+                assert c is not None  # the models collected here have a context token
                 out["contexts"].append(c.numpy())
                 out["terrain"] += [terrain] * steps.size
                 out["speed"] += [float(speed)] * steps.size

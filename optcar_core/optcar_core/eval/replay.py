@@ -47,6 +47,7 @@ import numpy as np
 import torch
 
 from .. import metrics
+from ..backend import TensorOptions
 from ..control.dynamics import DBMDynamics, History
 from ..defaults import DT, HISTORY, HORIZON
 from ..dynamics import dbm, plant
@@ -155,7 +156,8 @@ def dbm_predictor(spec: str | DBMParams, *, dt: float = DT, name: str = "dbm") -
     dyn = DBMDynamics(params, dtype=torch.float64, dt=dt)
 
     def predict(hs: np.ndarray, ha: np.ndarray, cur: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        v_w = np.array([float(dyn.wheel_speed(History(torch.from_numpy(s), torch.from_numpy(a))))
+        # a history of rows has a wheel-speed estimate (None only without one)
+        v_w = np.array([float(dyn.wheel_speed(History(torch.from_numpy(s), torch.from_numpy(a))))  # type: ignore[arg-type]
                         for s, a in zip(hs, ha)])
         x0 = dbm.from_state13(cur, v_w)
         return np.asarray(dbm.to_state13(dbm.rollout(x0, actions, dyn.params, dt)), dtype=np.float64)
@@ -175,7 +177,7 @@ def fkd_predictor(model: KinodynamicModel, *, name: str, source: str = "",
 
     @torch.no_grad()
     def predict(hs: np.ndarray, ha: np.ndarray, cur: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        f = dict(device=dev, dtype=torch.float32)
+        f: TensorOptions = dict(device=dev, dtype=torch.float32)
         current = torch.as_tensor(cur, **f)
         c = model.encode(torch.as_tensor(hs[:, -m:], **f), torch.as_tensor(ha[:, -m:], **f), current)
         pred = model.rollout(current, torch.as_tensor(actions, **f), c)

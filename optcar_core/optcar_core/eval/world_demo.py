@@ -35,7 +35,7 @@ class DemoRun:
     commands: np.ndarray   # (T, 2) [v_cmd, steer]
     cross_track: np.ndarray  # (T,)
 
-    def summary(self, path: Path, v_ref: float) -> dict[str, float]:
+    def summary(self, path: Path, v_ref: float) -> dict[str, float | str]:
         xy = self.states[:, [PX, PY]]
         speed = np.hypot(self.states[:, VX], self.states[:, VY])
         settled = self.t >= 2.0  # VTE after the launch from rest

@@ -69,7 +69,7 @@ def open_backend(kind: str, **options: Any) -> PwmBackend:
     raise ValueError(f"unknown PWM backend kind {kind!r}; valid: {', '.join(BACKEND_KINDS)}{hint}")
 
 
-def open_neutral_writer(kind: str, **options: Any) -> Any:
+def open_neutral_writer(kind: str | None, **options: Any) -> Any:
     """The failsafe's handle on the backend ``kind`` (``SysfsNeutral`` or ``PCA9685Neutral``): the same
     options as ``open_backend``, and a ``write_neutral(stamp_ns)`` that touches nothing but neutral."""
     if kind == "sysfs":

@@ -48,6 +48,7 @@ the history is never copied ``K`` times.
 from __future__ import annotations
 
 import math
+import typing
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -221,6 +222,7 @@ def compute_normalisation(
     if (true_dp is None) != (true_dq is None):
         raise ValueError("compute_normalisation: pass both true_dp and true_dq, or neither")
     if true_dp is not None:
+        assert true_dq is not None  # both or neither, checked above
         stats["increment"] = _stats(increment_targets(true_dp, true_dq), min_output_std)
     return Normalisation(**stats)
 
@@ -346,11 +348,13 @@ class DecoderBlock(nn.Module):
         """``film``: this block's ``(gamma1, beta1, gamma2, beta2)``, each ``(B, 1, d)``, if already computed
         (``film_parameters``); by default the block's FiLM layers compute them from ``context``."""
         if self.film1 is not None and film is None:
+            assert self.film2 is not None  # made with film1
             film = (*self.film1(context), *self.film2(context))
         h = h + self.attn(self.ln1(h))
         if film is not None:
             h = film[0] * h + film[1]
         if self.cross is not None:
+            assert self.ln_cross is not None  # made with cross
             h = h + self.cross(self.ln_cross(h), context)
         h = h + self.mlp(self.ln2(h))
         if film is not None:
@@ -505,7 +509,12 @@ class KinodynamicModel(nn.Module):
         h = future_tokens + self.future_pos[:steps] + current[:, None, :]
         if not self.summary and self.has_history and h.shape[0] != batch:
             h = h.expand(batch, -1, -1)  # one action sequence for many histories (cheap: N tokens)
-        films = self.film_parameters(c) if self.summary else [None] * len(self.decoder)
+        films: list[tuple[Tensor, ...]] | list[None]
+        if self.summary:
+            assert c is not None  # checked above: a summary model has a context
+            films = self.film_parameters(c)
+        else:
+            films = [None] * len(self.decoder)
         for block, film in zip(self.decoder, films):
             h = block(h, c, film)
         return self.decoder_norm(h)
@@ -514,8 +523,10 @@ class KinodynamicModel(nn.Module):
         """Every decoder block's ``(gamma1, beta1, gamma2, beta2)`` ``(B, 1, d)`` from ``c (B, d)``, as one
         matrix product over the blocks' stacked FiLM weights: one small GEMM instead of four per block
         (each a separate kernel launch in an MPPI step). The parameters stay the blocks' own."""
-        layers = [layer for block in self.decoder for film in (block.film1, block.film2)
-                  for layer in (film.gamma, film.beta)]
+        blocks = typing.cast("list[DecoderBlock]", self.decoder)  # an nn.ModuleList of them
+        # a FiLM-conditioned model: every block has both
+        films = typing.cast("list[FiLM]", [film for block in blocks for film in (block.film1, block.film2)])
+        layers = [layer for film in films for layer in (film.gamma, film.beta)]
         out = F.linear(c, torch.cat([layer.weight for layer in layers]), torch.cat([layer.bias for layer in layers]))
         out = out.unflatten(-1, (len(self.decoder), 4, self.config.d_model))[:, :, :, None, :]
         return [tuple(out[:, i, j] for j in range(4)) for i in range(len(self.decoder))]

@@ -238,8 +238,9 @@ class Controller:
         if other:
             raise ValueError(f"Controller.tune: cost field(s) {', '.join(other)} cannot change at run time "
                              f"(live: {', '.join(LIVE_FIELDS)}, and lambda_)")
-        cost_config = dataclasses.replace(self.cost_config, **cost)  # the records' own checks, before
-        if lambda_ is not None:                                      # anything changes
+        # the records' own checks, before anything changes; only LIVE_FIELDS, all floats, get here
+        cost_config = dataclasses.replace(self.cost_config, **cost)  # type: ignore[arg-type]
+        if lambda_ is not None:
             dataclasses.replace(self.mppi.config, lambda_=lambda_)
         if cost:
             live = getattr(self.mppi.cost, "set_live", None)
@@ -349,6 +350,7 @@ def build_controller(spec: ControllerSpec, path: Path | None = None, *, network:
 
     ikd: IKDCommand | None = None
     params: DBMParams | None = None
+    dynamics: DBMDynamics | FKDDynamics
     model_history: int | None = None  # the model's M, None for a model without a history
     if network is None:
         dynamics, params = planner()

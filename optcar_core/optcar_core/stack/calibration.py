@@ -249,7 +249,7 @@ class CalibrationRecorder:
 class HoldStats(NamedTuple):
     """The steady state of one level hold (NaN where undefined)."""
 
-    index: int          # into the plan
+    index: int          # type: ignore[assignment]  # into the plan (a field named like tuple.index)
     kind: str           # "esc" or "servo"
     level: float
     esc_us: float
@@ -518,7 +518,7 @@ def _typed_mapping(record) -> dict:
     """``record_to_mapping`` with every ``float`` field written as a float: a ROS parameter declared as a
     double refuses ``1100`` (an integer) from a parameters file."""
     hints = typing.get_type_hints(type(record))
-    out = {}
+    out: dict[str, typing.Any] = {}
     for f in dataclasses.fields(record):
         value = getattr(record, f.name)
         if dataclasses.is_dataclass(value):

@@ -421,7 +421,8 @@ class ControllerRuntime:
         if want_rollouts and self._marker_index is not None and result.samples is not None:
             shown = torch.cat([result.samples.trajectories[self._marker_index].reshape(len(self._marker_index), -1),
                                result.samples.costs[self._marker_index].reshape(-1, 1)], dim=1)
-            shown = shown.detach().to("cpu", torch.float64).numpy()  # a second sync, only while someone looks
-            rollouts, costs = shown[:, :-1].reshape(len(self._marker_index), -1, STATE_DIM), shown[:, -1].copy()
+            host_shown = shown.detach().to("cpu", torch.float64).numpy()  # a second sync, only while someone looks
+            rollouts = host_shown[:, :-1].reshape(len(self._marker_index), -1, STATE_DIM)
+            costs = host_shown[:, -1].copy()
         return ControlOutput(action.copy(), Level.OK, "ok", plan.copy(), rollouts,
                              host[ACTION_DIM + n_plan:].copy() if context is not None else None, 0.0, costs)

@@ -63,7 +63,7 @@ def _vector(value: object, size: int, name: str) -> np.ndarray:
     return x
 
 
-def _stamp(value: object, name: str) -> float:
+def _stamp(value: float, name: str) -> float:
     stamp = float(value)
     if not math.isfinite(stamp):
         raise ValueError(f"{name} must be finite, got {stamp!r}")
@@ -77,12 +77,12 @@ class HistoryRing:
     def __init__(self, steps: int = HISTORY_STEPS) -> None:
         if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 1:
             raise ValueError(f"HistoryRing steps must be a positive integer, got {steps!r}")
-        self._steps = int(steps)
-        self._stamps = np.zeros(steps)
-        self._states = np.zeros((steps, STATE_DIM))
-        self._actions = np.zeros((steps, ACTION_DIM))
-        self._head = 0  # the row the next push writes
-        self._len = 0
+        self._steps: int = int(steps)
+        self._stamps: np.ndarray = np.zeros(steps)
+        self._states: np.ndarray = np.zeros((steps, STATE_DIM))
+        self._actions: np.ndarray = np.zeros((steps, ACTION_DIM))
+        self._head: int = 0  # the row the next push writes
+        self._len: int = 0
 
     @property
     def steps(self) -> int:

@@ -51,7 +51,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import numpy as np
 
@@ -263,7 +263,7 @@ class OdometryIngest:
             self.last_drop = DropReason.UNCONFIRMED
         self._candidates, self._candidate_reason = [], None
 
-    def _accept(self, stamp: float, state: np.ndarray) -> list[GridState]:
+    def _accept(self, stamp: float, state: np.ndarray) -> list[GridState | Reset]:
         self.counts.accepted += 1
         out = self._start(stamp, state) if self._last is None else self._interpolate(stamp, state)
         self._last = (stamp, state)
@@ -274,6 +274,7 @@ class OdometryIngest:
         """The held run is confirmed: reset, and start the new segment from its samples."""
         run, reason = self._candidates, self._candidate_reason
         self._candidates, self._candidate_reason = [], None
+        assert reason is not None  # a held run has the reason it was held for
         self.counts.resets[reason] += 1
         out: list[GridState | Reset] = [Reset(run[0][0], reason)]
         self._last = None
@@ -302,7 +303,7 @@ class OdometryIngest:
         return None
 
     def _step(self, stamp: float, state: np.ndarray,
-              ref: tuple[float, np.ndarray]) -> DropReason | ResetReason | None:
+              ref: tuple[float, np.ndarray]) -> Literal[DropReason.OUT_OF_ORDER] | ResetReason | None:
         """Steps 5-7 of the module docstring against ``ref`` (a previous sample): None if ``(stamp,
         state)`` continues from it, ``OUT_OF_ORDER``, or the discontinuity."""
         cfg = self.config
@@ -328,7 +329,7 @@ class OdometryIngest:
         k = grid_index(stamp, self.config.dt)
         return k if abs(stamp - k * self.config.dt) <= GRID_TOLERANCE else None
 
-    def _start(self, stamp: float, state: np.ndarray) -> list[GridState]:
+    def _start(self, stamp: float, state: np.ndarray) -> list[GridState | Reset]:
         k = self._on_grid(stamp)
         if k is None:
             # Off the grid by more than the tolerance, so floor() is not at the mercy of rounding.
@@ -337,11 +338,12 @@ class OdometryIngest:
         self._next_k = k + 1
         return [GridState(k * self.config.dt, state.copy())]
 
-    def _interpolate(self, t_b: float, s_b: np.ndarray) -> list[GridState]:
+    def _interpolate(self, t_b: float, s_b: np.ndarray) -> list[GridState | Reset]:
         dt = self.config.dt
+        assert self._last is not None  # _accept interpolates from the last accepted sample
         t_a, s_a = self._last
         k_b = self._on_grid(t_b)
-        out = []
+        out: list[GridState | Reset] = []
         k = self._next_k
         while k * dt <= t_b + GRID_TOLERANCE:
             g = k * dt
