@@ -20,7 +20,7 @@ PYTEST_ARGS ?=
 ROS_SOURCES := $(shell find optcar_ros -type f \( -name '*.py' -o -name '*.yaml' -o -name '*.xml' -o -name '*.cfg' \) -not -path '*/__pycache__/*' -not -path '*.egg-info*') \
                optcar_core/setup.py optcar_core/package.xml
 
-.PHONY: setup test test-fast demo bench clean
+.PHONY: setup lint test test-fast demo bench clean
 
 setup: $(SETUP_STAMP) $(COLCON_STAMP)
 
@@ -33,6 +33,11 @@ $(SETUP_STAMP): Makefile requirements.txt optcar_core/setup.py optcar_ros/setup.
 $(COLCON_STAMP): $(SETUP_STAMP) $(ROS_SOURCES)
 	cd ros_ws && ../$(VENV)/bin/colcon --log-base log build --event-handlers console_direct- >/dev/null
 	@touch $@
+
+# ruff (ruff.toml: lint and import order, the whole repository) and mypy (mypy.ini: the two packages).
+lint: setup
+	$(VPY) -m ruff check .
+	$(VPY) -m mypy
 
 test: setup
 	$(VPY) -m pytest $(PYTEST_ARGS)
