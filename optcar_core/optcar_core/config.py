@@ -13,17 +13,21 @@ import os
 import types
 import typing
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Mapping, TypeVar
-
-if TYPE_CHECKING:
-    from _typeshed import DataclassInstance
+from typing import Any, ClassVar, Mapping, Protocol, TypeVar
 
 import yaml
 
 __all__ = ["ConfigError", "record_from_mapping", "load_record", "read_yaml", "save_record", "record_to_mapping",
            "preset_names", "load_preset"]
 
-T = TypeVar("T", bound="DataclassInstance")
+
+class _Dataclass(Protocol):
+    """What ``dataclasses.fields`` takes: a dataclass (for the type checker; nothing checks it at run time)."""
+
+    __dataclass_fields__: ClassVar[dict[str, Any]]
+
+
+T = TypeVar("T", bound=_Dataclass)
 
 
 class ConfigError(ValueError):
@@ -50,7 +54,7 @@ def _convert(value: Any, annotation: Any, where: str) -> Any:
     if dataclasses.is_dataclass(annotation):
         if not isinstance(value, Mapping):
             raise ConfigError(f"{where}: expected a mapping, got {type(value).__name__}")
-        return record_from_mapping(typing.cast("type[DataclassInstance]", annotation), value, source=where)
+        return record_from_mapping(typing.cast("type[_Dataclass]", annotation), value, source=where)
     if origin in (tuple, list):
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where}: expected a list, got {value!r}")
