@@ -1,6 +1,6 @@
 # A probe, not a named scale: the cpu scale with the FT-RS synthetic data aimed above 3 m/s (docs/results.md).
 name: cpu-synth-above-3
-description: a few hours of a 2-core CPU (labelled scale cpu)
+description: the cpu scale with FT-RS synthetic speeds from 3 to 8 m/s (a probe)
 corpus: {vehicles: 2000, seconds: 20.0, seed: 0}
 pretrain: {optcar_epochs: 5, anycar_epochs: 6, ikd_epochs: 4, windows_per_epoch: 32768, batch_size: 512}
 collect: {minutes: 5.0, specialist_minutes: 30.0, seed: 1}
