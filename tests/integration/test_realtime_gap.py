@@ -148,8 +148,9 @@ def test_a_2s_odometry_stall_in_car_mode_gives_neutral_within_the_watchdog_then_
     assert t_quiet - t_last <= WATCHDOG_S + 0.2, [p for p in during if p[0] >= t_last][:20]
     held = [t for t, esc, servo in during if t >= t_quiet and (esc, servo) == NEUTRAL]
     assert held and held[-1] > t_cont - 0.5, f"neutral not held while the odometry was away\n{log[-3000:]}"
-    # the resumed samples carry the wall clock (a 2 s gap), not the plant's time of the stall
-    after = [(t, s) for t, s in probe.odom if t > t_cont]
+    # the resumed samples carry the wall clock (a 2 s gap), not the plant's time of the stall. One sample
+    # may have been stamped just before SIGSTOP and sent after SIGCONT (it was in flight): skip those.
+    after = [(t, s) for t, s in probe.odom if t > t_cont and s > t_stop]
     assert after and abs(after[0][1] - after[0][0]) < 0.5, after[:3]
     assert after[0][1] - t_last > PAUSE_S - 0.2
     # the gap reset the history once, after the resume (confirmed by consistent samples)
