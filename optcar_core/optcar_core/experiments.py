@@ -333,7 +333,7 @@ def _last_validation(ckpt: Path) -> dict[str, Any]:
     log = Path(f"{ckpt}.log.jsonl")
     lines = log.read_text().splitlines() if log.is_file() else []
     last = json.loads(lines[-1]) if lines else {}
-    return {k: v for k, v in last.items() if k.startswith(("ade_", "fde_", "val_"))}
+    return {k: v for k, v in last.items() if k.startswith(("ade_", "fde_", "mae_", "val_"))}  # mae_: IKD's
 
 
 def ship(work: str | Path, scale: Scale, *, into: str | Path | None = None) -> dict[str, Any]:

@@ -82,6 +82,7 @@ def test_the_ci_chain_makes_every_model_and_a_rerun_does_nothing_again(tmp_path,
     card = (into / "optcar-ft-rs.md").read_text()
     assert "**scale: ci**" in card and shipped.sha256(into / "optcar-ft-rs.pt") in card
     assert "| ade_pos_50 |" in card and "synthetic windows" in card
+    assert "| mae_v_" in (into / "ikd-ft-r.md").read_text()  # IKD's validation: command errors
     # Ship again: nothing changed, so each card stays as the run that trained the model wrote it.
     (into / "optcar-ft-rs.md").write_text(card + "kept\n")
     again_shipped = experiments.ship(work, experiments.load_scale("ci"), into=into)["shipped"]

@@ -91,7 +91,8 @@ def model_card(path: str | Path, *, name: str, scale: str, description: str, com
         f"- git commit: `{meta.get('git_commit', '?')}`; created {meta.get('created', '?')}",
         f"- sha256: `{sha256(path)}`",
         "",
-        "Validation of the last epoch (held-out windows of the training data; m and rad):",
+        "Validation of the last epoch (held-out windows of the training data): ADE/FDE of position (m) and yaw "
+        "(rad) over the first 10, 25 and 50 steps; for IKD, the mean absolute command errors (m/s, rad):",
         "",
         "| metric | value |",
         "|---|---|",
