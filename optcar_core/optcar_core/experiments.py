@@ -174,11 +174,10 @@ def _corpus(r: _Run) -> dict[str, Any]:
 def _epochs_done(ckpt: Path) -> int:
     """Epochs that ``ckpt`` has: from its training log, or, for a checkpoint placed there without one
     (a shipped model put back in a fresh work folder), from its metadata. Only the first can resume."""
-    log = Path(f"{ckpt}.log.jsonl")
     if not ckpt.is_file():
         return 0
-    if log.is_file() and Path(f"{ckpt}.train-state.pt").is_file():
-        lines = log.read_text().splitlines()
+    if _resumable(ckpt):
+        lines = Path(f"{ckpt}.log.jsonl").read_text().splitlines()
         return int(json.loads(lines[-1])["epoch"]) if lines else 0
     from .models.checkpoint import CheckpointError, load_checkpoint
 
@@ -352,8 +351,9 @@ def ship(work: str | Path, scale: Scale, *, into: str | Path | None = None) -> d
         if not src.is_file() or recipe and not (src.parent / "report.md").is_file():
             continue
         dst = into / f"{name}.pt"
-        if dst.is_file() and dst.with_suffix(".md").is_file() and shipped.sha256(dst) == shipped.sha256(src):
-            done[name] = {"file": str(dst), "sha256": shipped.sha256(dst), "bytes": dst.stat().st_size,
+        digest = shipped.sha256(src)
+        if dst.is_file() and dst.with_suffix(".md").is_file() and shipped.sha256(dst) == digest:
+            done[name] = {"file": str(dst), "sha256": digest, "bytes": dst.stat().st_size,
                           "status": "unchanged"}  # its card was written by the run that trained it
             continue
         shutil.copyfile(src, dst)

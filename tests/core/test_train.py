@@ -8,12 +8,12 @@ import sys
 import pytest
 import torch
 from numpy.testing import assert_allclose
+from test_metrics import _old_trainer_errors  # the pre-metrics trainer code, kept once as the reference
 
 from optcar_core.data.windows import Window
 from optcar_core.geometry import integrate, yaw_from_quat
 from optcar_core.models.checkpoint import load_checkpoint
 from optcar_core.models.fkd import FKDConfig, build_model
-from optcar_core.reference import wrap_angle
 from optcar_core.train import TrainConfig, _Dist, _loss, evaluate, lr_factor, train, validate
 
 SMALL = FKDConfig(history=20, horizon=10, d_model=32, ff=64)
@@ -170,14 +170,8 @@ def _old_evaluate(model, w, horizons):
         return out
     pred = model(w.history_states, w.history_actions, w.current_state, w.future_actions)
     true_p, true_q = integrate(w.target_dp, w.target_dq)
-    pos_err = torch.linalg.norm(pred.positions.float() - true_p[:, 1:], dim=-1)
-    yaw_err = wrap_angle(yaw_from_quat(pred.quaternions.float()) - yaw_from_quat(true_q[:, 1:])).abs()
-    for h in horizons:
-        out[f"ade_pos_{h}"] = pos_err[:, :h].mean(1)
-        out[f"fde_pos_{h}"] = pos_err[:, h - 1]
-        out[f"ade_yaw_{h}"] = yaw_err[:, :h].mean(1)
-        out[f"fde_yaw_{h}"] = yaw_err[:, h - 1]
-    return out
+    return _old_trainer_errors(pred.positions.float(), true_p[:, 1:], yaw_from_quat(pred.quaternions.float()),
+                               yaw_from_quat(true_q[:, 1:]), horizons)
 
 
 def _old_validate(model, windows, cfg):
