@@ -114,6 +114,10 @@ def test_the_ci_chain_makes_every_model_and_a_rerun_does_nothing_again(tmp_path,
     assert all("sysid/road.yaml" in r for r in rows[1:3])
     again = experiments.table1(experiments.load_scale("ci"), work=work, out=out, device="cpu", quiet=True)
     assert again["episodes_run"] == 0 and len((out / "results.csv").read_text().splitlines()) == 7
+    # No time left (scripts/gpu_table1.sh merges its parts this way): no episode starts.
+    late = experiments.table1(experiments.load_scale("ci"), work=work, out=tmp_path / "late-table", device="cpu",
+                              quiet=True, deadline=0.0)
+    assert late["episodes_run"] == 0 and late["episodes_left"] == 6 and late["finished"] is False
     # The context analysis of the FT-RS model: PCA and LDA of c_t, by terrain.
     c = experiments.context(experiments.load_scale("ci"), model=work / "adapt" / "ft-rs" / "model.pt",
                             out=tmp_path / "context", device="cpu", quiet=True)

@@ -167,7 +167,7 @@ def run_table1(methods: Sequence[Method], config: Table1Config, out: str | FileP
         for method, terrain, speed, repeat in todo:
             if (method.name, terrain, float(speed), repeat) in done:
                 continue
-            if deadline is not None and time.monotonic() - started > deadline:
+            if deadline is not None and time.monotonic() - started >= deadline:
                 skipped += 1
                 continue
             params = (method.dbm_params or {}).get(IDENTIFIED_FOR[terrain])
