@@ -3,7 +3,7 @@
 #
 #   launch_scripts/sim_closed_loop.sh --terrain road --speed 4 --seconds 15 --out DIR [--model CKPT|dbm]
 #       [--sysid FILE|PRESET|plant:TERRAIN] [--selection weighted|best] [--samples K] [--timeout S]
-#       [--record TOPIC,TOPIC,...]
+#       [--record TOPIC,TOPIC,...] [--origin X,Y] [--yaw RAD]
 #
 # Starts the bag recorder (every topic, into DIR/bag, MCAP), the composed stack (odom_ingest,
 # history_buffer, mppi_controller, pwm_output) and the mock vehicle with optcar_ros/config/sim.yaml,
@@ -16,13 +16,15 @@
 # linearisation (an oracle; the default for now: plant:<--terrain>). --selection: MPPI's new plan,
 # the cost-weighted mean of the samples (default) or the lowest-cost sample. --seconds 0 drives until
 # the launcher is stopped (SIGINT/SIGTERM; the bag is closed, but no summary is written). --record: only
-# these topics go into the bag (default: every topic but the rollout markers).
+# these topics go into the bag (default: every topic but the rollout markers). --origin and --yaw lay
+# the figure-8 elsewhere in the odom frame (reference.origin, reference.yaw): the mock car starts on it,
+# and the summary measures against it.
 set -euo pipefail
 # shellcheck source=common.sh
 source "$(dirname "$0")/common.sh"
 
-terrain=road speed=4 seconds=15 out="" model="" samples="" timeout_s=1800 sysid="" selection=weighted record=""
-usage() { sed -n '2,21p' "$0" >&2; exit 2; }
+terrain=road speed=4 seconds=15 out="" model="" samples="" timeout_s=1800 sysid="" selection=weighted record="" origin=0,0 yaw=0
+usage() { sed -n '2,23p' "$0" >&2; exit 2; }
 while [ $# -gt 0 ]; do
   case "$1" in
     --terrain) terrain="$2"; shift 2 ;;
@@ -35,6 +37,8 @@ while [ $# -gt 0 ]; do
     --selection) selection="$2"; shift 2 ;;
     --timeout) timeout_s="$2"; shift 2 ;;
     --record) record="$2"; shift 2 ;;
+    --origin) origin="$2"; shift 2 ;;
+    --yaw) yaw="$2"; shift 2 ;;
     -h|--help) usage ;;
     *) echo "sim_closed_loop: unknown argument '$1'" >&2; usage ;;
   esac
@@ -61,7 +65,11 @@ out="$(cd "$out" && pwd)"
 [ -n "$model" ] || model="$(optcar_default_model)"
 amplitude=$(optcar_figure8_amplitude "$terrain") || exit 2
 as_float() { case "$1" in *.*|*[eE]*) echo "$1" ;; *) echo "$1.0" ;; esac; }  # ROS parameters are typed
-speed=$(as_float "$speed"); seconds=$(as_float "$seconds")
+speed=$(as_float "$speed"); seconds=$(as_float "$seconds"); yaw=$(as_float "$yaw")
+case "$origin" in
+  *,*) origin_x=$(as_float "${origin%%,*}"); origin_y=$(as_float "${origin#*,}") ;;
+  *) echo "sim_closed_loop: --origin must be X,Y in metres, got '$origin'" >&2; exit 2 ;;
+esac
 
 # The run's own parameters, on top of sim.yaml (a later --params-file wins).
 {
@@ -70,13 +78,15 @@ speed=$(as_float "$speed"); seconds=$(as_float "$seconds")
   echo "    model: \"$model\""
   echo "    sysid: \"$sysid\""
   echo "    cost: {v_ref: $speed}"
-  echo "    reference: {kind: figure8, amplitude: $amplitude}"
+  echo "    reference: {kind: figure8, amplitude: $amplitude, origin: [$origin_x, $origin_y], yaw: $yaw}"
   echo "    mppi: {${samples:+samples: $samples, }selection: $selection}"
   echo "mock_vehicle:"
   echo "  ros__parameters:"
   echo "    terrain: \"$terrain\""
   echo "    seconds: $seconds"
   echo "    amplitude: $amplitude"
+  echo "    origin: [$origin_x, $origin_y]"
+  echo "    yaw: $yaw"
   echo "    odom_subscribers: 2        # odom_ingest and the recorder"
 } >"$out/params.yaml"
 
@@ -99,5 +109,5 @@ optcar_stop recorder
 cp "$OPTCAR_LOG_DIR"/*.log "$out/" 2>/dev/null || true
 
 "$OPTCAR_PYTHON" -m optcar_core.eval.sim_report --bag "$out/bag" --v-ref "$speed" --amplitude "$amplitude" \
-  --out "$out" --json >"$out/summary.json"
+  --origin "$origin_x" "$origin_y" --yaw "$yaw" --out "$out" --json >"$out/summary.json"
 "$OPTCAR_PYTHON" -c 'import json, sys; s = json.load(open(sys.argv[1])); print("\n".join(f"{k}: {v}" for k, v in s.items()))' "$out/summary.json"

@@ -22,6 +22,7 @@ so a stall of this process (SIGSTOP, a hung localiser) shows downstream as a gap
 
 from __future__ import annotations
 
+import math
 import time
 
 from nav_msgs.msg import Odometry
@@ -40,7 +41,7 @@ from .pwm_output import ACTUATION_RANGES
 __all__ = ["MockVehicleNode", "main"]
 
 RANGES = {"dt": (0.001, 1.0), "odom_rate_hz": (1.0, 1000.0), "latency": (0.0, 1.0), "seed": (0, 2**31 - 1),
-          "amplitude": (0.0, 1000.0), **ACTUATION_RANGES}
+          "amplitude": (0.0, 1000.0), "yaw": (-2.0 * math.pi, 2.0 * math.pi), **ACTUATION_RANGES}
 
 
 class MockVehicleNode(Node):

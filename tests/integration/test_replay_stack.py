@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -42,9 +43,14 @@ def _stamps(bag: Path, topic: str) -> np.ndarray:
 
 
 def test_replay_of_a_recorded_sim_run_commands_every_state(tmp_path):
+    # The figure-8 laid away from the odom origin (as on a field whose centre the localiser does not
+    # put at 0): the mock car starts on the moved curve and the summary measures against it, so the
+    # tracking error stays that of a run on the unmoved one (centimetres, not the metres between them).
     sim = _run(["bash", "launch_scripts/sim_closed_loop.sh", "--seconds", "4", "--samples", "64", "--model", "dbm",
-                "--out", str(tmp_path / "sim")], tmp_path / "sim_logs", timeout=120)
+                "--origin", "-20,7.5", "--yaw", "2", "--out", str(tmp_path / "sim")],
+               tmp_path / "sim_logs", timeout=120)
     assert sim.returncode == 0, sim.stderr[-3000:]
+    assert json.loads((tmp_path / "sim" / "summary.json").read_text())["tte"] < 0.3
     rep = _run(["bash", "launch_scripts/replay.sh", str(tmp_path / "sim" / "bag"), "--out", str(tmp_path / "replay"),
                 "--model", "dbm", "--samples", "64", "--rate", RATE], tmp_path / "replay_logs", timeout=120)
     assert rep.returncode == 0, rep.stderr[-3000:]

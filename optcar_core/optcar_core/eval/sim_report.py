@@ -148,17 +148,22 @@ def _plot(xy: np.ndarray, path: Path, report: dict[str, Any], out: FilePath) -> 
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m optcar_core.eval.sim_report --bag BAG --v-ref V --amplitude A [--out DIR] [--json]``."""
+    """``python -m optcar_core.eval.sim_report --bag BAG --v-ref V --amplitude A [--origin X Y] [--yaw R]
+    [--out DIR] [--json]``."""
     parser = argparse.ArgumentParser(prog="optcar_core.eval.sim_report", description=__doc__.splitlines()[0])
     parser.add_argument("--bag", required=True, help="rosbag2 directory of the run")
     parser.add_argument("--v-ref", type=float, required=True, help="reference speed of the run (m/s)")
     parser.add_argument("--amplitude", type=float, default=ROAD_AMPLITUDE,
                         help=f"figure-8 amplitude A (m; default {ROAD_AMPLITUDE}, the road's)")
+    parser.add_argument("--origin", type=float, nargs=2, default=(0.0, 0.0), metavar=("X", "Y"),
+                        help="the figure-8's centre in the odom frame (m), as the controller's reference.origin")
+    parser.add_argument("--yaw", type=float, default=0.0, help="the figure-8's turn (rad), as reference.yaw")
     parser.add_argument("--out", default=None, help="write birdseye.png here")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     args = parser.parse_args(argv)
     try:
-        report = report_from_bag(FilePath(args.bag), path=Path.figure8(amplitude=args.amplitude), v_ref=args.v_ref,
+        path = Path.figure8(amplitude=args.amplitude).transformed(args.origin, args.yaw)
+        report = report_from_bag(FilePath(args.bag), path=path, v_ref=args.v_ref,
                                  out_dir=args.out)
     except (ReportError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)

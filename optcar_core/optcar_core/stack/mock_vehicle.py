@@ -16,10 +16,11 @@ becomes ``delay_steps r`` (the same delay in seconds) and the RK4 sub-steps per 
 100 Hz odometry integrates with exactly the same 10 ms steps, so the states on the control grid do not
 depend on the odometry rate; 200 Hz integrates with 5 ms steps. The DBM takes one RK4 step of ``h``.
 
-The car starts at rest at the figure-8 start pose (``theta = 0``, heading ``+pi/2``), as
-``eval.closed_loop`` does; the default amplitude is 8.3 m on the road, 15 m elsewhere. Pulses are
-inverted with ``control.pwm.plant_command`` into the wheel-speed set-point and steering angle that
-the plant is driven with. The lockstep protocol (when to call ``advance``) is the node's.
+The car starts at rest at the figure-8 start pose (``theta = 0``, heading ``+pi/2``, moved by
+``origin`` and turned by ``yaw`` like the controller's reference), as ``eval.closed_loop`` does;
+the default amplitude is 8.3 m on the road, 15 m elsewhere. Pulses are inverted with
+``control.pwm.plant_command`` into the wheel-speed set-point and steering angle that the plant is
+driven with. The lockstep protocol (when to call ``advance``) is the node's.
 """
 
 from __future__ import annotations
@@ -60,6 +61,8 @@ class MockVehicleConfig:
     noise_std: tuple[float, float, float, float] = (0.01, 0.005, 0.05, 0.02)
     seed: int = 0                 # of the odometry noise
     amplitude: float | None = None  # figure-8 A for the start pose; None: 8.3 on road, 15 elsewhere
+    origin: tuple[float, float] = (0.0, 0.0)  # m: the figure-8's centre, as the controller's reference.origin
+    yaw: float = 0.0                # rad: the figure-8's turn, as the controller's reference.yaw
     actuation: ActuationConfig = field(default_factory=ActuationConfig)  # the maps the pulses are inverted with
 
     def __post_init__(self) -> None:
@@ -90,6 +93,8 @@ class MockVehicleConfig:
             fail("seed", "must be a non-negative integer")
         if self.amplitude is not None and not (math.isfinite(self.amplitude) and self.amplitude > 0.0):
             fail("amplitude", "must be a positive number of metres (or null for the terrain's default)")
+        if len(self.origin) != 2 or not all(math.isfinite(v) for v in (*self.origin, self.yaw)):
+            fail("origin", f"and yaw ({self.yaw!r}) must be finite: the figure-8's centre [x, y] (m) and turn (rad)")
 
     @property
     def samples_per_step(self) -> int:
@@ -129,7 +134,9 @@ class MockVehicle:
         h = 1.0 / self._rate
         terrain = load_terrain(c.terrain)
         self.amplitude = c.amplitude if c.amplitude is not None else figure8_amplitude(terrain.name)
-        self.start_pose: Pose2D = Path.figure8(amplitude=self.amplitude).start_pose()
+        # Where the controller lays its reference (reference.origin, reference.yaw), so that the car
+        # starts on it rather than on the unmoved figure-8.
+        self.start_pose: Pose2D = Path.figure8(amplitude=self.amplitude).transformed(c.origin, c.yaw).start_pose()
         p = self.start_pose
         if c.plant == "dbm":
             params = dbm.load_params(c.vehicle)

@@ -145,3 +145,19 @@ def test_a_run_that_never_drives_and_a_missing_bag(tmp_path, figure8):
         report_from_bag(tmp_path / "nothing", path=figure8, v_ref=4.0)
     with pytest.raises(ValueError, match="v_ref"):
         report_from_bag(bag, path=figure8, v_ref=math.nan)
+
+
+def test_the_command_measures_against_the_laid_figure8(tmp_path, capsys):
+    from optcar_core.eval.sim_report import main
+
+    bag = write_bag(tmp_path / "run")
+    args = ["--bag", str(bag), "--v-ref", "4", "--amplitude", str(A), "--json"]
+    assert main(args) == 0
+    assert json.loads(capsys.readouterr().out)["tte"] == pytest.approx(0.25, abs=2e-4)  # as above
+    # A full turn lays the same curve.
+    assert main(args + ["--yaw", str(2 * math.pi)]) == 0
+    assert json.loads(capsys.readouterr().out)["tte"] == pytest.approx(0.25, abs=2e-4)
+    # Moved 100 m along x, the curve's nearest point is at x >= 100 - A = 91.7 m, while the run stays
+    # within x <= A + 0.25 + 5: every sample is more than 78 m from it.
+    assert main(args + ["--origin", "100", "0"]) == 0
+    assert json.loads(capsys.readouterr().out)["tte"] > 78.0

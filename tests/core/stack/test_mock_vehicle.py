@@ -137,12 +137,19 @@ def test_start_pose_amplitude_follows_the_terrain():
     assert_allclose(MockVehicle(MockVehicleConfig(terrain="wet_grass_slope")).true_state[:2], [15.0, 0.0], atol=1e-12)
     assert_allclose(MockVehicle(MockVehicleConfig(amplitude=5.0)).true_state[:2], [5.0, 0.0], atol=1e-12)
     assert_allclose(MockVehicle(MockVehicleConfig()).true_state[:2], [START.x, START.y])
+    # Laid like the controller's reference.origin/yaw: (A, 0) turned by +pi/2 is (0, A), moved by
+    # (2, -1) it is (2, A - 1).
+    moved = MockVehicle(MockVehicleConfig(origin=(2.0, -1.0), yaw=math.pi / 2)).start_pose
+    assert_allclose([moved.x, moved.y], [2.0, 8.3 - 1.0], atol=1e-12)
+    assert abs(moved.yaw - math.pi) < 1e-12  # heading +pi/2, turned by +pi/2
 
 
 @pytest.mark.parametrize("kwargs, field", [
     ({"odom_rate_hz": 75.0}, "odom_rate_hz"),
     ({"latency": 0.015}, "latency"),
     ({"plant": "kart"}, "plant"),
+    ({"yaw": float("nan")}, "origin"),
+    ({"origin": (0.0, float("inf"))}, "origin"),
     ({"seed": -1}, "seed"),
     ({"noise_std": (0.1, 0.1, 0.1)}, "noise_std"),
 ])
