@@ -62,7 +62,7 @@ How a chunk runs (the GPU wants few, large kernel launches and no host round tri
   set of batched operations whatever the number of vehicles, paths or terrains: pure pursuit of
   every path follower at once (``drivers.pursuit_on_paths`` on padded paths), the delay line
   (a shift register of the last ``D + 1`` commands, ``D`` the largest delay, and a gather), one DBM
-  step and one plant step (``_plant_step``: ``plant._terms`` with per-vehicle coefficients);
+  step and one plant step (``plant.step_batch``, each vehicle on its own terrain);
 - each step's planar state and issued command go into preallocated device buffers; the 13-D
   export, the divergence check and the copy to the host happen once per chunk, in slabs;
 - on CUDA the step runs through ``torch.compile`` (``compile=``, ``--compile``/``--no-compile``);
@@ -85,7 +85,7 @@ import numpy as np
 import torch
 
 from .. import __version__, defaults
-from ..backend import Array, clip, like, namespace
+from ..backend import Array, namespace
 from ..config import load_record, record_to_mapping
 from ..control.pure_pursuit import PurePursuitConfig
 from ..dynamics import dbm, plant
@@ -411,39 +411,6 @@ _BASE_COEFFS = frozenset({"v_min", "v_max", "inv_j", "c_x", "e_x", "c_y", "e_y",
                           "inv_sig_y", "tau_c", "eps2", "inv_v_roll"})
 
 
-class _Patches(NamedTuple):
-    """The friction patches of every terrain variant as ``P`` slots in listing order, ``(P,)`` each.
-
-    Vehicle ``i`` sees only its own terrain's slots (``active[i]``); where several contain a point
-    the last one wins, and a slot without its own rolling resistance keeps the one below, as in
-    ``terrain.surface_at``. A circle slot has an empty rectangle and the other way round.
-    """
-
-    cx: Array
-    cy: Array
-    r2: Array        # radius^2 (-1: no circle)
-    x0: Array        # rectangle (x0 = +inf: no rectangle)
-    y0: Array
-    x1: Array
-    y1: Array
-    mu: Array
-    crr: Array
-    rank: Array      # int64 1..P
-    crr_rank: Array  # rank where the slot sets a rolling resistance, else 0
-    active: Array    # (n, P) bool
-
-
-class _PlantBatch(NamedTuple):
-    """The terrain plant of ``n`` vehicles, each on its own terrain variant, for ``_plant_step``."""
-
-    c: Any                        # plant._Coeffs: per-vehicle tensors (constant ones as floats)
-    mu: Array                     # (n,) base friction of each vehicle's terrain
-    crr: Array                    # (n,) its extra rolling-resistance coefficient
-    decay: tuple[Any, Any, Any, Any]  # exp(-h/2 / T_esc), exp(-h / T_esc), the same for the servo
-    patches: _Patches | None
-    substeps: int
-
-
 @functools.lru_cache(maxsize=16)
 def _patch_slots(config: GenerateConfig) -> int:
     """The most patch slots any chunk can need: the variants cycle the presets from a random offset,
@@ -456,124 +423,12 @@ def _patch_slots(config: GenerateConfig) -> int:
     return max(sum(counts[(o + i) % len(counts)] for i in range(v)) for o in range(len(counts)))
 
 
-def _plant_batch(vehicles: dict[str, np.ndarray], rows: np.ndarray, variant_of: np.ndarray,
-                 terrains: list[Terrain], ref: torch.Tensor, *, patch_slots: int) -> _PlantBatch:
-    """Vehicles ``rows`` on terrains ``terrains[variant_of[rows]]``: ``plant._coeffs`` per variant
-    (float64, on the host), scattered into one per-vehicle array per coefficient."""
-    n = rows.size
-    columns: dict[str, np.ndarray] = {}
-    for v, terrain in enumerate(terrains):
-        sel = np.flatnonzero(variant_of[rows] == v)
-        if sel.size == 0:
-            continue
-        coeffs = plant._coeffs(_plant_params(vehicles, rows[sel]), terrain, np.zeros(()))
-        for name, value in coeffs._asdict().items():
-            if name not in ("has_patches", "terrain"):
-                columns.setdefault(name, np.zeros(n))[sel] = value
-    fields = {name: float(col[0]) if name in _BASE_COEFFS and np.all(col == col[0]) else like(col, ref)
-              for name, col in columns.items()}
-    c = plant._Coeffs(**fields, has_patches=False, terrain=None)  # type: ignore[arg-type]  # read only with patches
-    substeps = plant.PlantParams().substeps
-    h = DT / substeps
-    decay = (plant._decay(torch, 0.5 * h, c.t_esc, ref), plant._decay(torch, h, c.t_esc, ref),
-             plant._decay(torch, 0.5 * h, c.t_steer, ref), plant._decay(torch, h, c.t_steer, ref))
-
-    slots = [(v, p) for v, t in enumerate(terrains) for p in t.patches]
-    count = max(patch_slots, len(slots))
-    patches = None
-    if count:
-        inf = math.inf
-        g = {name: np.full(count, fill) for name, fill in
-             (("cx", inf), ("cy", 0.0), ("r2", -1.0), ("x0", inf), ("y0", inf), ("x1", -inf), ("y1", -inf),
-              ("mu", 1.0), ("crr", 0.0))}
-        own_crr = np.zeros(count, dtype=bool)
-        slot_variant = np.full(count, -1)
-        for j, (v, p) in enumerate(slots):
-            if p.circle is not None:
-                g["cx"][j], g["cy"][j], r = p.circle
-                g["r2"][j] = r * r
-            else:
-                assert p.rect is not None  # a patch is a circle or a rect
-                g["x0"][j], g["y0"][j], g["x1"][j], g["y1"][j] = p.rect
-            g["mu"][j] = p.mu
-            if p.rolling_resistance is not None:
-                g["crr"][j], own_crr[j] = p.rolling_resistance, True
-            slot_variant[j] = v
-        rank = np.arange(1, count + 1)
-        patches = _Patches(**{k: like(a, ref) for k, a in g.items()},
-                           rank=torch.as_tensor(rank, device=ref.device),
-                           crr_rank=torch.as_tensor(np.where(own_crr, rank, 0), device=ref.device),
-                           active=torch.as_tensor(variant_of[rows][:, None] == slot_variant[None, :],
-                                                  device=ref.device))
-    return _PlantBatch(c, like(columns["mu_base"], ref), like(columns["crr_base"], ref), decay, patches, substeps)
-
-
-def _friction(px: Array, py: Array, pb: _PlantBatch) -> tuple[Array, Array]:
-    """``mu`` and the terrain's extra ``c_rr`` at points ``(px, py) (n,)``, one per vehicle's terrain."""
-    pt = pb.patches
-    if pt is None:
-        return pb.mu, pb.crr
-    xp = namespace(px)
-    qx, qy = px[:, None], py[:, None]
-    inside = ((qx - pt.cx) ** 2 + (qy - pt.cy) ** 2 <= pt.r2) | (
-        (qx >= pt.x0) & (qx <= pt.x1) & (qy >= pt.y0) & (qy <= pt.y1))
-    inside = inside & pt.active
-    best = xp.amax(xp.where(inside, pt.rank, 0), 1)          # 1 + the last patch holding the point, or 0
-    best_crr = xp.amax(xp.where(inside, pt.crr_rank, 0), 1)
-    mu = xp.where(best > 0, pt.mu[xp.clip(best - 1, 0, None)], pb.mu)
-    crr = xp.where(best_crr > 0, pt.crr[xp.clip(best_crr - 1, 0, None)], pb.crr)
-    return mu, crr
-
-
-def _surface(y: Array, pb: _PlantBatch) -> Any:
-    """``plant._surface`` with per-vehicle terrains (``y (11, n)``, component first)."""
-    c = pb.c
-    if pb.patches is None:
-        mu_f = mu_r = pb.mu
-        crr_f = crr_r = pb.crr
-    else:
-        xp = namespace(y)
-        px, py, yaw = y[0], y[1], y[2]
-        cy, sy = xp.cos(yaw), xp.sin(yaw)
-        mu_f, crr_f = _friction(px + c.l_f * cy, py + c.l_f * sy, pb)
-        mu_r, crr_r = _friction(px - c.l_r * cy, py - c.l_r * sy, pb)
-    return plant._Surface(
-        bx_f=c.b_x / mu_f, by_f=c.b_yf / mu_f, bx_r=c.b_x / mu_r, by_r=c.b_yr / mu_r,
-        mud_f=c.grip * mu_f, mud_r=c.grip * mu_r, crr_f=c.crr + crr_f, crr_r=c.crr + crr_r, mu_f=mu_f, mu_r=mu_r,
-    )
-
-
-def _plant_step(x: Array, u: Array, pb: _PlantBatch, dt: float) -> Array:
-    """``plant.step`` (no delay line, no process noise) of plant states ``x (n, 13)``, each vehicle
-    on its own terrain: the same RK4 sub-steps and exact lags as ``plant._advance``."""
-    c = pb.c
-    d_w = clip(u[:, 0], c.v_min, c.v_max)
-    steer_cmd = clip(u[:, 1], -c.steer_max, c.steer_max)
-    e_esc_half, e_esc, e_st_half, e_st = pb.decay
-    h = dt / pb.substeps
-    y = plant._rows(x)
-    esc, steer = x[:, 11], x[:, 12]
-    for _ in range(pb.substeps):
-        surf = _surface(y, pb)
-        esc_mid = d_w + (esc - d_w) * e_esc_half
-        steer_mid = steer_cmd + (steer - steer_cmd) * e_st_half
-        esc_end = d_w + (esc - d_w) * e_esc
-        steer_end = steer_cmd + (steer - steer_cmd) * e_st
-        k1 = plant._terms(y, esc, steer, surf, c).deriv
-        k2 = plant._terms(y + (0.5 * h) * k1, esc_mid, steer_mid, surf, c).deriv
-        k3 = plant._terms(y + (0.5 * h) * k2, esc_mid, steer_mid, surf, c).deriv
-        k4 = plant._terms(y + h * k3, esc_end, steer_end, surf, c).deriv
-        y = y + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
-        esc, steer = esc_end, steer_end
-    return namespace(x).concatenate([plant._columns(y), esc[:, None], steer[:, None]], -1)
-
-
 class _Sim(NamedTuple):
     """A chunk's constants for ``_control_step``; vehicles ordered DBM first, then plant."""
 
     n_dbm: int
-    dbm: Any                         # dbm._Coeffs: per-vehicle tensors
-    plant: _PlantBatch | None
+    dbm: Any                         # dbm.coefficients: per-vehicle tensors
+    plant: plant.PlantBatch | None
     pick: Array                      # (n, 1, 2) int64: D - delay_steps of each vehicle
     pursuit: PathBatch | None        # the path followers' paths
     pursuit_rows: Array              # (m,) int64 their rows
@@ -625,7 +480,7 @@ def _control_step(sim: _Sim, x_dbm: Array, x_plant: Array, line: Array, s: Array
     if sim.dbm is not None:
         x_dbm = dbm.step(x_dbm, applied[: sim.n_dbm], sim.dbm, DT)
     if sim.plant is not None:
-        x_plant = _plant_step(x_plant, applied[sim.n_dbm:], sim.plant, DT)
+        x_plant = plant.step_batch(x_plant, applied[sim.n_dbm:], sim.plant)
     return x_dbm, x_plant, line, s, planar, u
 
 
@@ -792,14 +647,15 @@ def _chunk(n: int, first_id: int, steps: int, rng: np.random.Generator, gen: tor
     x_dbm = torch.zeros((0, dbm.X_DIM), dtype=f32, device=device)
     if dbm_rows.size:
         # Converted once into the coefficient record that dbm.step takes as it is.
-        dbm_params = dbm._coefficients(dbm.DBMParams(**{k: v[dbm_rows] for k, v in dbm_fields.items()}), ref)
+        dbm_params = dbm.coefficients(dbm.DBMParams(**{k: v[dbm_rows] for k, v in dbm_fields.items()}), ref)
         zeros = torch.zeros(dbm_rows.size, dtype=f32, device=device)
         x_dbm = torch.stack([dev(px[dbm_rows]), dev(py[dbm_rows]), dev(yaw[dbm_rows]), dev(v0[dbm_rows]),
                              zeros, zeros, dev(v0[dbm_rows])], -1)
     plant_batch = None
     x_plant = torch.zeros((0, plant.CORE_DIM), dtype=f32, device=device)
     if plant_rows.size:
-        plant_batch = _plant_batch(vehicles, plant_rows, variant_of, terrains, ref, patch_slots=_patch_slots(config))
+        plant_batch = plant.plant_batch(_plant_params(vehicles, plant_rows), terrains, variant_of[plant_rows], ref,
+                                        patch_slots=_patch_slots(config), as_floats=_BASE_COEFFS)
         x_plant = plant.initial_state(_plant_params(vehicles, plant_rows).as_arrays(ref), (plant_rows.size,),
                                       px=dev(px[plant_rows]), py=dev(py[plant_rows]), yaw=dev(yaw[plant_rows]),
                                       v_long=dev(v0[plant_rows]), like_array=ref)

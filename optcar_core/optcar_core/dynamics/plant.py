@@ -33,7 +33,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -68,6 +68,9 @@ __all__ = [
     "forces",
     "step",
     "rollout",
+    "PlantBatch",
+    "plant_batch",
+    "step_batch",
     "OdometryNoise",
     "corrupt_odometry",
     "linearised_dbm_params",
@@ -524,12 +527,22 @@ def _process_noise(process_noise: Any, x: Array, generator: Any) -> Array | None
     return _rows(xp.concatenate([std * z, zero], -1))
 
 
+def _decays(xp: Any, h: float, c: _Coeffs, ref: Array) -> tuple[Any, Any, Any, Any]:
+    """The lags' exact factors over half and whole sub-steps ``h``: ESC, then servo."""
+    return (_decay(xp, 0.5 * h, c.t_esc, ref), _decay(xp, h, c.t_esc, ref),
+            _decay(xp, 0.5 * h, c.t_steer, ref), _decay(xp, h, c.t_steer, ref))
+
+
 def _advance(x: Array, d_w: Array, steer_cmd: Array, c: _Coeffs, dt: float, substeps: int,
-             noise: Array | None) -> tuple[Array, Array, Array]:
+             noise: Array | None, *, surface: Callable[[Array], _Surface] | None = None,
+             decays: tuple[Any, Any, Any, Any] | None = None) -> tuple[Array, Array, Array]:
+    """The core states after ``dt``: ``substeps`` RK4 sub-steps, the lags exact. ``surface`` gives the
+    friction at the axles of ``y`` (default: the one terrain of ``c``); ``decays``, ``_decays``
+    computed once (a batch's)."""
     xp = namespace(x)
     h = dt / substeps
-    e_esc_half, e_esc = _decay(xp, 0.5 * h, c.t_esc, x), _decay(xp, h, c.t_esc, x)
-    e_st_half, e_st = _decay(xp, 0.5 * h, c.t_steer, x), _decay(xp, h, c.t_steer, x)
+    e_esc_half, e_esc, e_st_half, e_st = decays if decays is not None else _decays(xp, h, c, x)
+    surface = surface if surface is not None else (lambda y: _surface(y, c))
     y, esc, steer = _rows(x), x[..., 11], x[..., 12]
 
     def f(state: Array, esc_t: Array, steer_t: Array, surf: _Surface) -> Array:
@@ -537,7 +550,7 @@ def _advance(x: Array, d_w: Array, steer_cmd: Array, c: _Coeffs, dt: float, subs
         return k if noise is None else k + noise
 
     for _ in range(substeps):
-        surf = _surface(y, c)
+        surf = surface(y)
         esc_mid = d_w + (esc - d_w) * e_esc_half
         steer_mid = steer_cmd + (steer - steer_cmd) * e_st_half
         esc_end = d_w + (esc - d_w) * e_esc
@@ -591,6 +604,148 @@ def step(x: Array, u: Array, vehicle: PlantParams, terrain: Terrain | str, dt: f
     noise = _process_noise(process_noise, x, generator)
     y, esc, steer = _advance(x, d_w, steer_cmd, c, dt, vehicle.substeps, noise)
     return xp.concatenate([y, esc[..., None], steer[..., None], line], -1)
+
+
+# --- many vehicles, each on its own terrain ---------------------------------------------------------
+
+
+class _PatchSlots(NamedTuple):
+    """The friction patches of every terrain of a batch as ``P`` slots in listing order, ``(P,)`` each.
+
+    Vehicle ``i`` sees only its own terrain's slots (``active[i]``); where several contain a point
+    the last one wins, and a slot without its own rolling resistance keeps the one below, as in
+    ``terrain.surface_at``. A circle slot has an empty rectangle and the other way round.
+    """
+
+    cx: Array
+    cy: Array
+    r2: Array        # radius^2 (-1: no circle)
+    x0: Array        # rectangle (x0 = +inf: no rectangle)
+    y0: Array
+    x1: Array
+    y1: Array
+    mu: Array
+    crr: Array
+    rank: Array      # int64 1..P
+    crr_rank: Array  # rank where the slot sets a rolling resistance, else 0
+    active: Array    # (n, P) bool
+
+
+class PlantBatch(NamedTuple):
+    """``n`` vehicles of the terrain plant, each on its own terrain (``plant_batch``), for ``step_batch``."""
+
+    coeffs: Any                   # the per-vehicle coefficients (``plant_batch``'s ``as_floats`` stay floats)
+    mu: Array                     # (n,) base friction of each vehicle's terrain
+    crr: Array                    # (n,) its extra rolling-resistance coefficient
+    decays: tuple[Any, Any, Any, Any]  # the lags' exact factors over half and whole sub-steps
+    patches: _PatchSlots | None
+    substeps: int
+    dt: float
+
+    def surface_at(self, px: Array, py: Array) -> tuple[Array, Array]:
+        """``mu`` and the terrain's extra ``c_rr`` at points ``(px, py) (n,)``, each on its vehicle's
+        terrain (``terrain.surface_at`` of each)."""
+        pt = self.patches
+        if pt is None:
+            return self.mu, self.crr
+        xp = namespace(px)
+        qx, qy = px[:, None], py[:, None]
+        inside = ((qx - pt.cx) ** 2 + (qy - pt.cy) ** 2 <= pt.r2) | (
+            (qx >= pt.x0) & (qx <= pt.x1) & (qy >= pt.y0) & (qy <= pt.y1))
+        inside = inside & pt.active
+        best = xp.amax(xp.where(inside, pt.rank, 0), 1)          # 1 + the last patch holding the point, or 0
+        best_crr = xp.amax(xp.where(inside, pt.crr_rank, 0), 1)
+        mu = xp.where(best > 0, pt.mu[xp.clip(best - 1, 0, None)], self.mu)
+        crr = xp.where(best_crr > 0, pt.crr[xp.clip(best_crr - 1, 0, None)], self.crr)
+        return mu, crr
+
+    def _surface(self, y: Array) -> _Surface:
+        """``_surface`` with each vehicle's own terrain (``y (11, n)``, component first)."""
+        c = self.coeffs
+        if self.patches is None:
+            mu_f = mu_r = self.mu
+            crr_f = crr_r = self.crr
+        else:
+            xp = namespace(y)
+            px, py, yaw = y[0], y[1], y[2]
+            cy, sy = xp.cos(yaw), xp.sin(yaw)
+            mu_f, crr_f = self.surface_at(px + c.l_f * cy, py + c.l_f * sy)
+            mu_r, crr_r = self.surface_at(px - c.l_r * cy, py - c.l_r * sy)
+        return _Surface(
+            bx_f=c.b_x / mu_f, by_f=c.b_yf / mu_f, bx_r=c.b_x / mu_r, by_r=c.b_yr / mu_r,
+            mud_f=c.grip * mu_f, mud_r=c.grip * mu_r, crr_f=c.crr + crr_f, crr_r=c.crr + crr_r, mu_f=mu_f, mu_r=mu_r,
+        )
+
+
+def plant_batch(vehicle: PlantParams, terrains: Sequence[Terrain], terrain_of: np.ndarray, ref: Array, *,
+                dt: float = DT, patch_slots: int = 0, as_floats: frozenset[str] = frozenset()) -> PlantBatch:
+    """``n`` vehicles (``vehicle``'s fields floats or ``(n,)`` arrays, ``delay_steps`` 0), vehicle ``i``
+    on ``terrains[terrain_of[i]]``, ready for ``step_batch`` on ``ref``'s device and dtype.
+
+    The coefficients are computed per terrain in float64 on the host and scattered into one array
+    per coefficient. Those named in ``as_floats`` that are the same for every vehicle stay Python
+    floats (a compiled step then holds them as constants). ``patch_slots``: at least this many patch
+    slots (padding), so that batches of other terrains keep the same shapes."""
+    if vehicle.delay_steps:
+        raise ValueError("plant_batch: vehicle.delay_steps must be 0; step_batch applies the command given "
+                         "now, and the caller keeps each vehicle's delay line")
+    terrain_of = np.asarray(terrain_of)
+    n = terrain_of.size
+    arrays = {f.name for f in dataclasses.fields(vehicle) if np.ndim(getattr(vehicle, f.name)) > 0}
+    columns: dict[str, np.ndarray] = {}
+    for v, terrain in enumerate(terrains):
+        sel = np.flatnonzero(terrain_of == v)
+        if sel.size == 0:
+            continue
+        rows = vehicle.replace(**{name: np.asarray(getattr(vehicle, name))[sel] for name in arrays})
+        for name, value in _coeffs(rows, terrain, np.zeros(()))._asdict().items():
+            if name not in ("has_patches", "terrain"):
+                columns.setdefault(name, np.zeros(n))[sel] = value
+    fields = {name: float(col[0]) if name in as_floats and np.all(col == col[0]) else like(col, ref)
+              for name, col in columns.items()}
+    c = _Coeffs(**fields, has_patches=False, terrain=None)  # type: ignore[arg-type]  # read only with patches
+    decays = _decays(namespace(ref), dt / vehicle.substeps, c, ref)
+
+    slots = [(v, p) for v, t in enumerate(terrains) for p in t.patches]
+    count = max(patch_slots, len(slots))
+    patches = None
+    if count:
+        inf = math.inf
+        g = {name: np.full(count, fill) for name, fill in
+             (("cx", inf), ("cy", 0.0), ("r2", -1.0), ("x0", inf), ("y0", inf), ("x1", -inf), ("y1", -inf),
+              ("mu", 1.0), ("crr", 0.0))}
+        own_crr = np.zeros(count, dtype=bool)
+        slot_terrain = np.full(count, -1)
+        for j, (v, p) in enumerate(slots):
+            if p.circle is not None:
+                g["cx"][j], g["cy"][j], r = p.circle
+                g["r2"][j] = r * r
+            else:
+                assert p.rect is not None  # a patch is a circle or a rect
+                g["x0"][j], g["y0"][j], g["x1"][j], g["y1"][j] = p.rect
+            g["mu"][j] = p.mu
+            if p.rolling_resistance is not None:
+                g["crr"][j], own_crr[j] = p.rolling_resistance, True
+            slot_terrain[j] = v
+        rank = np.arange(1, count + 1)
+        device = ref.device if isinstance(ref, torch.Tensor) else None
+        as_index = (lambda a: torch.as_tensor(a, device=device)) if device is not None else np.asarray
+        patches = _PatchSlots(**{k: like(a, ref) for k, a in g.items()}, rank=as_index(rank),
+                              crr_rank=as_index(np.where(own_crr, rank, 0)),
+                              active=as_index(terrain_of[:, None] == slot_terrain[None, :]))
+    return PlantBatch(c, like(columns["mu_base"], ref), like(columns["crr_base"], ref), decays, patches,
+                      vehicle.substeps, float(dt))
+
+
+def step_batch(x: Array, u: Array, batch: PlantBatch) -> Array:
+    """One control period ``batch.dt`` of core states ``x (n, 13)``, each vehicle on its own terrain, with
+    ``u (n, 2)`` applied now (no delay line, no process noise): ``step``'s RK4 sub-steps and exact lags."""
+    c = batch.coeffs
+    d_w = clip(u[:, 0], c.v_min, c.v_max)
+    steer_cmd = clip(u[:, 1], -c.steer_max, c.steer_max)
+    y, esc, steer = _advance(x, d_w, steer_cmd, c, batch.dt, batch.substeps, None, surface=batch._surface,
+                             decays=batch.decays)
+    return namespace(x).concatenate([y, esc[:, None], steer[:, None]], -1)
 
 
 def _make_generator(generator: Any) -> Any:

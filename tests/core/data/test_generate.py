@@ -16,10 +16,7 @@ from optcar_core.data.generate import (
     RandomisationConfig,
     _chunk,
     _control_step,
-    _friction,
-    _plant_batch,
     _plant_params,
-    _plant_step,
     _push_delayed,
     _Stepper,
     default_chunk_size,
@@ -261,11 +258,11 @@ def test_friction_lookup_matches_surface_at_per_vehicle_terrain():
     rng = np.random.default_rng(3)
     n = 600
     variant_of = np.arange(n) % 3
-    pb = _plant_batch(sample_vehicles(n, rng), np.arange(n), variant_of, terrains,
-                      torch.zeros((), dtype=torch.float64), patch_slots=0)
+    pb = plant.plant_batch(_plant_params(sample_vehicles(n, rng), np.arange(n)), terrains, variant_of,
+                           torch.zeros((), dtype=torch.float64))
     px, py = rng.uniform(-16.0, 16.0, n), rng.uniform(-8.0, 8.0, n)
     px[2], py[2] = 0.5, 0.5   # a "nested" vehicle (2 % 3 == 2) inside both of its patches
-    mu, crr = (t.numpy() for t in _friction(torch.tensor(px), torch.tensor(py), pb))
+    mu, crr = (t.numpy() for t in pb.surface_at(torch.tensor(px), torch.tensor(py)))
     for v, t in enumerate(terrains):
         sel = variant_of == v
         want = surface_at(t, px[sel], py[sel])
@@ -276,7 +273,7 @@ def test_friction_lookup_matches_surface_at_per_vehicle_terrain():
 
 
 def test_batched_plant_matches_plant_step_on_every_terrain():
-    # One _plant_step over vehicles on all four mu-scaled presets (patches, slope, cart) equals
+    # One plant.step_batch over vehicles on all four mu-scaled presets (patches, slope, cart) equals
     # plant.step of each terrain's vehicles on their own, in float64, to rounding.
     rng = np.random.default_rng(7)
     n = 48
@@ -285,15 +282,15 @@ def test_batched_plant_matches_plant_step_on_every_terrain():
     variant_of = rng.permutation(np.arange(n) % 4)
     rows = np.arange(n)
     ref = torch.zeros((), dtype=torch.float64)
-    pb = _plant_batch(vehicles, rows, variant_of, terrains, ref, patch_slots=0)
     params = _plant_params(vehicles, rows)
+    pb = plant.plant_batch(params, terrains, variant_of, ref)
     x = plant.initial_state(params, (n,), px=rng.uniform(-14, 14, n), py=rng.uniform(-7, 7, n),
                             yaw=rng.uniform(-3, 3, n), v_long=rng.uniform(0, 6, n))
     xt = torch.tensor(x)
     expect = x.copy()
     for k in range(8):
         u = np.stack([rng.uniform(-3.0, 9.0, n), rng.uniform(-0.5, 0.5, n)], -1)  # beyond the limits too
-        xt = _plant_step(xt, torch.tensor(u), pb, DT)
+        xt = plant.step_batch(xt, torch.tensor(u), pb)
         for v, terrain in enumerate(terrains):
             sel = np.flatnonzero(variant_of == v)
             expect[sel] = plant.step(expect[sel], u[sel], _plant_params(vehicles, sel), terrain, DT)

@@ -485,6 +485,28 @@ def test_per_vehicle_parameters_broadcast_over_the_batch():
     assert (mass.grad < 0).all()
 
 
+def test_a_batch_on_several_terrains_steps_each_vehicle_as_step_does():
+    # Three masses on the road and on the patchy vegetation_dirt (terrain_of 0, 1, 0, 1, ...):
+    # step_batch of all six equals step of each vehicle on its own terrain, on numpy and on torch.
+    # tests/core/data/test_generate.py checks the same for the generator's random vehicles.
+    masses = np.array([8.0, 12.0, 20.0, 9.0, 15.0, 11.0])
+    veh = VEH.replace(delay_steps=0, mass=masses)
+    terrains = [ROAD, load_terrain("vegetation_dirt")]
+    terrain_of = np.arange(6) % 2
+    x0 = P.initial_state(veh, (6,), px=np.linspace(-12.0, 12.0, 6), v_long=3.0)
+    u = np.array([[6.0, 0.3]] * 6)
+    expect = np.stack([P.step(x0[i], u[i], VEH.replace(delay_steps=0, mass=m), terrains[terrain_of[i]], DT)
+                       for i, m in enumerate(masses)])
+    got = P.step_batch(x0, u, P.plant_batch(veh, terrains, terrain_of, np.zeros(())))
+    assert_allclose(got, expect, rtol=1e-12, atol=1e-12)
+    batch_t = P.plant_batch(veh, terrains, terrain_of, torch.zeros((), dtype=torch.float64))
+    got_t = P.step_batch(torch.as_tensor(x0), torch.as_tensor(u), batch_t)
+    assert_allclose(got_t.numpy(), expect, rtol=1e-12, atol=1e-12)
+    assert isinstance(batch_t.coeffs.inv_m, torch.Tensor)  # per-vehicle: an array of ref's kind
+    with pytest.raises(ValueError, match="delay_steps must be 0"):
+        P.plant_batch(VEH.replace(delay_steps=2), terrains, terrain_of, np.zeros(()))
+
+
 def test_terrain_plant_wrapper():
     plant = P.TerrainPlant(terrain="wet_grass_slope", process_noise=[0, 0, 0, 0.2, 0.2, 0.1, 0],
                            odometry_noise=P.OdometryNoise(position=0.01), generator=0)
