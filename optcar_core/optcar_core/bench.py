@@ -166,7 +166,7 @@ def bench_train(*, arch: str, batch: int, steps: int, device: str, data: str | N
     from .data.store import open_corpus
     from .data.windows import ResidentCorpus, ResidentWindowSampler, WindowIndex, WindowSampler
     from .models.fkd import FKDConfig, build_model, parameter_count
-    from .train import TrainConfig, _loss
+    from .train import TrainConfig, window_loss
 
     dev = torch.device(device)
     cfg = TrainConfig(model=FKDConfig(arch=arch), batch_size=batch)
@@ -178,7 +178,7 @@ def bench_train(*, arch: str, batch: int, steps: int, device: str, data: str | N
 
     def train_step(w) -> None:
         with autocast:
-            loss = _loss(net, arch, w, cfg)
+            loss = window_loss(net, arch, w, cfg)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)

@@ -57,7 +57,16 @@ from .data.windows import WindowIndex, WindowSampler
 from .models.checkpoint import load_checkpoint
 from .models.fkd import FKDConfig, KinodynamicModel
 from .summary import emit, format_table
-from .train import VAL_HORIZONS, TrainConfig, _Dist, _resolve_device, _side, train, validate, validation_split
+from .train import (
+    VAL_HORIZONS,
+    DistContext,
+    TrainConfig,
+    resolve_train_device,
+    sidecar,
+    train,
+    validate,
+    validation_split,
+)
 
 __all__ = ["FinetuneError", "Recipe", "RECIPES", "KINDS", "GENERATORS", "data_kind", "recipe_config", "finetune",
            "add_arguments", "run"]
@@ -308,7 +317,7 @@ def _training_corpus(corpora: list[Corpus], out: Path, *, resume: bool) -> tuple
     """The corpus to train on and whether it is the kept concatenation ``CKPT.data/``."""
     if len(corpora) == 1:
         return corpora[0], False
-    path = _side(out, ".data")
+    path = sidecar(out, ".data")
     want = [c.manifest_hash for c in corpora]
     have = None
     if (path / MANIFEST).is_file():
@@ -360,7 +369,7 @@ def _held_out(model: KinodynamicModel, corpus: Corpus, val: WindowIndex, cfg: Tr
     sampler = WindowSampler(corpus, val, batch_size=cfg.batch_size, shuffle=False, device=dev, prefetch=0,
                             rank=0, world_size=1)
     autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=cfg.bf16 and dev.type == "cuda")
-    return validate(model.to(dev), sampler, cfg, _Dist(), autocast)
+    return validate(model.to(dev), sampler, cfg, DistContext(), autocast)
 
 
 def _by_source(before: KinodynamicModel, after: KinodynamicModel, corpus: Corpus, val: WindowIndex,
@@ -439,7 +448,7 @@ def finetune(*, init: str | os.PathLike, data: str | os.PathLike | Sequence[str 
                                 f"{str(meta['data_manifest_hash'])[:12]}, not {corpus.manifest_hash[:12]} "
                                 f"({corpus.path}); give the same --data, or start afresh without --resume")
 
-    dev = _resolve_device(device, _Dist(world=_world(), local_rank=int(os.environ.get("LOCAL_RANK", 0))))
+    dev = resolve_train_device(device, DistContext(world=_world(), local_rank=int(os.environ.get("LOCAL_RANK", 0))))
     val = _val_index(corpus, cfg)
     before = _held_out(init_model, corpus, val, cfg, dev)
     trained = train(cfg, data=corpus.path, out=out, device=device, init=init, resume=resume, quiet=quiet,

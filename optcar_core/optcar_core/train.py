@@ -46,8 +46,8 @@ from .models.fkd import ARCHS, FKDConfig, KinodynamicModel, build_model, compute
 from .models.loss import fkd_loss, ikd_loss
 from .summary import emit, format_table, progress
 
-__all__ = ["COMPILE_MODES", "TrainConfig", "train", "evaluate", "validate", "validation_split", "lr_factor",
-           "add_arguments", "run"]
+__all__ = ["COMPILE_MODES", "TrainConfig", "DistContext", "train", "evaluate", "validate", "validation_split",
+           "window_loss", "lr_factor", "resolve_train_device", "sidecar", "add_arguments", "run"]
 
 VAL_HORIZONS = (10, 25, 50)
 
@@ -109,7 +109,9 @@ def lr_factor(step: int, total: int, warmup: int, floor: float) -> float:
 
 
 @dataclass(frozen=True)
-class _Dist:
+class DistContext:
+    """This process's place in a DDP run (``torchrun``'s RANK, WORLD_SIZE, LOCAL_RANK); one process by default."""
+
     rank: int = 0
     world: int = 1
     local_rank: int = 0
@@ -119,16 +121,16 @@ class _Dist:
         return self.rank == 0
 
 
-def _init_distributed(device: str) -> _Dist:
+def _init_distributed(device: str) -> DistContext:
     """Join the process group that ``torchrun`` describes in the environment (NCCL on GPUs, gloo on CPU)."""
     if "WORLD_SIZE" not in os.environ or int(os.environ["WORLD_SIZE"]) == 1:
-        return _Dist()
+        return DistContext()
     if not dist.is_initialized():
         dist.init_process_group(backend="nccl" if device.startswith("cuda") else "gloo")
-    return _Dist(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", 0)))
+    return DistContext(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", 0)))
 
 
-def _resolve_device(device: str, ctx: _Dist) -> torch.device:
+def resolve_train_device(device: str, ctx: DistContext) -> torch.device:
     """The training device: ``defaults.resolve_device`` checks the name (a bad one or an absent CUDA is a
     ``ValueError``); under DDP a bare ``cuda`` (or ``auto`` on CUDA) is this process's GPU,
     ``cuda:LOCAL_RANK``; a CUDA device becomes the current one."""
@@ -140,7 +142,7 @@ def _resolve_device(device: str, ctx: _Dist) -> torch.device:
     return dev
 
 
-def _all_mean(values: torch.Tensor, ctx: _Dist) -> torch.Tensor:
+def _all_mean(values: torch.Tensor, ctx: DistContext) -> torch.Tensor:
     if ctx.world > 1:
         values = values.clone()
         dist.all_reduce(values)
@@ -151,7 +153,9 @@ def _all_mean(values: torch.Tensor, ctx: _Dist) -> torch.Tensor:
 # --- one batch ----------------------------------------------------------------------------------------
 
 
-def _loss(model: Callable[..., Any], arch: str, w: Window, cfg: TrainConfig) -> torch.Tensor:
+def window_loss(model: Callable[..., Any], arch: str, w: Window, cfg: TrainConfig) -> torch.Tensor:
+    """The training loss of one batch of windows: the IKD's on future actions, or the FKD's on future
+    states (the trainer, ``bench train`` and the tests compute it here)."""
     if arch == "ikd":
         pred = model(w.history_states, w.history_actions, w.current_state, w.future_states)
         return ikd_loss(pred, w.future_actions)
@@ -182,7 +186,7 @@ def evaluate(model: KinodynamicModel, w: Window, *,
     return metrics.horizon_errors(pos_err, yaw_err, horizons)
 
 
-def validate(model: KinodynamicModel, sampler: WindowSampler, cfg: TrainConfig, ctx: _Dist,
+def validate(model: KinodynamicModel, sampler: WindowSampler, cfg: TrainConfig, ctx: DistContext,
              autocast: torch.autocast) -> dict[str, float]:
     """Mean validation loss and ``evaluate`` errors over this rank's windows, averaged over ranks.
 
@@ -193,7 +197,7 @@ def validate(model: KinodynamicModel, sampler: WindowSampler, cfg: TrainConfig, 
     with torch.no_grad():
         for w in sampler:
             with autocast:
-                loss = _loss(model, cfg.model.arch, w, cfg)
+                loss = window_loss(model, cfg.model.arch, w, cfg)
             running.add(w.current_state.shape[0], evaluate(model, w), batch_means={"val_loss": loss})
     model.train()
     if not running.windows:
@@ -227,7 +231,8 @@ def _git_commit() -> str:
         return "unknown"
 
 
-def _side(out: Path, suffix: str) -> Path:
+def sidecar(out: Path, suffix: str) -> Path:
+    """A file beside checkpoint ``out``: ``model.pt`` with ``.log.jsonl`` is ``model.pt.log.jsonl``."""
     return out.with_name(out.name + suffix)
 
 
@@ -277,7 +282,7 @@ def train(cfg: TrainConfig, *, data: str | Path, out: str | Path, device: str = 
     """
     out = Path(out)
     ctx = _init_distributed(device if device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu"))
-    dev = _resolve_device(device, ctx)
+    dev = resolve_train_device(device, ctx)
     torch.manual_seed(cfg.seed + ctx.rank)
     corpus = open_corpus(data)
     index = WindowIndex(corpus, history=cfg.model.history, horizon=cfg.model.horizon, stride=cfg.stride)
@@ -285,8 +290,8 @@ def train(cfg: TrainConfig, *, data: str | Path, out: str | Path, device: str = 
     if len(train_index) == 0:
         raise ValueError(f"{data}: no training windows (corpus has {corpus.n_trajectories} trajectories)")
 
-    state_path = _side(out, ".train-state.pt")
-    log_path = _side(out, ".log.jsonl")
+    state_path = sidecar(out, ".train-state.pt")
+    log_path = sidecar(out, ".log.jsonl")
     start_epoch, log = 0, []
     if resume:
         if not (out.is_file() and state_path.is_file()):
@@ -374,7 +379,7 @@ def train(cfg: TrainConfig, *, data: str | Path, out: str | Path, device: str = 
             if step >= steps_per_epoch:
                 break
             with autocast:
-                loss = _loss(net, cfg.model.arch, w, cfg)
+                loss = window_loss(net, cfg.model.arch, w, cfg)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
@@ -406,7 +411,7 @@ def train(cfg: TrainConfig, *, data: str | Path, out: str | Path, device: str = 
             torch.save({"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "epoch": epoch + 1},
                        state_path)
             log_path.write_text("".join(json.dumps(r) + "\n" for r in log))
-            _plot_losses(log, _side(out, ".loss.png"))
+            _plot_losses(log, sidecar(out, ".loss.png"))
         if ctx.world > 1:
             dist.barrier()
         if stop_after_seconds is not None and epoch + 1 < last_epoch:
@@ -422,7 +427,7 @@ def train(cfg: TrainConfig, *, data: str | Path, out: str | Path, device: str = 
                "seconds": time.perf_counter() - started,
                "windows_per_s": windows_seen / max(time.perf_counter() - started, 1e-9),
                "first": log[0] if log else None, "last": log[-1] if log else None,
-               "log": str(log_path), "plot": str(_side(out, ".loss.png")), "data_manifest_hash": corpus.manifest_hash}
+               "log": str(log_path), "plot": str(sidecar(out, ".loss.png")), "data_manifest_hash": corpus.manifest_hash}
     return summary
 
 

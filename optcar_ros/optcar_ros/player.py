@@ -43,7 +43,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 
 from .common import run_nodes
 from .params import ParameterError, check_unknown, declare_values
-from .recorder import _message_class
+from .recorder import message_class
 
 __all__ = ["BagPlayerNode", "LATCHED_TOPICS", "LINGER", "NEVER_REPLAYED", "TICK", "main"]
 
@@ -132,7 +132,7 @@ class BagPlayerNode(Node):
         self.publishers_by_topic = {}
         for topic in selected:
             try:
-                cls = _message_class(in_bag[topic])
+                cls = message_class(in_bag[topic])
             except (ImportError, AttributeError, ValueError) as exc:
                 self.get_logger().warning(f"bag {self.bag}: not playing {topic}: no message class for "
                                           f"{in_bag[topic]} ({exc})")
@@ -167,7 +167,7 @@ class BagPlayerNode(Node):
 
     def _subscribe_answers(self, topic: str, msgtype: str) -> None:
         try:
-            cls = _message_class(msgtype)
+            cls = message_class(msgtype)
         except (ImportError, AttributeError, ValueError) as exc:
             self.reader.close()
             raise ParameterError(f"node 'bag_player': parameter 'lockstep_type': no message class "

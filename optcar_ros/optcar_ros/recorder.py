@@ -60,7 +60,8 @@ from rosbags.typesys import Stores, get_typestore
 
 from optcar_core.mcap_files import rosbag2_writer
 
-__all__ = ["BagRecorder", "CHUNK_BYTES", "DEFAULT_EXCLUDE", "DEPTH", "FLUSH_PERIOD", "POLL_PERIOD", "main"]
+__all__ = ["BagRecorder", "CHUNK_BYTES", "DEFAULT_EXCLUDE", "DEPTH", "FLUSH_PERIOD", "POLL_PERIOD", "main",
+           "message_class"]
 
 DEPTH = 100  # keep-last depth of every recording subscription
 POLL_PERIOD = 1.0  # s, steady (wall) clock: topic discovery runs even while sim time stands still
@@ -73,7 +74,7 @@ _NS = 1_000_000_000
 _ROSOUT = "/rosout"
 
 
-def _message_class(msgtype: str):
+def message_class(msgtype: str):
     """The rclpy message class of ``"pkg/msg/Name"``."""
     pkg, kind, name = msgtype.split("/")
     return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
@@ -269,7 +270,7 @@ class BagRecorder:
             self._skip(topic, f"type {msgtype} is not in the rosbags ROS 2 Jazzy typestore")
             return
         try:
-            cls = _message_class(msgtype)
+            cls = message_class(msgtype)
         except (ImportError, AttributeError, ValueError) as exc:
             self._skip(topic, f"no Python message class for {msgtype} ({exc})")
             return

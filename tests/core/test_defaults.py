@@ -96,11 +96,11 @@ def test_the_device_copies_delegate_to_resolve_device(monkeypatch):
         generate.resolve_device("meta")
     # train: the name check is resolve_device's; the DDP local rank stays train's
     with pytest.raises(ValueError, match=r"^--device 'tpu' is not a torch device"):
-        train._resolve_device("tpu", train._Dist())
-    assert train._resolve_device("cpu", train._Dist(rank=1, world=2, local_rank=1)) == torch.device("cpu")
+        train.resolve_train_device("tpu", train.DistContext())
+    assert train.resolve_train_device("cpu", train.DistContext(rank=1, world=2, local_rank=1)) == torch.device("cpu")
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    for call in (generate.resolve_device, lambda name: train._resolve_device(name, train._Dist()),
+    for call in (generate.resolve_device, lambda name: train.resolve_train_device(name, train.DistContext()),
                  lambda name: open_loop.evaluate_models({"m": None}, None, device=name)):
         with pytest.raises(ValueError, match="'cuda' but CUDA is not available here"):
             call("cuda")
@@ -108,10 +108,11 @@ def test_the_device_copies_delegate_to_resolve_device(monkeypatch):
     current = []  # as if on a CUDA host: which GPU each process makes current
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     monkeypatch.setattr(torch.cuda, "set_device", current.append)
-    assert train._resolve_device("cuda", train._Dist(rank=3, world=4, local_rank=1)) == torch.device("cuda", 1)
-    assert train._resolve_device("auto", train._Dist(rank=2, world=4, local_rank=2)) == torch.device("cuda", 2)
-    assert train._resolve_device("cuda:0", train._Dist(rank=2, world=4, local_rank=2)) == torch.device("cuda", 0)
-    assert train._resolve_device("cuda", train._Dist()) == torch.device("cuda")
+    device, ctx = train.resolve_train_device, train.DistContext
+    assert device("cuda", ctx(rank=3, world=4, local_rank=1)) == torch.device("cuda", 1)
+    assert device("auto", ctx(rank=2, world=4, local_rank=2)) == torch.device("cuda", 2)
+    assert device("cuda:0", ctx(rank=2, world=4, local_rank=2)) == torch.device("cuda", 0)
+    assert device("cuda", ctx()) == torch.device("cuda")
     assert current == [torch.device("cuda", 1), torch.device("cuda", 2), torch.device("cuda", 0), torch.device("cuda")]
 
 

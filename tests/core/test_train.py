@@ -14,7 +14,7 @@ from optcar_core.data.windows import Window
 from optcar_core.geometry import integrate, yaw_from_quat
 from optcar_core.models.checkpoint import load_checkpoint
 from optcar_core.models.fkd import FKDConfig, build_model
-from optcar_core.train import TrainConfig, _Dist, _loss, evaluate, lr_factor, train, validate
+from optcar_core.train import DistContext, TrainConfig, evaluate, lr_factor, train, validate, window_loss
 
 SMALL = FKDConfig(history=20, horizon=10, d_model=32, ff=64)
 
@@ -180,7 +180,7 @@ def _old_validate(model, windows, cfg):
     with torch.no_grad():
         for w in windows:
             b = w.current_state.shape[0]
-            loss = _loss(model, cfg.model.arch, w, cfg)
+            loss = window_loss(model, cfg.model.arch, w, cfg)
             sums["val_loss"] = sums.get("val_loss", torch.zeros_like(count)) + loss.double() * b
             for name, err in _old_evaluate(model, w, (10, 25, 50)).items():
                 sums[name] = sums.get(name, torch.zeros_like(count)) + err.double().sum()
@@ -209,8 +209,8 @@ def test_validation_names_and_values_are_the_former_trainers(arch):
         assert set(new) == set(old)
         for k in old:
             assert new[k].dtype == old[k].dtype and torch.equal(new[k], old[k]), (horizons, k)
-    logged = validate(model, _Batches(windows), cfg, _Dist(), torch.autocast("cpu", enabled=False))
+    logged = validate(model, _Batches(windows), cfg, DistContext(), torch.autocast("cpu", enabled=False))
     families = ("ade_pos", "fde_pos", "ade_yaw", "fde_yaw") if arch != "ikd" else ("mae_v", "mae_steer")
     assert set(logged) == {"val_loss"} | {f"{f}_{h}" for f in families for h in (10, 25, 50)}
     assert logged == _old_validate(model, windows, cfg)
-    assert validate(model, _Batches(), cfg, _Dist(), torch.autocast("cpu", enabled=False)) == {}
+    assert validate(model, _Batches(), cfg, DistContext(), torch.autocast("cpu", enabled=False)) == {}

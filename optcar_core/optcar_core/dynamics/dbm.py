@@ -44,6 +44,7 @@ __all__ = [
     "Source",
     "PARAM_SOURCES",
     "DBMParams",
+    "coefficients",
     "load_params",
     "save_params",
     "vehicle_presets",
@@ -186,7 +187,9 @@ class _Coeffs(NamedTuple):
     drag_coefficient: Any
 
 
-def _coefficients(params: DBMParams | _Coeffs, ref: Array) -> _Coeffs:
+def coefficients(params: DBMParams | _Coeffs, ref: Array) -> _Coeffs:
+    """``params`` ready for ``step`` and ``rollout`` on ``ref``'s kind (arrays converted once, not
+    validated again): for a caller that steps the same vehicles many times."""
     if isinstance(params, _Coeffs):
         return params
     return _Coeffs(*(value if isinstance(value, (int, float)) else like(value, ref)
@@ -241,13 +244,13 @@ def _derivatives(x: Array, inp: _Inputs, p: _Coeffs) -> Array:
 
 def derivatives(x: Array, u: Array, params: DBMParams) -> Array:
     """Time derivative of the DBM state ``x (..., 7)`` under input ``u (..., 2)``."""
-    p = _coefficients(params, x)
+    p = coefficients(params, x)
     return _derivatives(x, _clamped_inputs(u, p), p)
 
 
 def step(x: Array, u: Array, params: DBMParams | _Coeffs, dt: float) -> Array:
     """One RK4 step of length ``dt`` with ``u`` held over the step."""
-    p = _coefficients(params, x)
+    p = coefficients(params, x)
     inp = _clamped_inputs(u, p)
     k1 = _derivatives(x, inp, p)
     k2 = _derivatives(x + (0.5 * dt) * k1, inp, p)
@@ -281,7 +284,7 @@ def rollout(x0: Array, actions: Array, params: DBMParams, dt: float) -> Array:
         out = rollout(x0.detach().numpy(), actions.detach().numpy(), params, dt)
         return torch.from_numpy(out)
     xp = namespace(x0, actions)
-    p = _coefficients(params, x0)
+    p = coefficients(params, x0)
     states = []
     x = x0
     for k in range(actions.shape[-2]):

@@ -55,6 +55,7 @@ __all__ = [
     "evaluate_models",
     "evaluate_open_loop",
     "format_report",
+    "speed_bin_name",
     "plot_open_loop",
     "add_arguments",
     "run",
@@ -321,7 +322,8 @@ def _label(family: str, horizon: int | None = None) -> str:
     return f"{name} [{_UNITS.get(family.split('_', 1)[1], '?')}]"
 
 
-def _bin_name(low: float, high: float) -> str:
+def speed_bin_name(low: float, high: float) -> str:
+    """A speed bin's label in reports: ``2-4 m/s``, or ``>=6 m/s`` for the open-ended last bin."""
     return f"{low:g}-{high:g} m/s" if math.isfinite(high) else f">={low:g} m/s"
 
 
@@ -342,7 +344,7 @@ def format_report(summary: Mapping[str, Any]) -> str:
     lines += ["", f"by horizon (steps of {DT:g} s)",
               format_table(rows, ["checkpoint", "metric", *(f"h={h}" for h in horizons)])]
 
-    bins = [_bin_name(b["low"], b["high"]) for b in results[0]["speed_bins"]]
+    bins = [speed_bin_name(b["low"], b["high"]) for b in results[0]["speed_bins"]]
     rows = [{"checkpoint": "", "metric": "windows", **{n: b["count"] for n, b in zip(bins, results[0]["speed_bins"])}}]
     rows += [{"checkpoint": r["name"], "metric": _label(f, r["horizons"][-1]),
               **{n: b[f"{f}_{r['horizons'][-1]}"] for n, b in zip(bins, r["speed_bins"])}}

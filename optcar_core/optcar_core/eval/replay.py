@@ -57,7 +57,7 @@ from ..models.checkpoint import load_checkpoint
 from ..models.fkd import FKD, KinodynamicModel, parameter_count, to_world
 from ..state import PX, PY, QUAT, VX, VY
 from ..summary import emit, format_table, markdown_table, progress
-from .open_loop import DEFAULT_HORIZONS, DEFAULT_SPEED_BINS, _bin_name, format_report
+from .open_loop import DEFAULT_HORIZONS, DEFAULT_SPEED_BINS, format_report, speed_bin_name
 
 __all__ = [
     "ReplayError",
@@ -536,7 +536,7 @@ def format_markdown(summary: dict[str, Any]) -> str:
             for r in results for f in _families(r)]
     lines += [markdown_table(rows, ["model", "metric", *(f"h={h}" for h in horizons)]), ""]
     bins = results[0]["speed_bins"]
-    names = [_bin_name(b["low"], b["high"]) for b in bins]
+    names = [speed_bin_name(b["low"], b["high"]) for b in bins]
     lines += [f"## By speed of the current state (h={last})", ""]
     rows = [{"model": "", "metric": "instants", **{n: b["count"] for n, b in zip(names, bins)}}]
     rows += [{"model": r["name"], "metric": f"{f}_{last}",
