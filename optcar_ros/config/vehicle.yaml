@@ -65,7 +65,7 @@ pwm_output:
       deadman_button: 4         # LB on a common gamepad; teleop's own deadman is another button (teleop.yaml)
       heartbeat_topic: /optcar/heartbeat
       deadman_timeout: 0.2      # s without a deadman message: disengaged (run joy_node at autorepeat_rate >= 20 Hz)
-      controller_status: optcar/mppi_controller   # its ERROR on /diagnostics disengages
+      controller_status: "mppi_controller: control loop"   # its ERROR on /diagnostics disengages
       auto: false               # never true on the car (refused on a hardware backend)
     mux:
       teleop_timeout: 0.1       # s: teleop (/optcar/teleop/cmd) wins over /optcar/cmd while this recent

@@ -9,6 +9,7 @@ import socket
 import sys
 import threading
 import time
+from types import MappingProxyType
 from typing import Callable, Mapping, Sequence
 
 import rclpy
@@ -20,7 +21,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from .params import ParameterError
 from .params_files import ParamsFileError, check_files, params_files_in
 
-__all__ = ["STACK_QOS", "REFERENCE_QOS", "SENSOR_QOS", "ODOM_QOS", "STATUS_PREFIX", "HARDWARE_ID_ENV",
+__all__ = ["STACK_QOS", "REFERENCE_QOS", "SENSOR_QOS", "ODOM_QOS", "STATUS_TASKS", "HARDWARE_ID_ENV",
            "ThreadedReader", "Diagnostics", "default_hardware_id", "params_files_ok", "run_nodes", "status_name"]
 
 STACK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
@@ -123,17 +124,32 @@ class ThreadedReader:
             self._node = None
 
 
-STATUS_PREFIX = "optcar/"
+# node -> the task its DiagnosticStatus reports on: the status is named "<node>: <task>" (status_name).
+# The one place the names are made; config/diagnostic_aggregator.yaml, pwm_output's
+# engage.controller_status, optcar_core.eval.sim_report.CONTROLLER_STATUS and the Foxglove layout
+# name them too (tests/ros/test_diagnostics.py checks them against this table).
+STATUS_TASKS: Mapping[str, str] = MappingProxyType({
+    "odom_ingest": "odometry",
+    "history_buffer": "history",
+    "mppi_controller": "control loop",
+    "pwm_output": "output",
+    "teleop": "joystick",
+    "mock_vehicle": "simulation",
+})
 HARDWARE_ID_ENV = "OPTCAR_HARDWARE_ID"
 
 
-def status_name(node_name: str) -> str:
-    """The DiagnosticStatus name of an OptCar node: ``optcar/<node>`` (the one place it is made).
-
-    diagnostic_updater would name it ``<node>: <task>``. The names are kept as they are because the
-    health check, the simulation report and the tests read them; config/diagnostic_aggregator.yaml
-    groups them by this prefix, and docs/deployment.md gives the mapping to the ``node: task`` form."""
-    return f"{STATUS_PREFIX}{node_name}"
+def status_name(node_name: str, task: str | None = None) -> str:
+    """The DiagnosticStatus name of an OptCar node, diagnostic_updater's ``<node>: <task>``, e.g.
+    ``mppi_controller: control loop``. ``task`` defaults to the node's entry in ``STATUS_TASKS``;
+    a node without one must give it (ValueError otherwise)."""
+    if task is None:
+        try:
+            task = STATUS_TASKS[node_name]
+        except KeyError:
+            raise ValueError(f"no diagnostics task for node {node_name!r}: add it to common.STATUS_TASKS "
+                             "or pass task=") from None
+    return f"{node_name}: {task}"
 
 
 def default_hardware_id() -> str:
@@ -144,12 +160,13 @@ def default_hardware_id() -> str:
 
 
 class Diagnostics:
-    """Publishes one node's DiagnosticStatus on ``/diagnostics``: named ``status_name(node)``, with the
-    car's ``default_hardware_id()`` (or the ``hardware_id`` given, for a node whose status is about one device)."""
+    """Publishes one node's DiagnosticStatus on ``/diagnostics``: named ``status_name(node, task)``
+    (``<node>: <task>``; ``task`` defaults to the node's entry in ``STATUS_TASKS``), with the car's
+    ``default_hardware_id()`` (or the ``hardware_id`` given, for a node whose status is about one device)."""
 
-    def __init__(self, node: Node, *, hardware_id: str | None = None):
+    def __init__(self, node: Node, *, task: str | None = None, hardware_id: str | None = None):
         self.node = node
-        self.name = status_name(node.get_name())
+        self.name = status_name(node.get_name(), task)
         self.hardware_id = hardware_id if hardware_id is not None else default_hardware_id()
         self._pub = node.create_publisher(DiagnosticArray, "/diagnostics", STACK_QOS)
         self.level = "OK"

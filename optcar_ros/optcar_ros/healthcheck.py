@@ -2,10 +2,10 @@
 
     optcar_healthcheck [--node mppi_controller] [--timeout 5]
 
-Listens on ``/diagnostics`` for the status named ``optcar/<node>`` (``common.status_name``) for at most
-``--timeout`` seconds. OK gives status 0 at once. WARN, ERROR, or nothing heard within the timeout
-gives 1, with the reason on stderr. The container's HEALTHCHECK and the deployment guide's pre-drive
-check run it.
+Listens on ``/diagnostics`` for the node's status, named ``<node>: <task>`` (``common.status_name``,
+e.g. ``mppi_controller: control loop``), for at most ``--timeout`` seconds. OK gives status 0 at
+once. WARN, ERROR, or nothing heard within the timeout gives 1, with the reason on stderr. The
+container's HEALTHCHECK and the deployment guide's pre-drive check run it.
 """
 
 from __future__ import annotations
@@ -18,15 +18,16 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.executors import SingleThreadedExecutor
 
-from .common import STACK_QOS, status_name
+from .common import STACK_QOS
 from .convert import ConversionError, DiagnosticEntry, message_to_diagnostics
 
 __all__ = ["check_health", "main"]
 
 
 def check_health(node_name: str, timeout: float, *, context=None) -> tuple[bool, str]:
-    """``(healthy, reason)`` from the first status of ``optcar/<node_name>`` heard within ``timeout`` s."""
-    target = status_name(node_name)
+    """``(healthy, reason)`` from the first status of node ``node_name`` heard within ``timeout`` s: a
+    status whose name is ``<node_name>: <task>`` (``common.status_name``), whatever the task."""
+    prefix = f"{node_name}: "
     node = rclpy.create_node("optcar_healthcheck", context=context, start_parameter_services=False)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
@@ -34,7 +35,7 @@ def check_health(node_name: str, timeout: float, *, context=None) -> tuple[bool,
 
     def on_diagnostics(msg: DiagnosticArray) -> None:
         try:
-            heard.extend(e for e in message_to_diagnostics(msg) if e.name == target)
+            heard.extend(e for e in message_to_diagnostics(msg) if e.name.startswith(prefix))
         except ConversionError:
             pass  # another publisher's malformed status says nothing about ours
 
@@ -48,9 +49,9 @@ def check_health(node_name: str, timeout: float, *, context=None) -> tuple[bool,
         node.destroy_node()
         executor.shutdown()
     if not heard:
-        return False, f"no diagnostics from {target} within {timeout:g} s"
+        return False, f"no diagnostics status of node {node_name} (named '{prefix}<task>') within {timeout:g} s"
     entry = heard[-1]
-    return entry.level == "OK", f"{target}: {entry.level}: {entry.message}"
+    return entry.level == "OK", f"'{entry.name}' is {entry.level}: {entry.message}"
 
 
 def main(argv: list[str] | None = None) -> int:

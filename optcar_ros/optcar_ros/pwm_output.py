@@ -83,7 +83,7 @@ from optcar_core.stack.engage import CommandMux, EngageConditions, EngageConfig,
 from optcar_core.stack.failsafe import FailsafeConfig, FailsafeLink, failsafe_command
 from optcar_core.stack.watchdog import Watchdog
 
-from .common import SENSOR_QOS, STACK_QOS, Diagnostics, run_nodes
+from .common import SENSOR_QOS, STACK_QOS, Diagnostics, run_nodes, status_name
 from .convert import (
     ConversionError,
     command_to_message,
@@ -171,8 +171,8 @@ class PwmOutputNode(Node):
             "engage.deadman_button": (4, "index in Joy.buttons held as the deadman (LB on a common gamepad)"),
             "engage.heartbeat_topic": ("/optcar/heartbeat", "std_msgs/Bool of the deadman (engage.deadman: "
                                                             "heartbeat): true = held"),
-            "engage.controller_status": ("optcar/mppi_controller", "the /diagnostics status whose ERROR "
-                                                                    "disengages ('' for none)"),
+            "engage.controller_status": (status_name("mppi_controller"), "the /diagnostics status whose ERROR "
+                                                                          "disengages ('' for none)"),
             "mux.teleop_timeout": (0.1, f"[s, steady clock] teleop ({TELEOP_TOPIC}) wins over /optcar/cmd while "
                                         "its last command is this recent"),
         }, ranges={"watchdog_timeout": (0.001, 10.0), "neutral_resend": (0.001, 10.0), "period": (0.001, 1.0),

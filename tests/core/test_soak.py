@@ -57,7 +57,7 @@ def _diagnostics(t_ns, values):
 
 def test_loop_series_reads_the_controllers_statuses_and_skips_the_rest(tmp_path):
     rows = [(1, [(CONTROLLER_STATUS, {"steps": "0", "loop_p50_ms": "nan", "loop_p99_ms": "nan"})]),  # before step 1
-            (2, [("optcar/odom_ingest", {"resets": "0"}),
+            (2, [("odom_ingest: odometry", {"resets": "0"}),
                  (CONTROLLER_STATUS, {"steps": "50", "loop_p50_ms": "12.5", "loop_p99_ms": "20.0"})]),
             (3, [(CONTROLLER_STATUS, {"steps": "100", "loop_p50_ms": "13.0", "loop_p99_ms": "31.5"})])]
     with Writer(tmp_path / "bag", version=Writer.VERSION_LATEST, storage_plugin=StoragePlugin.MCAP) as w:

@@ -21,7 +21,7 @@ from rosbags.typesys import Stores, get_typestore
 from rosgraph_msgs.msg import Clock
 
 from optcar_ros import convert as cv
-from optcar_ros.common import STACK_QOS
+from optcar_ros.common import STACK_QOS, status_name
 
 pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:lark.*")]
 
@@ -133,8 +133,8 @@ def test_a_1khz_flood_of_bad_odometry_loses_no_real_sample_and_the_loop_keeps_it
         conns = [c for c in reader.connections if c.topic == "/diagnostics"]
         statuses = [s for _, _, raw in reader.messages(connections=conns)
                     for s in reader.deserialize(raw, conns[0].msgtype).status]
-    ingest = [{kv.key: kv.value for kv in s.values} for s in statuses if s.name == "optcar/odom_ingest"][-1]
-    mock = [{kv.key: kv.value for kv in s.values} for s in statuses if s.name == "optcar/mock_vehicle"][-1]
+    ingest = [{kv.key: kv.value for kv in s.values} for s in statuses if s.name == status_name("odom_ingest")][-1]
+    mock = [{kv.key: kv.value for kv in s.values} for s in statuses if s.name == status_name("mock_vehicle")][-1]
     print(f"ingest: {ingest}\nmock: {mock}", file=sys.stderr)
     # every real sample accepted: the mock's 601 (t = 0 .. 12 s), all in the bag
     assert real == 601 and int(ingest["accepted"]) == real, (real, ingest)
@@ -150,4 +150,5 @@ def test_a_1khz_flood_of_bad_odometry_loses_no_real_sample_and_the_loop_keeps_it
     flooded = [s for s in (logs / "stack.log").read_text().splitlines() if "nodes publish it" in s]
     assert flooded and "new since the first accepted sample: /flood_publisher" in flooded[0], flooded[:1]
     assert any("/flood_publisher" in v.get("publishers", "") and int(v.get("last_second_refused", 0)) > 500
-               for v in ({kv.key: kv.value for kv in s.values} for s in statuses if s.name == "optcar/odom_ingest"))
+               for v in ({kv.key: kv.value for kv in s.values} for s in statuses
+                         if s.name == status_name("odom_ingest")))

@@ -25,7 +25,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from optcar_ros import convert as cv
-from optcar_ros.common import STACK_QOS
+from optcar_ros.common import STACK_QOS, status_name
 
 pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:lark.*")]
 
@@ -154,16 +154,16 @@ def test_sigkill_of_the_output_process_mid_run_gives_neutral_within_the_1s_watch
                          and probe.pwm[-1][1] > 1600.0, 300, "2 s of simulated driving with throttle on")
         pid, what = output_process(proc.pid)
         assert what == "optcar_ros.pwm_output", "pwm_output is not a process of its own (the car's layout)"
-        failsafe_pid = int(probe.last_values("optcar/pwm_output").get("failsafe_pid", "0"))
+        failsafe_pid = int(probe.last_values(status_name("pwm_output")).get("failsafe_pid", "0"))
         throttle = probe.pwm[-1][1]
         os.kill(pid, signal.SIGKILL)
         t_kill = time.monotonic()
-        probe.spin_until(lambda: any(t > t_kill and e.name == "optcar/mppi_controller" and e.level == "ERROR"
+        probe.spin_until(lambda: any(t > t_kill and e.name == status_name("mppi_controller") and e.level == "ERROR"
                                      for t, e in probe.diags), OUTPUT_TIMEOUT_S + 5.0, "the controller's ERROR")
         probe.spin_for(1.0)
         t_neutral, driving_after = first_neutral_after(probe.pwm, t_kill)
         errors = [(t, e) for t, e in probe.diags
-                  if t > t_kill and e.name == "optcar/mppi_controller" and e.level == "ERROR"]
+                  if t > t_kill and e.name == status_name("mppi_controller") and e.level == "ERROR"]
         t_error, error = errors[0]
         print(f"\nkill -9 {what} (pid {pid}) at {throttle:.0f} us: neutral after {(t_neutral - t_kill) * 1e3:.0f} ms, "
               f"controller ERROR after {t_error - t_kill:.2f} s: {error.message}", file=sys.stderr)

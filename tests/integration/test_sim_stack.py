@@ -23,6 +23,7 @@ from rosbags.typesys import Stores, get_typestore
 from rosgraph_msgs.msg import Clock
 
 from optcar_ros import convert as cv
+from optcar_ros.common import status_name
 
 pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:lark.*")]  # rosbags' parser
 
@@ -116,7 +117,7 @@ def test_contract_run_completes_with_a_bag_a_summary_and_a_plot(contract_run):
     summary = run.summary
     print(f"contract summary: {summary}", file=sys.stderr)
     assert SUMMARY_KEYS <= set(summary), sorted(summary)
-    mock = last_status(diags, "optcar/mock_vehicle")
+    mock = last_status(diags, status_name("mock_vehicle"))
     assert mock["steps"] == "750"  # the run itself was complete
     assert mock["foreign_pulses"] == "0", mock  # no other stack on the domain drove it
     assert summary["steps"] == counts["/optcar/cmd"]
@@ -125,7 +126,7 @@ def test_contract_run_completes_with_a_bag_a_summary_and_a_plot(contract_run):
     assert math.isfinite(summary["tte"]) and math.isfinite(summary["loop_p50_ms"])
     png = run.out / "birdseye.png"
     assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    controller = last_status(diags, "optcar/mppi_controller")
+    controller = last_status(diags, status_name("mppi_controller"))
     assert controller["errors"] == "0" and controller["model"] == "dbm"
 
 
@@ -219,7 +220,7 @@ def test_faulty_odometry_is_dropped_counted_and_the_stack_keeps_driving(tmp_path
     print(f"\nfault run: {run.wall_s:.1f} s wall", file=sys.stderr)
     assert run.returncode == 0, run.why()
     counts, diags = read_bag(out / "bag")
-    ingest = last_status(diags, "optcar/odom_ingest")
+    ingest = last_status(diags, status_name("odom_ingest"))
     # The faults go out best effort, like a sensor's, so one may be lost on the way; every one that
     # arrived must be dropped and counted by reason, and every good sample accepted.
     nan, old = int(ingest["dropped_non_finite"]), int(ingest["dropped_out_of_order"])
@@ -232,9 +233,9 @@ def test_faulty_odometry_is_dropped_counted_and_the_stack_keeps_driving(tmp_path
     assert math.isfinite(summary["tte"]) and summary["duration_s"] >= 4.0, summary
     # every step got its command: no lockstep timeout, one controller step per state (the diagnostics
     # come every 10 steps); the commands in the bag are fewer only if the recorder subscribed late
-    mock = last_status(diags, "optcar/mock_vehicle")
+    mock = last_status(diags, status_name("mock_vehicle"))
     assert mock["steps"] == "250" and mock["lockstep_timeouts"] == "0", mock
-    controller = last_status(diags, "optcar/mppi_controller")
+    controller = last_status(diags, status_name("mppi_controller"))
     assert controller["errors"] == "0" and int(controller["steps"]) >= 240, controller
     assert 225 <= summary["steps"] <= 251, summary
 

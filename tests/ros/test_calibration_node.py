@@ -19,7 +19,7 @@ from sensor_msgs.msg import JointState
 from optcar_core.config import record_from_mapping
 from optcar_core.control.pwm import ActuationConfig
 from optcar_ros import convert as cv
-from optcar_ros.common import STACK_QOS
+from optcar_ros.common import STACK_QOS, status_name
 from optcar_ros.mock_vehicle import MockVehicleNode
 from optcar_ros.pwm_output import PwmOutputNode
 
@@ -88,10 +88,10 @@ def test_calibrate_mode_against_the_lockstep_mock_vehicle_recovers_the_maps(ros,
     # levels the trim comes from the line through -1 and 0, which that curvature moves by ~2 us
     assert -0.08 < fitted.servo.steer_max / 0.35 - 1.0 < 0.0 and abs(fitted.servo.pulses.neutral_us - 1530.0) < 4.0
     assert fitted.esc.pulses == pwm.actuation.esc.pulses and fitted.esc.v_reverse == 2.0  # no reverse sweep
-    done = diagnostics_of(diags, "optcar/pwm_output")
+    done = diagnostics_of(diags, status_name("pwm_output"))
     assert any(e.message.startswith("calibrating: hold") for e in done)
     ros.spin_until(lambda: any(e.message.startswith("calibration done")
-                               for e in diagnostics_of(diags, "optcar/pwm_output")), what="the final diagnostics")
+                               for e in diagnostics_of(diags, status_name("pwm_output"))), what="the final diagnostics")
     assert elapsed < 60.0
 
     # the file works as a second parameters file after vehicle.yaml
@@ -137,7 +137,7 @@ def test_stale_odometry_aborts_the_calibration_to_neutral_and_keeps_the_samples(
         ros.spin_for(start + sent * 0.02 - time.monotonic())
     last_sent = time.monotonic()
     ros.spin_until(lambda: pwm.calibration.state == "aborted", timeout=5.0, what="the abort")
-    ros.spin_until(lambda: any(e.level == "ERROR" for e in diagnostics_of(diags, "optcar/pwm_output")),
+    ros.spin_until(lambda: any(e.level == "ERROR" for e in diagnostics_of(diags, status_name("pwm_output"))),
                    what="the ERROR diagnostics")
     ros.spin_for(0.3)  # the neutral re-sends
 
@@ -155,7 +155,7 @@ def test_stale_odometry_aborts_the_calibration_to_neutral_and_keeps_the_samples(
     assert first_neutral - last_sent <= 0.2 + 0.1, f"neutral {first_neutral - last_sent:.3f} s after the last state"
     assert all(p == (1500.0, 1500.0) for t, p in writes if t >= first_neutral) and len(writes) > sent + 1
     assert pwm.holding_neutral and pwm.exit_status == 1 and pwm.watchdog_trips == 1
-    error = [e for e in diagnostics_of(diags, "optcar/pwm_output") if e.level == "ERROR"][-1]
+    error = [e for e in diagnostics_of(diags, status_name("pwm_output")) if e.level == "ERROR"][-1]
     assert error.message == "calibration aborted: no fresh state for 0.2 s"
     assert pwm.calibration.result.warnings[0] == "aborted: no fresh state for 0.2 s"
     # the samples so far are written; no calibration.yaml from a partial run

@@ -310,12 +310,12 @@ def test_vector_message_round_trip():
 
 
 def test_diagnostics_round_trip():
-    msg = cv.diagnostics_to_message(4.0, "optcar/mppi_controller", "WARN", "slow",
+    msg = cv.diagnostics_to_message(4.0, "mppi_controller: control loop", "WARN", "slow",
                                     {"loop_p50_ms": 3.5, "deadline_misses": 2, "model": "dbm"})
     assert msg.status[0].level == b"\x01"  # DiagnosticStatus.WARN
     assert msg.header.stamp.sec == 4
     [entry] = cv.message_to_diagnostics(msg)
-    assert entry == ("optcar/mppi_controller", "WARN", "slow",
+    assert entry == ("mppi_controller: control loop", "WARN", "slow",
                      {"loop_p50_ms": "3.5", "deadline_misses": "2", "model": "dbm"})
     assert entry.level == "WARN"
     for level, code in zip(cv.DIAGNOSTIC_LEVELS, range(4)):

@@ -21,7 +21,7 @@ AGGREGATOR = Path(__file__).resolve().parents[2] / "optcar_ros" / "config" / "di
 GENERIC = "diagnostic_aggregator/GenericAnalyzer"
 ON_THE_CAR = {"odom_ingest", "history_buffer", "mppi_controller", "pwm_output"}  # the rest only in simulation
 # status -> the work, merged separately, whose node publishes it (remove once stack_graph finds it)
-AWAITED = {"optcar/teleop": "the teleop node (/joy -> /optcar/teleop/cmd)"}
+AWAITED = {"teleop: joystick": "the teleop node (/joy -> /optcar/teleop/cmd)"}
 
 
 def _publish_one(ros, **kwargs):
@@ -38,7 +38,7 @@ def _publish_one(ros, **kwargs):
 def test_a_status_has_its_name_and_the_cars_hardware_id(ros, monkeypatch):
     monkeypatch.setenv(HARDWARE_ID_ENV, "car-7")
     status = _publish_one(ros)
-    assert status.name == status_name("odom_ingest") == "optcar/odom_ingest"
+    assert status.name == status_name("odom_ingest") == "odom_ingest: odometry"
     assert status.hardware_id == "car-7" and status.message == "slow"
     assert {kv.key: kv.value for kv in status.values} == {"loop_p99_ms": "21.5"}
 

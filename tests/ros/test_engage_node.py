@@ -17,7 +17,7 @@ from std_msgs.msg import Bool
 from std_srvs.srv import SetBool
 
 from optcar_ros import convert as cv
-from optcar_ros.common import STACK_QOS
+from optcar_ros.common import STACK_QOS, status_name
 from optcar_ros.params import ParameterError
 from optcar_ros.pwm_output import APPLIED_TOPIC, LATCHED_QOS, TELEOP_TOPIC, PwmOutputNode
 from optcar_ros.teleop import TeleopNode
@@ -98,9 +98,9 @@ def test_starts_disengaged_engages_with_the_deadman_and_a_release_latches_diseng
     # disengaged since start-up is no fault: OK, so that a health check of the output stage stays green
     # (the 1 Hz engage status; the watchdog's WARN before the first state is another status)
     ros.spin_until(lambda: any(e.message == "disengaged: not engaged since start-up"
-                               for e in diagnostics_of(diags, "optcar/pwm_output")), timeout=3.0,
+                               for e in diagnostics_of(diags, status_name("pwm_output"))), timeout=3.0,
                    what="pwm_output's engage status")
-    first = [e for e in diagnostics_of(diags, "optcar/pwm_output") if e.message.startswith("disengaged")][0]
+    first = [e for e in diagnostics_of(diags, status_name("pwm_output")) if e.message.startswith("disengaged")][0]
     assert (first.level, first.values["engaged"], first.values["engage_reason"]) == \
         ("OK", "False", "not engaged since start-up")
     ros.spin_until(lambda: b.engaged, what="the latched state")
@@ -145,7 +145,7 @@ def test_a_silent_heartbeat_disengages_within_the_deadman_timeout(ros):
     assert t_neutral - stopped <= 0.15 + 0.1, f"neutral {t_neutral - stopped:.3f} s after the last heartbeat"
     assert "deadman (heartbeat) silent for" in b.pwm.gate.state.reason
     ros.spin_until(lambda: any(e.values.get("engaged") == "False" and e.level == "WARN"
-                               for e in diagnostics_of(diags, "optcar/pwm_output")), what="the diagnostics")
+                               for e in diagnostics_of(diags, status_name("pwm_output"))), what="the diagnostics")
 
 
 def test_stale_odometry_and_a_controller_error_disengage_and_stay_so(ros):
@@ -159,11 +159,12 @@ def test_stale_odometry_and_a_controller_error_disengage_and_stay_so(ros):
     assert set(b.since(n)) == {NEUTRAL}
     assert b.engage().success
     b.run(0.1)
-    b.diag_pub.publish(cv.diagnostics_to_message(ns_time(0), "optcar/mppi_controller", "ERROR", "model failed", {}))
+    b.diag_pub.publish(cv.diagnostics_to_message(ns_time(0), status_name("mppi_controller"), "ERROR", "model failed",
+                                                 {}))
     ros.spin_until(lambda: not b.pwm.gate.engaged, what="the disengage on the controller's ERROR")
     assert b.pwm.gate.state.reason == "disengaged: the controller reports ERROR"
     assert b.engage().message == "not engaged: the controller reports ERROR"
-    b.diag_pub.publish(cv.diagnostics_to_message(ns_time(0), "optcar/mppi_controller", "OK", "ok", {}))
+    b.diag_pub.publish(cv.diagnostics_to_message(ns_time(0), status_name("mppi_controller"), "OK", "ok", {}))
     ros.spin_until(lambda: b.pwm.controller_level == "OK", what="the controller's OK")
     assert b.engage().success
 

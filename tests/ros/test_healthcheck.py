@@ -6,7 +6,7 @@ import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 
-from optcar_ros.common import STACK_QOS
+from optcar_ros.common import STACK_QOS, status_name
 from optcar_ros.convert import diagnostics_to_message
 from optcar_ros.healthcheck import check_health
 
@@ -17,8 +17,8 @@ def _publish_while(ros, level, done):
     node = ros.node("fake_controller")
     pub = node.create_publisher(DiagnosticArray, "/diagnostics", STACK_QOS)
     stamp = node.get_clock().now().to_msg()
-    other = diagnostics_to_message(stamp, "optcar/pwm_output", "ERROR", "not ours", {})
-    ours = diagnostics_to_message(stamp, "optcar/mppi_controller", level, "loop p99 12 ms", {})
+    other = diagnostics_to_message(stamp, status_name("pwm_output"), "ERROR", "not ours", {})
+    ours = diagnostics_to_message(stamp, status_name("mppi_controller"), level, "loop p99 12 ms", {})
     while not done.is_set():
         pub.publish(other)
         pub.publish(ours)
@@ -43,7 +43,7 @@ def test_health_follows_the_controller_status(ros, level, healthy):
     _publish_while(ros, level, done)
     thread.join()
     ok, reason = result["value"]
-    assert ok is healthy and f"optcar/mppi_controller: {level}" in reason
+    assert ok is healthy and f"'{status_name('mppi_controller')}' is {level}: loop p99 12 ms" == reason
 
 
 def test_no_status_within_the_timeout_is_unhealthy():
@@ -53,4 +53,5 @@ def test_no_status_within_the_timeout_is_unhealthy():
         ok, reason = check_health("mppi_controller", 0.3, context=context)
     finally:
         rclpy.shutdown(context=context)
-    assert not ok and "no diagnostics" in reason
+    assert not ok and reason == ("no diagnostics status of node mppi_controller (named 'mppi_controller: <task>') "
+                                 "within 0.3 s")

@@ -18,7 +18,7 @@ from optcar_core.geometry import quat_from_yaw
 from optcar_core.reference import Path
 from optcar_core.stack.history import HistorySnapshot, pack, unpack
 from optcar_ros import convert as cv
-from optcar_ros.common import REFERENCE_QOS, STACK_QOS
+from optcar_ros.common import REFERENCE_QOS, STACK_QOS, status_name
 from optcar_ros.mppi_controller import MppiControllerNode
 
 pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:lark.*")]
@@ -69,9 +69,9 @@ def test_a_reference_published_once_before_start_arrives_and_the_active_one_is_l
     diags = collect(helper, DiagnosticArray, "/diagnostics")
     ros.wait_matched(diags.sub)
     ref_pub.publish(cv.path_to_message(ns_time(0), line + [5.0, 0.0], frame_id="map"))
-    ros.spin_until(lambda: any(d.level == "ERROR" for d in diagnostics_of(diags, "optcar/mppi_controller")),
+    ros.spin_until(lambda: any(d.level == "ERROR" for d in diagnostics_of(diags, status_name("mppi_controller"))),
                    what="the ERROR for a path in another frame")
-    (error,) = [d for d in diagnostics_of(diags, "optcar/mppi_controller") if d.level == "ERROR"]
+    (error,) = [d for d in diagnostics_of(diags, status_name("mppi_controller")) if d.level == "ERROR"]
     assert "frame 'map'" in error.message and "odom frame is 'odom'" in error.message, error.message
     assert np.allclose(controller.runtime.path.xy[:, 0], 0.0)  # still the first line
 

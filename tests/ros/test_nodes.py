@@ -23,7 +23,7 @@ from optcar_core.reference import Path
 from optcar_core.stack.history import HistorySnapshot, pack
 from optcar_core.stack.odometry import DropReason, ResetReason
 from optcar_ros import convert as cv
-from optcar_ros.common import STACK_QOS
+from optcar_ros.common import STACK_QOS, status_name
 from optcar_ros.history_buffer import HistoryBufferNode
 from optcar_ros.mock_vehicle import MockVehicleNode
 from optcar_ros.mppi_controller import MppiControllerNode
@@ -35,6 +35,7 @@ pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWa
 T0_NS = 100 * NS    # the first grid stamp of the fed odometry: 100 s = grid index 5000
 # pwm_output engaged as in the simulation (sim.yaml): no operator, no deadman
 SIM_ENGAGED = [Parameter("engage.auto", value=True), Parameter("engage.deadman", value="none")]
+INGEST, CONTROLLER = status_name("odom_ingest"), status_name("mppi_controller")  # their diagnostics statuses
 
 
 def set_sim_time(ros, clock_pub, t_ns, nodes):
@@ -100,9 +101,9 @@ def test_odom_ingest_passes_good_samples_drops_bad_ones_and_signals_a_jump(ros):
     assert (counts.received, counts.accepted, counts.published) == (17, 15, 15)
     assert counts.dropped[DropReason.NON_FINITE] == 1 and counts.dropped[DropReason.OUT_OF_ORDER] == 1
     assert sum(counts.dropped.values()) == 2 and not resets
-    ros.spin_until(lambda: any(e.values["received"] == "17" for e in diagnostics_of(diags, "optcar/odom_ingest")),
+    ros.spin_until(lambda: any(e.values["received"] == "17" for e in diagnostics_of(diags, INGEST)),
                    what="the diagnostics after the last sample")
-    last = diagnostics_of(diags, "optcar/odom_ingest")[-1]
+    last = diagnostics_of(diags, INGEST)[-1]
     assert last.level == "WARN" and last.message == "2 samples dropped"
     assert {k: last.values[k] for k in ("dropped", "dropped_non_finite", "dropped_out_of_order", "published",
                                         "resets")} == {"dropped": "2", "dropped_non_finite": "1",
@@ -142,31 +143,31 @@ def test_odom_ingest_judges_the_localisers_rate_and_reports_when_it_stops(ros):
         received = ingest.ingest.counts.received
         odom_pub.publish(cv.state_to_odometry(ns_time(T0_NS + k * DT_NS), line_state(k)))
         ros.spin_until(lambda: ingest.ingest.counts.received == received + 1, what=f"/odom sample {k}")
-    ros.spin_until(lambda: any(e.values["received"] == "4" for e in diagnostics_of(diags, "optcar/odom_ingest")),
+    ros.spin_until(lambda: any(e.values["received"] == "4" for e in diagnostics_of(diags, INGEST)),
                    what="the diagnostics after the last sample")
     assert ingest.ingest.counts.accepted == 4
     # Only 0.3 s since the first sample: the rate is not judged yet.
-    last = diagnostics_of(diags, "optcar/odom_ingest")[-1]
+    last = diagnostics_of(diags, INGEST)[-1]
     assert last.level == "OK" and last.values["rate_hz"] == "nan", last
     for k in range(20, 61, 5):  # on to 1.2 s
         set_sim_time(ros, clock_pub, T0_NS + k * DT_NS, [ingest])
         received = ingest.ingest.counts.received
         odom_pub.publish(cv.state_to_odometry(ns_time(T0_NS + k * DT_NS), line_state(k)))
         ros.spin_until(lambda: ingest.ingest.counts.received == received + 1, what=f"/odom sample {k}")
-    ros.spin_until(lambda: diagnostics_of(diags, "optcar/odom_ingest")[-1].values["received"] == "13",
+    ros.spin_until(lambda: diagnostics_of(diags, INGEST)[-1].values["received"] == "13",
                    what="the diagnostics after the last sample")
-    last = diagnostics_of(diags, "optcar/odom_ingest")[-1]
+    last = diagnostics_of(diags, INGEST)[-1]
     # (0.2, 1.2] s holds the samples at 0.3 ... 1.2 s: 10 of them in 1 s, 10 Hz.
     assert last.level == "WARN" and last.values["rate_hz"] == "10.0", last
     assert last.message == "odometry at 10.0 Hz (min_rate 20); 0 samples dropped"
     # The localiser stops; the clock goes on to 1.2 + 1.1 s.
-    before = len(diagnostics_of(diags, "optcar/odom_ingest"))
+    before = len(diagnostics_of(diags, INGEST))
     for k in range(65, 116, 5):
         set_sim_time(ros, clock_pub, T0_NS + k * DT_NS, [ingest])
-    ros.spin_until(lambda: diagnostics_of(diags, "optcar/odom_ingest")[-1].level == "ERROR",
+    ros.spin_until(lambda: diagnostics_of(diags, INGEST)[-1].level == "ERROR",
                    what="the ERROR of a stopped localiser")
-    last = diagnostics_of(diags, "optcar/odom_ingest")[-1]
-    assert len(diagnostics_of(diags, "optcar/odom_ingest")) > before
+    last = diagnostics_of(diags, INGEST)[-1]
+    assert len(diagnostics_of(diags, INGEST)) > before
     assert last.message == "no odometry for over 1 s; 0 samples dropped" and last.values["rate_hz"] == "0.0"
 
 
@@ -312,13 +313,13 @@ def test_mppi_controller_neutral_until_min_history_then_drives_and_survives_a_fa
     def step(n):
         """Publish a history of ``n`` rows; return the command and the diagnostics it gave."""
         t = ns_time(T0_NS + n * DT_NS)
-        c, d = len(cmds), len(diagnostics_of(diags, "optcar/mppi_controller"))
+        c, d = len(cmds), len(diagnostics_of(diags, CONTROLLER))
         history_pub.publish(cv.history_to_message(t, packed_history(n)))
-        ros.spin_until(lambda: len(cmds) == c + 1 and len(diagnostics_of(diags, "optcar/mppi_controller")) == d + 1,
+        ros.spin_until(lambda: len(cmds) == c + 1 and len(diagnostics_of(diags, CONTROLLER)) == d + 1,
                        what=f"the command for history {n}")
         msg = cmds[-1][1]
         assert stamp_ns(msg.header.stamp) == stamp_ns(t)  # stamped with the history's current stamp
-        return cv.message_to_command(msg)[1], diagnostics_of(diags, "optcar/mppi_controller")[-1]
+        return cv.message_to_command(msg)[1], diagnostics_of(diags, CONTROLLER)[-1]
 
     for n in range(3):
         action, diag = step(n)
@@ -365,11 +366,11 @@ def test_mppi_controller_reports_error_and_commands_neutral_while_the_output_hea
                      subscription(controller, "/optcar/output"), cmds.sub, diags.sub)
 
     def step(n=5):
-        c, d = len(cmds), len(diagnostics_of(diags, "optcar/mppi_controller"))
+        c, d = len(cmds), len(diagnostics_of(diags, CONTROLLER))
         history_pub.publish(cv.history_to_message(ns_time(T0_NS + n * DT_NS), packed_history(n)))
-        ros.spin_until(lambda: len(cmds) == c + 1 and len(diagnostics_of(diags, "optcar/mppi_controller")) > d,
+        ros.spin_until(lambda: len(cmds) == c + 1 and len(diagnostics_of(diags, CONTROLLER)) > d,
                        what="a command and its diagnostics")
-        return cv.message_to_command(cmds[-1][1])[1], diagnostics_of(diags, "optcar/mppi_controller")[-1]
+        return cv.message_to_command(cmds[-1][1])[1], diagnostics_of(diags, CONTROLLER)[-1]
 
     last_beat = [0.0]
 
@@ -385,10 +386,10 @@ def test_mppi_controller_reports_error_and_commands_neutral_while_the_output_hea
     beat_for(0.3)
     action, diag = step()
     assert diag.level == "OK" and action[0] > 0.0 and diag.values["output"] == "alive"
-    ros.spin_until(lambda: diagnostics_of(diags, "optcar/mppi_controller")[-1].level == "ERROR", timeout=3.0,
+    ros.spin_until(lambda: diagnostics_of(diags, CONTROLLER)[-1].level == "ERROR", timeout=3.0,
                    what="the ERROR without a control step")
     took = time.monotonic() - last_beat[0]
-    error = diagnostics_of(diags, "optcar/mppi_controller")[-1]
+    error = diagnostics_of(diags, CONTROLLER)[-1]
     assert 0.29 <= took < 1.0 and "output stage gone" in error.message and error.values["output_losses"] == "1"
     action, diag = step()
     assert np.all(action == 0.0) and diag.level == "ERROR"

@@ -10,7 +10,7 @@ Names used below:
 - ``duration_s``: the span of the driving part's odometry stamps; ``steps``: every
   ``/optcar/cmd`` message in the bag; ``odom_messages``: every ``/odom`` message;
 - ``loop_p50_ms``, ``loop_p99_ms``, ``deadline_misses``: from the last DiagnosticStatus named
-  ``optcar/mppi_controller`` on ``/diagnostics`` (its values are strings).
+  ``mppi_controller: control loop`` on ``/diagnostics`` (its values are strings).
 """
 
 from __future__ import annotations
@@ -40,7 +40,9 @@ __all__ = [
 ODOM_TOPIC = "/odom"
 CMD_TOPIC = "/optcar/cmd"
 DIAGNOSTICS_TOPIC = "/diagnostics"
-CONTROLLER_STATUS = "optcar/mppi_controller"
+# the controller's DiagnosticStatus name: optcar_ros.common.status_name("mppi_controller"), kept here
+# as a string (no ROS import); tests/ros/test_diagnostics.py checks that the two agree
+CONTROLLER_STATUS = "mppi_controller: control loop"
 
 _TYPES = {
     ODOM_TOPIC: "nav_msgs/msg/Odometry",

@@ -50,11 +50,11 @@ def _diagnostics(t_ns, statuses):
 
 
 def _mppi(p50, p99, misses):
-    return ("optcar/mppi_controller", {"loop_p50_ms": p50, "loop_p99_ms": p99, "deadline_misses": misses,
+    return ("mppi_controller: control loop", {"loop_p50_ms": p50, "loop_p99_ms": p99, "deadline_misses": misses,
                                        "steps": "60", "errors": "0", "history_valid": "true", "model": "dbm"})
 
 
-INGEST = ("optcar/odom_ingest", {"resets": "0"})
+INGEST = ("odom_ingest: odometry", {"resets": "0"})
 DIAGNOSTICS = [(T0_NS + 500_000_000, [_mppi("1.0", "2.0", "0")]),
                (T0_NS + 1_000_000_000, [INGEST, _mppi("3.25", "7.5", "2")]),
                (T0_NS + 1_100_000_000, [INGEST])]  # the last message has no controller status
@@ -105,7 +105,7 @@ def test_report_of_a_constant_lateral_offset(tmp_path, figure8):
     assert report["steps"] == 60 and report["odom_messages"] == 60 and report["driving_samples"] == 50
     np.testing.assert_allclose(report["drive_start_s"], 10.2, rtol=1e-15)
     np.testing.assert_allclose(report["duration_s"], 49 * 0.02, rtol=1e-9)
-    # the last status named optcar/mppi_controller (second message), not the first one
+    # the last status named 'mppi_controller: control loop' (second message), not the first one
     assert (report["loop_p50_ms"], report["loop_p99_ms"], report["deadline_misses"]) == (3.25, 7.5, 2)
     png = tmp_path / "out" / "birdseye.png"
     assert report["birdseye"] == str(png) and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -127,12 +127,12 @@ def test_missing_topic_names_the_bag_and_topic(tmp_path, figure8, topic):
 
 def test_diagnostics_errors(tmp_path, figure8):
     bag = write_bag(tmp_path / "a", diagnostics=[(T0_NS, [INGEST])])
-    with pytest.raises(ReportError, match="no status named 'optcar/mppi_controller'"):
+    with pytest.raises(ReportError, match="no status named 'mppi_controller: control loop'"):
         report_from_bag(bag, path=figure8, v_ref=4.0)
     bag = write_bag(tmp_path / "b", diagnostics=[(T0_NS, [_mppi("fast", "2.0", "0")])])
     with pytest.raises(ReportError, match="value 'loop_p50_ms' = 'fast' is not a number"):
         report_from_bag(bag, path=figure8, v_ref=4.0)
-    bag = write_bag(tmp_path / "c", diagnostics=[(T0_NS, [("optcar/mppi_controller", {"loop_p50_ms": "1"})])])
+    bag = write_bag(tmp_path / "c", diagnostics=[(T0_NS, [("mppi_controller: control loop", {"loop_p50_ms": "1"})])])
     with pytest.raises(ReportError, match="has no value 'loop_p99_ms'"):
         report_from_bag(bag, path=figure8, v_ref=4.0)
 
