@@ -1,4 +1,4 @@
-# diagnostic_aggregator configuration for the OptCar stack (docs/deployment.md, "Diagnostics"):
+# diagnostic_aggregator configuration for the OptCar stack (docs/visualisation.md, "Diagnostics"):
 #   ros2 run diagnostic_aggregator aggregator_node --ros-args \
 #     --params-file $(ros2 pkg prefix optcar_ros)/share/optcar_ros/config/diagnostic_aggregator.yaml
 # Each node publishes one status named "<node>: <task>", diagnostic_updater's convention
