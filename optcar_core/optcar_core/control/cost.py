@@ -177,6 +177,14 @@ class TrackingCost:
         self.config = config
         return config
 
+    def tracked_speed(self) -> Tensor:
+        """``()`` the reference speed at the tracked point, on the cost's device (no host sync): for a path
+        with its own speeds, the path's speed at the last ``prepare``'s ``s0`` (the speed the reference
+        advances at in that step); otherwise the live ``v_ref``. Before the first ``prepare`` ``s0`` is 0."""
+        if self.path.speed is None:
+            return self._v_ref
+        return self.path.speed_at(self._hint)  # type: ignore[return-value]  # a path with speeds: a tensor
+
     def reset(self, s_hint: float | Tensor | None = None) -> None:
         """Forget the previous step; the next ``prepare`` searches around ``s_hint`` or the whole path."""
         self._has_hint = s_hint is not None

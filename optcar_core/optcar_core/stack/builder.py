@@ -287,6 +287,13 @@ class Controller:
             return None
         return c[0] if c.ndim == 2 else c[0].mean(0)
 
+    def reference_speed(self) -> torch.Tensor | None:
+        """``()`` the reference speed the cost tracked in the last step, on the device (no host sync): the
+        path's own speed at the car's closest point for a path with speeds (a reference file's), else the
+        live ``v_ref`` (``TrackingCost.tracked_speed``); None before the first reference."""
+        tracked = getattr(self.mppi.cost, "tracked_speed", None)
+        return tracked() if callable(tracked) else None
+
     def warm_up(self) -> bool:
         """One step at rest at the path's start with a full history, then ``reset``: first-call
         allocations, compilation and (``mppi.cuda_graph``) the graph capture happen here, not in a

@@ -13,9 +13,10 @@ reference, and one rollout model:
   states into the command (appendix D). The command is clipped to the MPPI action box.
 
 What is left here is the part of a control period around the controller: checking the history
-arrays, holding neutral, the one host sync, the rollouts and context for visualisation, the loop
-statistics, and the reference (the figure-8, laid at ``reference.origin`` and ``reference.yaw``; a
-CSV or YAML file, ``reference_file``; or the points of a path topic, in the odom frame ``frame_id``).
+arrays, holding neutral, the one host sync, the rollouts, context and tracked reference speed
+(``ControlOutput.v_ref``) for visualisation, the loop statistics, and the reference (the figure-8,
+laid at ``reference.origin`` and ``reference.yaw``; a CSV or YAML file, ``reference_file``; or the
+points of a path topic, in the odom frame ``frame_id``).
 
 Live tuning: ``tune`` changes ``LIVE_PARAMETERS`` (``cost.v_ref``, the cost weights, ``cost.gamma`` and
 ``mppi.lambda_``) between steps, in the device tensors the captured step reads (``Controller.tune``); the
@@ -257,6 +258,10 @@ class ControlOutput(NamedTuple):
     context: np.ndarray | None        # (d,) the FKD context c_t (None for the DBM and IKD)
     loop_ms: float
     rollout_costs: np.ndarray | None = None  # (k,) S_k of those rollouts (with them), for colouring
+    # m/s, the reference speed the cost tracks: in a driving step the reference's own speed at the car's
+    # closest point (a reference with speeds) or the live cost.v_ref; in a neutral step cost.v_ref, or
+    # None for a reference with its own speeds (no point is tracked then)
+    v_ref: float | None = None
 
 
 class ControllerRuntime:
@@ -366,7 +371,9 @@ class ControllerRuntime:
         return done
 
     def _neutral(self, level: Level, message: str) -> ControlOutput:
-        return ControlOutput(np.zeros(ACTION_DIM), level, message, None, None, None, 0.0)
+        path = self.path
+        v_ref = self.config.cost.v_ref if path is None or path.speed is None else None
+        return ControlOutput(np.zeros(ACTION_DIM), level, message, None, None, None, 0.0, v_ref=v_ref)
 
     def _failed(self, message: str) -> ControlOutput:
         self.errors += 1
@@ -407,12 +414,16 @@ class ControllerRuntime:
         previous = history.actions[-1] if rows else None  # what the car was actually given
         self._fresh = False
         command, result = self.controller.step(state, history, previous_action=previous, return_samples=want_rollouts)
-        parts = [command.reshape(-1), result.nominal_trajectory.reshape(-1)]
+        speed = self.controller.reference_speed()  # () on the device, in the same sync
+        if speed is None:  # pragma: no cover - there is a TrackingCost once a path is set
+            speed = torch.tensor(self.config.cost.v_ref, **kw)
+        parts = [command.reshape(-1), result.nominal_trajectory.reshape(-1), speed.reshape(-1)]
         context = self.controller.context()
         if context is not None:
             parts.append(context)
         host = torch.cat(parts).detach().to("cpu", torch.float64).numpy()  # the one host sync of the step
         n_plan = result.nominal_trajectory.numel()
+        v_ref, rest = float(host[ACTION_DIM + n_plan]), ACTION_DIM + n_plan + 1  # then the context
         action, plan = host[:ACTION_DIM], host[ACTION_DIM:ACTION_DIM + n_plan].reshape(-1, STATE_DIM)
         if not (np.all(np.isfinite(action)) and np.all(np.isfinite(plan))):
             bad = "action" if not np.all(np.isfinite(action)) else "plan"
@@ -425,4 +436,5 @@ class ControllerRuntime:
             rollouts = host_shown[:, :-1].reshape(len(self._marker_index), -1, STATE_DIM)
             costs = host_shown[:, -1].copy()
         return ControlOutput(action.copy(), Level.OK, "ok", plan.copy(), rollouts,
-                             host[ACTION_DIM + n_plan:].copy() if context is not None else None, 0.0, costs)
+                             host[rest:].copy() if context is not None else None, 0.0, costs,
+                             v_ref)

@@ -355,6 +355,25 @@ def test_kind_file_drives_along_the_file_and_a_bad_file_is_named(tmp_path):
         ControllerRuntime(config(reference=ReferenceConfig(kind="file", file=str(tmp_path / "nosuch.csv"))))
 
 
+def test_every_step_reports_the_reference_speed_it_tracks(tmp_path):
+    """ControlOutput.v_ref: the live cost.v_ref for a reference without speeds (driving or neutral, a
+    tuned value at once); for a file with speeds, the file's speed at the car's closest point."""
+    rt = ControllerRuntime(config(min_history=5))
+    assert rt.step(**history(3)).v_ref == 2.0  # neutral (history 3/5): cost.v_ref, TrackingCostConfig's default
+    assert rt.step(**history(250)).v_ref == 2.0
+    rt.tune({"cost.v_ref": 3.5})
+    assert rt.step(**history(250)).v_ref == 3.5  # 3.5 is exact in float32
+    # a 20 m line up the start heading at 1 + y / 10 m/s: at y = 10 m (a vertex) the speed is 2.0 m/s
+    ref = tmp_path / "ramp.csv"
+    ref.write_text("x,y,speed\n" + "".join(f"{START.x},{y},{1 + y / 10}\n" for y in range(0, 21, 2)))
+    rt = ControllerRuntime(config(min_history=5, reference=ReferenceConfig(kind="file", file=str(ref))))
+    assert rt.step(**history(3)).v_ref is None  # neutral: no point is tracked
+    out = rt.step(**history(250, at_rest(START.x, 10.0, START.yaw)))
+    assert out.level is Level.OK and out.v_ref == pytest.approx(2.0, abs=1e-5)
+    rt.tune({"cost.v_ref": 5.0})  # the file's speeds take its place
+    assert rt.step(**history(250, at_rest(START.x, 10.0, START.yaw))).v_ref == pytest.approx(2.0, abs=1e-5)
+
+
 def test_the_figure8_is_laid_at_its_origin_and_yaw():
     # turned by pi and moved to (20, 10): the start (A, 0) heading +pi/2 becomes (20 - A, 10) heading -pi/2
     rt = ControllerRuntime(config(reference=ReferenceConfig(origin=(20.0, 10.0), yaw=math.pi)))
