@@ -29,7 +29,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, Pose, PoseStamped
 from nav_msgs.msg import Odometry, Path as PathMsg
 from sensor_msgs.msg import JointState, Joy
-from std_msgs.msg import Float32MultiArray, Header, MultiArrayDimension, MultiArrayLayout, String
+from std_msgs.msg import Float32, Float32MultiArray, Header, MultiArrayDimension, MultiArrayLayout, String
 from visualization_msgs.msg import Marker, MarkerArray
 
 from optcar_core.stack.history import FIELDS as HISTORY_FIELDS, parse_step_label, step_label
@@ -61,8 +61,10 @@ __all__ = [
     "path_to_message",
     "message_to_points",
     "rollouts_to_markers",
+    "car_marker",
     "vector_to_message",
     "message_to_vector",
+    "scalar_to_message",
     "diagnostics_to_message",
     "message_to_diagnostics",
     "reset_to_message",
@@ -439,6 +441,42 @@ def rollouts_to_markers(
     return MarkerArray(markers=markers)
 
 
+def car_marker(
+    stamp: Stamp,
+    state,
+    *,
+    length: float,
+    width: float,
+    height: float,
+    frame_id: str = "odom",
+    namespace: str = "car",
+    color: tuple[float, float, float, float] = (1.0, 0.55, 0.0, 0.6),
+) -> Marker:
+    """The car as a CUBE marker of its footprint, ``length`` along base_link's x, ``width`` along its y and
+    ``height`` up (m), at the pose of the 13-D ``state`` in ``frame_id``.
+
+    The box's centre is the state's position, base_link's origin: the project defines no offset between
+    base_link and the middle of the car. Its orientation is the state's quaternion, normalised (RViz
+    refuses a marker whose quaternion is not unit); a zero quaternion is an error. ``color`` is RGBA in
+    [0, 1]. One marker, id 0 in ``namespace``, with no lifetime: each one replaces the last.
+    """
+    s = _vector(state, STATE_DIM, what="car state", names=FIELDS)
+    size = _vector([length, width, height], 3, what="car size", names=("length", "width", "height"))
+    if np.any(size <= 0.0):
+        raise ConversionError(f"car size (length, width, height) must be positive, got {tuple(size.tolist())}")
+    q = s[QUAT]
+    norm = float(np.linalg.norm(q))
+    if norm < 1e-9:
+        raise ConversionError("car state quaternion (qx, qy, qz, qw) is zero")
+    m = Marker(header=_header(stamp, frame_id), ns=namespace, id=0, type=Marker.CUBE, action=Marker.ADD)
+    m.pose.position.x, m.pose.position.y, m.pose.position.z = s[0:3].tolist()
+    o = m.pose.orientation
+    o.x, o.y, o.z, o.w = (q / norm).tolist()
+    m.scale.x, m.scale.y, m.scale.z = size.tolist()
+    m.color.r, m.color.g, m.color.b, m.color.a = (float(c) for c in color)
+    return m
+
+
 # ------------------------------------------------------------ vectors, diagnostics
 
 
@@ -464,6 +502,18 @@ def message_to_vector(msg: Float32MultiArray, *, label: str = "context",
     if data.size != dims[0].size:
         raise ConversionError(f"{topic} data has {data.size} values, layout.dim[0].size says {dims[0].size}")
     return data
+
+
+def scalar_to_message(value, *, what: str = "value") -> Float32:
+    """A std_msgs/Float32 carrying the finite number ``value`` (a plot's series: ``~/v_ref``,
+    ``~/loop_ms``); ``what`` names it in the error for a non-finite one."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as exc:
+        raise ConversionError(f"{what} must be a number: {exc}") from None
+    if not math.isfinite(v):
+        raise ConversionError(f"{what} is not finite: {v!r}")
+    return Float32(data=v)
 
 
 def diagnostics_to_message(stamp: Stamp, name: str, level: str, message: str,

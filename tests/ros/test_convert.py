@@ -296,6 +296,44 @@ def test_rollout_markers_reject_bad_shapes():
         cv.rollouts_to_markers(0.0, np.zeros((2, 5, 13)), max_count=-1)
 
 
+def test_car_marker_is_a_box_of_the_given_size_at_the_state_pose():
+    # a state at (1.5, -2, 0.1) whose quaternion (0, 0, 2, 2) is not unit: normalised it is
+    # (0, 0, 2, 2) / (2 sqrt 2) = (0, 0, sqrt(2)/2, sqrt(2)/2), i.e. yaw pi/2 (qz = sin(pi/4), qw = cos(pi/4))
+    state = np.zeros(13)
+    state[0:3] = [1.5, -2.0, 0.1]
+    state[3:7] = [0.0, 0.0, 2.0, 2.0]
+    m = cv.car_marker(1.5, state, length=0.9, width=0.5, height=0.3, frame_id="world")
+    assert m.type == Marker.CUBE and m.action == Marker.ADD and (m.ns, m.id) == ("car", 0)
+    assert m.header.frame_id == "world" and (m.header.stamp.sec, m.header.stamp.nanosec) == (1, 500_000_000)
+    assert (m.pose.position.x, m.pose.position.y, m.pose.position.z) == (1.5, -2.0, 0.1)  # base_link, no offset
+    o = m.pose.orientation
+    assert (o.x, o.y) == (0.0, 0.0) and (o.z, o.w) == pytest.approx((math.sqrt(2) / 2, math.sqrt(2) / 2))
+    assert (m.scale.x, m.scale.y, m.scale.z) == (0.9, 0.5, 0.3)  # length along x, width along y, height up
+    assert 0.0 < m.color.a <= 1.0
+    assert m.lifetime.sec == 0 and m.lifetime.nanosec == 0  # each marker replaces the last
+
+
+def test_car_marker_refuses_a_zero_quaternion_a_bad_size_and_a_non_finite_state():
+    state = np.zeros(13)
+    with pytest.raises(cv.ConversionError, match="quaternion .* is zero"):
+        cv.car_marker(0.0, state, length=0.9, width=0.5, height=0.3)
+    state[6] = 1.0
+    with pytest.raises(cv.ConversionError, match=r"must be positive, got \(0.9, 0.0, 0.3\)"):
+        cv.car_marker(0.0, state, length=0.9, width=0.0, height=0.3)
+    state[0] = math.nan
+    with pytest.raises(cv.ConversionError, match=r"car state\[0\] \(px\) is not finite"):
+        cv.car_marker(0.0, state, length=0.9, width=0.5, height=0.3)
+
+
+def test_scalar_message_carries_a_finite_number_and_names_a_bad_one():
+    assert cv.scalar_to_message(4.0).data == 4.0
+    assert cv.scalar_to_message(np.float32(3.5)).data == 3.5
+    with pytest.raises(cv.ConversionError, match="v_ref is not finite: nan"):
+        cv.scalar_to_message(math.nan, what="v_ref")
+    with pytest.raises(cv.ConversionError, match="v_ref must be a number"):
+        cv.scalar_to_message("fast", what="v_ref")
+
+
 # ------------------------------------------------------- vectors, diagnostics, reset
 
 
