@@ -7,10 +7,23 @@ with the state it was planned from), ``~/plan`` (nav_msgs/Path), ``~/rollouts``
 (visualization_msgs/MarkerArray, only while subscribed; best first, coloured green to red by cost),
 ``~/reference`` (nav_msgs/Path, latched: transient-local, the reference in use, again whenever it
 changes), ``~/context`` (std_msgs/Float32MultiArray) and its norm ``~/context_norm``
-(std_msgs/Float32), ``~/loop_ms`` (std_msgs/Float32: each step's loop time, for plots) and
-``/diagnostics`` (loop time p50/p99, deadline misses, errors).
+(std_msgs/Float32), ``~/loop_ms`` (std_msgs/Float32: each step's loop time, for plots), ``~/v_ref``
+(std_msgs/Float32: the reference speed, below), ``~/car`` (visualization_msgs/Marker, only while
+subscribed: below) and ``/diagnostics`` (loop time p50/p99, deadline misses, errors).
 
-Frames: the reference, ``~/plan`` and ``~/rollouts`` are in the odom frame ``frame_id``. A path on
+``~/v_ref`` is published every step next to ``~/loop_ms``: the speed the cost is tracking in that step
+(``ControlOutput.v_ref``, read on the device in the step's one host sync). For a reference without
+speeds (the figure-8, a file of x, y, a ``/optcar/reference`` path: nav_msgs/Path carries no speed) it
+is the live ``cost.v_ref``, so a ``ros2 param set`` shows at the next step; for a reference file with a
+speed column it is the file's speed at the car's closest point (where the reference advances from),
+and a step that holds neutral with such a file publishes none (no point is tracked then).
+
+``~/car`` is the car as a CUBE of its footprint, ``car.length`` x ``car.width`` x ``car.height``, at the
+pose of the state the controller used (the history's current state), in ``frame_id``: its centre at
+base_link's origin, the state's position (the project defines no offset between base_link and the
+middle of the car). Like ``~/rollouts`` it is built only while someone subscribes.
+
+Frames: the reference, ``~/plan``, ``~/rollouts`` and ``~/car`` are in the odom frame ``frame_id``. A path on
 ``/optcar/reference`` in another frame is refused (ERROR diagnostic and log, naming both frames): there
 is no tf2 in this project's pip install to transform it (docs/deployment.md).
 
@@ -50,7 +63,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32, Float32MultiArray
-from visualization_msgs.msg import MarkerArray
+from visualization_msgs.msg import Marker, MarkerArray
 
 from optcar_core.control.cost import V_REF_MAX
 from optcar_core.stack.controller import LIVE_PARAMETERS, REFERENCE_KINDS, ControllerConfig, ControllerRuntime
@@ -60,11 +73,13 @@ from optcar_core.stack.output_monitor import OutputMonitor, OutputState
 from .common import REFERENCE_QOS, STACK_QOS, Diagnostics, run_nodes
 from .convert import (
     ConversionError,
+    car_marker,
     command_to_message,
     message_to_history,
     message_to_points,
     path_to_message,
     rollouts_to_markers,
+    scalar_to_message,
     vector_to_message,
 )
 from .params import SIZE_LIMITS, ParameterError, check_unknown, declare_record, declare_values
@@ -81,6 +96,13 @@ RANGES = {
     "cost.search_window": (0.01, 1000.0), "reference.amplitude": (0.1, 1000.0), "delay_steps": (0, 50),
     "reference.yaw": (-2.0 * math.pi, 2.0 * math.pi),
 }
+# ~/car's box [m]: a 1/5-scale car's footprint and height (the pose arrow of optcar.rviz is 0.9 m long too)
+CAR_SIZE = {
+    "car.length": (0.9, "[m] ~/car's box along base_link's x (the car's length)"),
+    "car.width": (0.5, "[m] ~/car's box along base_link's y (the car's width)"),
+    "car.height": (0.3, "[m] ~/car's box up (the car's height)"),
+}
+CAR_SIZE_RANGE = (0.01, 10.0)
 DESCRIPTIONS = {
     "model": "'default' (the shipped OptCar FT-RS, else dbm), 'dbm', a shipped checkpoint name or a .pt path",
     "sysid": "DBM parameters of model 'dbm' and of an IKD checkpoint's planner: vehicle preset, YAML path "
@@ -95,14 +117,14 @@ DESCRIPTIONS = {
     "mppi.samples": "K: sampled action sequences (K x N at most SIZE_LIMITS' sample_steps: memory)",
     "mppi.horizon": "N: horizon steps",
     "mppi.selection": "the new plan: 'weighted' (cost-weighted mean of the samples) or 'best' (lowest-cost sample)",
-    "cost.v_ref": "reference speed [m/s] (live; a reference file's own speeds take its place)",
+    "cost.v_ref": "reference speed [m/s] (live; a reference file's own speeds take its place; ~/v_ref shows it)",
     "cost.w_p": "position error weight (live)",
     "cost.w_psi": "heading error weight [1/rad^2] (live)",
     "cost.w_v": "speed error weight [s^2/m^2] (live)",
     "cost.lateral_factor": "lateral error weight, times w_p (live)",
     "cost.gamma": "per-step discount (live)",
     "mppi.lambda_": "MPPI temperature, in units of the cost (live)",
-    "frame_id": "the odom frame: the reference, ~/plan and ~/rollouts are in it; a /optcar/reference path in "
+    "frame_id": "the odom frame: the reference, ~/plan, ~/rollouts and ~/car are in it; a /optcar/reference path in "
                 "another frame is refused (no tf2)",
     "reference.kind": f"{', '.join(repr(k) for k in REFERENCE_KINDS)}: the figure-8, reference.file, or "
                       "/optcar/reference (nav_msgs/Path)",
@@ -136,7 +158,9 @@ class MppiControllerNode(Node):
             "model_path": ("", "checkpoint to load (.pt); when set it replaces 'model'"),
             "output_timeout": (0.5, "[s, steady clock] no heartbeat from the output stage (/optcar/output) for "
                                     "this long, after one came: ERROR and neutral commands; 0 turns the watch off"),
-        }, ranges={"max_history_age": (0.0, 60.0), "diagnostics_every": (1, 100000), "output_timeout": (0.0, 60.0)})
+            **CAR_SIZE,
+        }, ranges={"max_history_age": (0.0, 60.0), "diagnostics_every": (1, 100000), "output_timeout": (0.0, 60.0),
+                   **{name: CAR_SIZE_RANGE for name in CAR_SIZE}})
         self.params = declare_record(self, ControllerConfig, descriptions=DESCRIPTIONS, ranges=RANGES,
                                      live=LIVE_PARAMETERS)
         check_unknown(self)
@@ -146,6 +170,7 @@ class MppiControllerNode(Node):
                                  f"got {self.trigger!r}")
         self.max_age = self.get_parameter("max_history_age").value
         self.every = self.get_parameter("diagnostics_every").value
+        self.car_size = {name.split(".")[1]: self.get_parameter(name).value for name in CAR_SIZE}
         self.config = self.params.read()
         check_sizes(self.config.mppi.samples, self.config.mppi.horizon)
         model_path = self.get_parameter("model_path").value
@@ -163,6 +188,8 @@ class MppiControllerNode(Node):
         self.context_pub = self.create_publisher(Float32MultiArray, "~/context", STACK_QOS)
         self.context_norm_pub = self.create_publisher(Float32, "~/context_norm", STACK_QOS)
         self.loop_pub = self.create_publisher(Float32, "~/loop_ms", STACK_QOS)
+        self.v_ref_pub = self.create_publisher(Float32, "~/v_ref", STACK_QOS)
+        self.car_pub = self.create_publisher(Marker, "~/car", STACK_QOS)
         self.reference_pub = self.create_publisher(PathMsg, "~/reference", REFERENCE_QOS)
         self.diagnostics = Diagnostics(self)
         self.create_subscription(Float32MultiArray, "/optcar/history", self.on_history, STACK_QOS,
@@ -260,12 +287,22 @@ class MppiControllerNode(Node):
                                                           costs=out.rollout_costs))
         if out.context is not None:
             self.context_pub.publish(vector_to_message(out.context))
-            self.context_norm_pub.publish(Float32(data=float(np.linalg.norm(out.context))))
-        self.loop_pub.publish(Float32(data=float(out.loop_ms)))
+            self.context_norm_pub.publish(scalar_to_message(np.linalg.norm(out.context), what="context norm"))
+        self.loop_pub.publish(scalar_to_message(out.loop_ms, what="loop_ms"))
+        if out.v_ref is not None:
+            self.v_ref_pub.publish(scalar_to_message(out.v_ref, what="v_ref"))
+        if self.car_pub.get_subscription_count() > 0:
+            self._publish_car(stamp, history.current_state)
         level, message = out.level.name, out.message
         if output is not None and output.state is OutputState.WAITING and level == "OK":
             level, message = output.level, output.message
         self._count_and_report(level, message)
+
+    def _publish_car(self, stamp, state) -> None:
+        try:
+            self.car_pub.publish(car_marker(stamp, state, frame_id=self.config.frame_id, **self.car_size))
+        except ConversionError as exc:  # a state the runtime refused as well (its ERROR says so)
+            self.get_logger().error(f"~/car not published: {exc}", throttle_duration_sec=1.0)
 
     def _publish_neutral(self, stamp, level: str, message: str) -> None:
         now = self.get_clock().now().to_msg() if stamp is None else stamp

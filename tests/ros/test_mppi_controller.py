@@ -1,7 +1,8 @@
 """mppi_controller's frames, references and live tuning, in process over loopback DDS: the latched
 ``~/reference``, a transient-local ``/optcar/reference`` published before the controller started, a path
-in another frame refused with both frames named, ``~/plan`` in the frame parameter, and ``cost.v_ref`` /
-``mppi.lambda_`` changed at run time without rebuilding the controller."""
+in another frame refused with both frames named, ``~/plan`` in the frame parameter, ``cost.v_ref`` /
+``mppi.lambda_`` changed at run time without rebuilding the controller, ``~/v_ref`` following it, and the
+``~/car`` box while subscribed."""
 
 from __future__ import annotations
 
@@ -154,3 +155,43 @@ def test_a_reference_file_is_latched_and_a_bad_one_stops_the_node_naming_file_ro
     with pytest.raises(ValueError, match=r"bad\.csv: line 3: field 'y' must be a number, got 'north'"):
         ros.node(MppiControllerNode, parameter_overrides=SMALL + [
             Parameter("reference.kind", value="file"), Parameter("reference.file", value=str(bad))])
+
+
+def test_v_ref_carries_the_live_cost_v_ref_and_the_car_box_comes_while_subscribed(ros):
+    """~/v_ref: every step the cost.v_ref in use (the figure-8 has no speeds of its own), the new value at
+    the step after a set_parameters. ~/car: nothing is built without a subscriber; once one subscribes, a
+    CUBE of car.length x car.width x car.height at the history's current state, in frame_id."""
+    from std_msgs.msg import Float32
+    from visualization_msgs.msg import Marker
+
+    controller = ros.node(MppiControllerNode, parameter_overrides=SMALL + [
+        Parameter("frame_id", value="world"), Parameter("car.length", value=1.2)])
+    helper = ros.node("helper")
+    v_refs = collect(helper, Float32, "/mppi_controller/v_ref")
+    history_pub = helper.create_publisher(Float32MultiArray, "/optcar/history", STACK_QOS)
+    ros.wait_matched(history_pub, subscription(controller, "/optcar/history"), v_refs.sub)
+    history = history_at(controller.runtime.path)
+
+    def step(count):
+        history_pub.publish(cv.history_to_message(ns_time(10**11), history))
+        ros.spin_until(lambda: len(v_refs) >= count, what=f"~/v_ref of step {count}")
+
+    step(1)
+    assert v_refs[-1][1].data == 2.0  # TrackingCostConfig's default
+    assert controller.car_pub.get_subscription_count() == 0
+    (result,) = controller.set_parameters([Parameter("cost.v_ref", value=3.5)])
+    assert result.successful, result.reason
+    step(2)
+    assert v_refs[-1][1].data == 3.5  # exact in float32
+
+    cars = collect(helper, Marker, "/mppi_controller/car")
+    ros.wait_matched(cars.sub, controller.car_pub)
+    step(3)
+    ros.spin_until(lambda: len(cars) >= 1, what="~/car")
+    car = cars[-1][1]
+    assert car.type == Marker.CUBE and car.header.frame_id == "world"
+    assert (car.scale.x, car.scale.y, car.scale.z) == pytest.approx((1.2, 0.5, 0.3))  # car.width/height defaults
+    # the history's current state: the figure-8's start (A, 0) = (8.3, 0) heading +pi/2, so qz = qw = sqrt(2)/2
+    assert (car.pose.position.x, car.pose.position.y) == pytest.approx((8.3, 0.0))
+    assert (car.pose.orientation.z, car.pose.orientation.w) == pytest.approx((np.sqrt(0.5), np.sqrt(0.5)))
+    assert car.header.stamp == ns_time(10**11)  # stamped with the state it shows

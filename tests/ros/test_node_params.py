@@ -139,6 +139,8 @@ def test_optional_and_tuple_fields_round_trip_through_their_sentinels():
      "lower mppi.samples or mppi.horizon"),
     ("mppi_controller:\n  ros__parameters:\n    history: 100000\n", MppiControllerNode,
      "'history' (given 100000)", "range [1, 5000]"),
+    ("mppi_controller:\n  ros__parameters:\n    car: {length: 0}\n", MppiControllerNode,
+     "'car.length' (given 0.0)", "range [0.01, 10.0]"),
     ("history_buffer:\n  ros__parameters:\n    steps: 100000\n", HistoryBufferNode,
      "'steps' (given 100000)", "range [1, 5000]"),
     ("mppi_controller:\n  ros__parameters:\n    trigger: clock\n", MppiControllerNode, "'trigger'", "'clock'"),
