@@ -31,6 +31,7 @@ AWAITED: dict[str, tuple[str, str]] = {}  # everything the views name is publish
 RVIZ_TYPES = {
     "rviz_default_plugins/Path": "nav_msgs/msg/Path",
     "rviz_default_plugins/MarkerArray": "visualization_msgs/msg/MarkerArray",
+    "rviz_default_plugins/Marker": "visualization_msgs/msg/Marker",
     "rviz_default_plugins/Odometry": "nav_msgs/msg/Odometry",
 }
 
@@ -105,7 +106,8 @@ def check_message_path(path: str, msgtype: str) -> str | None:
 def test_every_rviz_topic_is_published_with_the_displayed_type():
     known, problems = _known(), []
     displays = rviz_topics()
-    assert {name for name, _, _ in displays} >= {"Plan", "Rollouts", "Reference", "Odometry trail", "Car"}
+    assert {name for name, _, _ in displays} >= {"Plan", "Rollouts", "Reference", "Odometry trail", "Car",
+                                                 "Car footprint"}
     for name, cls, topic in displays:
         if topic not in known:
             problems.append(f"{RVIZ.name}: display {name!r} shows {topic}, which the stack does not publish")
@@ -127,7 +129,14 @@ def test_every_foxglove_topic_and_message_path_is_published():
     assert not problems, problems
     topics = {re.match(r"^(/[^.{\[]+)", p).group(1) for _, p in paths}
     assert {"/mppi_controller/plan", "/mppi_controller/rollouts", "/optcar/state", "/optcar/cmd",
-            "/mppi_controller/context", "/diagnostics"} <= topics
+            "/mppi_controller/context", "/mppi_controller/v_ref", "/mppi_controller/car", "/diagnostics"} <= topics
+
+
+def test_the_reference_speed_and_the_car_box_are_read_from_the_controllers_source_with_their_types():
+    stack = publications()
+    assert stack["/mppi_controller/v_ref"] == "std_msgs/msg/Float32"
+    assert stack["/mppi_controller/car"] == "visualization_msgs/msg/Marker"
+    assert stack["/mppi_controller/loop_ms"] == stack["/mppi_controller/context_norm"] == "std_msgs/msg/Float32"
 
 
 def test_plots_take_header_stamps_only_from_messages_with_a_header():
