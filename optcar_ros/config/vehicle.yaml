@@ -4,7 +4,7 @@
 /**:
   ros__parameters:
     frame_id: odom              # the localiser's odom frame: ingest expects it, the reference, ~/plan and
-    child_frame_id: base_link   # ~/rollouts are in it; the car's body frame. No tf2 here: data in another frame is refused
+    child_frame_id: base_link   # ~/rollouts, ~/car are in it; the car's body frame. No tf2 here: data in another frame is refused
     actuation:                  # calibrate with docs/deployment.md; both maps are hard-clamped to [min_us, max_us]
       esc:
         pulses: {neutral_us: 1500.0, min_us: 1000.0, max_us: 2000.0}
@@ -52,6 +52,7 @@ mppi_controller:
     # rarely the field's centre); or kind: file with file: PATH (.csv x,y[,speed] or .yaml); or kind: topic
     reference: {kind: figure8, amplitude: 8.3, origin: [0.0, 0.0], yaw: 0.0}
     output_timeout: 0.5         # s without pwm_output's heartbeat (/optcar/output): ERROR, neutral commands
+    car: {length: 0.9, width: 0.5, height: 0.3}   # m: the ~/car box in RViz and Foxglove, centred at base_link
 
 pwm_output:
   ros__parameters:
