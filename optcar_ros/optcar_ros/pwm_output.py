@@ -246,6 +246,11 @@ class PwmOutputNode(Node):
         self.refused = {"autonomy": 0, "teleop": 0}
         self.deadman_button = self.get_parameter("engage.deadman_button").value
         self.controller_status = self.get_parameter("engage.controller_status").value
+        if self.controller_status and ": " not in self.controller_status:
+            # A name in no status's form would never match, and a controller ERROR would then not disengage.
+            raise ParameterError(f"node 'pwm_output': parameter 'engage.controller_status' "
+                                 f"{self.controller_status!r} is not a status name: statuses are named "
+                                 f"'<node>: <task>', e.g. {status_name('mppi_controller')!r} ('' for none)")
         self.controller_level = ""
         # best effort: matches a reliable publisher (joy_node) and a best-effort one (a radio link) alike; a
         # message lost is a deadman that goes silent, which disengages after deadman_timeout

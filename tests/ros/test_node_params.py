@@ -126,6 +126,9 @@ def test_optional_and_tuple_fields_round_trip_through_their_sentinels():
     ("/**:\n  ros__parameters:\n    actuation: {esc: {pulse: {max_us: 1900.0}}}\n", PwmOutputNode,
      "unknown parameter(s) actuation.esc.pulse.max_us", "did you mean 'actuation.esc.pulses.max_us'?"),
     ("pwm_output:\n  ros__parameters:\n    backend: can\n", PwmOutputNode, "'backend'", "'can'"),
+    # the name of the statuses before they followed diagnostic_updater: it would never match an ERROR
+    ("pwm_output:\n  ros__parameters:\n    engage: {controller_status: optcar/mppi_controller}\n", PwmOutputNode,
+     "'engage.controller_status' 'optcar/mppi_controller' is not a status name", "'mppi_controller: control loop'"),
     ("mppi_controller:\n  ros__parameters:\n    mppi: {sampels: 32}\n", MppiControllerNode,
      "unknown parameter(s) mppi.sampels", "'mppi.sampels': did you mean 'mppi.samples'?"),
     ("mppi_controller:\n  ros__parameters:\n    mppi: {samples: 1}\n", MppiControllerNode,
