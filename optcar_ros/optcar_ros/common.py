@@ -39,10 +39,10 @@ ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=Re
 class ThreadedReader:
     """One raw subscription read by a thread of its own, off the executor.
 
-    rclpy's executor costs about 0.35 ms of CPU per wake-up, one per message when idle: a 1 kHz flood
-    of bad odometry then took a third of a core in the composed process, and its depth-5 queue lost
+    rclpy's executor costs a fraction of a millisecond of CPU per wake-up, one per message when idle: a
+    1 kHz flood of bad odometry then took a third of a core in the composed process, and its queue lost
     real samples whenever an MPPI step held the executor. This thread waits on a wait set holding only
-    this subscription and takes every message as it comes (about 0.08 ms each), calling
+    this subscription and takes every message as it comes (several times cheaper), calling
     ``handle(raw_bytes)`` in the thread; the executor never wakes for the topic. The subscription
     belongs to a small node of its own (``<node>_reader``: no parameter services, no command-line
     arguments, so no /clock subscription that nobody reads), in the node's context and namespace.

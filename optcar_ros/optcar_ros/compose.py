@@ -14,8 +14,7 @@ node in one process; a node runs apart only when others are composed beside it. 
 separate process themselves.
 
 The executor is single-threaded. rclpy's multi-threaded executor keeps its waiting thread busy while
-a callback runs, and under the GIL that slowed each MPPI step several times over (measured: about
-450 ms per lockstep step instead of about 50 ms).
+a callback runs, and under the GIL that slowed each MPPI step several times over.
 """  # noqa: E501 - the docstring's first line is the --help description, kept on one line
 
 from __future__ import annotations

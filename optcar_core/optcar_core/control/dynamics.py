@@ -279,9 +279,9 @@ class FKDDynamics:
     ``sample_chunk`` runs the K samples through the network that many at a time, inside the same
     (compiled) call; the predictions are the same, since the samples never meet. On the CPU
     (default ``CPU_SAMPLE_CHUNK``) that keeps each GEMM's output small enough to stay in cache and lets
-    the compiled graph reuse one chunk's buffers for the next, instead of page-faulting fresh ones:
-    a compiled 128 x 50 rollout went from 28.9 to 25.5 ms on a 2-core AVX2 CPU. On CUDA (default: no
-    chunking) it would only add kernel launches.
+    the compiled graph reuse one chunk's buffers for the next, instead of page-faulting fresh ones
+    (docs/benchmarks.md has the figures). On CUDA (default: no chunking) it would only add kernel
+    launches.
 
     ``attention`` picks the kernel of the network's ``scaled_dot_product_attention`` (``ATTENTION``):
     ``"auto"`` leaves the choice to torch; ``"math"`` writes it as matmuls and a softmax, which
@@ -303,7 +303,7 @@ class FKDDynamics:
         if autocast is not None and autocast not in (torch.bfloat16, torch.float16):
             raise ValueError(f"FKDDynamics autocast must be torch.bfloat16 or torch.float16, got {autocast}")
         if autocast is torch.bfloat16 and self.device.type == "cpu" and not cpu_has_bf16():
-            # measured on an AVX2-only CPU: 194 ms a 128 x 50 OptCar-MPPI step in bf16, 34 ms in float32
+            # emulated bf16 is several times slower than float32 (docs/benchmarks.md, the CPU figures)
             warnings.warn("FKDDynamics: this CPU has no bf16 units (AVX512-BF16 or AMX), so bf16 autocast is "
                           "emulated and several times slower than float32; leave bf16 off here", RuntimeWarning,
                           stacklevel=2)
@@ -319,8 +319,8 @@ class FKDDynamics:
         if compile_for is not None:
             samples, horizon = compile_for
             # On CUDA the weights are frozen into the compiled graphs (constant-folded, e.g. their bf16
-            # casts under autocast): 0.56 instead of 0.68 ms a 600 x 50 MPPI step on an H100. The model's
-            # weights must then not change after construction; build a new FKDDynamics for new weights.
+            # casts under autocast: a faster step, docs/benchmarks.md). The model's weights must then not
+            # change after construction; build a new FKDDynamics for new weights.
             self._predict = torch.compile(self._states, dynamic=False)
             self._encoder = torch.compile(self._context, dynamic=False)
             m = self.model.config.history if self.model.has_history else 0

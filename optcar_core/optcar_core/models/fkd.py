@@ -270,9 +270,8 @@ class Attention(nn.Module):
             q, (k, v) = self.q(x), self.kv(memory).chunk(2, -1)
         q, k, v = self._split(q), self._split(k), self._split(v)
         if q.device.type == "cpu":
-            # The CPU's flash kernel reads strided heads slowly (bf16, 128 x 4 heads x 50 x 16: 2.5 ms
-            # strided, 1.8 ms contiguous); whole OptCar-MPPI steps, compiled bf16: 3-4 % faster.
-            # On CUDA the kernels take the strided heads as they are.
+            # The CPU's flash kernel reads strided heads slowly, so contiguous heads make whole
+            # OptCar-MPPI steps a few per cent faster. On CUDA the kernels take strided heads as they are.
             q, k, v = q.contiguous(), k.contiguous(), v.contiguous()
         y = F.scaled_dot_product_attention(
             q, k, v,
