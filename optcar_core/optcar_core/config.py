@@ -4,21 +4,26 @@ Every configuration in OptCar (vehicles, terrains, controller and trainer settin
 whose fields are the YAML keys. ``record_from_mapping`` checks the keys and the field types that
 YAML can carry (numbers, strings, booleans, lists, nested records), so that a typo in a user's file
 fails loudly at load time instead of silently using a default.
+
+A number field's allowed range is declared once, on the field (``bounded``): the record's own check
+(``check_bounds``, from ``__post_init__``), the ROS parameter ranges (``optcar_ros.params``) and the
+command line's checks all read it (``field_bounds``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import types
 import typing
 from pathlib import Path
-from typing import Any, ClassVar, Mapping, Protocol, TypeVar
+from typing import Any, ClassVar, Mapping, NamedTuple, Protocol, TypeVar
 
 import yaml
 
-__all__ = ["ConfigError", "record_from_mapping", "load_record", "read_yaml", "save_record", "record_to_mapping",
-           "preset_names", "load_preset"]
+__all__ = ["ConfigError", "Bounds", "bounded", "field_bounds", "check_bounds", "record_from_mapping", "load_record",
+           "read_yaml", "save_record", "record_to_mapping", "preset_names", "load_preset"]
 
 
 class _Dataclass(Protocol):
@@ -32,6 +37,54 @@ T = TypeVar("T", bound=_Dataclass)
 
 class ConfigError(ValueError):
     """A configuration file or mapping that does not match its record."""
+
+
+# --- field bounds, declared once ------------------------------------------------------------------------
+
+_BOUNDS = "optcar.bounds"
+
+
+class Bounds(NamedTuple):
+    """The closed range ``[low, high]`` of a number field."""
+
+    low: float
+    high: float
+
+    def __str__(self) -> str:
+        return f"[{self.low:g}, {self.high:g}]"
+
+
+def bounded(default: Any, low: float, high: float) -> Any:
+    """A dataclass field of ``default`` whose value must lie in ``[low, high]``: ``check_bounds`` checks
+    it, and ``field_bounds`` gives the range to the ROS parameter declarations and the command line."""
+    if not low <= high:
+        raise ValueError(f"bounded: low {low!r} must not exceed high {high!r}")
+    return dataclasses.field(default=default, metadata={_BOUNDS: Bounds(low, high)})
+
+
+def field_bounds(cls: type, prefix: str = "") -> dict[str, Bounds]:
+    """The bounds of ``cls``'s fields by dotted name (nested records' fields as ``outer.inner``)."""
+    hints = typing.get_type_hints(cls)
+    out: dict[str, Bounds] = {}
+    for f in dataclasses.fields(cls):
+        if _BOUNDS in f.metadata:
+            out[prefix + f.name] = f.metadata[_BOUNDS]
+        elif isinstance(hints.get(f.name), type) and dataclasses.is_dataclass(hints[f.name]):
+            out.update(field_bounds(hints[f.name], f"{prefix}{f.name}."))
+    return out
+
+
+def check_bounds(record: Any) -> None:
+    """Raise ``ValueError`` naming ``Class.field``, its range and the value, for the first bounded field of
+    ``record`` that is not a number within its bounds (``None`` passes: an optional field left unset)."""
+    for f in dataclasses.fields(record):
+        b = f.metadata.get(_BOUNDS)
+        value = getattr(record, f.name)
+        if b is None or value is None:
+            continue
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+                or not b.low <= value <= b.high:
+            raise ValueError(f"{type(record).__name__}.{f.name} must be a number in {b}, got {value!r}")
 
 
 def _convert(value: Any, annotation: Any, where: str) -> Any:

@@ -36,12 +36,11 @@ from optcar_core.stack.mock_vehicle import MockVehicle, MockVehicleConfig
 from .common import STACK_QOS, Diagnostics, run_nodes
 from .convert import ConversionError, message_to_pulses, seconds_to_time, state_to_odometry, time_to_seconds
 from .params import check_unknown, declare_record, declare_values
-from .pwm_output import ACTUATION_RANGES
 
 __all__ = ["MockVehicleNode", "main"]
 
 RANGES = {"dt": (0.001, 1.0), "odom_rate_hz": (1.0, 1000.0), "latency": (0.0, 1.0), "seed": (0, 2**31 - 1),
-          "amplitude": (0.0, 1000.0), "yaw": (-2.0 * math.pi, 2.0 * math.pi), **ACTUATION_RANGES}
+          "amplitude": (0.0, 1000.0), "yaw": (-2.0 * math.pi, 2.0 * math.pi)}  # actuation.*: the records' own
 
 
 class MockVehicleNode(Node):

@@ -33,6 +33,8 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
+from optcar_core.config import field_bounds
+
 __all__ = ["ParameterError", "SIZE_LIMITS", "SHARED", "RecordParameters", "declare_record", "read_record",
            "declare_values", "check_unknown", "did_you_mean", "as_double"]
 
@@ -248,12 +250,14 @@ def declare_record(node: Node, cls: type, *, prefix: str = "", default: Any = No
                    live: Iterable[str] = ()) -> RecordParameters:
     """Declare a parameter per field of the dataclass ``cls`` (defaults from ``default`` or ``cls()``).
 
-    ``descriptions`` and ``ranges`` are keyed by the full parameter name; ``live`` names the
-    parameters that may change at run time (the others are read-only). Raises ``ParameterError``.
+    ``descriptions`` and ``ranges`` are keyed by the full parameter name; a field's range is the one its
+    record declares (``optcar_core.config.bounded``) unless ``ranges`` narrows it for the node. ``live``
+    names the parameters that may change at run time (the others are read-only). Raises ``ParameterError``.
     """
     default = cls() if default is None else default
     fields = _fields(cls, prefix, default)
-    descriptions, ranges, live = descriptions or {}, ranges or {}, frozenset(live)
+    declared = {name: (b.low, b.high) for name, b in field_bounds(cls, prefix).items()}
+    descriptions, ranges, live = descriptions or {}, {**declared, **(ranges or {})}, frozenset(live)
     for f in fields:
         text = descriptions.get(f.name, f"{cls.__name__}.{f.name[len(prefix):]}")
         _declare(node, f.name, _ros_value(f), _descriptor(f, text, ranges, f.name not in live))

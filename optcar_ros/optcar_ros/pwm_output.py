@@ -97,18 +97,11 @@ from .convert import (
 )
 from .params import ParameterError, check_unknown, declare_record, declare_values
 
-__all__ = ["PwmOutputNode", "main", "APPLIED_TOPIC", "ACTUATION_RANGES", "CALIBRATION_RANGES", "ENGAGE_RANGES",
+__all__ = ["PwmOutputNode", "main", "APPLIED_TOPIC", "CALIBRATION_RANGES", "ENGAGE_RANGES",
            "LATCHED_QOS", "TELEOP_TOPIC"]
 
 BACKENDS = ("topic", "sysfs", "pca9685")
 MODES = ("drive", "calibrate")
-ACTUATION_RANGES = {
-    **{f"actuation.{m}.pulses.{f}": (500.0, 2500.0)
-       for m in ("esc", "servo") for f in ("neutral_us", "min_us", "max_us")},
-    "actuation.esc.v_full": (0.1, 100.0), "actuation.esc.v_reverse": (0.1, 100.0),
-    "actuation.esc.slew_us_per_s": (1.0, 1e6), "actuation.servo.steer_max": (0.01, 1.5),
-    "actuation.servo.slew_us_per_s": (1.0, 1e6), "actuation.gains.kp": (0.0, 100.0), "actuation.gains.kd": (0.0, 100.0),
-}
 CALIBRATION_RANGES = {
     "calibration.servo_effort": (0.01, 1.0), "calibration.hold_s": (0.05, 600.0), "calibration.settle_s": (0.01, 600.0),
     "calibration.steady_fraction": (0.05, 1.0), "calibration.max_effort": (0.01, 1.0),
@@ -182,7 +175,7 @@ class PwmOutputNode(Node):
             live=("watchdog_timeout",))
         self.engage_params = declare_record(self, EngageConfig, prefix="engage.", descriptions=ENGAGE_DESCRIPTIONS,
                                             ranges=ENGAGE_RANGES)
-        self.params = declare_record(self, ActuationConfig, prefix="actuation.", ranges=ACTUATION_RANGES)
+        self.params = declare_record(self, ActuationConfig, prefix="actuation.")  # ranges: the records'
         self.calibration_params = declare_record(self, CalibrationConfig, prefix="calibration.",
                                                  descriptions=CALIBRATION_DESCRIPTIONS, ranges=CALIBRATION_RANGES)
         check_unknown(self)

@@ -26,8 +26,14 @@ import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
+from ..config import bounded, check_bounds
+
 __all__ = ["PulseRange", "EscMap", "ServoMap", "PDVelocityGains", "ActuationConfig", "Pulses", "PwmController",
            "slew_toward", "esc_effort", "servo_angle", "plant_command"]
+
+
+PULSE_US = (500.0, 2500.0)        # what a servo or ESC signal can be, microseconds
+SLEW_US_PER_S = (1.0, 1e6)         # pulse slew limits, microseconds per second
 
 
 def _finite(*values: float) -> bool:
@@ -38,11 +44,12 @@ def _finite(*values: float) -> bool:
 class PulseRange:
     """A calibrated pulse range in microseconds: ``min_us < neutral_us < max_us``."""
 
-    neutral_us: float = 1500.0
-    min_us: float = 1000.0
-    max_us: float = 2000.0
+    neutral_us: float = bounded(1500.0, *PULSE_US)
+    min_us: float = bounded(1000.0, *PULSE_US)
+    max_us: float = bounded(2000.0, *PULSE_US)
 
     def __post_init__(self) -> None:
+        check_bounds(self)
         if not (_finite(self.neutral_us, self.min_us, self.max_us) and self.min_us < self.neutral_us < self.max_us):
             raise ValueError(f"PulseRange needs min_us < neutral_us < max_us, got {self.min_us!r}, "
                              f"{self.neutral_us!r}, {self.max_us!r}")
@@ -68,15 +75,13 @@ class PulseRange:
 @dataclass(frozen=True)
 class EscMap:
     pulses: PulseRange = field(default_factory=PulseRange)
-    v_full: float = 8.0        # m/s at full forward effort, steady state (the feedforward scale)
-    v_reverse: float = 2.0     # m/s at full reverse effort
-    slew_us_per_s: float = 4000.0
+    v_full: float = bounded(8.0, 0.1, 100.0)     # m/s at full forward effort, steady state (the feedforward scale)
+    v_reverse: float = bounded(2.0, 0.1, 100.0)  # m/s at full reverse effort
+    slew_us_per_s: float = bounded(4000.0, *SLEW_US_PER_S)
     reversed: bool = False     # forward effort gives pulses below neutral (an ESC wired the other way)
 
     def __post_init__(self) -> None:
-        for name in ("v_full", "v_reverse", "slew_us_per_s"):
-            if not (_finite(getattr(self, name)) and getattr(self, name) > 0.0):
-                raise ValueError(f"EscMap.{name} must be positive, got {getattr(self, name)!r}")
+        check_bounds(self)
         if not isinstance(self.reversed, bool):
             raise ValueError(f"EscMap.reversed must be true or false, got {self.reversed!r}")
 
@@ -91,14 +96,12 @@ class EscMap:
 @dataclass(frozen=True)
 class ServoMap:
     pulses: PulseRange = field(default_factory=PulseRange)
-    steer_max: float = 0.41    # rad at max_us (and -steer_max at min_us)
-    slew_us_per_s: float = 6000.0
+    steer_max: float = bounded(0.41, 0.01, 1.5)  # rad at max_us (and -steer_max at min_us)
+    slew_us_per_s: float = bounded(6000.0, *SLEW_US_PER_S)
     reversed: bool = False     # a left (positive) angle gives pulses below neutral: a reversed servo
 
     def __post_init__(self) -> None:
-        for name in ("steer_max", "slew_us_per_s"):
-            if not (_finite(getattr(self, name)) and getattr(self, name) > 0.0):
-                raise ValueError(f"ServoMap.{name} must be positive, got {getattr(self, name)!r}")
+        check_bounds(self)
         if not isinstance(self.reversed, bool):
             raise ValueError(f"ServoMap.reversed must be true or false, got {self.reversed!r}")
 
@@ -112,13 +115,14 @@ class ServoMap:
 
 @dataclass(frozen=True)
 class PDVelocityGains:
-    kp: float = 0.0     # effort per m/s of speed error: 0 leaves the feedforward alone, which is what the
+    # kp: effort per m/s of speed error: 0 leaves the feedforward alone, which is what the
     # DBM's wheel model assumes (d_w = v_cmd); with kp > 0 the speed loop becomes stiffer than MPPI
     # predicts. Raise it a little on a car whose ESC calibration (v_full) is off.
-    kd: float = 0.0     # effort per m/s^2
+    kp: float = bounded(0.0, 0.0, 100.0)
+    kd: float = bounded(0.0, 0.0, 100.0)  # effort per m/s^2
+
     def __post_init__(self) -> None:
-        if not (_finite(self.kp, self.kd) and self.kp >= 0.0 and self.kd >= 0.0):
-            raise ValueError(f"PDVelocityGains need finite kp, kd >= 0, got {self.kp!r}, {self.kd!r}")
+        check_bounds(self)
 
 
 @dataclass(frozen=True)

@@ -18,8 +18,8 @@ from optcar_core.control.pwm import (
 )
 
 # An asymmetric ESC calibration: neutral 1520 us, full forward 1900 us, full reverse 1200 us.
-ESC = EscMap(pulses=PulseRange(1520.0, 1200.0, 1900.0), v_full=8.0, v_reverse=2.0, slew_us_per_s=1e9)
-SERVO = ServoMap(pulses=PulseRange(1500.0, 1100.0, 1900.0), steer_max=0.4, slew_us_per_s=1e9)
+ESC = EscMap(pulses=PulseRange(1520.0, 1200.0, 1900.0), v_full=8.0, v_reverse=2.0, slew_us_per_s=1e6)
+SERVO = ServoMap(pulses=PulseRange(1500.0, 1100.0, 1900.0), steer_max=0.4, slew_us_per_s=1e6)
 
 
 def test_maps_by_hand():
@@ -70,8 +70,22 @@ def test_slew_limit_and_neutral_on_bad_input():
 def test_calibration_validation():
     with pytest.raises(ValueError, match="min_us < neutral_us < max_us"):
         PulseRange(1500.0, 1600.0, 2000.0)
-    with pytest.raises(ValueError, match="v_full"):
+    with pytest.raises(ValueError, match=r"EscMap.v_full must be a number in \[0.1, 100\], got 0.0"):
         EscMap(v_full=0.0)
+    with pytest.raises(ValueError, match=r"PulseRange.max_us must be a number in \[500, 2500\], got 3000.0"):
+        PulseRange(1500.0, 1000.0, 3000.0)
+    with pytest.raises(ValueError, match=r"PDVelocityGains.kd must be a number in \[0, 100\], got nan"):
+        PDVelocityGains(kd=float("nan"))
+
+
+def test_the_actuation_bounds_are_declared_once_on_the_records():
+    # The ROS parameter ranges of pwm_output and the mock vehicle come from these (optcar_ros.params).
+    from optcar_core.config import field_bounds
+
+    b = field_bounds(ActuationConfig, "actuation.")
+    assert b["actuation.esc.pulses.max_us"] == (500.0, 2500.0) and b["actuation.servo.steer_max"] == (0.01, 1.5)
+    assert b["actuation.gains.kp"] == (0.0, 100.0) and b["actuation.esc.slew_us_per_s"] == (1.0, 1e6)
+    assert len(b) == 3 * 2 + 3 + 2 + 2  # pulses of both maps; the ESC's v_full, v_reverse, slew; servo; gains
 
 
 def test_reversed_maps_mirror_about_neutral_and_invert_back():
