@@ -55,7 +55,8 @@ def test_the_ends_are_allowed_and_none_is_unset():
 
 
 def test_a_file_out_of_bounds_names_the_source_and_the_field():
-    with pytest.raises(ConfigError, match=r"^car.yaml: field 'inner': Inner.gain must be a number in \[0, 2\], got 9.0$"):
+    want = r"^car.yaml: field 'inner': Inner.gain must be a number in \[0, 2\], got 9.0$"
+    with pytest.raises(ConfigError, match=want):
         record_from_mapping(Outer, {"inner": {"gain": 9.0}}, source="car.yaml")
 
 
