@@ -4,6 +4,7 @@
   steps, MPPI's steps, the simulated plant and the corpora all run on it.
 - ``HISTORY``: ``M``, the history steps a model sees (5 s at ``DT``).
 - ``HORIZON``: ``N``, the steps a model predicts and MPPI plans (1 s at ``DT``).
+- ``SIZE_LIMITS``: the largest K, N, M and K x N that any configuration accepts.
 - ``figure8_amplitude(terrain)``: the paper's figure-8 amplitude ``A`` per terrain
   (``ROAD_AMPLITUDE`` on the road, ``LOW_TRACTION_AMPLITUDE`` elsewhere).
 - ``resolve_device(name, label=...)``: a torch device from a user's name ("auto": CUDA when
@@ -28,6 +29,7 @@ __all__ = [
     "DT",
     "HISTORY",
     "HORIZON",
+    "SIZE_LIMITS",
     "ROAD_AMPLITUDE",
     "LOW_TRACTION_AMPLITUDE",
     "figure8_amplitude",
@@ -38,6 +40,10 @@ __all__ = [
 DT: Final[float] = 0.02  # s: the control and simulation step (50 Hz)
 HISTORY: Final[int] = 250  # M: history steps, 5 s at DT
 HORIZON: Final[int] = 50  # N: horizon steps, 1 s at DT
+# Upper bounds of the stack's sizes, for the records' bounds and every node's ranges: each far above what
+# the car runs (K = 600, N = 50, M = 250), and each below what exhausts the memory of a Jetson or of a
+# small CPU machine (mppi.samples = 1,000,000 did). ``sample_steps`` bounds K x N, one step's rollouts.
+SIZE_LIMITS: Final = {"samples": 65_536, "horizon": 500, "history": 5_000, "sample_steps": 2**21}
 
 ROAD_AMPLITUDE: Final[float] = 8.3  # m; about a 17 m horizontal span
 LOW_TRACTION_AMPLITUDE: Final[float] = 15.0  # m; a 30 m span (wet grass, vegetation + dirt)

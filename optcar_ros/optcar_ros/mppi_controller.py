@@ -54,7 +54,6 @@ neutral with an error diagnostic (never a crash) when the model throws or return
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 from nav_msgs.msg import Path as PathMsg
@@ -65,7 +64,6 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32, Float32MultiArray
 from visualization_msgs.msg import Marker, MarkerArray
 
-from optcar_core.control.cost import V_REF_MAX
 from optcar_core.stack.controller import LIVE_PARAMETERS, REFERENCE_KINDS, ControllerConfig, ControllerRuntime
 from optcar_core.stack.history import unpack
 from optcar_core.stack.output_monitor import OutputMonitor, OutputState
@@ -86,16 +84,9 @@ from .params import SIZE_LIMITS, ParameterError, check_unknown, declare_record, 
 
 __all__ = ["MppiControllerNode", "main"]
 
-RANGES = {
-    "history": (1, SIZE_LIMITS["history"]), "min_history": (-1, SIZE_LIMITS["history"]), "period": (0.001, 1.0),
-    "rollout_markers": (0, 1000), "mppi.samples": (2, SIZE_LIMITS["samples"]),
-    "mppi.horizon": (1, SIZE_LIMITS["horizon"]), "mppi.dt": (0.001, 1.0), "mppi.lambda_": (1e-9, 1e9),
-    "mppi.knot_spacing": (1, 1000), "mppi.control_cost": (0.0, 1e6), "mppi.iterations": (1, 100),
-    "mppi.seed": (0, 2**31 - 1), "cost.v_ref": (0.0, V_REF_MAX), "cost.gamma": (1e-6, 1.0), "cost.w_p": (0.0, 1e6),
-    "cost.w_psi": (0.0, 1e6), "cost.w_v": (0.0, 1e6), "cost.lateral_factor": (0.0, 1e6),
-    "cost.search_window": (0.01, 1000.0), "reference.amplitude": (0.1, 1000.0), "delay_steps": (0, 50),
-    "reference.yaw": (-2.0 * math.pi, 2.0 * math.pi),
-}
+# The ranges the records do not declare (optcar_core.config.bounded: ControllerConfig, MPPIConfig,
+# TrackingCostConfig, ReferenceConfig declare theirs): min_history's -1 is the "none" sentinel.
+RANGES = {"min_history": (-1, SIZE_LIMITS["history"])}
 # ~/car's box [m]: a 1/5-scale car's footprint and height (the pose arrow of optcar.rviz is 0.9 m long too)
 CAR_SIZE = {
     "car.length": (0.9, "[m] ~/car's box along base_link's x (the car's length)"),

@@ -34,18 +34,13 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from optcar_core.config import field_bounds
+from optcar_core.defaults import SIZE_LIMITS
 
 __all__ = ["ParameterError", "SIZE_LIMITS", "SHARED", "RecordParameters", "declare_record", "read_record",
            "declare_values", "check_unknown", "did_you_mean", "as_double"]
 
 _NONE_INT = -1
 _NONE_FLOAT = 0.0
-
-# Upper bounds of the stack's sizes, declared once here for every node's ranges (mppi_controller,
-# history_buffer): each far above what the car runs (K = 600, N = 50, M = 250), and each below what
-# exhausts the memory of a Jetson or of this machine (mppi.samples = 1,000,000 did). ``sample_steps``
-# bounds K x N, the size of one step's rollouts.
-SIZE_LIMITS = {"samples": 65_536, "horizon": 500, "history": 5_000, "sample_steps": 2**21}
 
 # Parameters that a parameters file may give every node (``/**``): checked only by the nodes that declare
 # parameters under the prefix. The actuation maps, and the frames (odom_ingest, mppi_controller and

@@ -41,7 +41,6 @@ steps). With ``compile=True`` the scoring and the windowed search are wrapped in
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol, runtime_checkable
 
@@ -49,7 +48,8 @@ import torch
 from torch import Tensor
 
 from ..backend import Array, TensorOptions
-from ..defaults import DT, HORIZON
+from ..config import bounded, check_bounds
+from ..defaults import DT, HORIZON, SIZE_LIMITS
 from ..reference import Path, tangent_errors
 from ..state import PX, PY, VX, VY, yaw_of
 
@@ -60,6 +60,7 @@ LIVE_FIELDS = ("v_ref", "w_p", "w_psi", "w_v", "lateral_factor", "gamma")
 # The highest reference speed the stack accepts [m/s] (cost.v_ref, a reference file's speeds): far above
 # the car's 8 m/s command limit, low enough to catch a typo.
 V_REF_MAX = 20.0
+WEIGHT_MAX = 1e6  # the largest cost weight accepted: far beyond any tuning, low enough to catch a typo
 
 
 @runtime_checkable
@@ -79,29 +80,20 @@ class Cost(Protocol):
 class TrackingCostConfig:
     """Weights and reference timing of ``TrackingCost`` (YAML-loadable with ``optcar_core.config``)."""
 
-    w_p: float = 1.0  # position error weight
-    w_psi: float = 1.0  # heading error weight [1/rad^2]
-    w_v: float = 1.0  # speed error weight [s^2/m^2]
-    lateral_factor: float = 15.0  # e_lat^2 weighs this many times e_long^2 (paper: 15)
-    gamma: float = 0.97  # per-step discount (paper: 0.97)
-    v_ref: float = 2.0  # reference speed [m/s]: the paper's runs use 2, 4 and 6
-    dt: float = DT  # step length [s]
-    horizon: int = HORIZON  # N: reference points precomputed per step
-    search_window: float = 4.0  # [m] of arc length around the previous s0 for the closest-point search
+    w_p: float = bounded(1.0, 0.0, WEIGHT_MAX)  # position error weight
+    w_psi: float = bounded(1.0, 0.0, WEIGHT_MAX)  # heading error weight [1/rad^2]
+    w_v: float = bounded(1.0, 0.0, WEIGHT_MAX)  # speed error weight [s^2/m^2]
+    lateral_factor: float = bounded(15.0, 0.0, WEIGHT_MAX)  # e_lat^2 weighs this many times e_long^2 (paper: 15)
+    gamma: float = bounded(0.97, 1e-6, 1.0)  # per-step discount (paper: 0.97)
+    v_ref: float = bounded(2.0, 0.0, V_REF_MAX)  # reference speed [m/s]: the paper's runs use 2, 4 and 6
+    dt: float = bounded(DT, 0.001, 1.0)  # step length [s]
+    horizon: int = bounded(HORIZON, 1, SIZE_LIMITS["horizon"])  # N: reference points precomputed per step
+    search_window: float = bounded(4.0, 0.01, 1000.0)  # [m] of arc length around the previous s0 searched
 
     def __post_init__(self) -> None:
-        for name in ("w_p", "w_psi", "w_v", "lateral_factor", "v_ref"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"TrackingCostConfig.{name} must be a finite number >= 0, got {value!r}")
-        for name in ("dt", "search_window"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
-                raise ValueError(f"TrackingCostConfig.{name} must be a positive number, got {value!r}")
-        if not (isinstance(self.gamma, (int, float)) and 0.0 < self.gamma <= 1.0):
-            raise ValueError(f"TrackingCostConfig.gamma must be in (0, 1], got {self.gamma!r}")
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
-            raise ValueError(f"TrackingCostConfig.horizon must be a positive integer, got {self.horizon!r}")
+        check_bounds(self)
+        if not isinstance(self.horizon, int):
+            raise ValueError(f"TrackingCostConfig.horizon must be an integer, got {self.horizon!r}")
 
 
 class RefContext(NamedTuple):

@@ -93,7 +93,8 @@ import numpy as np
 import torch
 
 from ..backend import TensorOptions
-from ..defaults import DT, HORIZON
+from ..config import bounded, check_bounds
+from ..defaults import DT, HORIZON, SIZE_LIMITS
 
 if TYPE_CHECKING:  # the protocols live beside this module; MPPI only calls their methods
     from .cost import Cost
@@ -117,21 +118,21 @@ SELECTIONS = ("weighted", "best")  # how the samples make the new plan (module d
 class MPPIConfig:
     """MPPI settings; every field is a YAML key (see ``config.load_record``)."""
 
-    samples: int = 600  # K, the nominal sample included
-    horizon: int = HORIZON  # N steps
-    dt: float = DT  # s per step; the limits below are per step
+    samples: int = bounded(600, 2, SIZE_LIMITS["samples"])  # K, the nominal sample included
+    horizon: int = bounded(HORIZON, 1, SIZE_LIMITS["horizon"])  # N steps
+    dt: float = bounded(DT, 0.001, 1.0)  # s per step; the limits below are per step
     # temperature, in units of the cost (tuned on the figure-8 at 2 m/s with TrackingCost's unit weights)
-    lambda_: float = 0.1
+    lambda_: float = bounded(0.1, 1e-9, 1e9)
     noise_sigma: tuple[float, float] = (0.8, 0.06)  # per-step std of [v_cmd (m/s), steer (rad)]; 0.06 tracked
     # the road figure-8 at 4 m/s 25-30 % better than 0.12 (smoother steering), see docs/benchmarks.md
-    knot_spacing: int = 5  # steps between noise knots; 1 gives white noise
+    knot_spacing: int = bounded(5, 1, 1000)  # steps between noise knots; 1 gives white noise
     interpolation: str = "cubic"  # between knots: "cubic" (natural spline) or "linear"
     action_min: tuple[float, float] = (-2.0, -0.41)
     action_max: tuple[float, float] = (8.0, 0.41)
     rate_max: tuple[float, float] = (0.5, 0.05)  # largest change of [v_cmd, steer] in one step
-    control_cost: float = 0.0  # gamma, weight of the information-theoretic control-cost term (module docstring)
-    iterations: int = 1  # sampling passes per control step
-    seed: int = 0
+    control_cost: float = bounded(0.0, 0.0, 1e6)  # gamma, weight of the information-theoretic control-cost term
+    iterations: int = bounded(1, 1, 100)  # sampling passes per control step
+    seed: int = bounded(0, 0, 2**31 - 1)
     compile: bool = False  # wrap the sampling, update and projection math in torch.compile
     cuda_graph: bool = False  # capture the whole step into a CUDA graph and replay it (CUDA only)
     plan_rollout: bool = True  # roll the updated plan out once more for nominal_trajectory and cost_plan;
@@ -144,17 +145,10 @@ class MPPIConfig:
         def fail(field: str, why: str) -> None:
             raise ValueError(f"MPPIConfig.{field} {why}, got {getattr(self, field)!r}")
 
-        for name, low in (("samples", 2), ("horizon", 1), ("knot_spacing", 1), ("iterations", 1)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                fail(name, f"must be an integer >= {low}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            fail("seed", "must be a non-negative integer")
-        for name in ("dt", "lambda_"):
-            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0.0):
-                fail(name, "must be a positive finite number")
-        if not (math.isfinite(self.control_cost) and self.control_cost >= 0.0):
-            fail("control_cost", "must be a finite number >= 0")
+        check_bounds(self)
+        for name in ("samples", "horizon", "knot_spacing", "iterations", "seed"):
+            if not isinstance(getattr(self, name), int):
+                fail(name, "must be an integer")
         if self.interpolation not in INTERPOLATIONS:
             fail("interpolation", f"must be one of {', '.join(INTERPOLATIONS)}")
         if self.selection not in SELECTIONS:

@@ -53,11 +53,11 @@ from typing import Any, Mapping, NamedTuple
 import numpy as np
 import torch
 
-from ..config import ConfigError, read_yaml, record_from_mapping
+from ..config import ConfigError, bounded, check_bounds, read_yaml, record_from_mapping
 from ..control.cost import LIVE_FIELDS, TrackingCostConfig
 from ..control.dynamics import History
 from ..control.mppi import MPPI, MPPIConfig
-from ..defaults import DT, HISTORY
+from ..defaults import DT, HISTORY, SIZE_LIMITS
 from ..frames import ODOM_FRAME, check_frame
 from ..reference import DEFAULT_SAMPLES, FIGURE8_WIDTH, ROAD_AMPLITUDE, Path
 from ..reference_file import load_reference_file
@@ -92,16 +92,17 @@ class ReferenceConfig:
     # "figure8", "file" (``file``), or "topic" (points arrive through set_reference_points)
     kind: str = "figure8"
     # figure-8 A (m); defaults.figure8_amplitude(terrain) gives the paper's per terrain
-    amplitude: float = ROAD_AMPLITUDE
+    amplitude: float = bounded(ROAD_AMPLITUDE, 0.1, 1000.0)
     width: float = FIGURE8_WIDTH      # figure-8 width factor w
     samples: int = DEFAULT_SAMPLES    # figure-8 vertices
     theta_start: float = 0.0          # figure-8 theta at s = 0
     origin: tuple[float, float] = (0.0, 0.0)  # m: the figure-8's centre in the odom frame
-    yaw: float = 0.0                  # rad: the figure-8's rotation about its centre (its long axis along x at 0)
+    yaw: float = bounded(0.0, -2.0 * math.pi, 2.0 * math.pi)  # rad: the figure-8's turn about its centre
     file: str = ""                    # kind "file": a .csv or .yaml of x, y[, speed] (reference_file)
     closed_tolerance: float = 0.5     # m: a topic or file path whose ends are this close is closed
 
     def __post_init__(self) -> None:
+        check_bounds(self)
         if self.kind not in REFERENCE_KINDS:
             raise ValueError(f"ReferenceConfig.kind must be one of {', '.join(REFERENCE_KINDS)}, got {self.kind!r}")
         for name in ("amplitude", "width"):
@@ -116,8 +117,6 @@ class ReferenceConfig:
         if (not isinstance(self.origin, (tuple, list)) or len(self.origin) != 2
                 or not all(_number(v) for v in self.origin)):
             raise ValueError(f"ReferenceConfig.origin must be two finite numbers [x, y] (m), got {self.origin!r}")
-        if not _number(self.yaw):
-            raise ValueError(f"ReferenceConfig.yaw must be a finite number (rad), got {self.yaw!r}")
         if not isinstance(self.file, (str, os.PathLike)):
             raise ValueError(f"ReferenceConfig.file must be a path, got {self.file!r}")
         if (self.kind == "file") != bool(os.fspath(self.file)):
@@ -146,14 +145,14 @@ class ControllerConfig:
     model: str = "dbm"                # "dbm", or a checkpoint path (.pt) of arch optcar/anycar/nocontext/ikd
     sysid: str = "target"             # DBM parameters: vehicle preset, YAML path (optcar sysid's) or "plant:<terrain>"
     device: str = "cpu"               # torch device, or "auto" (CUDA when available)
-    history: int = HISTORY            # M given to FKD models (capped at the checkpoint's history)
+    history: int = bounded(HISTORY, 1, SIZE_LIMITS["history"])  # M given to FKD models (capped at the checkpoint's)
     min_history: int | None = None    # rows needed before driving; None: M for a model with a history, else 1
-    period: float = DT                # s, the control period and deadline; must equal mppi.dt
-    rollout_markers: int = 16         # sampled rollouts returned for visualisation when asked
+    period: float = bounded(DT, 0.001, 1.0)  # s, the control period and deadline; must equal mppi.dt
+    rollout_markers: int = bounded(16, 0, 1000)  # sampled rollouts returned for visualisation when asked
     compile: bool = False             # torch.compile the MPPI math and the FKD rollout
     bf16: bool = False                # run an FKD network under bf16 autocast (CUDA, or a CPU with bf16 units)
     reset_plan: str = "cruise"        # the plan after a reset: "cruise" ([v_ref, 0] throughout) or "zero"
-    delay_steps: int = 0              # actuation transport delay (control steps) that DBM rollouts compensate
+    delay_steps: int = bounded(0, 0, 50)  # actuation transport delay (control steps) that DBM rollouts compensate
     frame_id: str = ODOM_FRAME        # the odom frame: the reference, the plan and the rollouts are in it
     mppi: MPPIConfig = field(default_factory=MPPIConfig)
     cost: TrackingCostConfig = field(default_factory=TrackingCostConfig)  # horizon and dt follow mppi
@@ -163,22 +162,21 @@ class ControllerConfig:
         def fail(name: str, why: str) -> None:
             raise ValueError(f"ControllerConfig.{name} {why}, got {getattr(self, name)!r}")
 
+        check_bounds(self)
         for name in ("model", "sysid", "device"):
             value = getattr(self, name)
             if not isinstance(value, (str, os.PathLike)) or not os.fspath(value):
                 fail(name, "must be a non-empty string")
         if not _integer(self.history, 1):
-            fail("history", "must be an integer >= 1")
+            fail("history", "must be an integer")
         if self.min_history is not None and not _integer(self.min_history, 0):
             fail("min_history", "must be an integer >= 0 (or null for the model's default)")
         if self.min_history is not None and self.min_history > self.history:
             fail("min_history", f"must not exceed history ({self.history})")
-        if not (_number(self.period) and self.period > 0.0):
-            fail("period", "must be a positive number of seconds")
         if not _integer(self.rollout_markers, 0):
-            fail("rollout_markers", "must be an integer >= 0")
+            fail("rollout_markers", "must be an integer")
         if not _integer(self.delay_steps, 0) or self.delay_steps >= getattr(self.mppi, "horizon", 1 << 30):
-            fail("delay_steps", f"must be an integer >= 0 and below mppi.horizon ({self.mppi.horizon})")
+            fail("delay_steps", f"must be an integer below mppi.horizon ({self.mppi.horizon})")
         for name in ("compile", "bf16"):
             if not isinstance(getattr(self, name), bool):
                 fail(name, "must be true or false")

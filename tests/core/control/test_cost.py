@@ -245,7 +245,7 @@ def test_set_live_changes_the_cost_in_place_as_a_cost_built_with_the_new_values(
     assert_allclose(got.numpy(), [by_hand], rtol=1e-9)
     with pytest.raises(ValueError, match="horizon cannot change at run time"):
         cost.set_live(horizon=10)
-    with pytest.raises(ValueError, match="v_ref must be a finite number >= 0"):
+    with pytest.raises(ValueError, match=r"v_ref must be a number in \[0, 20\], got -1.0"):
         cost.set_live(v_ref=-1.0)
     assert cost.config == config(**new)
 

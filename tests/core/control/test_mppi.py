@@ -531,7 +531,7 @@ def test_set_temperature_is_live_and_equals_a_controller_built_with_it():
     a, b = tuned.step(ZERO), fresh.step(ZERO)
     assert_allclose(a.weights.numpy(), b.weights.numpy(), rtol=1e-12, atol=1e-300)
     assert_allclose(a.plan.numpy(), b.plan.numpy(), rtol=1e-12)
-    with pytest.raises(ValueError, match="lambda_ must be a positive finite number"):
+    with pytest.raises(ValueError, match=r"lambda_ must be a number in \[1e-09, 1e\+09\], got -1.0"):
         tuned.set_temperature(-1.0)
     assert tuned._lambda.item() == 0.05 and tuned.config.lambda_ == 0.05
 

@@ -413,9 +413,9 @@ def test_tune_refuses_what_is_not_live_and_bad_values_without_changing_anything(
     rt = ControllerRuntime(config())
     with pytest.raises(ValueError, match=r"mppi.samples: cannot change at run time \(live: cost.v_ref"):
         rt.tune({"mppi.samples": 64})
-    with pytest.raises(ValueError, match="TrackingCostConfig.gamma must be in"):
+    with pytest.raises(ValueError, match=r"TrackingCostConfig.gamma must be a number in \[1e-06, 1\], got 1.5"):
         rt.tune({"cost.v_ref": 3.0, "cost.gamma": 1.5})
-    with pytest.raises(ValueError, match="MPPIConfig.lambda_ must be a positive finite number"):
+    with pytest.raises(ValueError, match=r"MPPIConfig.lambda_ must be a number in \[1e-09, 1e\+09\], got 0.0"):
         rt.tune({"cost.v_ref": 3.0, "mppi.lambda_": 0.0})
     assert rt.config.cost.v_ref == 2.0 and rt.mppi.cost.config.v_ref == 2.0 and rt.mppi.config.lambda_ == 0.1
     assert rt.mppi.cost._v_ref.item() == 2.0
