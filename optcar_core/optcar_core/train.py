@@ -2,7 +2,8 @@
 
 Read it top to bottom:
 
-1. ``TrainConfig`` holds every knob (a dataclass, YAML-loadable, CLI flags override it).
+1. ``TrainConfig`` holds every knob (a dataclass, YAML-loadable; the flags of ``commands.pretrain``
+   override it).
 2. ``train`` opens the corpus, splits its trajectories into train and validation, builds the model
    (or loads ``init`` for fine-tuning), computes the normalisation statistics from a sample of
    training windows, and wraps the model in DistributedDataParallel when started by ``torchrun``.
@@ -20,7 +21,6 @@ interrupted run from its last completed epoch, with the same optimizer, schedule
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -36,18 +36,18 @@ import torch
 import torch.distributed as dist
 
 from . import metrics
-from .config import ConfigError, load_record, record_to_mapping
+from .config import record_to_mapping
 from .data.store import open_corpus
 from .data.windows import ResidentCorpus, ResidentWindowSampler, Window, WindowIndex, WindowSampler, make_windows
 from .defaults import resolve_device
 from .geometry import integrate, yaw_from_quat
 from .models.checkpoint import load_checkpoint, save_checkpoint
-from .models.fkd import ARCHS, FKDConfig, KinodynamicModel, build_model, compute_normalisation, parameter_count
+from .models.fkd import FKDConfig, KinodynamicModel, build_model, compute_normalisation, parameter_count
 from .models.loss import fkd_loss, ikd_loss
-from .summary import emit, format_table, progress
+from .summary import progress
 
 __all__ = ["COMPILE_MODES", "TrainConfig", "DistContext", "train", "evaluate", "validate", "validation_split",
-           "window_loss", "lr_factor", "resolve_train_device", "sidecar", "add_arguments", "run"]
+           "window_loss", "lr_factor", "resolve_train_device", "sidecar"]
 
 VAL_HORIZONS = (10, 25, 50)
 
@@ -429,59 +429,3 @@ def train(cfg: TrainConfig, *, data: str | Path, out: str | Path, device: str = 
                "first": log[0] if log else None, "last": log[-1] if log else None,
                "log": str(log_path), "plot": str(sidecar(out, ".loss.png")), "data_manifest_hash": corpus.manifest_hash}
     return summary
-
-
-# --- command line -------------------------------------------------------------------------------------
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", required=True, type=Path, help="corpus directory (optcar generate)")
-    parser.add_argument("--out", required=True, type=Path, help="checkpoint file to write (.pt)")
-    parser.add_argument("--arch", choices=ARCHS, default=None, help="model architecture (default optcar)")
-    parser.add_argument("--config", type=Path, default=None, help="TrainConfig YAML; flags below override it")
-    parser.add_argument("--init", type=Path, default=None, help="start from this checkpoint (fine-tuning)")
-    parser.add_argument("--resume", action="store_true", help="continue an interrupted run of --out")
-    parser.add_argument("--device", default="auto", help="auto, cpu, cuda (torchrun: one GPU per process)")
-    for name, kind in (("epochs", int), ("batch-size", int), ("lr", float), ("weight-decay", float),
-                       ("val-fraction", float), ("windows-per-epoch", int), ("stride", int), ("seed", int),
-                       ("history", int), ("horizon", int), ("d-model", int)):
-        parser.add_argument(f"--{name}", type=kind, default=None)
-    parser.add_argument("--stop-after-seconds", type=float, default=None,
-                        help="end after the last epoch that fits this many seconds; continue with --resume")
-    parser.add_argument("--compile", action="store_true", help="torch.compile the model")
-    parser.add_argument("--compile-mode", default=None, choices=COMPILE_MODES,
-                        help="torch.compile mode (implies --compile); `optcar bench train` compares them")
-    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
-
-
-def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    cfg = load_record(TrainConfig, args.config) if args.config else TrainConfig()
-    model_changes = {k: v for k, v in (("arch", args.arch), ("history", args.history), ("horizon", args.horizon),
-                                       ("d_model", args.d_model)) if v is not None}
-    changes = {k.replace("-", "_"): getattr(args, k.replace("-", "_")) for k in
-               ("epochs", "batch_size", "lr", "weight_decay", "val_fraction", "windows_per_epoch", "stride", "seed")
-               if getattr(args, k) is not None}
-    if args.compile or args.compile_mode:
-        changes["compile"] = True
-    if args.compile_mode:
-        changes["compile_mode"] = args.compile_mode
-    try:
-        return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, **model_changes), **changes)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"optcar pretrain: {exc}") from exc
-
-
-def run(args: argparse.Namespace) -> int:
-    cfg = config_from_args(args)
-    summary = train(cfg, data=args.data, out=args.out, device=args.device, init=args.init, resume=args.resume,
-                    stop_after_seconds=args.stop_after_seconds)
-    if "RANK" in os.environ and int(os.environ["RANK"]) != 0:
-        return 0
-    last = summary["last"] or {}
-    rows = [{"metric": k, "value": v} for k, v in last.items() if k != "epoch"]
-    text = (f"trained {summary['arch']} ({summary['parameters']:,} parameters) for {summary['epochs']} epochs on "
-            f"{summary['train_windows']:,} windows, {summary['world_size']} process(es) on {summary['device']}\n"
-            + format_table(rows, ["metric", "value"])
-            + f"\n\ncheckpoint: {summary['out']}\nlog: {summary['log']}\nplot: {summary['plot']}")
-    emit(summary, as_json=args.json, text=text)
-    return 0

@@ -118,26 +118,6 @@ def test_resident_data_path_trains_exactly_like_the_memory_mapped_one(walk_corpu
     assert_allclose(b["last"]["ade_pos_10"], a["last"]["ade_pos_10"], rtol=1e-5)
 
 
-def test_compile_mode_reaches_the_config_and_a_bad_one_is_refused():
-    import argparse
-
-    from optcar_core.train import COMPILE_MODES, TrainConfig, add_arguments, config_from_args
-
-    parser = argparse.ArgumentParser()
-    add_arguments(parser)
-    base = ["--data", "d", "--out", "o.pt"]
-    cfg = config_from_args(parser.parse_args(base + ["--compile-mode", "max-autotune-no-cudagraphs"]))
-    assert cfg.compile and cfg.compile_mode == "max-autotune-no-cudagraphs"  # the mode implies --compile
-    cfg = config_from_args(parser.parse_args(base + ["--compile"]))
-    assert cfg.compile and cfg.compile_mode == "default"
-    assert not config_from_args(parser.parse_args(base)).compile
-    with pytest.raises(SystemExit):
-        parser.parse_args(base + ["--compile-mode", "fastest"])
-    with pytest.raises(ValueError, match="compile_mode must be one of"):
-        TrainConfig(compile_mode="fastest")
-    assert "reduce-overhead" in COMPILE_MODES
-
-
 # ------------------------------------------------- validation metrics against the former trainer code
 
 
