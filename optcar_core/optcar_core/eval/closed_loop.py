@@ -33,13 +33,11 @@ start with the car at rest in its first state.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path as FilePath
-from typing import Any
 
 import numpy as np
 import torch
@@ -47,7 +45,7 @@ import torch
 from .. import metrics
 from ..control.cost import TrackingCostConfig
 from ..control.dynamics import History
-from ..control.mppi import SELECTIONS, MPPIConfig
+from ..control.mppi import MPPIConfig
 from ..control.pwm import ActuationConfig, PwmController, plant_command
 from ..defaults import DT, HISTORY
 from ..dynamics import dbm, plant
@@ -55,10 +53,10 @@ from ..reference import Path, figure8_amplitude
 from ..stack.builder import Controller, ControllerSpec, build_controller, dbm_params
 from ..stack.history import HistoryRing
 from ..state import PX, PY, VX, VY
-from ..summary import emit, format_table, progress
+from ..summary import progress
 
-__all__ = ["ClosedLoopConfig", "ClosedLoopRun", "DBM_SOURCES", "plant_delay_steps", "load_dbm_params",
-           "controller_for", "run_closed_loop", "add_arguments", "run"]
+__all__ = ["ClosedLoopConfig", "ClosedLoopRun", "CONTROLLERS", "DBM_SOURCES", "reference_path", "plant_delay_steps",
+           "load_dbm_params", "controller_for", "run_closed_loop"]
 
 CONTROLLERS = ("dbm", "fkd", "ikd")
 DBM_CONTROLLERS = ("dbm", "ikd")  # the controllers that roll out a DBM
@@ -123,7 +121,8 @@ class ClosedLoopRun:
     dbm_params_source: str | None = None  # what they are: one of DBM_SOURCES, None for the fkd controller
 
 
-def _reference(cfg: ClosedLoopConfig, world: plant.TerrainPlant) -> Path:
+def reference_path(cfg: ClosedLoopConfig, world: plant.TerrainPlant) -> Path:
+    """The figure-8 of a run: ``cfg.amplitude``, else the amplitude for the plant's terrain."""
     amplitude = cfg.amplitude
     if amplitude is None:
         amplitude = figure8_amplitude(world.terrain.name)
@@ -155,7 +154,7 @@ def _as_file(path: str | os.PathLike) -> str:
 def _plant(cfg: ClosedLoopConfig):
     """(step(x, u), observe(x) -> 13-D, x0, reference) for the chosen plant."""
     world = plant.TerrainPlant(terrain=cfg.terrain, dt=DT)
-    path = _reference(cfg, world)
+    path = reference_path(cfg, world)
     start = path.start_pose()
     if cfg.plant == "dbm":
         params = dbm.load_params("target")
@@ -198,7 +197,7 @@ def controller_for(cfg: ClosedLoopConfig, *, model: str | FilePath | None = None
     spec = ControllerSpec(model=checkpoint, arch=arch, sysid=sysid, device=device, history=cfg.history,
                           delay_steps=delay_steps, mppi=cfg.mppi, cost=dataclasses.replace(cfg.cost, v_ref=cfg.speed))
     names = {"sysid": _DBM_PARAMS if cfg.dbm_params is not None else "ClosedLoopConfig.terrain", "device": "--device"}
-    return build_controller(spec, _reference(cfg, world), names=names), name, source
+    return build_controller(spec, reference_path(cfg, world), names=names), name, source
 
 
 def run_closed_loop(cfg: ClosedLoopConfig, *, model: str | FilePath | None = None, device: str = "cpu",
@@ -239,82 +238,3 @@ def run_closed_loop(cfg: ClosedLoopConfig, *, model: str | FilePath | None = Non
     return ClosedLoopRun(np.arange(n) * DT, states_a, np.array(actions), np.array(solve_ms),
                          float(metrics.tte(states_a[:, [PX, PY]], path)), float(metrics.vte(speed, cfg.speed)),
                          dbm_name, dbm_source)
-
-
-def _plot(runs: list[ClosedLoopRun], cfg: ClosedLoopConfig, out: FilePath) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    path = _reference(cfg, plant.TerrainPlant(terrain=cfg.terrain, dt=DT))
-    fig, ax = plt.subplots(figsize=(8, 6))
-    ax.plot(path.xy[:, 0], path.xy[:, 1], "k--", lw=1, label="reference")
-    for i, r in enumerate(runs):
-        ax.plot(r.states[:, PX], r.states[:, PY], lw=1.3, label=f"run {i + 1}: TTE {r.tte:.3f} m")
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.legend(loc="upper right", fontsize=8)
-    ax.set_title(f"{cfg.controller}-MPPI on the {cfg.plant} ({cfg.terrain}), v_ref = {cfg.speed:g} m/s")
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--controller", choices=CONTROLLERS, default="dbm")
-    parser.add_argument("--model", type=FilePath, default=None, help="checkpoint for --controller fkd or ikd")
-    parser.add_argument("--plant", choices=("plant", "dbm"), default="plant")
-    parser.add_argument("--terrain", default="road")
-    parser.add_argument("--actuation", choices=("direct", "pwm"), default="direct",
-                        help="pwm: through the PD velocity loop and the ESC/servo pulse maps")
-    parser.add_argument("--speed", type=float, default=4.0)
-    parser.add_argument("--seconds", type=float, default=15.0)
-    parser.add_argument("--repeats", type=int, default=3, help="runs with seeds seed, seed+1, ...")
-    parser.add_argument("--samples", type=int, default=None, help="MPPI samples K (default from the config)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--delay-steps", type=int, default=None,
-                        help="input delay of the DBM rollouts (default: the plant's transport delay + servo lag)")
-    parser.add_argument("--dbm-params", default=None, metavar="FILE",
-                        help="YAML of DBM parameters for --controller dbm or ikd, e.g. optcar sysid's output "
-                             "(default: the plant's own linearisation, an oracle)")
-    parser.add_argument("--selection", choices=SELECTIONS, default=MPPIConfig.selection,
-                        help="MPPI's new plan: the cost-weighted mean of the samples, or the lowest-cost sample")
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--plot", type=FilePath, default=None, help="write a bird's-eye PNG here")
-    parser.add_argument("--json", action="store_true")
-
-
-def run(args: argparse.Namespace) -> int:
-    if args.repeats < 1:
-        raise ValueError("--repeats must be >= 1")
-    runs, rows = [], []
-    for r in range(args.repeats):
-        mppi_cfg = MPPIConfig()
-        changes: dict[str, Any] = {"seed": args.seed + r, "selection": args.selection}
-        if args.samples is not None:
-            changes["samples"] = args.samples
-        mppi_cfg = dataclasses.replace(mppi_cfg, **changes)
-        cfg = ClosedLoopConfig(controller=args.controller, plant=args.plant, terrain=args.terrain, speed=args.speed,
-                               seconds=args.seconds, seed=args.seed + r, mppi=mppi_cfg, actuation=args.actuation,
-                               delay_steps=args.delay_steps, dbm_params=args.dbm_params)
-        result = run_closed_loop(cfg, model=args.model, device=args.device, show_progress=True)
-        runs.append(result)
-        rows.append({"run": r + 1, "seed": args.seed + r, "tte_m": result.tte, "vte_mps": result.vte,
-                     "solve_ms_p50": float(np.percentile(result.solve_ms, 50))})
-    if args.plot is not None:
-        _plot(runs, cfg, args.plot)
-    summary = {"command": "eval closed-loop", "controller": args.controller, "plant": args.plant,
-               "terrain": args.terrain, "speed": args.speed, "seconds": args.seconds, "selection": args.selection,
-               "dbm_params": runs[0].dbm_params, "dbm_params_source": runs[0].dbm_params_source, "runs": rows,
-               "tte_mean_m": float(np.mean([r.tte for r in runs])),
-               "vte_mean_mps": float(np.mean([r.vte for r in runs])),
-               "plot": str(args.plot) if args.plot else None}
-    text = format_table(rows, ["run", "seed", "tte_m", "vte_mps", "solve_ms_p50"]) + \
-        f"\n\nmean TTE {summary['tte_mean_m']:.4f} m, mean VTE {summary['vte_mean_mps']:.4f} m/s"
-    if summary["dbm_params"] is not None:
-        text += f"\nDBM parameters: {summary['dbm_params']} ({summary['dbm_params_source']})"
-    emit(summary, as_json=args.json, text=text)
-    return 0

@@ -3,8 +3,9 @@
     optcar eval open-loop --model A.pt B.pt --data DIR     prediction errors on corpus windows
     optcar eval closed-loop --controller dbm --terrain road    MPPI along the figure-8 in simulated time
 
-Each kind lives in its own module with ``add_arguments(parser)`` and ``run(args) -> int``, listed in
-``SUBCOMMANDS`` (a closed-loop evaluation joins it the same way).
+Each kind is a command module of its own (``commands.eval_open_loop``, ``commands.eval_closed_loop``)
+with ``add_arguments(parser)`` and ``run(args) -> int``, listed in ``SUBCOMMANDS``; the evaluations
+themselves are the library's ``eval`` package.
 """
 
 from __future__ import annotations
@@ -15,8 +16,8 @@ import importlib
 __all__ = ["SUBCOMMANDS", "add_arguments", "run"]
 
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "open-loop": ("optcar_core.eval.open_loop", "prediction errors of checkpoints on the same corpus windows"),
-    "closed-loop": ("optcar_core.eval.closed_loop", "MPPI (DBM, FKD or IKD) along the figure-8 on a plant"),
+    "open-loop": ("optcar_core.commands.eval_open_loop", "prediction errors of checkpoints on the same corpus windows"),
+    "closed-loop": ("optcar_core.commands.eval_closed_loop", "MPPI (DBM, FKD or IKD) along the figure-8 on a plant"),
 }
 
 
