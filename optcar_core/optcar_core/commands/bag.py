@@ -19,8 +19,8 @@ import argparse
 import sys
 from typing import Any
 
-from .bags import BagError, open_bag
-from .defaults import HISTORY, HORIZON
+from ..bags import BagError, open_bag
+from ..defaults import HISTORY, HORIZON
 
 __all__ = ["add_arguments", "run", "info", "load_actuation"]
 
@@ -106,7 +106,7 @@ def _to_dataset_text(s: dict[str, Any]) -> str:
 
 
 def _config(args: argparse.Namespace):
-    from .data.from_bag import ToDatasetConfig
+    from ..data.from_bag import ToDatasetConfig
 
     overrides = {k: v for k, v in (("steps", args.steps), ("history", args.history), ("horizon", args.horizon),
                                    ("odom_topic", args.odom_topic), ("cmd_topic", args.cmd_topic),
@@ -120,8 +120,8 @@ def _config(args: argparse.Namespace):
 def load_actuation(path):
     """The ``ActuationConfig`` of a parameters file: its ``actuation:`` block under ``/**`` or
     ``pwm_output`` (``ros__parameters``), or at the top level; ``ConfigError`` naming the file otherwise."""
-    from .config import ConfigError, read_yaml, record_from_mapping
-    from .control.pwm import ActuationConfig
+    from ..config import ConfigError, read_yaml, record_from_mapping
+    from ..control.pwm import ActuationConfig
 
     data = read_yaml(path, "parameters")
     blocks = []
@@ -147,8 +147,8 @@ def _deep_merge(a: dict, b: dict) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .cli import print_error
-    from .summary import emit
+    from ..cli import print_error
+    from ..summary import emit
 
     if args.bag == "info":
         try:
@@ -158,7 +158,7 @@ def run(args: argparse.Namespace) -> int:
             return 1
         emit(summary, as_json=args.json, text=_info_text(summary))
         return 0 if summary["messages"] and summary["intact"] else 1
-    from .data.from_bag import bags_to_dataset
+    from ..data.from_bag import bags_to_dataset
 
     config = _config(args)  # a bad value (or --actuation file) is a ValueError: the CLI's one line, status 2
     try:
