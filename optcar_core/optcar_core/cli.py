@@ -43,7 +43,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("optcar_core.commands.demo", "figure-8 in the hardware-free world, with a plot"),
     "eval": ("optcar_core.commands.eval", "evaluate trained models (open-loop prediction errors)"),
     "bag": ("optcar_core.commands.bag", "rosbag2 bags: to-dataset (recorded driving -> corpus), info"),
-    "replay": ("optcar_core.eval.replay",
+    "replay": ("optcar_core.commands.replay",
                "offline evaluation along a recorded bag: open-loop errors, would-be commands"),
     "collect": ("optcar_core.collect", "drive the terrain plant with a data-collection policy into a bag"),
     "sysid": ("optcar_core.sysid", "identify the DBM's terrain parameters from recorded driving"),
