@@ -13,6 +13,7 @@ from numpy.testing import assert_allclose, assert_array_equal
 
 from optcar_core import collect as col
 from optcar_core.bags import open_bag, read_commands, read_odometry
+from optcar_core.commands import collect as collect_command
 from optcar_core.data.from_bag import ToDatasetConfig, bag_to_segments
 from optcar_core.reference import Path, Pose2D
 
@@ -22,12 +23,12 @@ T0_NS = 1_000_000_000 * 1_000_000_000  # the default start_time, 1e9 s, in ns
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser()
-    col.add_arguments(parser)
+    collect_command.add_arguments(parser)
     return parser
 
 
 def _cli(*argv: str) -> int:
-    return col.run(_parser().parse_args([*argv, "--no-progress"]))
+    return collect_command.run(_parser().parse_args([*argv, "--no-progress"]))
 
 
 @pytest.fixture(scope="module")
