@@ -46,7 +46,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("optcar_core.commands.replay",
                "offline evaluation along a recorded bag: open-loop errors, would-be commands"),
     "collect": ("optcar_core.commands.collect", "drive the terrain plant with a data-collection policy into a bag"),
-    "sysid": ("optcar_core.sysid", "identify the DBM's terrain parameters from recorded driving"),
+    "sysid": ("optcar_core.commands.sysid", "identify the DBM's terrain parameters from recorded driving"),
     "synth": ("optcar_core.synth", "targeted synthetic rollouts of identified DBMs -> a corpus"),
     "finetune": ("optcar_core.finetune", "fine-tune a pretrained model with a named recipe"),
     "adapt": ("optcar_core.adapt", "bags -> sysid -> synthetic data -> fine-tuning -> report, in one command"),

@@ -64,8 +64,8 @@ fewer than ``warn_transitions`` fit transitions (default 3000, one minute; below
 raises a ``ValueError`` naming the data), ``least_squares`` did not converge (``status <= 0``, e.g.
 ``max_nfev`` reached), a parameter at a bound (within ``bound_tol`` relative: ``|psi - b| <= bound_tol
 max(|b|, psi_scale)``) and a fit with a larger open-loop RMSE than the prior (held-out when there is
-some). The CLI writes the parameters with ``dbm.save_params`` (loadable by ``dbm.load_params``), the
-header naming the data, the date, the errors before and after and the warnings.
+some). ``optcar sysid`` (``commands.sysid``) writes the parameters with ``dbm.save_params`` (loadable by
+``dbm.load_params``), the header naming the data, the date, the errors before and after and the warnings.
 
 Data (``load_segments``): rosbag2 bags (a directory with ``metadata.yaml`` or ``*.mcap``, or an
 ``.mcap`` file) through ``data.from_bag.bag_to_segments``, and corpus directories through
@@ -76,13 +76,9 @@ recorded segment (``Corpus.segment_pieces``: labels ``segment`` and ``start_s``,
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import datetime as _dt
 import math
 import os
-import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, NamedTuple, Sequence
@@ -102,6 +98,7 @@ __all__ = [
     "ONE_STEP_METRICS",
     "OPEN_LOOP_METRICS",
     "LOSSES",
+    "UNITS",
     "ParamBounds",
     "ResidualWeights",
     "SysIdConfig",
@@ -115,8 +112,6 @@ __all__ = [
     "identify",
     "params_header",
     "plot_fit",
-    "add_arguments",
-    "run",
 ]
 
 IDENTIFIED_PARAMS: tuple[str, ...] = (
@@ -132,9 +127,10 @@ ONE_STEP_METRICS: tuple[str, ...] = ("v_long", "v_lat", "yaw_rate", "position")
 OPEN_LOOP_METRICS: tuple[str, ...] = ("position", "yaw", "v_long")
 LOSSES: tuple[str, ...] = ("linear", "soft_l1", "huber", "cauchy")
 
-_UNITS = {"wheel_time_constant": "s", "drive_constant": "N s/m", "cornering_stiffness_front": "N/rad",
-          "cornering_stiffness_rear": "N/rad", "rolling_resistance": "N", "drag_coefficient": "N s^2/m^2",
-          "v_long": "m/s", "v_lat": "m/s", "yaw_rate": "rad/s", "position": "m", "yaw": "rad"}
+# the unit of each identified parameter and error metric, for people
+UNITS = {"wheel_time_constant": "s", "drive_constant": "N s/m", "cornering_stiffness_front": "N/rad",
+         "cornering_stiffness_rear": "N/rad", "rolling_resistance": "N", "drag_coefficient": "N s^2/m^2",
+         "v_long": "m/s", "v_lat": "m/s", "yaw_rate": "rad/s", "position": "m", "yaw": "rad"}
 
 
 @dataclass(frozen=True)
@@ -305,7 +301,7 @@ class SysIdResult(NamedTuple):
         return {
             "source": self.source,
             "identified": {name: {"prior": float(getattr(self.prior, name)), "fit": float(getattr(self.params, name)),
-                                  "lower": float(lo), "upper": float(hi), "unit": _UNITS[name]}
+                                  "lower": float(lo), "upper": float(hi), "unit": UNITS[name]}
                            for name, lo, hi in zip(IDENTIFIED_PARAMS, lower, upper)},
             "params": record_to_mapping(self.params),
             "one_step_rmse_before": dict(self.one_step_rmse_before),
@@ -696,7 +692,7 @@ def identify(segments: Sequence[Any], prior: DBMParams, config: SysIdConfig = Sy
         for bound, side in ((a, "lower"), (b, "upper")):
             if abs(v - bound) <= config.bound_tol * max(abs(bound), s):
                 at_bound.append(name)
-                warnings.append(f"{name} = {v:.6g} {_UNITS[name]} is at its {side} bound {bound:g} "
+                warnings.append(f"{name} = {v:.6g} {UNITS[name]} is at its {side} bound {bound:g} "
                                 f"(SysIdConfig.bounds.{name}); the data may not determine it, or the box is too tight")
                 break
     ol_before = _open_loop_rmse(tr, prior, dt, config.horizon)
@@ -704,7 +700,7 @@ def identify(segments: Sequence[Any], prior: DBMParams, config: SysIdConfig = Sy
     worse = [m for m in OPEN_LOOP_METRICS if ol_after[m] > ol_before[m]]
     if worse:
         warnings.append(f"the fit is worse than the prior on {tr.evaluated_on} 1-s open-loop RMSE of "
-                        + ", ".join(f"{m} ({ol_before[m]:.4g} -> {ol_after[m]:.4g} {_UNITS[m]})" for m in worse))
+                        + ", ".join(f"{m} ({ol_before[m]:.4g} -> {ol_after[m]:.4g} {UNITS[m]})" for m in worse))
     os_before, n_eval = _one_step_rmse(tr, prior, dt)
     os_after, _ = _one_step_rmse(tr, params, dt)
     return SysIdResult(
@@ -723,7 +719,7 @@ def identify(segments: Sequence[Any], prior: DBMParams, config: SysIdConfig = Sy
 
 
 def _rmse_line(before: dict[str, float], after: dict[str, float]) -> str:
-    return ", ".join(f"{m} {before[m]:.4g} -> {after[m]:.4g} {_UNITS[m]}" for m in before)
+    return ", ".join(f"{m} {before[m]:.4g} -> {after[m]:.4g} {UNITS[m]}" for m in before)
 
 
 def params_header(result: SysIdResult, *, data: Sequence[str | os.PathLike] | str | None = None,
@@ -784,8 +780,8 @@ def plot_fit(result: SysIdResult, segments: Sequence[Any], path: str | os.PathLi
             ax.plot(measured[:, j], measured[:, j] + err[:, j], ".", ms=2, color=color, alpha=0.5, label=label)
         lim = np.abs(measured[:, j]).max() if len(measured) else 1.0
         ax.plot([-lim, lim], [-lim, lim], "k-", lw=0.8)
-        ax.set_xlabel(f"measured one-step change of {name} [{_UNITS[name]}]")
-        ax.set_ylabel(f"predicted one-step change [{_UNITS[name]}]")
+        ax.set_xlabel(f"measured one-step change of {name} [{UNITS[name]}]")
+        ax.set_ylabel(f"predicted one-step change [{UNITS[name]}]")
         ax.set_title(f"{name}: one-step RMSE {result.one_step_rmse_before[name]:.3g} -> "
                      f"{result.one_step_rmse_after[name]:.3g}")
         ax.grid(alpha=0.3)
@@ -827,78 +823,3 @@ def plot_fit(result: SysIdResult, segments: Sequence[Any], path: str | os.PathLi
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
-
-
-# --- CLI -------------------------------------------------------------------------------------------------
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", nargs="+", required=True, metavar="BAG|DIR",
-                        help="rosbag2 bags (directory or .mcap) and/or corpus directories of one terrain")
-    parser.add_argument("--vehicle", default="target",
-                        help="DBM vehicle preset or YAML: fixed fields and the prior (default: target)")
-    parser.add_argument("--out", required=True, metavar="PARAMS_YAML", help="where to write the identified parameters")
-    parser.add_argument("--loss", choices=LOSSES, default=None, help="least_squares loss (default: linear)")
-    parser.add_argument("--f-scale", type=float, default=None, help="robust loss margin in residual scales (default 1)")
-    parser.add_argument("--max-nfev", type=int, default=None, help="least_squares evaluation limit")
-    parser.add_argument("--plot", default=None, metavar="PNG", help="write a figure of the fit")
-    parser.add_argument("--config", default=None, metavar="YAML", help="SysIdConfig YAML (flags override it)")
-    parser.add_argument("--terrain", default=None, help="only corpus trajectories with this terrain label")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
-
-
-def _config(args: argparse.Namespace) -> SysIdConfig:
-    from .config import load_record
-
-    config = load_record(SysIdConfig, args.config) if args.config else SysIdConfig()
-    overrides = {name: value for name, value in (("loss", args.loss), ("f_scale", args.f_scale),
-                                                 ("max_nfev", args.max_nfev)) if value is not None}
-    try:
-        return dataclasses.replace(config, **overrides)
-    except ValueError as exc:
-        raise ValueError(f"sysid flags: {exc}") from exc
-
-
-def _text(summary: dict[str, Any]) -> str:
-    from .summary import format_table
-
-    rows = [{"parameter": name, "unit": v["unit"], "prior": v["prior"], "fit": v["fit"], "ratio": v["fit"] / v["prior"]
-             if v["prior"] else math.nan, "bounds": f"[{v['lower']:g}, {v['upper']:g}]",
-             "at bound": "yes" if name in summary["at_bound"] else ""}
-            for name, v in summary["identified"].items()]
-    errors = [{"error": f"one-step {m}", "unit": _UNITS[m], "prior": summary["one_step_rmse_before"][m],
-               "fit": summary["one_step_rmse_after"][m]} for m in ONE_STEP_METRICS]
-    errors += [{"error": f"1-s open-loop {m}", "unit": _UNITS[m], "prior": summary["open_loop_rmse_before"][m],
-                "fit": summary["open_loop_rmse_after"][m]} for m in OPEN_LOOP_METRICS]
-    lines = [f"sysid        {summary['segments']} segments, {summary['transitions']} fit transitions "
-             f"({summary['transition_seconds']:.1f} s), {summary['nfev']} evaluations in {summary['elapsed_s']:.2f} s: "
-             f"{'converged' if summary['converged'] else 'NOT converged'} ({summary['message']})",
-             f"written      {summary['out']}" + (f", plot {summary['plot']}" if summary.get("plot") else ""),
-             "", format_table(rows, ["parameter", "unit", "prior", "fit", "ratio", "bounds", "at bound"]), "",
-             f"errors on {summary['evaluated_on']} data ({summary['evaluation_transitions']} transitions, "
-             f"{summary['open_loop_starts']} open-loop starts of {summary['config']['horizon']} steps)",
-             format_table(errors, ["error", "unit", "prior", "fit"])]
-    lines += [f"warning: {w}" for w in summary["warnings"]]
-    return "\n".join(lines)
-
-
-def run(args: argparse.Namespace) -> int:
-    from .summary import emit
-
-    start = time.perf_counter()
-    config = _config(args)
-    prior = dbm.load_params(args.vehicle)
-    data = [os.fspath(p) for p in args.data]
-    segments = load_segments(data, config, terrain=args.terrain, show_progress=not args.no_progress)
-    result = identify(segments, prior, config, source=", ".join(data), show_progress=not args.no_progress)
-    for w in result.warnings:
-        print(f"optcar sysid: warning: {w}", file=sys.stderr)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    dbm.save_params(result.params, out, header=params_header(result, data=data, vehicle=args.vehicle))
-    plot = os.fspath(plot_fit(result, segments, args.plot)) if args.plot else None
-    summary = {"command": "sysid", "out": os.fspath(out), "data": data, "vehicle": os.fspath(args.vehicle),
-               "plot": plot, **result.as_dict(), "elapsed_s": time.perf_counter() - start}
-    emit(summary, as_json=args.json, text=_text(summary))
-    return 0

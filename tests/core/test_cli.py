@@ -50,7 +50,7 @@ def test_a_command_imports_its_own_module_only():
     probe = ("import sys\nfrom optcar_core import cli\ntry:\n    cli.main(['sysid', '--help'])\nexcept SystemExit:\n"
              "    pass\nprint(sorted(m for m in sys.modules if m in {mod for mod, _ in cli.COMMANDS.values()}))")
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True, cwd="/")
-    assert out.stdout.strip().splitlines()[-1] == "['optcar_core.sysid']", out.stdout[-500:]
+    assert out.stdout.strip().splitlines()[-1] == "['optcar_core.commands.sysid']", out.stdout[-500:]
     assert "--data" in out.stdout  # sysid's own arguments are in its help
 
 

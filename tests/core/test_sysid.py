@@ -13,6 +13,7 @@ from numpy.testing import assert_allclose
 
 from optcar_core import sysid
 from optcar_core.bags import BagWriter, command_msg, odometry_msg
+from optcar_core.commands import sysid as sysid_command
 from optcar_core.data.drivers import SpeedProfileConfig, SteeringWalkConfig, random_commands
 from optcar_core.data.from_bag import ToDatasetConfig, bags_to_dataset
 from optcar_core.data.store import CorpusWriter
@@ -259,7 +260,7 @@ def test_unknown_or_missing_data_paths_are_named(tmp_path):
 
 def _parse(*argv: str) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="optcar sysid")
-    sysid.add_arguments(parser)
+    sysid_command.add_arguments(parser)
     return parser.parse_args(list(argv))
 
 
@@ -274,7 +275,7 @@ def _write_corpus(path, segments):
 def test_cli_writes_params_that_load_back(tmp_path, capsys, drive):
     corpus = _write_corpus(tmp_path / "corpus", drive[:4])  # 200 s, stored as float32
     out, png = tmp_path / "out" / "grass.yaml", tmp_path / "fit.png"
-    code = sysid.run(_parse("--data", str(corpus), "--vehicle", "target", "--out", str(out), "--plot", str(png),
+    code = sysid_command.run(_parse("--data", str(corpus), "--vehicle", "target", "--out", str(out), "--plot", str(png),
                             "--no-progress", "--json"))
     assert code == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
@@ -295,7 +296,7 @@ def test_cli_config_file_and_flags(tmp_path, capsys, drive):
     config = tmp_path / "sysid.yaml"
     config.write_text("min_speed: 0.5\nloss: huber\nbounds:\n  drive_constant: [1.0, 100.0]\n")
     out = tmp_path / "p.yaml"
-    sysid.run(_parse("--data", str(corpus), "--out", str(out), "--config", str(config), "--loss", "cauchy",
+    sysid_command.run(_parse("--data", str(corpus), "--out", str(out), "--config", str(config), "--loss", "cauchy",
                      "--f-scale", "2.0", "--max-nfev", "3", "--no-progress", "--json"))
     captured = capsys.readouterr()
     summary = json.loads(captured.out.strip().splitlines()[-1])
@@ -305,7 +306,7 @@ def test_cli_config_file_and_flags(tmp_path, capsys, drive):
     assert not summary["converged"] and "optcar sysid: warning: least_squares did not converge" in captured.err
     assert "warning: least_squares did not converge" in out.read_text()
     # The text summary (no --json) lists the parameters and the errors.
-    sysid.run(_parse("--data", str(corpus), "--out", str(out), "--no-progress"))
+    sysid_command.run(_parse("--data", str(corpus), "--out", str(out), "--no-progress"))
     text = capsys.readouterr().out
     assert "cornering_stiffness_rear" in text and "1-s open-loop position" in text
     assert yaml.safe_load(out.read_text())["drive_constant"] == pytest.approx(TRUE.drive_constant, rel=0.01)
@@ -314,5 +315,5 @@ def test_cli_config_file_and_flags(tmp_path, capsys, drive):
 def test_cli_missing_data_path_is_a_value_error_naming_it(tmp_path):
     missing = tmp_path / "no_such_corpus"
     with pytest.raises(ValueError, match="no_such_corpus"):
-        sysid.run(_parse("--data", str(missing), "--out", str(tmp_path / "p.yaml"), "--no-progress"))
+        sysid_command.run(_parse("--data", str(missing), "--out", str(tmp_path / "p.yaml"), "--no-progress"))
     assert not (tmp_path / "p.yaml").exists()
