@@ -125,7 +125,7 @@ import optcar_core.defaults as d
 d.DT, d.HISTORY, d.HORIZON = 0.04, 200, 40
 
 from optcar_core import bench, collect, data, synth, sysid
-from optcar_core.commands import bag as bag_command, bench as bench_command
+from optcar_core.commands import bag as bag_command, bench as bench_command, synth as synth_command
 from optcar_core.control import cost, dynamics, mppi
 from optcar_core.data import from_bag, generate, store, windows
 from optcar_core.dynamics import plant
@@ -181,7 +181,7 @@ for fact, obj, name in [
 out["HORIZON"]["bench mppi --horizon"] = parse(bench_command.add_arguments, ["mppi"]).horizon
 out["HORIZON"]["bench mppi-scaling --base-horizon"] = parse(bench_command.add_arguments, ["mppi-scaling"]).base_horizon
 out["help"] = {"bag to-dataset": parse(bag_command.add_arguments, ["to-dataset", "b", "--out", "x", "-h"]),
-               "synth": parse(synth.add_arguments, ["--params", "p.yaml", "--out", "x", "-h"])}
+               "synth": parse(synth_command.add_arguments, ["--params", "p.yaml", "--out", "x", "-h"])}
 print(json.dumps(out))
 """
 

@@ -6,6 +6,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 from optcar_core import synth
+from optcar_core.commands import synth as synth_command
 from optcar_core.data.store import open_corpus
 from optcar_core.dynamics import dbm
 
@@ -79,11 +80,11 @@ def test_synthesise_writes_a_labelled_deterministic_corpus(tmp_path):
 
 def test_cli_summary_and_bad_params(tmp_path, capsys):
     parser = argparse.ArgumentParser()
-    synth.add_arguments(parser)
+    synth_command.add_arguments(parser)
     path = params_file(tmp_path, "road")
-    assert synth.run(parser.parse_args(["--params", str(path), "--out", str(tmp_path / "c"), "--windows", "100",
-                                        "--seconds", "2", "--history", "20", "--horizon", "10", "--no-progress",
-                                        "--plot", str(tmp_path / "c.png"), "--json"])) == 0
+    assert synth_command.run(parser.parse_args(["--params", str(path), "--out", str(tmp_path / "c"), "--windows",
+                                                "100", "--seconds", "2", "--history", "20", "--horizon", "10",
+                                                "--no-progress", "--plot", str(tmp_path / "c.png"), "--json"])) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["trajectories"] == 2 and (tmp_path / "c.png").stat().st_size > 0
     with pytest.raises(ValueError, match="missing.yaml"):
