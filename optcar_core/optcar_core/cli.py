@@ -48,7 +48,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("optcar_core.commands.collect", "drive the terrain plant with a data-collection policy into a bag"),
     "sysid": ("optcar_core.commands.sysid", "identify the DBM's terrain parameters from recorded driving"),
     "synth": ("optcar_core.commands.synth", "targeted synthetic rollouts of identified DBMs -> a corpus"),
-    "finetune": ("optcar_core.finetune", "fine-tune a pretrained model with a named recipe"),
+    "finetune": ("optcar_core.commands.finetune", "fine-tune a pretrained model with a named recipe"),
     "adapt": ("optcar_core.adapt", "bags -> sysid -> synthetic data -> fine-tuning -> report, in one command"),
     "experiments": ("optcar_core.experiments", "the paper's experiments at a named scale: train every model"),
 }

@@ -9,6 +9,7 @@ import yaml
 from numpy.testing import assert_allclose, assert_array_equal
 
 from optcar_core import finetune as ft
+from optcar_core.commands import finetune as finetune_command
 from optcar_core.data.store import CorpusWriter, concat_corpora, open_corpus
 from optcar_core.dynamics import dbm
 from optcar_core.models.checkpoint import load_checkpoint, save_checkpoint
@@ -260,16 +261,16 @@ def test_ikd_recipe_fine_tunes_the_ikd_model_on_several_real_corpora(dirs, untra
     assert s["arch"] == "ikd" and s["concatenated"] and open_corpus(tmp_path / "ikd.pt.data").n_trajectories == 28
     assert {"val_loss", "mae_v_5", "mae_steer_5"} <= set(s["validation"]["before"]) == set(s["validation"]["after"])
     assert all("mae_v_5" in g["after"] for g in s["validation"]["by_source"].values())
-    assert "mae_v_5" in ft._text(s)
+    assert "mae_v_5" in finetune_command._text(s)
 
 
 def test_cli_specialist_json_summary_warns_about_little_road_data(dirs, init_ckpt, tmp_path, capsys):
     parser = argparse.ArgumentParser()
-    ft.add_arguments(parser)
+    finetune_command.add_arguments(parser)
     args = parser.parse_args(["--init", str(init_ckpt), "--data", str(dirs["real"]), "--out", str(tmp_path / "sp.pt"),
                               "--recipe", "specialist", "--epochs", "1", "--batch-size", "64", "--device", "cpu",
                               "--json"])
-    assert ft.run(args) == 0
+    assert finetune_command.run(args) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert (summary["recipe"], summary["arch"], summary["config"]["epochs"], summary["config"]["lr"]) == (
         "specialist", "optcar", 1, 1e-3)
@@ -279,4 +280,4 @@ def test_cli_specialist_json_summary_warns_about_little_road_data(dirs, init_ckp
     assert any("30-minute specialist" in w and "0.3 minutes" in w for w in summary["warnings"])
     assert set(summary["validation"]["before"]) == set(summary["validation"]["after"]) >= {"val_loss", "ade_pos_5"}
     assert summary["train"]["first"]["epoch"] == 1
-    assert ft._text(summary).count("warning:") == 1
+    assert finetune_command._text(summary).count("warning:") == 1
