@@ -49,7 +49,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sysid": ("optcar_core.commands.sysid", "identify the DBM's terrain parameters from recorded driving"),
     "synth": ("optcar_core.commands.synth", "targeted synthetic rollouts of identified DBMs -> a corpus"),
     "finetune": ("optcar_core.commands.finetune", "fine-tune a pretrained model with a named recipe"),
-    "adapt": ("optcar_core.adapt", "bags -> sysid -> synthetic data -> fine-tuning -> report, in one command"),
+    "adapt": ("optcar_core.commands.adapt", "bags -> sysid -> synthetic data -> fine-tuning -> report, in one command"),
     "experiments": ("optcar_core.experiments", "the paper's experiments at a named scale: train every model"),
 }
 

@@ -9,6 +9,7 @@ import pytest
 
 from optcar_core import adapt
 from optcar_core.collect import collect
+from optcar_core.commands import adapt as adapt_command
 from optcar_core.dynamics import dbm
 from optcar_core.models.checkpoint import load_checkpoint
 from optcar_core.models.fkd import FKDConfig
@@ -37,8 +38,8 @@ def toy(tmp_path_factory):
 
 def run_cli(argv):
     parser = argparse.ArgumentParser()
-    adapt.add_arguments(parser)
-    return adapt.run(parser.parse_args(argv))
+    adapt_command.add_arguments(parser)
+    return adapt_command.run(parser.parse_args(argv))
 
 
 def test_bags_are_grouped_by_recorded_terrain_or_folder(toy, tmp_path):
