@@ -50,7 +50,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("optcar_core.commands.synth", "targeted synthetic rollouts of identified DBMs -> a corpus"),
     "finetune": ("optcar_core.commands.finetune", "fine-tune a pretrained model with a named recipe"),
     "adapt": ("optcar_core.commands.adapt", "bags -> sysid -> synthetic data -> fine-tuning -> report, in one command"),
-    "experiments": ("optcar_core.experiments", "the paper's experiments at a named scale: train every model"),
+    "experiments": ("optcar_core.commands.experiments", "the paper's experiments at a named scale: train every model"),
 }
 
 
