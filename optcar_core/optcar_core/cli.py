@@ -14,8 +14,9 @@
     optcar experiments train --scale S --work DIR   every model of the experiments, resumable
 
 Every long-running subcommand shows a progress bar on stderr and ends with a summary; with
-``--json`` the summary is one JSON object on stdout. Each subcommand lives in its own module with
-``add_arguments(parser)`` and ``run(args) -> int``.
+``--json`` the summary is one JSON object on stdout. Each subcommand lives in its own module of the
+``commands`` package with ``add_arguments(parser)`` and ``run(args) -> int`` (``COMMANDS``); a module
+is imported only when its command is chosen. The library imports no command.
 
 Errors: an error is one line on stderr, ``optcar CMD: error: ...``, without a traceback. Bad input
 (``ValueError``: every error naming a file and field derives from it; ``OSError``: a file that
