@@ -54,6 +54,16 @@ def test_a_command_imports_its_own_module_only():
     assert "--data" in out.stdout  # sysid's own arguments are in its help
 
 
+def test_the_commands_without_torch_load_no_torch():
+    """``optcar eval``, ``experiments`` and ``bench soak`` (and the commands package itself) import no torch
+    before a command runs: their library modules do not need it either."""
+    modules = ["optcar_core.commands", "optcar_core.commands.eval", "optcar_core.commands.experiments",
+               "optcar_core.commands.bench_soak"]
+    probe = f"import importlib, sys\nfor m in {modules!r}: importlib.import_module(m)\nprint('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True, cwd="/")
+    assert out.stdout.strip() == "False"
+
+
 def test_bench_train_reports_bare_and_trainer_throughput(tmp_path):
     corpus = tmp_path / "c"
     run_optcar("generate", "--out", str(corpus), "--vehicles", "4", "--seconds", "8", "--seed", "0", "--json")
