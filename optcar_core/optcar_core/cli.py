@@ -14,8 +14,9 @@
     optcar experiments train --scale S --work DIR   every model of the experiments, resumable
 
 Every long-running subcommand shows a progress bar on stderr and ends with a summary; with
-``--json`` the summary is one JSON object on stdout. Each subcommand lives in its own module with
-``add_arguments(parser)`` and ``run(args) -> int``.
+``--json`` the summary is one JSON object on stdout. Each subcommand lives in its own module of the
+``commands`` package with ``add_arguments(parser)`` and ``run(args) -> int`` (``COMMANDS``); a module
+is imported only when its command is chosen. The library imports no command.
 
 Errors: an error is one line on stderr, ``optcar CMD: error: ...``, without a traceback. Bad input
 (``ValueError``: every error naming a file and field derives from it; ``OSError``: a file that
@@ -37,20 +38,20 @@ from . import __version__
 __all__ = ["COMMANDS", "main", "build_parser", "debugging", "print_error"]
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "generate": ("optcar_core.data.generate", "simulate the pretraining corpus of randomised vehicles"),
-    "pretrain": ("optcar_core.train", "train a model on a corpus (also fine-tuning with --init)"),
-    "bench": ("optcar_core.bench", "benchmarks (results go in docs/benchmarks.md)"),
-    "demo": ("optcar_core.eval.world_demo", "figure-8 in the hardware-free world, with a plot"),
-    "eval": ("optcar_core.eval.cli", "evaluate trained models (open-loop prediction errors)"),
-    "bag": ("optcar_core.bag_cli", "rosbag2 bags: to-dataset (recorded driving -> corpus), info"),
-    "replay": ("optcar_core.eval.replay",
+    "generate": ("optcar_core.commands.generate", "simulate the pretraining corpus of randomised vehicles"),
+    "pretrain": ("optcar_core.commands.pretrain", "train a model on a corpus (also fine-tuning with --init)"),
+    "bench": ("optcar_core.commands.bench", "benchmarks (results go in docs/benchmarks.md)"),
+    "demo": ("optcar_core.commands.demo", "figure-8 in the hardware-free world, with a plot"),
+    "eval": ("optcar_core.commands.eval", "evaluate trained models (open-loop prediction errors)"),
+    "bag": ("optcar_core.commands.bag", "rosbag2 bags: to-dataset (recorded driving -> corpus), info"),
+    "replay": ("optcar_core.commands.replay",
                "offline evaluation along a recorded bag: open-loop errors, would-be commands"),
-    "collect": ("optcar_core.collect", "drive the terrain plant with a data-collection policy into a bag"),
-    "sysid": ("optcar_core.sysid", "identify the DBM's terrain parameters from recorded driving"),
-    "synth": ("optcar_core.synth", "targeted synthetic rollouts of identified DBMs -> a corpus"),
-    "finetune": ("optcar_core.finetune", "fine-tune a pretrained model with a named recipe"),
-    "adapt": ("optcar_core.adapt", "bags -> sysid -> synthetic data -> fine-tuning -> report, in one command"),
-    "experiments": ("optcar_core.experiments", "the paper's experiments at a named scale: train every model"),
+    "collect": ("optcar_core.commands.collect", "drive the terrain plant with a data-collection policy into a bag"),
+    "sysid": ("optcar_core.commands.sysid", "identify the DBM's terrain parameters from recorded driving"),
+    "synth": ("optcar_core.commands.synth", "targeted synthetic rollouts of identified DBMs -> a corpus"),
+    "finetune": ("optcar_core.commands.finetune", "fine-tune a pretrained model with a named recipe"),
+    "adapt": ("optcar_core.commands.adapt", "bags -> sysid -> synthetic data -> fine-tuning -> report, in one command"),
+    "experiments": ("optcar_core.commands.experiments", "the paper's experiments at a named scale: train every model"),
 }
 
 

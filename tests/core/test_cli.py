@@ -50,8 +50,18 @@ def test_a_command_imports_its_own_module_only():
     probe = ("import sys\nfrom optcar_core import cli\ntry:\n    cli.main(['sysid', '--help'])\nexcept SystemExit:\n"
              "    pass\nprint(sorted(m for m in sys.modules if m in {mod for mod, _ in cli.COMMANDS.values()}))")
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True, cwd="/")
-    assert out.stdout.strip().splitlines()[-1] == "['optcar_core.sysid']", out.stdout[-500:]
+    assert out.stdout.strip().splitlines()[-1] == "['optcar_core.commands.sysid']", out.stdout[-500:]
     assert "--data" in out.stdout  # sysid's own arguments are in its help
+
+
+def test_the_commands_without_torch_load_no_torch():
+    """``optcar eval``, ``experiments`` and ``bench soak`` (and the commands package itself) import no torch
+    before a command runs: their library modules do not need it either."""
+    modules = ["optcar_core.commands", "optcar_core.commands.eval", "optcar_core.commands.experiments",
+               "optcar_core.commands.bench_soak"]
+    probe = f"import importlib, sys\nfor m in {modules!r}: importlib.import_module(m)\nprint('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True, cwd="/")
+    assert out.stdout.strip() == "False"
 
 
 def test_bench_train_reports_bare_and_trainer_throughput(tmp_path):
