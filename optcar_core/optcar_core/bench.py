@@ -339,8 +339,8 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     (``ControllerSpec.compile_cost``), which the runtime leaves eager.
     """
     from .control.cost import TrackingCostConfig
-    from .control.dynamics import DBMDynamics, Dynamics, FKDDynamics, History
     from .control.mppi import MPPIConfig
+    from .control.rollout_models import DBMDynamics, Dynamics, FKDDynamics, History
     from .models.fkd import FKDConfig, build_model
     from .reference import ROAD_AMPLITUDE, Path
     from .stack.builder import ControllerSpec, build_controller, resolve_device

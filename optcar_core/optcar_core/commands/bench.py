@@ -14,8 +14,8 @@ from typing import Any
 import torch
 
 from ..bench import CASES, bench_bag, bench_dynamics, bench_mppi, bench_mppi_scaling, bench_train, hardware
-from ..control.dynamics import ATTENTION
 from ..control.mppi import SELECTIONS
+from ..control.rollout_models import ATTENTION
 from ..defaults import DT, HORIZON
 from ..summary import emit, format_table
 from ..train import COMPILE_MODES

@@ -1,7 +1,7 @@
 """Model predictive path integral control (MPPI), information-theoretic form.
 
 The controller knows no vehicle and no reference: a dynamics object and a cost object are injected
-(the protocols in ``control/dynamics.py`` and ``control/cost.py``)::
+(the protocols in ``control/rollout_models.py`` and ``control/cost.py``)::
 
     context = dynamics.prepare(history, state)                 once per control step
     trajectory = dynamics.rollout(state, actions, context)     (K, N, 2) -> (K, N, 13), states 1..N
@@ -98,7 +98,7 @@ from ..defaults import DT, HORIZON, SIZE_LIMITS
 
 if TYPE_CHECKING:  # the protocols live beside this module; MPPI only calls their methods
     from .cost import Cost
-    from .dynamics import Dynamics
+    from .rollout_models import Dynamics
 
 __all__ = [
     "MPPIConfig",

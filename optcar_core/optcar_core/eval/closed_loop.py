@@ -44,9 +44,9 @@ import torch
 
 from .. import metrics
 from ..control.cost import TrackingCostConfig
-from ..control.dynamics import History
 from ..control.mppi import MPPIConfig
 from ..control.pwm import ActuationConfig, PwmController, plant_command
+from ..control.rollout_models import History
 from ..defaults import DT, HISTORY
 from ..dynamics import dbm, plant
 from ..reference import Path, figure8_amplitude

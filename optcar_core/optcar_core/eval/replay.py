@@ -18,7 +18,7 @@ zero-order-held actions ``a_k``, applied from ``s_k`` to ``s_{k+1}``). Names use
 - Groups: all instants; speed bins of ``v = hypot(vx, vy)`` of ``s_t`` (``edges[j] <= v < edges[j+1]``,
   as ``eval.open_loop``); time blocks of ``block_seconds`` from the first segment's first stamp.
 - The DBM (``--dbm PARAMS``: a vehicle preset, a YAML path or ``plant:<terrain>``, as the controller's
-  ``sysid``) is always one of the models: ``control.dynamics.DBMDynamics`` in float64, its wheel speed
+  ``sysid``) is always one of the models: ``control.rollout_models.DBMDynamics`` in float64, its wheel speed
   estimated from the history as inside MPPI, no input delay (the recorded actions already are the
   applied ones).
 - Would-be commands: at every ``command_stride``-th instant (at least ``warm_steps - 1`` steps after
@@ -47,7 +47,7 @@ import torch
 
 from .. import metrics
 from ..backend import TensorOptions
-from ..control.dynamics import DBMDynamics, History
+from ..control.rollout_models import DBMDynamics, History
 from ..defaults import DT, HISTORY, HORIZON
 from ..dynamics import dbm, plant
 from ..dynamics.dbm import DBMParams

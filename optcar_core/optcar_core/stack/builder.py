@@ -8,7 +8,7 @@ the benchmark times is one object, built one way. The ``Controller`` it returns 
 - the rollout model, from ``ControllerSpec.model``:
   - ``"default"``: ``models.shipped.default_model()``, the shipped OptCar FT-RS checkpoint when the
     package ships one, else ``"dbm"``;
-  - ``"dbm"``: the DBM (``control.dynamics.DBMDynamics``) with the parameters of ``sysid``;
+  - ``"dbm"``: the DBM (``control.rollout_models.DBMDynamics``) with the parameters of ``sysid``;
   - a checkpoint of arch optcar, anycar or nocontext: that FKD model (``FKDDynamics``);
   - a checkpoint of arch ikd: DBM-MPPI (``sysid``) plans, and the IKD model inverts the planned
     states into the command (appendix D), which is clipped to the MPPI action box;
@@ -49,8 +49,8 @@ import torch
 
 from ..config import ConfigError, load_record
 from ..control.cost import LIVE_FIELDS, TrackingCost, TrackingCostConfig
-from ..control.dynamics import ATTENTION, DBMDynamics, FKDDynamics, History, IKDCommand
 from ..control.mppi import MPPI, MPPIConfig, MPPIResult
+from ..control.rollout_models import ATTENTION, DBMDynamics, FKDDynamics, History, IKDCommand
 from ..defaults import HISTORY, resolve_device  # resolve_device: re-exported, it lives in defaults
 from ..dynamics import dbm, plant
 from ..dynamics.dbm import DBMParams
@@ -87,7 +87,7 @@ class ControllerSpec:
     bf16: bool = False                # run an FKD network under bf16 autocast (CUDA, or a CPU with bf16 units)
     kernel: bool | None = None        # DBM: the fused Triton rollout (None: wherever it runs, i.e. on CUDA)
     sample_chunk: int | None = None   # FKD: samples per network pass (None: FKDDynamics' per-device default)
-    attention: str = "auto"           # FKD: the attention kernel (control.dynamics.ATTENTION)
+    attention: str = "auto"           # FKD: the attention kernel (control.rollout_models.ATTENTION)
     mppi: MPPIConfig = field(default_factory=MPPIConfig)  # mppi.cuda_graph captures the whole step (CUDA)
     cost: TrackingCostConfig = field(default_factory=TrackingCostConfig)  # horizon and dt follow mppi
 
@@ -264,7 +264,7 @@ class Controller:
 
     def step(self, state: torch.Tensor, history: History | None, *, previous_action: Any = None,
              return_samples: bool = False) -> ControlStep:
-        """One MPPI step from ``state`` given ``history`` (``control.dynamics.History``, oldest first, the
+        """One MPPI step from ``state`` given ``history`` (``control.rollout_models.History``, oldest first, the
         current state apart) and the command to apply. ``previous_action`` is ``a_{-1}``, the action the
         car was last given, where the rate limit starts (None: MPPI's own last action). No host sync."""
         result = self.mppi.step(state, history, previous_action=previous_action, return_samples=return_samples)

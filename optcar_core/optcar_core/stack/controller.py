@@ -23,7 +23,7 @@ Live tuning: ``tune`` changes ``LIVE_PARAMETERS`` (``cost.v_ref``, the cost weig
 runtime's ``config`` follows. Everything else needs a new runtime.
 
 Names used below: ``n`` history rows given to ``step`` (oldest first, ``actions[k]`` applied in
-``states[k]``, the current state apart, as ``control.dynamics.History``); ``M`` the rows used
+``states[k]``, the current state apart, as ``control.rollout_models.History``); ``M`` the rows used
 (``ControllerConfig.history``, capped at the checkpoint's own history length); ``M_min`` the rows needed
 before driving (``min_history``, by default ``M`` for a model with a history and 1 otherwise); ``K``,
 ``N`` MPPI's samples and horizon.
@@ -55,8 +55,8 @@ import torch
 
 from ..config import ConfigError, bounded, check_bounds, read_yaml, record_from_mapping
 from ..control.cost import LIVE_FIELDS, TrackingCostConfig
-from ..control.dynamics import History
 from ..control.mppi import MPPI, MPPIConfig
+from ..control.rollout_models import History
 from ..defaults import DT, HISTORY, SIZE_LIMITS
 from ..frames import ODOM_FRAME, check_frame
 from ..reference import DEFAULT_SAMPLES, FIGURE8_WIDTH, ROAD_AMPLITUDE, Path

@@ -16,8 +16,8 @@ from numpy.testing import assert_allclose
 
 from optcar_core.control import dbm_kernel
 from optcar_core.control.cost import TrackingCost, TrackingCostConfig
-from optcar_core.control.dynamics import DBMDynamics, History
 from optcar_core.control.mppi import MPPI, MPPIConfig
+from optcar_core.control.rollout_models import DBMDynamics, History
 from optcar_core.dynamics import dbm
 from optcar_core.reference import Path as RefPath
 from optcar_core.state import from_planar
@@ -32,7 +32,7 @@ PARAMS = dbm.load_params()
 INTERPRETED = r"""
 import json, sys, torch
 from optcar_core.control import dbm_kernel
-from optcar_core.control.dynamics import DBMDynamics
+from optcar_core.control.rollout_models import DBMDynamics
 from optcar_core.dynamics import dbm
 params = dbm.load_params()
 g = torch.Generator().manual_seed(3)
@@ -58,7 +58,7 @@ fused = dbm_kernel.rollout(dbm.to_state13(x0), None, drive, None, params, 0.02)
 errors["no v_w"] = [float((fused.double() - exact).abs().max()),
                     float((DBMDynamics(params, kernel=False)._states(x0, drive, None).double() - exact).abs().max())]
 # the glue: DBMDynamics(kernel=True) from a 13-D state, a history's wheel-speed estimate and pending actions
-from optcar_core.control.dynamics import History
+from optcar_core.control.rollout_models import History
 state = dbm.to_state13(torch.tensor([1.0, -2.0, 0.7, 3.0, 0.2, 0.5, 0.0]))
 history = History(state.expand(12, -1).clone(), torch.tensor([[4.0, 0.1]]).expand(12, -1).clone())
 fused, plain = DBMDynamics(params, kernel=True, delay_steps=2), DBMDynamics(params, kernel=False, delay_steps=2)

@@ -410,7 +410,7 @@ CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA de
 
 def figure8_controller(device, **config):
     from optcar_core.control.cost import TrackingCost, TrackingCostConfig
-    from optcar_core.control.dynamics import DBMDynamics
+    from optcar_core.control.rollout_models import DBMDynamics
     from optcar_core.dynamics import dbm
     from optcar_core.reference import Path
 

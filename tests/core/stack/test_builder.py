@@ -10,8 +10,8 @@ from numpy.testing import assert_array_equal
 
 from optcar_core.config import ConfigError
 from optcar_core.control.cost import TrackingCostConfig
-from optcar_core.control.dynamics import History, IKDCommand
 from optcar_core.control.mppi import MPPIConfig
+from optcar_core.control.rollout_models import History, IKDCommand
 from optcar_core.dynamics import dbm, plant
 from optcar_core.eval import closed_loop
 from optcar_core.models.checkpoint import save_checkpoint

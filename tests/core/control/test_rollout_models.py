@@ -3,7 +3,7 @@ import pytest
 import torch
 from numpy.testing import assert_allclose
 
-from optcar_core.control.dynamics import (
+from optcar_core.control.rollout_models import (
     DBMContext,
     DBMDynamics,
     Dynamics,
@@ -270,7 +270,7 @@ def test_ikd_command_inverts_planned_states_into_actions():
 def test_compiled_fkd_rollout_matches_eager_and_is_ready_at_construction():
     import torch
 
-    from optcar_core.control.dynamics import FKDDynamics, History
+    from optcar_core.control.rollout_models import FKDDynamics, History
     from optcar_core.models.fkd import FKDConfig, build_model
 
     torch.manual_seed(0)
@@ -289,7 +289,7 @@ def test_compiled_fkd_rollout_matches_eager_and_is_ready_at_construction():
 def test_compiled_rollouts_are_warmed_up_at_construction(monkeypatch):
     """compile_for=(K, N) compiles and runs the DBM rollout for K samples and for the 1-sample plan
     rollout in the constructor; later rollouts go through the compiled function and match eager."""
-    import optcar_core.control.dynamics as module
+    import optcar_core.control.rollout_models as module
 
     shapes = []
 
@@ -324,7 +324,7 @@ def test_fkd_rollout_in_sample_chunks_is_the_whole_rollout(arch):
 
 
 def test_fkd_sample_chunk_defaults_to_the_cpu_chunk_and_rejects_negatives():
-    from optcar_core.control.dynamics import CPU_SAMPLE_CHUNK
+    from optcar_core.control.rollout_models import CPU_SAMPLE_CHUNK
 
     assert FKDDynamics(moving_model(), device="cpu").sample_chunk == CPU_SAMPLE_CHUNK
     with pytest.raises(ValueError, match="sample_chunk must be >= 0"):
@@ -382,7 +382,7 @@ def test_fkd_bf16_on_a_cpu_without_bf16_units_warns():
     """Emulated bf16 is several times slower than float32 (docs/benchmarks.md): the user is told."""
     import warnings
 
-    from optcar_core.control.dynamics import cpu_has_bf16
+    from optcar_core.control.rollout_models import cpu_has_bf16
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -448,7 +448,7 @@ def test_freezing_holds_the_weights_of_graphs_compiled_inside_it(freeze):
     """``FKDDynamics`` compiles under ``_freezing`` on CUDA (weights folded into the graph, so that their
     bf16 casts vanish from the step). The flag must reach dynamo's tracing, not only inductor:
     a frozen graph keeps computing with the weights it was compiled with, an unfrozen one sees changes."""
-    from optcar_core.control.dynamics import _freezing
+    from optcar_core.control.rollout_models import _freezing
 
     torch._dynamo.reset()
     net = torch.nn.Linear(4, 3)
