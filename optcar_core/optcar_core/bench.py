@@ -342,7 +342,7 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     from .control.mppi import MPPIConfig
     from .control.rollout_models import DBMDynamics, Dynamics, FKDDynamics, History
     from .models.fkd import FKDConfig, build_model
-    from .reference import ROAD_AMPLITUDE, Path
+    from .reference import ROAD_AMPLITUDE, ReferencePath
     from .stack.builder import ControllerSpec, build_controller, resolve_device
 
     dev, dtype = resolve_device(device, label="optcar bench mppi: --device"), torch.float32
@@ -352,7 +352,7 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
     if bf16 and model == "dbm":
         raise ValueError("optcar bench mppi: --bf16 is for the FKD models; the DBM runs in float32")
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
-    path = Path.figure8(amplitude=ROAD_AMPLITUDE)
+    path = ReferencePath.figure8(amplitude=ROAD_AMPLITUDE)
     start = path.start_pose()
     state = torch.tensor(dbm.to_state13(np.array([start.x, start.y, start.yaw, 3.0, 0.0, 0.0, 3.0])), dtype=dtype,
                          device=dev)

@@ -85,7 +85,7 @@ from .data.drivers import bezier_profile, random_closed_path
 from .defaults import DT
 from .dynamics.plant import GRAVITY, OdometryNoise, PlantParams, TerrainPlant
 from .dynamics.terrain import Terrain, load_terrain
-from .reference import Path, Pose2D, wrap_angle
+from .reference import Pose2D, ReferencePath, wrap_angle
 from .summary import progress
 
 __all__ = [
@@ -263,7 +263,7 @@ def steer_limit(speed: float, *, a_max: float, wheelbase: float, steer_max: floa
     return steer_max if v2 <= 1e-9 else min(steer_max, math.atan(wheelbase * a_max / v2))
 
 
-def placed_path(path: Path, pose: Pose2D, *, mirror: bool = False) -> Path:
+def placed_path(path: ReferencePath, pose: Pose2D, *, mirror: bool = False) -> ReferencePath:
     """``path`` moved rigidly so that its ``s = 0`` vertex is at ``pose`` with the path's heading there
     equal to ``pose.yaw``; ``mirror`` first reflects it about that start tangent (it turns the other way)."""
     h0 = float(path.heading[0])
@@ -276,7 +276,7 @@ def placed_path(path: Path, pose: Pose2D, *, mirror: bool = False) -> Path:
         ly, heading, curvature = -ly, -heading, -curvature
     c, s = math.cos(pose.yaw), math.sin(pose.yaw)
     xy = np.stack([pose.x + c * lx - s * ly, pose.y + s * lx + c * ly], -1)
-    return Path(xy, path.s, wrap_angle(heading + pose.yaw), curvature, path.closed)
+    return ReferencePath(xy, path.s, wrap_angle(heading + pose.yaw), curvature, path.closed)
 
 
 # --- maneuvers ----------------------------------------------------------------------------------------
@@ -303,7 +303,7 @@ class _Plan:
 
 
 class _Pursuit(_Plan):
-    def __init__(self, maneuver: Maneuver, path: Path, speed: np.ndarray, pp: PurePursuitConfig):
+    def __init__(self, maneuver: Maneuver, path: ReferencePath, speed: np.ndarray, pp: PurePursuitConfig):
         self.maneuver, self.path, self.speed, self.steps, self._pp = maneuver, path, speed, speed.size, pp
         self._s = np.asarray(0.0)
 
@@ -355,7 +355,7 @@ def _speed_ramp(ctx: _Context, pose: Pose2D, speed: float) -> _Plan:
         turn = math.remainder(home - pose.yaw, 2.0 * math.pi)
         heading = pose.yaw + max(-_RAMP_TURN, min(_RAMP_TURN, turn))
     length = float(np.sum(profile)) * DT + 20.0
-    line = Path.straight(length, start=(pose.x, pose.y), heading=heading)
+    line = ReferencePath.straight(length, start=(pose.x, pose.y), heading=heading)
     return _Pursuit(Maneuver.SPEED_RAMP, line, profile, c.pure_pursuit)
 
 
@@ -377,7 +377,7 @@ def _steering_sweep(ctx: _Context, pose: Pose2D, speed: float) -> _Plan:
     return _Sweep(np.concatenate(speeds), np.concatenate(steers), ctx)
 
 
-def _path_speed(ctx: _Context, path: Path, speed: float, n: int) -> np.ndarray:
+def _path_speed(ctx: _Context, path: ReferencePath, speed: float, n: int) -> np.ndarray:
     c, rng = ctx.config, ctx.rng
     kappa = float(np.max(np.abs(path.curvature)))
     v_path = min(ctx.v_top, math.sqrt(c.path_margin * ctx.a_max / kappa)) if kappa > 0.0 else ctx.v_top
@@ -392,7 +392,7 @@ def _path_speed(ctx: _Context, path: Path, speed: float, n: int) -> np.ndarray:
     return bezier_profile(np.asarray([knots], dtype=np.int64), values[None, :], n, v_min=lo, v_max=hi)[0]
 
 
-def _closed_path(ctx: _Context, maneuver: Maneuver, base: Path, pose: Pose2D, speed: float) -> _Plan:
+def _closed_path(ctx: _Context, maneuver: Maneuver, base: ReferencePath, pose: Pose2D, speed: float) -> _Plan:
     # Of the path and its mirror image, the one whose centroid lies nearer the arena centre.
     options = [placed_path(base, pose, mirror=m) for m in (False, True)]
     path = min(options, key=lambda p: float(np.hypot(*p.xy[:-1].mean(0))))
@@ -401,7 +401,7 @@ def _closed_path(ctx: _Context, maneuver: Maneuver, base: Path, pose: Pose2D, sp
 
 
 def _figure8(ctx: _Context, pose: Pose2D, speed: float) -> _Plan:
-    base = Path.figure8(amplitude=_uniform(ctx.rng, ctx.config.figure8_amplitude))
+    base = ReferencePath.figure8(amplitude=_uniform(ctx.rng, ctx.config.figure8_amplitude))
     return _closed_path(ctx, Maneuver.FIGURE8, base, pose, speed)
 
 

@@ -37,7 +37,7 @@ from .backend import Array, as_floating, is_torch, like, namespace
 from .reference import wrap_angle
 
 if TYPE_CHECKING:
-    from .reference import Path
+    from .reference import ReferencePath
 
 __all__ = [
     "tte",
@@ -56,7 +56,7 @@ __all__ = [
 ]
 
 
-def tte(xy: Array, path: Path) -> Array:
+def tte(xy: Array, path: ReferencePath) -> Array:
     """Mean distance from positions ``xy`` ``(..., T, 2)`` to ``path``: ``(...)``."""
     xy = as_floating(xy)
     if xy.ndim < 2 or xy.shape[-1] != 2 or xy.shape[-2] == 0:

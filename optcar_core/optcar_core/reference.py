@@ -17,7 +17,7 @@ Names used below:
   ``tangent_errors``): the vehicle's offset along the reference tangent, to the left of it,
   and its yaw minus the reference heading, wrapped to ``(-π, π]``.
 
-A ``Path`` holds numpy arrays. Its queries (``closest``, ``at_arclength``, ``at_time``) also
+A ``ReferencePath`` holds numpy arrays. Its queries (``closest``, ``at_arclength``, ``at_time``) also
 accept torch tensors on any device; the path's arrays are then converted once per
 (dtype, device) and cached, so a controller's hot loop makes no host copies.
 """
@@ -49,7 +49,7 @@ __all__ = [
     "PathPoint",
     "Closest",
     "TangentErrors",
-    "Path",
+    "ReferencePath",
     "figure8_amplitude",
     "figure8_point",
     "start_pose",
@@ -216,7 +216,7 @@ def _central_gradient(values: np.ndarray, s: np.ndarray, closed: bool, *, angle:
 
 
 @dataclass(frozen=True, eq=False)
-class Path:
+class ReferencePath:
     """A polyline reference with per-vertex arc length, heading and curvature.
 
     ``xy`` is ``(n, 2)``; for a closed path its last vertex repeats the first, so segment ``i``
@@ -237,27 +237,27 @@ class Path:
     def __post_init__(self) -> None:
         xy = np.asarray(self.xy, dtype=np.float64)
         if xy.ndim != 2 or xy.shape[1] != 2 or xy.shape[0] < 2:
-            raise ValueError(f"Path.xy must have shape (n >= 2, 2), got {xy.shape}")
+            raise ValueError(f"ReferencePath.xy must have shape (n >= 2, 2), got {xy.shape}")
         n = xy.shape[0]
         arrays = {"xy": xy}
         for name in ("s", "heading", "curvature"):
             v = np.asarray(getattr(self, name), dtype=np.float64)
             if v.shape != (n,):
-                raise ValueError(f"Path.{name} must have shape ({n},), got {v.shape}")
+                raise ValueError(f"ReferencePath.{name} must have shape ({n},), got {v.shape}")
             arrays[name] = v
         if self.speed is not None:
             v = np.asarray(self.speed, dtype=np.float64)
             if v.shape != (n,):
-                raise ValueError(f"Path.speed must have shape ({n},), got {v.shape}")
+                raise ValueError(f"ReferencePath.speed must have shape ({n},), got {v.shape}")
             if not np.all(np.isfinite(v)) or np.any(v < 0.0):
-                raise ValueError("Path.speed must hold finite speeds >= 0")
+                raise ValueError("ReferencePath.speed must hold finite speeds >= 0")
             if self.closed and v[0] != v[-1]:
-                raise ValueError("Path.speed of a closed path must end with a repeat of its first vertex's")
+                raise ValueError("ReferencePath.speed of a closed path must end with a repeat of its first vertex's")
             arrays["speed"] = v
         if not np.all(np.diff(arrays["s"]) > 0.0):
-            raise ValueError("Path.s must be strictly increasing (no zero-length segments)")
+            raise ValueError("ReferencePath.s must be strictly increasing (no zero-length segments)")
         if self.closed and not np.allclose(xy[0], xy[-1], rtol=0.0, atol=1e-9):
-            raise ValueError("Path.xy of a closed path must end with a repeat of its first vertex")
+            raise ValueError("ReferencePath.xy of a closed path must end with a repeat of its first vertex")
         for name, v in arrays.items():
             v.setflags(write=False)
             object.__setattr__(self, name, v)
@@ -276,7 +276,7 @@ class Path:
         samples: int = DEFAULT_SAMPLES,
         *,
         theta_start: float = 0.0,
-    ) -> Path:
+    ) -> ReferencePath:
         """The paper's figure-8, ``samples`` vertices uniform in ``θ``; ``s = 0`` at ``θ_start``."""
         if not amplitude > 0.0:
             raise ValueError(f"figure8 amplitude must be > 0, got {amplitude}")
@@ -297,7 +297,7 @@ class Path:
         center: tuple[float, float] = (0.0, 0.0),
         samples: int = DEFAULT_SAMPLES,
         ccw: bool = True,
-    ) -> Path:
+    ) -> ReferencePath:
         """A closed circle starting at ``center + (radius, 0)``, counter-clockwise by default."""
         if not radius > 0.0:
             raise ValueError(f"circle radius must be > 0, got {radius}")
@@ -318,7 +318,7 @@ class Path:
         start: tuple[float, float] = (0.0, 0.0),
         heading: float = 0.0,
         samples: int = 2,
-    ) -> Path:
+    ) -> ReferencePath:
         """An open straight segment of ``length`` from ``start`` along ``heading``."""
         if not length > 0.0:
             raise ValueError(f"straight length must be > 0, got {length}")
@@ -331,7 +331,7 @@ class Path:
     @classmethod
     def from_points(
         cls, xy: Array, *, closed: bool = False, headings: Array | None = None, speed: Array | None = None
-    ) -> Path:
+    ) -> ReferencePath:
         """A path through the points ``xy`` ``(n, 2)``.
 
         Consecutive duplicate points are dropped (a recorded path repeats its pose while the
@@ -383,23 +383,23 @@ class Path:
         return cls(pts, s, heading, curvature, closed, speeds)
 
     @classmethod
-    def _closed_from_vertices(cls, xy: np.ndarray, heading: np.ndarray, curvature: np.ndarray) -> Path:
+    def _closed_from_vertices(cls, xy: np.ndarray, heading: np.ndarray, curvature: np.ndarray) -> ReferencePath:
         xy = np.concatenate([xy, xy[:1]])
         s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
         return cls(xy, s, np.append(heading, heading[0]), np.append(curvature, curvature[0]), True)
 
-    def transformed(self, origin: Sequence[float] = (0.0, 0.0), yaw: float = 0.0) -> Path:
+    def transformed(self, origin: Sequence[float] = (0.0, 0.0), yaw: float = 0.0) -> ReferencePath:
         """This path rotated by ``yaw`` (rad, counter-clockwise) about the frame's origin, then moved by
         ``origin`` (m): ``p' = origin + R(yaw) p``, headings ``+ yaw``; arc length, curvature and speed
         unchanged. Lays a figure-8 centred where the field's centre is in the localiser's frame."""
         ox, oy = (float(v) for v in origin)
         if not all(math.isfinite(v) for v in (ox, oy, float(yaw))):
-            raise ValueError(f"Path.transformed origin and yaw must be finite, got {origin!r}, {yaw!r}")
+            raise ValueError(f"ReferencePath.transformed origin and yaw must be finite, got {origin!r}, {yaw!r}")
         c, s = math.cos(yaw), math.sin(yaw)
         xy = np.stack([ox + c * self.xy[:, 0] - s * self.xy[:, 1], oy + s * self.xy[:, 0] + c * self.xy[:, 1]], -1)
         if self.closed:
             xy[-1] = xy[0]  # bit-exact repeat of the first vertex
-        return Path(xy, self.s.copy(), wrap_angle(self.heading + yaw), self.curvature.copy(), self.closed,
+        return ReferencePath(xy, self.s.copy(), wrap_angle(self.heading + yaw), self.curvature.copy(), self.closed,
                     None if self.speed is None else self.speed.copy())
 
     # ------------------------------------------------------------------- properties

@@ -34,7 +34,7 @@ import yaml
 
 from .control.cost import V_REF_MAX
 from .frames import FrameError, check_frame
-from .reference import Path
+from .reference import ReferencePath
 
 __all__ = ["ReferenceFileError", "FIELDS", "load_reference_file"]
 
@@ -117,8 +117,8 @@ def _rows_yaml(path: FilePath, text: str, frame_id: str) -> tuple[list[tuple[str
     return rows, closed
 
 
-def load_reference_file(path: str | FilePath, *, closed_tolerance: float = 0.5, frame_id: str = "") -> Path:
-    """The ``reference.Path`` in the CSV or YAML file ``path`` (module docstring); ``frame_id`` is the
+def load_reference_file(path: str | FilePath, *, closed_tolerance: float = 0.5, frame_id: str = "") -> ReferencePath:
+    """The ``reference.ReferencePath`` in the CSV or YAML file ``path`` (module docstring); ``frame_id`` is the
     stack's odom frame that a YAML ``frame_id`` must equal ("" accepts any). Raises ``ReferenceFileError``."""
     path = FilePath(path)
     suffix = path.suffix.lower()
@@ -154,6 +154,6 @@ def load_reference_file(path: str | FilePath, *, closed_tolerance: float = 0.5, 
     if closed is None:
         closed = pts.shape[0] >= 3 and float(np.hypot(*(pts[-1] - pts[0]))) <= closed_tolerance
     try:
-        return Path.from_points(pts, closed=closed, speed=np.asarray(speeds) if with_speed else None)
+        return ReferencePath.from_points(pts, closed=closed, speed=np.asarray(speeds) if with_speed else None)
     except ValueError as exc:
         raise ReferenceFileError(f"{path}: {exc}") from None

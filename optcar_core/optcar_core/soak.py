@@ -212,10 +212,10 @@ def run_soak(*, minutes: float, out: Path, model: str = "dbm", samples: int | No
                                                                       np.array([s.rss_mib for s in mine]),
                                                                       since=since).items()}}
     from .eval.sim_report import ReportError, report_from_bag
-    from .reference import Path as Reference, figure8_amplitude
+    from .reference import ReferencePath, figure8_amplitude
 
     try:
-        report = report_from_bag(run_dir / "bag", path=Reference.figure8(amplitude=figure8_amplitude(terrain)),
+        report = report_from_bag(run_dir / "bag", path=ReferencePath.figure8(amplitude=figure8_amplitude(terrain)),
                                  v_ref=speed)
         tracking = {"tte_m": report["tte"], "vte_mps": report["vte"]}
     except ReportError as exc:

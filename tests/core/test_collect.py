@@ -15,7 +15,7 @@ from optcar_core import collect as col
 from optcar_core.bags import open_bag, read_commands, read_odometry
 from optcar_core.commands import collect as collect_command
 from optcar_core.data.from_bag import ToDatasetConfig, bag_to_segments
-from optcar_core.reference import Path, Pose2D
+from optcar_core.reference import Pose2D, ReferencePath
 
 G = 9.80665
 T0_NS = 1_000_000_000 * 1_000_000_000  # the default start_time, 1e9 s, in ns
@@ -72,7 +72,7 @@ def test_steer_limit_keeps_the_lateral_acceleration():
 
 def test_placed_path_starts_at_the_pose_and_mirrors():
     radius, pose = 5.0, Pose2D(3.0, -2.0, 1.0)
-    circle = Path.circle(radius, samples=400)  # from (5, 0) heading +pi/2, turning left
+    circle = ReferencePath.circle(radius, samples=400)  # from (5, 0) heading +pi/2, turning left
     placed = col.placed_path(circle, pose)
     mirrored = col.placed_path(circle, pose, mirror=True)
     for p in (placed, mirrored):

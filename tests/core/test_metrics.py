@@ -25,13 +25,13 @@ from optcar_core.metrics import (
     vte,
     yaw_errors,
 )
-from optcar_core.reference import Path, figure8_point, wrap_angle
+from optcar_core.reference import ReferencePath, figure8_point, wrap_angle
 
 # --------------------------------------------------------------------------------------- TTE
 
 
 def test_tte_lateral_offset_on_straight():
-    ref = Path.straight(20.0)
+    ref = ReferencePath.straight(20.0)
     x = np.linspace(1.0, 19.0, 50)
     # Every point is 0.5 m from the segment, whichever side: TTE = 0.5.
     assert float(tte(np.stack([x, np.full(50, 0.5)], -1), ref)) == pytest.approx(0.5, abs=1e-12)
@@ -44,7 +44,7 @@ def test_tte_lateral_offset_on_straight():
 
 def test_tte_circle_of_larger_radius():
     R, d, n = 5.0, 0.3, 1000
-    ref = Path.circle(R, samples=n)
+    ref = ReferencePath.circle(R, samples=n)
     phi = np.linspace(0.0, 2 * math.pi, 300, endpoint=False) + 0.0123
     xy = (R + d) * np.stack([np.cos(phi), np.sin(phi)], -1)
     # Chords sit inside the circle by at most the sagitta R(1 - cos(π/n)) = 2.47e-5 m,
@@ -58,7 +58,7 @@ def test_tte_uses_segments_not_vertices():
     # Points of the analytic figure-8 half-way between the vertices of a coarse polyline: TTE is
     # the chord gap (< κ h²/8 = 4.9e-3 m), whereas snapping to vertices would give about h/2.
     n = 250
-    ref = Path.figure8(samples=n)
+    ref = ReferencePath.figure8(samples=n)
     theta = 2 * math.pi * (np.arange(n) + 0.5) / n
     f = figure8_point(theta)
     xy = np.stack([f.x, f.y], -1)
@@ -68,7 +68,7 @@ def test_tte_uses_segments_not_vertices():
 
 
 def test_tte_batch_and_torch():
-    ref = Path.straight(20.0)
+    ref = ReferencePath.straight(20.0)
     x = np.linspace(2.0, 18.0, 10)
     offsets = np.array([0.1, -0.2, 0.7])
     xy = np.stack([np.broadcast_to(x, (3, 10)), np.broadcast_to(offsets[:, None], (3, 10))], -1)

@@ -15,7 +15,7 @@ from optcar_core.reference import (
     FIGURE8_WIDTH,
     LOW_TRACTION_AMPLITUDE,
     ROAD_AMPLITUDE,
-    Path,
+    ReferencePath,
     figure8_point,
     start_pose,
     tangent_errors,
@@ -29,11 +29,11 @@ LEMNISCATE_CONSTANT = 2.6220575542921198
 
 
 @pytest.fixture(scope="module")
-def fig8() -> Path:
-    return Path.figure8(samples=2000)
+def fig8() -> ReferencePath:
+    return ReferencePath.figure8(samples=2000)
 
 
-def _brute_closest(path: Path, q: np.ndarray) -> float:
+def _brute_closest(path: ReferencePath, q: np.ndarray) -> float:
     """Independent per-point reference: distance to every segment, explicit loop."""
     best = math.inf
     for a, b in zip(path.xy[:-1], path.xy[1:]):
@@ -106,7 +106,7 @@ def test_start_pose():
     # At rest on the curve at θ = 0: (A, 0) heading +π/2.
     assert start_pose() == pytest.approx((8.3, 0.0, 0.5 * math.pi))
     assert start_pose(amplitude=LOW_TRACTION_AMPLITUDE) == pytest.approx((15.0, 0.0, 0.5 * math.pi))
-    assert Path.figure8(samples=400).start_pose() == pytest.approx(start_pose())
+    assert ReferencePath.figure8(samples=400).start_pose() == pytest.approx(start_pose())
 
 
 # -------------------------------------------------------------------------- figure-8 polyline
@@ -116,7 +116,7 @@ def test_figure8_spans(fig8):
     # x runs over [-A, A]: span 2A = 16.6 m for the road preset ("approximately 17 m"), and
     # 30 m for A = 15. With an even sample count the vertices at θ = 0 and θ = π exist.
     assert np.ptp(fig8.xy[:, 0]) == pytest.approx(16.6, abs=1e-12)
-    assert np.ptp(Path.figure8(LOW_TRACTION_AMPLITUDE, samples=400).xy[:, 0]) == pytest.approx(30.0, abs=1e-12)
+    assert np.ptp(ReferencePath.figure8(LOW_TRACTION_AMPLITUDE, samples=400).xy[:, 0]) == pytest.approx(30.0, abs=1e-12)
     # y is extreme where dy/dθ = 0: sin²θ = 1/3, cos²θ = 2/3, so
     # y = wA·(√2/3)/(4/3) = wA/(2√2); span wA/√2 = 1.5·8.3/1.41421 = 8.80348 m.
     # Vertices sit within half a θ-step (π/2000) of the extreme: error ~ |y''|·(π/2000)²/2 < 1e-4.
@@ -133,14 +133,14 @@ def test_figure8_record_layout(fig8):
     assert_allclose(fig8.xy[500], [0.0, 0.0], atol=1e-12)
     assert fig8.s[500] == pytest.approx(fig8.length / 4, rel=1e-9)
     with pytest.raises(ValueError, match="amplitude"):
-        Path.figure8(amplitude=0.0)
+        ReferencePath.figure8(amplitude=0.0)
     with pytest.raises(ValueError, match="samples"):
-        Path.figure8(samples=4)
+        ReferencePath.figure8(samples=4)
 
 
 def test_figure8_length_converges():
     # w = 1 is Bernoulli's lemniscate with half-width A: length 2ϖA = 5.244115·8.3 = 43.5262 m.
-    lemniscate = Path.figure8(width=1.0, samples=8000).length
+    lemniscate = ReferencePath.figure8(width=1.0, samples=8000).length
     assert lemniscate == pytest.approx(2 * LEMNISCATE_CONSTANT * A, rel=1e-6)
 
     # w = 1.5: ∫ |r'(θ)| dθ against the polyline. Chords undershoot by O(h²), so quadrupling the
@@ -151,7 +151,7 @@ def test_figure8_length_converges():
         return math.hypot(-A * s * (3 - s * s) / d**2, W * A * (1 - 3 * s * s) / d**2)
 
     exact = quad(speed, -math.pi, math.pi, epsabs=1e-12, epsrel=1e-12, limit=200)[0]
-    gaps = np.array([exact - Path.figure8(samples=n).length for n in (250, 1000, 4000)])
+    gaps = np.array([exact - ReferencePath.figure8(samples=n).length for n in (250, 1000, 4000)])
     assert np.all(gaps > 0)
     assert_allclose(gaps[:-1] / gaps[1:], 16.0, rtol=0.1)
     assert gaps[-1] < 1e-4
@@ -161,19 +161,19 @@ def test_figure8_length_converges():
 
 
 def test_circle_and_straight_records():
-    c = Path.circle(2.0, samples=8)
+    c = ReferencePath.circle(2.0, samples=8)
     # Vertex k at angle 2πk/8, heading angle + π/2, curvature 1/R = 0.5; length 8 chords of
     # 2R·sin(π/8) = 1.530734 -> 12.245870.
     assert_allclose(c.xy[2], [0.0, 2.0], atol=1e-12)
     assert_allclose(c.heading[2], math.pi, atol=1e-12)
     assert_allclose(c.curvature, 0.5)
     assert c.length == pytest.approx(8 * 2 * 2.0 * math.sin(math.pi / 8), rel=1e-12)
-    cw = Path.circle(2.0, samples=8, ccw=False)
+    cw = ReferencePath.circle(2.0, samples=8, ccw=False)
     assert_allclose(cw.xy[2], [0.0, -2.0], atol=1e-12)
     assert_allclose(cw.heading[0], -0.5 * math.pi, atol=1e-12)
     assert_allclose(cw.curvature, -0.5)
 
-    s = Path.straight(10.0, start=(1.0, 2.0), heading=0.5 * math.pi, samples=3)
+    s = ReferencePath.straight(10.0, start=(1.0, 2.0), heading=0.5 * math.pi, samples=3)
     assert not s.closed
     assert_allclose(s.xy, [[1, 2], [1, 7], [1, 12]], atol=1e-12)
     assert_allclose(s.s, [0, 5, 10])
@@ -183,7 +183,7 @@ def test_from_points_finite_differences():
     r, n = 3.0, 400
     phi = 2 * math.pi * np.arange(n) / n
     pts = np.stack([r * np.cos(phi), r * np.sin(phi)], -1)
-    p = Path.from_points(pts, closed=True)
+    p = ReferencePath.from_points(pts, closed=True)
     assert p.closed and p.xy.shape == (n + 1, 2)
     # Central differences of a circle give the tangent exactly (symmetric neighbours);
     # dψ/ds = (2π/n)/(2R sin(π/n)) = 1/R to O((π/n)²) ≈ 1e-5 relative.
@@ -191,41 +191,41 @@ def test_from_points_finite_differences():
     assert_allclose(p.curvature, 1.0 / r, rtol=1e-4)
     # A trailing repeat of the first point and stationary duplicates change nothing.
     dup = np.concatenate([pts[:1], pts[:50], pts[49:], pts[:1]])
-    q = Path.from_points(dup, closed=True)
+    q = ReferencePath.from_points(dup, closed=True)
     assert_allclose(q.xy, p.xy)
     assert_allclose(q.heading, p.heading)
 
-    line = Path.from_points([[0, 0], [1, 1], [2, 2], [4, 4]])
+    line = ReferencePath.from_points([[0, 0], [1, 1], [2, 2], [4, 4]])
     assert not line.closed
     assert_allclose(line.heading, math.pi / 4, atol=1e-12)
     assert_allclose(line.curvature, 0.0, atol=1e-12)
     assert_allclose(line.s, [0, math.sqrt(2), 2 * math.sqrt(2), 4 * math.sqrt(2)])
 
-    given = Path.from_points([[0, 0], [1, 0]], headings=[3.0, -3.0])
+    given = ReferencePath.from_points([[0, 0], [1, 0]], headings=[3.0, -3.0])
     assert_allclose(given.heading, [3.0, -3.0])
 
     with pytest.raises(ValueError, match="shape"):
-        Path.from_points(np.zeros((4, 3)))
+        ReferencePath.from_points(np.zeros((4, 3)))
     with pytest.raises(ValueError, match="distinct"):
-        Path.from_points([[1, 1], [1, 1], [1, 1]])
+        ReferencePath.from_points([[1, 1], [1, 1], [1, 1]])
     with pytest.raises(ValueError, match="headings"):
-        Path.from_points([[0, 0], [1, 0]], headings=[0.0])
+        ReferencePath.from_points([[0, 0], [1, 0]], headings=[0.0])
 
 
 def test_path_validation():
-    with pytest.raises(ValueError, match="Path.s"):
-        Path(np.zeros((3, 2)), np.array([0.0, 0.0, 1.0]), np.zeros(3), np.zeros(3), False)
+    with pytest.raises(ValueError, match="ReferencePath.s"):
+        ReferencePath(np.zeros((3, 2)), np.array([0.0, 0.0, 1.0]), np.zeros(3), np.zeros(3), False)
     with pytest.raises(ValueError, match="closed"):
-        Path(np.array([[0, 0], [1, 0], [1, 1.0]]), np.array([0, 1, 2.0]), np.zeros(3), np.zeros(3), True)
-    with pytest.raises(ValueError, match="Path.heading"):
-        Path(np.array([[0, 0], [1, 0.0]]), np.array([0, 1.0]), np.zeros(3), np.zeros(2), False)
+        ReferencePath(np.array([[0, 0], [1, 0], [1, 1.0]]), np.array([0, 1, 2.0]), np.zeros(3), np.zeros(3), True)
+    with pytest.raises(ValueError, match="ReferencePath.heading"):
+        ReferencePath(np.array([[0, 0], [1, 0.0]]), np.array([0, 1.0]), np.zeros(3), np.zeros(2), False)
 
 
 # ------------------------------------------------------------------------------ arc length
 
 
 def test_at_arclength_straight_and_clamping():
-    p = Path.straight(10.0, samples=3)
+    p = ReferencePath.straight(10.0, samples=3)
     r = p.at_arclength(np.array([2.5, 7.5, -1.0, 20.0]))
     # Open paths clamp s to [0, L]: -1 -> 0 at the start, 20 -> 10 at the end.
     assert_allclose(r.s, [2.5, 7.5, 0.0, 10.0])
@@ -238,7 +238,7 @@ def test_at_arclength_straight_and_clamping():
 def test_at_arclength_heading_takes_shorter_way():
     # Headings 3.0 and -3.0 are 2π - 6 = 0.283185 apart through ±π; halfway is 3 + 0.141593 = π,
     # not the naive mean 0.
-    p = Path.from_points([[0, 0], [2, 0]], headings=[3.0, -3.0])
+    p = ReferencePath.from_points([[0, 0], [2, 0]], headings=[3.0, -3.0])
     h = p.at_arclength(1.0).heading
     assert abs(wrap_angle(h - math.pi)) < 1e-12
 
@@ -257,7 +257,7 @@ def test_at_arclength_closed_wraps(fig8):
 
 
 def test_at_time_advances_arc_length():
-    c = Path.circle(2.0, samples=2000)
+    c = ReferencePath.circle(2.0, samples=2000)
     L = c.length  # 2000 chords of 4 sin(π/2000): 4π·(1 - (π/2000)²/6) = 12.566365
     # t = 5 s at 3 m/s: s = 15 m, one lap plus 15 - L = 2.433635 m; on the circle that is the
     # angle 2.433635/2 = 1.216818 rad (the polyline is within 2·(1 - cos(π/2000)) = 2.5e-6 m).
@@ -296,7 +296,7 @@ def test_at_arclength_torch(fig8):
 
 
 def test_closest_straight_projects_between_vertices():
-    p = Path.from_points([[0, 0], [5, 0], [10, 0]])
+    p = ReferencePath.from_points([[0, 0], [5, 0], [10, 0]])
     q = np.array([[3.3, 2.0], [7.5, -1.0], [12.0, 1.0], [-3.0, 4.0]])
     c = p.closest(q)
     # (3.3, 2) -> foot (3.3, 0) on segment 0, distance 2; (7.5, -1) -> (7.5, 0) on segment 1
@@ -311,7 +311,7 @@ def test_closest_straight_projects_between_vertices():
 
 def test_closest_circle_distance_is_radius_gap():
     R, n = 5.0, 1000
-    p = Path.circle(R, samples=n)
+    p = ReferencePath.circle(R, samples=n)
     rng = np.random.default_rng(0)
     r = np.array([1.0, 3.0, 4.9, 5.1, 7.0, 12.0])
     phi = rng.uniform(0, 2 * math.pi, (4, r.size))
@@ -341,7 +341,7 @@ def test_closest_circle_distance_is_radius_gap():
 
 
 def test_closest_vectorised_matches_loop():
-    p = Path.figure8(samples=500)
+    p = ReferencePath.figure8(samples=500)
     rng = np.random.default_rng(1)
     q = rng.uniform(-10, 10, (600, 50, 2))
     c = p.closest(q)
@@ -361,7 +361,7 @@ def test_closest_on_curve_is_not_snapped():
     # (segments h = 0.18 to 0.31 m, |κ| <= 0.40 /m): the chord-to-arc gap is at most
     # κ h²/8 <= 0.40·0.31²/8 = 4.9e-3 m, while the nearest vertex is about h/2 >= 0.088 m away.
     n = 250
-    p = Path.figure8(samples=n)
+    p = ReferencePath.figure8(samples=n)
     h = np.diff(p.s)
     bound = np.abs(p.curvature).max() * h.max() ** 2 / 8
     assert bound < 5e-3
@@ -512,7 +512,7 @@ def test_a_transformed_figure8_is_moved_and_turned_with_its_headings():
     # the start (A, 0) heading +pi/2, turned by +pi/2 about the centre: (0, A) heading pi; then moved
     # by (10, -5): (10, A - 5). Arc length and curvature do not change.
     a = 8.3
-    base = Path.figure8(amplitude=a)
+    base = ReferencePath.figure8(amplitude=a)
     moved = base.transformed((10.0, -5.0), math.pi / 2)
     start = moved.start_pose()
     assert start.x == pytest.approx(10.0) and start.y == pytest.approx(a - 5.0)
@@ -528,12 +528,12 @@ def test_a_transformed_figure8_is_moved_and_turned_with_its_headings():
 def test_path_speeds_interpolate_wrap_and_are_validated():
     # a square of side 2 (L = 8) with speeds 1, 2, 3, 4 at its corners, closed back to 1
     square = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]])
-    ref = Path.from_points(square, closed=True, speed=np.array([1.0, 2.0, 3.0, 4.0]))
+    ref = ReferencePath.from_points(square, closed=True, speed=np.array([1.0, 2.0, 3.0, 4.0]))
     assert_allclose(ref.speed, [1, 2, 3, 4, 1])
     # s = 1: halfway 1 -> 2; s = 7: halfway 4 -> 1; s = 9 wraps to 1
     assert_allclose(ref.speed_at(np.array([1.0, 7.0, 9.0])), [1.5, 2.5, 1.5])
     assert_allclose(ref.speed_at(torch.tensor([1.0, 7.0], dtype=torch.float64)).numpy(), [1.5, 2.5])
     with pytest.raises(ValueError, match="speed must have shape"):
-        Path.from_points(square, speed=np.ones(3))
+        ReferencePath.from_points(square, speed=np.ones(3))
     with pytest.raises(ValueError, match="finite speeds >= 0"):
-        Path.from_points(square, speed=np.array([1.0, -1.0, 1.0, 1.0]))
+        ReferencePath.from_points(square, speed=np.array([1.0, -1.0, 1.0, 1.0]))

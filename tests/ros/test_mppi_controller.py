@@ -16,7 +16,7 @@ from ros_graph import collect, diagnostics_of, ns_time, subscription
 from std_msgs.msg import Float32MultiArray
 
 from optcar_core.geometry import quat_from_yaw
-from optcar_core.reference import Path
+from optcar_core.reference import ReferencePath
 from optcar_core.stack.history import HistorySnapshot, pack, unpack
 from optcar_ros import convert as cv
 from optcar_ros.common import REFERENCE_QOS, STACK_QOS, status_name
@@ -30,7 +30,7 @@ SMALL = [Parameter("trigger", value="history"), Parameter("model", value="dbm"),
          Parameter("output_timeout", value=0.0)]
 
 
-def history_at(path: Path, n: int = 10, v: float = 0.0) -> np.ndarray:
+def history_at(path: ReferencePath, n: int = 10, v: float = 0.0) -> np.ndarray:
     """A packed history of ``n`` rows at rest (or at ``v``) on the path's start pose."""
     start = path.start_pose()
     s = np.zeros(13)

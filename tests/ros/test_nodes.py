@@ -19,7 +19,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float32MultiArray, String
 
 from optcar_core.geometry import quat_from_yaw, yaw_from_quat
-from optcar_core.reference import Path
+from optcar_core.reference import ReferencePath
 from optcar_core.stack.history import HistorySnapshot, pack
 from optcar_core.stack.odometry import DropReason, ResetReason
 from optcar_ros import convert as cv
@@ -290,7 +290,7 @@ def test_a_localisation_jump_through_odom_ingest_clears_the_history(ros):
 
 def packed_history(n: int, *, v=0.0):
     """``n`` rows of a car at the figure-8 start pose (A = 8.3, at rest), then the current state."""
-    start = Path.figure8(amplitude=8.3).start_pose()
+    start = ReferencePath.figure8(amplitude=8.3).start_pose()
     s = np.zeros(13)
     s[0], s[1] = start.x, start.y
     s[3:7] = quat_from_yaw(np.array(start.yaw))
@@ -479,7 +479,7 @@ def test_mock_vehicle_starts_when_connected_and_steps_once_per_current_pulses(ro
     ros.wait_matched(pwm_pub, subscription(mock, "/optcar/pwm"))
     ros.spin_until(lambda: odom and clock, what="the t = 0 odometry and clock")
     assert mock.started and mock.steps == 0 and stamp_ns(clock[-1][1].clock) == 0
-    start = Path.figure8(amplitude=8.3).start_pose()
+    start = ReferencePath.figure8(amplitude=8.3).start_pose()
     s0 = cv.odometry_to_sample(odom[-1][1])
     assert s0.stamp == 0.0 and (s0.frame_id, s0.child_frame_id) == ("odom", "base_link")
     np.testing.assert_allclose([s0.state[0], s0.state[1], yaw_from_quat(s0.state[3:7])], list(start), atol=1e-9)

@@ -8,14 +8,14 @@ from pathlib import Path as FilePath
 import numpy as np
 
 from ..eval.world_demo import DemoRun, run_demo
-from ..reference import Path
+from ..reference import ReferencePath
 from ..state import PX, PY, VX, VY
 from ..summary import emit, format_table
 
 __all__ = ["plot", "add_arguments", "run"]
 
 
-def plot(path: Path, runs: list[DemoRun], out: FilePath, *, title: str) -> None:
+def plot(path: ReferencePath, runs: list[DemoRun], out: FilePath, *, title: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")

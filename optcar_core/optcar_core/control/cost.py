@@ -5,7 +5,7 @@ Names used below:
 - ``K`` sampled action sequences, ``N`` (the paper's ``H``) horizon steps, ``dt`` the step length.
 - ``s0``: arc length of the vehicle's closest point on the reference path when the step is planned.
 - The reference for horizon step ``t = 1..N`` is the path point at arc length ``s_t = s0 + v_ref t dt``
-  (``Path.at_arclength``; a closed path wraps, an open one clamps at its end), with heading ``psi_ref,t``.
+  (``ReferencePath.at_arclength``; a closed path wraps, an open one clamps at its end), with heading ``psi_ref,t``.
 - ``e_long,t``, ``e_lat,t``, ``dpsi_t``: the predicted pose at step ``t`` minus the reference pose ``t``,
   in the reference's tangent frame (``reference.tangent_errors``: along the tangent, to its left, and
   the wrapped yaw difference).
@@ -16,7 +16,7 @@ The cost of one predicted trajectory ``s_1..s_N`` is::
     C = sum_{t=1..N} gamma^t [ w_p (e_long,t^2 + lateral_factor e_lat,t^2) + w_psi dpsi_t^2 + w_v (v_t - v_ref)^2 ]
 
 with ``gamma = 0.97`` and ``lateral_factor = 15`` as in the paper. A path with a speed per vertex
-(``Path.speed``, e.g. a reference file's) replaces the constant ``v_ref``: the reference advances at the
+(``ReferencePath.speed``, e.g. a reference file's) replaces the constant ``v_ref``: the reference advances at the
 path's speed at ``s0`` (``s_t = s0 + v(s0) t dt``) and step ``t``'s speed error is against ``v(s_t)``.
 The paper gives no values for ``w_p``, ``w_psi`` and ``w_v``; the defaults are unit weights, meant to
 be set in the controller YAML.
@@ -50,7 +50,7 @@ from torch import Tensor
 from ..backend import Array, TensorOptions
 from ..config import bounded, check_bounds
 from ..defaults import DT, HORIZON, SIZE_LIMITS
-from ..reference import Path, tangent_errors
+from ..reference import ReferencePath, tangent_errors
 from ..state import PX, PY, VX, VY, yaw_of
 
 __all__ = ["Cost", "TrackingCostConfig", "RefContext", "CostTerms", "TrackingCost", "LIVE_FIELDS", "V_REF_MAX"]
@@ -122,10 +122,11 @@ class TrackingCost:
     ``reset`` when the vehicle is moved (a new run), optionally with the arc length to search around.
     """
 
-    def __init__(self, path: Path, config: TrackingCostConfig = TrackingCostConfig(), *,
+    def __init__(self, path: ReferencePath, config: TrackingCostConfig = TrackingCostConfig(), *,
                  device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32, compile: bool = False):
-        if not isinstance(path, Path):
-            raise ValueError(f"TrackingCost path must be an optcar_core.reference.Path, got {type(path).__name__}")
+        if not isinstance(path, ReferencePath):
+            raise ValueError(f"TrackingCost path must be an optcar_core.reference.ReferencePath, "
+                             f"got {type(path).__name__}")
         self.path = path
         self.config = config
         self.device = torch.device(device)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 from ..backend import Array, namespace
-from ..reference import Path
+from ..reference import ReferencePath
 
 __all__ = ["PurePursuitConfig", "PurePursuitCommand", "pure_pursuit"]
 
@@ -40,7 +40,7 @@ class PurePursuitCommand(NamedTuple):
     cross_track: Array  # distance from the vehicle to the path
 
 
-def pure_pursuit(xy: Array, yaw: Array, speed: Array, path: Path, *, s_hint: Array,
+def pure_pursuit(xy: Array, yaw: Array, speed: Array, path: ReferencePath, *, s_hint: Array,
                  config: PurePursuitConfig = PurePursuitConfig()) -> PurePursuitCommand:
     """Steering for vehicles at ``xy (..., 2)`` with ``yaw`` and ``speed (...)`` following ``path``.
 

@@ -43,7 +43,7 @@ import torch
 
 from ..backend import Array, clip, like, namespace
 from ..control.pure_pursuit import PurePursuitCommand, PurePursuitConfig
-from ..reference import Path
+from ..reference import ReferencePath
 
 __all__ = [
     "SpeedProfileConfig",
@@ -306,7 +306,7 @@ def random_commands(n: int, steps: int, *, dt: float, generator: Any,
 
 def random_closed_path(rng: np.random.Generator, *, radius: tuple[float, float] = (5.0, 25.0), modes: int = 3,
                        amplitude: float = 0.2, spacing: float = 0.15,
-                       center: tuple[float, float] = (0.0, 0.0)) -> Path:
+                       center: tuple[float, float] = (0.0, 0.0)) -> ReferencePath:
     """A random smooth closed curve ``r(theta) = R0 (1 + sum_k a_k cos(k theta + phi_k))``, ``k = 2..modes+1``.
 
     ``R0`` is uniform in ``radius``, ``a_k`` uniform in ``[0, amplitude / k]`` (so ``r > 0`` and the
@@ -329,7 +329,7 @@ def random_closed_path(rng: np.random.Generator, *, radius: tuple[float, float] 
     r = r0 * (1.0 + np.sum(a[:, None] * np.cos(k[:, None] * theta[None, :] + phase[:, None]), 0))
     angle = direction * theta + turn
     xy = np.stack([center[0] + r * np.cos(angle), center[1] + r * np.sin(angle)], -1)
-    return Path.from_points(xy, closed=True)
+    return ReferencePath.from_points(xy, closed=True)
 
 
 def random_closed_path_bounds(radius: tuple[float, float], *, window: float, modes: int = 3,
@@ -435,13 +435,13 @@ def _gather(table: Array, index: Array) -> Array:
 
 
 def _search_elements(ref: Array) -> int:
-    """Elements per piece of a whole-path search (as ``reference.Path.closest`` chunks its own)."""
+    """Elements per piece of a whole-path search (as ``reference.ReferencePath.closest`` chunks its own)."""
     if not isinstance(ref, torch.Tensor):
         return 1 << 16
     return 1 << 22 if ref.device.type != "cpu" else 1 << 18
 
 
-def path_batch(paths: Sequence[Path], path_index: Sequence[int] | np.ndarray, *, like_array: Array,
+def path_batch(paths: Sequence[ReferencePath], path_index: Sequence[int] | np.ndarray, *, like_array: Array,
                window: float, segments: int = 0, width: int = 0) -> PathBatch:
     """The ``PathBatch`` of vehicles ``i`` following ``paths[path_index[i]]`` (arrays like ``like_array``).
 
@@ -541,7 +541,7 @@ def _nearest(b: PathBatch, px: Array, py: Array, start: Array, span: Array, base
 
 
 def closest_on_paths(b: PathBatch, xy: Array, s_hint: Array | None = None) -> PathProjection:
-    """Each vehicle's projection onto its own path, as ``Path.closest`` would give it.
+    """Each vehicle's projection onto its own path, as ``ReferencePath.closest`` would give it.
 
     With ``s_hint (m,)`` the search covers the segments within the batch's window of arc length
     around it (a fixed number of batched operations); without, the whole path (in pieces that
@@ -577,7 +577,8 @@ def closest_on_paths(b: PathBatch, xy: Array, s_hint: Array | None = None) -> Pa
 
 
 def point_on_paths(b: PathBatch, s: Array) -> tuple[Array, Array]:
-    """``(x, y)`` at arc length ``s (m,)`` on each vehicle's path (wrapped or clamped, as ``Path.at_arclength``)."""
+    """``(x, y)`` at arc length ``s (m,)`` on each vehicle's path (wrapped or clamped, as
+    ``ReferencePath.at_arclength``)."""
     s = _wrap_s(b, s)
     flat = b.seg_base + _segment_of(b, s)
     t = clip((s - b.seg_s[flat]) / b.seg_len[flat], 0.0, 1.0)
@@ -609,7 +610,7 @@ class PathFollower:
     batched ``pursuit_on_paths`` call (``path_batch`` built once per array kind, dtype and device).
     """
 
-    def __init__(self, paths: Sequence[Path], path_index: Sequence[int] | np.ndarray, *,
+    def __init__(self, paths: Sequence[ReferencePath], path_index: Sequence[int] | np.ndarray, *,
                  config: PurePursuitConfig = PurePursuitConfig()) -> None:
         index = np.asarray(path_index, dtype=np.int64).reshape(-1)
         if len(paths) == 0 and index.size:

@@ -49,7 +49,7 @@ from ..control.pwm import ActuationConfig, PwmController, plant_command
 from ..control.rollout_models import History
 from ..defaults import DT, HISTORY
 from ..dynamics import dbm, plant
-from ..reference import Path, figure8_amplitude
+from ..reference import ReferencePath, figure8_amplitude
 from ..stack.builder import Controller, ControllerSpec, build_controller, dbm_params
 from ..stack.history import HistoryRing
 from ..state import PX, PY, VX, VY
@@ -121,12 +121,12 @@ class ClosedLoopRun:
     dbm_params_source: str | None = None  # what they are: one of DBM_SOURCES, None for the fkd controller
 
 
-def reference_path(cfg: ClosedLoopConfig, world: plant.TerrainPlant) -> Path:
+def reference_path(cfg: ClosedLoopConfig, world: plant.TerrainPlant) -> ReferencePath:
     """The figure-8 of a run: ``cfg.amplitude``, else the amplitude for the plant's terrain."""
     amplitude = cfg.amplitude
     if amplitude is None:
         amplitude = figure8_amplitude(world.terrain.name)
-    return Path.figure8(amplitude=amplitude)
+    return ReferencePath.figure8(amplitude=amplitude)
 
 
 def plant_delay_steps(vehicle: plant.PlantParams) -> int:

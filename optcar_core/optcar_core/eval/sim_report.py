@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from .. import metrics
-from ..reference import ROAD_AMPLITUDE, Path
+from ..reference import ROAD_AMPLITUDE, ReferencePath
 
 __all__ = [
     "ODOM_TOPIC",
@@ -84,7 +84,8 @@ def _value(values: dict[str, str], key: str, kind: type, bag: FilePath) -> float
                           f"{values[key]!r} is not {'an integer' if kind is int else 'a number'}") from None
 
 
-def report_from_bag(bag: FilePath, *, path: Path, v_ref: float, out_dir: FilePath | None = None) -> dict[str, Any]:
+def report_from_bag(bag: FilePath, *, path: ReferencePath, v_ref: float,
+                    out_dir: FilePath | None = None) -> dict[str, Any]:
     """Tracking and timing figures of a run recorded in ``bag`` (module docstring for the names).
 
     Returns a JSON-ready dict with ``tte`` (m), ``vte`` (m/s), ``v_ref``, ``steps``, ``loop_p50_ms``,
@@ -127,7 +128,7 @@ def report_from_bag(bag: FilePath, *, path: Path, v_ref: float, out_dir: FilePat
     return report
 
 
-def _plot(xy: np.ndarray, path: Path, report: dict[str, Any], out: FilePath) -> FilePath:
+def _plot(xy: np.ndarray, path: ReferencePath, report: dict[str, Any], out: FilePath) -> FilePath:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -164,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     args = parser.parse_args(argv)
     try:
-        path = Path.figure8(amplitude=args.amplitude).transformed(args.origin, args.yaw)
+        path = ReferencePath.figure8(amplitude=args.amplitude).transformed(args.origin, args.yaw)
         report = report_from_bag(FilePath(args.bag), path=path, v_ref=args.v_ref,
                                  out_dir=args.out)
     except (ReportError, ValueError, OSError) as exc:

@@ -238,9 +238,9 @@ def _birdseye(runs: Mapping[tuple[str, str, float], np.ndarray], terrain: str, s
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..reference import Path, figure8_amplitude
+    from ..reference import ReferencePath, figure8_amplitude
 
-    ref = Path.figure8(amplitude=figure8_amplitude(terrain))
+    ref = ReferencePath.figure8(amplitude=figure8_amplitude(terrain))
     fig, ax = plt.subplots(figsize=(7, 4.5))
     ax.plot(ref.xy[:, 0], ref.xy[:, 1], "k--", lw=1, label="reference")
     for m in methods:

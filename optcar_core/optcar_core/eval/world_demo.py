@@ -18,7 +18,7 @@ from .. import metrics
 from ..control.pure_pursuit import PurePursuitConfig, pure_pursuit
 from ..defaults import DT
 from ..dynamics import dbm, plant
-from ..reference import Path, figure8_amplitude
+from ..reference import ReferencePath, figure8_amplitude
 from ..state import PX, PY, VX, VY, yaw_of
 from ..summary import progress
 
@@ -33,7 +33,7 @@ class DemoRun:
     commands: np.ndarray   # (T, 2) [v_cmd, steer]
     cross_track: np.ndarray  # (T,)
 
-    def summary(self, path: Path, v_ref: float) -> dict[str, float | str]:
+    def summary(self, path: ReferencePath, v_ref: float) -> dict[str, float | str]:
         xy = self.states[:, [PX, PY]]
         speed = np.hypot(self.states[:, VX], self.states[:, VY])
         settled = self.t >= 2.0  # VTE after the launch from rest
@@ -44,7 +44,7 @@ class DemoRun:
 
 
 def drive(name: str, step: Callable[[np.ndarray, np.ndarray], np.ndarray], x0: np.ndarray,
-          observe: Callable[[np.ndarray], np.ndarray], path: Path, *, v_ref: float, seconds: float,
+          observe: Callable[[np.ndarray], np.ndarray], path: ReferencePath, *, v_ref: float, seconds: float,
           config: PurePursuitConfig = PurePursuitConfig()) -> DemoRun:
     """Pure pursuit at ``v_ref`` along ``path`` for ``seconds`` on any ``step(x, u)`` model."""
     n = int(round(seconds / DT))
@@ -65,11 +65,11 @@ def drive(name: str, step: Callable[[np.ndarray, np.ndarray], np.ndarray], x0: n
 
 
 def run_demo(*, terrain: str, v_ref: float, seconds: float,
-             amplitude: float | None = None) -> tuple[Path, list[DemoRun]]:
+             amplitude: float | None = None) -> tuple[ReferencePath, list[DemoRun]]:
     world = plant.TerrainPlant(terrain=terrain, dt=DT)
     if amplitude is None:
         amplitude = figure8_amplitude(world.terrain.name)
-    path = Path.figure8(amplitude=amplitude)
+    path = ReferencePath.figure8(amplitude=amplitude)
     start = path.start_pose()
     params = world.dbm_params()
     x_dbm = np.array([start.x, start.y, start.yaw, 0.0, 0.0, 0.0, 0.0])

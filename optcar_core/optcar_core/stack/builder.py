@@ -56,7 +56,7 @@ from ..dynamics import dbm, plant
 from ..dynamics.dbm import DBMParams
 from ..models.checkpoint import load_checkpoint
 from ..models.fkd import ARCHS, KinodynamicModel
-from ..reference import Path
+from ..reference import ReferencePath
 from ..state import STATE_DIM
 
 __all__ = ["ControllerSpec", "Controller", "ControlStep", "build_controller", "dbm_params", "dbm_source",
@@ -198,7 +198,7 @@ class Controller:
     def __init__(self, spec: ControllerSpec, *, device: torch.device, dtype: torch.dtype, mppi: MPPI,
                  dynamics: Any, network: KinodynamicModel | None, ikd: IKDCommand | None, dbm: DBMParams | None,
                  model_name: str, model_history: int | None, cost_config: TrackingCostConfig,
-                 path: Path | None) -> None:
+                 path: ReferencePath | None) -> None:
         self.spec, self.device, self.dtype = spec, device, dtype
         self.mppi, self.dynamics, self.network, self.ikd, self.dbm = mppi, dynamics, network, ikd, dbm
         self.model_name, self.model_history, self.cost_config = model_name, model_history, cost_config
@@ -215,11 +215,11 @@ class Controller:
     # --- reference ----------------------------------------------------------------------------------
 
     @property
-    def path(self) -> Path | None:
+    def path(self) -> ReferencePath | None:
         """The reference path the cost tracks (None before the first ``set_path``)."""
         return self._path
 
-    def set_path(self, path: Path) -> None:
+    def set_path(self, path: ReferencePath) -> None:
         """Track ``path`` from now on: a new cost with the current settings (live ones included). The MPPI
         plan is kept (a warm start); the closest-point search starts afresh; captured graphs are dropped
         (``MPPI.set_cost``)."""
@@ -314,13 +314,13 @@ class Controller:
         return True
 
 
-def _tracking_cost(path: Path, config: TrackingCostConfig, spec: ControllerSpec, device: torch.device,
+def _tracking_cost(path: ReferencePath, config: TrackingCostConfig, spec: ControllerSpec, device: torch.device,
                    dtype: torch.dtype) -> TrackingCost:
     return TrackingCost(path, config, device=device, dtype=dtype, compile=spec.compile_cost)
 
 
-def build_controller(spec: ControllerSpec, path: Path | None = None, *, network: KinodynamicModel | None = None,
-                     names: Mapping[str, str] | None = None) -> Controller:
+def build_controller(spec: ControllerSpec, path: ReferencePath | None = None, *,
+                     network: KinodynamicModel | None = None, names: Mapping[str, str] | None = None) -> Controller:
     """The controller that ``spec`` describes, tracking ``path`` (None: no reference yet, ``set_path``).
 
     ``network`` is an FKD or IKD model to use instead of loading the checkpoint ``spec.model`` (a model

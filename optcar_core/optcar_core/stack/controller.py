@@ -59,7 +59,7 @@ from ..control.mppi import MPPI, MPPIConfig
 from ..control.rollout_models import History
 from ..defaults import DT, HISTORY, SIZE_LIMITS
 from ..frames import ODOM_FRAME, check_frame
-from ..reference import DEFAULT_SAMPLES, FIGURE8_WIDTH, ROAD_AMPLITUDE, Path
+from ..reference import DEFAULT_SAMPLES, FIGURE8_WIDTH, ROAD_AMPLITUDE, ReferencePath
 from ..reference_file import load_reference_file
 from ..state import STATE_DIM
 from .builder import RESET_PLANS, Controller, ControllerSpec, build_controller
@@ -86,7 +86,7 @@ def _integer(value: Any, low: int) -> bool:
 
 @dataclass(frozen=True)
 class ReferenceConfig:
-    """Where the reference comes from: the figure-8 (``Path.figure8``, moved to ``origin`` and turned by
+    """Where the reference comes from: the figure-8 (``ReferencePath.figure8``, moved to ``origin`` and turned by
     ``yaw``), a CSV or YAML file (``reference_file``), or a path topic."""
 
     # "figure8", "file" (``file``), or "topic" (points arrive through set_reference_points)
@@ -123,11 +123,11 @@ class ReferenceConfig:
             raise ValueError(f"ReferenceConfig.file must be set with kind 'file' and only then, got kind "
                              f"{self.kind!r} and file {os.fspath(self.file)!r}")
 
-    def path(self, frame_id: str = "") -> Path | None:
+    def path(self, frame_id: str = "") -> ReferencePath | None:
         """The reference path of kind "figure8" or "file" (in the odom frame ``frame_id``, which a file's
         own ``frame_id`` must match); None for "topic". A bad file is a ``ValueError`` naming it."""
         if self.kind == "figure8":
-            fig8 = Path.figure8(self.amplitude, self.width, self.samples, theta_start=self.theta_start)
+            fig8 = ReferencePath.figure8(self.amplitude, self.width, self.samples, theta_start=self.theta_start)
             if tuple(self.origin) == (0.0, 0.0) and self.yaw == 0.0:
                 return fig8
             return fig8.transformed(tuple(self.origin), self.yaw)
@@ -300,7 +300,7 @@ class ControllerRuntime:
     # --- reference ----------------------------------------------------------------------------------
 
     @property
-    def path(self) -> Path | None:
+    def path(self) -> ReferencePath | None:
         """The reference path in use (None before the first points of kind "topic")."""
         return self.controller.path
 
@@ -319,7 +319,7 @@ class ControllerRuntime:
         if not np.all(np.isfinite(pts)):
             raise ValueError("reference points must be finite")
         closed = pts.shape[0] >= 3 and float(np.hypot(*(pts[-1] - pts[0]))) <= self.config.reference.closed_tolerance
-        self.controller.set_path(Path.from_points(pts, closed=closed))
+        self.controller.set_path(ReferencePath.from_points(pts, closed=closed))
 
     # --- live tuning ----------------------------------------------------------------------------------
 

@@ -38,7 +38,7 @@ from ..control.pwm import ActuationConfig, Pulses, plant_command
 from ..defaults import DT
 from ..dynamics import dbm, plant
 from ..dynamics.terrain import load_terrain
-from ..reference import Path, Pose2D, figure8_amplitude
+from ..reference import Pose2D, ReferencePath, figure8_amplitude
 
 __all__ = ["MockVehicleConfig", "OdomOut", "MockVehicle", "load_mock_vehicle_config"]
 
@@ -136,7 +136,8 @@ class MockVehicle:
         self.amplitude = c.amplitude if c.amplitude is not None else figure8_amplitude(terrain.name)
         # Where the controller lays its reference (reference.origin, reference.yaw), so that the car
         # starts on it rather than on the unmoved figure-8.
-        self.start_pose: Pose2D = Path.figure8(amplitude=self.amplitude).transformed(c.origin, c.yaw).start_pose()
+        figure8 = ReferencePath.figure8(amplitude=self.amplitude)
+        self.start_pose: Pose2D = figure8.transformed(c.origin, c.yaw).start_pose()
         p = self.start_pose
         if c.plant == "dbm":
             params = dbm.load_params(c.vehicle)

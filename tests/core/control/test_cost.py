@@ -7,14 +7,14 @@ from numpy.testing import assert_allclose
 
 from optcar_core.config import ConfigError, load_record
 from optcar_core.control.cost import Cost, RefContext, TrackingCost, TrackingCostConfig
-from optcar_core.reference import Path
+from optcar_core.reference import ReferencePath
 from optcar_core.state import from_planar
 
 N = 5
 V_REF = 2.0
 DT = 0.02
 STEP = V_REF * DT  # 0.04 m of reference per horizon step
-LINE = Path.straight(100.0, start=(0.0, 0.0), heading=0.0)
+LINE = ReferencePath.straight(100.0, start=(0.0, 0.0), heading=0.0)
 
 
 def config(**changes):
@@ -73,7 +73,7 @@ def test_heading_offset_costs_w_psi_dpsi_squared():
 
 def test_heading_error_is_wrapped_across_pi():
     # Line heading pi; vehicle yaw -pi + 0.1 is 0.1 rad counter-clockwise of it, not 2 pi - 0.1.
-    line = Path.straight(50.0, start=(0.0, 0.0), heading=math.pi)
+    line = ReferencePath.straight(50.0, start=(0.0, 0.0), heading=math.pi)
     traj = trajectory(yaw=0.1 - 2.0 * math.pi, heading=math.pi)
     assert_allclose(cost_of(traj, path=line, state=state_at(0.0, 0.0, math.pi)),
                     [3.0 * 0.01 * discount_sum()], rtol=1e-9)
@@ -118,7 +118,7 @@ def test_reference_is_indexed_by_time_ahead_of_the_closest_point():
 
 
 def test_time_indexed_reference_follows_a_curve():
-    circle = Path.circle(5.0, samples=4000)
+    circle = ReferencePath.circle(5.0, samples=4000)
     cfg = config(v_ref=5.0, horizon=10)
     cost = TrackingCost(circle, cfg, dtype=torch.float64)
     ctx = cost.prepare(state_at(5.0, 0.0, math.pi / 2))
@@ -160,7 +160,7 @@ def test_shorter_trajectory_uses_the_first_reference_steps_and_longer_raises():
 
 
 def test_branch_hint_keeps_the_tracker_on_its_branch_at_the_figure8_crossing():
-    path = Path.figure8(8.3)  # 2000 vertices uniform in theta; the crossing is theta = pi/2 and 3 pi/2
+    path = ReferencePath.figure8(8.3)  # 2000 vertices uniform in theta; the crossing is theta = pi/2 and 3 pi/2
     s_a, s_b = float(path.s[500]), float(path.s[1500])
     heading_a = float(path.heading[500])
     heading_b = float(path.heading[1500])
@@ -211,7 +211,7 @@ def test_compiled_search_compiles_at_construction_not_in_a_control_step():
     searches the whole path eagerly, the later ones the window) trace nothing new."""
     from torch._dynamo.utils import counters
 
-    path = Path.figure8(amplitude=8.3)
+    path = ReferencePath.figure8(amplitude=8.3)
     cost = TrackingCost(path, TrackingCostConfig(v_ref=4.0), compile=True)
     compiled = counters["stats"]["unique_graphs"]
     start = path.start_pose()
@@ -254,7 +254,7 @@ def test_a_path_with_speeds_sets_the_reference_speed_and_its_advance():
     # a 100 m line whose speed rises linearly from 2 m/s at s = 0 to 12 m/s at s = 100: v(s) = 2 + 0.1 s.
     # From s0 = 0 the reference advances at v(s0) = 2 m/s: s_t = 0.04 t, and step t compares with
     # v(s_t) = 2 + 0.004 t (v_ref = 5 of the config is not used).
-    line = Path.from_points(np.array([[0.0, 0.0], [100.0, 0.0]]), speed=np.array([2.0, 12.0]))
+    line = ReferencePath.from_points(np.array([[0.0, 0.0], [100.0, 0.0]]), speed=np.array([2.0, 12.0]))
     cost = TrackingCost(line, config(v_ref=5.0), dtype=torch.float64)
     ctx = cost.prepare(state_at(0.0, 0.0))
     t = np.arange(1, N + 1)

@@ -19,7 +19,7 @@ from optcar_core.control.cost import TrackingCost, TrackingCostConfig
 from optcar_core.control.mppi import MPPI, MPPIConfig
 from optcar_core.control.rollout_models import DBMDynamics, History
 from optcar_core.dynamics import dbm
-from optcar_core.reference import Path as RefPath
+from optcar_core.reference import ReferencePath
 from optcar_core.state import from_planar
 
 PARAMS = dbm.load_params()
@@ -128,7 +128,7 @@ def test_kernel_matches_the_torch_rollout_on_cuda():
 @needs_kernel
 def test_graph_captured_mppi_with_the_kernel_acts_like_the_torch_path():
     """Same seed, same samples: the captured step with the fused rollout picks the torch path's action."""
-    path = RefPath.figure8(amplitude=8.3)
+    path = ReferencePath.figure8(amplitude=8.3)
     start = path.start_pose()
     state = from_planar(*(torch.tensor(v, dtype=torch.float32)
                           for v in (start.x, start.y, start.yaw, 3.0, 0.0, 0.0))).cuda()

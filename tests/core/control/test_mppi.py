@@ -412,9 +412,9 @@ def figure8_controller(device, **config):
     from optcar_core.control.cost import TrackingCost, TrackingCostConfig
     from optcar_core.control.rollout_models import DBMDynamics
     from optcar_core.dynamics import dbm
-    from optcar_core.reference import Path
+    from optcar_core.reference import ReferencePath
 
-    path = Path.figure8(amplitude=8.3)
+    path = ReferencePath.figure8(amplitude=8.3)
     start = path.start_pose()
     state = torch.tensor(dbm.to_state13(np.array([start.x, start.y, start.yaw, 3.0, 0.0, 0.0, 3.0])),
                          dtype=torch.float32, device=device)

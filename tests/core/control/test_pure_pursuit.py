@@ -5,9 +5,9 @@ from numpy.testing import assert_allclose
 
 from optcar_core.control.pure_pursuit import PurePursuitConfig, pure_pursuit
 from optcar_core.dynamics import dbm
-from optcar_core.reference import Path
+from optcar_core.reference import ReferencePath
 
-LINE = Path.straight(40.0, start=(-20.0, 0.0), heading=0.0)
+LINE = ReferencePath.straight(40.0, start=(-20.0, 0.0), heading=0.0)
 
 
 def test_steering_by_hand():
@@ -39,7 +39,7 @@ def test_batched_torch_matches_numpy():
 
 
 def test_tracks_the_figure8_on_the_dbm():
-    path = Path.figure8(8.3)
+    path = ReferencePath.figure8(8.3)
     start = path.start_pose()
     x, s, params = np.array([start.x, start.y, start.yaw, 0, 0, 0, 0.0]), np.array(0.0), dbm.load_params()
     worst = 0.0

@@ -21,7 +21,7 @@ from optcar_core.data.drivers import (
     velocity_noise,
 )
 from optcar_core.dynamics import dbm
-from optcar_core.reference import Path
+from optcar_core.reference import ReferencePath
 
 DT = 0.02
 
@@ -164,7 +164,7 @@ def test_random_closed_path_is_a_smooth_loop_in_the_radius_range():
 
 def test_pure_pursuit_on_circles_keeps_the_cross_track_small_on_the_dbm():
     params = dbm.load_params("target")
-    paths = [Path.circle(8.0), Path.circle(12.0, center=(30.0, 0.0), ccw=False)]
+    paths = [ReferencePath.circle(8.0), ReferencePath.circle(12.0, center=(30.0, 0.0), ccw=False)]
     follower = PathFollower(paths, [0, 1, 0, 1])
     # Starts near each circle along its direction of travel, two at rest and two rolling, 0-0.4 m off.
     x = np.array([[8.3, 0.0, np.pi / 2, 0.0, 0.0, 0.0, 0.0],
@@ -185,20 +185,21 @@ def test_pure_pursuit_on_circles_keeps_the_cross_track_small_on_the_dbm():
 
 
 def test_path_follower_works_on_torch():
-    follower = PathFollower([Path.circle(8.0)], [0, 0])
+    follower = PathFollower([ReferencePath.circle(8.0)], [0, 0])
     xy = torch.tensor([[8.0, 0.0], [0.0, 8.0]])
     steer = follower(xy, torch.tensor([np.pi / 2, np.pi]), torch.tensor([2.0, 2.0]))
     # On a ccw circle of radius 8 heading along it, pure pursuit steers left (positive) for both.
     assert steer.dtype == torch.float32 and bool((steer > 0.0).all())
     assert_allclose(steer.numpy(), steer[0].item(), atol=1e-3)
     with pytest.raises(ValueError, match="path_index"):
-        PathFollower([Path.circle(8.0)], [0, 1])
+        PathFollower([ReferencePath.circle(8.0)], [0, 1])
 
 
 def _mixed_paths_and_vehicles(rng, n=240):
     # Random closed loops, an open straight (clamped ends) and the figure-8 (crossing branches);
     # vehicles near a random point of their path, some beyond the straight's ends.
-    paths = [random_closed_path(rng) for _ in range(3)] + [Path.straight(20.0, samples=60), Path.figure8()]
+    paths = [random_closed_path(rng) for _ in range(3)] + [ReferencePath.straight(20.0, samples=60),
+                                                           ReferencePath.figure8()]
     index = rng.integers(0, len(paths), n)
     xy = np.stack([paths[p].at_arclength(rng.uniform(-3.0, paths[p].length + 3.0)).point for p in index])
     xy = xy + rng.normal(0.0, 0.5, xy.shape)

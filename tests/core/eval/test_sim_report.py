@@ -10,7 +10,7 @@ from rosbags.rosbag2.enums import StoragePlugin
 from rosbags.typesys import Stores, get_typestore
 
 from optcar_core.eval.sim_report import ReportError, report_from_bag
-from optcar_core.reference import Path, figure8_point
+from optcar_core.reference import ReferencePath, figure8_point
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning:lark.*")  # rosbags' msg parser
 
@@ -89,7 +89,7 @@ def write_bag(path, *, standstill=10, driving=50, offset=0.25, vx=3.0, vy=4.0, d
 
 @pytest.fixture(scope="module")
 def figure8():
-    return Path.figure8(amplitude=A)
+    return ReferencePath.figure8(amplitude=A)
 
 
 def test_report_of_a_constant_lateral_offset(tmp_path, figure8):

@@ -16,7 +16,7 @@ from optcar_core.dynamics import dbm, plant
 from optcar_core.eval import closed_loop
 from optcar_core.models.checkpoint import save_checkpoint
 from optcar_core.models.fkd import FKDConfig, build_model
-from optcar_core.reference import Path
+from optcar_core.reference import ReferencePath
 from optcar_core.stack import builder, controller as runtime_module
 from optcar_core.stack.builder import ControllerSpec, build_controller, dbm_params, dbm_source
 from optcar_core.stack.controller import ControllerConfig, ControllerRuntime, ReferenceConfig
@@ -173,7 +173,7 @@ def test_a_checkpoint_of_the_wrong_kind_is_refused(checkpoints):
 def test_without_a_path_the_controller_waits_for_one():
     c = build_controller(ControllerSpec(mppi=SMALL))
     assert c.path is None and not c.warm_up()
-    path = Path.figure8(amplitude=8.3)
+    path = ReferencePath.figure8(amplitude=8.3)
     c.set_path(path)
     assert c.path is path and c.warm_up()
     assert c.mppi.cost.config.horizon == N

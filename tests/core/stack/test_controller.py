@@ -12,7 +12,7 @@ from optcar_core.control.mppi import MPPIConfig
 from optcar_core.control.pwm import ActuationConfig, PwmController
 from optcar_core.models.checkpoint import CheckpointError, save_checkpoint
 from optcar_core.models.fkd import FKDConfig, build_model
-from optcar_core.reference import Path
+from optcar_core.reference import ReferencePath
 from optcar_core.stack.controller import (
     ControllerConfig,
     ControllerRuntime,
@@ -37,7 +37,7 @@ def at_rest(x, y, yaw):
     return s
 
 
-START = Path.figure8(amplitude=8.3).start_pose()  # (8.3, 0), heading +pi/2
+START = ReferencePath.figure8(amplitude=8.3).start_pose()  # (8.3, 0), heading +pi/2
 CRUISE = np.tile([2.0, 0.0], (N, 1))  # the reset plan: v_ref = 2 m/s (TrackingCostConfig's default), straight
 S0 = at_rest(START.x, START.y, START.yaw)
 

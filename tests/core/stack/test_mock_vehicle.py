@@ -6,11 +6,11 @@ from numpy.testing import assert_allclose
 
 from optcar_core.config import ConfigError
 from optcar_core.control.pwm import ActuationConfig, EscMap, PDVelocityGains, PulseRange, PwmController, ServoMap
-from optcar_core.reference import Path
+from optcar_core.reference import ReferencePath
 from optcar_core.stack.mock_vehicle import MockVehicle, MockVehicleConfig, load_mock_vehicle_config
 from optcar_core.state import PX, PY, VX, yaw_of
 
-START = Path.figure8(amplitude=8.3).start_pose()  # (8.3, 0), heading +pi/2
+START = ReferencePath.figure8(amplitude=8.3).start_pose()  # (8.3, 0), heading +pi/2
 
 
 def drive(vehicle, esc_us, servo_us, steps):
