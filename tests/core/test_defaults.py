@@ -126,7 +126,7 @@ d.DT, d.HISTORY, d.HORIZON = 0.04, 200, 40
 
 from optcar_core import bench, collect, data, synth, sysid
 from optcar_core.commands import bag as bag_command, bench as bench_command, synth as synth_command
-from optcar_core.control import cost, dynamics, mppi
+from optcar_core.control import cost, mppi, rollout_models
 from optcar_core.data import from_bag, generate, store, windows
 from optcar_core.dynamics import plant
 from optcar_core.eval import closed_loop, replay, world_demo
@@ -175,7 +175,7 @@ for fact, obj, name in [
     ("DT", history.HistoryAssembler, "dt"), ("HISTORY", history.HistoryAssembler, "steps"),
     ("HISTORY", history.HistoryRing, "steps"),
     ("DT", calibration.CalibrationRun, "period"),
-    ("DT", dynamics.DBMDynamics, "dt"), ("DT", plant.TerrainPlant, "dt"),
+    ("DT", rollout_models.DBMDynamics, "dt"), ("DT", plant.TerrainPlant, "dt"),
 ]:
     out[fact][f"{obj.__qualname__}.{name}"] = default(obj, name)
 out["HORIZON"]["bench mppi --horizon"] = parse(bench_command.add_arguments, ["mppi"]).horizon
