@@ -197,6 +197,12 @@ class PwmOutputNode(Node):
                 raise ParameterError(f"node 'pwm_output': parameter 'engage.deadman' 'none' is for the simulation "
                                      f"only (backend 'topic'), got backend {self.backend_name!r}; use 'joy' or "
                                      f"'heartbeat'")
+        status = self.get_parameter("engage.controller_status").value
+        if status and ": " not in status:
+            # A name in no status's form would never match, and a controller ERROR would then not disengage.
+            raise ParameterError(f"node 'pwm_output': parameter 'engage.controller_status' {status!r} is not a "
+                                 f"status name: statuses are named '<node>: <task>', e.g. "
+                                 f"{status_name('mppi_controller')!r} ('' for none)")
         self.period = self.get_parameter("period").value
         self.resend = self.get_parameter("neutral_resend").value
         self._steady = clock
@@ -219,7 +225,9 @@ class PwmOutputNode(Node):
         if self.backend_name != "topic":
             self.hardware = self._open_hardware()
         # armed before this node has a single endpoint: a lockstep simulator starts once /optcar/pwm has a
-        # publisher, and must not wait on a node that is still arming (seconds on a busy CPU)
+        # publisher, and must not wait on a node that is still arming (seconds on a busy CPU). Every check
+        # that can refuse a parameter comes before: a constructor that raised after this would leave the
+        # failsafe process holding neutral on the topic, for every later node on the domain to see.
         self.failsafe = self._start_failsafe() if self.get_parameter("failsafe").value else None
         self.failsafe_lost = False
         if self.backend_name == "topic":
@@ -239,11 +247,6 @@ class PwmOutputNode(Node):
         self.refused = {"autonomy": 0, "teleop": 0}
         self.deadman_button = self.get_parameter("engage.deadman_button").value
         self.controller_status = self.get_parameter("engage.controller_status").value
-        if self.controller_status and ": " not in self.controller_status:
-            # A name in no status's form would never match, and a controller ERROR would then not disengage.
-            raise ParameterError(f"node 'pwm_output': parameter 'engage.controller_status' "
-                                 f"{self.controller_status!r} is not a status name: statuses are named "
-                                 f"'<node>: <task>', e.g. {status_name('mppi_controller')!r} ('' for none)")
         self.controller_level = ""
         # best effort: matches a reliable publisher (joy_node) and a best-effort one (a radio link) alike; a
         # message lost is a deadman that goes silent, which disengages after deadman_timeout

@@ -158,6 +158,32 @@ def test_a_bad_parameters_file_fails_in_the_constructor_naming_the_parameter(par
     assert name in message and why in message, message
 
 
+def _children() -> set[int]:
+    """The pids of this process's children (/proc)."""
+    import os
+
+    kids = set()
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == os.getpid():
+            kids.add(int(pid))
+    return kids
+
+
+def test_a_refused_pwm_output_leaves_no_failsafe_process_behind(params_file):
+    # The failsafe process starts in the constructor; one left over from a refused node would hold
+    # neutral on /optcar/pwm, and every later node on the domain would see its pulses.
+    text = "pwm_output:\n  ros__parameters:\n    engage: {controller_status: optcar/mppi_controller}\n"
+    before = _children()
+    with ros_context(params_file(text)) as make:
+        with pytest.raises(ParameterError, match="is not a status name"):
+            make(PwmOutputNode)
+        assert _children() - before == set()
+
+
 def test_shared_actuation_keys_are_checked_only_by_the_nodes_that_declare_them(params_file):
     # /** gives every node the actuation block: odom_ingest (no actuation.* parameters) ignores it,
     # pwm_output reads it
