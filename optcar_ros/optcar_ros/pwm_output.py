@@ -197,7 +197,7 @@ class PwmOutputNode(Node):
                 raise ParameterError(f"node 'pwm_output': parameter 'engage.deadman' 'none' is for the simulation "
                                      f"only (backend 'topic'), got backend {self.backend_name!r}; use 'joy' or "
                                      f"'heartbeat'")
-        status = self.get_parameter("engage.controller_status").value
+        self.controller_status = status = self.get_parameter("engage.controller_status").value
         if status and ": " not in status:
             # A name in no status's form would never match, and a controller ERROR would then not disengage.
             raise ParameterError(f"node 'pwm_output': parameter 'engage.controller_status' {status!r} is not a "
@@ -246,7 +246,6 @@ class PwmOutputNode(Node):
         self.mux = CommandMux(self.get_parameter("mux.teleop_timeout").value, clock=clock)
         self.refused = {"autonomy": 0, "teleop": 0}
         self.deadman_button = self.get_parameter("engage.deadman_button").value
-        self.controller_status = self.get_parameter("engage.controller_status").value
         self.controller_level = ""
         # best effort: matches a reliable publisher (joy_node) and a best-effort one (a radio link) alike; a
         # message lost is a deadman that goes silent, which disengages after deadman_timeout
