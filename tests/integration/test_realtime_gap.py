@@ -153,11 +153,15 @@ def test_a_2s_odometry_stall_in_car_mode_gives_neutral_within_the_watchdog_then_
     after = [(t, s) for t, s in probe.odom if t > t_cont and s > t_stop]
     assert after and abs(after[0][1] - after[0][0]) < 0.5, after[:3]
     assert after[0][1] - t_last > PAUSE_S - 0.2
-    # the gap reset the history once, after the resume (confirmed by consistent samples). A later gap
-    # of its own (this 2-core machine stalling the whole stack for a second under a full test run) is
-    # another event, rightly reset too: only the seconds after the resume are this stall's.
-    gap_resets = [t for t, reason in probe.resets if reason == "gap" and t <= t_cont + 3.0]
-    assert len(gap_resets) == 1 and gap_resets[0] > t_cont, (probe.resets, log[-3000:])
+    # the gap reset the history once, after the resume (confirmed by consistent samples). A later gap of
+    # its own (this 2-core machine stalling the mock for more than max_gap under a full test run) is
+    # another event, rightly reset too. The odometry stamps tell them apart: this stall's resets are
+    # those that arrive before the first later sample whose stamp jumps more than max_gap.
+    max_gap = yaml.safe_load(VEHICLE.read_text())["odom_ingest"]["ros__parameters"]["max_gap"]
+    later_gaps = [t for (t, s), (_, s_prev) in zip(after[1:], after) if s - s_prev > max_gap]
+    t_next_gap = later_gaps[0] if later_gaps else float("inf")
+    gap_resets = [t for t, reason in probe.resets if reason == "gap" and t_stop < t <= t_next_gap]
+    assert len(gap_resets) == 1 and gap_resets[0] > t_cont, (probe.resets, later_gaps[:3], log[-3000:])
     t_driving = next(t for t, esc, _ in probe.pwm if t > t_cont and esc > THROTTLE_US)
     print(f"history reset {gap_resets[0] - t_cont:.2f} s and driving {t_driving - t_cont:.2f} s after the resume",
           file=sys.stderr)
