@@ -21,8 +21,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--chunk", type=int, default=None,
                         help="vehicles simulated at once (default 4096 on CPU; on CUDA up to 1,048,576 within "
                              "about 16 GiB: 262,144 at 500 steps)")
-    parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
-                        help="torch.compile the control step (default: on for CUDA, off for CPU)")
+    parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=False,
+                        help="torch.compile the control step (default: off; see optcar_core.data.generate)")
     parser.add_argument("--shard", type=int, default=1024, help="trajectories per shard (default 1024)")
     parser.add_argument("--config", default=None, help="YAML file of GenerateConfig fields (overrides the defaults)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing corpus in --out")

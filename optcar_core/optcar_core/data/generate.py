@@ -65,8 +65,11 @@ How a chunk runs (the GPU wants few, large kernel launches and no host round tri
   step and one plant step (``plant.step_batch``, each vehicle on its own terrain);
 - each step's planar state and issued command go into preallocated device buffers; the 13-D
   export, the divergence check and the copy to the host happen once per chunk, in slabs;
-- on CUDA the step runs through ``torch.compile`` (``compile=``, ``--compile``/``--no-compile``);
-  on a CPU it runs on zero-copy numpy views of the tensors (faster at CPU batch sizes).
+- on a CPU the step runs on zero-copy numpy views of the tensors (faster at CPU batch sizes), on
+  CUDA as eager torch ops. ``torch.compile`` is opt-in (``compile=True``, ``--compile``): the first
+  compiled run on an H200 (torch 2.11) stopped at a device-side index assert in the generated
+  kernel of this step, which the eager path does not hit at the same seed on a CPU; a device-side
+  assert leaves the CUDA context unusable, so the eager fallback cannot save that run.
 """
 
 from __future__ import annotations
@@ -761,7 +764,7 @@ def default_chunk_size(device: torch.device, steps: int) -> int:
 def generate_corpus(out: str | FilePath, *, vehicles: int, seconds: float, seed: int = 0, device: str = "auto",
                     config: GenerateConfig = GenerateConfig(), chunk_size: int | None = None,
                     shard_trajectories: int = 1024, overwrite: bool = False,
-                    progress_bar: bool = True, compile: bool | None = None) -> dict[str, Any]:
+                    progress_bar: bool = True, compile: bool = False) -> dict[str, Any]:
     """Simulate ``vehicles`` randomised vehicles for ``seconds`` each and write the corpus to ``out``.
 
     Returns the summary: counts, ``steps`` (states per trajectory), throughput, output size and the
@@ -769,7 +772,7 @@ def generate_corpus(out: str | FilePath, *, vehicles: int, seconds: float, seed:
     the host and writing; ``first_step`` is part of ``simulate`` and holds any compilation) and
     ``simulate_vehicle_steps_per_s`` (the simulation alone). ``chunk_size`` vehicles are simulated at
     a time (default ``default_chunk_size``); the output depends on it, on the seed and on the device.
-    ``compile``: run the control step through ``torch.compile`` (default: on CUDA only).
+    ``compile``: run the control step through ``torch.compile`` (off by default: see the module note).
     """
     if isinstance(vehicles, bool) or not isinstance(vehicles, (int, np.integer)) or vehicles < 1:
         raise ValueError(f"vehicles must be a positive integer, got {vehicles!r}")
@@ -790,7 +793,7 @@ def generate_corpus(out: str | FilePath, *, vehicles: int, seconds: float, seed:
                          "pass overwrite=True (--overwrite) to replace it")
     dev = resolve_device(device)
     chunk = min(int(vehicles), chunk_size or default_chunk_size(dev, steps))
-    stepper = _Stepper(dev.type == "cuda" if compile is None else bool(compile))
+    stepper = _Stepper(bool(compile))
     n_chunks = -(-int(vehicles) // chunk)
     metadata = {"generator": "optcar generate", "optcar_version": __version__, "dt": DT, "seed": int(seed),
                 "seconds": float(seconds), "vehicles": int(vehicles), "chunk_size": chunk,
