@@ -2,8 +2,9 @@
 # Table 1 on a GPU machine, in parallel: one `optcar experiments table1` process per method and pair of
 # test terrains (12 in all, one CPU thread each, all on the one GPU), each under one deadline (default
 # 480 s). Every part is resumable (an episode is a row of its results.csv as soon as it ends); PARTS is
-# carried in from the last call and copied back under OUT/parts, and OUT/table holds the merged
-# results.csv, table1.md and plots of what is done so far.
+# carried in from the last call and sent back, with the merged results.csv, table1.md and plots of what
+# is done so far (under table/), as OUT/table1-K.tar: `python scripts/device_files.py unpack DIR OUT/table1-*.tar`
+# here gives DIR/parts (carry it in as PARTS next time) and DIR/table.
 #   usage: OUT=DIR SCALE=gpu MODELS=work|shipped [WORK=runs/experiments/SCALE] [PARTS=DIR] DEADLINE_S=480 bash scripts/gpu_table1.sh
 set -u
 cd "$(dirname "$0")/.."
@@ -13,6 +14,7 @@ WORK=${WORK:-runs/experiments/$SCALE}
 PARTS=${PARTS:-runs/table1-parts/$SCALE-$MODELS}
 OUT=${OUT:-runs/gpu-table1}
 DEADLINE_S=${DEADLINE_S:-480}
+STAGE=$(mktemp -d)
 mkdir -p "$OUT" "$PARTS"
 export PYTHONPATH=$PWD/optcar_core${PYTHONPATH:+:$PYTHONPATH}
 t1="python -m optcar_core.cli experiments table1 --scale $SCALE --models $MODELS --work $WORK --device ${DEVICE:-cuda}"
@@ -30,7 +32,7 @@ wait
 for f in "$PARTS"/*.json; do echo "$(basename "$f" .json): $(grep -o '"episodes_run": [0-9]*, "episodes_left": [0-9]*' "$f" | tail -n 1)"; done
 # The merged table: every part's rows and repeat-0 paths in one folder, and its outputs from them
 # (a call with no time left runs no episode).
-python - "$PARTS" "$OUT" <<'PY'
+python - "$PARTS" "$STAGE" <<'PY'
 import csv, shutil, sys
 from pathlib import Path
 parts, out = Path(sys.argv[1]), Path(sys.argv[2])
@@ -52,5 +54,6 @@ if fields:
         w.writerows(rows)
 print(f"merged {len(rows)} episodes into {table}")
 PY
-[ -f "$OUT/table/results.csv" ] && $t1 --out "$OUT/table" --deadline 0 --json > "$OUT/table.json" 2> "$OUT/table.err"
-echo "table1 outputs: rc=$?"; tail -c 400 "$OUT/table.json" 2>/dev/null; echo
+[ -f "$STAGE/table/results.csv" ] && $t1 --out "$STAGE/table" --deadline 0 --json > "$STAGE/table.json" 2> "$STAGE/table.err"
+echo "table1 outputs: rc=$?"; tail -c 400 "$STAGE/table.json" 2>/dev/null; echo
+python scripts/device_files.py pack "$STAGE" "$OUT/table1"
