@@ -45,21 +45,38 @@ _BOUNDS = "optcar.bounds"
 
 
 class Bounds(NamedTuple):
-    """The closed range ``[low, high]`` of a number field."""
+    """The closed range ``[low, high]`` of a number field, and its ``off`` value (or ``None``).
+
+    ``off`` is the value that turns the field's check off (``0``: no rate check, ``inf``: no jump check).
+    The record accepts it besides the range: at an end of the range (``0`` of ``[0, 60]``) it only says
+    what that end means; outside (``inf`` beside ``[0.001, 1000]``) it is the one value outside the range
+    that the record takes.
+    """
 
     low: float
     high: float
+    off: float | None = None
 
     def __str__(self) -> str:
-        return f"[{self.low:g}, {self.high:g}]"
+        text = f"[{self.low:g}, {self.high:g}]"
+        if self.off is None:
+            return text
+        return f"{text} ({self.off:g}: off)" if self.low <= self.off <= self.high else f"{text} or {self.off:g} (off)"
+
+    def accepts(self, value: float) -> bool:
+        """Whether the number ``value`` is ``off`` or finite and within ``[low, high]``."""
+        return value == self.off or (math.isfinite(value) and self.low <= value <= self.high)
 
 
-def bounded(default: Any, low: float, high: float) -> Any:
-    """A dataclass field of ``default`` whose value must lie in ``[low, high]``: ``check_bounds`` checks
-    it, and ``field_bounds`` gives the range to the ROS parameter declarations and the command line."""
+def bounded(default: Any, low: float, high: float, *, off: float | None = None) -> Any:
+    """A dataclass field of ``default`` whose value must lie in ``[low, high]`` or be ``off`` (the value that
+    turns its check off, ``Bounds``): ``check_bounds`` checks it, and ``field_bounds`` gives the range to the
+    ROS parameter declarations and the command line."""
     if not low <= high:
         raise ValueError(f"bounded: low {low!r} must not exceed high {high!r}")
-    return dataclasses.field(default=default, metadata={_BOUNDS: Bounds(low, high)})
+    if off is not None and (math.isnan(off) or low < off < high):
+        raise ValueError(f"bounded: off {off!r} must be an end of [{low!r}, {high!r}] or outside it")
+    return dataclasses.field(default=default, metadata={_BOUNDS: Bounds(low, high, off)})
 
 
 def field_bounds(cls: type, prefix: str = "") -> dict[str, Bounds]:
@@ -74,17 +91,40 @@ def field_bounds(cls: type, prefix: str = "") -> dict[str, Bounds]:
     return out
 
 
+_INTEGER_FIELDS: dict[type, frozenset[str]] = {}
+
+
+def _integer_fields(cls: type) -> frozenset[str]:
+    """The fields of ``cls`` annotated ``int`` or ``int | None`` (cached per class)."""
+    if cls in _INTEGER_FIELDS:
+        return _INTEGER_FIELDS[cls]
+    try:
+        hints: dict[str, Any] = typing.get_type_hints(cls)
+    except NameError:  # an annotation naming a local type: read the annotations' text
+        hints = {f.name: f.type for f in dataclasses.fields(cls)}
+    integer = (int, "int", "int | None", "None | int", "Optional[int]", "typing.Optional[int]")
+    names = frozenset(name for name, hint in hints.items()
+                      if hint in integer or (typing.get_origin(hint) in (typing.Union, types.UnionType)
+                                             and set(typing.get_args(hint)) == {int, type(None)}))
+    _INTEGER_FIELDS[cls] = names
+    return names
+
+
 def check_bounds(record: Any) -> None:
     """Raise ``ValueError`` naming ``Class.field``, its range and the value, for the first bounded field of
-    ``record`` that is not a number within its bounds (``None`` passes: an optional field left unset)."""
+    ``record`` that is not a number within its bounds or its ``off`` value (``None`` passes: an optional
+    field left unset). A field annotated ``int`` must hold an integer."""
+    integers = _integer_fields(type(record))
     for f in dataclasses.fields(record):
         b = f.metadata.get(_BOUNDS)
         value = getattr(record, f.name)
         if b is None or value is None:
             continue
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
-                or not b.low <= value <= b.high:
-            raise ValueError(f"{type(record).__name__}.{f.name} must be a number in {b}, got {value!r}")
+        integer = f.name in integers
+        if isinstance(value, bool) or not isinstance(value, int if integer else (int, float)) \
+                or not b.accepts(value):
+            raise ValueError(f"{type(record).__name__}.{f.name} must be {'an integer' if integer else 'a number'} "
+                             f"in {b}, got {value!r}")
 
 
 def _convert(value: Any, annotation: Any, where: str) -> Any:

@@ -9,7 +9,11 @@ with a message that names the parameter (``ParameterError``); at run time the no
 (``RecordParameters.validate``) refuses a change the record would refuse.
 
 ROS parameters have no null, so an optional field is declared with a sentinel: ``-1`` for an optional
-integer and ``0.0`` for an optional positive float both mean "None" (the description says so).
+integer and ``0.0`` for an optional positive float both mean "None" (the description says so). A field
+whose record declares an ``off`` value (``bounded(..., off=inf)``: the check turned off) says so too. A
+ROS range is one interval, so where the sentinel or the ``off`` value lies outside the field's bounds the
+ROS range is widened to hold it, or left out for an infinite one; the record's own check on read (at
+start-up and in the on-set callback) then refuses what lies between.
 A parameter in the parameters file that no node declares is an error too: a typo must not pass
 silently; the error names the closest declared parameter ("did you mean").
 
@@ -24,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 import types
 import typing
 from typing import Any, Iterable, Mapping
@@ -33,7 +38,7 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from optcar_core.config import field_bounds
+from optcar_core.config import Bounds, field_bounds
 from optcar_core.defaults import SIZE_LIMITS
 
 __all__ = ["ParameterError", "SIZE_LIMITS", "SHARED", "RecordParameters", "declare_record", "read_record",
@@ -126,19 +131,45 @@ def _record_value(field: _Field, value: Any) -> Any:
     return value
 
 
-def _descriptor(field: _Field, description: str, ranges: Mapping[str, tuple[float, float]],
+def _ros_range(field: _Field, bounds: Bounds) -> tuple[float, float] | None:
+    """The ROS range of a field that its record bounds: ``[low, high]`` widened to the values the record
+    takes beside it (its ``off`` value, an optional field's "none" sentinel), since a ROS range is one
+    interval; ``None`` (no ROS range) where one of them is infinite, which no ROS range can hold. Either
+    way the record checks the exact rule when the node reads the parameters (start-up, on-set)."""
+    special = [v for v in (bounds.off, _ros_value(field._replace(default=None)) if field.optional else None)
+               if isinstance(v, (int, float))]
+    if not all(math.isfinite(v) for v in special):
+        return None
+    return min((bounds.low, *special)), max((bounds.high, *special))
+
+
+def _descriptor(field: _Field, description: str, narrowed: tuple[float, float] | None, bounds: Bounds | None,
                 read_only: bool) -> ParameterDescriptor:
+    """``narrowed``: the node's own range (it replaces the record's ``bounds``)."""
     text = description
     if field.optional:
         text += {"int": " (-1: none / the default)", "float": " (0.0: none / the default)"}.get(field.kind, "")
+    if narrowed is None and bounds is not None and bounds.off is not None:
+        text += f" ({bounds.off:g}: off)"
     d = ParameterDescriptor(name=field.name, type=_TYPES[field.kind], description=text, read_only=read_only)
-    if field.name in ranges:
-        lo, hi = ranges[field.name]
+    if narrowed is not None:
+        span: tuple[float, float] | None = narrowed
+        constraints = f"range [{narrowed[0]}, {narrowed[1]}]"
+    elif bounds is not None:
+        span = _ros_range(field, bounds)
+        constraints = f"range [{bounds.low}, {bounds.high}]"
+        if bounds.off is not None:
+            inside = bounds.low <= bounds.off <= bounds.high
+            constraints += f" ({bounds.off}: off)" if inside else f" or {bounds.off} (off)"
+    else:
+        return d
+    if span is not None:
+        lo, hi = span
         if field.kind == "int":
             d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
         elif field.kind == "float":
             d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
-        d.additional_constraints = f"range [{lo}, {hi}]" + (" or the 'none' sentinel" if field.optional else "")
+    d.additional_constraints = constraints + (" or the 'none' sentinel" if field.optional else "")
     return d
 
 
@@ -246,16 +277,18 @@ def declare_record(node: Node, cls: type, *, prefix: str = "", default: Any = No
     """Declare a parameter per field of the dataclass ``cls`` (defaults from ``default`` or ``cls()``).
 
     ``descriptions`` and ``ranges`` are keyed by the full parameter name; a field's range is the one its
-    record declares (``optcar_core.config.bounded``) unless ``ranges`` narrows it for the node. ``live``
+    record declares (``optcar_core.config.bounded``, with its ``off`` value: ``_ros_range``) unless
+    ``ranges`` narrows it for the node. ``live``
     names the parameters that may change at run time (the others are read-only). Raises ``ParameterError``.
     """
     default = cls() if default is None else default
     fields = _fields(cls, prefix, default)
-    declared = {name: (b.low, b.high) for name, b in field_bounds(cls, prefix).items()}
-    descriptions, ranges, live = descriptions or {}, {**declared, **(ranges or {})}, frozenset(live)
+    bounds = field_bounds(cls, prefix)
+    descriptions, ranges, live = descriptions or {}, ranges or {}, frozenset(live)
     for f in fields:
         text = descriptions.get(f.name, f"{cls.__name__}.{f.name[len(prefix):]}")
-        _declare(node, f.name, _ros_value(f), _descriptor(f, text, ranges, f.name not in live))
+        _declare(node, f.name, _ros_value(f),
+                 _descriptor(f, text, ranges.get(f.name), bounds.get(f.name), f.name not in live))
     return RecordParameters(node, cls, prefix, fields, live)
 
 
@@ -273,7 +306,7 @@ def declare_values(node: Node, values: Mapping[str, tuple[Any, str]], *,
         kind = ("bool" if isinstance(value, bool) else "int" if isinstance(value, int) else
                 "float" if isinstance(value, float) else "floats" if isinstance(value, (list, tuple)) else "str")
         field = _Field(name, kind, False, value)
-        _declare(node, name, _ros_value(field), _descriptor(field, text, ranges, name not in live))
+        _declare(node, name, _ros_value(field), _descriptor(field, text, ranges.get(name), None, name not in live))
 
 
 def check_unknown(node: Node, *, shared: tuple[str, ...] = SHARED) -> None:

@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 
 import numpy as np
 import pytest
 import rclpy
 from rclpy.parameter import Parameter
 
+from optcar_core.config import bounded, check_bounds
 from optcar_core.control.pwm import ActuationConfig, EscMap, PDVelocityGains, PulseRange
 from optcar_core.stack.mock_vehicle import MockVehicleConfig
 from optcar_core.stack.odometry import IngestConfig
@@ -108,6 +110,46 @@ def test_optional_and_tuple_fields_round_trip_through_their_sentinels():
         np.testing.assert_array_equal(node.get_parameter("noise_std").value, [0.01, 0.005, 0.05, 0.02])
         assert read_record(record) == MockVehicleConfig()
         assert read_record(record, {"amplitude": 15.0}).amplitude == 15.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Switches:
+    jump: float = bounded(0.5, 0.001, 1000.0, off=math.inf)  # inf turns it off: no ROS range can hold it
+    rate: float = bounded(20.0, 0.0, 100.0, off=0.0)         # 0, the range's low end, turns it off
+    limit: float | None = bounded(None, 0.1, 10.0)           # the 0.0 "none" sentinel lies below the range
+
+    def __post_init__(self) -> None:
+        check_bounds(self)
+
+
+def _range(descriptor):
+    r = descriptor.floating_point_range
+    return (r[0].from_value, r[0].to_value) if r else None
+
+
+def test_off_values_and_sentinels_outside_the_bounds_widen_the_ros_range_or_drop_it():
+    with ros_context() as make:
+        node = make(rclpy.node.Node, "probe")
+        record = declare_record(node, Switches, descriptions={"jump": "the jump [m]"})
+        jump, rate, limit = (node.describe_parameter(n) for n in ("jump", "rate", "limit"))
+        assert _range(jump) is None and jump.description == "the jump [m] (inf: off)"
+        assert jump.additional_constraints == "range [0.001, 1000.0] or inf (off)"
+        assert _range(rate) == (0.0, 100.0) and rate.additional_constraints == "range [0.0, 100.0] (0.0: off)"
+        assert _range(limit) == (0.0, 10.0)  # holds the sentinel; the record refuses (0, 0.1) on read
+        assert limit.additional_constraints == "range [0.1, 10.0] or the 'none' sentinel"
+        assert read_record(record) == Switches()
+        assert read_record(record, {"jump": math.inf, "rate": 0.0, "limit": 0.0}) == Switches(math.inf, 0.0, None)
+        for name, value, why in [("jump", 0.0, "Switches.jump must be a number in [0.001, 1000] or inf (off), got 0.0"),
+                                 ("jump", -math.inf, "got -inf"),
+                                 ("limit", 0.05, "Switches.limit must be a number in [0.1, 10], got 0.05")]:
+            with pytest.raises(ParameterError) as info:
+                read_record(record, {name: value})
+            assert why in str(info.value)
+        # a node's own range replaces the record's, off value included
+        other = make(rclpy.node.Node, "probe2")
+        declare_record(other, Switches, ranges={"jump": (0.01, 10.0)})
+        narrowed = other.describe_parameter("jump")
+        assert _range(narrowed) == (0.01, 10.0) and narrowed.additional_constraints == "range [0.01, 10.0]"
 
 
 # --------------------------------------------------------------------------- parameters files at start-up

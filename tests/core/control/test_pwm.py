@@ -80,11 +80,12 @@ def test_calibration_validation():
 
 def test_the_actuation_bounds_are_declared_once_on_the_records():
     # The ROS parameter ranges of pwm_output and the mock vehicle come from these (optcar_ros.params).
-    from optcar_core.config import field_bounds
+    from optcar_core.config import Bounds, field_bounds
 
     b = field_bounds(ActuationConfig, "actuation.")
-    assert b["actuation.esc.pulses.max_us"] == (500.0, 2500.0) and b["actuation.servo.steer_max"] == (0.01, 1.5)
-    assert b["actuation.gains.kp"] == (0.0, 100.0) and b["actuation.esc.slew_us_per_s"] == (1.0, 1e6)
+    assert b["actuation.esc.pulses.max_us"] == Bounds(500.0, 2500.0)
+    assert b["actuation.servo.steer_max"] == Bounds(0.01, 1.5)
+    assert b["actuation.gains.kp"] == Bounds(0.0, 100.0) and b["actuation.esc.slew_us_per_s"] == Bounds(1.0, 1e6)
     assert len(b) == 3 * 2 + 3 + 2 + 2  # pulses of both maps; the ESC's v_full, v_reverse, slew; servo; gains
 
 
