@@ -55,12 +55,9 @@ from .params import check_unknown, declare_record, declare_values
 
 __all__ = ["OdomIngestNode", "main"]
 
-RANGES = {"dt": (0.001, 1.0), "max_age": (0.0, 60.0), "quaternion_tolerance": (0.0, 0.5),
-          "jump_distance": (0.0, 1000.0), "jump_yaw": (0.0, 10.0), "clock_jump": (0.0, 1e9), "max_gap": (0.001, 10.0),
-          "max_future": (0.0, 60.0), "confirm": (1, 100)}
 DESCRIPTIONS = {
     "dt": "output grid period [s]",
-    "max_age": "drop samples older than this against the node clock [s]; 0 disables",
+    "max_age": "drop samples older than this against the node clock [s]",
     "quaternion_tolerance": "largest | |q| - 1 | accepted (then normalised)",
     "frame_id": "expected header.frame_id ('' accepts any)",
     "child_frame_id": "expected child_frame_id ('' accepts any)",
@@ -68,18 +65,17 @@ DESCRIPTIONS = {
     "jump_yaw": "a yaw step this far [rad] beyond the yaw rate's prediction is a localisation jump (reset)",
     "clock_jump": "a stamp this far [s] behind the last one is a clock jump (reset)",
     "max_gap": "a forward gap longer than this [s] is not interpolated across (reset)",
-    "max_future": "drop samples stamped more than this [s] ahead of the node clock; 0 disables",
+    "max_future": "drop samples stamped more than this [s] ahead of the node clock",
     "confirm": "consecutive consistent samples that confirm a jump, gap or clock jump before the reset "
                "(1: reset at once); until then the sample is held, unpublished",
 }
 
 
 HEALTH_DESCRIPTIONS = {
-    "health.min_rate": "accepted odometry below this rate [Hz] over health.window is a WARN; 0 disables",
-    "health.max_latency": "odometry arriving this long [s] after its stamp is a WARN; 0 disables",
+    "health.min_rate": "accepted odometry below this rate [Hz] over health.window is a WARN",
+    "health.max_latency": "odometry arriving this long [s] after its stamp is a WARN",
     "health.window": "seconds of node clock over which rate and latency are measured",
 }
-HEALTH_RANGES = {"health.min_rate": (0.0, 1000.0), "health.max_latency": (0.0, 10.0), "health.window": (0.05, 60.0)}
 
 
 class OdomIngestNode(Node):
@@ -92,9 +88,9 @@ class OdomIngestNode(Node):
                               "diagnostics_period": (1.0, "seconds of node clock between diagnostics")},
                        ranges={"diagnostics_period": (0.01, 60.0), "odom_depth": (1, 10000),
                                "odom_publishers": (1, 100)})
-        self.params = declare_record(self, IngestConfig, descriptions=DESCRIPTIONS, ranges=RANGES)
-        health = declare_record(self, OdomHealthConfig, prefix="health.", descriptions=HEALTH_DESCRIPTIONS,
-                                ranges=HEALTH_RANGES)
+        # the ranges, and the off values ("(0: off)" in the descriptions): the records' own (bounded)
+        self.params = declare_record(self, IngestConfig, descriptions=DESCRIPTIONS)
+        health = declare_record(self, OdomHealthConfig, prefix="health.", descriptions=HEALTH_DESCRIPTIONS)
         check_unknown(self)
         self.ingest = OdometryIngest(self.params.read())
         self.health = OdomHealth(health.read())

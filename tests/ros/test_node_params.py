@@ -152,6 +152,49 @@ def test_off_values_and_sentinels_outside_the_bounds_widen_the_ros_range_or_drop
         assert _range(narrowed) == (0.01, 10.0) and narrowed.additional_constraints == "range [0.01, 10.0]"
 
 
+def _declared_ranges(node, names):
+    """``name -> (from, to)`` of each parameter's ROS range (``None`` for none)."""
+    out = {}
+    for name in names:
+        d = node.describe_parameter(name)
+        r = d.floating_point_range or d.integer_range
+        out[name] = (r[0].from_value, r[0].to_value) if r else None
+    return out
+
+
+# The nodes' former tables, each range now declared on its record's field (optcar_core.config.bounded).
+# A field whose "off" value lies outside its bounds has no ROS range (inf: the ingest's jump thresholds;
+# the record checks them on read); the rest are the tables as they were.
+NODE_RANGES = {
+    OdomIngestNode: {  # odom_ingest's RANGES and HEALTH_RANGES
+        "dt": (0.001, 1.0), "max_age": (0.0, 60.0), "quaternion_tolerance": (0.0, 0.5),
+        "jump_distance": None, "jump_yaw": None, "clock_jump": None,  # were (0, 1000), (0, 10), (0, 1e9): no inf
+        "max_gap": (0.001, 10.0), "max_future": (0.0, 60.0), "confirm": (1, 100),
+        "health.min_rate": (0.0, 1000.0), "health.max_latency": (0.0, 10.0), "health.window": (0.05, 60.0)},
+}
+
+
+@pytest.mark.parametrize("cls", list(NODE_RANGES), ids=lambda cls: cls.__name__)
+def test_the_nodes_declare_the_records_ranges(cls):
+    with ros_context() as make:
+        node = make(cls)
+        expected = NODE_RANGES[cls]
+        assert _declared_ranges(node, expected) == expected
+
+
+def test_odom_ingest_takes_inf_for_a_jump_threshold_and_0_for_an_age_check(params_file):
+    text = "odom_ingest:\n  ros__parameters:\n    jump_distance: .inf\n    clock_jump: .inf\n    max_age: 0.0\n"
+    with ros_context(params_file(text)) as make:
+        node = make(OdomIngestNode)
+        config = node.params.read()
+        assert (config.jump_distance, config.clock_jump, config.max_age) == (math.inf, math.inf, 0.0)
+        assert node.describe_parameter("jump_distance").description.endswith("(inf: off)")
+        assert node.describe_parameter("max_age").description.endswith("(0: off)")
+        with pytest.raises(ParameterError, match=r"IngestConfig.jump_distance must be a number in \[0.001, 1000\] "
+                                                 r"or inf \(off\), got 0.0"):
+            read_record(node.params, {"jump_distance": 0.0})  # no ROS range: the record refuses it
+
+
 # --------------------------------------------------------------------------- parameters files at start-up
 
 

@@ -23,24 +23,20 @@ from collections import deque
 from dataclasses import dataclass
 from typing import NamedTuple
 
+from ..config import bounded, check_bounds
+
 __all__ = ["OdomHealthConfig", "OdomHealthStatus", "OdomHealth"]
 
 
 @dataclass(frozen=True)
 class OdomHealthConfig:
-    min_rate: float = 20.0     # Hz; the ingest resamples onto the 50 Hz grid, and below 20 Hz interpolates over > 50 ms
-    max_latency: float = 0.1   # s from the header stamp to arrival
-    window: float = 1.0        # s of node clock over which both are measured
+    # Hz; the ingest resamples onto the 50 Hz grid, and below 20 Hz interpolates over > 50 ms
+    min_rate: float = bounded(20.0, 0.0, 1000.0, off=0.0)
+    max_latency: float = bounded(0.1, 0.0, 10.0, off=0.0)  # s from the header stamp to arrival
+    window: float = bounded(1.0, 0.05, 60.0)  # s of node clock over which both are measured
 
     def __post_init__(self) -> None:
-        for name in ("min_rate", "max_latency"):
-            value = getattr(self, name)
-            if (isinstance(value, bool) or not isinstance(value, (int, float))
-                    or not (math.isfinite(value) and value >= 0)):
-                raise ValueError(f"OdomHealthConfig.{name} must be a number >= 0 (0: off), got {value!r}")
-        if isinstance(self.window, bool) or not isinstance(self.window, (int, float)) or not (
-                math.isfinite(self.window) and self.window > 0):
-            raise ValueError(f"OdomHealthConfig.window must be a positive number of seconds, got {self.window!r}")
+        check_bounds(self)
 
 
 class OdomHealthStatus(NamedTuple):

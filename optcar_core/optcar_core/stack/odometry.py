@@ -8,8 +8,8 @@ an ``OdomSample``) goes through these checks, in this order; the first that fail
    within the tolerance the quaternion is normalised;
 3. frames: ``frame_id`` and ``child_frame_id`` equal the configured ones (an empty configured id
    accepts any), else dropped (``WRONG_FRAME``);
-4. with ``now`` given (the receiver's clock): stale, with ``max_age > 0``, a stamp older than
-   ``now - max_age`` is dropped (``STALE``); from the future, with ``max_future > 0``, a stamp
+4. with ``now`` given (the receiver's clock): stale, with ``max_age > 0`` (0: off), a stamp older than
+   ``now - max_age`` is dropped (``STALE``); from the future, with ``max_future > 0`` (0: off), a stamp
    later than ``now + max_future`` is dropped (``FUTURE``): no clock can have stamped it yet;
 5. time order, against the last accepted stamp ``t_a``: a stamp ``t_b <= t_a - clock_jump`` is a clock
    jump (``CLOCK_JUMP``); any other ``t_b <= t_a`` is dropped (``OUT_OF_ORDER``, duplicates included);
@@ -55,6 +55,7 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 
+from ..config import bounded, check_bounds
 from ..defaults import DT
 from ..frames import BASE_FRAME, ODOM_FRAME
 from ..geometry import quat_from_rotvec, quat_mul, quat_rotate, quat_slerp, yaw_from_quat
@@ -84,41 +85,29 @@ def grid_index(stamp: float, dt: float = DT) -> int:
 
 @dataclass(frozen=True)
 class IngestConfig:
-    dt: float = DT                       # s: output grid period; grid times are integer multiples of dt
-    max_age: float = 0.5                 # s: older than now - max_age is STALE; <= 0 disables
-    quaternion_tolerance: float = 0.01   # | |q| - 1 | above this: dropped; within: normalised
+    """The checks' thresholds (module docstring); each number's range is declared on its field
+    (``bounded``: the record's check and the node's parameter ranges). ``off`` turns a check off."""
+
+    dt: float = bounded(DT, 0.001, 1.0)  # s: output grid period; grid times are integer multiples of dt
+    max_age: float = bounded(0.5, 0.0, 60.0, off=0.0)    # s: older than now - max_age is STALE
+    quaternion_tolerance: float = bounded(0.01, 0.0, 0.5)  # | |q| - 1 | above this: dropped; within: normalised
     frame_id: str = ODOM_FRAME           # expected header.frame_id; "" accepts any
     child_frame_id: str = BASE_FRAME     # expected child_frame_id; "" accepts any
-    jump_distance: float = 0.5           # m: position step off the constant-velocity prediction
-    jump_yaw: float = 0.5                # rad: yaw step off the constant-rate prediction
-    clock_jump: float = 1.0              # s: at least this far behind the last accepted stamp: clock jump
-    max_gap: float = 0.1                 # s: a longer forward gap is not interpolated across (GAP)
-    max_future: float = 0.05             # s: later than now + max_future is FUTURE; <= 0 disables
-    confirm: int = 3                     # consistent samples that confirm a jump, gap or clock jump (1: at once)
+    # m: position step off the constant-velocity prediction
+    jump_distance: float = bounded(0.5, 0.001, 1000.0, off=math.inf)
+    jump_yaw: float = bounded(0.5, 0.001, 10.0, off=math.inf)  # rad: yaw step off the constant-rate prediction
+    # s: at least this far behind the last accepted stamp: clock jump
+    clock_jump: float = bounded(1.0, 0.001, 1e9, off=math.inf)
+    # s: a longer forward gap is not interpolated across (GAP). Finite, so that one push emits a bounded
+    # number of grid states; at least dt (below), or odometry at the grid rate would be a gap at every sample.
+    max_gap: float = bounded(0.1, 0.001, 10.0)
+    max_future: float = bounded(0.05, 0.0, 60.0, off=0.0)  # s: later than now + max_future is FUTURE
+    confirm: int = bounded(3, 1, 100)    # consistent samples that confirm a jump, gap or clock jump (1: at once)
 
     def __post_init__(self) -> None:
-        def number(name: str) -> float:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
-                raise ValueError(f"IngestConfig.{name} must be a number, got {value!r}")
-            return float(value)
-
-        if not (math.isfinite(number("dt")) and self.dt > 0.0):
-            raise ValueError(f"IngestConfig.dt must be positive and finite, got {self.dt!r}")
-        for name in ("max_age", "max_future"):
-            if not math.isfinite(number(name)):
-                raise ValueError(f"IngestConfig.{name} must be finite (<= 0 disables it), got {getattr(self, name)!r}")
-        if isinstance(self.confirm, bool) or not isinstance(self.confirm, int) or self.confirm < 1:
-            raise ValueError(f"IngestConfig.confirm must be an integer >= 1, got {self.confirm!r}")
-        if not 0.0 <= number("quaternion_tolerance") < 1.0:
-            raise ValueError(f"IngestConfig.quaternion_tolerance must be in [0, 1), got {self.quaternion_tolerance!r}")
-        for name in ("jump_distance", "jump_yaw", "clock_jump"):
-            if not number(name) > 0.0:  # inf is allowed: it disables the check
-                raise ValueError(f"IngestConfig.{name} must be positive (inf disables it), got {getattr(self, name)!r}")
-        # Finite, so that one push emits a bounded number of grid states; at least dt, or odometry at the
-        # grid rate would be a gap at every sample.
-        if not (math.isfinite(number("max_gap")) and self.max_gap >= self.dt):
-            raise ValueError(f"IngestConfig.max_gap must be finite and at least dt = {self.dt!r}, got {self.max_gap!r}")
+        check_bounds(self)
+        if self.max_gap < self.dt:
+            raise ValueError(f"IngestConfig.max_gap must be at least dt = {self.dt!r}, got {self.max_gap!r}")
         for name in ("frame_id", "child_frame_id"):
             if not isinstance(getattr(self, name), str):
                 raise ValueError(f"IngestConfig.{name} must be a string, got {getattr(self, name)!r}")

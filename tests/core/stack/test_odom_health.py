@@ -4,6 +4,7 @@ import math
 
 import pytest
 
+from optcar_core.config import Bounds, field_bounds
 from optcar_core.stack.odom_health import OdomHealth, OdomHealthConfig
 
 
@@ -67,3 +68,21 @@ def test_checks_at_zero_are_off_and_a_clock_that_goes_back_starts_over():
 def test_bad_settings_name_the_field(field, value):
     with pytest.raises(ValueError, match=f"OdomHealthConfig.{field}"):
         OdomHealthConfig(**{field: value})
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("min_rate", 1000.5, "OdomHealthConfig.min_rate must be a number in [0, 1000] (0: off), got 1000.5"),
+    ("max_latency", -0.1, "OdomHealthConfig.max_latency must be a number in [0, 10] (0: off), got -0.1"),
+    ("window", 0.01, "OdomHealthConfig.window must be a number in [0.05, 60], got 0.01"),
+])
+def test_a_setting_out_of_its_bounds_names_the_field_the_range_and_the_value(field, value, message):
+    with pytest.raises(ValueError) as info:
+        OdomHealthConfig(**{field: value})
+    assert str(info.value) == message
+
+
+def test_the_bounds_are_the_ranges_odom_ingest_declared_before():
+    # odom_ingest's former HEALTH_RANGES; 0 turns the rate and the latency checks off
+    was = {"health.min_rate": (0.0, 1000.0), "health.max_latency": (0.0, 10.0), "health.window": (0.05, 60.0)}
+    off = {"health.min_rate": 0.0, "health.max_latency": 0.0}
+    assert field_bounds(OdomHealthConfig, "health.") == {n: Bounds(lo, hi, off.get(n)) for n, (lo, hi) in was.items()}

@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import math
 
@@ -6,6 +7,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from numpy.testing import assert_allclose, assert_array_equal
 
+from optcar_core.config import Bounds, field_bounds
 from optcar_core.geometry import quat_from_axis_angle, quat_mul, yaw_from_quat
 from optcar_core.stack.odometry import (
     DropReason,
@@ -474,6 +476,46 @@ def test_held_samples_are_dropped_by_reset_and_the_counts_add_up():
 def test_config_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=f"IngestConfig.{field}"):
         IngestConfig(**{field: value})
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("jump_distance", 1001.0, "IngestConfig.jump_distance must be a number in [0.001, 1000] or inf (off), got 1001.0"),
+    ("jump_yaw", -math.inf, "IngestConfig.jump_yaw must be a number in [0.001, 10] or inf (off), got -inf"),
+    ("max_age", -1.0, "IngestConfig.max_age must be a number in [0, 60] (0: off), got -1.0"),
+    ("confirm", 101, "IngestConfig.confirm must be an integer in [1, 100], got 101"),
+    ("max_gap", 0.01, "IngestConfig.max_gap must be at least dt = 0.02, got 0.01"),  # the cross-field check
+])
+def test_a_number_out_of_its_bounds_is_refused_with_the_field_the_range_and_the_value(field, value, message):
+    with pytest.raises(ValueError) as info:
+        IngestConfig(**{field: value})
+    assert str(info.value) == message
+
+
+def test_the_off_values_are_accepted_and_turn_their_checks_off():
+    off = IngestConfig(max_age=0.0, max_future=0.0, jump_distance=math.inf, jump_yaw=math.inf, clock_jump=math.inf)
+    assert (off.jump_distance, off.jump_yaw, off.clock_jump) == (math.inf,) * 3
+    ingest = OdometryIngest(dataclasses.replace(off, confirm=1))
+    assert grid_states(ingest.push(sample(T0), now=T0 - 30.0))  # 30 s ahead of the receiver's clock
+    far = sample(T0 + 0.02)
+    state = far.state.copy()
+    state[0] += 500.0  # a 500 m step, stamped a minute before the receiver's clock
+    assert grid_states(ingest.push(far._replace(state=state), now=T0 + 60.0))
+    assert ingest.push(sample(T0 - 1e6), now=T0) == []  # a million seconds back: out of order, no clock jump
+    c = ingest.counts
+    assert sum(c.resets.values()) == 0 and c.accepted == 2 and c.dropped[DropReason.OUT_OF_ORDER] == 1
+
+
+def test_the_bounds_are_the_ranges_the_node_declared_before_with_the_off_values_added():
+    # odom_ingest's former RANGES; where a range's low end was 0 but the record refused 0 (jumps), the record's
+    # bounds start at 0.001 and take inf (its "off", which no ROS range could hold) besides; 0 turns the
+    # max_age and max_future checks off, as before ("<= 0": a negative value is now refused).
+    was = {"dt": (0.001, 1.0), "max_age": (0.0, 60.0), "quaternion_tolerance": (0.0, 0.5),
+           "jump_distance": (0.0, 1000.0), "jump_yaw": (0.0, 10.0), "clock_jump": (0.0, 1e9), "max_gap": (0.001, 10.0),
+           "max_future": (0.0, 60.0), "confirm": (1, 100)}
+    off = {"max_age": 0.0, "max_future": 0.0, "jump_distance": math.inf, "jump_yaw": math.inf, "clock_jump": math.inf}
+    low = {"jump_distance": 0.001, "jump_yaw": 0.001, "clock_jump": 0.001}
+    assert field_bounds(IngestConfig) == {name: Bounds(low.get(name, lo), hi, off.get(name))
+                                          for name, (lo, hi) in was.items()}
 
 
 def test_counts_as_dict_is_flat_json_with_string_keys():
