@@ -22,7 +22,6 @@ so a stall of this process (SIGSTOP, a hung localiser) shows downstream as a gap
 
 from __future__ import annotations
 
-import math
 import time
 
 from nav_msgs.msg import Odometry
@@ -39,9 +38,6 @@ from .params import check_unknown, declare_record, declare_values
 
 __all__ = ["MockVehicleNode", "main"]
 
-RANGES = {"dt": (0.001, 1.0), "odom_rate_hz": (1.0, 1000.0), "latency": (0.0, 1.0), "seed": (0, 2**31 - 1),
-          "amplitude": (0.0, 1000.0), "yaw": (-2.0 * math.pi, 2.0 * math.pi)}  # actuation.*: the records' own
-
 
 class MockVehicleNode(Node):
     def __init__(self, **kwargs):
@@ -56,7 +52,7 @@ class MockVehicleNode(Node):
             "frame_id": ("odom", "odometry frame"), "child_frame_id": ("base_link", "body frame"),
         }, ranges={"seconds": (0.0, 1e7), "lockstep_timeout": (0.01, 600.0), "start_delay": (0.0, 60.0),
                    "odom_subscribers": (1, 100)})
-        self.params = declare_record(self, MockVehicleConfig, ranges=RANGES)
+        self.params = declare_record(self, MockVehicleConfig)  # the ranges: the records' own (bounded)
         check_unknown(self)
         self.config = self.params.read()
         self.vehicle = MockVehicle(self.config)

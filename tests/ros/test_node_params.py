@@ -18,6 +18,7 @@ from optcar_core.stack.mock_vehicle import MockVehicleConfig
 from optcar_core.stack.odometry import IngestConfig
 from optcar_ros import params as params_module
 from optcar_ros.history_buffer import HistoryBufferNode
+from optcar_ros.mock_vehicle import MockVehicleNode
 from optcar_ros.mppi_controller import MppiControllerNode
 from optcar_ros.odom_ingest import OdomIngestNode
 from optcar_ros.params import ParameterError, check_unknown, declare_record, read_record
@@ -171,6 +172,9 @@ NODE_RANGES = {
         "jump_distance": None, "jump_yaw": None, "clock_jump": None,  # were (0, 1000), (0, 10), (0, 1e9): no inf
         "max_gap": (0.001, 10.0), "max_future": (0.0, 60.0), "confirm": (1, 100),
         "health.min_rate": (0.0, 1000.0), "health.max_latency": (0.0, 10.0), "health.window": (0.05, 60.0)},
+    MockVehicleNode: {  # mock_vehicle's RANGES; amplitude's record bounds are [0.1, 1000], widened to its 0.0 sentinel
+        "dt": (0.001, 1.0), "odom_rate_hz": (1.0, 1000.0), "latency": (0.0, 1.0), "seed": (0, 2**31 - 1),
+        "amplitude": (0.0, 1000.0), "yaw": (-2.0 * math.pi, 2.0 * math.pi)},
 }
 
 

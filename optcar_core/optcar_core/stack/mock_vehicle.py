@@ -33,7 +33,7 @@ from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 
-from ..config import load_record, record_from_mapping
+from ..config import bounded, check_bounds, load_record, record_from_mapping
 from ..control.pwm import ActuationConfig, Pulses, plant_command
 from ..defaults import DT
 from ..dynamics import dbm, plant
@@ -53,48 +53,40 @@ class MockVehicleConfig:
     plant: str = "plant"          # "plant" (terrain plant) or "dbm"
     terrain: str = "road"         # preset name or YAML path (terrains include the cart)
     vehicle: str = "target"       # DBM parameters (preset name or YAML path) for plant "dbm"
-    dt: float = DT                # control step, s
-    odom_rate_hz: float = 50.0    # odometry samples per second; dt * odom_rate_hz must be an integer
-    latency: float = 0.0          # s, odometry delivered this late; a multiple of 1 / odom_rate_hz
+    dt: float = bounded(DT, 0.001, 1.0)  # control step, s
+    odom_rate_hz: float = bounded(50.0, 1.0, 1000.0)  # odometry samples per second; dt * odom_rate_hz: an integer
+    latency: float = bounded(0.0, 0.0, 1.0)  # s, odometry delivered this late; a multiple of 1 / odom_rate_hz
     noise: bool = False           # corrupt the odometry with white noise of noise_std (plant.OdometryNoise)
     # position m, orientation rad, linear m/s, angular rad/s
     noise_std: tuple[float, float, float, float] = (0.01, 0.005, 0.05, 0.02)
-    seed: int = 0                 # of the odometry noise
-    amplitude: float | None = None  # figure-8 A for the start pose; None: 8.3 on road, 15 elsewhere
+    seed: int = bounded(0, 0, 2**31 - 1)  # of the odometry noise
+    # figure-8 A for the start pose, bounded as the controller's reference.amplitude; None: 8.3 on road, 15 elsewhere
+    amplitude: float | None = bounded(None, 0.1, 1000.0)
     origin: tuple[float, float] = (0.0, 0.0)  # m: the figure-8's centre, as the controller's reference.origin
-    yaw: float = 0.0                # rad: the figure-8's turn, as the controller's reference.yaw
+    yaw: float = bounded(0.0, -2.0 * math.pi, 2.0 * math.pi)  # rad: the figure-8's turn, as reference.yaw
     actuation: ActuationConfig = field(default_factory=ActuationConfig)  # the maps the pulses are inverted with
 
     def __post_init__(self) -> None:
         def fail(name: str, why: str) -> None:
             raise ValueError(f"MockVehicleConfig.{name} {why}, got {getattr(self, name)!r}")
 
+        check_bounds(self)
         if self.plant not in PLANTS:
             fail("plant", f"must be one of {', '.join(PLANTS)}")
         for name in ("terrain", "vehicle"):
             if not isinstance(getattr(self, name), str) or not getattr(self, name):
                 fail(name, "must be a preset name or a YAML path")
-        for name in ("dt", "odom_rate_hz"):
-            value = getattr(self, name)
-            if (isinstance(value, bool) or not isinstance(value, (int, float))
-                    or not (math.isfinite(value) and value > 0)):
-                fail(name, "must be a positive number")
         ratio = self.dt * self.odom_rate_hz
         if round(ratio) < 1 or abs(ratio - round(ratio)) > _GRID_TOL:
             raise ValueError(f"MockVehicleConfig.odom_rate_hz ({self.odom_rate_hz!r}) must give a whole number "
                              f"(>= 1) of samples per control step dt = {self.dt!r} s, got {ratio:g}")
         lag = self.latency * self.odom_rate_hz
-        if not (isinstance(self.latency, (int, float)) and math.isfinite(self.latency) and self.latency >= 0.0) \
-                or abs(lag - round(lag)) > _GRID_TOL:
-            fail("latency", f"must be a non-negative multiple of 1 / odom_rate_hz = {1.0 / self.odom_rate_hz:g} s")
+        if abs(lag - round(lag)) > _GRID_TOL:
+            fail("latency", f"must be a multiple of 1 / odom_rate_hz = {1.0 / self.odom_rate_hz:g} s")
         if len(self.noise_std) != 4 or not all(math.isfinite(v) and v >= 0.0 for v in self.noise_std):
             fail("noise_std", "must hold 4 finite standard deviations >= 0 (position, orientation, linear, angular)")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            fail("seed", "must be a non-negative integer")
-        if self.amplitude is not None and not (math.isfinite(self.amplitude) and self.amplitude > 0.0):
-            fail("amplitude", "must be a positive number of metres (or null for the terrain's default)")
-        if len(self.origin) != 2 or not all(math.isfinite(v) for v in (*self.origin, self.yaw)):
-            fail("origin", f"and yaw ({self.yaw!r}) must be finite: the figure-8's centre [x, y] (m) and turn (rad)")
+        if len(self.origin) != 2 or not all(math.isfinite(v) for v in self.origin):
+            fail("origin", "must be finite: the figure-8's centre [x, y] (m)")
 
     @property
     def samples_per_step(self) -> int:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from optcar_core.config import ConfigError
+from optcar_core.config import Bounds, ConfigError, field_bounds
 from optcar_core.control.pwm import ActuationConfig, EscMap, PDVelocityGains, PulseRange, PwmController, ServoMap
 from optcar_core.reference import ReferencePath
 from optcar_core.stack.mock_vehicle import MockVehicle, MockVehicleConfig, load_mock_vehicle_config
@@ -148,7 +148,7 @@ def test_start_pose_amplitude_follows_the_terrain():
     ({"odom_rate_hz": 75.0}, "odom_rate_hz"),
     ({"latency": 0.015}, "latency"),
     ({"plant": "kart"}, "plant"),
-    ({"yaw": float("nan")}, "origin"),
+    ({"yaw": float("nan")}, "yaw"),
     ({"origin": (0.0, float("inf"))}, "origin"),
     ({"seed": -1}, "seed"),
     ({"noise_std": (0.1, 0.1, 0.1)}, "noise_std"),
@@ -156,6 +156,29 @@ def test_start_pose_amplitude_follows_the_terrain():
 def test_bad_config_names_the_field(kwargs, field):
     with pytest.raises(ValueError, match=f"MockVehicleConfig.{field}"):
         MockVehicleConfig(**kwargs)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"odom_rate_hz": 2000.0}, "MockVehicleConfig.odom_rate_hz must be a number in [1, 1000], got 2000.0"),
+    ({"amplitude": 0.05}, "MockVehicleConfig.amplitude must be a number in [0.1, 1000], got 0.05"),
+    ({"seed": 2**31}, "MockVehicleConfig.seed must be an integer in [0, 2.14748e+09], got 2147483648"),
+    ({"latency": -0.02}, "MockVehicleConfig.latency must be a number in [0, 1], got -0.02"),
+])
+def test_a_number_out_of_its_bounds_names_the_field_the_range_and_the_value(kwargs, message):
+    with pytest.raises(ValueError) as info:
+        MockVehicleConfig(**kwargs)
+    assert str(info.value) == message
+
+
+def test_the_bounds_are_the_ranges_the_node_declared_before():
+    # mock_vehicle's former RANGES, but amplitude: (0.0, 1000.0) there, 0.0 being the "none" sentinel; the record
+    # refused 0 and takes [0.1, 1000] as the controller's reference.amplitude (params widens the ROS range to 0.0)
+    was = {"dt": (0.001, 1.0), "odom_rate_hz": (1.0, 1000.0), "latency": (0.0, 1.0), "seed": (0, 2**31 - 1),
+           "amplitude": (0.1, 1000.0), "yaw": (-2.0 * math.pi, 2.0 * math.pi)}
+    bounds = field_bounds(MockVehicleConfig)
+    assert {name: b for name, b in bounds.items() if not name.startswith("actuation.")} == \
+        {name: Bounds(lo, hi) for name, (lo, hi) in was.items()}
+    assert MockVehicleConfig(amplitude=None).amplitude is None
 
 
 def test_load_from_a_mapping_and_a_file(tmp_path):
