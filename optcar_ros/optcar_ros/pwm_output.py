@@ -97,19 +97,10 @@ from .convert import (
 )
 from .params import ParameterError, check_unknown, declare_record, declare_values
 
-__all__ = ["PwmOutputNode", "main", "APPLIED_TOPIC", "CALIBRATION_RANGES", "ENGAGE_RANGES",
-           "LATCHED_QOS", "TELEOP_TOPIC"]
+__all__ = ["PwmOutputNode", "main", "APPLIED_TOPIC", "LATCHED_QOS", "TELEOP_TOPIC"]
 
 BACKENDS = ("topic", "sysfs", "pca9685")
 MODES = ("drive", "calibrate")
-CALIBRATION_RANGES = {
-    "calibration.servo_effort": (0.01, 1.0), "calibration.hold_s": (0.05, 600.0), "calibration.settle_s": (0.01, 600.0),
-    "calibration.steady_fraction": (0.05, 1.0), "calibration.max_effort": (0.01, 1.0),
-    "calibration.wheelbase": (0.05, 5.0), "calibration.min_samples": (2, 1_000_000),
-    "calibration.min_speed": (0.001, 10.0), "calibration.steady_tolerance": (0.001, 1.0),
-    "calibration.asymmetry_tolerance": (0.001, 1.0),
-}
-ENGAGE_RANGES = {"engage.deadman_timeout": (0.005, 10.0)}
 ENGAGE_DESCRIPTIONS = {
     "engage.deadman": "'joy' (a held button on engage.joy_topic), 'heartbeat' (std_msgs/Bool true on "
                       "engage.heartbeat_topic) or 'none' (the service alone; simulation only, backend 'topic')",
@@ -173,11 +164,11 @@ class PwmOutputNode(Node):
                    "failsafe_hold": (0.0, 60.0), "heartbeat_period": (0.01, 1.0),
                    "engage.deadman_button": (0, 255), "mux.teleop_timeout": (0.005, 10.0)},
             live=("watchdog_timeout",))
-        self.engage_params = declare_record(self, EngageConfig, prefix="engage.", descriptions=ENGAGE_DESCRIPTIONS,
-                                            ranges=ENGAGE_RANGES)
-        self.params = declare_record(self, ActuationConfig, prefix="actuation.")  # ranges: the records'
+        # the records' ranges are their own (bounded): EngageConfig, ActuationConfig, CalibrationConfig
+        self.engage_params = declare_record(self, EngageConfig, prefix="engage.", descriptions=ENGAGE_DESCRIPTIONS)
+        self.params = declare_record(self, ActuationConfig, prefix="actuation.")
         self.calibration_params = declare_record(self, CalibrationConfig, prefix="calibration.",
-                                                 descriptions=CALIBRATION_DESCRIPTIONS, ranges=CALIBRATION_RANGES)
+                                                 descriptions=CALIBRATION_DESCRIPTIONS)
         check_unknown(self)
         self.actuation = self.params.read()
         self.backend_name = self.get_parameter("backend").value

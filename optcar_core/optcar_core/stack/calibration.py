@@ -68,6 +68,7 @@ from typing import Iterable, NamedTuple, Sequence
 import numpy as np
 import yaml
 
+from ..config import bounded, check_bounds
 from ..control.pwm import ActuationConfig, Pulses, esc_effort, slew_toward
 from ..defaults import DT
 
@@ -96,33 +97,26 @@ class CalibrationConfig:
     reverse: bool = False              # also sweep reverse_levels (a brake-then-reverse ESC brakes on the first)
     reverse_levels: tuple[float, ...] = (-0.2, -0.3)             # efforts in [-max_effort, 0)
     servo_levels: tuple[float, ...] = (-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0)  # unit levels
-    servo_effort: float = 0.15         # ESC effort during the servo holds
-    hold_s: float = 4.0                # s per level; 2 s into a level the terrain plant's speed is ~4 % short
+    servo_effort: float = bounded(0.15, 0.01, 1.0)  # ESC effort during the servo holds (at most max_effort)
+    hold_s: float = bounded(4.0, 0.05, 600.0)  # s per level; 2 s into a level the terrain plant's speed is ~4 % short
     # of steady state (ESC lag 0.25 s, drive time constant m / C_a ~ 0.5 s): the last half of 4 s passes
     # the 5 % drift check, 3 s holds do not
-    settle_s: float = 2.0              # s at neutral before each level and at the end
-    steady_fraction: float = 0.5       # the last this much of each hold is the steady state
-    max_effort: float = 0.6            # safety cap: a level beyond it is refused
-    wheelbase: float = 0.54            # m, l_f + l_r of the DBM vehicle (vehicles/target.yaml)
-    min_samples: int = 10              # steady samples a hold needs to count
-    min_speed: float = 0.2             # m/s: slower is "did not move" (inside the deadband; no curvature)
-    steady_tolerance: float = 0.05     # drift over the steady window, as a fraction of the value
-    asymmetry_tolerance: float = 0.03  # left/right steer_max difference, as a fraction of their mean
+    settle_s: float = bounded(2.0, 0.01, 600.0)  # s at neutral before each level and at the end
+    steady_fraction: float = bounded(0.5, 0.05, 1.0)  # the last this much of each hold is the steady state
+    max_effort: float = bounded(0.6, 0.01, 1.0)  # safety cap: a level beyond it is refused
+    wheelbase: float = bounded(0.54, 0.05, 5.0)  # m, l_f + l_r of the DBM vehicle (vehicles/target.yaml)
+    min_samples: int = bounded(10, 2, 1_000_000)  # steady samples a hold needs to count
+    # m/s: slower is "did not move" (inside the deadband; no curvature)
+    min_speed: float = bounded(0.2, 0.001, 10.0)
+    steady_tolerance: float = bounded(0.05, 0.001, 1.0)  # drift over the steady window, as a fraction of the value
+    # left/right steer_max difference, as a fraction of their mean
+    asymmetry_tolerance: float = bounded(0.03, 0.001, 1.0)
 
     def __post_init__(self) -> None:
         def fail(name: str, why: str) -> None:
             raise ValueError(f"CalibrationConfig.{name} {why}, got {getattr(self, name)!r}")
 
-        for name in ("servo_effort", "hold_s", "settle_s", "steady_fraction", "max_effort", "wheelbase",
-                     "min_speed", "steady_tolerance", "asymmetry_tolerance"):
-            if not (_number(getattr(self, name)) and getattr(self, name) > 0.0):
-                fail(name, "must be a positive number")
-        if self.max_effort > 1.0:
-            fail("max_effort", "must be at most 1 (full effort)")
-        if self.steady_fraction > 1.0:
-            fail("steady_fraction", "must be in (0, 1]")
-        if isinstance(self.min_samples, bool) or not isinstance(self.min_samples, int) or self.min_samples < 2:
-            fail("min_samples", "must be an integer >= 2")
+        check_bounds(self)
         if not isinstance(self.reverse, bool):
             fail("reverse", "must be true or false")
         cap = self.max_effort

@@ -32,6 +32,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from ..config import bounded, check_bounds
 from .watchdog import Watchdog
 
 __all__ = ["DEADMAN_SOURCES", "MUX_SOURCES", "EngageConfig", "EngageConditions", "EngageState", "EngageResult",
@@ -50,16 +51,14 @@ class EngageConfig:
     """How the gate engages: the deadman's source and timeout, and the simulation's ``auto``."""
 
     deadman: str = "joy"            # joy | heartbeat | none
-    deadman_timeout: float = 0.2    # s of the steady clock without a deadman message: lost
+    deadman_timeout: float = bounded(0.2, 0.005, 10.0)  # s of the steady clock without a deadman message: lost
     auto: bool = False              # simulation only: engaged whenever every condition holds
 
     def __post_init__(self) -> None:
+        check_bounds(self)
         if self.deadman not in DEADMAN_SOURCES:
             raise ValueError(f"EngageConfig.deadman must be one of {', '.join(DEADMAN_SOURCES)}, "
                              f"got {self.deadman!r}")
-        if not _seconds(self.deadman_timeout):
-            raise ValueError(f"EngageConfig.deadman_timeout must be a positive number of seconds, "
-                             f"got {self.deadman_timeout!r}")
         if not isinstance(self.auto, bool):
             raise ValueError(f"EngageConfig.auto must be true or false, got {self.auto!r}")
 

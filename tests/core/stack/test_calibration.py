@@ -113,6 +113,32 @@ def test_config_refuses_unsafe_or_meaningless_values_naming_the_field(changes, f
         CalibrationConfig(**changes)
 
 
+@pytest.mark.parametrize("changes, message", [
+    ({"hold_s": 0.0}, "CalibrationConfig.hold_s must be a number in [0.05, 600], got 0.0"),
+    ({"wheelbase": 6.0}, "CalibrationConfig.wheelbase must be a number in [0.05, 5], got 6.0"),
+    ({"min_samples": 2.5}, "CalibrationConfig.min_samples must be an integer in [2, 1e+06], got 2.5"),
+    ({"max_effort": 1.5}, "CalibrationConfig.max_effort must be a number in [0.01, 1], got 1.5"),
+])
+def test_a_number_out_of_its_bounds_names_the_field_the_range_and_the_value(changes, message):
+    with pytest.raises(ValueError) as info:
+        CalibrationConfig(**changes)
+    assert str(info.value) == message
+
+
+def test_the_bounds_are_the_ranges_pwm_output_declared_before():
+    from optcar_core.config import Bounds, field_bounds
+
+    # pwm_output's former CALIBRATION_RANGES
+    was = {
+        "calibration.servo_effort": (0.01, 1.0), "calibration.hold_s": (0.05, 600.0),
+        "calibration.settle_s": (0.01, 600.0), "calibration.steady_fraction": (0.05, 1.0),
+        "calibration.max_effort": (0.01, 1.0), "calibration.wheelbase": (0.05, 5.0),
+        "calibration.min_samples": (2, 1_000_000), "calibration.min_speed": (0.001, 10.0),
+        "calibration.steady_tolerance": (0.001, 1.0), "calibration.asymmetry_tolerance": (0.001, 1.0),
+    }
+    assert field_bounds(CalibrationConfig, "calibration.") == {n: Bounds(lo, hi) for n, (lo, hi) in was.items()}
+
+
 def test_config_loads_from_a_yaml_mapping():
     config = record_from_mapping(CalibrationConfig, yaml.safe_load("esc_levels: [0.1, 0.3]\nhold_s: 3\n"))
     assert config.esc_levels == (0.1, 0.3) and config.hold_s == 3.0

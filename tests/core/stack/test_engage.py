@@ -112,7 +112,8 @@ def test_auto_engages_when_nothing_blocks_and_again_after_a_loss():
 
 @pytest.mark.parametrize("kw, match", [
     ({"deadman": "button"}, "EngageConfig.deadman must be one of joy, heartbeat, none, got 'button'"),
-    ({"deadman_timeout": 0.0}, "EngageConfig.deadman_timeout must be a positive number of seconds, got 0.0"),
+    ({"deadman_timeout": 0.0}, r"EngageConfig.deadman_timeout must be a number in \[0.005, 10\], got 0.0"),
+    ({"deadman_timeout": 11.0}, r"EngageConfig.deadman_timeout must be a number in \[0.005, 10\], got 11.0"),
     ({"auto": 1}, "EngageConfig.auto must be true or false, got 1"),
 ])
 def test_bad_config_names_the_field_and_value(kw, match):
@@ -134,3 +135,10 @@ def test_mux_teleop_wins_while_fresh_then_autonomy():
     assert mux.switches == 2                  # autonomy -> teleop -> autonomy
     with pytest.raises(ValueError, match="CommandMux source must be one of teleop, autonomy, got 'joy'"):
         mux.offer("joy")
+
+
+def test_the_deadman_timeout_bounds_are_the_range_pwm_output_declared_before():
+    from optcar_core.config import Bounds, field_bounds
+
+    # pwm_output's former ENGAGE_RANGES = {"engage.deadman_timeout": (0.005, 10.0)}
+    assert field_bounds(EngageConfig, "engage.") == {"engage.deadman_timeout": Bounds(0.005, 10.0)}
