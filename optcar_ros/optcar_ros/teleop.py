@@ -30,11 +30,8 @@ from .convert import command_to_message, message_to_joy
 from .params import check_unknown, declare_record, declare_values
 from .pwm_output import TELEOP_TOPIC
 
-__all__ = ["TeleopNode", "TELEOP_RANGES", "main"]
+__all__ = ["TeleopNode", "main"]
 
-TELEOP_RANGES = {"deadman_button": (0, 255), "speed_axis": (0, 255), "steer_axis": (0, 255),
-                 "speed_max": (0.01, 20.0), "reverse_max": (0.01, 10.0), "steer_max": (0.01, 1.5),
-                 "speed_slew": (0.01, 100.0), "steer_slew": (0.01, 100.0), "deadzone": (0.0, 0.9)}
 TELEOP_DESCRIPTIONS = {
     "deadman_button": "index in Joy.buttons held to drive by hand (RB on a common gamepad)",
     "speed_axis": "index in Joy.axes of the speed: +1 forward",
@@ -54,7 +51,7 @@ class TeleopNode(Node):
             "rate_hz": (50.0, "[Hz, steady clock] commands this often while the deadman is held"),
             "joy_timeout": (0.25, "[s, steady clock] no joystick message for this long: stop publishing"),
         }, ranges={"rate_hz": (1.0, 500.0), "joy_timeout": (0.01, 10.0)})
-        self.params = declare_record(self, TeleopConfig, descriptions=TELEOP_DESCRIPTIONS, ranges=TELEOP_RANGES)
+        self.params = declare_record(self, TeleopConfig, descriptions=TELEOP_DESCRIPTIONS)  # ranges: the record's
         check_unknown(self)
         self.mapper = TeleopMapper(self.params.read())
         self.period = 1.0 / self.get_parameter("rate_hz").value

@@ -23,6 +23,7 @@ from optcar_ros.mppi_controller import MppiControllerNode
 from optcar_ros.odom_ingest import OdomIngestNode
 from optcar_ros.params import ParameterError, check_unknown, declare_record, read_record
 from optcar_ros.pwm_output import PwmOutputNode
+from optcar_ros.teleop import TeleopNode
 
 pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:lark.*")]  # rosidl's parser
 
@@ -167,21 +168,25 @@ def _declared_ranges(node, names):
 # A field whose "off" value lies outside its bounds has no ROS range (inf: the ingest's jump thresholds;
 # the record checks them on read); the rest are the tables as they were.
 NODE_RANGES = {
-    OdomIngestNode: {  # odom_ingest's RANGES and HEALTH_RANGES
+    OdomIngestNode: {  # odom_ingest's former RANGES and HEALTH_RANGES
         "dt": (0.001, 1.0), "max_age": (0.0, 60.0), "quaternion_tolerance": (0.0, 0.5),
         "jump_distance": None, "jump_yaw": None, "clock_jump": None,  # were (0, 1000), (0, 10), (0, 1e9): no inf
         "max_gap": (0.001, 10.0), "max_future": (0.0, 60.0), "confirm": (1, 100),
         "health.min_rate": (0.0, 1000.0), "health.max_latency": (0.0, 10.0), "health.window": (0.05, 60.0)},
-    MockVehicleNode: {  # mock_vehicle's RANGES; amplitude's record bounds are [0.1, 1000], widened to its 0.0 sentinel
+    MockVehicleNode: {  # mock_vehicle's former RANGES (amplitude: bounds [0.1, 1000], widened to its 0.0 sentinel)
         "dt": (0.001, 1.0), "odom_rate_hz": (1.0, 1000.0), "latency": (0.0, 1.0), "seed": (0, 2**31 - 1),
         "amplitude": (0.0, 1000.0), "yaw": (-2.0 * math.pi, 2.0 * math.pi)},
-    PwmOutputNode: {  # pwm_output's ENGAGE_RANGES and CALIBRATION_RANGES
+    PwmOutputNode: {  # pwm_output's former ENGAGE_RANGES and CALIBRATION_RANGES
         "engage.deadman_timeout": (0.005, 10.0),
         "calibration.servo_effort": (0.01, 1.0), "calibration.hold_s": (0.05, 600.0),
         "calibration.settle_s": (0.01, 600.0), "calibration.steady_fraction": (0.05, 1.0),
         "calibration.max_effort": (0.01, 1.0), "calibration.wheelbase": (0.05, 5.0),
         "calibration.min_samples": (2, 1_000_000), "calibration.min_speed": (0.001, 10.0),
         "calibration.steady_tolerance": (0.001, 1.0), "calibration.asymmetry_tolerance": (0.001, 1.0)},
+    TeleopNode: {  # teleop's former TELEOP_RANGES
+        "deadman_button": (0, 255), "speed_axis": (0, 255), "steer_axis": (0, 255),
+        "speed_max": (0.01, 20.0), "reverse_max": (0.01, 10.0), "steer_max": (0.01, 1.5),
+        "speed_slew": (0.01, 100.0), "steer_slew": (0.01, 100.0), "deadzone": (0.0, 0.9)},
 }
 
 

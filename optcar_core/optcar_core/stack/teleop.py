@@ -21,6 +21,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
+from ..config import bounded, check_bounds
+
 __all__ = ["TeleopConfig", "TeleopCommand", "TeleopMapper", "deadzone"]
 
 
@@ -28,29 +30,20 @@ __all__ = ["TeleopConfig", "TeleopCommand", "TeleopMapper", "deadzone"]
 class TeleopConfig:
     """The joystick layout and the limits of hand driving."""
 
-    deadman_button: int = 5      # index in Joy.buttons held to drive (RB on a common gamepad)
-    speed_axis: int = 1          # index in Joy.axes: +1 forward (left stick up)
-    steer_axis: int = 3          # index in Joy.axes: +1 left (right stick left, ROS convention)
+    deadman_button: int = bounded(5, 0, 255)  # index in Joy.buttons held to drive (RB on a common gamepad)
+    speed_axis: int = bounded(1, 0, 255)      # index in Joy.axes: +1 forward (left stick up)
+    steer_axis: int = bounded(3, 0, 255)      # index in Joy.axes: +1 left (right stick left, ROS convention)
     invert_speed: bool = False
     invert_steer: bool = False
-    speed_max: float = 2.0       # m/s at full forward axis
-    reverse_max: float = 1.0     # m/s at full backward axis
-    steer_max: float = 0.41      # rad at full axis
-    speed_slew: float = 2.0      # m/s per s
-    steer_slew: float = 2.0      # rad per s
-    deadzone: float = 0.05       # |axis| below this is zero
+    speed_max: float = bounded(2.0, 0.01, 20.0)     # m/s at full forward axis
+    reverse_max: float = bounded(1.0, 0.01, 10.0)   # m/s at full backward axis
+    steer_max: float = bounded(0.41, 0.01, 1.5)     # rad at full axis
+    speed_slew: float = bounded(2.0, 0.01, 100.0)   # m/s per s
+    steer_slew: float = bounded(2.0, 0.01, 100.0)   # rad per s
+    deadzone: float = bounded(0.05, 0.0, 0.9)       # |axis| below this is zero
 
     def __post_init__(self) -> None:
-        for name in ("deadman_button", "speed_axis", "steer_axis"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise ValueError(f"TeleopConfig.{name} must be an index >= 0, got {v!r}")
-        for name in ("speed_max", "reverse_max", "steer_max", "speed_slew", "steer_slew"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0.0):
-                raise ValueError(f"TeleopConfig.{name} must be a positive number, got {v!r}")
-        if not (isinstance(self.deadzone, (int, float)) and 0.0 <= self.deadzone < 1.0):
-            raise ValueError(f"TeleopConfig.deadzone must be in [0, 1), got {self.deadzone!r}")
+        check_bounds(self)
 
 
 class TeleopCommand(NamedTuple):

@@ -44,7 +44,21 @@ def test_released_deadman_gives_nothing_and_restarts_from_zero():
 
 
 def test_bad_config_names_the_field():
-    with pytest.raises(ValueError, match="TeleopConfig.speed_slew must be a positive number, got 0.0"):
+    with pytest.raises(ValueError, match=r"^TeleopConfig.speed_slew must be a number in \[0.01, 100\], got 0.0$"):
         TeleopConfig(speed_slew=0.0)
-    with pytest.raises(ValueError, match="TeleopConfig.deadman_button must be an index >= 0, got -1"):
+    with pytest.raises(ValueError, match=r"^TeleopConfig.deadman_button must be an integer in \[0, 255\], got -1$"):
         TeleopConfig(deadman_button=-1)
+    with pytest.raises(ValueError, match=r"^TeleopConfig.speed_axis must be an integer in \[0, 255\], got 1.0$"):
+        TeleopConfig(speed_axis=1.0)
+    with pytest.raises(ValueError, match=r"^TeleopConfig.deadzone must be a number in \[0, 0.9\], got 0.95$"):
+        TeleopConfig(deadzone=0.95)
+
+
+def test_the_bounds_are_the_ranges_the_teleop_node_declared_before():
+    from optcar_core.config import Bounds, field_bounds
+
+    # teleop's former TELEOP_RANGES
+    was = {"deadman_button": (0, 255), "speed_axis": (0, 255), "steer_axis": (0, 255),
+           "speed_max": (0.01, 20.0), "reverse_max": (0.01, 10.0), "steer_max": (0.01, 1.5),
+           "speed_slew": (0.01, 100.0), "steer_slew": (0.01, 100.0), "deadzone": (0.0, 0.9)}
+    assert field_bounds(TeleopConfig) == {name: Bounds(lo, hi) for name, (lo, hi) in was.items()}
