@@ -76,6 +76,7 @@ from sensor_msgs.msg import JointState, Joy
 from std_msgs.msg import Bool
 from std_srvs.srv import SetBool
 
+from optcar_core.config import field_bounds
 from optcar_core.control.pwm import ActuationConfig, Pulses, PwmController
 from optcar_core.defaults import DT
 from optcar_core.stack.calibration import CalibrationConfig, CalibrationRun, format_result, straight_distance
@@ -101,6 +102,10 @@ __all__ = ["PwmOutputNode", "main", "APPLIED_TOPIC", "LATCHED_QOS", "TELEOP_TOPI
 
 BACKENDS = ("topic", "sysfs", "pca9685")
 MODES = ("drive", "calibrate")
+# The plain parameters that become the failsafe's FailsafeConfig (_start_failsafe), ranged by its bounds.
+_FAILSAFE_FIELDS = {"watchdog_timeout": "timeout", "neutral_resend": "resend_s", "failsafe_hold": "hold_s"}
+_FAILSAFE_BOUNDS = field_bounds(FailsafeConfig)
+_FAILSAFE_RANGES = {name: (_FAILSAFE_BOUNDS[f].low, _FAILSAFE_BOUNDS[f].high) for name, f in _FAILSAFE_FIELDS.items()}
 ENGAGE_DESCRIPTIONS = {
     "engage.deadman": "'joy' (a held button on engage.joy_topic), 'heartbeat' (std_msgs/Bool true on "
                       "engage.heartbeat_topic) or 'none' (the service alone; simulation only, backend 'topic')",
@@ -159,9 +164,9 @@ class PwmOutputNode(Node):
                                                                           "disengages ('' for none)"),
             "mux.teleop_timeout": (0.1, f"[s, steady clock] teleop ({TELEOP_TOPIC}) wins over /optcar/cmd while "
                                         "its last command is this recent"),
-        }, ranges={"watchdog_timeout": (0.001, 10.0), "neutral_resend": (0.001, 10.0), "period": (0.001, 1.0),
+        }, ranges={**_FAILSAFE_RANGES, "period": (0.001, 1.0),
                    "pca9685.address": (0x03, 0x77), "pca9685.frequency_hz": (24.0, 1526.0),
-                   "failsafe_hold": (0.0, 60.0), "heartbeat_period": (0.01, 1.0),
+                   "heartbeat_period": (0.01, 1.0),
                    "engage.deadman_button": (0, 255), "mux.teleop_timeout": (0.005, 10.0)},
             live=("watchdog_timeout",))
         # the records' ranges are their own (bounded): EngageConfig, ActuationConfig, CalibrationConfig

@@ -176,8 +176,9 @@ NODE_RANGES = {
     MockVehicleNode: {  # mock_vehicle's former RANGES (amplitude: bounds [0.1, 1000], widened to its 0.0 sentinel)
         "dt": (0.001, 1.0), "odom_rate_hz": (1.0, 1000.0), "latency": (0.0, 1.0), "seed": (0, 2**31 - 1),
         "amplitude": (0.0, 1000.0), "yaw": (-2.0 * math.pi, 2.0 * math.pi)},
-    PwmOutputNode: {  # pwm_output's former ENGAGE_RANGES and CALIBRATION_RANGES
+    PwmOutputNode: {  # pwm_output's former ENGAGE_RANGES and CALIBRATION_RANGES; the failsafe's three
         "engage.deadman_timeout": (0.005, 10.0),
+        "watchdog_timeout": (0.001, 10.0), "neutral_resend": (0.001, 10.0), "failsafe_hold": (0.0, 60.0),
         "calibration.servo_effort": (0.01, 1.0), "calibration.hold_s": (0.05, 600.0),
         "calibration.settle_s": (0.01, 600.0), "calibration.steady_fraction": (0.05, 1.0),
         "calibration.max_effort": (0.01, 1.0), "calibration.wheelbase": (0.05, 5.0),

@@ -46,6 +46,8 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+from ..config import bounded, check_bounds
+
 __all__ = ["HEARTBEAT", "BYE", "FailsafeConfig", "Event", "Decision", "FailsafeMonitor", "NeutralWriter",
            "run_failsafe", "ignore_interrupts", "FailsafeLink", "FailsafeError", "failsafe_command",
            "open_hardware_writer", "main"]
@@ -59,24 +61,18 @@ class FailsafeError(RuntimeError):
     """The failsafe process could not be started or armed; the message says why."""
 
 
-def _seconds(value: object, name: str, *, positive: bool) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
-            or value < 0.0 or (positive and value == 0.0):
-        raise ValueError(f"FailsafeConfig.{name} must be a finite number of seconds "
-                         f"{'> 0' if positive else '>= 0'}, got {value!r}")
-    return float(value)
-
-
 @dataclass(frozen=True)
 class FailsafeConfig:
-    timeout: float = 0.1    # [s] no heartbeat for this long: neutral (pwm_output passes its watchdog_timeout)
-    resend_s: float = 0.1   # [s] while holding neutral, write it again this often
-    hold_s: float = 1.0     # [s] after the output process died, hold neutral this long, then exit
+    """The failsafe's times; pwm_output declares its watchdog_timeout, neutral_resend and failsafe_hold
+    parameters with these bounds."""
+
+    # [s] no heartbeat for this long: neutral (pwm_output passes its watchdog_timeout)
+    timeout: float = bounded(0.1, 0.001, 10.0)
+    resend_s: float = bounded(0.1, 0.001, 10.0)  # [s] while holding neutral, write it again this often
+    hold_s: float = bounded(1.0, 0.0, 60.0)      # [s] after the output process died, hold neutral this long, then exit
 
     def __post_init__(self) -> None:
-        _seconds(self.timeout, "timeout", positive=True)
-        _seconds(self.resend_s, "resend_s", positive=True)
-        _seconds(self.hold_s, "hold_s", positive=False)
+        check_bounds(self)
 
 
 class Event(enum.Enum):

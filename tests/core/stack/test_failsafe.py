@@ -75,6 +75,27 @@ def test_config_is_checked_and_names_the_field(field, value):
         FailsafeConfig(**{field: value})
 
 
+@pytest.mark.parametrize("field, value, message", [
+    ("timeout", 0.0, "FailsafeConfig.timeout must be a number in [0.001, 10], got 0.0"),
+    ("resend_s", 20.0, "FailsafeConfig.resend_s must be a number in [0.001, 10], got 20.0"),
+    ("hold_s", -0.5, "FailsafeConfig.hold_s must be a number in [0, 60], got -0.5"),
+])
+def test_a_time_out_of_its_bounds_names_the_field_the_range_and_the_value(field, value, message):
+    with pytest.raises(ValueError) as info:
+        FailsafeConfig(**{field: value})
+    assert str(info.value) == message
+    assert FailsafeConfig(hold_s=0.0).hold_s == 0.0  # exit at once after the death
+
+
+def test_the_bounds_are_the_ranges_pwm_output_declared_for_the_parameters_it_passes():
+    from optcar_core.config import Bounds, field_bounds
+
+    # pwm_output's former ranges of watchdog_timeout, neutral_resend and failsafe_hold, which it passes as
+    # timeout, resend_s and hold_s
+    assert field_bounds(FailsafeConfig) == {"timeout": Bounds(0.001, 10.0), "resend_s": Bounds(0.001, 10.0),
+                                            "hold_s": Bounds(0.0, 60.0)}
+
+
 # ------------------------------------------------------------------ the process, on sysfs-like files
 
 NEUTRAL_NS, DRIVE_NS = 1_500_000, 1_800_000
