@@ -84,9 +84,6 @@ from .params import SIZE_LIMITS, ParameterError, check_unknown, declare_record, 
 
 __all__ = ["MppiControllerNode", "main"]
 
-# The ranges the records do not declare (optcar_core.config.bounded: ControllerConfig, MPPIConfig,
-# TrackingCostConfig, ReferenceConfig declare theirs): min_history's -1 is the "none" sentinel.
-RANGES = {"min_history": (-1, SIZE_LIMITS["history"])}
 # ~/car's box [m]: a 1/5-scale car's footprint and height (the pose arrow of optcar.rviz is 0.9 m long too)
 CAR_SIZE = {
     "car.length": (0.9, "[m] ~/car's box along base_link's x (the car's length)"),
@@ -152,8 +149,8 @@ class MppiControllerNode(Node):
             **CAR_SIZE,
         }, ranges={"max_history_age": (0.0, 60.0), "diagnostics_every": (1, 100000), "output_timeout": (0.0, 60.0),
                    **{name: CAR_SIZE_RANGE for name in CAR_SIZE}})
-        self.params = declare_record(self, ControllerConfig, descriptions=DESCRIPTIONS, ranges=RANGES,
-                                     live=LIVE_PARAMETERS)
+        # the ranges: the records' own (bounded; min_history's -1 "none" sentinel widens its ROS range)
+        self.params = declare_record(self, ControllerConfig, descriptions=DESCRIPTIONS, live=LIVE_PARAMETERS)
         check_unknown(self)
         self.trigger = self.get_parameter("trigger").value
         if self.trigger not in ("timer", "history"):

@@ -146,7 +146,8 @@ class ControllerConfig:
     sysid: str = "target"             # DBM parameters: vehicle preset, YAML path (optcar sysid's) or "plant:<terrain>"
     device: str = "cpu"               # torch device, or "auto" (CUDA when available)
     history: int = bounded(HISTORY, 1, SIZE_LIMITS["history"])  # M given to FKD models (capped at the checkpoint's)
-    min_history: int | None = None    # rows needed before driving; None: M for a model with a history, else 1
+    # rows needed before driving (at most history); None: M for a model with a history, else 1
+    min_history: int | None = bounded(None, 0, SIZE_LIMITS["history"])
     period: float = bounded(DT, 0.001, 1.0)  # s, the control period and deadline; must equal mppi.dt
     rollout_markers: int = bounded(16, 0, 1000)  # sampled rollouts returned for visualisation when asked
     compile: bool = False             # torch.compile the MPPI math and the FKD rollout
@@ -169,8 +170,6 @@ class ControllerConfig:
                 fail(name, "must be a non-empty string")
         if not _integer(self.history, 1):
             fail("history", "must be an integer")
-        if self.min_history is not None and not _integer(self.min_history, 0):
-            fail("min_history", "must be an integer >= 0 (or null for the model's default)")
         if self.min_history is not None and self.min_history > self.history:
             fail("min_history", f"must not exceed history ({self.history})")
         if not _integer(self.rollout_markers, 0):

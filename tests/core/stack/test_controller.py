@@ -256,11 +256,24 @@ def test_config_from_dotted_parameters_and_yaml(tmp_path):
         load_controller_config(path)
 
 
+def test_min_history_is_bounded_on_the_record_as_the_node_declared_it():
+    from optcar_core.config import Bounds, field_bounds
+
+    # mppi_controller's former RANGES = {"min_history": (-1, SIZE_LIMITS["history"])}: -1 is the "none" sentinel
+    # (the parameters widen the ROS range to it); the record takes None, or 0 to the largest history
+    assert field_bounds(ControllerConfig)["min_history"] == Bounds(0, 5000)
+
+
 def test_bad_config_names_the_field():
     with pytest.raises(ValueError, match="ControllerConfig.period .* must equal mppi.dt"):
         ControllerConfig(period=0.05)
     with pytest.raises(ValueError, match="ControllerConfig.min_history"):
         ControllerConfig(history=10, min_history=11)
+    with pytest.raises(ValueError, match=r"^ControllerConfig.min_history must be an integer in \[0, 5000\], got -1$"):
+        ControllerConfig(min_history=-1)
+    with pytest.raises(ValueError, match=r"^ControllerConfig.min_history must be an integer in \[0, 5000\], got 2.0$"):
+        ControllerConfig(min_history=2.0)
+    assert ControllerConfig(min_history=None).min_history is None and ControllerConfig(min_history=0).min_history == 0
     with pytest.raises(ValueError, match="ReferenceConfig.kind"):
         ReferenceConfig(kind="circle")
     with pytest.raises(ValueError, match="ControllerConfig.sysid 'nosuchcar'"):
