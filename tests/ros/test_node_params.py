@@ -5,21 +5,25 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 
 import numpy as np
 import pytest
 import rclpy
 from rclpy.parameter import Parameter
 
+from optcar_core.config import bounded, check_bounds
 from optcar_core.control.pwm import ActuationConfig, EscMap, PDVelocityGains, PulseRange
 from optcar_core.stack.mock_vehicle import MockVehicleConfig
 from optcar_core.stack.odometry import IngestConfig
 from optcar_ros import params as params_module
 from optcar_ros.history_buffer import HistoryBufferNode
+from optcar_ros.mock_vehicle import MockVehicleNode
 from optcar_ros.mppi_controller import MppiControllerNode
 from optcar_ros.odom_ingest import OdomIngestNode
 from optcar_ros.params import ParameterError, check_unknown, declare_record, read_record
 from optcar_ros.pwm_output import PwmOutputNode
+from optcar_ros.teleop import TeleopNode
 
 pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning:lark.*")]  # rosidl's parser
 
@@ -108,6 +112,105 @@ def test_optional_and_tuple_fields_round_trip_through_their_sentinels():
         np.testing.assert_array_equal(node.get_parameter("noise_std").value, [0.01, 0.005, 0.05, 0.02])
         assert read_record(record) == MockVehicleConfig()
         assert read_record(record, {"amplitude": 15.0}).amplitude == 15.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Switches:
+    jump: float = bounded(0.5, 0.001, 1000.0, off=math.inf)  # inf turns it off: no ROS range can hold it
+    rate: float = bounded(20.0, 0.0, 100.0, off=0.0)         # 0, the range's low end, turns it off
+    limit: float | None = bounded(None, 0.1, 10.0)           # the 0.0 "none" sentinel lies below the range
+
+    def __post_init__(self) -> None:
+        check_bounds(self)
+
+
+def _range(descriptor):
+    r = descriptor.floating_point_range
+    return (r[0].from_value, r[0].to_value) if r else None
+
+
+def test_off_values_and_sentinels_outside_the_bounds_widen_the_ros_range_or_drop_it():
+    with ros_context() as make:
+        node = make(rclpy.node.Node, "probe")
+        record = declare_record(node, Switches, descriptions={"jump": "the jump [m]"})
+        jump, rate, limit = (node.describe_parameter(n) for n in ("jump", "rate", "limit"))
+        assert _range(jump) is None and jump.description == "the jump [m] (inf: off)"
+        assert jump.additional_constraints == "range [0.001, 1000.0] or inf (off)"
+        assert _range(rate) == (0.0, 100.0) and rate.additional_constraints == "range [0.0, 100.0] (0.0: off)"
+        assert _range(limit) == (0.0, 10.0)  # holds the sentinel; the record refuses (0, 0.1) on read
+        assert limit.additional_constraints == "range [0.1, 10.0] or the 'none' sentinel"
+        assert read_record(record) == Switches()
+        assert read_record(record, {"jump": math.inf, "rate": 0.0, "limit": 0.0}) == Switches(math.inf, 0.0, None)
+        for name, value, why in [("jump", 0.0, "Switches.jump must be a number in [0.001, 1000] or inf (off), got 0.0"),
+                                 ("jump", -math.inf, "got -inf"),
+                                 ("limit", 0.05, "Switches.limit must be a number in [0.1, 10], got 0.05")]:
+            with pytest.raises(ParameterError) as info:
+                read_record(record, {name: value})
+            assert why in str(info.value)
+        # a node's own range replaces the record's, off value included
+        other = make(rclpy.node.Node, "probe2")
+        declare_record(other, Switches, ranges={"jump": (0.01, 10.0)})
+        narrowed = other.describe_parameter("jump")
+        assert _range(narrowed) == (0.01, 10.0) and narrowed.additional_constraints == "range [0.01, 10.0]"
+
+
+def _declared_ranges(node, names):
+    """``name -> (from, to)`` of each parameter's ROS range (``None`` for none)."""
+    out = {}
+    for name in names:
+        d = node.describe_parameter(name)
+        r = d.floating_point_range or d.integer_range
+        out[name] = (r[0].from_value, r[0].to_value) if r else None
+    return out
+
+
+# The nodes' former tables, each range now declared on its record's field (optcar_core.config.bounded).
+# A field whose "off" value lies outside its bounds has no ROS range (inf: the ingest's jump thresholds;
+# the record checks them on read); the rest are the tables as they were.
+NODE_RANGES = {
+    OdomIngestNode: {  # odom_ingest's former RANGES and HEALTH_RANGES
+        "dt": (0.001, 1.0), "max_age": (0.0, 60.0), "quaternion_tolerance": (0.0, 0.5),
+        "jump_distance": None, "jump_yaw": None, "clock_jump": None,  # were (0, 1000), (0, 10), (0, 1e9): no inf
+        "max_gap": (0.001, 10.0), "max_future": (0.0, 60.0), "confirm": (1, 100),
+        "health.min_rate": (0.0, 1000.0), "health.max_latency": (0.0, 10.0), "health.window": (0.05, 60.0)},
+    MockVehicleNode: {  # mock_vehicle's former RANGES (amplitude: bounds [0.1, 1000], widened to its 0.0 sentinel)
+        "dt": (0.001, 1.0), "odom_rate_hz": (1.0, 1000.0), "latency": (0.0, 1.0), "seed": (0, 2**31 - 1),
+        "amplitude": (0.0, 1000.0), "yaw": (-2.0 * math.pi, 2.0 * math.pi)},
+    PwmOutputNode: {  # pwm_output's former ENGAGE_RANGES and CALIBRATION_RANGES; the failsafe's three
+        "engage.deadman_timeout": (0.005, 10.0),
+        "watchdog_timeout": (0.001, 10.0), "neutral_resend": (0.001, 10.0), "failsafe_hold": (0.0, 60.0),
+        "calibration.servo_effort": (0.01, 1.0), "calibration.hold_s": (0.05, 600.0),
+        "calibration.settle_s": (0.01, 600.0), "calibration.steady_fraction": (0.05, 1.0),
+        "calibration.max_effort": (0.01, 1.0), "calibration.wheelbase": (0.05, 5.0),
+        "calibration.min_samples": (2, 1_000_000), "calibration.min_speed": (0.001, 10.0),
+        "calibration.steady_tolerance": (0.001, 1.0), "calibration.asymmetry_tolerance": (0.001, 1.0)},
+    MppiControllerNode: {"min_history": (-1, 5000)},  # mppi_controller's former RANGES: the -1 "none" sentinel
+    TeleopNode: {  # teleop's former TELEOP_RANGES
+        "deadman_button": (0, 255), "speed_axis": (0, 255), "steer_axis": (0, 255),
+        "speed_max": (0.01, 20.0), "reverse_max": (0.01, 10.0), "steer_max": (0.01, 1.5),
+        "speed_slew": (0.01, 100.0), "steer_slew": (0.01, 100.0), "deadzone": (0.0, 0.9)},
+}
+
+
+@pytest.mark.parametrize("cls", list(NODE_RANGES), ids=lambda cls: cls.__name__)
+def test_the_nodes_declare_the_records_ranges(cls):
+    with ros_context() as make:
+        node = make(cls)
+        expected = NODE_RANGES[cls]
+        assert _declared_ranges(node, expected) == expected
+
+
+def test_odom_ingest_takes_inf_for_a_jump_threshold_and_0_for_an_age_check(params_file):
+    text = "odom_ingest:\n  ros__parameters:\n    jump_distance: .inf\n    clock_jump: .inf\n    max_age: 0.0\n"
+    with ros_context(params_file(text)) as make:
+        node = make(OdomIngestNode)
+        config = node.params.read()
+        assert (config.jump_distance, config.clock_jump, config.max_age) == (math.inf, math.inf, 0.0)
+        assert node.describe_parameter("jump_distance").description.endswith("(inf: off)")
+        assert node.describe_parameter("max_age").description.endswith("(0: off)")
+        with pytest.raises(ParameterError, match=r"IngestConfig.jump_distance must be a number in \[0.001, 1000\] "
+                                                 r"or inf \(off\), got 0.0"):
+            read_record(node.params, {"jump_distance": 0.0})  # no ROS range: the record refuses it
 
 
 # --------------------------------------------------------------------------- parameters files at start-up
