@@ -16,6 +16,9 @@ VPY := $(VENV)/bin/python
 SETUP_STAMP := $(VENV)/.optcar-setup.stamp
 COLCON_STAMP := ros_ws/install/.optcar-colcon.stamp
 PYTEST_ARGS ?=
+# Worker processes of `make test` (pytest-xdist), whole files each; 1 runs the suite in this process.
+TEST_WORKERS ?= 2
+PYTEST_WORKERS := $(if $(filter 1,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
 
 ROS_SOURCES := $(shell find optcar_ros -type f \( -name '*.py' -o -name '*.yaml' -o -name '*.xml' -o -name '*.cfg' \) -not -path '*/__pycache__/*' -not -path '*.egg-info*') \
                optcar_core/setup.py optcar_core/package.xml
@@ -40,11 +43,11 @@ lint: setup
 	$(VPY) -m mypy
 
 test: setup
-	$(VPY) -m pytest $(PYTEST_ARGS)
+	$(VPY) -m pytest $(PYTEST_WORKERS) $(PYTEST_ARGS)
 
 # The edit loop: everything but the tests marked slow (the stack over DDS, long pipelines).
 test-fast: setup
-	$(VPY) -m pytest -m "not slow" $(PYTEST_ARGS)
+	$(VPY) -m pytest -m "not slow" $(PYTEST_WORKERS) $(PYTEST_ARGS)
 
 DEMO_OUT ?= runs/demo
 

@@ -3,6 +3,7 @@ discovery and a domain ID of their own; the launchers (launch_scripts/common.sh)
 a domain of their own, honour an exported ROS_DOMAIN_ID and discovery range (the car, talking to a base
 station), and print both so that a second shell can join."""
 
+import importlib.util
 import os
 import subprocess
 import sys
@@ -16,6 +17,20 @@ ROOT = Path(__file__).resolve().parents[2]
 def test_test_run_has_localhost_discovery_and_a_domain_id():
     assert os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE") == "LOCALHOST", "run the tests with `make test`"
     assert 0 <= int(os.environ["ROS_DOMAIN_ID"]) <= 101
+
+
+def test_each_test_worker_has_a_domain_of_its_own():
+    """tests/conftest.py: worker gwK of a run on domain D takes (D + K) mod 102, so the two workers of
+    `make test` never share a domain, and the last domain wraps to 0 (101 + 1 -> 0), never 102."""
+    spec = importlib.util.spec_from_file_location("tests_conftest", ROOT / "tests" / "conftest.py")
+    assert spec is not None and spec.loader is not None
+    conftest = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(conftest)
+    assert [conftest.worker_domain(5, w) for w in ("gw0", "gw1", "gw2")] == [5, 6, 7]
+    assert conftest.worker_domain(101, "gw1") == 0
+    for base in range(102):
+        domains = {conftest.worker_domain(base, f"gw{k}") for k in range(8)}
+        assert len(domains) == 8 and domains <= set(range(102))
 
 
 def launcher_env(**env):
