@@ -71,6 +71,7 @@ def test_bags_are_grouped_by_recorded_terrain_or_folder(toy, tmp_path):
         adapt.bag_terrain(bare / "dirt" / "x.mcap", bare / "dirt" / "x.mcap")
 
 
+@pytest.mark.slow
 def test_adapt_end_to_end_resumes_and_reports(toy, tmp_path, capsys):
     _, bags, init = toy
     out = tmp_path / "run"
@@ -107,6 +108,7 @@ def test_adapt_end_to_end_resumes_and_reports(toy, tmp_path, capsys):
         run_cli([*argv[:-1], "--seed", "3"])
 
 
+@pytest.mark.slow
 def test_an_interrupted_fine_tune_resumes(toy, tmp_path, monkeypatch):
     """The chain stops inside fine-tuning (after the stages before it are recorded); the rerun skips
     them and resumes the trainer from its last completed epoch."""
@@ -164,6 +166,7 @@ def test_the_holdout_gap_covers_every_piece_that_shares_states():
     assert holdout_split(np.arange(2), holdout=0.2, steps=500, span=300) is None  # nothing rounds to held out
 
 
+@pytest.mark.slow
 def test_a_time_budget_ends_the_fine_tune_unfinished_and_a_rerun_completes_it(toy, tmp_path):
     _, bags, init = toy
     out = tmp_path / "timed"

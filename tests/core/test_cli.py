@@ -64,6 +64,7 @@ def test_the_commands_without_torch_load_no_torch():
     assert out.stdout.strip() == "False"
 
 
+@pytest.mark.slow
 def test_bench_train_reports_bare_and_trainer_throughput(tmp_path):
     corpus = tmp_path / "c"
     run_optcar("generate", "--out", str(corpus), "--vehicles", "4", "--seconds", "8", "--seed", "0", "--json")
@@ -75,6 +76,7 @@ def test_bench_train_reports_bare_and_trainer_throughput(tmp_path):
     assert result["data_path"] == "memory-mapped" and result["parameters"] > 100_000
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("model", ["dbm", "optcar"])
 def test_bench_mppi_json_has_the_contract_fields(model):
     out = run_optcar("bench", "mppi", "--model", model, "--samples", "8", "--horizon", "5", "--json")
@@ -87,6 +89,7 @@ def test_bench_mppi_json_has_the_contract_fields(model):
     assert result["selection"] == "weighted"
 
 
+@pytest.mark.slow
 def test_bench_mppi_times_the_best_sample_selection():
     out = run_optcar("bench", "mppi", "--model", "dbm", "--samples", "8", "--horizon", "5", "--selection", "best",
                      "--json")
@@ -96,6 +99,7 @@ def test_bench_mppi_times_the_best_sample_selection():
     assert out.returncode == 2 and "--selection" in out.stderr
 
 
+@pytest.mark.slow
 def test_bench_mppi_profile_counts_the_ops_of_a_step(tmp_path):
     """--profile: 20 more steps under torch.profiler; the FKD step's table names the attention op (the math
     kernel that --attention asked for), and the bare transformer yardstick is timed in the same run."""
@@ -115,6 +119,7 @@ def test_bench_mppi_refuses_fewer_than_200_steps():
     assert out.returncode == 2 and "200" in out.stderr
 
 
+@pytest.mark.slow
 def test_bench_mppi_scaling_sweeps_both_axes_and_plots(tmp_path):
     out = run_optcar("bench", "mppi-scaling", "--models", "dbm", "--samples", "8", "16", "--horizons", "5", "10",
                      "--base-samples", "8", "--steps", "2", "--plot", str(tmp_path / "s.png"), "--json")

@@ -56,6 +56,7 @@ def test_the_specialist_drives_as_many_bags_as_its_minutes_need(tmp_path):
     assert not set(experiments.FT_TERRAINS) & (set(experiments.EVAL_TERRAINS) - {"road"})
 
 
+@pytest.mark.slow
 def test_the_ci_chain_makes_every_model_and_a_rerun_does_nothing_again(tmp_path, capsys, monkeypatch):
     work = tmp_path / "work"
     argv = ["experiments", "train", "--scale", "ci", "--work", str(work), "--device", "cpu", "--json"]

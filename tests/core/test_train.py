@@ -33,6 +33,7 @@ def test_lr_schedule_by_hand():
     assert_allclose(lr_factor(100, 100, 10, 0.1), 0.1)
 
 
+@pytest.mark.slow
 def test_training_reduces_loss_and_writes_checkpoint_log_and_plot(walk_corpus, tmp_path):
     out = tmp_path / "m.pt"
     summary = train(config(epochs=4), data=walk_corpus, out=out, device="cpu", quiet=True)
@@ -51,6 +52,7 @@ def test_training_reduces_loss_and_writes_checkpoint_log_and_plot(walk_corpus, t
     assert (tmp_path / "m.pt.loss.png").stat().st_size > 5000
 
 
+@pytest.mark.slow
 def test_resume_continues_where_the_run_stopped(walk_corpus, tmp_path):
     full = tmp_path / "full.pt"
     train(config(epochs=3), data=walk_corpus, out=full, device="cpu", quiet=True)
@@ -66,6 +68,7 @@ def test_resume_continues_where_the_run_stopped(walk_corpus, tmp_path):
         assert_allclose(y.numpy(), x.numpy(), rtol=1e-4, atol=1e-5, err_msg=name)
 
 
+@pytest.mark.slow
 def test_a_time_budget_stops_after_whole_epochs_and_resume_finishes_the_run(walk_corpus, tmp_path):
     out = tmp_path / "timed.pt"
     # A budget of 0 s: the first epoch always runs, then the next would overrun it, so the run stops.
@@ -81,6 +84,7 @@ def test_resume_without_a_run_is_a_clear_error(walk_corpus, tmp_path):
         train(config(), data=walk_corpus, out=tmp_path / "none.pt", device="cpu", quiet=True, resume=True)
 
 
+@pytest.mark.slow
 def test_ikd_trains(walk_corpus, tmp_path):
     summary = train(config(model=FKDConfig(arch="ikd", history=20, horizon=10, d_model=32, ff=64), epochs=3),
                     data=walk_corpus, out=tmp_path / "ikd.pt", device="cpu", quiet=True)
@@ -94,6 +98,7 @@ def free_port():
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_process_gloo_ddp_run(walk_corpus, tmp_path):
     out = tmp_path / "ddp.pt"
     env = os.environ | {"OMP_NUM_THREADS": "1"}
@@ -110,6 +115,7 @@ def test_two_process_gloo_ddp_run(walk_corpus, tmp_path):
     assert math.isfinite(meta["losses"][-1]["train_loss"])
 
 
+@pytest.mark.slow
 def test_resident_data_path_trains_exactly_like_the_memory_mapped_one(walk_corpus, tmp_path):
     a = train(config(epochs=2, resident=False), data=walk_corpus, out=tmp_path / "a.pt", device="cpu", quiet=True)
     b = train(config(epochs=2, resident=True), data=walk_corpus, out=tmp_path / "b.pt", device="cpu", quiet=True)

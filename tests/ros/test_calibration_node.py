@@ -47,6 +47,7 @@ def calibrate(output, **calibration):
             *[Parameter(f"calibration.{k}", value=v) for k, v in calibration.items()]]
 
 
+@pytest.mark.slow
 def test_calibrate_mode_against_the_lockstep_mock_vehicle_recovers_the_maps(ros, tmp_path):
     out = tmp_path / "calibration"
     # a short plan: 5 levels of 0.5 s settle + 4 s hold, and a last settle: 5 * 4.5 + 0.5 = 23 s of sim time

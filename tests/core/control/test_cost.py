@@ -206,6 +206,7 @@ def test_config_round_trips_through_yaml_and_rejects_bad_values(tmp_path):
             TrackingCostConfig(**bad)
 
 
+@pytest.mark.slow
 def test_compiled_search_compiles_at_construction_not_in_a_control_step():
     """compile=True compiles the windowed search in the constructor: the steps that follow (the first one
     searches the whole path eagerly, the later ones the window) trace nothing new."""

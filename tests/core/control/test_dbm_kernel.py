@@ -79,6 +79,7 @@ print(json.dumps({"interpreted": dbm_kernel.INTERPRETED,
 """
 
 
+@pytest.mark.slow
 def test_kernel_matches_the_torch_rollout_under_the_interpreter():
     pytest.importorskip("triton")
     core = Path(dbm_kernel.__file__).resolve().parents[2]

@@ -494,6 +494,7 @@ def test_best_selection_makes_no_host_sync():
     assert_allclose(plan.cpu().numpy(), (nominal + noise[2]).cpu().numpy(), atol=0)
 
 
+@pytest.mark.slow
 def test_compiled_best_selection_matches_the_eager_one():
     """selection "best" through the compiled math (compile=True) gives the eager step's actions and plans."""
     config = MPPIConfig(samples=16, horizon=8, selection="best")

@@ -267,6 +267,7 @@ def test_ikd_command_inverts_planned_states_into_actions():
         IKDCommand(moving_model())
 
 
+@pytest.mark.slow
 def test_compiled_fkd_rollout_matches_eager_and_is_ready_at_construction():
     import torch
 
@@ -350,6 +351,7 @@ def ops_of(fn) -> set[str]:
     return {e.name for e in prof.events()}
 
 
+@pytest.mark.slow
 def test_math_attention_reaches_the_compiled_graph():
     """By default the network runs torch's fused CPU flash kernel; compiled with attention="math" it holds
     batched matmuls instead (the choice is traced into the graph, not only applied to eager calls)."""

@@ -13,6 +13,7 @@ from optcar_core.models.checkpoint import save_checkpoint
 from optcar_core.models.fkd import FKDConfig, build_model
 
 
+@pytest.mark.slow
 def test_dbm_mppi_tracks_the_figure8_on_the_true_dbm():
     # The paper's DBM baseline with the plant's own parameters: 15 s at 2 m/s from rest on the road figure-8.
     cfg = ClosedLoopConfig(controller="dbm", plant="dbm", speed=2.0, seconds=15.0,
@@ -49,6 +50,7 @@ def test_fkd_path_runs_with_a_random_model(random_checkpoint):
     assert run.actions.shape == (20, 2) and np.all(np.isfinite(run.actions))
 
 
+@pytest.mark.slow
 def test_command_line_json_and_plot(tmp_path):
     out = subprocess.run([sys.executable, "-m", "optcar_core.cli", "eval", "closed-loop", "--controller", "dbm",
                           "--plant", "dbm", "--speed", "2", "--seconds", "1", "--repeats", "2", "--samples", "32",
@@ -63,6 +65,7 @@ def test_fkd_without_a_model_is_a_clear_error():
         run_closed_loop(ClosedLoopConfig(controller="fkd", seconds=0.1))
 
 
+@pytest.mark.slow
 def test_closed_loop_through_the_pwm_chain_still_tracks():
     cfg = ClosedLoopConfig(controller="dbm", plant="dbm", speed=2.0, seconds=6.0, actuation="pwm",
                            mppi=dataclasses.replace(MPPIConfig(), samples=128))
@@ -159,6 +162,7 @@ def test_bad_dbm_params_files_are_clear_errors(tmp_path, identified):
         ClosedLoopConfig(controller="fkd", dbm_params=str(path))
 
 
+@pytest.mark.slow
 def test_command_line_dbm_params_and_selection(tmp_path, identified):
     path, _, _ = identified
     cmd = [sys.executable, "-m", "optcar_core.cli", "eval", "closed-loop", "--controller", "dbm", "--plant", "plant",

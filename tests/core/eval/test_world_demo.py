@@ -3,6 +3,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from optcar_core.eval.world_demo import run_demo
 
@@ -20,6 +21,7 @@ def test_road_demo_tracks_on_both_models_and_they_agree():
     assert gap.max() < 1.0
 
 
+@pytest.mark.slow
 def test_demo_command_writes_a_plot_and_a_json_summary(tmp_path):
     out = subprocess.run([sys.executable, "-m", "optcar_core.cli", "demo", "--terrain", "wet_grass_slope",
                           "--speed", "6", "--seconds", "12", "--out", str(tmp_path), "--json"],

@@ -379,6 +379,7 @@ def dbm_windows(count: int, history: int, horizon: int, seed: int = 0):
     return tuple(t.float() for t in windows)
 
 
+@pytest.mark.slow
 def test_optcar_overfits_a_small_dbm_data_set():
     hs, ha, cs, fa, dp, dq = dbm_windows(32, M, N)
     model = make(small("optcar"))
