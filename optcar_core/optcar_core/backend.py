@@ -15,9 +15,18 @@ from typing import Any, TypedDict, TypeGuard
 import numpy as np
 import torch
 
-__all__ = ["Array", "TensorOptions", "namespace", "like", "is_torch", "as_floating", "clip"]
+__all__ = ["Array", "FloatOrArray", "Generator", "TensorOptions", "namespace", "like", "is_torch", "as_floating",
+           "clip"]
 
-Array = Any  # np.ndarray | torch.Tensor
+# A numpy array or a torch tensor, spelled as the dynamic type on purpose: the functions written
+# once for both return the kind they were given, which the union ``np.ndarray | torch.Tensor``
+# cannot say (every numpy-only or torch-only caller would need a cast); the name says what is meant.
+Array = Any
+# A coefficient or parameter that is a Python float (cheapest in both backends) or an array of
+# either kind broadcasting against the batch.
+FloatOrArray = float | Array
+# The random source of process and odometry noise and of the drivers: numpy's or torch's.
+Generator = np.random.Generator | torch.Generator
 
 
 class TensorOptions(TypedDict):

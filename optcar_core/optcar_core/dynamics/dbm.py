@@ -31,11 +31,14 @@ import dataclasses
 import enum
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
-from ..backend import Array, clip, like, namespace
+from ..backend import Array, FloatOrArray, clip, like, namespace
 from ..config import load_preset, preset_names, save_record
 from ..state import from_planar, to_planar
+
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = [
     "STATE_FIELDS",
@@ -93,7 +96,7 @@ _NON_NEGATIVE = ("steer_max", "drive_constant", "cornering_stiffness_front", "co
                  "rolling_resistance", "drag_coefficient")
 
 
-def _host_values(value: Any) -> Any:
+def _host_values(value: FloatOrArray) -> np.ndarray:
     import numpy as np
 
     if hasattr(value, "detach"):
@@ -147,7 +150,7 @@ class DBMParams:
         return dataclasses.replace(self, **{name: like(value, ref) for name, value in self._items()
                                             if not isinstance(value, (int, float))})
 
-    def _items(self) -> list[tuple[str, Any]]:
+    def _items(self) -> list[tuple[str, FloatOrArray]]:
         return [(f.name, getattr(self, f.name)) for f in dataclasses.fields(self)]
 
     def replace(self, **changes: Any) -> "DBMParams":
@@ -172,19 +175,19 @@ def save_params(params: DBMParams, path: str | Path, *, header: str = "") -> Non
 class _Coeffs(NamedTuple):
     """DBMParams as used by the hot path: floats as floats, arrays of the state's kind; no validation."""
 
-    mass: Any
-    yaw_inertia: Any
-    l_f: Any
-    l_r: Any
-    steer_max: Any
-    wheel_speed_min: Any
-    wheel_speed_max: Any
-    wheel_time_constant: Any
-    drive_constant: Any
-    cornering_stiffness_front: Any
-    cornering_stiffness_rear: Any
-    rolling_resistance: Any
-    drag_coefficient: Any
+    mass: FloatOrArray
+    yaw_inertia: FloatOrArray
+    l_f: FloatOrArray
+    l_r: FloatOrArray
+    steer_max: FloatOrArray
+    wheel_speed_min: FloatOrArray
+    wheel_speed_max: FloatOrArray
+    wheel_time_constant: FloatOrArray
+    drive_constant: FloatOrArray
+    cornering_stiffness_front: FloatOrArray
+    cornering_stiffness_rear: FloatOrArray
+    rolling_resistance: FloatOrArray
+    drag_coefficient: FloatOrArray
 
 
 def coefficients(params: DBMParams | _Coeffs, ref: Array) -> _Coeffs:

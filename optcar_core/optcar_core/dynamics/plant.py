@@ -33,12 +33,13 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, NamedTuple, Sequence
+from types import ModuleType
+from typing import Any, Callable, NamedTuple, Sequence, cast
 
 import numpy as np
 import torch
 
-from ..backend import Array, clip, like, namespace
+from ..backend import Array, FloatOrArray, Generator, clip, like, namespace
 from ..config import load_record, save_record
 from ..defaults import DT
 from ..geometry import quat_from_rotvec, quat_mul
@@ -91,6 +92,9 @@ _N_RK = 11
 NOISE_FIELDS: tuple[str, ...] = STATE_FIELDS[:7]
 
 _TINY = 1e-12
+
+# A generator, an int seed for a numpy one (where allowed), or none (no noise).
+Seed = int | np.integer | Generator | None
 
 
 @dataclass(frozen=True)
@@ -174,7 +178,7 @@ class PlantParams:
                                             if not isinstance(getattr(self, f.name), (int, float))})
 
 
-def _host(value: Any) -> np.ndarray:
+def _host(value: FloatOrArray) -> np.ndarray:
     if isinstance(value, torch.Tensor):
         value = value.detach().cpu().numpy()
     return np.asarray(value, dtype=float)
@@ -201,47 +205,47 @@ def _as_terrain(terrain: Terrain | str | Path) -> Terrain:
 # --- coefficients, converted once per call ----------------------------------------------------------
 
 
-def _c(value: Any, ref: Array) -> Any:
+def _c(value: FloatOrArray, ref: Array) -> FloatOrArray:
     """Floats stay Python floats (cheap in any backend); arrays become ``ref``'s kind."""
     return float(value) if isinstance(value, (int, float)) else like(value, ref)
 
 
 class _Coeffs(NamedTuple):
-    l_f: Any
-    l_r: Any
-    length: Any
-    h: Any
-    steer_max: Any
-    v_min: Any
-    v_max: Any
-    t_esc: Any
-    t_steer: Any
-    c_a: Any
-    f_max: Any
-    p_max: Any
-    v_power: Any
-    inv_j: Any
-    b_x: Any
-    b_yf: Any
-    b_yr: Any
-    c_x: Any
-    e_x: Any
-    c_y: Any
-    e_y: Any
-    grip: Any
-    inv_sig_x: Any
-    inv_sig_y: Any
-    tau_c: Any
-    eps2: Any
-    crr: Any
-    inv_v_roll: Any
-    c_d: Any
-    inv_m: Any
-    inv_i: Any
-    n_total: Any
-    zf_num: Any
-    cart_roll: Any
-    g_sin: Any
+    l_f: FloatOrArray
+    l_r: FloatOrArray
+    length: FloatOrArray
+    h: FloatOrArray
+    steer_max: FloatOrArray
+    v_min: FloatOrArray
+    v_max: FloatOrArray
+    t_esc: FloatOrArray
+    t_steer: FloatOrArray
+    c_a: FloatOrArray
+    f_max: FloatOrArray
+    p_max: FloatOrArray
+    v_power: FloatOrArray
+    inv_j: FloatOrArray
+    b_x: FloatOrArray
+    b_yf: FloatOrArray
+    b_yr: FloatOrArray
+    c_x: FloatOrArray
+    e_x: FloatOrArray
+    c_y: FloatOrArray
+    e_y: FloatOrArray
+    grip: FloatOrArray
+    inv_sig_x: FloatOrArray
+    inv_sig_y: FloatOrArray
+    tau_c: FloatOrArray
+    eps2: FloatOrArray
+    crr: FloatOrArray
+    inv_v_roll: FloatOrArray
+    c_d: FloatOrArray
+    inv_m: FloatOrArray
+    inv_i: FloatOrArray
+    n_total: FloatOrArray
+    zf_num: FloatOrArray
+    cart_roll: FloatOrArray
+    g_sin: FloatOrArray
     cos_up: float
     sin_up: float
     mu_base: float
@@ -287,16 +291,16 @@ def _coeffs(p: PlantParams, terrain: Terrain, ref: Array) -> _Coeffs:
 class _Surface(NamedTuple):
     """Per-axle friction terms, held over a sub-step."""
 
-    bx_f: Any   # B_x / mu at the front axle (the mu-scaled stiffness factor)
-    by_f: Any
-    bx_r: Any
-    by_r: Any
-    mud_f: Any  # d * mu, the peak force per unit load
-    mud_r: Any
-    crr_f: Any  # total rolling-resistance coefficient
-    crr_r: Any
-    mu_f: Any
-    mu_r: Any
+    bx_f: FloatOrArray   # B_x / mu at the front axle (the mu-scaled stiffness factor)
+    by_f: FloatOrArray
+    bx_r: FloatOrArray
+    by_r: FloatOrArray
+    mud_f: FloatOrArray  # d * mu, the peak force per unit load
+    mud_r: FloatOrArray
+    crr_f: FloatOrArray  # total rolling-resistance coefficient
+    crr_r: FloatOrArray
+    mu_f: FloatOrArray
+    mu_r: FloatOrArray
 
 
 def _surface(y: Array, c: _Coeffs) -> _Surface:
@@ -321,7 +325,7 @@ def _surface(y: Array, c: _Coeffs) -> _Surface:
 # --- the continuous-time model ------------------------------------------------------------------------
 
 
-def _mf_over_s(xp: Any, s: Array, c_factor: Any, e_factor: Any) -> Array:
+def _mf_over_s(xp: ModuleType, s: Array, c_factor: FloatOrArray, e_factor: FloatOrArray) -> Array:
     """``sin(C atan(s - E (s - atan s))) / s`` for ``s > 0`` (``-> C`` as ``s -> 0``)."""
     if isinstance(e_factor, float) and e_factor == 0.0:
         phi = s
@@ -434,11 +438,15 @@ def _clamped(u: Array, c: _Coeffs) -> tuple[Array, Array]:
     return d_w, steer
 
 
-def _decay(xp: Any, dt: float, tc: Any, ref: Array) -> Any:
+def _decay(xp: ModuleType, dt: float, tc: FloatOrArray, ref: Array) -> FloatOrArray:
     """``exp(-dt / T)`` (0 for ``T = 0``)."""
     if isinstance(tc, float):
         return math.exp(-dt / tc) if tc > 0.0 else 0.0
     return xp.where(tc > 0.0, xp.exp(-dt / clip(tc, _TINY, None)), xp.zeros_like(tc))
+
+
+# The lags' exact factors over half and whole sub-steps: ESC half, ESC whole, servo half, servo whole.
+_Decays = tuple[FloatOrArray, FloatOrArray, FloatOrArray, FloatOrArray]
 
 
 def _check_state(x: Array, vehicle: PlantParams) -> None:
@@ -502,7 +510,7 @@ def forces(x: Array, vehicle: PlantParams, terrain: Terrain | str) -> PlantForce
 # --- discrete step ------------------------------------------------------------------------------------
 
 
-def _noise_sample(shape: tuple[int, ...], ref: Array, generator: Any) -> Array:
+def _noise_sample(shape: tuple[int, ...], ref: Array, generator: Generator | None) -> Array:
     if isinstance(generator, np.random.Generator):
         return like(generator.standard_normal(shape), ref)
     if isinstance(generator, torch.Generator):
@@ -514,7 +522,8 @@ def _noise_sample(shape: tuple[int, ...], ref: Array, generator: Any) -> Array:
                      f"Generator (or an int seed where allowed), got {generator!r}")
 
 
-def _process_noise(process_noise: Any, x: Array, generator: Any) -> Array | None:
+def _process_noise(process_noise: Sequence[float] | Array | None, x: Array,
+                   generator: Generator | None) -> Array | None:
     if process_noise is None:
         return None
     std = like(process_noise, x)
@@ -527,7 +536,7 @@ def _process_noise(process_noise: Any, x: Array, generator: Any) -> Array | None
     return _rows(xp.concatenate([std * z, zero], -1))
 
 
-def _decays(xp: Any, h: float, c: _Coeffs, ref: Array) -> tuple[Any, Any, Any, Any]:
+def _decays(xp: ModuleType, h: float, c: _Coeffs, ref: Array) -> _Decays:
     """The lags' exact factors over half and whole sub-steps ``h``: ESC, then servo."""
     return (_decay(xp, 0.5 * h, c.t_esc, ref), _decay(xp, h, c.t_esc, ref),
             _decay(xp, 0.5 * h, c.t_steer, ref), _decay(xp, h, c.t_steer, ref))
@@ -535,7 +544,7 @@ def _decays(xp: Any, h: float, c: _Coeffs, ref: Array) -> tuple[Any, Any, Any, A
 
 def _advance(x: Array, d_w: Array, steer_cmd: Array, c: _Coeffs, dt: float, substeps: int,
              noise: Array | None, *, surface: Callable[[Array], _Surface] | None = None,
-             decays: tuple[Any, Any, Any, Any] | None = None) -> tuple[Array, Array, Array]:
+             decays: _Decays | None = None) -> tuple[Array, Array, Array]:
     """The core states after ``dt``: ``substeps`` RK4 sub-steps, the lags exact. ``surface`` gives the
     friction at the axles of ``y`` (default: the one terrain of ``c``); ``decays``, ``_decays``
     computed once (a batch's)."""
@@ -577,7 +586,7 @@ def _numpy_is_faster(x: Array, u: Array, vehicle: PlantParams) -> bool:
 
 
 def step(x: Array, u: Array, vehicle: PlantParams, terrain: Terrain | str, dt: float, *,
-         process_noise: Sequence[float] | Array | None = None, generator: Any = None) -> Array:
+         process_noise: Sequence[float] | Array | None = None, generator: Generator | None = None) -> Array:
     """One control period: push ``u (..., 2)`` into the delay line, apply the oldest command for ``dt``.
 
     ``process_noise``: standard deviations, one per derivative of ``NOISE_FIELDS`` (units of those
@@ -634,10 +643,10 @@ class _PatchSlots(NamedTuple):
 class PlantBatch(NamedTuple):
     """``n`` vehicles of the terrain plant, each on its own terrain (``plant_batch``), for ``step_batch``."""
 
-    coeffs: Any                   # the per-vehicle coefficients (``plant_batch``'s ``as_floats`` stay floats)
+    coeffs: _Coeffs               # the per-vehicle coefficients (``plant_batch``'s ``as_floats`` stay floats)
     mu: Array                     # (n,) base friction of each vehicle's terrain
     crr: Array                    # (n,) its extra rolling-resistance coefficient
-    decays: tuple[Any, Any, Any, Any]  # the lags' exact factors over half and whole sub-steps
+    decays: _Decays               # the lags' exact factors over half and whole sub-steps
     patches: _PatchSlots | None
     substeps: int
     dt: float
@@ -748,14 +757,14 @@ def step_batch(x: Array, u: Array, batch: PlantBatch) -> Array:
     return namespace(x).concatenate([y, esc[:, None], steer[:, None]], -1)
 
 
-def _make_generator(generator: Any) -> Any:
+def _make_generator(generator: Seed) -> Generator | None:
     if isinstance(generator, (int, np.integer)) and not isinstance(generator, bool):
         return np.random.default_rng(int(generator))
-    return generator
+    return cast("Generator | None", generator)  # a bool is no seed: it passes on and fails where noise is drawn
 
 
 def rollout(x0: Array, actions: Array, vehicle: PlantParams, terrain: Terrain | str, dt: float, *,
-            process_noise: Sequence[float] | Array | None = None, generator: Any = None) -> Array:
+            process_noise: Sequence[float] | Array | None = None, generator: Seed = None) -> Array:
     """States after each of the N actions: ``x0 (..., S)``, ``actions (..., N, 2)`` -> ``(..., N, S)``.
 
     ``generator`` may also be an int seed here (one generator for the whole rollout).
@@ -774,7 +783,7 @@ def rollout(x0: Array, actions: Array, vehicle: PlantParams, terrain: Terrain | 
 # --- states -------------------------------------------------------------------------------------------
 
 
-def _steady_slips(xp: Any, vx: Array, vy: Array, r: Array, vw: Array, steer: Array,
+def _steady_slips(xp: ModuleType, vx: Array, vy: Array, r: Array, vw: Array, steer: Array,
                   vehicle: PlantParams) -> tuple[Array, Array, Array, Array]:
     eps2 = vehicle.slip_speed_eps ** 2
     cs, sn = xp.cos(steer), xp.sin(steer)
@@ -786,9 +795,11 @@ def _steady_slips(xp: Any, vx: Array, vy: Array, r: Array, vw: Array, steer: Arr
     return (vw - vcx_f) / d_f, (vw - vx) / d_r, -vcy_f / d_f, -(vy - r * vehicle.l_r) / d_r
 
 
-def initial_state(vehicle: PlantParams, batch_shape: tuple[int, ...] = (), *, px: Any = 0.0, py: Any = 0.0,
-                  yaw: Any = 0.0, v_long: Any = 0.0, v_lat: Any = 0.0, yaw_rate: Any = 0.0,
-                  steer: Any = 0.0, v_w: Any = None, command: Any = None, like_array: Array | None = None) -> Array:
+def initial_state(vehicle: PlantParams, batch_shape: tuple[int, ...] = (), *, px: FloatOrArray = 0.0,
+                  py: FloatOrArray = 0.0, yaw: FloatOrArray = 0.0, v_long: FloatOrArray = 0.0,
+                  v_lat: FloatOrArray = 0.0, yaw_rate: FloatOrArray = 0.0, steer: FloatOrArray = 0.0,
+                  v_w: FloatOrArray | None = None, command: Sequence[float] | Array | None = None,
+                  like_array: Array | None = None) -> Array:
     """A plant state rolling freely: the tire slips at their steady values for the given motion.
 
     The wheel speed ``v_w`` and the ESC set-point default to ``v_long``; the delay line is filled with
@@ -811,8 +822,8 @@ def initial_state(vehicle: PlantParams, batch_shape: tuple[int, ...] = (), *, px
     return xp.concatenate([core, line], -1)
 
 
-def from_state13(state: Array, vehicle: PlantParams, *, steer: Any = 0.0, v_w: Any = None,
-                 command: Any = None) -> Array:
+def from_state13(state: Array, vehicle: PlantParams, *, steer: FloatOrArray = 0.0,
+                 v_w: FloatOrArray | None = None, command: Sequence[float] | Array | None = None) -> Array:
     """A plant state at a 13-D state's planar pose and velocity (see ``initial_state``)."""
     p = to_planar(state)
     return initial_state(vehicle, tuple(state.shape[:-1]), px=p.px, py=p.py, yaw=p.yaw, v_long=p.v_long,
@@ -861,7 +872,7 @@ class OdometryNoise(NamedTuple):
     angular_velocity: float = 0.0  # rad/s
 
 
-def corrupt_odometry(state: Array, noise: OdometryNoise, *, generator: Any) -> Array:
+def corrupt_odometry(state: Array, noise: OdometryNoise, *, generator: Generator | None) -> Array:
     """A noisy copy of 13-D states: Gaussian position, orientation (rotation vector), velocity noise."""
     xp = namespace(state)
     z = _noise_sample(tuple(state.shape[:-1]) + (12,), state, generator)
@@ -935,7 +946,7 @@ class TerrainPlant:
 
     def __init__(self, vehicle: PlantParams | None = None, terrain: Terrain | str = "road", *,
                  dt: float = DT, process_noise: Sequence[float] | None = None,
-                 odometry_noise: OdometryNoise | None = None, generator: Any = None) -> None:
+                 odometry_noise: OdometryNoise | None = None, generator: Seed = None) -> None:
         self.vehicle = vehicle if vehicle is not None else PlantParams()
         self.terrain = _as_terrain(terrain)
         self.dt = float(dt)
