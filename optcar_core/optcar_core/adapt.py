@@ -41,7 +41,6 @@ import time
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -49,9 +48,9 @@ from . import __version__
 from .bags import BagError, is_bag, read_custom_data
 from .data.drivers import SpeedProfileConfig
 from .data.from_bag import ToDatasetConfig, bags_to_dataset
-from .data.store import CorpusWriter, concat_corpora, open_corpus
+from .data.store import Corpus, CorpusWriter, concat_corpora, open_corpus
 from .dynamics import dbm
-from .summary import format_number, markdown_table
+from .summary import Summary, format_number, markdown_table
 
 __all__ = ["AdaptConfig", "STAGES", "AdaptError", "find_bags", "bag_terrain", "holdout_split", "adapt"]
 
@@ -152,9 +151,9 @@ def bag_terrain(bag: Path, root: Path) -> str:
 class _State:
     """``OUT/adapt.json``: the inputs and each completed stage's outputs, rewritten atomically."""
 
-    def __init__(self, out: Path, inputs: dict[str, Any]):
+    def __init__(self, out: Path, inputs: Summary):
         self.path = out / STATE_FILE
-        self.data: dict[str, Any] = {"version": STATE_VERSION, "inputs": inputs, "stages": {}, "warnings": []}
+        self.data: Summary = {"version": STATE_VERSION, "inputs": inputs, "stages": {}, "warnings": []}
         if self.path.is_file():
             old = json.loads(self.path.read_text())
             if old.get("version") != STATE_VERSION or old.get("inputs") != inputs:
@@ -162,10 +161,10 @@ class _State:
                                  f"{out}; use another --out, or remove it to start over")
             self.data = old
 
-    def done(self, stage: str) -> dict[str, Any] | None:
+    def done(self, stage: str) -> Summary | None:
         return self.data["stages"].get(stage)
 
-    def complete(self, stage: str, result: dict[str, Any], warnings: list[str]) -> None:
+    def complete(self, stage: str, result: Summary, warnings: list[str]) -> None:
         self.data["stages"][stage] = result
         self.data["warnings"] += [f"{stage}: {w}" for w in warnings]
         tmp = self.path.with_suffix(".tmp")
@@ -195,7 +194,7 @@ def holdout_split(order: np.ndarray, *, holdout: float, steps: int, span: int) -
     return order[:n - n_held - gap], order[n - n_held:]
 
 
-def _copy_trajectories(corpus, indices: np.ndarray, out: Path, metadata: dict[str, Any]) -> None:
+def _copy_trajectories(corpus: Corpus, indices: np.ndarray, out: Path, metadata: Summary) -> None:
     """The trajectories ``indices`` of ``corpus``, with their valid lengths and labels, as a new corpus."""
     pairs = [corpus.trajectory(int(i)) for i in indices]
     with CorpusWriter(out, metadata=metadata, overwrite=True) as writer:
@@ -204,13 +203,13 @@ def _copy_trajectories(corpus, indices: np.ndarray, out: Path, metadata: dict[st
 
 
 def _stage_datasets(bags_root: Path, out: Path, cfg: AdaptConfig, history: int, horizon: int, quiet: bool
-                    ) -> tuple[dict[str, Any], list[str]]:
+                    ) -> tuple[Summary, list[str]]:
     warnings: list[str] = []
     groups: dict[str, list[Path]] = defaultdict(list)
     for bag in find_bags(bags_root):
         groups[bag_terrain(bag, bags_root)].append(bag)
     to_dataset = ToDatasetConfig(history=history, horizon=horizon, steps=max(500, history + horizon + 1))
-    terrains: dict[str, Any] = {}
+    terrains: Summary = {}
     for terrain, bags in sorted(groups.items()):
         _say(f"datasets: {terrain}: {len(bags)} bag(s)", quiet)
         whole = out / "real" / f"{terrain}.all"
@@ -247,14 +246,14 @@ def _stage_datasets(bags_root: Path, out: Path, cfg: AdaptConfig, history: int, 
     return {"terrains": terrains}, warnings
 
 
-def _stage_sysid(datasets: dict[str, Any], out: Path, cfg: AdaptConfig,
-                 quiet: bool) -> tuple[dict[str, Any], list[str]]:
+def _stage_sysid(datasets: Summary, out: Path, cfg: AdaptConfig,
+                 quiet: bool) -> tuple[Summary, list[str]]:
     from . import sysid
 
     warnings: list[str] = []
     prior = dbm.load_params(cfg.vehicle)
     (out / "sysid").mkdir(parents=True, exist_ok=True)
-    results: dict[str, Any] = {}
+    results: Summary = {}
     for terrain, info in datasets["terrains"].items():
         _say(f"sysid: {terrain}", quiet)
         try:
@@ -286,8 +285,8 @@ def _stage_sysid(datasets: dict[str, Any], out: Path, cfg: AdaptConfig,
     return {"terrains": results}, warnings
 
 
-def _stage_synth(sysid_out: dict[str, Any], out: Path, cfg: AdaptConfig, history: int, horizon: int, quiet: bool
-                 ) -> tuple[dict[str, Any], list[str]]:
+def _stage_synth(sysid_out: Summary, out: Path, cfg: AdaptConfig, history: int, horizon: int, quiet: bool
+                 ) -> tuple[Summary, list[str]]:
     from . import synth
 
     if not sysid_out["terrains"]:
@@ -304,9 +303,9 @@ class _Unfinished(Exception):
     """The fine-tuning stopped at its time budget; run the chain again to continue it."""
 
 
-def _stage_finetune(datasets: dict[str, Any], synth_out: dict[str, Any] | None, init: Path, out: Path,
+def _stage_finetune(datasets: Summary, synth_out: Summary | None, init: Path, out: Path,
                     cfg: AdaptConfig, device: str, quiet: bool,
-                    stop_after_seconds: float | None = None) -> tuple[dict[str, Any], list[str]]:
+                    stop_after_seconds: float | None = None) -> tuple[Summary, list[str]]:
     from .finetune import RECIPES, finetune
 
     recipe = RECIPES[cfg.recipe]
@@ -337,9 +336,9 @@ def _stage_finetune(datasets: dict[str, Any], synth_out: dict[str, Any] | None, 
     return {"model": str(model), "recipe": recipe_name, "data": data, "summary": summary}, warnings
 
 
-def _stage_report(datasets: dict[str, Any], sysid_out: dict[str, Any], synth_out: dict[str, Any] | None,
-                  ft: dict[str, Any], init: Path, out: Path, cfg: AdaptConfig, device: str, quiet: bool,
-                  warnings_so_far: list[str]) -> tuple[dict[str, Any], list[str]]:
+def _stage_report(datasets: Summary, sysid_out: Summary, synth_out: Summary | None,
+                  ft: Summary, init: Path, out: Path, cfg: AdaptConfig, device: str, quiet: bool,
+                  warnings_so_far: list[str]) -> tuple[Summary, list[str]]:
     from .eval.open_loop import evaluate_models, plot_open_loop
     from .models.checkpoint import load_checkpoint
 
@@ -366,9 +365,9 @@ def _stage_report(datasets: dict[str, Any], sysid_out: dict[str, Any], synth_out
 # --- report ---------------------------------------------------------------------------------------------------
 
 
-def _headline(evaluation: dict[str, Any]) -> dict[str, Any]:
+def _headline(evaluation: Summary) -> Summary:
     """Per model: the overall errors and the per-terrain ones."""
-    out: dict[str, Any] = {}
+    out: Summary = {}
     for entry in evaluation["checkpoints"]:
         out[entry["name"]] = {"overall": entry["overall"],
                               "terrain": {k: v for k, v in entry.get("labels", {}).get("terrain", {}).items()}}
@@ -436,7 +435,7 @@ def _markdown(datasets, sysid_out, synth_out, ft, init, evaluation, cfg: AdaptCo
 
 def adapt(*, bags: str | os.PathLike, init: str | os.PathLike, out: str | os.PathLike,
           config: AdaptConfig = AdaptConfig(), device: str = "auto", quiet: bool = False,
-          stop_after_seconds: float | None = None) -> dict[str, Any]:
+          stop_after_seconds: float | None = None) -> Summary:
     """Run (or continue) the chain; returns the summary with each stage's result and all warnings.
 
     ``stop_after_seconds`` bounds the fine-tuning (whole epochs, as in ``train.train``). When it ends

@@ -10,7 +10,11 @@ import math
 import sys
 from typing import Any, Iterable, Mapping, Sequence, TextIO
 
-__all__ = ["emit", "format_table", "format_number", "markdown_table", "progress"]
+__all__ = ["Summary", "emit", "format_table", "format_number", "markdown_table", "progress"]
+
+# A JSON object: what a command returns, ``emit`` prints and ``json.dump`` writes (and what such a
+# file reads back as). Its values are of every JSON kind and nested, so they stay the dynamic type.
+Summary = dict[str, Any]
 
 
 def _plain(value: Any) -> Any:
