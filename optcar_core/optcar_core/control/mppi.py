@@ -87,18 +87,18 @@ import contextlib
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Callable, NamedTuple
+from typing import TYPE_CHECKING, NamedTuple, cast
 
 import numpy as np
 import torch
 
-from ..backend import TensorOptions
+from ..backend import Array, TensorOptions
 from ..config import bounded, check_bounds
 from ..defaults import DT, HORIZON, SIZE_LIMITS
 
 if TYPE_CHECKING:  # the protocols live beside this module; MPPI only calls their methods
     from .cost import Cost
-    from .rollout_models import Dynamics
+    from .rollout_models import Dynamics, History
 
 __all__ = [
     "MPPIConfig",
@@ -335,10 +335,10 @@ class MPPI:
         self._plan = torch.zeros((c.horizon, ACTION_DIM), **kw)
         self._previous = torch.zeros(ACTION_DIM, **kw)
         self._generator = torch.Generator(device=self.device)
-        self._perturb: Callable[..., Any] = _perturb
-        self._update: Callable[..., Any] = _update
-        self._project: Callable[..., Any] = _project
-        self._conclude: Callable[..., Any] = _conclude
+        self._perturb = _perturb
+        self._update = _update
+        self._project = _project
+        self._conclude = _conclude
         if c.compile:
             self._perturb = torch.compile(_perturb, dynamic=False)
             self._update = torch.compile(_update, dynamic=False)
@@ -346,7 +346,7 @@ class MPPI:
             self._conclude = torch.compile(_conclude, dynamic=False)
         if c.cuda_graph and self.device.type != "cuda":
             raise ValueError(f"MPPI: config.cuda_graph needs a CUDA device, got {self.device}")
-        self._graphs: dict[Any, _CapturedStep] = {}
+        self._graphs: dict[_HistoryKey, _CapturedStep] = {}
         self._fork = torch.cuda.Stream(self.device) if c.cuda_graph else None
         self.reset()
         if c.compile:
@@ -394,7 +394,7 @@ class MPPI:
         """A copy of ``a_{-1}``, the action that the rate limit starts from."""
         return self._previous.clone()
 
-    def reset(self, nominal: Any = None, *, previous_action: Any = None) -> None:
+    def reset(self, nominal: Array | None = None, *, previous_action: Array | None = None) -> None:
         """Back to the plan ``nominal (N, A)`` (zeros by default, clipped to the box) and the seed's
         random stream. ``a_{-1}`` becomes ``previous_action``, by default the plan's first action."""
         c = self.config
@@ -414,8 +414,8 @@ class MPPI:
         """Warm start: the plan moves one step earlier and its last action is repeated."""
         self._plan.copy_(_shifted(self._plan))
 
-    def step(self, state: Any, history: Any = None, reference_context: Any = None, *,
-             previous_action: Any = None, return_samples: bool = False) -> MPPIResult:
+    def step(self, state: Array, history: History | None = None, reference_context: object = None, *,
+             previous_action: Array | None = None, return_samples: bool = False) -> MPPIResult:
         """Plan from ``state (13,)`` and return the action to apply now.
 
         ``history`` goes to ``dynamics.prepare(history, state)`` untouched. ``reference_context`` defaults to
@@ -437,7 +437,7 @@ class MPPI:
             return captured.result if return_samples else captured.result._replace(samples=None)
         return self._step(state, history, reference_context, return_samples)
 
-    def capture(self, state: Any, history: Any = None) -> None:
+    def capture(self, state: Array, history: History | None = None) -> None:
         """Capture the CUDA graph for histories shaped like ``history`` now (``config.cuda_graph``),
         from a representative ``state``; the controller's state is left as it was."""
         if not self.config.cuda_graph:
@@ -449,7 +449,7 @@ class MPPI:
         self._capture(state, history)
         self._cost_restore(cost_state)
 
-    def _capture(self, state: torch.Tensor, history: Any) -> _CapturedStep:
+    def _capture(self, state: torch.Tensor, history: History | None) -> _CapturedStep:
         inputs = _CapturedStep.inputs(state, history, self.device, self.dtype)
         saved = (self._plan.clone(), self._previous.clone(), self._generator.get_state(), self._cost_snapshot())
         current = torch.cuda.current_stream(self.device)
@@ -478,15 +478,16 @@ class MPPI:
         self._graphs[_history_key(history)] = captured
         return captured
 
-    def _cost_snapshot(self) -> Any:
+    def _cost_snapshot(self) -> object:
         snapshot = getattr(self.cost, "snapshot", None)
         return None if snapshot is None else snapshot()
 
-    def _cost_restore(self, saved: Any) -> None:
+    def _cost_restore(self, saved: object) -> None:
         if saved is not None:
             self.cost.restore(saved)  # type: ignore[attr-defined]  # optional in Cost: there with snapshot
 
-    def _step(self, state: torch.Tensor, history: Any, reference_context: Any, return_samples: bool) -> MPPIResult:
+    def _step(self, state: torch.Tensor, history: History | None, reference_context: object,
+              return_samples: bool) -> MPPIResult:
         c = self.config
         # While a CUDA graph is captured, dynamics.prepare (the FKD encoder: dozens of kernels) goes on a
         # forked stream: the graph then runs it beside the cost's preparation and the sampling, which
@@ -530,7 +531,7 @@ class MPPI:
                           cost_min=cost_min, cost_mean=cost_mean, weights=weights, effective_samples=effective,
                           samples=samples)
 
-    def _set_previous(self, action: Any, where: str) -> None:
+    def _set_previous(self, action: Array, where: str) -> None:
         action = torch.as_tensor(action, dtype=self.dtype, device=self.device)
         if action.shape != (ACTION_DIM,):
             raise ValueError(f"MPPI.{where}: previous_action must have shape ({ACTION_DIM},), "
@@ -538,7 +539,11 @@ class MPPI:
         self._previous.copy_(torch.clamp(action, min=self._min, max=self._max))
 
 
-def _history_key(history: Any) -> Any:
+# Captured graphs are kept per history shape (None: no history).
+_HistoryKey = tuple[int, ...] | None
+
+
+def _history_key(history: History | None) -> _HistoryKey:
     return None if history is None else tuple(history[0].shape)
 
 
@@ -547,18 +552,21 @@ class _CapturedStep(NamedTuple):
 
     graph: torch.cuda.CUDAGraph
     state: torch.Tensor
-    history: Any  # a History of static tensors, or None
+    history: History | None  # a History of static tensors, or None
     result: MPPIResult
 
     @staticmethod
-    def inputs(state: torch.Tensor, history: Any, device: torch.device, dtype: torch.dtype) -> tuple[torch.Tensor, Any]:
+    def inputs(state: torch.Tensor, history: History | None, device: torch.device,
+               dtype: torch.dtype) -> tuple[torch.Tensor, History | None]:
         if history is None:
             return state.clone(), None
         fields = [torch.as_tensor(h, device=device, dtype=dtype).clone() for h in history]
-        return state.clone(), type(history)(*fields) if hasattr(history, "_fields") else tuple(fields)
+        # a plain tuple of the two tensors stands in for a History
+        return state.clone(), type(history)(*fields) if hasattr(history, "_fields") else cast("History", tuple(fields))
 
-    def load(self, state: torch.Tensor, history: Any) -> None:
+    def load(self, state: torch.Tensor, history: History | None) -> None:
         self.state.copy_(state)
         if history is not None:
-            for static, value in zip(self.history, history):
+            # captured for this history's shape, so with static tensors of its own
+            for static, value in zip(cast("History", self.history), history):
                 static.copy_(torch.as_tensor(value), non_blocking=True)
