@@ -37,11 +37,11 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from .config import ConfigError, load_record, record_to_mapping
 from .eval.context import ContextConfig
 from .eval.table1 import Table1Config
+from .summary import Summary
 
 __all__ = ["SCALES_DIR", "CorpusScale", "PretrainScale", "CollectScale", "FinetuneScale", "Scale", "load_scale",
            "TRAIN_STAGES", "FT_TERRAINS", "EVAL_TERRAINS", "train_stages", "collect_plan", "SHIPPED", "ship",
@@ -56,7 +56,7 @@ FT_TERRAINS = ("road", "gravel", "grass", "mulch")          # the "real" fine-tu
 EVAL_TERRAINS = ("road", "wet_grass_slope", "vegetation_dirt", "cart_pulling")  # the test world only
 
 
-def _positive(owner: str, record: Any, *names: str) -> None:
+def _positive(owner: str, record: object, *names: str) -> None:
     for name in names:
         value = getattr(record, name)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
@@ -147,7 +147,7 @@ class _Run:
         self.scale, self.work, self.corpus, self.device, self.quiet = scale, work, corpus, device, quiet
         self.started = time.monotonic()
         self.deadline = deadline
-        self.results: dict[str, Any] = {}
+        self.results: Summary = {}
 
     def left(self) -> float | None:
         return None if self.deadline is None else self.deadline - (time.monotonic() - self.started)
@@ -157,7 +157,7 @@ class _Run:
             print(f"experiments: {text}", flush=True)
 
 
-def _corpus(r: _Run) -> dict[str, Any]:
+def _corpus(r: _Run) -> Summary:
     from .data.generate import generate_corpus
 
     if (r.corpus / "manifest.json").is_file():
@@ -189,7 +189,7 @@ def _resumable(ckpt: Path) -> bool:
     return Path(f"{ckpt}.log.jsonl").is_file() and Path(f"{ckpt}.train-state.pt").is_file()
 
 
-def _pretrain(r: _Run, arch: str) -> dict[str, Any]:
+def _pretrain(r: _Run, arch: str) -> Summary:
     from .train import TrainConfig, train
 
     p = r.scale.pretrain
@@ -209,7 +209,7 @@ def _pretrain(r: _Run, arch: str) -> dict[str, Any]:
             "windows_per_s": s["windows_per_s"], "last": s["last"]}
 
 
-def _collect_one(out: Path, terrain: str, minutes: float, seed: int) -> dict[str, Any]:
+def _collect_one(out: Path, terrain: str, minutes: float, seed: int) -> Summary:
     from .collect import collect
 
     if out.exists():  # a bag cut short by an earlier call: make it again from its seed
@@ -231,7 +231,7 @@ def collect_plan(scale: CollectScale, work: Path) -> dict[str, tuple[Path, str, 
     return plan
 
 
-def _collect(r: _Run) -> dict[str, Any]:
+def _collect(r: _Run) -> Summary:
     """The bags not yet complete, driven in parallel processes (each bag is one seeded simulation)."""
     from concurrent.futures import ProcessPoolExecutor
 
@@ -245,7 +245,7 @@ def _collect(r: _Run) -> dict[str, Any]:
     return {"status": "made", "made": made}
 
 
-def _recipe(r: _Run, recipe: str) -> dict[str, Any]:
+def _recipe(r: _Run, recipe: str) -> Summary:
     from .adapt import AdaptConfig, adapt
 
     init = r.work / "pretrain" / f"{RECIPE_INIT[recipe]}.pt"
@@ -266,7 +266,7 @@ def _recipe(r: _Run, recipe: str) -> dict[str, Any]:
 
 def train_stages(scale: Scale, *, work: str | Path, corpus: str | Path | None = None,
                  stages: tuple[str, ...] = TRAIN_STAGES, deadline: float | None = None, device: str = "auto",
-                 quiet: bool = False, min_stage_seconds: float = 60.0) -> dict[str, Any]:
+                 quiet: bool = False, min_stage_seconds: float = 60.0) -> Summary:
     """Run (or continue) the training stages of ``scale`` under ``work``; returns what each stage did.
 
     ``deadline``: seconds for the whole call; a stage is not started with less than
@@ -326,14 +326,14 @@ SHIPPED: dict[str, tuple[str, str, str]] = {
 }
 
 
-def _last_validation(ckpt: Path) -> dict[str, Any]:
+def _last_validation(ckpt: Path) -> Summary:
     log = Path(f"{ckpt}.log.jsonl")
     lines = log.read_text().splitlines() if log.is_file() else []
     last = json.loads(lines[-1]) if lines else {}
     return {k: v for k, v in last.items() if k.startswith(("ade_", "fde_", "mae_", "val_"))}  # mae_: IKD's
 
 
-def ship(work: str | Path, scale: Scale, *, into: str | Path | None = None) -> dict[str, Any]:
+def ship(work: str | Path, scale: Scale, *, into: str | Path | None = None) -> Summary:
     """Copy every finished model of ``work`` into the package's checkpoints, each with its model card."""
     import shutil
 
@@ -394,7 +394,7 @@ def ship(work: str | Path, scale: Scale, *, into: str | Path | None = None) -> d
 
 def table1(scale: Scale, *, work: str | Path | None, out: str | Path, models: str = "work", device: str = "auto",
            deadline: float | None = None, quiet: bool = False,
-           methods: tuple[str, ...] | None = None) -> dict[str, Any]:
+           methods: tuple[str, ...] | None = None) -> Summary:
     """Table 1 of ``scale`` into ``out``: the six methods (or those named in ``methods``) from ``work``
     (``models="work"``) or the shipped checkpoints (``models="shipped"``); resumable, then ``table1.md``
     and the plots."""
@@ -439,7 +439,7 @@ def table1(scale: Scale, *, work: str | Path | None, out: str | Path, models: st
 
 
 def context(scale: Scale, *, model: str | Path, out: str | Path, device: str = "auto",
-            quiet: bool = False) -> dict[str, Any]:
+            quiet: bool = False) -> Summary:
     """Appendix E: c_t of ``model`` in closed-loop runs of ``scale.context``, PCA and LDA, plots."""
     import numpy as np
 

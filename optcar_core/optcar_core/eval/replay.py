@@ -40,7 +40,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import TYPE_CHECKING, Callable, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -55,8 +55,12 @@ from ..geometry import yaw_from_quat
 from ..models.checkpoint import load_checkpoint
 from ..models.fkd import FKD, KinodynamicModel, parameter_count, to_world
 from ..state import PX, PY, QUAT, VX, VY
-from ..summary import emit, markdown_table, progress
+from ..summary import Summary, emit, markdown_table, progress
 from .open_loop import DEFAULT_HORIZONS, DEFAULT_SPEED_BINS, speed_bin_name
+
+if TYPE_CHECKING:
+    from ..data.from_bag import Segment
+    from ..stack.controller import ControllerRuntime
 
 __all__ = [
     "ReplayError",
@@ -183,7 +187,7 @@ def fkd_predictor(model: KinodynamicModel, *, name: str, source: str = "",
     return Predictor(name, model.config.arch, source, parameter_count(model), predict)
 
 
-def sample_instants(segments: Sequence[Any], *, history: int, horizon: int, stride: int,
+def sample_instants(segments: Sequence[Segment], *, history: int, horizon: int, stride: int,
                     offset: int = 0) -> list[Instant]:
     """Every ``stride``-th instant ``t = M + offset, ...`` with ``t + N <= n - 1`` of each segment."""
     out = []
@@ -194,7 +198,7 @@ def sample_instants(segments: Sequence[Any], *, history: int, horizon: int, stri
     return out
 
 
-def _gather(segments: Sequence[Any], instants: Sequence[Instant], m: int, n: int):
+def _gather(segments: Sequence[Segment], instants: Sequence[Instant], m: int, n: int):
     hs = np.stack([segments[i].states[t - m:t] for i, t, _ in instants]).astype(np.float64)
     ha = np.stack([segments[i].actions[t - m:t] for i, t, _ in instants]).astype(np.float64)
     cur = np.stack([segments[i].states[t] for i, t, _ in instants]).astype(np.float64)
@@ -210,14 +214,14 @@ def _errors(pred: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return e_pos, e_yaw
 
 
-def _group(per: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, Any]:
+def _group(per: dict[str, np.ndarray], mask: np.ndarray) -> Summary:
     count = int(mask.sum())
     return {"count": count, **{k: (float(v[mask].mean()) if count else math.nan) for k, v in per.items()}}
 
 
-def evaluate_predictions(segments: Sequence[Any], predictors: Sequence[Predictor],
+def evaluate_predictions(segments: Sequence[Segment], predictors: Sequence[Predictor],
                          config: ReplayConfig = ReplayConfig(), *,
-                         show_progress: bool = False) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+                         show_progress: bool = False) -> tuple[Summary, dict[str, np.ndarray]]:
     """Open-loop errors of each predictor on the same instants (module docstring).
 
     Returns ``(summary, predictions)``: the summary has the instant selection and ``checkpoints`` (one
@@ -290,8 +294,8 @@ def evaluate_predictions(segments: Sequence[Any], predictors: Sequence[Predictor
     return summary, predictions
 
 
-def evaluate_commands(segments: Sequence[Any], runtime: Any, config: ReplayConfig = ReplayConfig(),
-                      *, history: int | None = None, show_progress: bool = False) -> dict[str, Any]:
+def evaluate_commands(segments: Sequence[Segment], runtime: ControllerRuntime, config: ReplayConfig = ReplayConfig(),
+                      *, history: int | None = None, show_progress: bool = False) -> Summary:
     """The controller's would-be commands against the recorded ones (module docstring).
 
     ``runtime`` is a ``ControllerRuntime`` (or anything with its ``reset()`` and ``step(...)``).
@@ -346,10 +350,10 @@ def _controller(config: ReplayConfig, *, model: str, sysid: str, controller_conf
     return runtime
 
 
-def replay_segments(segments: Sequence[Any], *, checkpoints: Sequence[str | Path] = (), dbm: str = "target",
+def replay_segments(segments: Sequence[Segment], *, checkpoints: Sequence[str | Path] = (), dbm: str = "target",
                     config: ReplayConfig = ReplayConfig(), controller_config: str | Path | None = None,
                     reference: np.ndarray | None = None, out_dir: str | Path | None = None,
-                    header: dict[str, Any] | None = None, show_progress: bool = False) -> dict[str, Any]:
+                    header: Summary | None = None, show_progress: bool = False) -> Summary:
     """Open-loop errors of ``checkpoints`` and the DBM, and the would-be commands, along ``segments``.
 
     ``segments`` have ``stamps (n,)``, ``states (n, 13)`` and ``actions (n, 2)`` on the ``dt`` grid
@@ -374,7 +378,7 @@ def replay_segments(segments: Sequence[Any], *, checkpoints: Sequence[str | Path
     predictors.append(dbm_predictor(dbm, dt=config.dt, name=f"dbm ({dbm})"))
     started = time.perf_counter()
     result, predictions = evaluate_predictions(segments, predictors, config, show_progress=show_progress)
-    summary: dict[str, Any] = {"command": "replay", **(header or {}), "dbm": dbm, **result}
+    summary: Summary = {"command": "replay", **(header or {}), "dbm": dbm, **result}
     if config.commands:
         runtime = _controller(config, model=str(paths[0]) if paths else "dbm", sysid=dbm,
                               controller_config=controller_config, reference=reference)
@@ -415,7 +419,7 @@ def _read_reference(bag_path: Path, topic: str = "/optcar/reference") -> np.ndar
 def replay_bag(bag: str | Path, *, checkpoints: Sequence[str | Path] = (), dbm: str | None = None,
                terrain: str | None = None, config: ReplayConfig = ReplayConfig(),
                controller_config: str | Path | None = None, out_dir: str | Path | None = None,
-               show_progress: bool = False) -> dict[str, Any]:
+               show_progress: bool = False) -> Summary:
     """``replay_segments`` on the segments of ``bag`` (``bag_to_segments`` with this ``M`` and ``N``).
 
     ``dbm`` defaults to ``plant:<terrain>`` with a ``terrain``, else ``"target"``. Raises ``ReplayError``
@@ -457,7 +461,7 @@ def _plt():
     return plt
 
 
-def plot_errors(summary: dict[str, Any], path: str | Path) -> Path:
+def plot_errors(summary: Summary, path: str | Path) -> Path:
     """Mean position and yaw error against the step of the horizon, one line per model."""
     plt = _plt()
     path = Path(path)
@@ -479,7 +483,7 @@ def plot_errors(summary: dict[str, Any], path: str | Path) -> Path:
     return path
 
 
-def plot_birdseye(segments: Sequence[Any], summary: dict[str, Any], predictions: dict[str, np.ndarray],
+def plot_birdseye(segments: Sequence[Segment], summary: Summary, predictions: dict[str, np.ndarray],
                   path: str | Path, *, count: int = 4) -> Path:
     """The recorded drive with each model's predicted rollout at ``count`` evenly spaced instants."""
     plt = _plt()
@@ -510,11 +514,11 @@ def plot_birdseye(segments: Sequence[Any], summary: dict[str, Any], predictions:
     return path
 
 
-def _families(result: dict[str, Any]) -> list[str]:
+def _families(result: Summary) -> list[str]:
     return list(dict.fromkeys(k.rsplit("_", 1)[0] for k in result["overall"] if k != "count"))
 
 
-def format_markdown(summary: dict[str, Any]) -> str:
+def format_markdown(summary: Summary) -> str:
     """``report.md``: the selection, the error tables by horizon, speed bin and time block, the commands, the plots."""
     results = summary["checkpoints"]
     horizons = summary["horizons"]
