@@ -15,8 +15,8 @@ from typing import Any, TypedDict, TypeGuard
 import numpy as np
 import torch
 
-__all__ = ["Array", "FloatOrArray", "Generator", "TensorOptions", "namespace", "like", "is_torch", "as_floating",
-           "clip"]
+__all__ = ["Array", "FloatOrArray", "Generator", "DType", "TensorOptions", "namespace", "like", "is_torch",
+           "as_floating", "clip"]
 
 # A numpy array or a torch tensor, spelled as the dynamic type on purpose: the functions written
 # once for both return the kind they were given, which the union ``np.ndarray | torch.Tensor``
@@ -27,6 +27,8 @@ Array = Any
 FloatOrArray = float | Array
 # The random source of process and odometry noise and of the drivers: numpy's or torch's.
 Generator = np.random.Generator | torch.Generator
+# A dtype of either kind: numpy's (a dtype or a scalar type such as ``np.float64``) or torch's.
+DType = np.dtype | type[np.generic] | torch.dtype
 
 
 class TensorOptions(TypedDict):

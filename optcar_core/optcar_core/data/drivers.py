@@ -36,12 +36,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, NamedTuple, Sequence
+from typing import NamedTuple, Sequence, cast
 
 import numpy as np
 import torch
 
-from ..backend import Array, clip, like, namespace
+from ..backend import Array, DType, Generator, clip, like, namespace
 from ..control.pure_pursuit import PurePursuitCommand, PurePursuitConfig
 from ..reference import ReferencePath
 
@@ -122,33 +122,34 @@ class Commands(NamedTuple):
 
 
 # --- random draws in the generator's backend ----------------------------------------------------------
+# ``dtype`` is of the generator's kind (``_float_dtype``), hence the casts in each branch.
 
 
-def _float_dtype(generator: Any, dtype: Any) -> Any:
+def _float_dtype(generator: Generator, dtype: DType | None) -> DType:
     if dtype is not None:
         return dtype
     return torch.float32 if isinstance(generator, torch.Generator) else np.float64
 
 
-def _check_generator(generator: Any) -> None:
+def _check_generator(generator: object) -> None:
     if not isinstance(generator, (np.random.Generator, torch.Generator)):
         raise ValueError(f"generator must be a numpy Generator or a torch Generator, got {generator!r}")
 
 
-def _uniform(generator: Any, shape: tuple[int, ...], lo: float, hi: float, dtype: Any) -> Array:
+def _uniform(generator: Generator, shape: tuple[int, ...], lo: float, hi: float, dtype: DType) -> Array:
     if isinstance(generator, torch.Generator):
-        u = torch.rand(shape, generator=generator, device=generator.device, dtype=dtype)
+        u = torch.rand(shape, generator=generator, device=generator.device, dtype=cast(torch.dtype, dtype))
         return lo + (hi - lo) * u
-    return generator.uniform(lo, hi, shape).astype(dtype, copy=False)
+    return generator.uniform(lo, hi, shape).astype(cast("np.dtype | type[np.generic]", dtype), copy=False)
 
 
-def _normal(generator: Any, shape: tuple[int, ...], dtype: Any) -> Array:
+def _normal(generator: Generator, shape: tuple[int, ...], dtype: DType) -> Array:
     if isinstance(generator, torch.Generator):
-        return torch.randn(shape, generator=generator, device=generator.device, dtype=dtype)
-    return generator.standard_normal(shape).astype(dtype, copy=False)
+        return torch.randn(shape, generator=generator, device=generator.device, dtype=cast(torch.dtype, dtype))
+    return generator.standard_normal(shape).astype(cast("np.dtype | type[np.generic]", dtype), copy=False)
 
 
-def _integers(generator: Any, shape: tuple[int, ...], lo: int, hi: int) -> Array:
+def _integers(generator: Generator, shape: tuple[int, ...], lo: int, hi: int) -> Array:
     """Integers in ``[lo, hi]`` (inclusive), int64."""
     if isinstance(generator, torch.Generator):
         return torch.randint(lo, hi + 1, shape, generator=generator, device=generator.device)
@@ -215,9 +216,9 @@ def bezier_profile(knot_steps: Array, knot_speeds: Array, steps: int, *, v_min: 
     return w * w * w * p0 + 3.0 * w * w * u * p1 + 3.0 * w * u * u * p2 + u * u * u * p3
 
 
-def random_speed_profile(n: int, steps: int, *, dt: float, generator: Any,
+def random_speed_profile(n: int, steps: int, *, dt: float, generator: Generator,
                          config: SpeedProfileConfig = SpeedProfileConfig(), initial: Array | None = None,
-                         dtype: Any = None) -> SpeedProfile:
+                         dtype: DType | None = None) -> SpeedProfile:
     """Random Bézier speed profiles (no noise). ``initial (n,)``, if given, is the first knot's speed
     (clipped to the limits), so that a moving vehicle keeps its speed at first. With
     ``reverse_prob = 0`` the whole profile stays in ``[max(v_min, 0), v_max]``."""
@@ -249,7 +250,7 @@ def random_speed_profile(n: int, steps: int, *, dt: float, generator: Any,
     return SpeedProfile(speed, knot_steps, speeds)
 
 
-def velocity_noise(speed: Array, *, generator: Any, std: float, v_min: float, v_max: float) -> Array:
+def velocity_noise(speed: Array, *, generator: Generator, std: float, v_min: float, v_max: float) -> Array:
     """``speed`` plus white Gaussian noise of standard deviation ``std``, clipped to ``[v_min, v_max]``."""
     _check_generator(generator)
     xp = namespace(speed)
@@ -266,8 +267,8 @@ def _fold(x: Array, a: float) -> Array:
     return a - xp.abs((x + a) % (4.0 * a) - 2.0 * a)
 
 
-def random_walk_steering(n: int, steps: int, *, generator: Any, config: SteeringWalkConfig = SteeringWalkConfig(),
-                         initial: Array | None = None, dtype: Any = None) -> Array:
+def random_walk_steering(n: int, steps: int, *, generator: Generator, config: SteeringWalkConfig = SteeringWalkConfig(),
+                         initial: Array | None = None, dtype: DType | None = None) -> Array:
     """Reflected random-walk steering ``(n, steps)`` within ``±config.steer_max``, from ``initial`` (default 0)."""
     _check_generator(generator)
     dtype = _float_dtype(generator, dtype)
@@ -287,10 +288,10 @@ def random_walk_steering(n: int, steps: int, *, generator: Any, config: Steering
     return xp.clip(walk, -a, a)
 
 
-def random_commands(n: int, steps: int, *, dt: float, generator: Any,
+def random_commands(n: int, steps: int, *, dt: float, generator: Generator,
                     speed: SpeedProfileConfig = SpeedProfileConfig(),
                     steering: SteeringWalkConfig = SteeringWalkConfig(),
-                    initial_speed: Array | None = None, dtype: Any = None) -> Commands:
+                    initial_speed: Array | None = None, dtype: DType | None = None) -> Commands:
     """Open-loop commands ``(n, steps, 2)``: Bézier speed plus velocity noise, random-walk steering."""
     profile = random_speed_profile(n, steps, dt=dt, generator=generator, config=speed, initial=initial_speed,
                                    dtype=dtype)
