@@ -33,6 +33,7 @@ class _Dataclass(Protocol):
 
 
 T = TypeVar("T", bound=_Dataclass)
+V = TypeVar("V")  # a field's value
 
 
 class ConfigError(ValueError):
@@ -68,7 +69,7 @@ class Bounds(NamedTuple):
         return value == self.off or (math.isfinite(value) and self.low <= value <= self.high)
 
 
-def bounded(default: Any, low: float, high: float, *, off: float | None = None) -> Any:
+def bounded(default: V, low: float, high: float, *, off: float | None = None) -> V:
     """A dataclass field of ``default`` whose value must lie in ``[low, high]`` or be ``off`` (the value that
     turns its check off, ``Bounds``): ``check_bounds`` checks it, and ``field_bounds`` gives the range to the
     ROS parameter declarations and the command line."""
@@ -110,7 +111,7 @@ def _integer_fields(cls: type) -> frozenset[str]:
     return names
 
 
-def check_bounds(record: Any) -> None:
+def check_bounds(record: _Dataclass) -> None:
     """Raise ``ValueError`` naming ``Class.field``, its range and the value, for the first bounded field of
     ``record`` that is not a number within its bounds or its ``off`` value (``None`` passes: an optional
     field left unset). A field annotated ``int`` must hold an integer."""
@@ -221,7 +222,7 @@ def load_record(cls: type[T], path: str | Path) -> T:
     return record_from_mapping(cls, read_yaml(path, cls.__name__), source=str(path))
 
 
-def record_to_mapping(record: Any) -> dict[str, Any]:
+def record_to_mapping(record: _Dataclass) -> dict[str, Any]:
     """Plain dict of a dataclass, with tuples as lists and numpy scalars as Python numbers."""
 
     def plain(value: Any) -> Any:
@@ -236,7 +237,7 @@ def record_to_mapping(record: Any) -> dict[str, Any]:
     return plain(record)
 
 
-def save_record(record: Any, path: str | Path, *, header: str = "") -> None:
+def save_record(record: _Dataclass, path: str | Path, *, header: str = "") -> None:
     """Write a dataclass to ``path`` as YAML, keys in field order."""
     text = yaml.safe_dump(record_to_mapping(record), sort_keys=False)
     if header:
