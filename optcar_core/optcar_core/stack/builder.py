@@ -43,14 +43,15 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path as FilePath
-from typing import Any, Mapping, NamedTuple
+from typing import Mapping, NamedTuple, NoReturn
 
 import torch
 
+from ..backend import Array, TensorOptions
 from ..config import ConfigError, load_record
-from ..control.cost import LIVE_FIELDS, TrackingCost, TrackingCostConfig
+from ..control.cost import LIVE_FIELDS, Cost, TrackingCost, TrackingCostConfig
 from ..control.mppi import MPPI, MPPIConfig, MPPIResult
-from ..control.rollout_models import ATTENTION, DBMDynamics, FKDDynamics, History, IKDCommand
+from ..control.rollout_models import ATTENTION, DBMDynamics, Dynamics, FKDDynamics, History, IKDCommand
 from ..defaults import HISTORY, resolve_device  # resolve_device: re-exported, it lives in defaults
 from ..dynamics import dbm, plant
 from ..dynamics.dbm import DBMParams
@@ -158,29 +159,29 @@ class ControlStep(NamedTuple):
 class _NoReference:
     """The cost before the first reference arrives (the runtime never lets MPPI reach it)."""
 
-    def prepare(self, state: Any) -> Any:
+    def prepare(self, state: torch.Tensor) -> NoReturn:
         raise RuntimeError("no reference yet")
 
-    def __call__(self, trajectory: Any, actions: Any, ref_context: Any) -> Any:
+    def __call__(self, trajectory: torch.Tensor, actions: torch.Tensor, ref_context: object) -> NoReturn:
         raise RuntimeError("no reference yet")
 
-    def reset(self, s_hint: Any = None) -> None:
+    def reset(self, s_hint: object = None) -> None:
         pass
 
 
 class _Tapped:
     """A dynamics object that keeps the last context it prepared (to report the FKD context)."""
 
-    def __init__(self, inner: Any) -> None:
+    def __init__(self, inner: Dynamics) -> None:
         self.inner = inner
-        self.last_context: Any = None
+        self.last_context: object = None
 
-    def prepare(self, history: History | None, state: Any = None) -> Any:
+    def prepare(self, history: History | None, state: torch.Tensor | None = None) -> object:
         self.last_context = None
         self.last_context = self.inner.prepare(history, state)
         return self.last_context
 
-    def rollout(self, state: Any, actions: Any, context: Any) -> torch.Tensor:
+    def rollout(self, state: torch.Tensor, actions: torch.Tensor, context: object) -> torch.Tensor:
         return self.inner.rollout(state, actions, context)
 
 
@@ -196,7 +197,7 @@ class Controller:
     """
 
     def __init__(self, spec: ControllerSpec, *, device: torch.device, dtype: torch.dtype, mppi: MPPI,
-                 dynamics: Any, network: KinodynamicModel | None, ikd: IKDCommand | None, dbm: DBMParams | None,
+                 dynamics: Dynamics, network: KinodynamicModel | None, ikd: IKDCommand | None, dbm: DBMParams | None,
                  model_name: str, model_history: int | None, cost_config: TrackingCostConfig,
                  path: ReferencePath | None) -> None:
         self.spec, self.device, self.dtype = spec, device, dtype
@@ -204,7 +205,7 @@ class Controller:
         self.model_name, self.model_history, self.cost_config = model_name, model_history, cost_config
         self.history = spec.history if model_history is None else min(spec.history, model_history)
         self._path = path
-        kw: dict[str, Any] = dict(dtype=dtype, device=device)
+        kw: TensorOptions = dict(dtype=dtype, device=device)
         self._action_min = torch.tensor(mppi.config.action_min, **kw)
         self._action_max = torch.tensor(mppi.config.action_max, **kw)
         self._reset_nominal = torch.zeros((mppi.config.horizon, ACTION_DIM), **kw)
@@ -262,7 +263,7 @@ class Controller:
         if callable(reset_cost):
             reset_cost()
 
-    def step(self, state: torch.Tensor, history: History | None, *, previous_action: Any = None,
+    def step(self, state: torch.Tensor, history: History | None, *, previous_action: Array | None = None,
              return_samples: bool = False) -> ControlStep:
         """One MPPI step from ``state`` given ``history`` (``control.rollout_models.History``, oldest first, the
         current state apart) and the command to apply. ``previous_action`` is ``a_{-1}``, the action the
@@ -385,7 +386,7 @@ def build_controller(spec: ControllerSpec, path: ReferencePath | None = None, *,
                                    autocast=torch.bfloat16 if spec.bf16 else None, sample_chunk=spec.sample_chunk,
                                    attention=spec.attention)
         model_name = f"{mc.arch}:{FilePath(model).name}"
-    cost: Any = _NoReference() if path is None else _tracking_cost(path, cost_cfg, spec, device, dtype)
+    cost: Cost = _NoReference() if path is None else _tracking_cost(path, cost_cfg, spec, device, dtype)
     mppi = MPPI(mppi_cfg, _Tapped(dynamics), cost, device=device, dtype=dtype)
     return Controller(spec, device=device, dtype=dtype, mppi=mppi, dynamics=dynamics, network=network, ikd=ikd,
                       dbm=params, model_name=model_name, model_history=model_history, cost_config=cost_cfg, path=path)

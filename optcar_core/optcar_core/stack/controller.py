@@ -52,7 +52,9 @@ from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
+from ..backend import TensorOptions
 from ..config import ConfigError, bounded, check_bounds, read_yaml, record_from_mapping
 from ..control.cost import LIVE_FIELDS, TrackingCostConfig
 from ..control.mppi import MPPI, MPPIConfig
@@ -76,11 +78,11 @@ LIVE_PARAMETERS = tuple(f"cost.{name}" for name in LIVE_FIELDS) + ("mppi.lambda_
 _NAMES = {name: f"ControllerConfig.{name}" for name in ("sysid", "device")}
 
 
-def _number(value: Any) -> bool:
+def _number(value: object) -> bool:
     return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
 
 
-def _integer(value: Any, low: int) -> bool:
+def _integer(value: object, low: int) -> bool:
     return not isinstance(value, bool) and isinstance(value, int) and value >= low
 
 
@@ -303,7 +305,7 @@ class ControllerRuntime:
         """The reference path in use (None before the first points of kind "topic")."""
         return self.controller.path
 
-    def set_reference_points(self, points: Any, *, frame_id: str | None = None) -> None:
+    def set_reference_points(self, points: ArrayLike, *, frame_id: str | None = None) -> None:
         """Track the path through ``points (n, 2)`` (odom frame) from now on, whatever the reference kind.
 
         The path is closed when its ends meet within ``reference.closed_tolerance``. The MPPI plan is kept
@@ -347,7 +349,8 @@ class ControllerRuntime:
         self.controller.reset()
         self._fresh = True
 
-    def step(self, *, states: Any, actions: Any, current_state: Any, want_rollouts: bool = False) -> ControlOutput:
+    def step(self, *, states: ArrayLike, actions: ArrayLike, current_state: ArrayLike,
+             want_rollouts: bool = False) -> ControlOutput:
         """The command for ``current_state (13,)`` given the history ``states (n, 13)`` and ``actions (n, 2)``
         (oldest first, ``n`` may be below ``M``; only the last ``M`` rows are used). Never raises."""
         started = time.perf_counter()
@@ -385,7 +388,8 @@ class ControllerRuntime:
             self.reset()
         return self._neutral(Level.WARN, message)
 
-    def _step(self, states: Any, actions: Any, current_state: Any, want_rollouts: bool) -> ControlOutput:
+    def _step(self, states: ArrayLike, actions: ArrayLike, current_state: ArrayLike,
+              want_rollouts: bool) -> ControlOutput:
         states = np.asarray(states)
         actions = np.asarray(actions)
         current = np.asarray(current_state)
@@ -405,7 +409,7 @@ class ControllerRuntime:
             if not np.all(np.isfinite(value)):
                 raise ValueError(f"{name} hold non-finite values")
 
-        kw: dict[str, Any] = dict(dtype=self.dtype, device=self.device)
+        kw: TensorOptions = dict(dtype=self.dtype, device=self.device)
         history = History(torch.as_tensor(states, **kw), torch.as_tensor(actions, **kw))
         state = torch.as_tensor(current, **kw)
         previous = history.actions[-1] if rows else None  # what the car was actually given
