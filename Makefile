@@ -19,6 +19,9 @@ PYTEST_ARGS ?=
 # Worker processes of `make test` (pytest-xdist), whole files each; 1 runs the suite in this process.
 TEST_WORKERS ?= 2
 PYTEST_WORKERS := $(if $(filter 1,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
+# The suite starts hundreds of Python processes (nodes, launchers, CLI runs): they import the project's
+# modules from bytecode written once, even where the environment asks for none (PYTHONDONTWRITEBYTECODE).
+test test-fast: export PYTHONDONTWRITEBYTECODE :=
 
 ROS_SOURCES := $(shell find optcar_ros -type f \( -name '*.py' -o -name '*.yaml' -o -name '*.xml' -o -name '*.cfg' \) -not -path '*/__pycache__/*' -not -path '*.egg-info*') \
                optcar_core/setup.py optcar_core/package.xml
