@@ -31,8 +31,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 __all__ = ["METHODS", "IDENTIFIED_FOR", "PAPER", "Method", "Table1Config", "deployed_sysid", "methods_from_work",
-           "run_table1",
-           "read_results", "write_outputs"]
+           "run_table1", "read_results", "repeats_driven", "write_outputs"]
 
 TERRAINS = ("road", "wet_grass_slope", "vegetation_dirt", "cart_pulling")
 # test terrain -> the fine-tuning terrain whose identified DBM the baselines use (chosen a priori)
@@ -280,15 +279,28 @@ def _bars(rows: Sequence[Mapping[str, Any]], out: FilePath) -> None:
     plt.close(fig)
 
 
+def repeats_driven(rows: Sequence[Mapping[str, Any]], asked: int) -> str:
+    """How many repeats the conditions in ``rows`` have, against the ``asked`` ones: "3 repeats",
+    "1 of 3 repeats", "1-3 of 3 repeats" (a table merged while a run goes on says what it holds)."""
+    counts: dict[tuple[Any, ...], int] = {}
+    for r in rows:
+        key = (r["method"], r["terrain"], float(r["speed"]))
+        counts[key] = counts.get(key, 0) + 1
+    lo, hi = (min(counts.values()), max(counts.values())) if counts else (0, 0)
+    held = f"{lo}" if lo == hi else f"{lo}-{hi}"
+    return f"{asked} repeats" if lo == hi == asked else f"{held} of {asked} repeats"
+
+
 def write_outputs(out: str | FilePath, *, scale: str, config: Table1Config) -> dict[str, Any]:
     """``table1.md``, ``tte_bars.png`` and ``birdseye_<terrain>_<speed>.png`` from ``out/results.csv``
     and the saved trajectories."""
     out = FilePath(out)
     rows = read_results(out / "results.csv")
     runs = _trajectories(out)
-    title = (f"# Table 1 on the terrain plant (scale: {scale}; {config.repeats} repeats of {config.seconds:g} s, "
-             f"K = {config.samples}, MPPI selection {config.selection})\n\nOurs: mean TTE (m) and VTE (m/s) "
-             "over the repeats; the best of ours per terrain and column in bold. Paper: the real car (its Table 1).")
+    title = (f"# Table 1 on the terrain plant (scale: {scale}; {repeats_driven(rows, config.repeats)} of "
+             f"{config.seconds:g} s per condition, K = {config.samples}, MPPI selection {config.selection})\n\n"
+             "Ours: mean TTE (m) and VTE (m/s) over the repeats driven; the best of ours per terrain and column in "
+             "bold. Paper: the real car (its Table 1).")
     (out / "table1.md").write_text(table_markdown(rows, title=title))
     plots = []
     if rows:
