@@ -22,17 +22,18 @@ from typing import Any, ClassVar, Mapping, NamedTuple, Protocol, TypeVar
 
 import yaml
 
-__all__ = ["ConfigError", "Bounds", "bounded", "field_bounds", "check_bounds", "record_from_mapping", "load_record",
-           "read_yaml", "save_record", "record_to_mapping", "preset_names", "load_preset"]
+__all__ = ["ConfigError", "Dataclass", "Bounds", "bounded", "field_bounds", "check_bounds", "record_from_mapping",
+           "load_record", "read_yaml", "save_record", "record_to_mapping", "preset_names", "load_preset"]
 
 
-class _Dataclass(Protocol):
-    """What ``dataclasses.fields`` takes: a dataclass (for the type checker; nothing checks it at run time)."""
+class Dataclass(Protocol):
+    """What ``dataclasses.fields`` takes: a dataclass (for the type checker; nothing checks it at run time).
+    A record class is a ``type[Dataclass]``."""
 
     __dataclass_fields__: ClassVar[dict[str, Any]]
 
 
-T = TypeVar("T", bound=_Dataclass)
+T = TypeVar("T", bound=Dataclass)
 V = TypeVar("V")  # a field's value
 
 
@@ -111,7 +112,7 @@ def _integer_fields(cls: type) -> frozenset[str]:
     return names
 
 
-def check_bounds(record: _Dataclass) -> None:
+def check_bounds(record: Dataclass) -> None:
     """Raise ``ValueError`` naming ``Class.field``, its range and the value, for the first bounded field of
     ``record`` that is not a number within its bounds or its ``off`` value (``None`` passes: an optional
     field left unset). A field annotated ``int`` must hold an integer."""
@@ -148,7 +149,7 @@ def _convert(value: Any, annotation: Any, where: str) -> Any:
     if dataclasses.is_dataclass(annotation):
         if not isinstance(value, Mapping):
             raise ConfigError(f"{where}: expected a mapping, got {type(value).__name__}")
-        return record_from_mapping(typing.cast("type[_Dataclass]", annotation), value, source=where)
+        return record_from_mapping(typing.cast("type[Dataclass]", annotation), value, source=where)
     if origin in (tuple, list):
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where}: expected a list, got {value!r}")
@@ -222,7 +223,7 @@ def load_record(cls: type[T], path: str | Path) -> T:
     return record_from_mapping(cls, read_yaml(path, cls.__name__), source=str(path))
 
 
-def record_to_mapping(record: _Dataclass) -> dict[str, Any]:
+def record_to_mapping(record: Dataclass) -> dict[str, Any]:
     """Plain dict of a dataclass, with tuples as lists and numpy scalars as Python numbers."""
 
     def plain(value: Any) -> Any:
@@ -237,7 +238,7 @@ def record_to_mapping(record: _Dataclass) -> dict[str, Any]:
     return plain(record)
 
 
-def save_record(record: _Dataclass, path: str | Path, *, header: str = "") -> None:
+def save_record(record: Dataclass, path: str | Path, *, header: str = "") -> None:
     """Write a dataclass to ``path`` as YAML, keys in field order."""
     text = yaml.safe_dump(record_to_mapping(record), sort_keys=False)
     if header:

@@ -31,15 +31,22 @@ import difflib
 import math
 import types
 import typing
-from typing import Any, Iterable, Mapping
+from typing import TYPE_CHECKING, Generic, Iterable, Mapping, Sequence, TypeVar, cast
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType, SetParametersResult
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException, ParameterException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from optcar_core.config import Bounds, field_bounds
+from optcar_core.config import Bounds, Dataclass, field_bounds
 from optcar_core.defaults import SIZE_LIMITS
+
+if TYPE_CHECKING:
+    # A ROS parameter's value as rclpy holds it: None (not set), a bool, int, float or str, or an array.
+    from rclpy.parameter import AllowableParameterValue as RosValue
+
+    # A record's fields by name, a nested record's as a mapping of its own (what ``record_from_mapping`` takes).
+    RecordValues = dict[str, "RosValue | RecordValues"]
 
 __all__ = ["ParameterError", "SIZE_LIMITS", "SHARED", "RecordParameters", "declare_record", "read_record",
            "declare_values", "check_unknown", "did_you_mean", "as_double"]
@@ -53,6 +60,11 @@ _NONE_FLOAT = 0.0
 SHARED = ("actuation.", "frame_id", "child_frame_id")
 _EXACT_INT = 2**53  # integers a double holds exactly
 
+R = TypeVar("R", bound=Dataclass)  # the record class of a node's parameters
+# A field's value as a record or ``declare_values`` gives it: of the ``_Field.kind`` (a number sequence for
+# "floats"), or None for an optional field.
+FieldValue = bool | int | float | str | tuple[float, ...] | list[float] | None
+
 
 class ParameterError(ValueError):
     """A parameter that is missing, of the wrong type, out of range or refused by its record."""
@@ -62,10 +74,10 @@ class _Field(typing.NamedTuple):
     name: str       # dotted parameter name
     kind: str       # "bool", "int", "float", "str", "floats"
     optional: bool
-    default: Any
+    default: FieldValue
 
 
-def _kind(hint: Any) -> tuple[str, bool, Any]:
+def _kind(hint: object) -> tuple[str, bool, type[Dataclass] | None]:
     """(kind, optional, nested record type or None) of a field annotation."""
     optional = False
     origin = typing.get_origin(hint)
@@ -75,7 +87,7 @@ def _kind(hint: Any) -> tuple[str, bool, Any]:
         hint = args[0] if len(args) == 1 else hint
         origin = typing.get_origin(hint)
     if dataclasses.is_dataclass(hint):
-        return "record", optional, hint
+        return "record", optional, cast("type[Dataclass]", hint)  # an annotation: the record's class
     if hint is bool:
         return "bool", optional, None
     if hint is int:
@@ -89,14 +101,14 @@ def _kind(hint: Any) -> tuple[str, bool, Any]:
     raise TypeError(f"no ROS parameter type for annotation {hint!r}")
 
 
-def _fields(cls: type, prefix: str, default: Any) -> list[_Field]:
+def _fields(cls: type[Dataclass], prefix: str, default: Dataclass) -> list[_Field]:
     hints = typing.get_type_hints(cls)
     out = []
     for f in dataclasses.fields(cls):
         kind, optional, nested = _kind(hints[f.name])
         name = f"{prefix}{f.name}"
         value = getattr(default, f.name)
-        if kind == "record":
+        if nested is not None:  # kind "record"
             out.extend(_fields(nested, f"{name}.", value))
         else:
             out.append(_Field(name, kind, optional, value))
@@ -108,26 +120,27 @@ _TYPES = {"bool": ParameterType.PARAMETER_BOOL, "int": ParameterType.PARAMETER_I
           "floats": ParameterType.PARAMETER_DOUBLE_ARRAY}
 
 
-def _ros_value(field: _Field) -> Any:
+def _ros_value(field: _Field) -> RosValue:
     value = field.default
     if value is None:
         return _NONE_INT if field.kind == "int" else _NONE_FLOAT if field.kind == "float" else ""
+    # The casts: the field's kind says which member of ``FieldValue`` its value is.
     if field.kind == "floats":
-        return [float(v) for v in value]
+        return [float(v) for v in cast("Sequence[float]", value)]
     if field.kind == "float":
-        return float(value)
+        return float(cast(float, value))
     if field.kind == "str":
         return str(value)
     return value
 
 
-def _record_value(field: _Field, value: Any) -> Any:
+def _record_value(field: _Field, value: RosValue) -> RosValue:
     if field.optional and ((field.kind == "int" and value == _NONE_INT)
                            or (field.kind == "float" and value == _NONE_FLOAT)
                            or (field.kind == "str" and value == "")):
         return None
     if field.kind == "floats":
-        return tuple(float(v) for v in value)
+        return tuple(float(v) for v in cast("Sequence[float]", value))  # the parameter's type: a double array
     return value
 
 
@@ -173,13 +186,13 @@ def _descriptor(field: _Field, description: str, narrowed: tuple[float, float] |
     return d
 
 
-def _nest(flat: Mapping[str, Any]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
+def _nest(flat: Mapping[str, RosValue]) -> RecordValues:
+    out: RecordValues = {}
     for key, value in flat.items():
         node = out
         parts = key.split(".")
         for part in parts[:-1]:
-            node = node.setdefault(part, {})
+            node = cast("RecordValues", node.setdefault(part, {}))  # an inner part names a nested record
         node[parts[-1]] = value
     return out
 
@@ -212,7 +225,7 @@ def _accept_integers(node: Node, name: str, descriptor: ParameterDescriptor) -> 
     floats.add(name)
 
 
-def _declare(node: Node, name: str, value: Any, descriptor: ParameterDescriptor) -> None:
+def _declare(node: Node, name: str, value: RosValue, descriptor: ParameterDescriptor) -> None:
     _accept_integers(node, name, descriptor)
     try:
         node.declare_parameter(name, value, descriptor)
@@ -224,10 +237,10 @@ def _declare(node: Node, name: str, value: Any, descriptor: ParameterDescriptor)
                              f" [{type(exc).__name__}: {exc}]") from exc
 
 
-class RecordParameters:
+class RecordParameters(Generic[R]):
     """One record's parameters on a node: ``declare_record`` returns this."""
 
-    def __init__(self, node: Node, cls: type, prefix: str, fields: list[_Field], live: frozenset[str]):
+    def __init__(self, node: Node, cls: type[R], prefix: str, fields: list[_Field], live: frozenset[str]):
         self.node, self.cls, self.prefix, self.fields, self.live = node, cls, prefix, fields, live
         self._by_name = {f.name: f for f in fields}
 
@@ -235,9 +248,9 @@ class RecordParameters:
     def names(self) -> list[str]:
         return [f.name for f in self.fields]
 
-    def values(self, overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    def values(self, overrides: Mapping[str, RosValue] | None = None) -> RecordValues:
         """The record's fields as a nested mapping (``overrides``: parameter name -> new ROS value)."""
-        flat = {}
+        flat: dict[str, RosValue] = {}
         for f in self.fields:
             value = (overrides or {}).get(f.name, None)
             if value is None:
@@ -245,7 +258,7 @@ class RecordParameters:
             flat[f.name[len(self.prefix):]] = _record_value(f, value)
         return _nest(flat)
 
-    def read(self, overrides: Mapping[str, Any] | None = None) -> Any:
+    def read(self, overrides: Mapping[str, RosValue] | None = None) -> R:
         from optcar_core.config import record_from_mapping
 
         try:
@@ -270,10 +283,10 @@ class RecordParameters:
         return SetParametersResult(successful=True)
 
 
-def declare_record(node: Node, cls: type, *, prefix: str = "", default: Any = None,
+def declare_record(node: Node, cls: type[R], *, prefix: str = "", default: R | None = None,
                    descriptions: Mapping[str, str] | None = None,
                    ranges: Mapping[str, tuple[float, float]] | None = None,
-                   live: Iterable[str] = ()) -> RecordParameters:
+                   live: Iterable[str] = ()) -> RecordParameters[R]:
     """Declare a parameter per field of the dataclass ``cls`` (defaults from ``default`` or ``cls()``).
 
     ``descriptions`` and ``ranges`` are keyed by the full parameter name; a field's range is the one its
@@ -292,13 +305,13 @@ def declare_record(node: Node, cls: type, *, prefix: str = "", default: Any = No
     return RecordParameters(node, cls, prefix, fields, live)
 
 
-def read_record(params: RecordParameters, overrides: Mapping[str, Any] | None = None) -> Any:
+def read_record(params: RecordParameters[R], overrides: Mapping[str, RosValue] | None = None) -> R:
     """The record built from the node's current parameters (``overrides``: parameter name -> new ROS
     value, as in an on-set callback). The record's own checks apply; raises ``ParameterError``."""
     return params.read(overrides)
 
 
-def declare_values(node: Node, values: Mapping[str, tuple[Any, str]], *,
+def declare_values(node: Node, values: Mapping[str, tuple[FieldValue, str]], *,
                    ranges: Mapping[str, tuple[float, float]] | None = None, live: Iterable[str] = ()) -> None:
     """Declare plain parameters ``name -> (default, description)`` (the type from the default)."""
     ranges, live = ranges or {}, frozenset(live)

@@ -16,7 +16,7 @@ must be its only key. The node names are ``NODE_NAMES``, every node of this pack
 Every OptCar process runs the check on its own ``--params-file`` arguments before ``rclpy.init``
 (``common.run_nodes``), so a bad file stops it with status 2 whichever launcher started it; the shell
 launchers also run ``python -m optcar_ros.params_files FILE...`` before they start anything.
-No rclpy import here.
+No rclpy import here. The values are what YAML reads (any kind): ``object``, only inspected.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import sys
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import cast
 
 import yaml
 
@@ -59,7 +59,7 @@ def _suggest(name: str, choices: Iterable[str]) -> str:
     return f"; did you mean '{close[0]}'?" if close else ""
 
 
-def _kind(value: Any) -> str:
+def _kind(value: object) -> str:
     """The ROS parameter type a YAML value becomes (``bool``, ``integer``, ``double``, ``string``,
     ``<type> list``; ``mapping`` for a nested block)."""
     if isinstance(value, Mapping):
@@ -76,16 +76,16 @@ def _kind(value: Any) -> str:
     return "string"
 
 
-def _as_written(first: Any, value: Any) -> str:
+def _as_written(first: object, value: object) -> str:
     """`` (4.0, not 4)`` where an integer overrides a double: a node takes an integer for a float parameter,
     but rcl drops a layered override that changes the type before any node sees it."""
     if _kind(first) == "double" and _kind(value) == "integer":
-        return f" ({float(value)!r}, not {value!r})"
+        return f" ({float(cast(int, value))!r}, not {value!r})"  # the cast: _kind says an integer
     return ""
 
 
-def _flatten(block: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
+def _flatten(block: Mapping[str, object], prefix: str = "") -> dict[str, object]:
+    out: dict[str, object] = {}
     for key, value in block.items():
         name = f"{prefix}{key}"
         if isinstance(value, Mapping) and value:
@@ -101,7 +101,7 @@ def _node_of(section: str) -> str | None:
     return None if "*" in last else last
 
 
-def _read(path: Path) -> tuple[dict[str, dict[str, Any]], list[Problem]]:
+def _read(path: Path) -> tuple[dict[str, dict[str, object]], list[Problem]]:
     """``{section: {dotted parameter: value}}`` of one file, and its own problems."""
     where = str(path)
     try:
@@ -118,7 +118,7 @@ def _read(path: Path) -> tuple[dict[str, dict[str, Any]], list[Problem]]:
         return {}, []
     if not isinstance(doc, Mapping):
         return {}, [Problem(where, f"must be a mapping of node sections, got {_kind(doc)}")]
-    sections: dict[str, dict[str, Any]] = {}
+    sections: dict[str, dict[str, object]] = {}
     problems: list[Problem] = []
     for section, body in doc.items():
         section = str(section)
@@ -151,7 +151,7 @@ def check_files(paths: Sequence[str | Path]) -> None:
     """Raise ``ParamsFileError`` listing every problem of these files, in the order given (a later file
     overrides an earlier one)."""
     problems: list[Problem] = []
-    seen: dict[tuple[str, str], tuple[str, Any]] = {}   # (section, parameter) -> (file, value)
+    seen: dict[tuple[str, str], tuple[str, object]] = {}   # (section, parameter) -> (file, value)
     for path in paths:
         sections, own = _read(Path(path))
         problems += own
