@@ -10,11 +10,13 @@ import math
 import sys
 from typing import Any, Iterable, Mapping, Sequence, TextIO
 
-__all__ = ["Summary", "emit", "format_table", "format_number", "markdown_table", "progress"]
+__all__ = ["JSONObject", "Summary", "emit", "format_table", "format_number", "markdown_table", "progress"]
 
-# A JSON object: what a command returns, ``emit`` prints and ``json.dump`` writes (and what such a
-# file reads back as). Its values are of every JSON kind and nested, so they stay the dynamic type.
-Summary = dict[str, Any]
+# A JSON object: what ``json.dump`` writes and ``json.load`` reads back (a command's summary, a corpus
+# manifest and its entries). Its values are of every JSON kind and nested, so they stay the dynamic type.
+JSONObject = dict[str, Any]
+# What a command returns and ``emit`` prints: a JSON object.
+Summary = JSONObject
 
 
 def _plain(value: Any) -> Any:

@@ -35,13 +35,17 @@ import os
 import re
 import shutil
 from pathlib import Path
-from typing import Any, Mapping, NamedTuple, Sequence
+from typing import TYPE_CHECKING, Mapping, NamedTuple, Sequence, TypeVar, cast
 
 import numpy as np
 import torch
 
 from ..defaults import DT
 from ..state import FIELDS, STATE_DIM
+from ..summary import JSONObject
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 __all__ = [
     "FORMAT",
@@ -93,7 +97,7 @@ def _canonical(obj: object) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
 
 
-def content_hash(manifest: Mapping[str, Any]) -> str:
+def content_hash(manifest: JSONObject) -> str:
     """``manifest_hash`` of a manifest dict: sha256 of the canonical JSON of its content fields."""
     content = {
         "format": manifest["format"],
@@ -121,7 +125,7 @@ class _HashingFile:
         return self._f.write(data)
 
 
-def _save(path: Path, array: np.ndarray) -> dict[str, Any]:
+def _save(path: Path, array: np.ndarray) -> JSONObject:
     with open(path, "wb") as raw:
         f = _HashingFile(raw)
         np.save(f, array, allow_pickle=False)
@@ -162,10 +166,12 @@ def _as_float32(x: object, name: str) -> np.ndarray:
         raise ValueError(f"{name} must be a numeric array, got {type(x).__name__}: {e}") from None
 
 
-def _label_column(name: str, value: Any, n: int) -> np.ndarray:
+def _label_column(name: str, value: object, n: int) -> np.ndarray:
     if isinstance(value, torch.Tensor):
         value = value.detach().cpu().numpy()
-    if isinstance(value, (str, bytes)) or np.ndim(value) == 0:
+    # ``value`` is what the caller gave (the checks below refuse what is not numbers or strings); np.ndim
+    # takes any object (0 for a non-array), hence the cast
+    if isinstance(value, (str, bytes)) or np.ndim(cast("ArrayLike", value)) == 0:
         value = [value] * n  # a scalar label applies to every trajectory of the write
     arr = np.asarray(value)
     if arr.ndim != 1 or arr.shape[0] != n:
@@ -221,9 +227,9 @@ class CorpusWriter:
         out_dir: str | os.PathLike,
         *,
         shard_trajectories: int = 1024,
-        metadata: Mapping[str, Any] | None = None,
+        metadata: Mapping[str, object] | None = None,
         overwrite: bool = False,
-        lost: Sequence[Mapping[str, Any]] = (),
+        lost: Sequence[Mapping[str, object]] = (),
     ):
         if int(shard_trajectories) != shard_trajectories or shard_trajectories < 1:
             raise ValueError(f"shard_trajectories must be a positive integer, got {shard_trajectories!r}")
@@ -246,8 +252,8 @@ class CorpusWriter:
         self._prepare_dir(overwrite)
         self.created = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
         self.steps: int | None = None
-        self._shards: list[dict[str, Any]] = []
-        self._schema: dict[str, dict[str, Any]] | None = None
+        self._shards: list[JSONObject] = []
+        self._schema: dict[str, JSONObject] | None = None  # label name -> its manifest entry
         self._codes: dict[str, dict[str, int]] = {}
         self._buffer: list[tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray]] = []
         self._buffered = 0
@@ -444,7 +450,7 @@ class CorpusWriter:
         self._shards.append({"name": name, "n": int(states.shape[0]), "files": files})
         self._write_manifest(finished=False)
 
-    def _manifest(self, *, finished: bool, error: str | None) -> dict[str, Any]:
+    def _manifest(self, *, finished: bool, error: str | None) -> JSONObject:
         n = sum(s["n"] for s in self._shards)
         manifest = {
             "format": FORMAT,
@@ -509,7 +515,10 @@ class Shard(NamedTuple):
     lengths: np.ndarray | None = None  # (n,) int64 valid states, or None: all T
 
 
-def _need(manifest: Mapping[str, Any], key: str, kind: type | tuple[type, ...], where: Path) -> Any:
+V = TypeVar("V")  # a manifest field's type
+
+
+def _need(manifest: JSONObject, key: str, kind: type[V] | tuple[type[V], ...], where: Path) -> V:
     if key not in manifest:
         raise CorpusError(f"{where}: manifest field {key!r} is missing")
     value = manifest[key]
@@ -525,17 +534,17 @@ class Corpus:
     arrays from ``trajectory`` are read-only views of the memory maps; ``gather`` copies.
     """
 
-    def __init__(self, path: Path, manifest: dict[str, Any], shards: tuple[Shard, ...]):
+    def __init__(self, path: Path, manifest: JSONObject, shards: tuple[Shard, ...]):
         self.path = path
         self.manifest = manifest
         self.shards = shards
         self.manifest_hash: str = manifest["manifest_hash"]
         self.steps: int = manifest["steps"]
         self.dt: float = float(manifest["dt"])
-        self.metadata: dict[str, Any] = manifest.get("metadata", {})
+        self.metadata: JSONObject = manifest.get("metadata", {})
         # False when the writer did not finish or its source lost data; ``lost`` says what (CorpusWriter).
         self.complete: bool = bool(manifest.get("complete", False))
-        self.lost: list[dict[str, Any]] = list(manifest.get("lost", []))
+        self.lost: list[JSONObject] = list(manifest.get("lost", []))
         self.n_trajectories: int = sum(s.n for s in shards)
         self._offsets = np.array([s.offset for s in shards] + [self.n_trajectories], dtype=np.int64)
         lengths = np.concatenate([np.full(s.n, self.steps, dtype=np.int64) if s.lengths is None
@@ -565,7 +574,7 @@ class Corpus:
     def label_names(self) -> tuple[str, ...]:
         return tuple(sorted(self.manifest["labels"]))
 
-    def _label_spec(self, name: str) -> dict[str, Any]:
+    def _label_spec(self, name: str) -> JSONObject:
         if name not in self.manifest["labels"]:
             raise KeyError(f"corpus {self.path} has no label {name!r}; it has {list(self.label_names)}")
         return self.manifest["labels"][name]
@@ -658,7 +667,7 @@ class Corpus:
         return states, actions
 
 
-def _check_file(path: Path, expect: Mapping[str, Any], where: Path, *, verify: bool) -> np.memmap:
+def _check_file(path: Path, expect: JSONObject, where: Path, *, verify: bool) -> np.memmap:
     if not path.is_file():
         raise CorpusError(f"{where}: shard file {path} is missing")
     try:
