@@ -45,7 +45,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Mapping, Sequence, TypedDict
 
 import numpy as np
 import torch
@@ -53,8 +53,9 @@ import torch
 from .config import ConfigError, read_yaml, record_from_mapping
 from .data.store import MANIFEST, Corpus, CorpusError, concat_corpora, open_corpus
 from .data.windows import WindowIndex, WindowSampler
-from .models.checkpoint import load_checkpoint
+from .models.checkpoint import Metadata, load_checkpoint
 from .models.fkd import FKDConfig, KinodynamicModel
+from .summary import JSONObject, Summary
 from .train import (
     VAL_HORIZONS,
     DistContext,
@@ -79,6 +80,16 @@ _OVERRIDABLE = tuple(f.name for f in dataclasses.fields(TrainConfig) if f.name !
 
 class FinetuneError(ValueError):
     """Data or a checkpoint that the chosen recipe cannot fine-tune on."""
+
+
+class RecipeDefaults(TypedDict):
+    """The ``TrainConfig`` fields a recipe sets (``Recipe.defaults``)."""
+
+    epochs: int
+    lr: float
+    weight_decay: float
+    warmup_fraction: float
+    min_lr_fraction: float
 
 
 @dataclass(frozen=True)
@@ -110,7 +121,7 @@ class Recipe:
         """Whether the recipe trains on synthetic data (``optcar synth``)."""
         return "synthetic" in self.kinds
 
-    def defaults(self) -> dict[str, Any]:
+    def defaults(self) -> RecipeDefaults:
         """The ``TrainConfig`` fields this recipe sets."""
         return {"epochs": self.epochs, "lr": self.lr, "weight_decay": self.weight_decay,
                 "warmup_fraction": self.warmup_fraction, "min_lr_fraction": self.min_lr_fraction}
@@ -130,12 +141,12 @@ RECIPES: dict[str, Recipe] = {r.name: r for r in (
 # --- data kinds -----------------------------------------------------------------------------------
 
 
-def _kind_of_metadata(metadata: Mapping[str, Any]) -> str | None:
+def _kind_of_metadata(metadata: Mapping[str, object]) -> str | None:
     gen = metadata.get("generator")
     return GENERATORS.get(gen) if isinstance(gen, str) else None
 
 
-def _source_kinds(metadata: Mapping[str, Any], where: str) -> dict[str, int]:
+def _source_kinds(metadata: Mapping[str, object], where: str) -> dict[str, int]:
     """Trajectories of each kind in a ``concat_corpora`` corpus, from its metadata (nested ones too)."""
     counts: dict[str, int] = {}
     sources = metadata.get("sources")
@@ -267,7 +278,7 @@ def _recipe(name: str | Recipe) -> Recipe:
     return RECIPES[name]
 
 
-def _load_init(init: Path, rec: Recipe) -> tuple[KinodynamicModel, dict[str, Any]]:
+def _load_init(init: Path, rec: Recipe) -> tuple[KinodynamicModel, Metadata]:
     model, meta = load_checkpoint(init)
     arch = model.config.arch
     if arch != rec.arch:
@@ -370,7 +381,7 @@ def _held_out(model: KinodynamicModel, corpus: Corpus, val: WindowIndex, cfg: Tr
 
 
 def _by_source(before: KinodynamicModel, after: KinodynamicModel, corpus: Corpus, val: WindowIndex,
-               cfg: TrainConfig, dev: torch.device) -> dict[str, Any]:
+               cfg: TrainConfig, dev: torch.device) -> dict[str, JSONObject]:
     from .eval.open_loop import evaluate_models
 
     res = evaluate_models({"before": before, "after": after}, corpus, horizons=VAL_HORIZONS,
@@ -398,7 +409,7 @@ def finetune(*, init: str | os.PathLike, data: str | os.PathLike | Sequence[str 
              out: str | os.PathLike, recipe: str | Recipe = "ft-rs", overrides: Mapping[str, Any] | None = None,
              resume: bool = False, device: str = "auto", quiet: bool = False,
              config: str | os.PathLike | None = None, stop_after_epochs: int | None = None,
-             stop_after_seconds: float | None = None) -> dict[str, Any]:
+             stop_after_seconds: float | None = None) -> Summary:
     """Fine-tune the checkpoint ``init`` on the corpora ``data`` with ``recipe``; write ``out``; return the summary.
 
     ``overrides`` are ``TrainConfig`` fields (``epochs``, ``lr``, ``batch_size``, ...) over the
@@ -424,9 +435,8 @@ def finetune(*, init: str | os.PathLike, data: str | os.PathLike | Sequence[str 
     sources = []
     for d, c, k in zip(dirs, corpora, kinds):
         windows = len(WindowIndex(c, history=cfg.model.history, horizon=cfg.model.horizon, stride=cfg.stride))
-        entry: dict[str, Any] = {"path": str(d), "kind": "+".join(sorted(k)), "trajectories": c.n_trajectories,
-                                 "windows": windows,
-                 "manifest_hash": c.manifest_hash}
+        entry: JSONObject = {"path": str(d), "kind": "+".join(sorted(k)), "trajectories": c.n_trajectories,
+                             "windows": windows, "manifest_hash": c.manifest_hash}
         if set(k) == {"real"}:
             entry["real_minutes"] = _real_seconds(c) / 60.0
         if windows == 0:
@@ -455,7 +465,7 @@ def finetune(*, init: str | os.PathLike, data: str | os.PathLike | Sequence[str 
     if not before:
         warnings.append("no held-out validation windows (too few trajectories): no before/after comparison")
 
-    summary: dict[str, Any] = {
+    summary: Summary = {
         "command": "finetune", "recipe": rec.name, "description": rec.description, "arch": rec.arch,
         "init": str(init), "out": str(out), "data": sources, "train_data": str(corpus.path),
         "concatenated": concatenated, "train_data_manifest_hash": corpus.manifest_hash,

@@ -25,18 +25,22 @@ import torch
 from ..config import ConfigError, record_from_mapping, record_to_mapping
 from .fkd import ARCHS, FKDConfig, KinodynamicModel, build_model
 
-__all__ = ["FORMAT", "VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint"]
+__all__ = ["FORMAT", "VERSION", "CheckpointError", "Metadata", "save_checkpoint", "load_checkpoint"]
 
 FORMAT = "optcar-checkpoint"
 VERSION = 1
 _SHOWN = 5  # keys listed in a mismatch message
+
+# A checkpoint's metadata: str-keyed and nested, of plain values (str, number, bool, None, lists and dicts)
+# and tensors, what ``_plain`` lets through. Of every such kind, so its values stay the dynamic type.
+Metadata = dict[str, Any]
 
 
 class CheckpointError(ValueError):
     """A checkpoint file that is missing, unreadable or does not match the model it describes."""
 
 
-def _plain(value: Any, where: str) -> Any:
+def _plain(value: object, where: str) -> Any:
     """``value`` with numpy scalars/arrays as Python values; anything else not plain is an error."""
     if value is None or isinstance(value, (bool, int, float, str, torch.Tensor)):
         return value
@@ -53,7 +57,8 @@ def _plain(value: Any, where: str) -> Any:
                           "list, dict or tensor)")
 
 
-def save_checkpoint(path: str | Path, model: KinodynamicModel, *, metadata: Mapping[str, Any] | None = None) -> Path:
+def save_checkpoint(path: str | Path, model: KinodynamicModel, *, metadata: Mapping[str, object] | None = None
+                    ) -> Path:
     """Write ``model`` (config, weights, normalisation) and ``metadata`` to ``path`` atomically.
 
     ``metadata["created"]`` (UTC, ISO 8601) is filled in when absent. The file appears complete or
@@ -88,7 +93,7 @@ def _listing(keys: list[str]) -> str:
     return shown + (f" and {len(keys) - _SHOWN} more" if len(keys) > _SHOWN else "")
 
 
-def _check_state_dict(path: Path, model: KinodynamicModel, state: Any) -> None:
+def _check_state_dict(path: Path, model: KinodynamicModel, state: object) -> None:
     if not isinstance(state, Mapping) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise CheckpointError(f"{path}: field 'state_dict' must map names to tensors")
     expected = model.state_dict()
@@ -109,7 +114,7 @@ def _check_state_dict(path: Path, model: KinodynamicModel, state: Any) -> None:
 
 
 def load_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu",
-                    expect_arch: str | None = None) -> tuple[KinodynamicModel, dict[str, Any]]:
+                    expect_arch: str | None = None) -> tuple[KinodynamicModel, Metadata]:
     """The model (in eval mode, on ``map_location``) and metadata stored at ``path``.
 
     With ``expect_arch`` a checkpoint of another arch is refused. ``path`` may be the name of a
