@@ -36,11 +36,14 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any, NamedTuple, Sequence
+from typing import TYPE_CHECKING, NamedTuple, Sequence
 
 import torch
 
-from .summary import progress
+from .summary import JSONObject, Summary, progress
+
+if TYPE_CHECKING:
+    from .train import EpochRecord
 
 __all__ = ["DDPScalingError", "ScalingRun", "available_workers", "check_process_counts", "child_environment",
            "pretrain_command", "steady_windows_per_s", "time_to_target", "curve_agreement", "scaling_rows",
@@ -58,8 +61,8 @@ class ScalingRun(NamedTuple):
     processes: int
     per_rank_batch: int    # from the checkpoint's train_config (what the trainer really used)
     world_size: int        # from the checkpoint's metadata
-    log: list[dict[str, Any]]
-    summary: dict[str, Any]  # pretrain's --json summary
+    log: list[EpochRecord]
+    summary: Summary  # pretrain's --json summary
     wall_s: float          # the whole torchrun subprocess, start-up included
     checkpoint: str
     command: list[str]
@@ -136,7 +139,7 @@ def pretrain_command(*, data: str | Path, out: str | Path, processes: int, per_r
 # --- the figures --------------------------------------------------------------------------------------
 
 
-def steady_windows_per_s(log: Sequence[dict[str, Any]]) -> tuple[float, str]:
+def steady_windows_per_s(log: Sequence[EpochRecord]) -> tuple[float, str]:
     """Windows/s over epochs 2..E (or epoch 1 when there is one), and which epochs that was."""
     if not log:
         raise DDPScalingError("an empty training log has no throughput")
@@ -148,7 +151,7 @@ def steady_windows_per_s(log: Sequence[dict[str, Any]]) -> tuple[float, str]:
     return windows / max(seconds, 1e-12), which
 
 
-def time_to_target(log: Sequence[dict[str, Any]], target: float | None) -> tuple[int | None, float | None]:
+def time_to_target(log: Sequence[EpochRecord], target: float | None) -> tuple[int | None, float | None]:
     """``(epoch, cumulative training seconds)`` of the first epoch with ``val_loss <= target``."""
     if target is None:
         return None, None
@@ -160,7 +163,7 @@ def time_to_target(log: Sequence[dict[str, Any]], target: float | None) -> tuple
     return None, None
 
 
-def curve_agreement(log: Sequence[dict[str, Any]], reference: Sequence[dict[str, Any]]) -> float | None:
+def curve_agreement(log: Sequence[EpochRecord], reference: Sequence[EpochRecord]) -> float | None:
     """``max_e |val(e) - ref(e)| / ref(e)`` over the epochs both logs validated."""
     ref = {r["epoch"]: r["val_loss"] for r in reference if r.get("val_loss") is not None}
     diffs = [abs(r["val_loss"] - ref[r["epoch"]]) / abs(ref[r["epoch"]])
@@ -168,7 +171,7 @@ def curve_agreement(log: Sequence[dict[str, Any]], reference: Sequence[dict[str,
     return max(diffs) if diffs else None
 
 
-def scaling_rows(runs: Sequence[ScalingRun], *, target: float | None) -> list[dict[str, Any]]:
+def scaling_rows(runs: Sequence[ScalingRun], *, target: float | None) -> list[JSONObject]:
     """One row per run: throughput, efficiency against the smallest count, time to ``target``, agreement."""
     base = min(runs, key=lambda r: r.processes)
     base_wps, _ = steady_windows_per_s(base.log)
@@ -188,7 +191,7 @@ def scaling_rows(runs: Sequence[ScalingRun], *, target: float | None) -> list[di
 # --- running ------------------------------------------------------------------------------------------
 
 
-def _last_json_line(text: str) -> dict[str, Any] | None:
+def _last_json_line(text: str) -> JSONObject | None:
     for line in reversed(text.strip().splitlines()):
         try:
             value = json.loads(line)
@@ -244,7 +247,7 @@ def bench_ddp_scaling(*, data: str | Path, processes: Sequence[int], global_batc
                       out: str | Path, seed: int = 0, arch: str | None = None, windows_per_epoch: int | None = None,
                       target_val_loss: float | None = None, config: str | Path | None = None,
                       compile_model: bool = False, plot: str | Path | None = None,
-                      quiet: bool = False) -> dict[str, Any]:
+                      quiet: bool = False) -> Summary:
     """Run pretraining at every process count and return the scaling summary (see the module docstring)."""
     from .bench import hardware
 
@@ -287,7 +290,7 @@ def bench_ddp_scaling(*, data: str | Path, processes: Sequence[int], global_batc
     _, steady = steady_windows_per_s(base.log)
     hw = hardware()
     gpus = _gpu_names(max(counts)) if device == "cuda" else []
-    summary: dict[str, Any] = {
+    summary: Summary = {
         "benchmark": "ddp-scaling", "device": device, "backend": "nccl" if device == "cuda" else "gloo",
         "data": str(Path(data).resolve()), "data_manifest_hash": base.summary.get("data_manifest_hash"),
         "arch": base.summary.get("arch"), "parameters": base.summary.get("parameters"),
@@ -318,7 +321,7 @@ def bench_ddp_scaling(*, data: str | Path, processes: Sequence[int], global_batc
 # --- the plot -----------------------------------------------------------------------------------------
 
 
-def plot_ddp_scaling(runs: Sequence[ScalingRun], rows: Sequence[dict[str, Any]], path: str | Path, *,
+def plot_ddp_scaling(runs: Sequence[ScalingRun], rows: Sequence[JSONObject], path: str | Path, *,
                      target: float | None, title: str) -> None:
     """Windows/s and efficiency vs process count; every run's val-loss curve vs epoch and vs training time."""
     import matplotlib

@@ -29,7 +29,7 @@ import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, cast
 
 import numpy as np
 import torch
@@ -44,12 +44,16 @@ from .geometry import integrate, yaw_from_quat
 from .models.checkpoint import load_checkpoint, save_checkpoint
 from .models.fkd import FKDConfig, KinodynamicModel, build_model, compute_normalisation, parameter_count
 from .models.loss import fkd_loss, ikd_loss
-from .summary import progress
+from .summary import Summary, progress
 
 __all__ = ["COMPILE_MODES", "TrainConfig", "DistContext", "train", "evaluate", "validate", "validation_split",
-           "window_loss", "lr_factor", "resolve_train_device", "sidecar"]
+           "window_loss", "lr_factor", "resolve_train_device", "sidecar", "EpochRecord"]
 
 VAL_HORIZONS = (10, 25, 50)
+
+# One epoch's line of the training log (``CKPT.log.jsonl``): ``epoch`` (an int), ``train_loss``, ``lr``,
+# ``windows_per_s``, ``seconds`` and, with validation, ``val_loss`` and ``validate``'s errors; all numbers.
+EpochRecord = dict[str, float]
 
 
 COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
@@ -236,7 +240,7 @@ def sidecar(out: Path, suffix: str) -> Path:
     return out.with_name(out.name + suffix)
 
 
-def _plot_losses(log: list[dict[str, Any]], path: Path) -> None:
+def _plot_losses(log: list[EpochRecord], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -272,7 +276,7 @@ def _plot_losses(log: list[dict[str, Any]], path: Path) -> None:
 
 def train(cfg: TrainConfig, *, data: str | Path, out: str | Path, device: str = "auto", init: str | Path | None = None,
           resume: bool = False, quiet: bool = False, stop_after_epochs: int | None = None,
-          stop_after_seconds: float | None = None) -> dict[str, Any]:
+          stop_after_seconds: float | None = None) -> Summary:
     """Train ``cfg.model`` on the corpus at ``data`` and write the checkpoint ``out``; returns the summary.
 
     ``stop_after_epochs`` ends the run early as an interruption would (the schedule still spans
@@ -292,7 +296,8 @@ def train(cfg: TrainConfig, *, data: str | Path, out: str | Path, device: str = 
 
     state_path = sidecar(out, ".train-state.pt")
     log_path = sidecar(out, ".log.jsonl")
-    start_epoch, log = 0, []
+    start_epoch = 0
+    log: list[EpochRecord] = []
     if resume:
         if not (out.is_file() and state_path.is_file()):
             raise ValueError(f"--resume: {out} or {state_path} is missing; nothing to resume")
@@ -396,9 +401,10 @@ def train(cfg: TrainConfig, *, data: str | Path, out: str | Path, device: str = 
         epoch_seconds = time.perf_counter() - t0
         windows_seen += n_windows * ctx.world
         train_loss = float(_all_mean(loss_sum / max(1, steps_per_epoch), ctx))
-        record: dict[str, Any] = {"epoch": epoch + 1, "train_loss": train_loss, "lr": scheduler.get_last_lr()[0],
-                                  "windows_per_s": n_windows * ctx.world / max(epoch_seconds, 1e-9),
-                                  "seconds": epoch_seconds}
+        lr = cast(float, scheduler.get_last_lr()[0])  # a float: the optimizer's lr is TrainConfig.lr, not a tensor
+        record: EpochRecord = {"epoch": epoch + 1, "train_loss": train_loss, "lr": lr,
+                               "windows_per_s": n_windows * ctx.world / max(epoch_seconds, 1e-9),
+                               "seconds": epoch_seconds}
         if val_sampler is not None:
             record.update(validate(model, val_sampler, cfg, ctx, autocast))
         log.append(record)
