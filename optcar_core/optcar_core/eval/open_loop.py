@@ -32,7 +32,7 @@ import math
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 import torch
@@ -40,10 +40,10 @@ import torch
 from ..data.store import Corpus, open_corpus
 from ..data.windows import Window, WindowIndex, make_windows
 from ..defaults import DT, resolve_device
-from ..models.checkpoint import load_checkpoint
+from ..models.checkpoint import Metadata, load_checkpoint
 from ..models.fkd import KinodynamicModel, parameter_count
 from ..state import VX, VY
-from ..summary import format_table, progress
+from ..summary import JSONObject, Summary, format_table, progress
 from ..train import evaluate
 
 __all__ = [
@@ -110,7 +110,8 @@ def _label_groups(corpus: Corpus, names: Sequence[str]) -> list[tuple[str, list[
     return groups
 
 
-def _means(sums: torch.Tensor, counts: torch.Tensor, keys: list[str], g: int) -> dict[str, Any]:
+def _means(sums: torch.Tensor, counts: torch.Tensor, keys: list[str], g: int) -> dict[str, float]:
+    """One group's ``{"count": windows (an int), error name: mean}``."""
     count = int(counts[g])
     return {"count": count, **{k: (float(sums[g, i]) / count if count else math.nan) for i, k in enumerate(keys)}}
 
@@ -135,7 +136,7 @@ def evaluate_models(
     seed: int = 0,
     by_label: Sequence[str] = (),
     show_progress: bool = False,
-) -> dict[str, Any]:
+) -> Summary:
     """Open-loop errors of ``models`` (name -> model) on the same windows of ``corpus``.
 
     ``trajectories`` restricts the windows to those corpus trajectories (default: all). The models
@@ -204,7 +205,7 @@ def evaluate_models(
     for name, model in models.items():
         s = sums[name].cpu()
         k = keys[name]
-        result: dict[str, Any] = {
+        result: JSONObject = {
             "name": name, "arch": model.config.arch, "parameters": parameter_count(model),
             "history": model.config.history, "horizon": model.config.horizon,
             "horizons": sorted({_metric_order(key)[1] for key in k}),
@@ -230,7 +231,7 @@ def _names(paths: Sequence[Path]) -> list[str]:
     return [s if stems.count(s) == 1 else str(p) for s, p in zip(stems, paths)]
 
 
-def _val_trajectories(index: WindowIndex, corpus: Corpus, loaded: list[tuple[Path, dict[str, Any]]]) -> np.ndarray:
+def _val_trajectories(index: WindowIndex, corpus: Corpus, loaded: list[tuple[Path, Metadata]]) -> np.ndarray:
     """The trajectories that the trainer of every checkpoint held out for validation."""
     keep: np.ndarray | None = None
     for path, meta in loaded:
@@ -265,7 +266,7 @@ def evaluate_open_loop(
     seed: int = 0,
     by_label: Sequence[str] = (),
     show_progress: bool = False,
-) -> dict[str, Any]:
+) -> Summary:
     """Open-loop errors of each checkpoint file on the same windows of the corpus at ``data``.
 
     The summary has the window selection (``windows``, ``trajectories``, ``history``/``horizon``
@@ -308,7 +309,7 @@ def evaluate_open_loop(
 # --- report -------------------------------------------------------------------------------------------
 
 
-def _families(result: Mapping[str, Any]) -> list[str]:
+def _families(result: JSONObject) -> list[str]:
     keys = [k for k in result["overall"] if k != "count"]
     return list(dict.fromkeys(_metric_order(k)[0] for k in keys))
 
@@ -324,7 +325,7 @@ def speed_bin_name(low: float, high: float) -> str:
     return f"{low:g}-{high:g} m/s" if math.isfinite(high) else f">={low:g} m/s"
 
 
-def format_report(summary: Mapping[str, Any]) -> str:
+def format_report(summary: Summary) -> str:
     """Text tables for people: errors by horizon, then by speed bin and label at each model's last horizon."""
     results = summary["checkpoints"]
     horizons = sorted({h for r in results for h in r["horizons"]})
@@ -358,7 +359,7 @@ def format_report(summary: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def plot_open_loop(summary: Mapping[str, Any], path: str | Path) -> Path:
+def plot_open_loop(summary: Summary, path: str | Path) -> Path:
     """One panel per error family (ADE/FDE of position and yaw, or IKD's MAE): mean error vs horizon per checkpoint."""
     import matplotlib
 

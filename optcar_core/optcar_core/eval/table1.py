@@ -26,9 +26,11 @@ import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path as FilePath
-from typing import Any, Callable, Mapping, Sequence
+from typing import Callable, Mapping, Sequence, TypedDict, cast
 
 import numpy as np
+
+from ..summary import Summary
 
 __all__ = ["METHODS", "IDENTIFIED_FOR", "PAPER", "Method", "Table1Config", "deployed_sysid", "methods_from_work",
            "run_table1",
@@ -125,11 +127,27 @@ def _trajectories(out: FilePath) -> dict[tuple[str, str, float], np.ndarray]:
     return runs
 
 
-def _key(row: Mapping[str, Any]) -> tuple[str, str, float, int]:
+class ResultRow(TypedDict):
+    """One episode's line of ``results.csv`` (the columns ``FIELDS``), as ``read_results`` reads it back."""
+
+    method: str
+    terrain: str
+    speed: float
+    repeat: int
+    tte: float
+    vte: float
+    steps: int
+    solve_ms_p50: float
+    seconds: float
+    model: str       # the checkpoint, or "" for the DBM
+    dbm_params: str  # the identified DBM parameters file, or ""
+
+
+def _key(row: ResultRow) -> tuple[str, str, float, int]:
     return str(row["method"]), str(row["terrain"]), float(row["speed"]), int(row["repeat"])
 
 
-def read_results(path: str | FilePath) -> list[dict[str, Any]]:
+def read_results(path: str | FilePath) -> list[ResultRow]:
     path = FilePath(path)
     if not path.is_file():
         return []
@@ -139,12 +157,12 @@ def read_results(path: str | FilePath) -> list[dict[str, Any]]:
         for k in ("speed", "tte", "vte", "solve_ms_p50", "seconds"):
             r[k] = float(r[k])
         r["repeat"], r["steps"] = int(r["repeat"]), int(r["steps"])
-    return rows
+    return cast("list[ResultRow]", rows)  # the number columns converted above, the others strings
 
 
 def run_table1(methods: Sequence[Method], config: Table1Config, out: str | FilePath, *, device: str = "auto",
-               deadline: float | None = None, on_episode: Callable[[dict[str, Any]], None] | None = None,
-               keep_runs: bool = True) -> dict[str, Any]:
+               deadline: float | None = None, on_episode: Callable[[ResultRow], None] | None = None,
+               keep_runs: bool = True) -> Summary:
     """Run every episode not yet in ``out/results.csv`` (repeat 0's path saved under ``out/traj``
     for the plots when ``keep_runs``); returns the counts. With ``deadline`` (seconds), episodes
     that would start after it are left for the next call."""
@@ -177,7 +195,7 @@ def run_table1(methods: Sequence[Method], config: Table1Config, out: str | FileP
                                                             selection=config.selection))
             t0 = time.monotonic()
             run = run_closed_loop(cfg, model=method.model, device=device)
-            row = {"method": method.name, "terrain": terrain, "speed": float(speed), "repeat": repeat,
+            row: ResultRow = {"method": method.name, "terrain": terrain, "speed": float(speed), "repeat": repeat,
                    "tte": run.tte, "vte": run.vte, "steps": len(run.t),
                    "solve_ms_p50": float(np.median(run.solve_ms)), "seconds": time.monotonic() - t0,
                    "model": method.model or "", "dbm_params": params or ""}
@@ -195,15 +213,15 @@ def run_table1(methods: Sequence[Method], config: Table1Config, out: str | FileP
 # --- outputs -------------------------------------------------------------------------------------------
 
 
-def _means(rows: Sequence[Mapping[str, Any]]) -> dict[tuple[str, str, float], tuple[float, float, int]]:
-    groups: dict[tuple[str, str, float], list[Mapping[str, Any]]] = {}
+def _means(rows: Sequence[ResultRow]) -> dict[tuple[str, str, float], tuple[float, float, int]]:
+    groups: dict[tuple[str, str, float], list[ResultRow]] = {}
     for r in rows:
         groups.setdefault((r["method"], r["terrain"], float(r["speed"])), []).append(r)
     return {k: (float(np.mean([r["tte"] for r in g])), float(np.mean([r["vte"] for r in g])), len(g))
             for k, g in groups.items()}
 
 
-def table_markdown(rows: Sequence[Mapping[str, Any]], *, title: str = "") -> str:
+def table_markdown(rows: Sequence[ResultRow], *, title: str = "") -> str:
     """The paper's layout: per terrain and method, TTE and VTE at each speed (ours, then the paper's);
     the best of ours per terrain and column in bold."""
     means = _means(rows)
@@ -257,7 +275,7 @@ def _birdseye(runs: Mapping[tuple[str, str, float], np.ndarray], terrain: str, s
     plt.close(fig)
 
 
-def _bars(rows: Sequence[Mapping[str, Any]], out: FilePath) -> None:
+def _bars(rows: Sequence[ResultRow], out: FilePath) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -280,7 +298,7 @@ def _bars(rows: Sequence[Mapping[str, Any]], out: FilePath) -> None:
     plt.close(fig)
 
 
-def write_outputs(out: str | FilePath, *, scale: str, config: Table1Config) -> dict[str, Any]:
+def write_outputs(out: str | FilePath, *, scale: str, config: Table1Config) -> Summary:
     """``table1.md``, ``tte_bars.png`` and ``birdseye_<terrain>_<speed>.png`` from ``out/results.csv``
     and the saved trajectories."""
     out = FilePath(out)
