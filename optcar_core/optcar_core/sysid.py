@@ -81,7 +81,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, NamedTuple, Sequence
+from typing import TYPE_CHECKING, Iterable, NamedTuple, Sequence
 
 import numpy as np
 
@@ -91,6 +91,17 @@ from .config import record_to_mapping
 from .defaults import DT
 from .dynamics import dbm
 from .dynamics.dbm import DBMParams
+from .summary import JSONObject
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+    from tqdm import tqdm
+
+    from .data.store import Corpus
+
+    # A segment as ``identify`` takes it: ``(states (L, 13), actions (L, 2))``, a ``DataSegment`` or any pair
+    # of arrays (``_check_segments`` checks the shapes).
+    Segment = tuple[ArrayLike, ArrayLike]
 
 __all__ = [
     "IDENTIFIED_PARAMS",
@@ -296,7 +307,7 @@ class SysIdResult(NamedTuple):
     config: SysIdConfig
     source: str
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> JSONObject:
         lower, upper = self.config.bounds.arrays()
         return {
             "source": self.source,
@@ -405,7 +416,7 @@ def _corpus_segments(path: Path, config: SysIdConfig, terrain: str | None) -> li
     return out
 
 
-def _join_pieces(corpus: Any, members: list[int], starts: list[float], dt: float) -> list[DataSegment]:
+def _join_pieces(corpus: Corpus, members: list[int], starts: list[float], dt: float) -> list[DataSegment]:
     """Pieces (sorted by start) of recorded segments; ones that overlap or touch are joined, later ones winning
     (a piece's last action may be padding, the next piece holds it as an ordinary step)."""
     lengths = corpus.lengths()
@@ -493,7 +504,7 @@ def _compare(px: np.ndarray, py: np.ndarray, rest: np.ndarray, ref: np.ndarray) 
                      rest[:, 3] - ref[:, 5]], -1)
 
 
-def _check_segments(segments: Sequence[Any], source: str) -> list[tuple[np.ndarray, np.ndarray]]:
+def _check_segments(segments: Sequence[Segment], source: str) -> list[tuple[np.ndarray, np.ndarray]]:
     from .state import STATE_DIM, to_planar
 
     out = []
@@ -516,7 +527,8 @@ def _check_segments(segments: Sequence[Any], source: str) -> list[tuple[np.ndarr
     return out
 
 
-def transitions(segments: Sequence[Any], config: SysIdConfig = SysIdConfig(), *, source: str = "data") -> Transitions:
+def transitions(segments: Sequence[Segment], config: SysIdConfig = SysIdConfig(), *,
+                source: str = "data") -> Transitions:
     """The padded segments, their transition masks and residual scales (module docstring)."""
     segs = _check_segments(segments, source)
     if not segs:
@@ -606,7 +618,7 @@ def _open_loop_rmse(tr: Transitions, params: DBMParams, dt: float, horizon: int)
 class _Problem:
     """The scaled residuals of the fit transitions as a function of ``theta = psi / psi_scale``."""
 
-    def __init__(self, tr: Transitions, prior: DBMParams, config: SysIdConfig, psi_scale: np.ndarray, bar: Any):
+    def __init__(self, tr: Transitions, prior: DBMParams, config: SysIdConfig, psi_scale: np.ndarray, bar: tqdm | None):
         self.prior, self.dt, self.psi_scale, self.bar = prior, config.dt, psi_scale, bar
         seg, k = np.nonzero(tr.fit)
         self.cur = tr.planar[seg, k]
@@ -643,7 +655,7 @@ def _cost(residuals: np.ndarray, loss: str, f_scale: float) -> float:
     return float(0.5 * f_scale ** 2 * np.sum(rho))
 
 
-def identify(segments: Sequence[Any], prior: DBMParams, config: SysIdConfig = SysIdConfig(), *,
+def identify(segments: Sequence[Segment], prior: DBMParams, config: SysIdConfig = SysIdConfig(), *,
              source: str = "data", show_progress: bool = False) -> SysIdResult:
     """Fit ``IDENTIFIED_PARAMS`` to the one-step transitions of ``segments`` from ``prior`` (module docstring).
 
@@ -750,7 +762,7 @@ def params_header(result: SysIdResult, *, data: Sequence[str | os.PathLike] | st
     return "\n".join(lines)
 
 
-def plot_fit(result: SysIdResult, segments: Sequence[Any], path: str | os.PathLike, *, rollouts: int = 8) -> Path:
+def plot_fit(result: SysIdResult, segments: Sequence[Segment], path: str | os.PathLike, *, rollouts: int = 8) -> Path:
     """A figure of the fit on its evaluation data, prior against fit.
 
     Top row: predicted against measured one-step change of ``v_long``, ``v_lat`` and ``yaw_rate``

@@ -9,11 +9,10 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 from ..config import load_record
 from ..dynamics import dbm
-from ..summary import emit, format_table
+from ..summary import Summary, emit, format_table
 from ..sysid import (
     LOSSES,
     ONE_STEP_METRICS,
@@ -55,7 +54,7 @@ def _config(args: argparse.Namespace) -> SysIdConfig:
         raise ValueError(f"sysid flags: {exc}") from exc
 
 
-def _text(summary: dict[str, Any]) -> str:
+def _text(summary: Summary) -> str:
     rows = [{"parameter": name, "unit": v["unit"], "prior": v["prior"], "fit": v["fit"], "ratio": v["fit"] / v["prior"]
              if v["prior"] else math.nan, "bounds": f"[{v['lower']:g}, {v['upper']:g}]",
              "at bound": "yes" if name in summary["at_bound"] else ""}
