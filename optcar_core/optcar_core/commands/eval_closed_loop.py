@@ -76,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
             changes["samples"] = args.samples
         mppi_cfg = dataclasses.replace(mppi_cfg, **changes)
         cfg = ClosedLoopConfig(controller=args.controller, plant=args.plant, terrain=args.terrain, speed=args.speed,
-                               seconds=args.seconds, seed=args.seed + r, mppi=mppi_cfg, actuation=args.actuation,
+                               seconds=args.seconds, mppi=mppi_cfg, actuation=args.actuation,
                                delay_steps=args.delay_steps, dbm_params=args.dbm_params)
         result = run_closed_loop(cfg, model=args.model, device=args.device, show_progress=True)
         runs.append(result)

@@ -4,7 +4,8 @@
 terrain preset) along the appendix-B figure-8 with MPPI, starting at rest on the curve at
 theta = 0. The controller's rollout model is the DBM (the paper's DBM baseline), an FKD checkpoint,
 or DBM-MPPI planning with an IKD model inverting the plan into commands (appendix D). Time is
-simulated, so a run is deterministic for a seed whatever the CPU.
+simulated, so a run is deterministic for an MPPI seed (``mppi.seed``, the only randomness) on one
+machine and thread count.
 
 The DBM parameters of the dbm and ikd controllers. With ``dbm_params`` (``--dbm-params FILE``) they
 come from a YAML file with the keys of ``dbm.DBMParams``, such as the one ``optcar sysid`` writes from
@@ -76,8 +77,7 @@ class ClosedLoopConfig:
     delay_steps: int | None = None  # DBM rollout input delay; None: the plant's (module docstring)
     dbm_params: str | None = None  # YAML of the DBM controller's parameters (optcar sysid's output); None: the
     # plant's own, an oracle (module docstring). Only for the dbm and ikd controllers
-    seed: int = 0
-    mppi: MPPIConfig = field(default_factory=MPPIConfig)
+    mppi: MPPIConfig = field(default_factory=MPPIConfig)  # its seed is the run's: the plant has no noise
     cost: TrackingCostConfig = field(default_factory=TrackingCostConfig)
     pwm: ActuationConfig = field(default_factory=ActuationConfig)
 

@@ -189,9 +189,9 @@ def run_table1(methods: Sequence[Method], config: Table1Config, out: str | FileP
                 continue
             params = (method.dbm_params or {}).get(IDENTIFIED_FOR[terrain])
             cfg = ClosedLoopConfig(controller=method.controller, terrain=terrain, speed=float(speed),
-                                   seconds=config.seconds, seed=repeat, dbm_params=params,
+                                   seconds=config.seconds, dbm_params=params,
                                    mppi=dataclasses.replace(MPPIConfig(), samples=config.samples,
-                                                            selection=config.selection))
+                                                            selection=config.selection, seed=repeat))
             t0 = time.monotonic()
             run = run_closed_loop(cfg, model=method.model, device=device)
             row: ResultRow = {"method": method.name, "terrain": terrain, "speed": float(speed), "repeat": repeat,

@@ -36,3 +36,18 @@ def test_the_table_title_names_the_repeats_it_holds_and_means_them(tmp_path):
     # The mean of the two repeats: (0.010 + 0.030) / 2 = 0.020.
     assert "| road | DBM | **0.020** |" in table
     assert len(read_results(tmp_path / "results.csv")) == 2
+
+
+def test_each_repeat_drives_with_its_own_mppi_seed(tmp_path):
+    """Repeat k samples with MPPI seed k (the plant has no noise): two repeats of one condition are two
+    different runs, and a rerun of the table finds both done. (Before, the repeat's seed went to a field
+    that nothing read, and every repeat was the run of seed 0.)"""
+    from optcar_core.eval.table1 import Method, run_table1
+
+    config = Table1Config(terrains=("road",), speeds=(2.0,), repeats=2, seconds=0.4, samples=16)
+    run_table1([Method("DBM", "dbm")], config, tmp_path, device="cpu")
+    rows = read_results(tmp_path / "results.csv")
+    assert [r["repeat"] for r in rows] == [0, 1]
+    assert rows[0]["tte"] != rows[1]["tte"]
+    again = run_table1([Method("DBM", "dbm")], config, tmp_path, device="cpu")
+    assert again["episodes_run"] == 0
