@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import os
 
-import pytest
-
 ROS_DOMAIN_MAX = 101  # the largest domain ID Fast DDS maps to ports on one host
 
 
@@ -24,16 +22,3 @@ def pytest_configure(config) -> None:
     worker = os.environ.get("PYTEST_XDIST_WORKER")
     if worker and "ROS_DOMAIN_ID" in os.environ:
         os.environ["ROS_DOMAIN_ID"] = str(worker_domain(int(os.environ["ROS_DOMAIN_ID"]), worker))
-
-
-@pytest.hookimpl(trylast=True)  # after the folders' conftests have marked their tests slow
-def pytest_collection_modifyitems(config, items) -> None:
-    """The files that hold a ``slow`` test run first, each file kept whole.
-
-    `make test` hands whole files to its workers (``--dist loadfile``) in this order, so the long files
-    start at once and the many short ones fill the gaps, instead of one long file running alone at the
-    end while the other worker waits.
-    """
-    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
-    order = {path: i for i, path in enumerate(dict.fromkeys(item.path for item in items))}
-    items.sort(key=lambda item: (item.path not in slow_files, order[item.path]))
