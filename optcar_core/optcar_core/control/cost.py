@@ -91,9 +91,7 @@ class TrackingCostConfig:
     search_window: float = bounded(4.0, 0.01, 1000.0)  # [m] of arc length around the previous s0 searched
 
     def __post_init__(self) -> None:
-        check_bounds(self)
-        if not isinstance(self.horizon, int):
-            raise ValueError(f"TrackingCostConfig.horizon must be an integer, got {self.horizon!r}")
+        check_bounds(self)  # horizon an integer too
 
 
 class RefContext(NamedTuple):

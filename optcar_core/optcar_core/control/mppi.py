@@ -145,10 +145,7 @@ class MPPIConfig:
         def fail(field: str, why: str) -> None:
             raise ValueError(f"MPPIConfig.{field} {why}, got {getattr(self, field)!r}")
 
-        check_bounds(self)
-        for name in ("samples", "horizon", "knot_spacing", "iterations", "seed"):
-            if not isinstance(getattr(self, name), int):
-                fail(name, "must be an integer")
+        check_bounds(self)  # the integer fields too (samples, horizon, knot_spacing, iterations, seed)
         if self.interpolation not in INTERPOLATIONS:
             fail("interpolation", f"must be one of {', '.join(INTERPOLATIONS)}")
         if self.selection not in SELECTIONS:

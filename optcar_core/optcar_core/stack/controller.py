@@ -165,17 +165,13 @@ class ControllerConfig:
         def fail(name: str, why: str) -> None:
             raise ValueError(f"ControllerConfig.{name} {why}, got {getattr(self, name)!r}")
 
-        check_bounds(self)
+        check_bounds(self)  # history, min_history and rollout_markers integers too
         for name in ("model", "sysid", "device"):
             value = getattr(self, name)
             if not isinstance(value, (str, os.PathLike)) or not os.fspath(value):
                 fail(name, "must be a non-empty string")
-        if not _integer(self.history, 1):
-            fail("history", "must be an integer")
         if self.min_history is not None and self.min_history > self.history:
             fail("min_history", f"must not exceed history ({self.history})")
-        if not _integer(self.rollout_markers, 0):
-            fail("rollout_markers", "must be an integer")
         if not _integer(self.delay_steps, 0) or self.delay_steps >= getattr(self.mppi, "horizon", 1 << 30):
             fail("delay_steps", f"must be an integer below mppi.horizon ({self.mppi.horizon})")
         for name in ("compile", "bf16"):
