@@ -37,7 +37,9 @@ The architectures (``FKDConfig.arch``):
 - ``nocontext``: the decoder sees only the current state and the future actions. ``encode`` returns
   ``None`` and ``rollout`` takes ``c=None``.
 - ``ikd`` (appendix D): the OptCar encoder and FiLM decoder, but the decoder consumes desired future
-  states ``(B, N, 13)`` and emits actions ``(B, N, 2)``.
+  states ``(B, N, 13)`` and emits actions ``(B, N, 2)``. Its decoder is bidirectional: a command
+  shows only in the states after it (after the plant's delay), so each command must see the whole
+  desired future.
 
 For MPPI, ``encode`` runs once on a batch-1 history and ``rollout`` on ``K`` action sequences: the
 context of batch 1 broadcasts over ``K`` (FiLM's ``gamma`` and ``beta`` are computed once, shape
@@ -325,17 +327,18 @@ class EncoderBlock(nn.Module):
 
 
 class DecoderBlock(nn.Module):
-    """Pre-norm causal block, conditioned by FiLM (``"film"``), by cross-attention (``"cross"``) or not.
+    """Pre-norm block, conditioned by FiLM (``"film"``), by cross-attention (``"cross"``) or not.
 
-    FiLM is applied after self-attention and after the whole block (appendix A). A block without
-    conditioning has exactly the FiLM block's other parameters, under the same names.
+    Causal for the forward models (action ``k`` moves only the states after it), bidirectional for
+    IKD (``causal=False``). FiLM is applied after self-attention and after the whole block (appendix
+    A). A block without conditioning has exactly the FiLM block's other parameters, under the same names.
     """
 
-    def __init__(self, config: FKDConfig, conditioning: str | None):
+    def __init__(self, config: FKDConfig, conditioning: str | None, *, causal: bool = True):
         super().__init__()
         d = config.d_model
         self.ln1 = nn.LayerNorm(d)
-        self.attn = Attention(config, causal=True)
+        self.attn = Attention(config, causal=causal)
         self.film1 = FiLM(d) if conditioning == "film" else None
         self.ln_cross = nn.LayerNorm(d) if conditioning == "cross" else None
         self.cross = Attention(config, causal=False) if conditioning == "cross" else None
@@ -412,7 +415,12 @@ class KinodynamicModel(nn.Module):
         self.embed_current_state = Embedding(STREAMS["current_state"], d)
         self.future_pos = nn.Parameter(torch.zeros(config.horizon, d))
         conditioning = "film" if self.summary else "cross" if self.has_history else None
-        self.decoder = nn.ModuleList(DecoderBlock(config, conditioning) for _ in range(config.decoder_layers))
+        # An inverse model reads its future bidirectionally: with the plant's transport delay and lags,
+        # the command a_k first shows in s_{k+1+delay}, so a causal IKD decoder, whose a_0 sees only
+        # s_1, can only repeat the last command (it cannot accelerate the car in closed loop).
+        causal = config.arch != "ikd"
+        self.decoder = nn.ModuleList(DecoderBlock(config, conditioning, causal=causal)
+                                     for _ in range(config.decoder_layers))
         self.decoder_norm = nn.LayerNorm(d)
 
     def _init_weights(self) -> None:

@@ -144,7 +144,9 @@ def test_positions_and_quaternions_integrate_the_increments_from_the_origin(arch
 
 
 @pytest.mark.parametrize("arch", ARCHS)
-def test_decoder_is_causal_and_shorter_history_and_horizon_are_accepted(arch):
+def test_decoder_masks_and_shorter_history_and_horizon_are_accepted(arch):
+    """A forward model's step k sees only future steps <= k (an action moves only later states); IKD's
+    command k sees the whole desired future (a command shows only after the plant's delay)."""
     model = randomise(make(small(arch))).double()
     hs, ha, cs, future = random_inputs(arch, 2, dtype=torch.float64)
     with torch.no_grad():
@@ -154,10 +156,14 @@ def test_decoder_is_causal_and_shorter_history_and_horizon_are_accepted(arch):
         changed_tail[:, 4:] += 1.0
         tail = outputs(model, hs, ha, cs, changed_tail)
         assert outputs(model, hs[:, -5:], ha[:, -5:], cs, future)[0].shape[1] == N
-    for a, b, c in zip(full, prefix, tail):
-        assert_allclose(a[:, :4].numpy(), b.numpy(), atol=1e-12)  # step k sees only steps <= k
-        assert_allclose(a[:, :4].numpy(), c[:, :4].numpy(), atol=1e-12)
     assert not torch.allclose(full[0][:, 4:], tail[0][:, 4:])
+    for a, b, c in zip(full, prefix, tail):
+        if arch == "ikd":
+            assert prefix[0].shape[1] == 4
+            assert not torch.allclose(a[:, :4], c[:, :4])  # the first commands depend on the tail
+        else:
+            assert_allclose(a[:, :4].numpy(), b.numpy(), atol=1e-12)  # step k sees only steps <= k
+            assert_allclose(a[:, :4].numpy(), c[:, :4].numpy(), atol=1e-12)
 
 
 def test_inputs_are_checked_with_clear_errors():
