@@ -5,7 +5,9 @@
 # carried in from the last call and sent back, with the merged results.csv, table1.md and plots of what
 # is done so far (under table/), as OUT/table1-K.tar: `python scripts/device_files.py unpack DIR OUT/table1-*.tar`
 # here gives DIR/parts (carry it in as PARTS next time) and DIR/table.
-#   usage: OUT=DIR SCALE=gpu MODELS=work|shipped [WORK=runs/experiments/SCALE] [PARTS=DIR] DEADLINE_S=480 bash scripts/gpu_table1.sh
+#   usage: OUT=DIR SCALE=gpu MODELS=work|shipped [WORK=runs/experiments/SCALE] [PARTS=DIR] DEADLINE_S=480
+#          [METHODS="DBM,OptCar FT-RS"] bash scripts/gpu_table1.sh
+# METHODS (comma-separated) picks some of the six; by default all.
 set -u
 cd "$(dirname "$0")/.."
 SCALE=${SCALE:-gpu}
@@ -18,7 +20,7 @@ STAGE=$(mktemp -d)
 mkdir -p "$OUT" "$PARTS"
 export PYTHONPATH=$PWD/optcar_core${PYTHONPATH:+:$PYTHONPATH}
 t1="python -m optcar_core.cli experiments table1 --scale $SCALE --models $MODELS --work $WORK --device ${DEVICE:-cuda}"
-methods=("DBM" "IKD FT-R" "AnyCar FT-R" "OptCar Specialist" "OptCar FT-R" "OptCar FT-RS")
+IFS=',' read -r -a methods <<< "${METHODS:-DBM,IKD FT-R,AnyCar FT-R,OptCar Specialist,OptCar FT-R,OptCar FT-RS}"
 pairs=("road wet_grass_slope" "vegetation_dirt cart_pulling")
 for m in "${methods[@]}"; do
     for i in 0 1; do
