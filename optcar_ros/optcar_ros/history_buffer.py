@@ -17,12 +17,11 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float32MultiArray, String
 
-from optcar_core.defaults import DT, HISTORY
-from optcar_core.stack.history import HistoryAssembler, pack
+from optcar_core.stack.history import HistoryAssembler, HistoryConfig, pack
 
 from .common import STACK_QOS, Diagnostics, run_nodes
 from .convert import ConversionError, history_to_message, message_to_command, odometry_to_sample
-from .params import SIZE_LIMITS, check_unknown, declare_values
+from .params import check_unknown, declare_record, declare_values
 
 __all__ = ["HistoryBufferNode", "main"]
 
@@ -33,13 +32,12 @@ class HistoryBufferNode(Node):
         declare_values(self, {"command_topic": ("/optcar/cmd", "the commands to record: /optcar/cmd_applied (what "
                                                                "pwm_output acted on) where pwm_output runs, else "
                                                                "/optcar/cmd (the controller's, as in replay)"),
-                              "steps": (HISTORY, "M: history length in grid steps"),
-                              "dt": (DT, "grid period [s]"),
                               "diagnostics_period": (1.0, "seconds of node clock between diagnostics")},
-                       ranges={"steps": (1, SIZE_LIMITS["history"]), "dt": (0.001, 1.0),
-                               "diagnostics_period": (0.01, 60.0)})
+                       ranges={"diagnostics_period": (0.01, 60.0)})
+        grid = declare_record(self, HistoryConfig, descriptions={"steps": "M: history length in grid steps",
+                                                                 "dt": "grid period [s]"}).read()
         check_unknown(self)
-        self.assembler = HistoryAssembler(self.get_parameter("steps").value, dt=self.get_parameter("dt").value)
+        self.assembler = HistoryAssembler(grid.steps, dt=grid.dt)
         self.history_pub = self.create_publisher(Float32MultiArray, "/optcar/history", STACK_QOS)
         self.valid_pub = self.create_publisher(Bool, "/optcar/history_valid", STACK_QOS)
         self.diagnostics = Diagnostics(self)

@@ -185,6 +185,7 @@ NODE_RANGES = {
         "calibration.min_samples": (2, 1_000_000), "calibration.min_speed": (0.001, 10.0),
         "calibration.steady_tolerance": (0.001, 1.0), "calibration.asymmetry_tolerance": (0.001, 1.0)},
     MppiControllerNode: {"min_history": (-1, 5000)},  # mppi_controller's former RANGES: the -1 "none" sentinel
+    HistoryBufferNode: {"steps": (1, 5000), "dt": (0.001, 1.0)},  # history_buffer's former ranges
     TeleopNode: {  # teleop's former TELEOP_RANGES
         "deadman_button": (0, 255), "speed_axis": (0, 255), "steer_axis": (0, 255),
         "speed_max": (0.01, 20.0), "reverse_max": (0.01, 10.0), "steer_max": (0.01, 1.5),

@@ -24,17 +24,20 @@ import bisect
 import math
 import numbers
 import re
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 
-from ..defaults import DT, HISTORY
+from ..config import bounded, check_bounds
+from ..defaults import DT, HISTORY, SIZE_LIMITS
 from ..state import FIELDS as STATE_FIELDS, STATE_DIM
 
 __all__ = [
     "FIELDS",
     "ACTION_DIM",
     "HISTORY_STEPS",
+    "HistoryConfig",
     "HistoryRing",
     "HistorySnapshot",
     "HistoryAssembler",
@@ -51,6 +54,17 @@ HISTORY_STEPS = HISTORY  # M: 5 s at dt = 0.02 s (defaults.HISTORY, kept under t
 
 # Commands kept for the zero-order hold; older ones (by stamp) are forgotten first.
 _MAX_PENDING_COMMANDS = 256
+
+
+@dataclass(frozen=True)
+class HistoryConfig:
+    """The grid of a ``HistoryAssembler`` (the ``history_buffer`` node's parameters and their ranges)."""
+
+    steps: int = bounded(HISTORY, 1, SIZE_LIMITS["history"])  # M: history length in grid steps
+    dt: float = bounded(DT, 0.001, 1.0)                         # grid period [s]
+
+    def __post_init__(self) -> None:
+        check_bounds(self)
 
 
 def _vector(value: object, size: int, name: str) -> np.ndarray:

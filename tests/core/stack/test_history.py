@@ -292,3 +292,13 @@ def test_step_label_round_trip():
         parse_step_label("step")
     with pytest.raises(ValueError, match="stamp"):
         step_label(-1.0)
+
+
+def test_history_config_bounds_name_the_field():
+    from optcar_core.stack.history import HistoryConfig
+
+    assert (HistoryConfig().steps, HistoryConfig().dt) == (250, 0.02)
+    for changes, field in (({"steps": 0}, "steps"), ({"steps": 5001}, "steps"), ({"dt": 0.0}, "dt"),
+                           ({"steps": 2.5}, "steps")):
+        with pytest.raises(ValueError, match=f"HistoryConfig.{field}"):
+            HistoryConfig(**changes)
