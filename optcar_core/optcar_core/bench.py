@@ -22,7 +22,7 @@ import torch
 from .defaults import DT, HORIZON
 from .dynamics import dbm, plant
 from .dynamics.terrain import load_terrain
-from .summary import progress
+from .summary import Summary, progress
 
 __all__ = ["DynamicsResult", "hardware", "time_step", "bench_dynamics", "bench_train", "bench_mppi", "bench_bag"]
 
@@ -194,10 +194,10 @@ def bench_train(*, arch: str, batch: int, steps: int, device: str, data: str | N
         return steps * batch / (time.perf_counter() - start)
 
     synthetic = _synthetic_windows(batch, cfg.model.history, cfg.model.horizon, dev)
-    result: dict[str, Any] = {"benchmark": "train", "arch": arch, "batch": batch, "steps": steps,
-                                 "device": str(dev), "compile": compile_mode if compile_model else False,
-                                 "bf16": bf16 and dev.type == "cuda",
-                                 "parameters": parameter_count(model), "hardware": hardware()}
+    result: Summary = {"benchmark": "train", "arch": arch, "batch": batch, "steps": steps,
+                       "device": str(dev), "compile": compile_mode if compile_model else False,
+                       "bf16": bf16 and dev.type == "cuda",
+                       "parameters": parameter_count(model), "hardware": hardware()}
     result["bare_windows_per_s"] = timed(iter(lambda: synthetic, None))
     if profile is not None:
         result["profile"] = _profile_steps(lambda: train_step(synthetic), dev, profile)
@@ -463,11 +463,11 @@ def bench_mppi(*, model: str, device: str, samples: int, horizon: int, steps: in
 
 
 def bench_mppi_scaling(*, models: list[str], device: str, samples: list[int], horizons: list[int],
-                       base_samples: int, base_horizon: int, steps: int, **options: Any) -> list[dict[str, Any]]:
+                       base_samples: int, base_horizon: int, steps: int, **options: Any) -> list[Summary]:
     """MPPI step latency over a samples sweep (at ``base_horizon``) and a horizon sweep (at ``base_samples``)."""
     grid = [(m, k, base_horizon, "samples") for m in models for k in samples] + \
            [(m, base_samples, n, "horizon") for m in models for n in horizons]
-    rows: list[dict[str, Any]] = []
+    rows: list[Summary] = []
     for model, k, n, sweep in progress(grid, desc="mppi scaling", unit="config"):
         r = bench_mppi(model=model, device=device, samples=k, horizon=n, steps=steps, warmup=3, **options)
         rows.append({"model": model, "sweep": sweep, "samples": k, "horizon": n, "p50_ms": r["p50_ms"],

@@ -93,7 +93,7 @@ from ..control.pure_pursuit import PurePursuitConfig
 from ..dynamics import dbm, plant
 from ..dynamics.terrain import FrictionPatch, Slope, Terrain, load_terrain
 from ..state import from_planar
-from ..summary import progress
+from ..summary import Summary, progress
 from .drivers import (
     PathBatch,
     SpeedProfileConfig,
@@ -764,7 +764,7 @@ def default_chunk_size(device: torch.device, steps: int) -> int:
 def generate_corpus(out: str | FilePath, *, vehicles: int, seconds: float, seed: int = 0, device: str = "auto",
                     config: GenerateConfig = GenerateConfig(), chunk_size: int | None = None,
                     shard_trajectories: int = 1024, overwrite: bool = False,
-                    progress_bar: bool = True, compile: bool = False) -> dict[str, Any]:
+                    progress_bar: bool = True, compile: bool = False) -> Summary:
     """Simulate ``vehicles`` randomised vehicles for ``seconds`` each and write the corpus to ``out``.
 
     Returns the summary: counts, ``steps`` (states per trajectory), throughput, output size and the
