@@ -136,11 +136,12 @@ def _init_distributed(device: str) -> DistContext:
 
 def resolve_train_device(device: str, ctx: DistContext) -> torch.device:
     """The training device: ``defaults.resolve_device`` checks the name (a bad one or an absent CUDA is a
-    ``ValueError``); under DDP a bare ``cuda`` (or ``auto`` on CUDA) is this process's GPU,
-    ``cuda:LOCAL_RANK``; a CUDA device becomes the current one."""
+    ``ValueError``); a bare ``cuda`` (or ``auto`` on CUDA) gets its index, this process's GPU under DDP
+    (``cuda:LOCAL_RANK``) and the current one otherwise (``torch.cuda.set_device`` and
+    ``mem_get_info`` refuse a device without one); a CUDA device becomes the current one."""
     dev = resolve_device(device, label="--device")
-    if dev.type == "cuda" and dev.index is None and ctx.world > 1:
-        dev = torch.device("cuda", ctx.local_rank)
+    if dev.type == "cuda" and dev.index is None:
+        dev = torch.device("cuda", ctx.local_rank if ctx.world > 1 else torch.cuda.current_device())
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
     return dev

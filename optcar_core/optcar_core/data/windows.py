@@ -347,7 +347,7 @@ class ResidentCorpus:
         """Whether the corpus takes at most ``fraction`` of the device's free memory (CPU: of RAM)."""
         device = torch.device(device)
         if device.type == "cuda":
-            free, _ = torch.cuda.mem_get_info(device)
+            free, _ = torch.cuda.mem_get_info(device if device.index is not None else None)  # None: the current
         else:
             import os
 
