@@ -15,9 +15,10 @@ last completed epoch):
    held out for the report, and the trajectories before them that share states with the first
    held-out one are dropped (``holdout_split``: pieces of T states cut every P = T - (M + N) states
    overlap their next ceil(T / P) - 1 pieces).
-2. ``sysid``: per terrain, the DBM's terrain parameters are fitted on the training part
-   (``optcar sysid``), with a plot of the fit.
-3. ``synth``: targeted rollouts of the identified DBMs (``optcar synth``), when the recipe uses them.
+2. ``sysid``: per terrain, the DBM's terrain parameters and the command delay are fitted on the
+   training part (``optcar sysid``), with a plot of the fit.
+3. ``synth``: targeted rollouts of the identified DBMs (``optcar synth``), each under its terrain's
+   identified command delay, when the recipe uses them.
    A terrain whose fit is worse than the vehicle prior in 1-s open loop uses the prior, with a warning.
 4. ``finetune``: the recipe (``optcar finetune``) from ``--init`` on the training data.
 5. ``report``: open-loop errors of the initial and the adapted model on the held-out real
@@ -280,6 +281,7 @@ def _stage_sysid(datasets: Summary, out: Path, cfg: AdaptConfig,
                             "one_step_rmse_after": result.one_step_rmse_after,
                             "open_loop_rmse_before": before, "open_loop_rmse_after": after,
                             "identified": {k: getattr(result.params, k) for k in sysid.IDENTIFIED_PARAMS},
+                            "delay_steps": result.delay_steps,
                             "prior": {k: getattr(prior, k) for k in sysid.IDENTIFIED_PARAMS},
                             "warnings": result.warnings}
     return {"terrains": results}, warnings
@@ -292,9 +294,12 @@ def _stage_synth(sysid_out: Summary, out: Path, cfg: AdaptConfig, history: int, 
     if not sysid_out["terrains"]:
         return {"corpus": None}, ["no terrain was identified: fine-tuning goes on without synthetic data"]
     items = [f"{t}={r['used_for_synth']}" for t, r in sysid_out["terrains"].items()]
+    # each terrain's rollouts with the command delay that sysid identified there
+    delays = {t: int(r.get("delay_steps", 0)) for t, r in sysid_out["terrains"].items()}
     _say(f"synth: {len(items)} terrain(s), {cfg.synth_windows:,} windows", quiet)
     config = synth.SynthConfig(windows=cfg.synth_windows, history=history, horizon=horizon, speed=cfg.synth_speed())
-    summary = synth.synthesise(out / "synth", synth.parse_params(items), config=config, seed=cfg.seed, overwrite=True,
+    terrains = [t._replace(delay_steps=delays[t.terrain]) for t in synth.parse_params(items)]
+    summary = synth.synthesise(out / "synth", terrains, config=config, seed=cfg.seed, overwrite=True,
                                show_progress=not quiet)
     return {"corpus": str(out / "synth"), "windows": summary["windows"], "coverage": summary["coverage"]}, []
 
@@ -395,6 +400,7 @@ def _markdown(datasets, sysid_out, synth_out, ft, init, evaluation, cfg: AdaptCo
                                      f"{r['one_step_rmse_after']['v_lat']:.4f}",
                      "1-s position [m]": f"{r['open_loop_rmse_before']['position']:.3f} → "
                                          f"{r['open_loop_rmse_after']['position']:.3f}",
+                     "delay [steps]": r.get("delay_steps", 0),
                      **{k: f"{v:.4g}" for k, v in r["identified"].items()}})
     if rows:
         parts += [markdown_table(rows, list(rows[0])), ""]

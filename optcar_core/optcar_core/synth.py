@@ -88,6 +88,7 @@ class TerrainParams(NamedTuple):
     terrain: str
     path: Path
     params: dbm.DBMParams
+    delay_steps: int = 0  # the command delay identified with the parameters (``sysid``): see ``rollouts``
 
 
 def parse_params(items: list[str] | tuple[str, ...]) -> list[TerrainParams]:
@@ -120,18 +121,21 @@ def synth_commands(n: int, config: SynthConfig, rng: np.random.Generator) -> Com
                            steering=config.steering)
 
 
-def rollouts(params: dbm.DBMParams, n: int, config: SynthConfig, rng: np.random.Generator
-             ) -> tuple[np.ndarray, np.ndarray]:
+def rollouts(params: dbm.DBMParams, n: int, config: SynthConfig, rng: np.random.Generator, *,
+             delay_steps: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """``n`` rollouts of the DBM: 13-D states ``(n, T, 13)`` and the commands ``(n, T, 2)`` (float64).
 
-    The command at step k is applied from state k to k + 1 (the corpus convention); the last one
-    is never applied.
+    The command recorded at step k is the one sent then (the corpus convention); it acts from state
+    ``k + delay_steps`` on, as on the car whose delay sysid identified with ``params`` (the first
+    command is held before it, the car rolling at its speed), so that the synthetic data and the real
+    data have one response time. The last ``delay_steps + 1`` commands are never applied.
     """
     commands = synth_commands(n, config, rng).actions
     v0 = commands[:, 0, 0]
     yaw0 = rng.uniform(-math.pi, math.pi, n)
     x0 = np.stack([np.zeros(n), np.zeros(n), yaw0, v0, np.zeros(n), np.zeros(n), v0], -1)
-    traj = dbm.rollout(x0, commands[:, :-1], params, config.dt)      # states 1 .. T-1
+    acting = np.concatenate([np.repeat(commands[:, :1], delay_steps, 1), commands[:, :config.steps - delay_steps]], 1)
+    traj = dbm.rollout(x0, acting[:, :-1], params, config.dt)      # states 1 .. T-1
     planar = np.concatenate([x0[:, None], traj], 1)
     if not np.isfinite(planar).all():
         bad = int(np.flatnonzero(~np.isfinite(planar).all((1, 2)))[0])
@@ -148,7 +152,8 @@ def synthesise(out: str | Path, terrains: list[TerrainParams], *, config: SynthC
     per_terrain = config.trajectories_per_terrain(len(terrains))
     metadata = {"generator": GENERATOR, "optcar_version": __version__, "dt": config.dt, "seed": seed,
                 "config": record_to_mapping(config),
-                "params": {t.terrain: {"path": str(t.path), **record_to_mapping(t.params)} for t in terrains}}
+                "params": {t.terrain: {"path": str(t.path), "delay_steps": t.delay_steps, **record_to_mapping(t.params)}
+                           for t in terrains}}
     try:
         writer = CorpusWriter(out, metadata=metadata, overwrite=overwrite)
     except FileExistsError as exc:
@@ -162,7 +167,7 @@ def synthesise(out: str | Path, terrains: list[TerrainParams], *, config: SynthC
             done = 0
             while done < per_terrain:
                 n = min(config.chunk, per_terrain - done)
-                states, actions = rollouts(t.params, n, config, rng)
+                states, actions = rollouts(t.params, n, config, rng, delay_steps=t.delay_steps)
                 writer.add(states.astype(np.float32), actions.astype(np.float32),
                            labels={"terrain": t.terrain, "model": "synthetic", "params": str(t.path)})
                 vx, vy, r = states[..., 7], states[..., 8], states[..., 12]

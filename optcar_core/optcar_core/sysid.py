@@ -213,6 +213,10 @@ class SysIdConfig:
     min_transitions: int = 250       # fewer fit transitions: ValueError
     warn_transitions: int = 3000     # fewer fit transitions: a warning (one minute at 50 Hz)
     bound_tol: float = 1e-3          # relative distance to a bound that counts as "at the bound"
+    # steps from a command to the transition it first acts on (a_{k-d} drives s_k -> s_{k+1}): the
+    # transport delay and actuator lags of the car; None: identified over 0 .. max_delay_steps
+    delay_steps: int | None = None
+    max_delay_steps: int = 8
     odom_topic: str = "/odom"        # bags: the odometry topic
     cmd_topic: str = "/optcar/cmd"   # bags: the command topic
 
@@ -245,6 +249,14 @@ class SysIdConfig:
         count("open_loop_stride", 1)
         count("min_transitions", 1)
         count("warn_transitions", 0)
+        count("max_delay_steps", 0)
+        if self.delay_steps is not None:
+            count("delay_steps", 0)
+        for name in ("delay_steps", "max_delay_steps"):
+            value = getattr(self, name)
+            if value is not None and value > self.burn_in_steps:
+                raise ValueError(f"SysIdConfig.{name} = {value} must not exceed the burn-in "
+                                 f"({self.burn_in_steps} steps): a delayed command must exist in every fit transition")
 
     @property
     def burn_in_steps(self) -> int:
@@ -306,6 +318,9 @@ class SysIdResult(NamedTuple):
     residual_scale: dict[str, float]
     config: SysIdConfig
     source: str
+    delay_steps: int = 0           # the command delay of the fit (SysIdConfig.delay_steps, or identified)
+    # (delay, evaluation 1-s open-loop position RMSE of its fit) for every delay tried; () when given
+    delay_search: tuple[tuple[int, float], ...] = ()
 
     def as_dict(self) -> JSONObject:
         lower, upper = self.config.bounds.arrays()
@@ -334,6 +349,8 @@ class SysIdResult(NamedTuple):
             "cost_before": self.cost_before,
             "cost_after": self.cost_after,
             "residual_scale": dict(self.residual_scale),
+            "delay_steps": self.delay_steps,
+            "delay_search": {str(d): rmse for d, rmse in self.delay_search},
             "config": record_to_mapping(self.config),
         }
 
@@ -528,8 +545,11 @@ def _check_segments(segments: Sequence[Segment], source: str) -> list[tuple[np.n
 
 
 def transitions(segments: Sequence[Segment], config: SysIdConfig = SysIdConfig(), *,
-                source: str = "data") -> Transitions:
-    """The padded segments, their transition masks and residual scales (module docstring)."""
+                source: str = "data", delay: int = 0) -> Transitions:
+    """The padded segments, their transition masks and residual scales (module docstring).
+
+    ``delay``: the commands in ``Transitions.actions`` are those in effect, ``a_{k-delay}`` at step
+    ``k`` (the first command held before it: inside the burn-in, which no fit transition uses)."""
     segs = _check_segments(segments, source)
     if not segs:
         raise ValueError(f"{source}: no segment of at least 2 states")
@@ -541,6 +561,9 @@ def transitions(segments: Sequence[Segment], config: SysIdConfig = SysIdConfig()
         planar[i, :len(p)] = p
         planar[i, len(p):] = p[-1]
         actions[i, :len(a)] = a
+    if delay:
+        actions[:, delay:] = actions[:, :-delay].copy()
+        actions[:, :delay] = actions[:, :1]
     k = np.arange(t_max - 1)
     v = np.abs(planar[:, :, 3])
     usable = ((k[None, :] + 1 < lengths[:, None]) & (k[None, :] >= config.burn_in_steps)
@@ -662,12 +685,35 @@ def identify(segments: Sequence[Segment], prior: DBMParams, config: SysIdConfig 
     ``segments``: pairs ``(states (L, 13), actions (L, 2))`` on the ``config.dt`` grid (``load_segments``);
     ``source`` names the data in errors and warnings. Raises a ``ValueError`` naming ``source`` when
     fewer than ``config.min_transitions`` fit transitions remain.
-    """
-    from scipy.optimize import least_squares
 
+    The command delay is ``config.delay_steps``, or, when that is None, the delay in
+    ``0 .. config.max_delay_steps`` whose fit has the lowest 1-s open-loop position RMSE on the
+    evaluation data: a fit that ignores the car's transport delay and servo lag makes the steering
+    act too soon, and so lowers the cornering stiffnesses to slow the response (on the terrain plant
+    the fitted stiffnesses were about a quarter of the car's).
+    """
     from .summary import progress
 
-    tr = transitions(segments, config, source=source)
+    delays = [config.delay_steps] if config.delay_steps is not None else range(config.max_delay_steps + 1)
+    with progress(desc="sysid", unit="eval", disable=not show_progress) as bar:
+        fits = [_identify_at(segments, prior, config, d, source, bar) for d in delays]
+    if config.delay_steps is not None:
+        return fits[0]
+    search = tuple((r.delay_steps, r.open_loop_rmse_after["position"]) for r in fits)
+    best = min(fits, key=lambda r: (r.open_loop_rmse_after["position"], r.delay_steps))
+    warnings = list(best.warnings)
+    if best.delay_steps == config.max_delay_steps and config.max_delay_steps > 0:
+        warnings.append(f"the identified command delay is SysIdConfig.max_delay_steps = {config.max_delay_steps}: "
+                        "the car's delay may be longer")
+    return best._replace(delay_search=search, warnings=warnings)
+
+
+def _identify_at(segments: Sequence[Segment], prior: DBMParams, config: SysIdConfig, delay: int, source: str,
+                 bar: "tqdm | None") -> SysIdResult:
+    """``identify`` at one command delay."""
+    from scipy.optimize import least_squares
+
+    tr = transitions(segments, config, source=source, delay=delay)
     n_fit = int(tr.fit.sum())
     dt = config.dt
     seconds = n_fit * dt
@@ -687,12 +733,11 @@ def identify(segments: Sequence[Segment], prior: DBMParams, config: SysIdConfig 
     lo, hi = lower / psi_scale, upper / psi_scale
     theta0 = np.clip(psi0 / psi_scale, lo, hi)
 
-    with progress(desc="sysid", unit="eval", disable=not show_progress) as bar:
-        problem = _Problem(tr, prior, config, psi_scale, bar)
-        r0 = problem.residuals(theta0)
-        fit = least_squares(problem.residuals, theta0, bounds=(lo, hi), x_scale=1.0, loss=config.loss,
-                            f_scale=config.f_scale, max_nfev=config.max_nfev, ftol=config.tolerance,
-                            xtol=config.tolerance, gtol=config.tolerance, method="trf")
+    problem = _Problem(tr, prior, config, psi_scale, bar)
+    r0 = problem.residuals(theta0)
+    fit = least_squares(problem.residuals, theta0, bounds=(lo, hi), x_scale=1.0, loss=config.loss,
+                        f_scale=config.f_scale, max_nfev=config.max_nfev, ftol=config.tolerance,
+                        xtol=config.tolerance, gtol=config.tolerance, method="trf")
     psi = np.clip(fit.x * psi_scale, lower, upper)
     params = _with(prior, psi)
     converged = bool(fit.status > 0)
@@ -724,7 +769,7 @@ def identify(segments: Sequence[Segment], prior: DBMParams, config: SysIdConfig 
         open_loop_starts=int(len(tr.starts[0])), evaluated_on=tr.evaluated_on, segments=int(len(tr.lengths)),
         cost_before=_cost(r0, config.loss, config.f_scale), cost_after=float(fit.cost),
         residual_scale={name: float(s) for name, s in zip(RESIDUAL_FIELDS, tr.scale)},
-        config=config, source=source)
+        config=config, source=source, delay_steps=delay)
 
 
 # --- outputs ---------------------------------------------------------------------------------------------
@@ -755,6 +800,9 @@ def params_header(result: SysIdResult, *, data: Sequence[str | os.PathLike] | st
         + ", ".join(IDENTIFIED_PARAMS) + " (the other fields are the prior's)",
         f"fit: loss {result.config.loss}, {'converged' if result.converged else 'NOT converged'} after "
         f"{result.nfev} evaluations ({result.message})",
+        f"command delay: {result.delay_steps} steps ({result.delay_steps * result.config.dt:.3f} s; "
+        + ("identified: 1-s open-loop position RMSE by delay "
+           + ", ".join(f"{d} {e:.4g}" for d, e in result.delay_search) if result.delay_search else "given") + ")",
         "one-step RMSE (prior -> fit): " + _rmse_line(result.one_step_rmse_before, result.one_step_rmse_after),
         "1-s open-loop RMSE (prior -> fit): " + _rmse_line(result.open_loop_rmse_before, result.open_loop_rmse_after),
     ]
@@ -775,7 +823,7 @@ def plot_fit(result: SysIdResult, segments: Sequence[Segment], path: str | os.Pa
     import matplotlib.pyplot as plt
 
     config, dt = result.config, result.config.dt
-    tr = transitions(segments, config, source=result.source)
+    tr = transitions(segments, config, source=result.source, delay=result.delay_steps)
     path = Path(path)
     fig, axes = plt.subplots(2, 3, figsize=(15, 9))
     models = (("prior", result.prior, "tab:orange"), ("fit", result.params, "tab:blue"))

@@ -62,6 +62,24 @@ def test_rollouts_follow_the_identified_dbm(tmp_path):
     assert_allclose(states[:, 0, 7], actions[:, 0, 0])  # starts rolling at the first command's speed
 
 
+def test_a_delayed_rollout_is_the_dbm_under_the_commands_sent_d_steps_earlier():
+    """With delay_steps = 3 the recorded commands are those sent; the state follows the command of 3
+    steps before (the first one held until then): the same seed without delay, whose commands are
+    the same draw, is that rollout under the shifted commands."""
+    params = dbm.load_params()
+    states, actions = synth.rollouts(params, 4, SMALL, np.random.default_rng(7), delay_steps=3)
+    _, same = synth.rollouts(params, 4, SMALL, np.random.default_rng(7))
+    assert_allclose(actions, same)  # the delay changes what acts, not what is recorded
+    acting = np.concatenate([np.repeat(actions[:, :1], 3, 1), actions[:, :-3]], 1)
+    x0 = dbm.from_state13(states[:, 0])
+    x0 = np.concatenate([x0[:, :6], states[:, 0, 7:8]], -1)  # v_w = v_long: rolling
+    again = dbm.rollout(x0, acting[:, :-1], params, 0.02)
+    assert_allclose(dbm.to_state13(again), states[:, 1:], atol=1e-9)
+    # and it differs from the undelayed rollout of the same commands
+    undelayed, _ = synth.rollouts(params, 4, SMALL, np.random.default_rng(7))
+    assert np.abs(undelayed[:, 20:, 12] - states[:, 20:, 12]).max() > 1e-3
+
+
 def test_synthesise_writes_a_labelled_deterministic_corpus(tmp_path):
     terrains = synth.parse_params([f"road={params_file(tmp_path, 'a')}",
                                    str(params_file(tmp_path, 'grass', cornering_stiffness_rear=200.0))])

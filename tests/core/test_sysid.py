@@ -34,11 +34,13 @@ def _commands(n: int, steps: int, seed: int) -> np.ndarray:
                            steering=SteeringWalkConfig(steer_max=0.41)).actions
 
 
-def _dbm_drive(params, n: int, steps: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
-    """``n`` segments of ``steps`` states of the DBM itself from rest (``v_w = v_long = 0``)."""
+def _dbm_drive(params, n: int, steps: int, seed: int = 0, delay: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``n`` segments of ``steps`` states of the DBM itself from rest (``v_w = v_long = 0``); with ``delay``
+    the command recorded at step k acts from step k + delay (the first one held before it)."""
     actions = _commands(n, steps, seed)
+    acting = np.concatenate([np.repeat(actions[:, :1], delay, 1), actions[:, :steps - delay]], 1)
     x0 = np.zeros((n, 7))
-    x = np.concatenate([x0[:, None], dbm.rollout(x0, actions[:, :-1], params, DT)], 1)
+    x = np.concatenate([x0[:, None], dbm.rollout(x0, acting[:, :-1], params, DT)], 1)
     states = dbm.to_state13(x)
     return [(states[i], actions[i]) for i in range(n)]
 
@@ -134,6 +136,38 @@ def test_identify_recovers_known_parameters(drive):
     d = json.loads(json.dumps(result.as_dict()))
     assert d["identified"]["drive_constant"]["fit"] == pytest.approx(TRUE.drive_constant, rel=0.01)
     assert d["transitions"] == result.transitions and d["config"]["loss"] == "linear"
+    # No delay in the DBM's own data: of the delays 0..8 tried, 0 predicts best (exactly), the others do not.
+    assert result.delay_steps == 0 and d["delay_steps"] == 0
+    assert [delay for delay, _ in result.delay_search] == list(range(9))
+    errors = dict(result.delay_search)
+    assert errors[0] < 1e-6 and min(errors[k] for k in range(1, 9)) > 1e-3
+
+
+def test_identify_finds_a_command_delay_and_the_parameters_behind_it():
+    """Commands that act 3 steps (60 ms) after they are recorded: the search finds 3 and the true
+    parameters; a fit that assumes no delay is off, its steering acting too soon (what a fit of a
+    real car's transport delay and servo lag without the delay does)."""
+    delayed = _dbm_drive(TRUE, 4, 2500, seed=5, delay=3)
+    found = sysid.identify(delayed, PRIOR, SysIdConfig(max_delay_steps=5))
+    assert found.delay_steps == 3 and [d for d, _ in found.delay_search] == list(range(6))
+    assert_allclose(_values(found.params), _values(TRUE), rtol=0.01)
+    assert found.open_loop_rmse_after["position"] < 1e-6
+    ignored = sysid.identify(delayed, PRIOR, SysIdConfig(delay_steps=0))
+    assert ignored.delay_steps == 0 and ignored.delay_search == ()
+    assert ignored.open_loop_rmse_after["position"] > 100 * found.open_loop_rmse_after["position"] + 1e-3
+    assert np.abs(_values(ignored.params) / _values(TRUE) - 1.0).max() > 0.05
+    assert "command delay: 3 steps (0.060 s; identified" in sysid.params_header(found)
+    assert "command delay: 0 steps (0.000 s; given)" in sysid.params_header(ignored)
+
+
+def test_the_delay_must_lie_within_the_burn_in():
+    # burn-in 1 s = 50 steps: a command delayed more than that is not in every fit transition
+    with pytest.raises(ValueError, match="SysIdConfig.delay_steps = 51 must not exceed the burn-in"):
+        SysIdConfig(delay_steps=51)
+    with pytest.raises(ValueError, match="SysIdConfig.max_delay_steps = 20 must not exceed"):
+        SysIdConfig(burn_in_s=0.2, max_delay_steps=20)
+    with pytest.raises(ValueError, match="SysIdConfig.delay_steps must be an integer >= 0"):
+        SysIdConfig(delay_steps=-1)
 
 
 def test_robust_losses_resist_odometry_glitches(drive):
@@ -147,7 +181,7 @@ def test_robust_losses_resist_odometry_glitches(drive):
         glitched.append((states, actions))
 
     def worst(loss: str) -> float:
-        result = sysid.identify(glitched, PRIOR, SysIdConfig(loss=loss))
+        result = sysid.identify(glitched, PRIOR, SysIdConfig(loss=loss, delay_steps=0))
         return float(np.abs(_values(result.params) / _values(TRUE) - 1.0).max())
 
     plain, soft, cauchy = worst("linear"), worst("soft_l1"), worst("cauchy")
@@ -164,7 +198,7 @@ def test_too_little_data_warns_and_too_few_transitions_raise():
 
 
 def test_max_nfev_one_is_not_converged(drive):
-    result = sysid.identify(drive, PRIOR, SysIdConfig(max_nfev=1))
+    result = sysid.identify(drive, PRIOR, SysIdConfig(max_nfev=1, delay_steps=0))
     assert not result.converged and result.status == 0 and result.nfev == 1
     assert any("did not converge" in w for w in result.warnings)
 
@@ -173,7 +207,7 @@ def test_a_box_that_excludes_the_true_value_ends_at_its_bound(drive):
     # True drive_constant = 0.75 * 25 = 18.75 N s/m, the box starts at 20. The prior here is the truth, so
     # the fit (pushed to the bound) is also worse than the prior in open loop.
     bounds = sysid.ParamBounds(drive_constant=(20.0, 500.0))
-    result = sysid.identify(drive, TRUE, SysIdConfig(bounds=bounds))
+    result = sysid.identify(drive, TRUE, SysIdConfig(bounds=bounds, delay_steps=0))
     assert "drive_constant" in result.at_bound
     assert result.params.drive_constant == pytest.approx(20.0, rel=1e-3)
     assert any("drive_constant" in w and "lower bound 20" in w for w in result.warnings)
@@ -200,6 +234,25 @@ def test_rmse_after_is_at_most_before_on_terrain_plant_data():
     # The softer turf: both cornering stiffnesses come out below the road prior.
     assert result.params.cornering_stiffness_front < PRIOR.cornering_stiffness_front
     assert result.params.cornering_stiffness_rear < PRIOR.cornering_stiffness_rear
+
+
+def test_the_delay_found_on_road_plant_data_is_the_plants():
+    """On the road, where the DBM's form fits the plant, the search finds a delay between the plant's
+    transport delay (2 steps) and that plus its servo lag (0.05 s, 2.5 steps), and the delayed fit
+    predicts 1-s positions far better than one with none. (On wet grass and slope the unmodelled slope
+    dominates the open-loop error, and the search there is not a measure of the delay.)"""
+    p = plant.TerrainPlant(terrain="road")
+    n, steps = 4, 1500
+    actions = random_commands(n, steps, dt=DT, generator=np.random.default_rng(0),
+                              speed=SpeedProfileConfig(v_min=0.0, v_max=5.0, reverse_prob=0.0),
+                              steering=SteeringWalkConfig(steer_max=0.41, step_std=(0.005, 0.02))).actions
+    x0 = p.initial_state((n,))
+    x = np.concatenate([x0[:, None], p.rollout(x0, actions[:, :-1])], 1)
+    result = sysid.identify([(p.observe(x)[i], actions[i]) for i in range(n)], PRIOR, SysIdConfig())
+    lag = math.ceil(p.vehicle.steer_time_constant / DT)
+    assert p.vehicle.delay_steps <= result.delay_steps <= p.vehicle.delay_steps + lag
+    errors = dict(result.delay_search)
+    assert errors[result.delay_steps] < 0.5 * errors[0]
 
 
 def test_config_checks_name_the_field():

@@ -58,6 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=float, default=None, help="length of each rollout (default 10 s)")
     parser.add_argument("--history", type=int, default=None, help=f"M for the window count (default {HISTORY})")
     parser.add_argument("--horizon", type=int, default=None, help=f"N for the window count (default {HORIZON})")
+    parser.add_argument("--delay-steps", type=int, default=0, metavar="D",
+                        help="steps from a command to the state it first acts on, as identified by optcar sysid "
+                             "(its params.yaml says 'command delay'; default 0)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--overwrite", action="store_true", help="replace an existing corpus in --out")
     parser.add_argument("--plot", type=Path, default=None, help="write the coverage histograms (PNG) here")
@@ -73,7 +76,10 @@ def run(args: argparse.Namespace) -> int:
         cfg = dataclasses.replace(cfg, **changes)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"optcar synth: {exc}") from exc
-    summary = synthesise(args.out, parse_params(args.params), config=cfg, seed=args.seed, overwrite=args.overwrite,
+    if args.delay_steps < 0 or args.delay_steps >= cfg.steps:
+        raise ConfigError(f"optcar synth: --delay-steps must be in [0, {cfg.steps}), got {args.delay_steps}")
+    terrains = [t._replace(delay_steps=args.delay_steps) for t in parse_params(args.params)]
+    summary = synthesise(args.out, terrains, config=cfg, seed=args.seed, overwrite=args.overwrite,
                          show_progress=not args.no_progress)
     if args.plot:
         summary["plot"] = str(plot_coverage(args.out, args.plot))

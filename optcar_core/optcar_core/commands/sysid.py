@@ -37,6 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loss", choices=LOSSES, default=None, help="least_squares loss (default: linear)")
     parser.add_argument("--f-scale", type=float, default=None, help="robust loss margin in residual scales (default 1)")
     parser.add_argument("--max-nfev", type=int, default=None, help="least_squares evaluation limit")
+    parser.add_argument("--delay-steps", type=int, default=None, metavar="D",
+                        help="command delay in steps (default: identified over 0 .. max_delay_steps = 8)")
     parser.add_argument("--plot", default=None, metavar="PNG", help="write a figure of the fit")
     parser.add_argument("--config", default=None, metavar="YAML", help="SysIdConfig YAML (flags override it)")
     parser.add_argument("--terrain", default=None, help="only corpus trajectories with this terrain label")
@@ -47,7 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _config(args: argparse.Namespace) -> SysIdConfig:
     config = load_record(SysIdConfig, args.config) if args.config else SysIdConfig()
     overrides = {name: value for name, value in (("loss", args.loss), ("f_scale", args.f_scale),
-                                                 ("max_nfev", args.max_nfev)) if value is not None}
+                                                 ("max_nfev", args.max_nfev), ("delay_steps", args.delay_steps))
+                 if value is not None}
     try:
         return dataclasses.replace(config, **overrides)
     except ValueError as exc:
@@ -66,6 +69,10 @@ def _text(summary: Summary) -> str:
     lines = [f"sysid        {summary['segments']} segments, {summary['transitions']} fit transitions "
              f"({summary['transition_seconds']:.1f} s), {summary['nfev']} evaluations in {summary['elapsed_s']:.2f} s: "
              f"{'converged' if summary['converged'] else 'NOT converged'} ({summary['message']})",
+             f"delay        {summary['delay_steps']} steps ({summary['delay_steps'] * summary['config']['dt']:.3f} s, "
+             + ("identified: 1-s open-loop position RMSE by delay "
+                + ", ".join(f"{d} {e:.4g} m" for d, e in summary["delay_search"].items())
+                if summary["delay_search"] else "given") + ")",
              f"written      {summary['out']}" + (f", plot {summary['plot']}" if summary.get("plot") else ""),
              "", format_table(rows, ["parameter", "unit", "prior", "fit", "ratio", "bounds", "at bound"]), "",
              f"errors on {summary['evaluated_on']} data ({summary['evaluation_transitions']} transitions, "
