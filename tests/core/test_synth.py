@@ -112,3 +112,17 @@ def test_cli_summary_and_bad_params(tmp_path, capsys):
         synth.parse_params([str(tmp_path / "bad.yaml")])
     with pytest.raises(ValueError, match="twice"):
         synth.parse_params([str(path), f"road={path}"])
+
+
+def test_cli_delay_steps_reaches_the_corpus_and_a_bad_one_is_refused(tmp_path, capsys):
+    from optcar_core.config import ConfigError
+
+    parser = argparse.ArgumentParser()
+    synth_command.add_arguments(parser)
+    path = params_file(tmp_path, "road")
+    base = ["--params", str(path), "--windows", "100", "--seconds", "2", "--history", "20", "--horizon", "10",
+            "--no-progress", "--json"]
+    assert synth_command.run(parser.parse_args(base + ["--out", str(tmp_path / "c"), "--delay-steps", "4"])) == 0
+    assert open_corpus(tmp_path / "c").metadata["params"]["road"]["delay_steps"] == 4
+    with pytest.raises(ConfigError, match=r"--delay-steps must be in \[0, 100\), got -1"):
+        synth_command.run(parser.parse_args(base + ["--out", str(tmp_path / "d"), "--delay-steps", "-1"]))
