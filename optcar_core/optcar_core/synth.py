@@ -134,7 +134,7 @@ def rollouts(params: dbm.DBMParams, n: int, config: SynthConfig, rng: np.random.
     v0 = commands[:, 0, 0]
     yaw0 = rng.uniform(-math.pi, math.pi, n)
     x0 = np.stack([np.zeros(n), np.zeros(n), yaw0, v0, np.zeros(n), np.zeros(n), v0], -1)
-    acting = np.concatenate([np.repeat(commands[:, :1], delay_steps, 1), commands[:, :config.steps - delay_steps]], 1)
+    acting = dbm.delayed_commands(commands, delay_steps)
     traj = dbm.rollout(x0, acting[:, :-1], params, config.dt)      # states 1 .. T-1
     planar = np.concatenate([x0[:, None], traj], 1)
     if not np.isfinite(planar).all():

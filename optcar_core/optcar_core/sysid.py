@@ -561,9 +561,7 @@ def transitions(segments: Sequence[Segment], config: SysIdConfig = SysIdConfig()
         planar[i, :len(p)] = p
         planar[i, len(p):] = p[-1]
         actions[i, :len(a)] = a
-    if delay:
-        actions[:, delay:] = actions[:, :-delay].copy()
-        actions[:, :delay] = actions[:, :1]
+    actions = dbm.delayed_commands(actions, delay)
     k = np.arange(t_max - 1)
     v = np.abs(planar[:, :, 3])
     usable = ((k[None, :] + 1 < lengths[:, None]) & (k[None, :] >= config.burn_in_steps)

@@ -45,6 +45,16 @@ def _dbm_drive(params, n: int, steps: int, seed: int = 0, delay: int = 0) -> lis
     return [(states[i], actions[i]) for i in range(n)]
 
 
+def _plant_drive(p: plant.TerrainPlant, n: int = 4, steps: int = 1500) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``n`` segments of ``steps`` observed states of the terrain plant under random forward driving."""
+    actions = random_commands(n, steps, dt=DT, generator=np.random.default_rng(0),
+                              speed=SpeedProfileConfig(v_min=0.0, v_max=5.0, reverse_prob=0.0),
+                              steering=SteeringWalkConfig(steer_max=0.41, step_std=(0.005, 0.02))).actions
+    x0 = p.initial_state((n,))
+    states = p.observe(np.concatenate([x0[:, None], p.rollout(x0, actions[:, :-1])], 1))
+    return [(states[i], actions[i]) for i in range(n)]
+
+
 def _values(params) -> np.ndarray:
     return np.array([getattr(params, name) for name in IDENTIFIED_PARAMS])
 
@@ -217,15 +227,7 @@ def test_a_box_that_excludes_the_true_value_ends_at_its_bound(drive):
 def test_rmse_after_is_at_most_before_on_terrain_plant_data():
     # 2 minutes of random driving on wet grass on a slope: tires of lower stiffness and saturating, more
     # rolling resistance, a servo lag and a command delay that the DBM does not have.
-    p = plant.TerrainPlant(terrain="wet_grass_slope")
-    n, steps = 4, 1500
-    actions = random_commands(n, steps, dt=DT, generator=np.random.default_rng(0),
-                              speed=SpeedProfileConfig(v_min=0.0, v_max=5.0, reverse_prob=0.0),
-                              steering=SteeringWalkConfig(steer_max=0.41, step_std=(0.005, 0.02))).actions
-    x0 = p.initial_state((n,))
-    x = np.concatenate([x0[:, None], p.rollout(x0, actions[:, :-1])], 1)
-    states = p.observe(x)
-    result = sysid.identify([(states[i], actions[i]) for i in range(n)], PRIOR, SysIdConfig())
+    result = sysid.identify(_plant_drive(plant.TerrainPlant(terrain="wet_grass_slope")), PRIOR, SysIdConfig())
     assert result.evaluated_on == "held-out"
     for metric in sysid.ONE_STEP_METRICS:
         assert result.one_step_rmse_after[metric] <= result.one_step_rmse_before[metric], metric
@@ -242,13 +244,7 @@ def test_the_delay_found_on_road_plant_data_is_the_plants():
     predicts 1-s positions far better than one with none. (On wet grass and slope the unmodelled slope
     dominates the open-loop error, and the search there is not a measure of the delay.)"""
     p = plant.TerrainPlant(terrain="road")
-    n, steps = 4, 1500
-    actions = random_commands(n, steps, dt=DT, generator=np.random.default_rng(0),
-                              speed=SpeedProfileConfig(v_min=0.0, v_max=5.0, reverse_prob=0.0),
-                              steering=SteeringWalkConfig(steer_max=0.41, step_std=(0.005, 0.02))).actions
-    x0 = p.initial_state((n,))
-    x = np.concatenate([x0[:, None], p.rollout(x0, actions[:, :-1])], 1)
-    result = sysid.identify([(p.observe(x)[i], actions[i]) for i in range(n)], PRIOR, SysIdConfig())
+    result = sysid.identify(_plant_drive(p), PRIOR, SysIdConfig())
     lag = math.ceil(p.vehicle.steer_time_constant / DT)
     assert p.vehicle.delay_steps <= result.delay_steps <= p.vehicle.delay_steps + lag
     errors = dict(result.delay_search)

@@ -54,6 +54,7 @@ __all__ = [
     "derivatives",
     "step",
     "rollout",
+    "delayed_commands",
     "to_state13",
     "from_state13",
 ]
@@ -294,6 +295,20 @@ def rollout(x0: Array, actions: Array, params: DBMParams, dt: float) -> Array:
         x = step(x, actions[..., k, :], p, dt)
         states.append(x)
     return xp.stack(states, -2)
+
+
+def delayed_commands(commands: np.ndarray, delay: int) -> np.ndarray:
+    """The commands in effect at each step ``(..., T, 2)`` when each acts ``delay`` steps after it was
+    sent: ``a_{k - delay}`` at step ``k``, the first command held before it (a car rolling on it). The
+    DBM has no delay of its own; ``sysid`` fits it, and ``synth`` rolls it out, through this."""
+    import numpy as np
+
+    if isinstance(delay, bool) or not isinstance(delay, int) or not 0 <= delay < commands.shape[-2]:
+        raise ValueError(f"delay must be an integer in [0, {commands.shape[-2]}) steps, got {delay!r}")
+    if not delay:
+        return commands
+    held = np.repeat(commands[..., :1, :], delay, -2)
+    return np.concatenate([held, commands[..., :-delay, :]], -2)
 
 
 def to_state13(x: Array) -> Array:

@@ -181,3 +181,13 @@ def test_cuda_matches_cpu_with_per_vehicle_parameters():
     out = dbm.step(xc, torch.from_numpy(u).cuda(), batched.as_arrays(xc), 0.02)
     assert out.device.type == "cuda"
     assert_allclose(out.cpu().numpy(), dbm.step(x, u, batched, 0.02), rtol=1e-12, atol=1e-12)
+
+
+def test_delayed_commands_hold_the_first_and_shift_the_rest():
+    # 5 steps of commands a_0..a_4 acting 2 steps late: in effect a_0, a_0, a_0, a_1, a_2.
+    a = np.arange(10.0).reshape(5, 2)
+    np.testing.assert_array_equal(dbm.delayed_commands(a, 2), a[[0, 0, 0, 1, 2]])
+    assert dbm.delayed_commands(a, 0) is a
+    for bad in (-1, 5, 1.5):
+        with pytest.raises(ValueError, match=r"delay must be an integer in \[0, 5\) steps"):
+            dbm.delayed_commands(a, bad)
