@@ -266,7 +266,8 @@ def _stage_sysid(datasets: Summary, out: Path, cfg: AdaptConfig,
         warnings += [f"{terrain}: {w}" for w in result.warnings]
         params_path = out / "sysid" / f"{terrain}.yaml"
         dbm.save_params(result.params, params_path,
-                        header=sysid.params_header(result, data=info["train"], vehicle=cfg.vehicle))
+                        header=sysid.params_header(result, data=info["train"], vehicle=cfg.vehicle),
+                        delay_steps=result.delay_steps)
         plot = sysid.plot_fit(result, segments, out / "sysid" / f"{terrain}.png")
         before, after = result.open_loop_rmse_before, result.open_loop_rmse_after
         use_fit = after["position"] <= before["position"]
@@ -274,7 +275,8 @@ def _stage_sysid(datasets: Summary, out: Path, cfg: AdaptConfig,
             warnings.append(f"{terrain}: the fit predicts 1-s positions worse than the prior "
                             f"({before['position']:.3f} -> {after['position']:.3f} m); synth uses the prior")
             dbm.save_params(prior, out / "sysid" / f"{terrain}.synth.yaml",
-                            header=f"the prior ({cfg.vehicle}): the fit of {terrain} was worse in open loop")
+                            header=f"the prior ({cfg.vehicle}): the fit of {terrain} was worse in open loop",
+                            delay_steps=result.delay_steps)
         results[terrain] = {"params": str(params_path), "plot": str(plot), "converged": result.converged,
                             "used_for_synth": str(params_path if use_fit else out / "sysid" / f"{terrain}.synth.yaml"),
                             "one_step_rmse_before": result.one_step_rmse_before,

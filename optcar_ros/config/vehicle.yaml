@@ -40,7 +40,7 @@ mppi_controller:
     model: default              # the shipped OptCar FT-RS when there is one, else dbm; or dbm, a shipped name, a .pt path
     sysid: target               # DBM parameters when model is dbm (or ikd): a preset, or optcar sysid's params.yaml
     device: auto
-    delay_steps: 4              # transport delay + servo lag, in control steps: measure it on the car
+    delay_steps: 4              # transport delay + servo lag, in control steps; -1 takes the delay optcar sysid identified in the sysid file
     mppi:
       samples: 600
       horizon: 50

@@ -99,7 +99,8 @@ DESCRIPTIONS = {
     "history": "M: history steps given to the model",
     "min_history": "history steps needed before driving",
     "period": "control period and deadline [s]; equals mppi.dt",
-    "delay_steps": "actuation delay [control steps] that the DBM rollout compensates",
+    "delay_steps": "actuation delay [control steps] that the DBM rollout compensates; -1: the command delay "
+                   "that optcar sysid identified in the sysid file (0 if it names none)",
     "compile": "torch.compile the MPPI math and the FKD rollout at start-up",
     "bf16": "run an FKD network under bf16 autocast (CUDA, or a CPU with bf16 matrix units)",
     "mppi.samples": "K: sampled action sequences (K x N at most SIZE_LIMITS' sample_steps: memory)",

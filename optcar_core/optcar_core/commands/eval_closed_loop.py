@@ -54,7 +54,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--samples", type=int, default=None, help="MPPI samples K (default from the config)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--delay-steps", type=int, default=None,
-                        help="input delay of the DBM rollouts (default: the plant's transport delay + servo lag)")
+                        help="input delay of the DBM rollouts (default: the one identified in --dbm-params, "
+                             "else the plant's transport delay + servo lag)")
     parser.add_argument("--dbm-params", default=None, metavar="FILE",
                         help="YAML of DBM parameters for --controller dbm or ikd, e.g. optcar sysid's output "
                              "(default: the plant's own linearisation, an oracle)")
@@ -86,13 +87,15 @@ def run(args: argparse.Namespace) -> int:
         _plot(runs, cfg, args.plot)
     summary = {"command": "eval closed-loop", "controller": args.controller, "plant": args.plant,
                "terrain": args.terrain, "speed": args.speed, "seconds": args.seconds, "selection": args.selection,
-               "dbm_params": runs[0].dbm_params, "dbm_params_source": runs[0].dbm_params_source, "runs": rows,
+               "dbm_params": runs[0].dbm_params, "dbm_params_source": runs[0].dbm_params_source,
+               "delay_steps": runs[0].delay_steps, "runs": rows,
                "tte_mean_m": float(np.mean([r.tte for r in runs])),
                "vte_mean_mps": float(np.mean([r.vte for r in runs])),
                "plot": str(args.plot) if args.plot else None}
     text = format_table(rows, ["run", "seed", "tte_m", "vte_mps", "solve_ms_p50"]) + \
         f"\n\nmean TTE {summary['tte_mean_m']:.4f} m, mean VTE {summary['vte_mean_mps']:.4f} m/s"
     if summary["dbm_params"] is not None:
-        text += f"\nDBM parameters: {summary['dbm_params']} ({summary['dbm_params_source']})"
+        text += (f"\nDBM parameters: {summary['dbm_params']} ({summary['dbm_params_source']}), "
+                 f"command delay {summary['delay_steps']} steps")
     emit(summary, as_json=args.json, text=text)
     return 0

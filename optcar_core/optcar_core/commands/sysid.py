@@ -93,7 +93,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"optcar sysid: warning: {w}", file=sys.stderr)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    dbm.save_params(result.params, out, header=params_header(result, data=data, vehicle=args.vehicle))
+    dbm.save_params(result.params, out, header=params_header(result, data=data, vehicle=args.vehicle),
+                    delay_steps=result.delay_steps)
     plot = os.fspath(plot_fit(result, segments, args.plot)) if args.plot else None
     summary = {"command": "sysid", "out": os.fspath(out), "data": data, "vehicle": os.fspath(args.vehicle),
                "plot": plot, **result.as_dict(), "elapsed_s": time.perf_counter() - start}

@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 from ..backend import Array, FloatOrArray, clip, like, namespace
-from ..config import load_preset, preset_names, save_record
+from ..config import ConfigError, load_preset, preset_names, read_yaml, record_from_mapping, save_record
 from ..state import from_planar, to_planar
 
 if TYPE_CHECKING:
@@ -48,7 +48,10 @@ __all__ = [
     "PARAM_SOURCES",
     "DBMParams",
     "coefficients",
+    "DELAY_KEY",
+    "Identified",
     "load_params",
+    "load_identified",
     "save_params",
     "vehicle_presets",
     "derivatives",
@@ -163,14 +166,49 @@ def vehicle_presets() -> list[str]:
     return preset_names(_VEHICLE_DIR)
 
 
+# The key of an ``optcar sysid`` file that holds the command delay identified with the parameters. It is
+# not a DBM parameter (the DBM has no delay): the DBM-MPPI rollouts shift their actions by it.
+DELAY_KEY = "command_delay_steps"
+
+
+class Identified(NamedTuple):
+    """A DBM parameters file: the parameters, and the command delay identified with them (control steps;
+    None where the file names none: a preset, or a file written before sysid identified delays)."""
+
+    params: DBMParams
+    delay_steps: int | None
+
+
 def load_params(name_or_path: str | Path = "target") -> DBMParams:
-    """DBM parameters from a shipped preset name (``"target"``) or a YAML file path."""
+    """DBM parameters from a shipped preset name (``"target"``) or a YAML file path (an ``optcar sysid``
+    file's command delay is read past: ``load_identified`` returns it)."""
+    if Path(name_or_path).suffix in (".yaml", ".yml"):
+        return load_identified(name_or_path).params
     return load_preset(DBMParams, _VEHICLE_DIR, name_or_path, kind="vehicle")
 
 
-def save_params(params: DBMParams, path: str | Path, *, header: str = "") -> None:
-    """Write parameters as YAML with the same keys that ``load_params`` reads."""
+def load_identified(path: str | Path) -> Identified:
+    """The parameters and the identified command delay (``DELAY_KEY``) of a YAML file; a delay that is
+    not an integer >= 0 is a ``ConfigError`` naming the file and the key."""
+    data = read_yaml(path, "DBMParams")
+    delay = None
+    if isinstance(data, dict) and DELAY_KEY in data:
+        data = dict(data)
+        delay = data.pop(DELAY_KEY)
+        if isinstance(delay, bool) or not isinstance(delay, int) or delay < 0:
+            raise ConfigError(f"{path}: field '{DELAY_KEY}' must be an integer >= 0 (control steps), got {delay!r}")
+    return Identified(record_from_mapping(DBMParams, data, source=str(path)), delay)
+
+
+def save_params(params: DBMParams, path: str | Path, *, header: str = "", delay_steps: int | None = None) -> None:
+    """Write parameters as YAML with the same keys that ``load_params`` reads, and ``delay_steps`` (the
+    identified command delay) under ``DELAY_KEY`` when given."""
     save_record(params, path, header=header)
+    if delay_steps is not None:
+        if isinstance(delay_steps, bool) or not isinstance(delay_steps, int) or delay_steps < 0:
+            raise ValueError(f"save_params: delay_steps must be an integer >= 0, got {delay_steps!r}")
+        with Path(path).open("a") as f:
+            f.write(f"{DELAY_KEY}: {delay_steps}\n")
 
 
 class _Coeffs(NamedTuple):

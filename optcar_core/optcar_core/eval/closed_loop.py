@@ -15,11 +15,14 @@ true DBM when the plant is the DBM itself: both are oracles, fine for a quick lo
 stack's own tests, not for a comparison of methods. ``ClosedLoopRun.dbm_params`` and the summary say
 which was used.
 
-The DBM controller compensates the plant's actuation delay (``DBMDynamics(delay_steps=...)``): the
-transport delay (2 steps) plus the 50 ms steering-servo lag counted as 2 more steps, so 4 by default
-(``plant_delay_steps``). Without it the DBM expects its steering to act about 50 ms sooner than it
+The DBM controller compensates the plant's actuation delay (``DBMDynamics(delay_steps=...)``). With a
+``dbm_params`` file it is the command delay that ``optcar sysid`` identified with the parameters
+(``dbm.DELAY_KEY``), as a real team has it. Otherwise, and for a file that names none, it is the
+plant's: the transport delay (2 steps) plus the 50 ms steering-servo lag counted as 2 more steps, so
+4 (``plant_delay_steps``). Without it the DBM expects its steering to act about 50 ms sooner than it
 does, over-steers, and at 4 m/s settles into a lateral limit cycle (TTE 0.26 m instead of 0.008 m on
-the road; docs/benchmarks.md). The DBM plant itself has no delay.
+the road; docs/benchmarks.md). The DBM plant itself has no delay. ``ClosedLoopRun.delay_steps`` says
+which delay the rollouts assumed.
 
 With ``actuation="pwm"`` each command goes through the actuation chain of ``control.pwm`` (PD
 velocity loop, ESC and servo pulse maps, slew limits) and the plant is driven by the inverted
@@ -51,7 +54,7 @@ from ..control.rollout_models import History
 from ..defaults import DT, HISTORY
 from ..dynamics import dbm, plant
 from ..reference import ReferencePath, figure8_amplitude
-from ..stack.builder import Controller, ControllerSpec, build_controller, dbm_params
+from ..stack.builder import Controller, ControllerSpec, build_controller, dbm_params, identified_delay
 from ..stack.history import HistoryRing
 from ..state import PX, PY, VX, VY
 from ..summary import progress
@@ -119,6 +122,7 @@ class ClosedLoopRun:
     dbm_params: str | None = None  # the controller's DBM parameters: the file, "plant:<terrain>" (the plant's
     # linearisation) or "target" (the DBM plant's own); None for the fkd controller
     dbm_params_source: str | None = None  # what they are: one of DBM_SOURCES, None for the fkd controller
+    delay_steps: int | None = None  # the command delay the DBM rollouts assumed; None for the fkd controller
 
 
 def reference_path(cfg: ClosedLoopConfig, world: plant.TerrainPlant) -> ReferencePath:
@@ -181,10 +185,13 @@ def controller_for(cfg: ClosedLoopConfig, *, model: str | FilePath | None = None
         sysid, name = f"{plant.PLANT_SPEC}{cfg.terrain}", f"{plant.PLANT_SPEC}{world.terrain.name}"
         source = DBM_SOURCES[1]
         delay_steps = plant_delay_steps(world.vehicle)
-    if cfg.delay_steps is not None:
-        delay_steps = cfg.delay_steps
     if cfg.dbm_params is not None:
         sysid, name, source = _as_file(cfg.dbm_params), os.fspath(cfg.dbm_params), DBM_SOURCES[0]
+        identified = identified_delay(sysid, label=_DBM_PARAMS) if cfg.controller in DBM_CONTROLLERS else None
+        if identified is not None:
+            delay_steps = identified
+    if cfg.delay_steps is not None:
+        delay_steps = cfg.delay_steps
     if cfg.controller not in DBM_CONTROLLERS:
         name = source = None
     if cfg.controller == "dbm":
@@ -237,4 +244,4 @@ def run_closed_loop(cfg: ClosedLoopConfig, *, model: str | FilePath | None = Non
     speed = np.hypot(states_a[:, VX], states_a[:, VY])
     return ClosedLoopRun(np.arange(n) * DT, states_a, np.array(actions), np.array(solve_ms),
                          float(metrics.tte(states_a[:, [PX, PY]], path)), float(metrics.vte(speed, cfg.speed)),
-                         dbm_name, dbm_source)
+                         dbm_name, dbm_source, getattr(controller.dynamics, "delay_steps", None))

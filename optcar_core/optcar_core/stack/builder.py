@@ -16,7 +16,8 @@ the benchmark times is one object, built one way. The ``Controller`` it returns 
   a YAML file with the keys of ``DBMParams`` (the ``params.yaml`` that ``optcar sysid`` writes: what a
   real team has, and what the baselines get), or ``"plant:<terrain>"`` for the terrain plant's own
   linearisation on that terrain, an oracle of the simulation that has to be named explicitly;
-- the DBM rollouts' input-delay compensation (``delay_steps``, ``DBMDynamics``);
+- the DBM rollouts' input-delay compensation (``delay_steps``, ``DBMDynamics``): given, or (None) the
+  command delay that ``optcar sysid`` identified and wrote into its file (``dbm.DELAY_KEY``);
 - the paper's tracking cost (``control.cost.TrackingCost``) along ``path``, its horizon and ``dt``
   those of MPPI; without a path the cost refuses to score until ``set_path``;
 - MPPI (``control.mppi``) and its reset plan (below).
@@ -48,7 +49,7 @@ from typing import Mapping, NamedTuple, NoReturn
 import torch
 
 from ..backend import Array, TensorOptions
-from ..config import ConfigError, load_record
+from ..config import ConfigError
 from ..control.cost import LIVE_FIELDS, Cost, TrackingCost, TrackingCostConfig
 from ..control.mppi import MPPI, MPPIConfig, MPPIResult
 from ..control.rollout_models import ATTENTION, DBMDynamics, Dynamics, FKDDynamics, History, IKDCommand
@@ -61,7 +62,7 @@ from ..reference import ReferencePath
 from ..state import STATE_DIM
 
 __all__ = ["ControllerSpec", "Controller", "ControlStep", "build_controller", "dbm_params", "dbm_source",
-           "resolve_device", "DBM_SOURCES", "RESET_PLANS", "DTYPES"]
+           "identified_delay", "resolve_device", "DBM_SOURCES", "RESET_PLANS", "DTYPES"]
 
 ACTION_DIM = 2
 RESET_PLANS = ("cruise", "zero")
@@ -80,7 +81,9 @@ class ControllerSpec:
     device: str = "cpu"               # torch device, or "auto" (CUDA when available)
     dtype: str = "float32"            # of the whole controller: "float32" or "float64"
     history: int = HISTORY            # M given to the models (capped at the checkpoint's history)
-    delay_steps: int = 0              # actuation delay (control steps) that the DBM rollouts compensate
+    # actuation delay (control steps) that the DBM rollouts compensate; None: the command delay that
+    # optcar sysid identified in the sysid file (dbm.DELAY_KEY), 0 where it names none
+    delay_steps: int | None = 0
     reset_plan: str = "cruise"        # the plan after a reset: "cruise" ([v_ref, 0] throughout) or "zero"
     compile: bool = False             # torch.compile MPPI's math and the rollout model (at construction)
     compile_cost: bool = False        # torch.compile the tracking cost as well; off in the runtime, where a
@@ -110,6 +113,8 @@ class ControllerSpec:
             fail("cost", "must be a TrackingCostConfig")
         for name, low, high in (("history", 1, math.inf), ("delay_steps", 0, self.mppi.horizon - 1)):
             value = getattr(self, name)
+            if name == "delay_steps" and value is None:
+                continue
             if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
                 fail(name, f"must be an integer in [{low}, {high}]")
         if self.reset_plan not in RESET_PLANS:
@@ -145,9 +150,20 @@ def dbm_params(sysid: str, *, label: str = "sysid") -> DBMParams:
         if kind == DBM_SOURCES[2]:
             return plant.linearised_dbm_params(plant.PlantParams(), sysid[len(plant.PLANT_SPEC):])
         if kind == DBM_SOURCES[1]:
-            return load_record(DBMParams, sysid)
+            return dbm.load_identified(sysid).params
         return dbm.load_params(sysid)
     except ValueError as exc:  # ConfigError included
+        raise ConfigError(f"{label} {sysid!r}: {exc}") from exc
+
+
+def identified_delay(sysid: str, *, label: str = "sysid") -> int | None:
+    """The command delay that ``optcar sysid`` identified with the parameters of the file ``sysid``
+    (control steps); None for a preset, the plant's linearisation or a file that names none."""
+    if dbm_source(sysid) != DBM_SOURCES[1]:
+        return None
+    try:
+        return dbm.load_identified(sysid).delay_steps
+    except ValueError as exc:
         raise ConfigError(f"{label} {sysid!r}: {exc}") from exc
 
 
@@ -353,7 +369,13 @@ def build_controller(spec: ControllerSpec, path: ReferencePath | None = None, *,
 
     def planner() -> tuple[DBMDynamics, DBMParams]:
         params = dbm_params(os.fspath(spec.sysid), label=label("sysid"))
-        return DBMDynamics(params, device=device, dtype=dtype, dt=mppi_cfg.dt, delay_steps=spec.delay_steps,
+        delay = spec.delay_steps
+        if delay is None:
+            delay = identified_delay(os.fspath(spec.sysid), label=label("sysid")) or 0
+            if delay >= mppi_cfg.horizon:
+                raise ConfigError(f"{label('sysid')} {os.fspath(spec.sysid)!r}: its identified command delay "
+                                  f"({delay} steps) must be below the MPPI horizon ({mppi_cfg.horizon})")
+        return DBMDynamics(params, device=device, dtype=dtype, dt=mppi_cfg.dt, delay_steps=delay,
                            compile_for=compile_for, kernel=spec.kernel), params
 
     ikd: IKDCommand | None = None

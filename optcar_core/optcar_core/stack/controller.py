@@ -155,7 +155,9 @@ class ControllerConfig:
     compile: bool = False             # torch.compile the MPPI math and the FKD rollout
     bf16: bool = False                # run an FKD network under bf16 autocast (CUDA, or a CPU with bf16 units)
     reset_plan: str = "cruise"        # the plan after a reset: "cruise" ([v_ref, 0] throughout) or "zero"
-    delay_steps: int = bounded(0, 0, 50)  # actuation transport delay (control steps) that DBM rollouts compensate
+    # actuation delay (control steps) that DBM rollouts compensate; None (-1 as a node parameter): the
+    # command delay that optcar sysid identified in the sysid file, 0 where it names none
+    delay_steps: int | None = bounded(0, 0, 50)
     frame_id: str = ODOM_FRAME        # the odom frame: the reference, the plan and the rollouts are in it
     mppi: MPPIConfig = field(default_factory=MPPIConfig)
     cost: TrackingCostConfig = field(default_factory=TrackingCostConfig)  # horizon and dt follow mppi
@@ -172,7 +174,8 @@ class ControllerConfig:
                 fail(name, "must be a non-empty string")
         if self.min_history is not None and self.min_history > self.history:
             fail("min_history", f"must not exceed history ({self.history})")
-        if not _integer(self.delay_steps, 0) or self.delay_steps >= getattr(self.mppi, "horizon", 1 << 30):
+        if self.delay_steps is not None and (not _integer(self.delay_steps, 0)
+                                             or self.delay_steps >= getattr(self.mppi, "horizon", 1 << 30)):
             fail("delay_steps", f"must be an integer below mppi.horizon ({self.mppi.horizon})")
         for name in ("compile", "bf16"):
             if not isinstance(getattr(self, name), bool):

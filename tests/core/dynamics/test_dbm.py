@@ -156,6 +156,22 @@ def test_yaml_round_trip_and_errors(tmp_path):
         dbm.load_params("no_such_car")
 
 
+def test_an_identified_delay_travels_beside_the_parameters(tmp_path):
+    path = tmp_path / "road.yaml"
+    changed = TARGET.replace(cornering_stiffness_front=369.0)
+    dbm.save_params(changed, path, header="identified on road", delay_steps=5)
+    assert dbm.load_identified(path) == (changed, 5)
+    assert dbm.load_params(path) == changed  # the DBM itself has no delay: read past it
+    dbm.save_params(changed, path)
+    assert dbm.load_identified(path) == (changed, None)  # a file from before delays were identified
+    for bad in ("-1", "2.5", "true", "four"):
+        path.write_text(path.read_text().split(dbm.DELAY_KEY)[0] + f"{dbm.DELAY_KEY}: {bad}\n")
+        with pytest.raises(ConfigError, match=rf"road\.yaml: field '{dbm.DELAY_KEY}' must be an integer >= 0"):
+            dbm.load_params(path)
+    with pytest.raises(ValueError, match="delay_steps"):
+        dbm.save_params(changed, path, delay_steps=-2)
+
+
 def test_state13_export():
     x = np.array([[1.0, 2.0, 0.7, 3.0, -0.2, 0.4, 3.1]])
     s = dbm.to_state13(x)

@@ -149,6 +149,37 @@ def test_sysid_names_a_preset_a_file_or_the_plants_linearisation(tmp_path):
         dbm_params("plant:nosuch", label="my field")
 
 
+def test_the_rollouts_take_the_delay_that_sysid_identified(tmp_path):
+    # A sysid file that names a 3-step delay: ControllerSpec.delay_steps None takes it, a number wins over
+    # it, and a preset (or a file without one) gives 0. The closed loop with --dbm-params takes it instead
+    # of the plant's own 4 steps (transport 2 + servo lag 2), which is an oracle.
+    dbm.save_params(dbm.load_params("target"), tmp_path / "road.yaml", delay_steps=3)
+    dbm.save_params(dbm.load_params("target"), tmp_path / "old.yaml")
+    road, old = str(tmp_path / "road.yaml"), str(tmp_path / "old.yaml")
+    assert builder.identified_delay(road) == 3 and builder.identified_delay(old) is None
+    assert builder.identified_delay("target") is None and builder.identified_delay("plant:road") is None
+
+    def delay(**spec):
+        return build_controller(ControllerSpec(mppi=SMALL, **spec)).dynamics.delay_steps
+
+    assert delay(sysid=road, delay_steps=None) == 3
+    assert delay(sysid=road, delay_steps=1) == 1
+    assert delay(sysid=old, delay_steps=None) == delay(delay_steps=None) == 0
+    assert ControllerConfig(sysid=road, delay_steps=None, mppi=SMALL).spec().delay_steps is None
+    dbm.save_params(dbm.load_params("target"), tmp_path / "long.yaml", delay_steps=N)
+    with pytest.raises(ConfigError, match=r"long\.yaml.*identified command delay \(10 steps\).*horizon"):
+        build_controller(ControllerSpec(sysid=str(tmp_path / "long.yaml"), delay_steps=None, mppi=SMALL))
+
+    cfg = closed_loop.ClosedLoopConfig(plant="plant", speed=2.0, seconds=0.04, history=M, mppi=SMALL)
+
+    def loop_delay(**changes):
+        return closed_loop.controller_for(dataclasses.replace(cfg, **changes))[0].dynamics.delay_steps
+
+    assert (loop_delay(), loop_delay(dbm_params=road), loop_delay(dbm_params=old)) == (4, 3, 4)
+    assert loop_delay(dbm_params=road, delay_steps=2) == 2
+    assert closed_loop.run_closed_loop(dataclasses.replace(cfg, dbm_params=road)).delay_steps == 3
+
+
 def test_errors_name_the_callers_field():
     with pytest.raises(ConfigError, match=r"^--dbm-params 'nosuchcar'"):
         build_controller(ControllerSpec(sysid="nosuchcar", mppi=SMALL), names={"sysid": "--dbm-params"})

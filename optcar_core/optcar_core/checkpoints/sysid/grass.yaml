@@ -20,3 +20,4 @@ cornering_stiffness_front: 428.61807784029827
 cornering_stiffness_rear: 502.92027108767417
 rolling_resistance: 7.858450684140667
 drag_coefficient: 0.30461463320896764
+command_delay_steps: 6

@@ -20,3 +20,4 @@ cornering_stiffness_front: 232.84171256276355
 cornering_stiffness_rear: 269.54902261978975
 rolling_resistance: 6.778536392962569
 drag_coefficient: 0.35833094231950846
+command_delay_steps: 4

@@ -20,3 +20,4 @@ cornering_stiffness_front: 220.12192904859722
 cornering_stiffness_rear: 241.60218036575966
 rolling_resistance: 10.067158718347128
 drag_coefficient: 0.3294841652396525
+command_delay_steps: 4

@@ -20,3 +20,4 @@ cornering_stiffness_front: 369.0095192715604
 cornering_stiffness_rear: 465.5390119678157
 rolling_resistance: 14.323060793618048
 drag_coefficient: 0.40997526703834175
+command_delay_steps: 5
