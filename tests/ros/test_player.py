@@ -187,12 +187,22 @@ def test_lockstep_never_plays_faster_than_the_rate(ros, tmp_path):
     stack = SlowStack(ros, think=0.0)
     player = start_player(ros, bag=str(bag), rate=2.0, topics=["/odom"], wait_for=["/odom"], start_delay=0.3,
                           lockstep_topic="/answers")
+    sent, odom = [], player.publishers_by_topic["/odom"]
+
+    class Timed:  # the player's own publish times: its pace, free of the delivery's delays on a busy machine
+        def publish(self, raw):
+            sent.append(time.monotonic())
+            odom.publish(raw)
+
+    player.publishers_by_topic["/odom"] = Timed()
     ros.wait_matched(stack.answers)
     stack.serve(player)
-    arrivals = np.array([a for a, _ in stack.states])
-    # answered at once, so the bag's timing at rate 2 sets the pace: 0.1 s / 2 = 0.05 s a state
-    assert len(arrivals) == N_ODOM and player.lockstep_waits == 0
-    np.testing.assert_allclose(arrivals[-1] - arrivals[0], 0.45, atol=0.06)
+    # answered at once, so the bag's timing at rate 2 sets the pace: state k goes out 0.1 s / 2 = 0.05 s x k
+    # after the first, never sooner (the arrivals would also carry the delivery's delays on a busy machine)
+    assert len(stack.states) == len(sent) == N_ODOM and player.lockstep_waits == 0
+    ahead = (np.arange(N_ODOM) * 0.05) - (np.array(sent) - sent[0])
+    assert ahead.max() <= 2e-3, f"state {ahead.argmax()} went out {ahead.max():.3f} s before its time"
+    assert sent[-1] - sent[0] <= 0.45 + 0.15  # and not held back for long (the bound is loose for a busy CPU)
 
 
 def test_lockstep_starts_over_with_a_loop(ros, tmp_path):
