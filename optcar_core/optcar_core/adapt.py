@@ -37,6 +37,7 @@ import dataclasses
 import datetime as _dt
 import json
 import os
+import shutil
 import sys
 import time
 from collections import defaultdict
@@ -247,15 +248,63 @@ def _stage_datasets(bags_root: Path, out: Path, cfg: AdaptConfig, history: int, 
     return {"terrains": terrains}, warnings
 
 
-def _stage_sysid(datasets: Summary, out: Path, cfg: AdaptConfig,
-                 quiet: bool) -> tuple[Summary, list[str]]:
+def _data_hash(corpus: Path) -> str:
+    """A dataset's identity: its corpus's ``manifest_hash`` (the arrays, not their metadata or date)."""
+    return open_corpus(corpus).manifest_hash
+
+
+def _earlier_sysid(earlier: Path | None, cfg: AdaptConfig, prior: dbm.DBMParams) -> dict[str, tuple[Summary, str]]:
+    """terrain -> (its sysid result, its training data's hash) of the finished sysid stage of the adapt
+    run in ``earlier`` (``sysid_from``), where that run identified from the same prior; {} if none."""
+    from . import sysid
+
+    if earlier is None or not (earlier / STATE_FILE).is_file():
+        return {}
+    state = json.loads((earlier / STATE_FILE).read_text())
+    stages = state.get("stages", {})
+    if state.get("version") != STATE_VERSION or "sysid" not in stages or "datasets" not in stages \
+            or state.get("inputs", {}).get("vehicle") != cfg.vehicle:
+        return {}
+    found = {}
+    for terrain, result in stages["sysid"]["terrains"].items():
+        train = Path(stages["datasets"]["terrains"][terrain]["train"])
+        # a fit from before sysid identified the command delay (no delay_steps) is not reused
+        if result.get("prior") == {k: getattr(prior, k) for k in sysid.IDENTIFIED_PARAMS} and train.is_dir() \
+                and "delay_steps" in result:
+            found[terrain] = (result, _data_hash(train))
+    return found
+
+
+def _reuse_sysid(terrain: str, earlier: Summary, out: Path) -> tuple[Summary, list[str]]:
+    """``earlier``'s sysid result of ``terrain``, its files copied into ``out/sysid``; and its warnings."""
+    result = dict(earlier, reused_from=earlier["params"])
+    for key in ("params", "plot", "used_for_synth"):
+        source = Path(earlier[key])
+        shutil.copy2(source, out / "sysid" / source.name)
+        result[key] = str(out / "sysid" / source.name)
+    warnings = [f"{terrain}: {w}" for w in earlier["warnings"]]
+    before, after = earlier["open_loop_rmse_before"]["position"], earlier["open_loop_rmse_after"]["position"]
+    if result["used_for_synth"] != result["params"]:
+        warnings.append(f"{terrain}: the fit predicts 1-s positions worse than the prior "
+                        f"({before:.3f} -> {after:.3f} m); synth uses the prior")
+    return result, warnings
+
+
+def _stage_sysid(datasets: Summary, out: Path, cfg: AdaptConfig, quiet: bool,
+                 sysid_from: Path | None = None) -> tuple[Summary, list[str]]:
     from . import sysid
 
     warnings: list[str] = []
     prior = dbm.load_params(cfg.vehicle)
     (out / "sysid").mkdir(parents=True, exist_ok=True)
+    earlier = _earlier_sysid(sysid_from, cfg, prior)
     results: Summary = {}
     for terrain, info in datasets["terrains"].items():
+        if terrain in earlier and earlier[terrain][1] == _data_hash(Path(info["train"])):
+            _say(f"sysid: {terrain}: the same data as {sysid_from}'s, its fit reused", quiet)
+            results[terrain], reused_warnings = _reuse_sysid(terrain, earlier[terrain][0], out)
+            warnings += reused_warnings
+            continue
         _say(f"sysid: {terrain}", quiet)
         try:
             segments = sysid.load_segments([info["train"]], show_progress=not quiet)
@@ -443,8 +492,13 @@ def _markdown(datasets, sysid_out, synth_out, ft, init, evaluation, cfg: AdaptCo
 
 def adapt(*, bags: str | os.PathLike, init: str | os.PathLike, out: str | os.PathLike,
           config: AdaptConfig = AdaptConfig(), device: str = "auto", quiet: bool = False,
-          stop_after_seconds: float | None = None) -> Summary:
+          stop_after_seconds: float | None = None, sysid_from: str | os.PathLike | None = None) -> Summary:
     """Run (or continue) the chain; returns the summary with each stage's result and all warnings.
+
+    ``sysid_from``: the ``--out`` of an earlier adapt run. Each terrain whose training data is the same,
+    file for file, as that run's (the same bags, holdout and seed), and that it identified from the same
+    prior, takes that run's fit instead of identifying it again: recipes on the same bags share one
+    system identification. It is not an input of the run: the fit is the same either way.
 
     ``stop_after_seconds`` bounds the fine-tuning (whole epochs, as in ``train.train``). When it ends
     the fine-tuning early, the summary has ``finished: False`` and no report; run again to continue.
@@ -474,7 +528,8 @@ def adapt(*, bags: str | os.PathLike, init: str | os.PathLike, out: str | os.Pat
         return result
 
     datasets = stage("datasets", _stage_datasets, bags, out, config, history, horizon, quiet)
-    sysid_out = stage("sysid", _stage_sysid, datasets, out, config, quiet)
+    sysid_out = stage("sysid", _stage_sysid, datasets, out, config, quiet,
+                      None if sysid_from is None else Path(sysid_from))
     synth_out = None
     if RECIPES[config.recipe].uses_synthetic:
         synth_out = stage("synth", _stage_synth, sysid_out, out, config, history, horizon, quiet)

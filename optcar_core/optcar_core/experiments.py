@@ -258,8 +258,13 @@ def _recipe(r: _Run, recipe: str) -> Summary:
     bags = r.work / ("bags_specialist" if recipe == "specialist" else "bags")
     config = AdaptConfig(recipe=recipe, epochs=f.epochs, windows_per_epoch=f.windows_per_epoch,
                          batch_size=f.batch_size, synth_windows=f.synth_windows, synth_min_speed=f.synth_min_speed)
+    # The recipes on the shared bags (all but the Specialist) share one system identification: the
+    # first finished one's (adapt takes it per terrain only where the training data are the same).
+    shared = None if recipe == "specialist" else next(
+        (d for d in (r.work / "adapt" / o for o in RECIPE_INIT if o not in (recipe, "specialist"))
+         if (d / "adapt.json").is_file() and "sysid" in json.loads((d / "adapt.json").read_text())["stages"]), None)
     s = adapt(bags=bags, init=init, out=out, config=config, device=r.device, quiet=r.quiet,
-              stop_after_seconds=r.left())
+              stop_after_seconds=r.left(), sysid_from=shared)
     return {"status": "done" if s["finished"] else "unfinished", "model": s["model"],
             "open_loop": s.get("open_loop"), "warnings": s["warnings"]}
 

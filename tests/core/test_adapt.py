@@ -3,6 +3,7 @@
 import argparse
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -135,6 +136,45 @@ def test_an_interrupted_fine_tune_resumes(toy, tmp_path, monkeypatch):
     summary = adapt.adapt(bags=bags, init=init, out=out, config=config, device="cpu", quiet=True)
     assert calls == [False, True]
     assert load_checkpoint(out / "model.pt")[1]["epochs"] == 2 and summary["recipe"] == "ft-r"
+
+
+def test_recipes_on_the_same_data_share_one_system_identification(toy, tmp_path, monkeypatch):
+    """sysid_from: a terrain whose training data are the same as the earlier run's takes its fit (files,
+    results and warnings); other data (another holdout split) is identified again."""
+    _, bags, init = toy
+    from optcar_core import sysid
+
+    def stop(*args):  # the test is about the stages before fine-tuning
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(adapt, "_stage_finetune", stop)
+    first = tmp_path / "ft-r"
+    with pytest.raises(KeyboardInterrupt):
+        adapt.adapt(bags=bags, init=init, out=first, config=adapt.AdaptConfig(recipe="ft-r"), device="cpu", quiet=True)
+    identified, real_identify = [], sysid.identify
+
+    def counting(segments, prior, *args, **kwargs):
+        identified.append(kwargs.get("source"))
+        return real_identify(segments, prior, *args, **kwargs)
+
+    monkeypatch.setattr(sysid, "identify", counting)
+    second = tmp_path / "ft-rs"
+    with pytest.raises(KeyboardInterrupt):
+        adapt.adapt(bags=bags, init=init, out=second, config=adapt.AdaptConfig(recipe="ft-r", synth_windows=7),
+                    device="cpu", quiet=True, sysid_from=first)
+    assert identified == []
+    a, b = (json.loads((d / "adapt.json").read_text()) for d in (first, second))
+    for terrain in ("road", "vegetation_dirt"):
+        assert (second / "sysid" / f"{terrain}.yaml").read_bytes() == (first / "sysid" / f"{terrain}.yaml").read_bytes()
+        got = b["stages"]["sysid"]["terrains"][terrain]
+        assert got["reused_from"] == str(first / "sysid" / f"{terrain}.yaml")
+        assert got["params"] == str(second / "sysid" / f"{terrain}.yaml") and Path(got["plot"]).is_file()
+    assert [w for w in b["warnings"] if w.startswith("sysid")] == [w for w in a["warnings"] if w.startswith("sysid")]
+    third = tmp_path / "other-split"
+    with pytest.raises(KeyboardInterrupt):
+        adapt.adapt(bags=bags, init=init, out=third, config=adapt.AdaptConfig(recipe="ft-r", holdout=0.3),
+                    device="cpu", quiet=True, sysid_from=first)
+    assert len(identified) == 2  # both terrains' training splits differ from the first run's
 
 
 def test_bad_inputs_name_the_problem(toy, tmp_path):

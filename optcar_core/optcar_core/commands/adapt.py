@@ -27,6 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--windows-per-epoch", type=int, default=None, help="fine-tuning windows per epoch (0: all)")
     parser.add_argument("--batch-size", type=int, default=None)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--sysid-from", type=Path, default=None, metavar="DIR",
+                        help="the --out of an earlier adapt run: terrains with the same training data take its fit")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--stop-after-seconds", type=float, default=None,
                         help="end the fine-tuning after the last whole epoch that fits; run again to continue")
@@ -39,7 +41,8 @@ def run(args: argparse.Namespace) -> int:
                          synth_windows=args.synth_windows, synth_min_speed=args.synth_min_speed, epochs=args.epochs,
                          windows_per_epoch=args.windows_per_epoch, batch_size=args.batch_size, seed=args.seed)
     summary = adapt(bags=args.bags, init=args.init, out=args.out, config=config, device=args.device,
-                    quiet=args.quiet or args.json, stop_after_seconds=args.stop_after_seconds)
+                    quiet=args.quiet or args.json, stop_after_seconds=args.stop_after_seconds,
+                    sysid_from=args.sysid_from)
     if not summary["finished"]:
         emit(summary, as_json=args.json, text=f"adapt: stopped at the time budget; run again to continue ({args.out})")
         return 0
