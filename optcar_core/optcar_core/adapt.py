@@ -76,6 +76,9 @@ class AdaptConfig:
     # forward only, so that the synthetic data targets the fast regime that the real driving lacks and
     # leaves the slow one, where the real data is enough and the identified DBMs are least right, to it.
     synth_min_speed: float | None = None
+    # None: up to the paper's 8 m/s. A speed v: up to v, so that the synthetic data stays below the
+    # speeds where the DBM, whose tires have no friction limit, predicts more grip than a car has.
+    synth_max_speed: float | None = None
     epochs: int | None = None        # None: the recipe's (200)
     windows_per_epoch: int | None = None
     batch_size: int | None = None
@@ -92,12 +95,20 @@ class AdaptConfig:
                                                       and 0.0 <= self.synth_min_speed < top):
             raise ValueError(f"AdaptConfig.synth_min_speed must be None or in [0, {top:g}) m/s, "
                              f"got {self.synth_min_speed!r}")
+        low = self.synth_min_speed if self.synth_min_speed is not None else 0.0
+        if self.synth_max_speed is not None and not (isinstance(self.synth_max_speed, (int, float))
+                                                      and low < self.synth_max_speed <= top):
+            raise ValueError(f"AdaptConfig.synth_max_speed must be None or in ({low:g}, {top:g}] m/s "
+                             f"(above synth_min_speed), got {self.synth_max_speed!r}")
 
     def synth_speed(self) -> SpeedProfileConfig:
-        """The speed profiles of the synthetic rollouts (see ``synth_min_speed``)."""
-        if self.synth_min_speed is None:
-            return SpeedProfileConfig()
-        return SpeedProfileConfig(v_min=float(self.synth_min_speed), reverse_prob=0.0)
+        """The speed profiles of the synthetic rollouts (see ``synth_min_speed``, ``synth_max_speed``)."""
+        speeds = SpeedProfileConfig()
+        if self.synth_min_speed is not None:
+            speeds = dataclasses.replace(speeds, v_min=float(self.synth_min_speed), reverse_prob=0.0)
+        if self.synth_max_speed is not None:
+            speeds = dataclasses.replace(speeds, v_max=float(self.synth_max_speed))
+        return speeds
 
 
 # --- inputs -------------------------------------------------------------------------------------------

@@ -107,6 +107,7 @@ class FinetuneScale:
     batch_size: int = 4096
     synth_windows: int = 400_000
     synth_min_speed: float | None = None  # None: the paper's synthetic speeds (adapt.AdaptConfig)
+    synth_max_speed: float | None = None
 
     def __post_init__(self) -> None:
         _positive("finetune", self, "epochs", "batch_size", "synth_windows")
@@ -257,7 +258,8 @@ def _recipe(r: _Run, recipe: str) -> Summary:
     f = r.scale.finetune
     bags = r.work / ("bags_specialist" if recipe == "specialist" else "bags")
     config = AdaptConfig(recipe=recipe, epochs=f.epochs, windows_per_epoch=f.windows_per_epoch,
-                         batch_size=f.batch_size, synth_windows=f.synth_windows, synth_min_speed=f.synth_min_speed)
+                         batch_size=f.batch_size, synth_windows=f.synth_windows, synth_min_speed=f.synth_min_speed,
+                         synth_max_speed=f.synth_max_speed)
     # The recipes on the shared bags (all but the Specialist) share one system identification: the
     # first finished one's (adapt takes it per terrain only where the training data are the same).
     shared = None if recipe == "specialist" else next(
@@ -367,9 +369,14 @@ def ship(work: str | Path, scale: Scale, *, into: str | Path | None = None) -> S
             f = scale.collect
             data = (f"{f.minutes:g} min of collected driving per terrain ({', '.join(FT_TERRAINS)})"
                     if stage != "specialist" else f"{f.specialist_minutes:g} min of collected road driving")
-            at = scale.finetune.synth_min_speed
-            data += (f" plus {scale.finetune.synth_windows:,} synthetic windows of the identified DBMs"
-                     + (f" at {at:g} to 8 m/s" if at is not None else "") if stage == "ft-rs" else "")
+            from .adapt import AdaptConfig
+
+            speeds = AdaptConfig(synth_min_speed=scale.finetune.synth_min_speed,
+                                 synth_max_speed=scale.finetune.synth_max_speed).synth_speed()
+            narrowed = (scale.finetune.synth_min_speed, scale.finetune.synth_max_speed) != (None, None)
+            if stage == "ft-rs":
+                data += (f" plus {scale.finetune.synth_windows:,} synthetic windows of the identified DBMs"
+                         + (f" at {speeds.v_min:g} to {speeds.v_max:g} m/s" if narrowed else ""))
             data += "; init: the pretrained checkpoint of this scale"
         card = shipped.model_card(dst, name=name, scale=scale.name, description=description, data=data,
                                   validation=_last_validation(src),

@@ -237,3 +237,20 @@ def test_synthetic_data_can_target_the_fast_regime():
     for bad in (-1.0, 8.0, "fast"):
         with pytest.raises(ValueError, match="synth_min_speed must be None or in"):
             adapt.AdaptConfig(synth_min_speed=bad)
+
+
+def test_synthetic_data_can_stay_below_a_speed():
+    """``synth_max_speed``: profiles up to that speed (reverse kept), and above ``synth_min_speed``."""
+    speed = adapt.AdaptConfig(synth_max_speed=4.0).synth_speed()
+    assert (speed.v_min, speed.v_max, speed.reverse_prob) == (-2.0, 4.0, 0.15)
+    assert adapt.AdaptConfig(synth_min_speed=1.0, synth_max_speed=5.0).synth_speed().v_max == 5.0
+    from optcar_core.synth import synth_commands
+    commands = synth_commands(16, SynthConfig(windows=100, seconds=2.0, history=20, horizon=10, speed=speed),
+                              np.random.default_rng(0))
+    v = np.asarray(commands[0])[..., 0]
+    assert v.max() <= 4.0 + 1e-9 and v.max() > 2.0
+    for bad in (0.0, 9.0, "slow"):
+        with pytest.raises(ValueError, match="synth_max_speed must be None or in"):
+            adapt.AdaptConfig(synth_max_speed=bad)
+    with pytest.raises(ValueError, match=r"synth_max_speed must be None or in \(3, 8\]"):
+        adapt.AdaptConfig(synth_min_speed=3.0, synth_max_speed=3.0)

@@ -23,6 +23,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--synth-windows", type=int, default=400_000, help="synthetic windows over all terrains")
     parser.add_argument("--synth-min-speed", type=float, default=None, metavar="V",
                         help="synthetic speed profiles from V to 8 m/s, forward only (default: the paper's -2 to 8)")
+    parser.add_argument("--synth-max-speed", type=float, default=None, metavar="V",
+                        help="synthetic speed profiles up to V m/s (default: the paper's 8)")
     parser.add_argument("--epochs", type=int, default=None, help="fine-tuning epochs (default: the recipe's 200)")
     parser.add_argument("--windows-per-epoch", type=int, default=None, help="fine-tuning windows per epoch (0: all)")
     parser.add_argument("--batch-size", type=int, default=None)
@@ -38,7 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     config = AdaptConfig(recipe=args.recipe, vehicle=args.vehicle, holdout=args.holdout,
-                         synth_windows=args.synth_windows, synth_min_speed=args.synth_min_speed, epochs=args.epochs,
+                         synth_windows=args.synth_windows, synth_min_speed=args.synth_min_speed,
+                         synth_max_speed=args.synth_max_speed, epochs=args.epochs,
                          windows_per_epoch=args.windows_per_epoch, batch_size=args.batch_size, seed=args.seed)
     summary = adapt(bags=args.bags, init=args.init, out=args.out, config=config, device=args.device,
                     quiet=args.quiet or args.json, stop_after_seconds=args.stop_after_seconds,
