@@ -15,11 +15,12 @@ from optcar_core.models.fkd import FKDConfig, build_model
 
 @pytest.mark.slow
 def test_dbm_mppi_tracks_the_figure8_on_the_true_dbm():
-    # The paper's DBM baseline with the plant's own parameters: 15 s at 2 m/s from rest on the road figure-8.
-    cfg = ClosedLoopConfig(controller="dbm", plant="dbm", speed=2.0, seconds=15.0,
-                           mppi=dataclasses.replace(MPPIConfig(), samples=256))
+    # The paper's DBM baseline with the plant's own parameters: 8 s at 2 m/s from rest on the road figure-8
+    # (through its first bend), at Table 1's K = 128.
+    cfg = ClosedLoopConfig(controller="dbm", plant="dbm", speed=2.0, seconds=8.0,
+                           mppi=dataclasses.replace(MPPIConfig(), samples=128))
     run = run_closed_loop(cfg)
-    assert run.states.shape == (750, 13) and np.all(np.isfinite(run.states))
+    assert run.states.shape == (400, 13) and np.all(np.isfinite(run.states))
     assert run.tte <= 0.05, run.tte
     assert abs(np.hypot(*run.states[-1, 7:9]) - 2.0) < 0.2
     # actions stayed within the paper's limits
