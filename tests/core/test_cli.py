@@ -76,17 +76,19 @@ def test_bench_train_reports_bare_and_trainer_throughput(tmp_path):
     assert result["data_path"] == "memory-mapped" and result["parameters"] > 100_000
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("model", ["dbm", "optcar"])
-def test_bench_mppi_json_has_the_contract_fields(model):
-    out = run_optcar("bench", "mppi", "--model", model, "--samples", "8", "--horizon", "5", "--json")
-    result = json.loads(out.stdout.strip().splitlines()[-1])
+def check_bench_mppi_contract(result, attention):
+    """The fields every ``bench mppi --json`` summary has (the FKD one is checked with ``--profile``)."""
     for key in ("p50_ms", "p99_ms", "model_forward_p50_ms", "samples", "horizon", "device", "model"):
         assert key in result
     assert result["samples"] == 8 and result["horizon"] == 5 and result["steps"] >= 200
     assert 0 < result["p50_ms"] <= result["p99_ms"]
-    assert result["attention"] == (None if model == "dbm" else "auto")
-    assert result["selection"] == "weighted"
+    assert result["attention"] == attention and result["selection"] == "weighted"
+
+
+@pytest.mark.slow
+def test_bench_mppi_json_has_the_contract_fields():
+    out = run_optcar("bench", "mppi", "--model", "dbm", "--samples", "8", "--horizon", "5", "--json")
+    check_bench_mppi_contract(json.loads(out.stdout.strip().splitlines()[-1]), None)
 
 
 @pytest.mark.slow
@@ -102,15 +104,17 @@ def test_bench_mppi_times_the_best_sample_selection():
 @pytest.mark.slow
 def test_bench_mppi_profile_counts_the_ops_of_a_step(tmp_path):
     """--profile: 20 more steps under torch.profiler; the FKD step's table names the attention op (the math
-    kernel that --attention asked for), and the bare transformer yardstick is timed in the same run."""
+    kernel that --attention asked for), the bare transformer yardstick is timed in the same run, and the
+    summary has the contract fields."""
     table = tmp_path / "profile.txt"
     out = run_optcar("bench", "mppi", "--model", "optcar", "--samples", "8", "--horizon", "5", "--profile", str(table),
                      "--attention", "math", "--json")
     result = json.loads(out.stdout.strip().splitlines()[-1])
+    check_bench_mppi_contract(result, "math")
     profile = result["profile"]
     assert profile["steps"] == 20 and profile["ops_per_step"] > 100 and len(profile["top"]) == 10
     assert all(t["ms_per_step"] >= 0 for t in profile["top"])
-    assert "scaled_dot_product_attention_math" in table.read_text() and result["attention"] == "math"
+    assert "scaled_dot_product_attention_math" in table.read_text()
     assert result["bare_transformer_p50_ms"] > 0 and result["step_over_bare_transformer_p50"] > 0
 
 
