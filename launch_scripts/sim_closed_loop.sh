@@ -50,14 +50,16 @@ case "$selection" in
 esac
 [ -n "$sysid" ] || sysid="plant:$terrain"
 # What the DBM parameters source is (stack.builder.dbm_source), checked now: a bad file or an unknown
-# preset stops here, not inside the stack. A file is recorded with its absolute path.
-sysid_kind=$("$OPTCAR_PYTHON" -c 'import sys
-from optcar_core.stack.builder import dbm_params, dbm_source
+# preset stops here, not inside the stack. A file is recorded with its absolute path; the command delay
+# identified with it (if it names one) replaces sim.yaml's delay_steps, as in optcar eval closed-loop.
+read -r sysid_delay sysid_kind < <("$OPTCAR_PYTHON" -c 'import sys
+from optcar_core.stack.builder import dbm_params, dbm_source, identified_delay
 try:
     dbm_params(sys.argv[1], label="--sysid")
+    delay = identified_delay(sys.argv[1], label="--sysid")
 except ValueError as exc:
     sys.exit(f"sim_closed_loop: {exc}")
-print(dbm_source(sys.argv[1]))' "$sysid") || exit 2
+print("none" if delay is None else delay, dbm_source(sys.argv[1]))' "$sysid") && [ -n "$sysid_kind" ] || exit 2
 if [ "$sysid_kind" = file ]; then sysid="$(cd "$(dirname "$sysid")" && pwd)/$(basename "$sysid")"; fi
 if [ -e "$out/bag" ]; then echo "sim_closed_loop: $out/bag exists; choose a new --out" >&2; exit 2; fi
 mkdir -p "$out"
@@ -77,6 +79,7 @@ esac
   echo "  ros__parameters:"
   echo "    model: \"$model\""
   echo "    sysid: \"$sysid\""
+  if [ "$sysid_delay" != none ]; then echo "    delay_steps: -1             # the identified $sysid_delay steps"; fi
   echo "    cost: {v_ref: $speed}"
   echo "    reference: {kind: figure8, amplitude: $amplitude, origin: [$origin_x, $origin_y], yaw: $yaw}"
   echo "    mppi: {${samples:+samples: $samples, }selection: $selection}"
@@ -92,7 +95,8 @@ esac
 
 ros_args=(--ros-args --params-file "$OPTCAR_CONFIG_DIR/sim.yaml" --params-file "$out/params.yaml")
 echo "sim_closed_loop: terrain $terrain, $speed m/s, $seconds s, model $model, MPPI selection $selection; ROS_DOMAIN_ID $ROS_DOMAIN_ID; logs in $OPTCAR_LOG_DIR" >&2
-echo "sim_closed_loop: DBM parameters (sysid) $sysid: $sysid_kind" >&2
+delay_note=""; [ "$sysid_delay" = none ] || delay_note=", its identified command delay of $sysid_delay steps"
+echo "sim_closed_loop: DBM parameters (sysid) $sysid: $sysid_kind$delay_note" >&2
 record_args=()
 if [ -n "$record" ]; then record_args=(-p "topics:=['${record//,/\',\'}']"); fi
 optcar_start recorder "$OPTCAR_PYTHON" -m optcar_ros.recorder --ros-args -p "output_dir:=$out/bag" -p use_sim_time:=true \

@@ -16,6 +16,7 @@ from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
 from optcar_core.defaults import figure8_amplitude
+from optcar_core.stack.builder import identified_delay
 
 
 def _nodes(context):
@@ -30,7 +31,9 @@ def _nodes(context):
     centre = f"[{origin[0]}, {origin[1]}]"  # the reference's and the mock car's start: the same figure-8
     overrides = tempfile.NamedTemporaryFile("w", suffix=".yaml", prefix="optcar-sim-", delete=False)
     with overrides:  # per-node sections, as the shell launcher writes them
-        overrides.write(f"mppi_controller:\n  ros__parameters:\n    sysid: '{sysid}'\n"
+        # a sysid file's identified command delay replaces sim.yaml's delay_steps (-1: take it)
+        delay = "    delay_steps: -1\n" if identified_delay(sysid) is not None else ""
+        overrides.write(f"mppi_controller:\n  ros__parameters:\n    sysid: '{sysid}'\n{delay}"
                         f"    mppi: {{selection: {selection}}}\n"
                         f"    cost: {{v_ref: {speed}}}\n"
                         f"    reference: {{kind: figure8, amplitude: {amplitude}, origin: {centre}, yaw: {yaw}}}\n"

@@ -195,3 +195,17 @@ def test_v_ref_carries_the_live_cost_v_ref_and_the_car_box_comes_while_subscribe
     assert (car.pose.position.x, car.pose.position.y) == pytest.approx((8.3, 0.0))
     assert (car.pose.orientation.z, car.pose.orientation.w) == pytest.approx((np.sqrt(0.5), np.sqrt(0.5)))
     assert car.header.stamp == ns_time(10**11)  # stamped with the state it shows
+
+
+def test_delay_steps_minus_one_takes_the_delay_identified_in_the_sysid_file(ros, tmp_path):
+    """delay_steps -1 (the record's None): the DBM rollouts shift by the command delay that optcar sysid
+    wrote into the sysid file (3 steps here); a number is taken as it is."""
+    from optcar_core.dynamics import dbm
+
+    sysid = tmp_path / "road.yaml"
+    dbm.save_params(dbm.load_params("target"), sysid, delay_steps=3)
+    files = [Parameter("sysid", value=str(sysid))]
+    taken = ros.node(MppiControllerNode, parameter_overrides=SMALL + files + [Parameter("delay_steps", value=-1)])
+    given = ros.node(MppiControllerNode, parameter_overrides=SMALL + files + [Parameter("delay_steps", value=2)])
+    assert taken.config.delay_steps is None and taken.runtime.controller.dynamics.delay_steps == 3
+    assert given.runtime.controller.dynamics.delay_steps == 2
