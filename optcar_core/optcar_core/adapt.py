@@ -506,10 +506,11 @@ def adapt(*, bags: str | os.PathLike, init: str | os.PathLike, out: str | os.Pat
           stop_after_seconds: float | None = None, sysid_from: str | os.PathLike | None = None) -> Summary:
     """Run (or continue) the chain; returns the summary with each stage's result and all warnings.
 
-    ``sysid_from``: the ``--out`` of an earlier adapt run. Each terrain whose training data is the same,
-    file for file, as that run's (the same bags, holdout and seed), and that it identified from the same
-    prior, takes that run's fit instead of identifying it again: recipes on the same bags share one
-    system identification. It is not an input of the run: the fit is the same either way.
+    ``sysid_from``: the ``--out`` of an earlier adapt run. Each terrain whose training data has the same
+    manifest hash as that run's (the same arrays: the same bags, holdout and seed), and that it
+    identified from the same prior with a command delay, takes that run's fit instead of identifying it
+    again: recipes on the same bags share one system identification. It is not an input of the run:
+    the fit is the same either way.
 
     ``stop_after_seconds`` bounds the fine-tuning (whole epochs, as in ``train.train``). When it ends
     the fine-tuning early, the summary has ``finished: False`` and no report; run again to continue.
