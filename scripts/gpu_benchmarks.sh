@@ -5,7 +5,7 @@
 # Every result is packed into OUT/bench-K.tar (default OUT runs/gpu) as it comes, so a run cut short
 # still leaves what it finished: a lent machine returns only a few files, none deep
 # (`python scripts/device_files.py unpack runs/gpu RETURNED/bench-*.tar` here).
-#   usage: OUT=DIR DEADLINE_S=590 [STEPS="dbm fkd generate train tests fkd_math"] bash scripts/gpu_benchmarks.sh
+#   usage: OUT=DIR DEADLINE_S=590 [STEPS="dbm fkd generate train tests fkd_math fkd_shipped scaling"] bash scripts/gpu_benchmarks.sh
 # STEPS picks and orders them (train needs generate before it).
 set -u
 cd "$(dirname "$0")/.."
@@ -31,6 +31,9 @@ python -c "import torch, triton; print('torch', torch.__version__, 'triton', tri
 mppi="python -m optcar_core.cli bench mppi --device cuda --samples 600 --horizon 50 --steps 300 --no-plan-rollout --compile --cuda-graph --json"
 run_dbm() { step dbm 160 $mppi --model dbm --profile "$RES/dbm.txt"; }
 run_fkd() { step fkd 170 $mppi --model optcar --bf16 --profile "$RES/fkd.txt"; }
+# The shipped OptCar FT-RS: trained weights must time as the random ones of the same size do (run_fkd).
+run_fkd_shipped() { step fkd_shipped 200 $mppi --model optcar --bf16 --checkpoint optcar_core/optcar_core/checkpoints/optcar-ft-rs.pt; }
+run_scaling() { step scaling 240 python -m optcar_core.cli bench mppi-scaling --device cuda --cuda-graph --no-plan-rollout --steps 40 --plot "$RES/mppi_scaling_cuda.png" --json; }
 run_fkd_math() { step fkd_math 170 $mppi --model optcar --bf16 --attention math --profile "$RES/fkd_math.txt"; }
 run_generate() { step generate 60 python -m optcar_core.cli generate --out /tmp/optcar-corpus --vehicles 4096 --seconds 12 --device cuda --seed 0 --json; }
 run_train() { step train 150 python -m optcar_core.cli bench train --batch 4096 --steps 40 --data /tmp/optcar-corpus --compile --profile "$RES/train.txt" --json; }
@@ -41,7 +44,7 @@ run_tests() {
     echo "cuda tests: rc=$? at $(elapsed) s"; tail -n 3 "$RES/cuda_tests.txt"
     send
 }
-all="dbm fkd generate train tests fkd_math"
+all="dbm fkd generate train tests fkd_math fkd_shipped scaling"
 for name in ${STEPS:-$all}; do
     if declare -F "run_$name" > /dev/null; then "run_$name"; else echo "STEPS: no benchmark '$name' ($all)" >&2; fi
 done
