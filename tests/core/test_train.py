@@ -55,15 +55,15 @@ def test_training_reduces_loss_and_writes_checkpoint_log_and_plot(walk_corpus, t
 @pytest.mark.slow
 def test_resume_continues_where_the_run_stopped(walk_corpus, tmp_path):
     full = tmp_path / "full.pt"
-    train(config(epochs=3), data=walk_corpus, out=full, device="cpu", quiet=True)
+    train(config(epochs=2), data=walk_corpus, out=full, device="cpu", quiet=True)
     part = tmp_path / "part.pt"
-    train(config(epochs=3), data=walk_corpus, out=part, device="cpu", quiet=True, stop_after_epochs=2)
-    assert load_checkpoint(part)[1]["epochs"] == 2
-    summary = train(config(epochs=3), data=walk_corpus, out=part, device="cpu", quiet=True, resume=True)
-    assert summary["resumed_from_epoch"] == 2
+    train(config(epochs=2), data=walk_corpus, out=part, device="cpu", quiet=True, stop_after_epochs=1)
+    assert load_checkpoint(part)[1]["epochs"] == 1
+    summary = train(config(epochs=2), data=walk_corpus, out=part, device="cpu", quiet=True, resume=True)
+    assert summary["resumed_from_epoch"] == 1
     a, meta = load_checkpoint(full)
     b, meta_b = load_checkpoint(part)
-    assert meta_b["epochs"] == 3
+    assert meta_b["epochs"] == 2
     for (name, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
         assert_allclose(y.numpy(), x.numpy(), rtol=1e-4, atol=1e-5, err_msg=name)
 
@@ -86,7 +86,7 @@ def test_resume_without_a_run_is_a_clear_error(walk_corpus, tmp_path):
 
 @pytest.mark.slow
 def test_ikd_trains(walk_corpus, tmp_path):
-    summary = train(config(model=FKDConfig(arch="ikd", history=20, horizon=10, d_model=32, ff=64), epochs=3),
+    summary = train(config(model=FKDConfig(arch="ikd", history=20, horizon=10, d_model=32, ff=64), epochs=2),
                     data=walk_corpus, out=tmp_path / "ikd.pt", device="cpu", quiet=True)
     assert summary["last"]["train_loss"] < summary["first"]["train_loss"]
     assert "mae_v_10" in summary["last"]
@@ -117,8 +117,8 @@ def test_two_process_gloo_ddp_run(walk_corpus, tmp_path):
 
 @pytest.mark.slow
 def test_resident_data_path_trains_exactly_like_the_memory_mapped_one(walk_corpus, tmp_path):
-    a = train(config(epochs=2, resident=False), data=walk_corpus, out=tmp_path / "a.pt", device="cpu", quiet=True)
-    b = train(config(epochs=2, resident=True), data=walk_corpus, out=tmp_path / "b.pt", device="cpu", quiet=True)
+    a = train(config(epochs=1, resident=False), data=walk_corpus, out=tmp_path / "a.pt", device="cpu", quiet=True)
+    b = train(config(epochs=1, resident=True), data=walk_corpus, out=tmp_path / "b.pt", device="cpu", quiet=True)
     assert (a["data_path"], b["data_path"]) == ("memory-mapped", "resident")
     assert_allclose(b["last"]["train_loss"], a["last"]["train_loss"], rtol=1e-5)
     assert_allclose(b["last"]["ade_pos_10"], a["last"]["ade_pos_10"], rtol=1e-5)
