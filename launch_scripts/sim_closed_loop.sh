@@ -53,9 +53,8 @@ esac
 # preset stops here, not inside the stack. A file is recorded with its absolute path; the command delay
 # identified with it (if it names one) replaces sim.yaml's delay_steps, as in optcar eval closed-loop.
 read -r sysid_delay sysid_kind < <("$OPTCAR_PYTHON" -c 'import sys
-from optcar_core.stack.builder import dbm_params, dbm_source, identified_delay
+from optcar_core.stack.builder import dbm_source, identified_delay
 try:
-    dbm_params(sys.argv[1], label="--sysid")
     delay = identified_delay(sys.argv[1], label="--sysid")
 except ValueError as exc:
     sys.exit(f"sim_closed_loop: {exc}")

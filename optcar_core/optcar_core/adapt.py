@@ -294,11 +294,15 @@ def _reuse_sysid(terrain: str, earlier: Summary, out: Path) -> tuple[Summary, li
         shutil.copy2(source, out / "sysid" / source.name)
         result[key] = str(out / "sysid" / source.name)
     warnings = [f"{terrain}: {w}" for w in earlier["warnings"]]
-    before, after = earlier["open_loop_rmse_before"]["position"], earlier["open_loop_rmse_after"]["position"]
     if result["used_for_synth"] != result["params"]:
-        warnings.append(f"{terrain}: the fit predicts 1-s positions worse than the prior "
-                        f"({before:.3f} -> {after:.3f} m); synth uses the prior")
+        warnings.append(_worse_than_prior(terrain, earlier["open_loop_rmse_before"], earlier["open_loop_rmse_after"]))
     return result, warnings
+
+
+def _worse_than_prior(terrain: str, before: Summary, after: Summary) -> str:
+    """The warning for a fit whose 1-s open-loop positions are worse than the prior's."""
+    return (f"{terrain}: the fit predicts 1-s positions worse than the prior "
+            f"({before['position']:.3f} -> {after['position']:.3f} m); synth uses the prior")
 
 
 def _stage_sysid(datasets: Summary, out: Path, cfg: AdaptConfig, quiet: bool,
@@ -332,8 +336,7 @@ def _stage_sysid(datasets: Summary, out: Path, cfg: AdaptConfig, quiet: bool,
         before, after = result.open_loop_rmse_before, result.open_loop_rmse_after
         use_fit = after["position"] <= before["position"]
         if not use_fit:
-            warnings.append(f"{terrain}: the fit predicts 1-s positions worse than the prior "
-                            f"({before['position']:.3f} -> {after['position']:.3f} m); synth uses the prior")
+            warnings.append(_worse_than_prior(terrain, before, after))
             dbm.save_params(prior, out / "sysid" / f"{terrain}.synth.yaml",
                             header=f"the prior ({cfg.vehicle}): the fit of {terrain} was worse in open loop",
                             delay_steps=result.delay_steps)

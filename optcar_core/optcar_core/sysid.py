@@ -693,8 +693,10 @@ def identify(segments: Sequence[Segment], prior: DBMParams, config: SysIdConfig 
     from .summary import progress
 
     delays = [config.delay_steps] if config.delay_steps is not None else range(config.max_delay_steps + 1)
+    base = transitions(segments, config, source=source)  # only the commands in effect depend on the delay
     with progress(desc="sysid", unit="eval", disable=not show_progress) as bar:
-        fits = [_identify_at(segments, prior, config, d, source, bar) for d in delays]
+        fits = [_identify_at(base._replace(actions=dbm.delayed_commands(base.actions, d)), prior, config, d, source,
+                             bar) for d in delays]
     if config.delay_steps is not None:
         return fits[0]
     search = tuple((r.delay_steps, r.open_loop_rmse_after["position"]) for r in fits)
@@ -706,12 +708,11 @@ def identify(segments: Sequence[Segment], prior: DBMParams, config: SysIdConfig 
     return best._replace(delay_search=search, warnings=warnings)
 
 
-def _identify_at(segments: Sequence[Segment], prior: DBMParams, config: SysIdConfig, delay: int, source: str,
+def _identify_at(tr: Transitions, prior: DBMParams, config: SysIdConfig, delay: int, source: str,
                  bar: "tqdm | None") -> SysIdResult:
-    """``identify`` at one command delay."""
+    """``identify`` at one command delay: ``tr`` holds the commands in effect at that delay."""
     from scipy.optimize import least_squares
 
-    tr = transitions(segments, config, source=source, delay=delay)
     n_fit = int(tr.fit.sum())
     dt = config.dt
     seconds = n_fit * dt

@@ -187,7 +187,8 @@ def controller_for(cfg: ClosedLoopConfig, *, model: str | FilePath | None = None
         delay_steps = plant_delay_steps(world.vehicle)
     if cfg.dbm_params is not None:
         sysid, name, source = _as_file(cfg.dbm_params), os.fspath(cfg.dbm_params), DBM_SOURCES[0]
-        identified = identified_delay(sysid, label=_DBM_PARAMS) if cfg.controller in DBM_CONTROLLERS else None
+        # (a dbm_params file is for the DBM controllers only: ClosedLoopConfig refuses it otherwise)
+        identified = identified_delay(sysid, label=_DBM_PARAMS)
         if identified is not None:
             delay_steps = identified
     if cfg.delay_steps is not None:

@@ -62,7 +62,7 @@ from ..reference import ReferencePath
 from ..state import STATE_DIM
 
 __all__ = ["ControllerSpec", "Controller", "ControlStep", "build_controller", "dbm_params", "dbm_source",
-           "identified_delay", "resolve_device", "DBM_SOURCES", "RESET_PLANS", "DTYPES"]
+           "identified", "identified_delay", "resolve_device", "DBM_SOURCES", "RESET_PLANS", "DTYPES"]
 
 ACTION_DIM = 2
 RESET_PLANS = ("cruise", "zero")
@@ -141,30 +141,32 @@ def dbm_source(sysid: str) -> str:
     return DBM_SOURCES[0]
 
 
-def dbm_params(sysid: str, *, label: str = "sysid") -> DBMParams:
-    """The DBM parameters that ``sysid`` names (``dbm_source``). A missing, unreadable or malformed file,
-    an unknown preset or terrain is a ``ConfigError`` that starts with ``label`` and names the file (and
-    the field at fault)."""
+def identified(sysid: str, *, label: str = "sysid") -> dbm.Identified:
+    """The DBM parameters that ``sysid`` names (``dbm_source``), and the command delay that ``optcar
+    sysid`` identified with them (a file's ``dbm.DELAY_KEY``; None for a preset, the plant's
+    linearisation or a file that names none). A missing, unreadable or malformed file, an unknown
+    preset or terrain is a ``ConfigError`` that starts with ``label`` and names the file (and the field
+    at fault)."""
     try:
         kind = dbm_source(sysid)
         if kind == DBM_SOURCES[2]:
-            return plant.linearised_dbm_params(plant.PlantParams(), sysid[len(plant.PLANT_SPEC):])
+            return dbm.Identified(plant.linearised_dbm_params(plant.PlantParams(), sysid[len(plant.PLANT_SPEC):]),
+                                  None)
         if kind == DBM_SOURCES[1]:
-            return dbm.load_identified(sysid).params
-        return dbm.load_params(sysid)
+            return dbm.load_identified(sysid)
+        return dbm.Identified(dbm.load_params(sysid), None)
     except ValueError as exc:  # ConfigError included
         raise ConfigError(f"{label} {sysid!r}: {exc}") from exc
 
 
+def dbm_params(sysid: str, *, label: str = "sysid") -> DBMParams:
+    """The DBM parameters that ``sysid`` names (``identified``)."""
+    return identified(sysid, label=label).params
+
+
 def identified_delay(sysid: str, *, label: str = "sysid") -> int | None:
-    """The command delay that ``optcar sysid`` identified with the parameters of the file ``sysid``
-    (control steps); None for a preset, the plant's linearisation or a file that names none."""
-    if dbm_source(sysid) != DBM_SOURCES[1]:
-        return None
-    try:
-        return dbm.load_identified(sysid).delay_steps
-    except ValueError as exc:
-        raise ConfigError(f"{label} {sysid!r}: {exc}") from exc
+    """The command delay identified with the parameters that ``sysid`` names (``identified``)."""
+    return identified(sysid, label=label).delay_steps
 
 
 class ControlStep(NamedTuple):
@@ -368,10 +370,10 @@ def build_controller(spec: ControllerSpec, path: ReferencePath | None = None, *,
         raise ValueError(f"build_controller: network must be an FKD or IKD model, got {type(network).__name__}")
 
     def planner() -> tuple[DBMDynamics, DBMParams]:
-        params = dbm_params(os.fspath(spec.sysid), label=label("sysid"))
+        params, found = identified(os.fspath(spec.sysid), label=label("sysid"))
         delay = spec.delay_steps
         if delay is None:
-            delay = identified_delay(os.fspath(spec.sysid), label=label("sysid")) or 0
+            delay = found or 0
             if delay >= mppi_cfg.horizon:
                 raise ConfigError(f"{label('sysid')} {os.fspath(spec.sysid)!r}: its identified command delay "
                                   f"({delay} steps) must be below the MPPI horizon ({mppi_cfg.horizon})")
