@@ -48,6 +48,7 @@ import numpy as np
 
 from . import __version__
 from .bags import BagError, is_bag, read_custom_data
+from .config import is_positive_number
 from .data.drivers import SpeedProfileConfig
 from .data.from_bag import ToDatasetConfig, bags_to_dataset
 from .data.store import Corpus, CorpusWriter, concat_corpora, open_corpus
@@ -79,6 +80,10 @@ class AdaptConfig:
     # None: up to the paper's 8 m/s. A speed v: up to v, so that the synthetic data stays below the
     # speeds where the DBM, whose tires have no friction limit, predicts more grip than a car has.
     synth_max_speed: float | None = None
+    # None: the paper's synthetic steering. A factor F: the synthetic turns stay within F times the
+    # lateral acceleration of each terrain's real driving (synth's module docstring), so that the DBM,
+    # whose tires have no friction limit, is driven fast but not past the grip the data showed.
+    synth_envelope_factor: float | None = None
     epochs: int | None = None        # None: the recipe's (200)
     windows_per_epoch: int | None = None
     batch_size: int | None = None
@@ -100,6 +105,10 @@ class AdaptConfig:
                                                       and low < self.synth_max_speed <= top):
             raise ValueError(f"AdaptConfig.synth_max_speed must be None or in ({low:g}, {top:g}] m/s "
                              f"(above synth_min_speed), got {self.synth_max_speed!r}")
+
+        if self.synth_envelope_factor is not None and not is_positive_number(self.synth_envelope_factor):
+            raise ValueError(f"AdaptConfig.synth_envelope_factor must be None or a positive number, "
+                             f"got {self.synth_envelope_factor!r}")
 
     def synth_speed(self) -> SpeedProfileConfig:
         """The speed profiles of the synthetic rollouts (see ``synth_min_speed``, ``synth_max_speed``)."""
@@ -279,9 +288,9 @@ def _earlier_sysid(earlier: Path | None, cfg: AdaptConfig, prior: dbm.DBMParams)
     found = {}
     for terrain, result in stages["sysid"]["terrains"].items():
         train = Path(stages["datasets"]["terrains"][terrain]["train"])
-        # a fit from before sysid identified the command delay (no delay_steps) is not reused
+        # a fit from before sysid identified the command delay and the data's envelope is not reused
         if result.get("prior") == {k: getattr(prior, k) for k in sysid.IDENTIFIED_PARAMS} and train.is_dir() \
-                and "delay_steps" in result:
+                and "delay_steps" in result and "lateral_envelope" in result:
             found[terrain] = (result, _data_hash(train))
     return found
 
@@ -331,7 +340,7 @@ def _stage_sysid(datasets: Summary, out: Path, cfg: AdaptConfig, quiet: bool,
         params_path = out / "sysid" / f"{terrain}.yaml"
         dbm.save_params(result.params, params_path,
                         header=sysid.params_header(result, data=info["train"], vehicle=cfg.vehicle),
-                        delay_steps=result.delay_steps)
+                        delay_steps=result.delay_steps, lateral_envelope=result.lateral_envelope or None)
         plot = sysid.plot_fit(result, segments, out / "sysid" / f"{terrain}.png")
         before, after = result.open_loop_rmse_before, result.open_loop_rmse_after
         use_fit = after["position"] <= before["position"]
@@ -339,7 +348,7 @@ def _stage_sysid(datasets: Summary, out: Path, cfg: AdaptConfig, quiet: bool,
             warnings.append(_worse_than_prior(terrain, before, after))
             dbm.save_params(prior, out / "sysid" / f"{terrain}.synth.yaml",
                             header=f"the prior ({cfg.vehicle}): the fit of {terrain} was worse in open loop",
-                            delay_steps=result.delay_steps)
+                            delay_steps=result.delay_steps, lateral_envelope=result.lateral_envelope or None)
         results[terrain] = {"params": str(params_path), "plot": str(plot), "converged": result.converged,
                             "used_for_synth": str(params_path if use_fit else out / "sysid" / f"{terrain}.synth.yaml"),
                             "one_step_rmse_before": result.one_step_rmse_before,
@@ -347,6 +356,7 @@ def _stage_sysid(datasets: Summary, out: Path, cfg: AdaptConfig, quiet: bool,
                             "open_loop_rmse_before": before, "open_loop_rmse_after": after,
                             "identified": {k: getattr(result.params, k) for k in sysid.IDENTIFIED_PARAMS},
                             "delay_steps": result.delay_steps,
+                            "lateral_envelope": result.lateral_envelope,
                             "prior": {k: getattr(prior, k) for k in sysid.IDENTIFIED_PARAMS},
                             "warnings": result.warnings}
     return {"terrains": results}, warnings
@@ -359,11 +369,12 @@ def _stage_synth(sysid_out: Summary, out: Path, cfg: AdaptConfig, history: int, 
     if not sysid_out["terrains"]:
         return {"corpus": None}, ["no terrain was identified: fine-tuning goes on without synthetic data"]
     items = [f"{t}={r['used_for_synth']}" for t, r in sysid_out["terrains"].items()]
-    # each terrain's rollouts with the command delay that sysid identified there
-    delays = {t: int(r.get("delay_steps", 0)) for t, r in sysid_out["terrains"].items()}
     _say(f"synth: {len(items)} terrain(s), {cfg.synth_windows:,} windows", quiet)
-    config = synth.SynthConfig(windows=cfg.synth_windows, history=history, horizon=horizon, speed=cfg.synth_speed())
-    terrains = [t._replace(delay_steps=delays[t.terrain]) for t in synth.parse_params(items)]
+    config = synth.SynthConfig(windows=cfg.synth_windows, history=history, horizon=horizon, speed=cfg.synth_speed(),
+                               envelope_factor=cfg.synth_envelope_factor)
+    # each terrain rolled out under the command delay that sysid identified there, and within the
+    # envelope of its data when asked: both are in the file beside the parameters
+    terrains = synth.parse_params(items)
     summary = synth.synthesise(out / "synth", terrains, config=config, seed=cfg.seed, overwrite=True,
                                show_progress=not quiet)
     return {"corpus": str(out / "synth"), "windows": summary["windows"], "coverage": summary["coverage"]}, []

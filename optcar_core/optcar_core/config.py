@@ -23,7 +23,8 @@ from typing import Any, ClassVar, Mapping, NamedTuple, Protocol, TypeVar
 import yaml
 
 __all__ = ["ConfigError", "Dataclass", "Bounds", "bounded", "field_bounds", "check_bounds", "record_from_mapping",
-           "load_record", "read_yaml", "save_record", "record_to_mapping", "preset_names", "load_preset"]
+           "load_record", "read_yaml", "save_record", "record_to_mapping", "preset_names", "load_preset",
+           "is_positive_number"]
 
 
 class Dataclass(Protocol):
@@ -68,6 +69,11 @@ class Bounds(NamedTuple):
     def accepts(self, value: float) -> bool:
         """Whether the number ``value`` is ``off`` or finite and within ``[low, high]``."""
         return value == self.off or (math.isfinite(value) and self.low <= value <= self.high)
+
+
+def is_positive_number(value: object) -> bool:
+    """A finite number above 0 (an int or float, not a bool): what a scale, a gain or a limit must be."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 < value < math.inf
 
 
 def bounded(default: V, low: float, high: float, *, off: float | None = None) -> V:

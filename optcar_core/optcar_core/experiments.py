@@ -108,6 +108,7 @@ class FinetuneScale:
     synth_windows: int = 400_000
     synth_min_speed: float | None = None  # None: the paper's synthetic speeds (adapt.AdaptConfig)
     synth_max_speed: float | None = None
+    synth_envelope_factor: float | None = None  # None: the paper's synthetic steering (adapt.AdaptConfig)
 
     def __post_init__(self) -> None:
         _positive("finetune", self, "epochs", "batch_size", "synth_windows")
@@ -259,7 +260,7 @@ def _recipe(r: _Run, recipe: str) -> Summary:
     bags = r.work / ("bags_specialist" if recipe == "specialist" else "bags")
     config = AdaptConfig(recipe=recipe, epochs=f.epochs, windows_per_epoch=f.windows_per_epoch,
                          batch_size=f.batch_size, synth_windows=f.synth_windows, synth_min_speed=f.synth_min_speed,
-                         synth_max_speed=f.synth_max_speed)
+                         synth_max_speed=f.synth_max_speed, synth_envelope_factor=f.synth_envelope_factor)
     # The recipes on the shared bags (all but the Specialist) share one system identification: the
     # first finished one's (adapt takes it per terrain only where the training data are the same).
     shared = None if recipe == "specialist" else next(
@@ -376,7 +377,9 @@ def ship(work: str | Path, scale: Scale, *, into: str | Path | None = None) -> S
             narrowed = (scale.finetune.synth_min_speed, scale.finetune.synth_max_speed) != (None, None)
             if stage == "ft-rs":
                 data += (f" plus {scale.finetune.synth_windows:,} synthetic windows of the identified DBMs"
-                         + (f" at {speeds.v_min:g} to {speeds.v_max:g} m/s" if narrowed else ""))
+                         + (f" at {speeds.v_min:g} to {speeds.v_max:g} m/s" if narrowed else "")
+                         + (f", turning within {scale.finetune.synth_envelope_factor:g}x the lateral acceleration "
+                            "of the real driving" if scale.finetune.synth_envelope_factor is not None else ""))
             data += "; init: the pretrained checkpoint of this scale"
         card = shipped.model_card(dst, name=name, scale=scale.name, description=description, data=data,
                                   validation=_last_validation(src),

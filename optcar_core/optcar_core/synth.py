@@ -14,6 +14,19 @@ calibrated model ``F_psi_e`` is rolled out from randomised initial speeds under 
 - ``seconds`` (10 s) at ``dt = 0.02`` per trajectory, starting at the profile's first speed with
   the wheel speed matched (rolling), at the origin with a random heading.
 
+Beyond the paper, ``SynthConfig.envelope_factor`` (``--envelope-factor F``) keeps the rollouts inside
+the lateral acceleration that the identified DBM was fitted on: the DBM's tires have no friction
+limit, so a random walk at full steering at 6 m/s turns it at two or three g, which no car on these
+terrains does, and a model fine-tuned on that learns grip that is not there. With ``a_env`` the data's
+envelope that ``optcar sysid`` wrote into the file (``dbm.ENVELOPE_KEY``), the steering at each step
+is scaled by ``min(1, delta_lim / steer_max)``, ``tan(delta_lim) = L F a_env / v^2`` with ``L = l_f +
+l_r`` (a bicycle at ``v`` on steering ``delta`` turns with ``v^2 tan(delta) / L``) and ``v`` the
+fastest noise-free commanded speed of the last ``ENVELOPE_MEMORY_S`` (the car's speed follows its
+commands with lags of about a second, so after a slowing command it is still fast): the same walk,
+narrowed where it would leave the envelope. The
+speeds keep their full range: the synthetic data still reach the speeds the real driving lacks, on
+turns within the grip the data showed.
+
 The trajectory count follows from the window budget: a trajectory of ``T = seconds / dt`` states gives
 ``T - (M + N)`` windows of history ``M`` and horizon ``N`` (the model's 250 and 50), so the default
 400K windows over four terrains is 500 rollouts of 500 states per terrain. The corpus has the format
@@ -33,17 +46,18 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from . import __version__
-from .config import ConfigError, record_to_mapping
+from .config import ConfigError, is_positive_number, record_to_mapping
 from .data.drivers import Commands, SpeedProfileConfig, SteeringWalkConfig, random_commands
 from .data.store import CorpusWriter, open_corpus
 from .defaults import DT, HISTORY, HORIZON
 from .dynamics import dbm
 from .summary import progress
 
-__all__ = ["GENERATOR", "SynthConfig", "TerrainParams", "parse_params", "synth_commands", "rollouts",
-           "synthesise"]
+__all__ = ["GENERATOR", "ENVELOPE_MEMORY_S", "SynthConfig", "TerrainParams", "parse_params", "synth_commands",
+           "within_envelope", "rollouts", "synthesise"]
 
 GENERATOR = "optcar synth"
+ENVELOPE_MEMORY_S = 2.0  # s: the commanded speeds that bound the car's speed now (module docstring)
 
 
 @dataclass(frozen=True)
@@ -58,6 +72,9 @@ class SynthConfig:
     speed: SpeedProfileConfig = field(default_factory=SpeedProfileConfig)       # [-2, 8] m/s, sigma 0.2
     steering: SteeringWalkConfig = field(default_factory=SteeringWalkConfig)   # ±0.41 rad
     chunk: int = 256               # rollouts integrated at a time
+    # None: the paper's steering. A factor F > 0: turns within F times each file's lateral-acceleration
+    # envelope (module docstring); a file without one is an error
+    envelope_factor: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("windows", "history", "horizon", "chunk"):
@@ -68,6 +85,9 @@ class SynthConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"SynthConfig.{name} must be a positive number, got {value!r}")
+        if self.envelope_factor is not None and not is_positive_number(self.envelope_factor):
+            raise ValueError(f"SynthConfig.envelope_factor must be None or a positive number, "
+                             f"got {self.envelope_factor!r}")
         if self.steps <= self.history + self.horizon:
             raise ValueError(f"SynthConfig.seconds = {self.seconds} s gives {self.steps} states, not more than "
                              f"history + horizon = {self.history + self.horizon}: no window would fit")
@@ -89,10 +109,12 @@ class TerrainParams(NamedTuple):
     path: Path
     params: dbm.DBMParams
     delay_steps: int = 0  # the command delay identified with the parameters (``sysid``): see ``rollouts``
+    lateral_envelope: float | None = None  # m/s^2, of the data of the fit (``sysid``): see ``rollouts``
 
 
 def parse_params(items: list[str] | tuple[str, ...]) -> list[TerrainParams]:
-    """``TERRAIN=PATH`` or ``PATH`` (the terrain is the file stem) -> loaded DBM parameters."""
+    """``TERRAIN=PATH`` or ``PATH`` (the terrain is the file stem) -> loaded DBM parameters, with the command
+    delay (0 where the file names none) and the lateral-acceleration envelope that sysid wrote beside them."""
     out: list[TerrainParams] = []
     for item in items:
         name, sep, given = item.partition("=")
@@ -103,10 +125,10 @@ def parse_params(items: list[str] | tuple[str, ...]) -> list[TerrainParams]:
         if not path.is_file():
             raise ValueError(f"--params {item!r}: {path} is not a file")
         try:
-            params = dbm.load_params(path)
+            found = dbm.load_identified(path)
         except (ConfigError, ValueError, TypeError) as exc:
             raise ValueError(f"--params {path}: not DBM parameters: {exc}") from None
-        out.append(TerrainParams(terrain, path, params))
+        out.append(TerrainParams(terrain, path, found.params, found.delay_steps or 0, found.lateral_envelope))
     if not out:
         raise ValueError("optcar synth: no --params given")
     names = [t.terrain for t in out]
@@ -121,16 +143,40 @@ def synth_commands(n: int, config: SynthConfig, rng: np.random.Generator) -> Com
                            steering=config.steering)
 
 
+def within_envelope(commands: np.ndarray, speed: np.ndarray, params: dbm.DBMParams, lateral_limit: float
+                    ) -> np.ndarray:
+    """``commands (n, T, 2)`` with the steering scaled so that a bicycle at the commanded ``speed (n, T)``
+    turns at no more than ``lateral_limit`` m/s^2 (module docstring); the speeds unchanged."""
+    wheelbase = float(params.l_f) + float(params.l_r)
+    v2 = np.maximum(speed * speed, 1e-6)
+    limit = np.arctan(wheelbase * lateral_limit / v2)
+    scale = np.minimum(1.0, limit / float(params.steer_max))
+    out = commands.copy()
+    out[..., 1] *= scale
+    return out
+
+
 def rollouts(params: dbm.DBMParams, n: int, config: SynthConfig, rng: np.random.Generator, *,
-             delay_steps: int = 0) -> tuple[np.ndarray, np.ndarray]:
+             delay_steps: int = 0, lateral_envelope: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``n`` rollouts of the DBM: 13-D states ``(n, T, 13)`` and the commands ``(n, T, 2)`` (float64).
 
     The command recorded at step k is the one sent then (the corpus convention); it acts from state
     ``k + delay_steps`` on, as on the car whose delay sysid identified with ``params`` (the first
     command is held before it, the car rolling at its speed), so that the synthetic data and the real
-    data have one response time. The last ``delay_steps + 1`` commands are never applied.
+    data have one response time. The last ``delay_steps + 1`` commands are never applied. With
+    ``config.envelope_factor``, the steering keeps the turns within that factor of ``lateral_envelope``
+    (``within_envelope``), which must then be given.
     """
-    commands = synth_commands(n, config, rng).actions
+    drawn = synth_commands(n, config, rng)
+    commands = drawn.actions
+    if config.envelope_factor is not None:
+        if lateral_envelope is None:
+            raise ValueError("synth rollouts: SynthConfig.envelope_factor needs the data's lateral_envelope")
+        memory = max(1, int(round(ENVELOPE_MEMORY_S / config.dt)))
+        speed = np.abs(np.asarray(drawn.profile.speed))
+        padded = np.concatenate([np.repeat(speed[:, :1], memory - 1, 1), speed], 1)
+        fastest = np.lib.stride_tricks.sliding_window_view(padded, memory, axis=1).max(-1)
+        commands = within_envelope(commands, fastest, params, config.envelope_factor * lateral_envelope)
     v0 = commands[:, 0, 0]
     yaw0 = rng.uniform(-math.pi, math.pi, n)
     x0 = np.stack([np.zeros(n), np.zeros(n), yaw0, v0, np.zeros(n), np.zeros(n), v0], -1)
@@ -150,9 +196,15 @@ def synthesise(out: str | Path, terrains: list[TerrainParams], *, config: SynthC
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     start = time.perf_counter()
     per_terrain = config.trajectories_per_terrain(len(terrains))
+    if config.envelope_factor is not None:
+        missing = [str(t.path) for t in terrains if t.lateral_envelope is None]
+        if missing:
+            raise ValueError(f"optcar synth: the envelope factor needs each file's '{dbm.ENVELOPE_KEY}' "
+                             f"(written by optcar sysid), and {', '.join(missing)} has none")
     metadata = {"generator": GENERATOR, "optcar_version": __version__, "dt": config.dt, "seed": seed,
                 "config": record_to_mapping(config),
-                "params": {t.terrain: {"path": str(t.path), "delay_steps": t.delay_steps, **record_to_mapping(t.params)}
+                "params": {t.terrain: {"path": str(t.path), "delay_steps": t.delay_steps,
+                                      "lateral_envelope": t.lateral_envelope, **record_to_mapping(t.params)}
                            for t in terrains}}
     try:
         writer = CorpusWriter(out, metadata=metadata, overwrite=overwrite)
@@ -167,7 +219,8 @@ def synthesise(out: str | Path, terrains: list[TerrainParams], *, config: SynthC
             done = 0
             while done < per_terrain:
                 n = min(config.chunk, per_terrain - done)
-                states, actions = rollouts(t.params, n, config, rng, delay_steps=t.delay_steps)
+                states, actions = rollouts(t.params, n, config, rng, delay_steps=t.delay_steps,
+                                           lateral_envelope=t.lateral_envelope)
                 writer.add(states.astype(np.float32), actions.astype(np.float32),
                            labels={"terrain": t.terrain, "model": "synthetic", "params": str(t.path)})
                 vx, vy, r = states[..., 7], states[..., 8], states[..., 12]

@@ -120,6 +120,7 @@ __all__ = [
     "wheel_speeds",
     "load_segments",
     "transitions",
+    "lateral_envelope",
     "identify",
     "params_header",
     "plot_fit",
@@ -217,6 +218,9 @@ class SysIdConfig:
     # transport delay and actuator lags of the car; None: identified over 0 .. max_delay_steps
     delay_steps: int | None = None
     max_delay_steps: int = 8
+    # the data's lateral-acceleration envelope (SysIdResult.lateral_envelope) is this quantile of
+    # |v_long r| over the usable transitions: the largest but for the odd spike of noise
+    envelope_quantile: float = 0.99
     odom_topic: str = "/odom"        # bags: the odometry topic
     cmd_topic: str = "/optcar/cmd"   # bags: the command topic
 
@@ -250,6 +254,9 @@ class SysIdConfig:
         count("min_transitions", 1)
         count("warn_transitions", 0)
         count("max_delay_steps", 0)
+        if isinstance(self.envelope_quantile, bool) or not isinstance(self.envelope_quantile, (int, float)) \
+                or not 0.5 <= self.envelope_quantile <= 1.0:
+            raise ValueError(f"SysIdConfig.envelope_quantile must be in [0.5, 1], got {self.envelope_quantile!r}")
         if self.delay_steps is not None:
             count("delay_steps", 0)
         for name in ("delay_steps", "max_delay_steps"):
@@ -321,6 +328,10 @@ class SysIdResult(NamedTuple):
     delay_steps: int = 0           # the command delay of the fit (SysIdConfig.delay_steps, or identified)
     # (delay, evaluation 1-s open-loop position RMSE of its fit) for every delay tried; () when given
     delay_search: tuple[tuple[int, float], ...] = ()
+    # m/s^2: the config.envelope_quantile of |v_long r| (the lateral acceleration of a steady turn) over
+    # the usable transitions. Within it the fit saw the car; beyond it the DBM, whose tires have no
+    # friction limit, extrapolates the grip. Not a DBM parameter: saved beside them (dbm.ENVELOPE_KEY).
+    lateral_envelope: float = 0.0
 
     def as_dict(self) -> JSONObject:
         lower, upper = self.config.bounds.arrays()
@@ -351,6 +362,7 @@ class SysIdResult(NamedTuple):
             "residual_scale": dict(self.residual_scale),
             "delay_steps": self.delay_steps,
             "delay_search": {str(d): rmse for d, rmse in self.delay_search},
+            "lateral_envelope": self.lateral_envelope,
             "config": record_to_mapping(self.config),
         }
 
@@ -696,7 +708,7 @@ def identify(segments: Sequence[Segment], prior: DBMParams, config: SysIdConfig 
     base = transitions(segments, config, source=source)  # only the commands in effect depend on the delay
     with progress(desc="sysid", unit="eval", disable=not show_progress) as bar:
         fits = [_identify_at(base._replace(actions=dbm.delayed_commands(base.actions, d)), prior, config, d, source,
-                             bar) for d in delays]
+                             bar)._replace(lateral_envelope=lateral_envelope(base, config)) for d in delays]
     if config.delay_steps is not None:
         return fits[0]
     search = tuple((r.delay_steps, r.open_loop_rmse_after["position"]) for r in fits)
@@ -706,6 +718,14 @@ def identify(segments: Sequence[Segment], prior: DBMParams, config: SysIdConfig 
         warnings.append(f"the identified command delay is SysIdConfig.max_delay_steps = {config.max_delay_steps}: "
                         "the car's delay may be longer")
     return best._replace(delay_search=search, warnings=warnings)
+
+
+def lateral_envelope(tr: Transitions, config: SysIdConfig = SysIdConfig()) -> float:
+    """The data's lateral-acceleration envelope (m/s^2): ``config.envelope_quantile`` of ``|v_long r|``
+    at the start states of the usable transitions (``SysIdResult.lateral_envelope``)."""
+    planar = tr.planar[:, :-1]
+    a_lat = np.abs(planar[..., 3] * planar[..., 5])[tr.usable]
+    return float(np.quantile(a_lat, config.envelope_quantile)) if a_lat.size else 0.0
 
 
 def _identify_at(tr: Transitions, prior: DBMParams, config: SysIdConfig, delay: int, source: str,
@@ -802,6 +822,8 @@ def params_header(result: SysIdResult, *, data: Sequence[str | os.PathLike] | st
         f"command delay: {result.delay_steps} steps ({result.delay_steps * result.config.dt:.3f} s; "
         + ("identified: 1-s open-loop position RMSE by delay "
            + ", ".join(f"{d} {e:.4g}" for d, e in result.delay_search) if result.delay_search else "given") + ")",
+        f"lateral-acceleration envelope of the data: {result.lateral_envelope:.3g} m/s^2 "
+        f"(quantile {result.config.envelope_quantile:g} of |v_long r|; the DBM extrapolates beyond it)",
         "one-step RMSE (prior -> fit): " + _rmse_line(result.one_step_rmse_before, result.one_step_rmse_after),
         "1-s open-loop RMSE (prior -> fit): " + _rmse_line(result.open_loop_rmse_before, result.open_loop_rmse_after),
     ]

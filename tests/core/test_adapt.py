@@ -11,6 +11,7 @@ import pytest
 from optcar_core import adapt
 from optcar_core.collect import collect
 from optcar_core.commands import adapt as adapt_command
+from optcar_core.data.store import open_corpus
 from optcar_core.dynamics import dbm
 from optcar_core.models.checkpoint import load_checkpoint
 from optcar_core.models.fkd import FKDConfig
@@ -86,6 +87,8 @@ def test_adapt_end_to_end_resumes_and_reports(toy, tmp_path, capsys):
     assert sum("min of usable driving" in w for w in summary["warnings"]) == 2
     for terrain in ("road", "vegetation_dirt"):
         assert dbm.load_params(out / "sysid" / f"{terrain}.yaml").mass == dbm.load_params().mass
+        # the data's envelope beside the fit, for synth (which the paper's recipe does not ask to use)
+        assert dbm.load_identified(out / "sysid" / f"{terrain}.yaml").lateral_envelope > 0.5
         assert (out / "sysid" / f"{terrain}.png").stat().st_size > 0
     model, meta = load_checkpoint(out / "model.pt")
     assert model.config.history == TINY.history and meta["epochs"] == 2
@@ -254,3 +257,24 @@ def test_synthetic_data_can_stay_below_a_speed():
             adapt.AdaptConfig(synth_max_speed=bad)
     with pytest.raises(ValueError, match=r"synth_max_speed must be None or in \(3, 8\]"):
         adapt.AdaptConfig(synth_min_speed=3.0, synth_max_speed=3.0)
+
+
+def test_synthetic_turns_can_stay_within_the_real_drivings_envelope(tmp_path):
+    """``synth_envelope_factor``: the synth stage rolls each terrain out within that factor of the
+    envelope in its sysid file (``synth.within_envelope``), and a bad factor is refused."""
+    road = tmp_path / "road.yaml"
+    dbm.save_params(dbm.load_params(), road, delay_steps=2, lateral_envelope=3.0)
+    sysid_out = {"terrains": {"road": {"used_for_synth": str(road), "delay_steps": 2}}}
+    runs = {}
+    for factor in (None, 1.0):
+        cfg = adapt.AdaptConfig(synth_windows=2000, synth_envelope_factor=factor)
+        out = tmp_path / f"run-{factor}"
+        summary, warnings = adapt._stage_synth(sysid_out, out, cfg, history=20, horizon=10, quiet=True)
+        assert warnings == [] and summary["windows"] >= 2000
+        meta = open_corpus(out / "synth").metadata
+        assert meta["params"]["road"]["delay_steps"] == 2 and meta["config"]["envelope_factor"] == factor
+        runs[factor] = summary["coverage"]["road"]["lateral_accel_p95"]
+    assert runs[1.0] < 3.0 < runs[None]
+    for bad in (0.0, -1.0, float("inf"), True):
+        with pytest.raises(ValueError, match="synth_envelope_factor must be None or a positive number"):
+            adapt.AdaptConfig(synth_envelope_factor=bad)

@@ -124,5 +124,56 @@ def test_cli_delay_steps_reaches_the_corpus_and_a_bad_one_is_refused(tmp_path, c
             "--no-progress", "--json"]
     assert synth_command.run(parser.parse_args(base + ["--out", str(tmp_path / "c"), "--delay-steps", "4"])) == 0
     assert open_corpus(tmp_path / "c").metadata["params"]["road"]["delay_steps"] == 4
-    with pytest.raises(ConfigError, match=r"--delay-steps must be in \[0, 100\), got -1"):
+    with pytest.raises(ConfigError, match=r"road\.yaml must be in \[0, 100\) steps, got -1"):
         synth_command.run(parser.parse_args(base + ["--out", str(tmp_path / "d"), "--delay-steps", "-1"]))
+    # without --delay-steps, each file's own delay (sysid writes it)
+    dbm.save_params(dbm.load_params(), path, delay_steps=3)
+    assert synth_command.run(parser.parse_args(base + ["--out", str(tmp_path / "e")])) == 0
+    assert open_corpus(tmp_path / "e").metadata["params"]["road"]["delay_steps"] == 3
+
+
+def test_the_envelope_narrows_the_steering_where_a_turn_would_leave_it():
+    # The target car: L = 0.27 + 0.27 = 0.54 m, steer_max 0.41 rad. With a 3 m/s^2 limit:
+    # at 6 m/s tan(delta_lim) = 0.54 * 3 / 36 = 0.045, delta_lim = 0.04497 rad, so the steering is
+    # scaled by 0.04497 / 0.41 = 0.1097; at 1 m/s tan(delta_lim) = 1.62 (delta_lim 1.018 rad), beyond
+    # steer_max: unchanged.
+    params = dbm.load_params()
+    commands = np.array([[[6.0, 0.41], [6.0, -0.2], [1.0, 0.41], [-1.0, -0.3]]])
+    speed = np.abs(commands[..., 0])
+    out = synth.within_envelope(commands, speed, params, 3.0)
+    assert_allclose(out[0, :, 1], [0.41 * 0.10968, -0.2 * 0.10968, 0.41, -0.3], rtol=1e-4)
+    assert_allclose(out[..., 0], commands[..., 0])  # the speeds untouched
+    assert_allclose(commands[0, 0], [6.0, 0.41])  # and the input not changed in place
+
+
+def test_envelope_rollouts_stay_near_the_data_envelope(tmp_path):
+    """The paper's steering turns the DBM at over 1 g at speed; within a 4 m/s^2 envelope the rollouts'
+    lateral acceleration |v_long r| stays below about it (a kinematic bound: the DBM's slip lets it
+    differ a little) and still uses it, while the speeds keep their range."""
+    cfg = synth.SynthConfig(windows=4000, seconds=8.0, history=100, horizon=50)
+    params = dbm.load_params()
+    free, _ = synth.rollouts(params, 40, cfg, np.random.default_rng(1))
+    kept, actions = synth.rollouts(params, 40, synth.SynthConfig(**{**cfg.__dict__, "envelope_factor": 1.0}),
+                                   np.random.default_rng(1), lateral_envelope=4.0)
+    lateral = lambda s: np.abs(s[..., 7] * s[..., 12])  # noqa: E731 - |v_long r| of 13-D states
+    assert np.quantile(lateral(free), 0.99) > 10.0
+    assert 1.5 < np.quantile(lateral(kept), 0.99) and lateral(kept).max() < 4.0 * 1.1
+    assert np.abs(kept[..., 7]).max() > 6.0  # still fast
+    with pytest.raises(ValueError, match="lateral_envelope"):
+        synth.rollouts(params, 2, synth.SynthConfig(**{**cfg.__dict__, "envelope_factor": 1.0}),
+                       np.random.default_rng(1))
+    with pytest.raises(ValueError, match="envelope_factor must be None or a positive number"):
+        synth.SynthConfig(envelope_factor=0.0)
+
+
+def test_synthesise_with_an_envelope_needs_it_in_every_file(tmp_path):
+    with_it, without = tmp_path / "road.yaml", params_file(tmp_path, "grass")
+    dbm.save_params(dbm.load_params(), with_it, lateral_envelope=5.0)
+    cfg = synth.SynthConfig(windows=400, seconds=2.0, history=20, horizon=10, envelope_factor=1.2)
+    terrains = synth.parse_params([str(with_it), str(without)])
+    assert [t.lateral_envelope for t in terrains] == [5.0, None]
+    with pytest.raises(ValueError, match=r"grass\.yaml has none"):
+        synth.synthesise(tmp_path / "out", terrains, config=cfg, show_progress=False)
+    summary = synth.synthesise(tmp_path / "out", terrains[:1], config=cfg, show_progress=False)
+    assert open_corpus(tmp_path / "out").metadata["params"]["road"]["lateral_envelope"] == 5.0
+    assert summary["trajectories"] == 6

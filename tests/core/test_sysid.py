@@ -151,6 +151,15 @@ def test_identify_recovers_known_parameters(drive):
     assert [delay for delay, _ in result.delay_search] == list(range(9))
     errors = dict(result.delay_search)
     assert errors[0] < 1e-6 and min(errors[k] for k in range(1, 9)) > 1e-3
+    # The envelope: the 99th percentile of |v_long r| at the start of every usable transition (the
+    # first second of each segment and the slow ones out), whatever the delay.
+    a_lat = []
+    for states, _ in drive:
+        v, r = states[50:-1, 7], states[50:-1, 12]
+        keep = np.minimum(np.abs(v), np.abs(states[51:, 7])) >= 0.3
+        a_lat.append(np.abs(v * r)[keep])
+    assert result.lateral_envelope == pytest.approx(np.quantile(np.concatenate(a_lat), 0.99), rel=1e-9)
+    assert d["lateral_envelope"] == result.lateral_envelope > 1.0
 
 
 def test_identify_finds_a_command_delay_and_the_parameters_behind_it():
@@ -337,6 +346,10 @@ def test_cli_writes_params_that_load_back(tmp_path, capsys, drive):
     header = [line for line in out.read_text().splitlines() if line.startswith("#")]
     text = "\n".join(header)
     assert f"data: {corpus}" in text and "one-step RMSE (prior -> fit)" in text and "warnings: none" in text
+    # the data's envelope travels beside the parameters (optcar synth reads it)
+    assert summary["lateral_envelope"] > 1.0
+    assert dbm.load_identified(out).lateral_envelope == pytest.approx(summary["lateral_envelope"])
+    assert "lateral-acceleration envelope of the data" in text
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

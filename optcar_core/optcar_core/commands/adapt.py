@@ -25,6 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="synthetic speed profiles from V to 8 m/s, forward only (default: the paper's -2 to 8)")
     parser.add_argument("--synth-max-speed", type=float, default=None, metavar="V",
                         help="synthetic speed profiles up to V m/s (default: the paper's 8)")
+    parser.add_argument("--synth-envelope-factor", type=float, default=None, metavar="F",
+                        help="synthetic turns within F times the lateral acceleration of each terrain's real "
+                             "driving (default: the paper's steering, which the DBM turns at any acceleration)")
     parser.add_argument("--epochs", type=int, default=None, help="fine-tuning epochs (default: the recipe's 200)")
     parser.add_argument("--windows-per-epoch", type=int, default=None, help="fine-tuning windows per epoch (0: all)")
     parser.add_argument("--batch-size", type=int, default=None)
@@ -41,7 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     config = AdaptConfig(recipe=args.recipe, vehicle=args.vehicle, holdout=args.holdout,
                          synth_windows=args.synth_windows, synth_min_speed=args.synth_min_speed,
-                         synth_max_speed=args.synth_max_speed, epochs=args.epochs,
+                         synth_max_speed=args.synth_max_speed,
+                         synth_envelope_factor=args.synth_envelope_factor, epochs=args.epochs,
                          windows_per_epoch=args.windows_per_epoch, batch_size=args.batch_size, seed=args.seed)
     summary = adapt(bags=args.bags, init=args.init, out=args.out, config=config, device=args.device,
                     quiet=args.quiet or args.json, stop_after_seconds=args.stop_after_seconds,

@@ -58,9 +58,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=float, default=None, help="length of each rollout (default 10 s)")
     parser.add_argument("--history", type=int, default=None, help=f"M for the window count (default {HISTORY})")
     parser.add_argument("--horizon", type=int, default=None, help=f"N for the window count (default {HORIZON})")
-    parser.add_argument("--delay-steps", type=int, default=0, metavar="D",
-                        help="steps from a command to the state it first acts on, as identified by optcar sysid "
-                             "(its params.yaml says 'command delay'; default 0)")
+    parser.add_argument("--delay-steps", type=int, default=None, metavar="D",
+                        help="steps from a command to the state it first acts on (default: each file's, as "
+                             "identified by optcar sysid, or 0 where it names none)")
+    parser.add_argument("--envelope-factor", type=float, default=None, metavar="F",
+                        help="turn within F times each file's lateral-acceleration envelope (optcar sysid "
+                             "writes it; default: the paper's steering, with no such limit)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--overwrite", action="store_true", help="replace an existing corpus in --out")
     parser.add_argument("--plot", type=Path, default=None, help="write the coverage histograms (PNG) here")
@@ -70,15 +73,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     cfg = load_record(SynthConfig, args.config) if args.config else SynthConfig()
-    changes = {k: getattr(args, k) for k in ("windows", "seconds", "history", "horizon")
+    changes = {k: getattr(args, k) for k in ("windows", "seconds", "history", "horizon", "envelope_factor")
                if getattr(args, k) is not None}
     try:
         cfg = dataclasses.replace(cfg, **changes)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"optcar synth: {exc}") from exc
-    if args.delay_steps < 0 or args.delay_steps >= cfg.steps:
-        raise ConfigError(f"optcar synth: --delay-steps must be in [0, {cfg.steps}), got {args.delay_steps}")
-    terrains = [t._replace(delay_steps=args.delay_steps) for t in parse_params(args.params)]
+    terrains = parse_params(args.params)
+    if args.delay_steps is not None:
+        terrains = [t._replace(delay_steps=args.delay_steps) for t in terrains]
+    for t in terrains:
+        if not 0 <= t.delay_steps < cfg.steps:
+            raise ConfigError(f"optcar synth: the command delay of {t.path} must be in [0, {cfg.steps}) steps, "
+                              f"got {t.delay_steps}")
     summary = synthesise(args.out, terrains, config=cfg, seed=args.seed, overwrite=args.overwrite,
                          show_progress=not args.no_progress)
     if args.plot:

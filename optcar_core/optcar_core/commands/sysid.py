@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     dbm.save_params(result.params, out, header=params_header(result, data=data, vehicle=args.vehicle),
-                    delay_steps=result.delay_steps)
+                    delay_steps=result.delay_steps, lateral_envelope=result.lateral_envelope or None)
     plot = os.fspath(plot_fit(result, segments, args.plot)) if args.plot else None
     summary = {"command": "sysid", "out": os.fspath(out), "data": data, "vehicle": os.fspath(args.vehicle),
                "plot": plot, **result.as_dict(), "elapsed_s": time.perf_counter() - start}

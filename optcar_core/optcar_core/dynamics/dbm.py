@@ -34,7 +34,15 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 from ..backend import Array, FloatOrArray, clip, like, namespace
-from ..config import ConfigError, load_preset, preset_names, read_yaml, record_from_mapping, save_record
+from ..config import (
+    ConfigError,
+    is_positive_number,
+    load_preset,
+    preset_names,
+    read_yaml,
+    record_from_mapping,
+    save_record,
+)
 from ..state import from_planar, to_planar
 
 if TYPE_CHECKING:
@@ -49,6 +57,7 @@ __all__ = [
     "DBMParams",
     "coefficients",
     "DELAY_KEY",
+    "ENVELOPE_KEY",
     "Identified",
     "load_params",
     "load_identified",
@@ -169,46 +178,64 @@ def vehicle_presets() -> list[str]:
 # The key of an ``optcar sysid`` file that holds the command delay identified with the parameters. It is
 # not a DBM parameter (the DBM has no delay): the DBM-MPPI rollouts shift their actions by it.
 DELAY_KEY = "command_delay_steps"
+# not a DBM parameter either: the lateral acceleration (m/s^2) within which the data of the fit drove
+# (``sysid``); the DBM's tires have no friction limit, so beyond it the model is an extrapolation, and
+# ``optcar synth`` can keep its rollouts inside it.
+ENVELOPE_KEY = "lateral_accel_envelope"
 
 
 class Identified(NamedTuple):
-    """A DBM parameters file: the parameters, and the command delay identified with them (control steps;
-    None where the file names none: a preset, or a file written before sysid identified delays)."""
+    """A DBM parameters file: the parameters, the command delay identified with them (control steps) and
+    the lateral-acceleration envelope of the data they were fitted on (m/s^2); each None where the file
+    names none (a preset, or a file written before sysid wrote them)."""
 
     params: DBMParams
     delay_steps: int | None
+    lateral_envelope: float | None = None
 
 
 def load_params(name_or_path: str | Path = "target") -> DBMParams:
     """DBM parameters from a shipped preset name (``"target"``) or a YAML file path (an ``optcar sysid``
-    file's command delay is read past: ``load_identified`` returns it)."""
+    file's command delay and envelope are read past: ``load_identified`` returns them)."""
     if Path(name_or_path).suffix in (".yaml", ".yml"):
         return load_identified(name_or_path).params
     return load_preset(DBMParams, _VEHICLE_DIR, name_or_path, kind="vehicle")
 
 
 def load_identified(path: str | Path) -> Identified:
-    """The parameters and the identified command delay (``DELAY_KEY``) of a YAML file; a delay that is
-    not an integer >= 0 is a ``ConfigError`` naming the file and the key."""
+    """The parameters, the identified command delay (``DELAY_KEY``) and the data's lateral-acceleration
+    envelope (``ENVELOPE_KEY``) of a YAML file; a delay that is not an integer >= 0, or an envelope that
+    is not a positive number, is a ``ConfigError`` naming the file and the key."""
     data = read_yaml(path, "DBMParams")
-    delay = None
-    if isinstance(data, dict) and DELAY_KEY in data:
+    delay = envelope = None
+    if isinstance(data, dict) and (DELAY_KEY in data or ENVELOPE_KEY in data):
         data = dict(data)
-        delay = data.pop(DELAY_KEY)
-        if isinstance(delay, bool) or not isinstance(delay, int) or delay < 0:
+        delay = data.pop(DELAY_KEY, None)
+        envelope = data.pop(ENVELOPE_KEY, None)
+        if delay is not None and (isinstance(delay, bool) or not isinstance(delay, int) or delay < 0):
             raise ConfigError(f"{path}: field '{DELAY_KEY}' must be an integer >= 0 (control steps), got {delay!r}")
-    return Identified(record_from_mapping(DBMParams, data, source=str(path)), delay)
+        if envelope is not None:
+            if not is_positive_number(envelope):
+                raise ConfigError(f"{path}: field '{ENVELOPE_KEY}' must be a positive number (m/s^2), got {envelope!r}")
+            envelope = float(envelope)
+    return Identified(record_from_mapping(DBMParams, data, source=str(path)), delay, envelope)
 
 
-def save_params(params: DBMParams, path: str | Path, *, header: str = "", delay_steps: int | None = None) -> None:
+def save_params(params: DBMParams, path: str | Path, *, header: str = "", delay_steps: int | None = None,
+                lateral_envelope: float | None = None) -> None:
     """Write parameters as YAML with the same keys that ``load_params`` reads, and ``delay_steps`` (the
-    identified command delay) under ``DELAY_KEY`` when given."""
+    identified command delay) under ``DELAY_KEY`` and ``lateral_envelope`` under ``ENVELOPE_KEY`` when given."""
+    if delay_steps is not None and (isinstance(delay_steps, bool) or not isinstance(delay_steps, int)
+                                    or delay_steps < 0):
+        raise ValueError(f"save_params: delay_steps must be an integer >= 0, got {delay_steps!r}")
+    if lateral_envelope is not None and not is_positive_number(lateral_envelope):
+        raise ValueError(f"save_params: lateral_envelope must be a positive number, got {lateral_envelope!r}")
     save_record(params, path, header=header)
-    if delay_steps is not None:
-        if isinstance(delay_steps, bool) or not isinstance(delay_steps, int) or delay_steps < 0:
-            raise ValueError(f"save_params: delay_steps must be an integer >= 0, got {delay_steps!r}")
-        with Path(path).open("a") as f:
+    with Path(path).open("a") as f:
+        if delay_steps is not None:
             f.write(f"{DELAY_KEY}: {delay_steps}\n")
+        if lateral_envelope is not None:
+            f.write(f"{ENVELOPE_KEY}: {float(lateral_envelope)!r}\n")
 
 
 class _Coeffs(NamedTuple):

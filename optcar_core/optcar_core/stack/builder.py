@@ -370,7 +370,8 @@ def build_controller(spec: ControllerSpec, path: ReferencePath | None = None, *,
         raise ValueError(f"build_controller: network must be an FKD or IKD model, got {type(network).__name__}")
 
     def planner() -> tuple[DBMDynamics, DBMParams]:
-        params, found = identified(os.fspath(spec.sysid), label=label("sysid"))
+        ident = identified(os.fspath(spec.sysid), label=label("sysid"))
+        params, found = ident.params, ident.delay_steps
         delay = spec.delay_steps
         if delay is None:
             delay = found or 0

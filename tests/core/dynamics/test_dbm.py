@@ -160,16 +160,32 @@ def test_an_identified_delay_travels_beside_the_parameters(tmp_path):
     path = tmp_path / "road.yaml"
     changed = TARGET.replace(cornering_stiffness_front=369.0)
     dbm.save_params(changed, path, header="identified on road", delay_steps=5)
-    assert dbm.load_identified(path) == (changed, 5)
+    assert dbm.load_identified(path) == (changed, 5, None)
     assert dbm.load_params(path) == changed  # the DBM itself has no delay: read past it
     dbm.save_params(changed, path)
-    assert dbm.load_identified(path) == (changed, None)  # a file from before delays were identified
+    assert dbm.load_identified(path) == (changed, None, None)  # a file from before delays were identified
     for bad in ("-1", "2.5", "true", "four"):
         path.write_text(path.read_text().split(dbm.DELAY_KEY)[0] + f"{dbm.DELAY_KEY}: {bad}\n")
         with pytest.raises(ConfigError, match=rf"road\.yaml: field '{dbm.DELAY_KEY}' must be an integer >= 0"):
             dbm.load_params(path)
     with pytest.raises(ValueError, match="delay_steps"):
         dbm.save_params(changed, path, delay_steps=-2)
+
+
+def test_the_data_envelope_travels_beside_the_parameters(tmp_path):
+    path = tmp_path / "grass.yaml"
+    dbm.save_params(TARGET, path, delay_steps=6, lateral_envelope=4.25)
+    assert dbm.load_identified(path) == (TARGET, 6, 4.25)
+    dbm.save_params(TARGET, path, lateral_envelope=3)  # an envelope without a delay
+    assert dbm.load_identified(path) == (TARGET, None, 3.0)
+    assert dbm.load_params(path) == TARGET
+    for bad in ("0", "-1.5", ".inf", "true", "high"):
+        path.write_text(path.read_text().split(dbm.ENVELOPE_KEY)[0] + f"{dbm.ENVELOPE_KEY}: {bad}\n")
+        with pytest.raises(ConfigError, match=rf"grass\.yaml: field '{dbm.ENVELOPE_KEY}' must be a positive number"):
+            dbm.load_identified(path)
+    for bad in (0.0, -2.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="lateral_envelope"):
+            dbm.save_params(TARGET, path, lateral_envelope=bad)
 
 
 def test_state13_export():
