@@ -16,6 +16,13 @@ mkdir -p "$OUT" "$WORK"
 export PYTHONPATH=$PWD/optcar_core${PYTHONPATH:+:$PYTHONPATH}
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$LOGS/gpu.txt"
 python -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda)" | tee -a "$LOGS/gpu.txt"
+# The collect stage writes rosbag2 bags with rosbags, which a lent machine may lack and cannot download:
+# carry its wheels in WHEELS (made here with `pip download -d runs/wheels --only-binary=:all:
+# --python-version 3.12 --platform manylinux_2_28_x86_64 rosbags==0.11.9`, numpy's wheel removed).
+if ! python -c "import rosbags" 2>/dev/null; then
+    python -m pip install -q --no-index --find-links "${WHEELS:-runs/wheels}" rosbags 2>&1 | tail -n 3
+    python -c "import importlib.metadata as m, rosbags; print('rosbags', m.version('rosbags'), 'installed from the carried wheels')" | tee -a "$LOGS/gpu.txt"
+fi
 # A stage that overruns the deadline (sysid and synthetic data are not time-bounded) is stopped 40 s
 # after it, so that the copy below always runs inside the machine's call limit.
 timeout $(( DEADLINE_S + 40 )) python -m optcar_core.cli experiments train --scale "$SCALE" --work "$WORK" --corpus "/tmp/optcar-corpus-$SCALE" \
