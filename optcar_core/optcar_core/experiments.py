@@ -37,11 +37,15 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .config import ConfigError, load_record, record_to_mapping
 from .eval.context import ContextConfig
 from .eval.table1 import Table1Config
 from .summary import Summary
+
+if TYPE_CHECKING:
+    from .models.fkd import FKDConfig
 
 __all__ = ["SCALES_DIR", "CorpusScale", "PretrainScale", "CollectScale", "FinetuneScale", "Scale", "load_scale",
            "TRAIN_STAGES", "FT_TERRAINS", "EVAL_TERRAINS", "train_stages", "collect_plan", "SHIPPED", "ship",
@@ -192,23 +196,51 @@ def _resumable(ckpt: Path) -> bool:
 
 
 def _pretrain(r: _Run, arch: str) -> Summary:
+    from .models.fkd import FKDConfig
     from .train import TrainConfig, train
 
     p = r.scale.pretrain
     ckpt = r.work / "pretrain" / f"{arch}.pt"
+    base = TrainConfig()
+    model = FKDConfig.for_arch(arch, **{k: v for k, v in record_to_mapping(base.model).items()
+                                        if k not in ("arch", "history_actions")})
+    superseded = _supersede(ckpt, model)
     done = _epochs_done(ckpt)
     if done >= p.epochs(arch):
         return {"status": "present", "checkpoint": str(ckpt), "epochs": done}
     ckpt.parent.mkdir(parents=True, exist_ok=True)
-    base = TrainConfig()
-    cfg = dataclasses.replace(base, model=dataclasses.replace(base.model, arch=arch), epochs=p.epochs(arch),
+    cfg = dataclasses.replace(base, model=model, epochs=p.epochs(arch),
                               windows_per_epoch=p.windows_per_epoch, batch_size=p.batch_size, lr=p.lr,
                               compile=p.compile)
     s = train(cfg, data=r.corpus, out=ckpt, device=r.device, resume=done > 0 and _resumable(ckpt), quiet=r.quiet,
               stop_after_seconds=r.left())
     status = "done" if s["epochs_done"] >= cfg.epochs else "unfinished"
     return {"status": status, "checkpoint": str(ckpt), "epochs": s["epochs_done"], "of": cfg.epochs,
-            "windows_per_s": s["windows_per_s"], "last": s["last"]}
+            "windows_per_s": s["windows_per_s"], "last": s["last"],
+            **({"superseded": superseded} if superseded else {})}
+
+
+def _supersede(ckpt: Path, wanted: FKDConfig) -> str | None:
+    """A checkpoint whose model reads the history's commands where ``wanted`` does not, or the other way
+    round (an IKD made before ``FKDConfig.for_arch`` turned them off), is moved aside with its log and
+    train state, under ``<name>.superseded``, so that pretraining starts over; returns what was moved,
+    or None. Other differences are left to ``train``'s own checks."""
+    from .models.checkpoint import CheckpointError, load_checkpoint
+
+    if not ckpt.is_file():
+        return None
+    try:
+        have = load_checkpoint(ckpt)[0].config
+    except (CheckpointError, TypeError, ValueError):
+        return None
+    if have.history_actions == wanted.history_actions:
+        return None
+    moved = ckpt.with_name(ckpt.name + ".superseded")
+    for suffix in ("", ".log.jsonl", ".train-state.pt", ".loss.png"):
+        source = Path(f"{ckpt}{suffix}")
+        if source.is_file():
+            source.replace(Path(f"{moved}{suffix}"))
+    return str(moved)
 
 
 def _collect_one(out: Path, terrain: str, minutes: float, seed: int) -> Summary:

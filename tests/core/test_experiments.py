@@ -131,3 +131,22 @@ def test_the_ci_chain_makes_every_model_and_a_rerun_does_nothing_again(tmp_path,
     none = experiments.train_stages(experiments.load_scale("ci"), work=tmp_path / "late", device="cpu", quiet=True,
                                     deadline=0.0)
     assert {v["status"] for v in none["stages"].values()} == {"skipped"}
+
+
+def test_an_ikd_that_read_the_history_commands_is_moved_aside_for_a_new_one(tmp_path):
+    """A work folder's IKD from before ``FKDConfig.for_arch`` turned the history's commands off is
+    superseded (moved aside with its log, so pretraining starts over); a model of the wanted kind stays."""
+    from optcar_core.models.checkpoint import save_checkpoint
+    from optcar_core.models.fkd import FKDConfig, build_model
+
+    sizes = {"history": 10, "horizon": 5, "d_model": 32, "ff": 64}
+    old, new = tmp_path / "ikd.pt", tmp_path / "optcar.pt"
+    save_checkpoint(old, build_model(FKDConfig(arch="ikd", **sizes)))
+    old.with_name("ikd.pt.log.jsonl").write_text('{"epoch": 8}\n')
+    save_checkpoint(new, build_model(FKDConfig.for_arch("optcar", **sizes)))
+    assert experiments._supersede(new, FKDConfig.for_arch("optcar", **sizes)) is None and new.is_file()
+    moved = experiments._supersede(old, FKDConfig.for_arch("ikd", **sizes))
+    assert moved == str(tmp_path / "ikd.pt.superseded") and not old.is_file()
+    assert (tmp_path / "ikd.pt.superseded").is_file() and (tmp_path / "ikd.pt.superseded.log.jsonl").is_file()
+    assert experiments._epochs_done(old) == 0
+    assert experiments._supersede(tmp_path / "none.pt", FKDConfig.for_arch("ikd")) is None

@@ -39,7 +39,8 @@ The architectures (``FKDConfig.arch``):
 - ``ikd`` (appendix D): the OptCar encoder and FiLM decoder, but the decoder consumes desired future
   states ``(B, N, 13)`` and emits actions ``(B, N, 2)``. Its decoder is bidirectional: a command
   shows only in the states after it (after the plant's delay), so each command must see the whole
-  desired future.
+  desired future. A new IKD's encoder reads the history's states, not its commands
+  (``FKDConfig.for_arch``; ``history_actions``), so that it cannot copy the last command.
 
 For MPPI, ``encode`` runs once on a batch-1 history and ``rollout`` on ``K`` action sequences: the
 context of batch 1 broadcasts over ``K`` (FiLM's ``gamma`` and ``beta`` are computed once, shape
@@ -52,7 +53,7 @@ from __future__ import annotations
 import math
 import typing
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -105,8 +106,22 @@ class FKDConfig:
     ff: int = 256
     dropout: float = 0.0
     dt: float = DT
+    # Whether the encoder reads the history's commands. ``for_arch`` turns it off for the IKD: a
+    # driver's commands are smooth, so the last one predicts the next to within a few cm/s, and an
+    # inverse model that reads it copies it instead of reading the desired states (halving the
+    # history's wheel-speed commands halved a trained IKD's output for the same desired states). In
+    # closed loop it then repeats its own commands, and lags the reference speed. The forward models
+    # predict states, not commands, and keep them (they carry how the car answers its commands).
+    history_actions: bool = True
+
+    @classmethod
+    def for_arch(cls, arch: str, **sizes: Any) -> "FKDConfig":
+        """The config of a new model of ``arch`` (``sizes``: any other field)."""
+        return cls(arch=arch, **{"history_actions": arch != "ikd", **sizes})
 
     def __post_init__(self) -> None:
+        if not isinstance(self.history_actions, bool):
+            raise ValueError(f"FKDConfig.history_actions must be true or false, got {self.history_actions!r}")
         if self.arch not in ARCHS:
             raise ValueError(f"FKDConfig.arch must be one of {', '.join(ARCHS)}, got {self.arch!r}")
         for name in ("d_model", "history", "horizon", "encoder_layers", "decoder_layers", "heads", "ff"):
@@ -406,7 +421,8 @@ class KinodynamicModel(nn.Module):
         self.summary = config.arch in ("optcar", "ikd")  # [CTX] token and FiLM
         if self.has_history:
             self.embed_history_state = Embedding(STREAMS["history_state"], d)
-            self.embed_history_action = Embedding(STREAMS["history_action"], d)
+            if config.history_actions:
+                self.embed_history_action = Embedding(STREAMS["history_action"], d)
             self.history_pos = nn.Parameter(torch.zeros(config.history, d))
             if self.summary:
                 self.ctx_token = nn.Parameter(torch.zeros(d))
@@ -483,9 +499,10 @@ class KinodynamicModel(nn.Module):
         if steps > self.config.history:
             raise ValueError(f"history has {steps} steps, more than the model's history={self.config.history}")
         states = self._normalise(pose_features(history_states, current_state), "history_state")
-        actions = self._normalise(history_actions, "history_action")
         # Positions are aligned with the most recent step, so a shorter history uses the last ones.
-        h = self.embed_history_state(states) + self.embed_history_action(actions) + self.history_pos[-steps:]
+        h = self.embed_history_state(states) + self.history_pos[-steps:]
+        if self.config.history_actions:
+            h = h + self.embed_history_action(self._normalise(history_actions, "history_action"))
         if self.summary:
             h = torch.cat([self.ctx_token.expand(batch, 1, -1), h], 1)
         for block in self.encoder:

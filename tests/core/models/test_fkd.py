@@ -166,6 +166,25 @@ def test_decoder_masks_and_shorter_history_and_horizon_are_accepted(arch):
             assert_allclose(a[:, :4].numpy(), c[:, :4].numpy(), atol=1e-12)
 
 
+def test_a_new_ikd_reads_the_history_states_not_its_commands():
+    """``for_arch``: a new IKD's context does not depend on the history's commands (it cannot copy the
+    last one), a forward model's does; a config without the field (a checkpoint from before) reads them."""
+    assert [FKDConfig.for_arch(a).history_actions for a in ARCHS] == [a != "ikd" for a in ARCHS]
+    assert FKDConfig.for_arch("ikd", d_model=32, ff=64).d_model == 32
+    assert record_from_mapping(FKDConfig, {"arch": "ikd"}).history_actions  # the old IKD's config
+    with pytest.raises(ValueError, match="history_actions"):
+        FKDConfig(history_actions="no")
+    for arch in ("ikd", "optcar"):
+        model = randomise(make(FKDConfig.for_arch(arch, history=M, horizon=N))).double()
+        assert hasattr(model, "embed_history_action") == (arch != "ikd")
+        hs, ha, cs, future = random_inputs(arch, 2, dtype=torch.float64)
+        with torch.no_grad():
+            a, b = model.encode(hs, ha, cs), model.encode(hs, 0.5 * ha, cs)
+            moved = model.encode(hs + 0.1, ha, cs)
+        assert torch.equal(a, b) == (arch == "ikd")
+        assert not torch.allclose(a, moved)  # the states always count
+
+
 def test_inputs_are_checked_with_clear_errors():
     model = make(small("optcar"))
     hs, ha, cs, fa = random_inputs("optcar", 2)
