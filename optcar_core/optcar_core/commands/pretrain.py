@@ -8,7 +8,7 @@ import os
 from pathlib import Path
 
 from ..config import ConfigError, load_record
-from ..models.fkd import ARCHS
+from ..models.fkd import ARCHS, FKDConfig
 from ..summary import emit, format_table
 from ..train import COMPILE_MODES, TrainConfig, train
 
@@ -39,6 +39,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     cfg = load_record(TrainConfig, args.config) if args.config else TrainConfig()
     model_changes = {k: v for k, v in (("arch", args.arch), ("history", args.history), ("horizon", args.horizon),
                                        ("d_model", args.d_model)) if v is not None}
+    if args.arch is not None:  # a new model of that arch: an IKD reads no history commands (FKDConfig.for_arch)
+        model_changes["history_actions"] = FKDConfig.for_arch(args.arch).history_actions
     changes = {k.replace("-", "_"): getattr(args, k.replace("-", "_")) for k in
                ("epochs", "batch_size", "lr", "weight_decay", "val_fraction", "windows_per_epoch", "stride", "seed")
                if getattr(args, k) is not None}
