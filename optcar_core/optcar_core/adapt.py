@@ -501,7 +501,9 @@ def _markdown(datasets, sysid_out, synth_out, ft, init, evaluation, cfg: AdaptCo
     if evaluation:
         parts += ["## Open-loop error on held-out real trajectories", "",
                   f"{evaluation['windows']:,} windows; initial vs adapted model, all terrains and per terrain.", ""]
-        keys = [k for k in ("ade_pos_10", "ade_pos_25", "ade_pos_50", "fde_pos_50", "fde_yaw_50")
+        # a forward model's position and yaw errors, or an IKD's command errors
+        keys = [k for k in ("ade_pos_10", "ade_pos_25", "ade_pos_50", "fde_pos_50", "fde_yaw_50",
+                            "mae_v_10", "mae_v_50", "mae_steer_10", "mae_steer_50")
                 if k in evaluation["checkpoints"][0]["overall"]]
         rows = []
         for entry in evaluation["checkpoints"]:
