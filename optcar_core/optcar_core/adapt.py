@@ -105,7 +105,6 @@ class AdaptConfig:
                                                       and low < self.synth_max_speed <= top):
             raise ValueError(f"AdaptConfig.synth_max_speed must be None or in ({low:g}, {top:g}] m/s "
                              f"(above synth_min_speed), got {self.synth_max_speed!r}")
-
         if self.synth_envelope_factor is not None and not is_positive_number(self.synth_envelope_factor):
             raise ValueError(f"AdaptConfig.synth_envelope_factor must be None or a positive number, "
                              f"got {self.synth_envelope_factor!r}")

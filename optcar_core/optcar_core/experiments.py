@@ -202,8 +202,7 @@ def _pretrain(r: _Run, arch: str) -> Summary:
     p = r.scale.pretrain
     ckpt = r.work / "pretrain" / f"{arch}.pt"
     base = TrainConfig()
-    model = FKDConfig.for_arch(arch, **{k: v for k, v in record_to_mapping(base.model).items()
-                                        if k not in ("arch", "history_actions")})
+    model = dataclasses.replace(base.model, arch=arch, history_actions=FKDConfig.for_arch(arch).history_actions)
     superseded = _supersede(ckpt, model)
     done = _epochs_done(ckpt)
     if done >= p.epochs(arch):
@@ -402,12 +401,12 @@ def ship(work: str | Path, scale: Scale, *, into: str | Path | None = None) -> S
             f = scale.collect
             data = (f"{f.minutes:g} min of collected driving per terrain ({', '.join(FT_TERRAINS)})"
                     if stage != "specialist" else f"{f.specialist_minutes:g} min of collected road driving")
-            from .adapt import AdaptConfig
-
-            speeds = AdaptConfig(synth_min_speed=scale.finetune.synth_min_speed,
-                                 synth_max_speed=scale.finetune.synth_max_speed).synth_speed()
-            narrowed = (scale.finetune.synth_min_speed, scale.finetune.synth_max_speed) != (None, None)
             if stage == "ft-rs":
+                from .adapt import AdaptConfig
+
+                speeds = AdaptConfig(synth_min_speed=scale.finetune.synth_min_speed,
+                                     synth_max_speed=scale.finetune.synth_max_speed).synth_speed()
+                narrowed = (scale.finetune.synth_min_speed, scale.finetune.synth_max_speed) != (None, None)
                 data += (f" plus {scale.finetune.synth_windows:,} synthetic windows of the identified DBMs"
                          + (f" at {speeds.v_min:g} to {speeds.v_max:g} m/s" if narrowed else "")
                          + (f", turning within {scale.finetune.synth_envelope_factor:g}x the lateral acceleration "

@@ -706,9 +706,10 @@ def identify(segments: Sequence[Segment], prior: DBMParams, config: SysIdConfig 
 
     delays = [config.delay_steps] if config.delay_steps is not None else range(config.max_delay_steps + 1)
     base = transitions(segments, config, source=source)  # only the commands in effect depend on the delay
+    envelope = lateral_envelope(base, config)  # of the states: the same at every delay
     with progress(desc="sysid", unit="eval", disable=not show_progress) as bar:
         fits = [_identify_at(base._replace(actions=dbm.delayed_commands(base.actions, d)), prior, config, d, source,
-                             bar)._replace(lateral_envelope=lateral_envelope(base, config)) for d in delays]
+                             bar)._replace(lateral_envelope=envelope) for d in delays]
     if config.delay_steps is not None:
         return fits[0]
     search = tuple((r.delay_steps, r.open_loop_rmse_after["position"]) for r in fits)

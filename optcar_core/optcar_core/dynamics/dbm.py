@@ -184,6 +184,10 @@ DELAY_KEY = "command_delay_steps"
 ENVELOPE_KEY = "lateral_accel_envelope"
 
 
+def _is_step_count(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
 class Identified(NamedTuple):
     """A DBM parameters file: the parameters, the command delay identified with them (control steps) and
     the lateral-acceleration envelope of the data they were fitted on (m/s^2); each None where the file
@@ -212,7 +216,7 @@ def load_identified(path: str | Path) -> Identified:
         data = dict(data)
         delay = data.pop(DELAY_KEY, None)
         envelope = data.pop(ENVELOPE_KEY, None)
-        if delay is not None and (isinstance(delay, bool) or not isinstance(delay, int) or delay < 0):
+        if delay is not None and not _is_step_count(delay):
             raise ConfigError(f"{path}: field '{DELAY_KEY}' must be an integer >= 0 (control steps), got {delay!r}")
         if envelope is not None:
             if not is_positive_number(envelope):
@@ -225,8 +229,7 @@ def save_params(params: DBMParams, path: str | Path, *, header: str = "", delay_
                 lateral_envelope: float | None = None) -> None:
     """Write parameters as YAML with the same keys that ``load_params`` reads, and ``delay_steps`` (the
     identified command delay) under ``DELAY_KEY`` and ``lateral_envelope`` under ``ENVELOPE_KEY`` when given."""
-    if delay_steps is not None and (isinstance(delay_steps, bool) or not isinstance(delay_steps, int)
-                                    or delay_steps < 0):
+    if delay_steps is not None and not _is_step_count(delay_steps):
         raise ValueError(f"save_params: delay_steps must be an integer >= 0, got {delay_steps!r}")
     if lateral_envelope is not None and not is_positive_number(lateral_envelope):
         raise ValueError(f"save_params: lateral_envelope must be a positive number, got {lateral_envelope!r}")
